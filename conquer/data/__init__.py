@@ -1,0 +1,1 @@
+"""Data pipeline: voxelization, the parquet cache, the GT database, prepare."""

@@ -1,0 +1,1 @@
+"""Geometric operators (boxes, points) shared by data, models and evaluation."""

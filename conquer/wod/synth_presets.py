@@ -1,0 +1,133 @@
+"""Fixed, documented presets for the synthetic WOD segments.
+
+A preset fixes everything that makes the data easy or hard: object counts per class,
+crowding, clutter, sensor resolution, scene radius. ``tests/wod/test_synth_presets.py``
+pins every value and the measured statistics of each preset, so later work cannot make
+the data easier to reach a training target. Add a new preset rather than editing one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+
+@dataclass(frozen=True)
+class SynthPreset:
+    """Parameters of one family of synthetic scenes (per segment unless noted)."""
+
+    name: str
+    description: str
+    #: TOP lidar range image rows x columns (real WOD: 64 x 2650).
+    top_rows: int
+    top_cols: int
+    #: Each side lidar's range image rows x columns (real WOD: 200 x 600).
+    side_rows: int
+    side_cols: int
+    #: Objects are placed at BEV distance [min_distance, scene_radius] m from the ego start.
+    scene_radius: float
+    min_distance: float
+    #: Inclusive ranges of the number of objects of each class in a segment.
+    vehicles: tuple[int, int]
+    pedestrians: tuple[int, int]
+    cyclists: tuple[int, int]
+    #: Pedestrians come in groups of 1..max_group_size people (crowding).
+    max_group_size: int
+    #: Unlabelled poles, labelled signs (dropped by the reader) and walls.
+    poles: int
+    signs: int
+    walls: int
+    #: Fraction of vehicles / pedestrians / cyclists that move.
+    moving_fraction: float
+    #: Ego speed in m/s.
+    ego_speed: float
+    #: Range noise (std, metres) and probability of a second return behind porous objects.
+    range_noise: float
+    second_return_prob: float
+    #: One no-label-zone rectangle per segment of this size (m), or 0 for none.
+    nlz_size: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+PRESETS: dict[str, SynthPreset] = {
+    p.name: p
+    for p in (
+        SynthPreset(
+            name="tiny",
+            description="unit tests: low resolution, few objects, seconds per segment",
+            top_rows=16,
+            top_cols=256,
+            side_rows=8,
+            side_cols=64,
+            scene_radius=30.0,
+            min_distance=4.0,
+            vehicles=(3, 5),
+            pedestrians=(3, 5),
+            cyclists=(1, 2),
+            max_group_size=3,
+            poles=3,
+            signs=1,
+            walls=1,
+            moving_fraction=0.5,
+            ego_speed=5.0,
+            range_noise=0.01,
+            second_return_prob=0.3,
+            nlz_size=6.0,
+        ),
+        SynthPreset(
+            name="demo",
+            description="CPU demo / training target: 64-beam TOP at reduced azimuth resolution, 40 m scenes",
+            top_rows=64,
+            top_cols=1024,
+            side_rows=32,
+            side_cols=128,
+            scene_radius=40.0,
+            min_distance=4.0,
+            vehicles=(6, 10),
+            pedestrians=(6, 12),
+            cyclists=(2, 4),
+            max_group_size=4,
+            poles=8,
+            signs=2,
+            walls=2,
+            moving_fraction=0.5,
+            ego_speed=5.0,
+            range_noise=0.01,
+            second_return_prob=0.2,
+            nlz_size=8.0,
+        ),
+        SynthPreset(
+            name="full",
+            description="benchmarks: real WOD sensor resolution and a crowded 75 m scene",
+            top_rows=64,
+            top_cols=2650,
+            side_rows=200,
+            side_cols=600,
+            scene_radius=75.0,
+            min_distance=4.0,
+            vehicles=(30, 45),
+            pedestrians=(15, 30),
+            cyclists=(2, 5),
+            max_group_size=6,
+            poles=25,
+            signs=6,
+            walls=6,
+            moving_fraction=0.5,
+            ego_speed=8.0,
+            range_noise=0.01,
+            second_return_prob=0.2,
+            nlz_size=10.0,
+        ),
+    )
+}
+
+
+def get_preset(name: str) -> SynthPreset:
+    """Preset by name, with a clear error listing the known ones."""
+    try:
+        return PRESETS[name]
+    except KeyError:
+        from conquer.errors import ConquerError
+
+        raise ConquerError(f"unknown synth preset {name!r} (known: {', '.join(PRESETS)})") from None
