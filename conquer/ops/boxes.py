@@ -38,15 +38,16 @@ def points_in_boxes_mask(points: np.ndarray, boxes: np.ndarray, margin: float = 
         p = points[start : start + step, :3].astype(np.float64)
         dx = p[:, None, 0] - boxes[None, :, 0]
         dy = p[:, None, 1] - boxes[None, :, 1]
-        near = (dx * dx + dy * dy) <= radius[None] ** 2
-        if not near.any():
+        # Exact test only on the (few) pairs inside a box's bounding circle.
+        ii, jj = np.nonzero((dx * dx + dy * dy) <= radius[None] ** 2)
+        if len(ii) == 0:
             continue
-        local_x = dx * cos_h + dy * sin_h
-        local_y = -dx * sin_h + dy * cos_h
-        dz = p[:, None, 2] - boxes[None, :, 2]
-        out[start : start + step] = (
-            near & (np.abs(local_x) <= half[:, 0]) & (np.abs(local_y) <= half[:, 1]) & (np.abs(dz) <= half[:, 2])
-        )
+        pdx, pdy = dx[ii, jj], dy[ii, jj]
+        local_x = pdx * cos_h[jj] + pdy * sin_h[jj]
+        local_y = -pdx * sin_h[jj] + pdy * cos_h[jj]
+        dz = p[ii, 2] - boxes[jj, 2]
+        inside = (np.abs(local_x) <= half[jj, 0]) & (np.abs(local_y) <= half[jj, 1]) & (np.abs(dz) <= half[jj, 2])
+        out[start + ii[inside], jj[inside]] = True
     return out
 
 

@@ -78,6 +78,22 @@ def read_records(path: str | Path) -> Iterator[tuple[int, bytes]]:
         yield from iter_records(f, str(path))
 
 
+def count_records(path: str | Path) -> int:
+    """Number of records, from the length headers alone (no CRC checks; for progress bars)."""
+    n = 0
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        pos = 0
+        while pos + 12 <= size:
+            f.seek(pos)
+            (length,) = _U64.unpack(f.read(8))
+            pos += 12 + length + 4
+            if pos > size:
+                break
+            n += 1
+    return n
+
+
 def encode_record(data: bytes) -> bytes:
     """Frame one record."""
     length = _U64.pack(len(data))

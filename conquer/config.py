@@ -1,0 +1,199 @@
+"""Typed configs, loaded from TOML files in ``configs/`` and validated before any work.
+
+Every hyper-parameter lives in a dataclass field here, with its default and the source
+of that default (paper or released code) in the comment; the TOML files override them.
+Unknown keys and values of the wrong type are a :class:`~conquer.errors.ConfigError`
+naming the file and the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from conquer.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class VoxelConfig:
+    """Point range, voxel grid and point channels: everything the voxel cache depends on."""
+
+    # x_min, y_min, z_min, x_max, y_max, z_max (m). Paper: [-75.2, 75.2] x [-75.2, 75.2] x [-2, 4].
+    point_cloud_range: tuple[float, float, float, float, float, float] = (-75.2, -75.2, -2.0, 75.2, 75.2, 4.0)
+    # Paper: 0.1 x 0.1 x 0.15 m (grid 1504 x 1504 x 40).
+    voxel_size: tuple[float, float, float] = (0.1, 0.1, 0.15)
+    # Released code (paper silent): at most 5 points averaged per voxel (MeanVFE).
+    max_points_per_voxel: int = 5
+    # Released code: both returns, all five lidars (paper silent).
+    returns: tuple[int, ...] = (1, 2)
+    # Released code: tanh(intensity) (paper silent); "none" keeps the raw value.
+    intensity_transform: Literal["tanh", "none"] = "tanh"
+
+    @property
+    def grid_size(self) -> tuple[int, int, int]:
+        """Voxel grid (nx, ny, nz)."""
+        r, s = self.point_cloud_range, self.voxel_size
+        return tuple(int(round((r[i + 3] - r[i]) / s[i])) for i in range(3))  # type: ignore[return-value]
+
+    def fingerprint(self) -> str:
+        """Stable hash of the fields that change a cache's voxels (12 hex digits)."""
+        payload = json.dumps(dataclasses.asdict(self), sort_keys=True)
+        return hashlib.sha256(payload.encode()).hexdigest()[:12]
+
+
+@dataclass(frozen=True)
+class PrepareConfig:
+    """What ``conquer prepare`` keeps besides voxels."""
+
+    # Released code: objects beyond 100.5 m are dropped at eval; we keep every label in
+    # the cache and filter at use, so one cache serves any range.
+    # GT database (for GT-Aug): classes and the minimum points of an object to be kept.
+    gt_database_classes: tuple[str, ...] = ("Vehicle", "Pedestrian", "Cyclist")
+    # Released code: min 5 points per sampled object.
+    gt_database_min_points: int = 5
+    # Frames per parquet row group: 1 keeps random access to a single frame cheap.
+    frames_per_row_group: int = 1
+    # zstd level of the parquet files.
+    compression_level: int = 3
+
+
+@dataclass(frozen=True)
+class Config:
+    """A whole experiment config (sections are added by later stages)."""
+
+    name: str = "unnamed"
+    voxel: VoxelConfig = field(default_factory=VoxelConfig)
+    prepare: PrepareConfig = field(default_factory=PrepareConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+    """Check ``value`` against the annotation ``tp``; convert lists to tuples, ints to floats."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a table, got {type(value).__name__}")
+        return _build(tp, value, where)
+    if origin is Literal:
+        if value not in args:
+            raise ConfigError(f"{where}: must be one of {', '.join(map(repr, args))}, got {value!r}")
+        return value
+    if origin in (typing.Union, types.UnionType):
+        for arg in args:
+            if arg is type(None) and value is None:
+                return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, where)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(errors[0] if errors else f"{where}: bad value {value!r}")
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {type(value).__name__} {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
+        return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+    if origin in (list, dict):
+        expected = origin
+        if not isinstance(value, expected):
+            raise ConfigError(f"{where}: expected a {expected.__name__}, got {type(value).__name__}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {type(value).__name__} {value!r}")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {type(value).__name__} {value!r}")
+        return value
+    if tp is bool or tp is str:
+        if not isinstance(value, tp):
+            raise ConfigError(f"{where}: expected {_type_name(tp)}, got {type(value).__name__} {value!r}")
+        return value
+    return value
+
+
+def _build(cls: type, data: dict[str, Any], where: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        prefix = f"{where}." if where else ""
+        raise ConfigError(
+            f"unknown config key {prefix}{unknown[0]} (known keys{' of ' + where if where else ''}: "
+            f"{', '.join(sorted(names))})"
+        )
+    kwargs = {k: _coerce(v, hints[k], f"{where}.{k}" if where else k) for k, v in data.items()}
+    obj = cls(**kwargs)
+    validate = getattr(obj, "validate", None)
+    if validate:
+        validate()
+    return obj
+
+
+def config_from_dict(data: dict[str, Any]) -> Config:
+    """Build and validate a :class:`Config` from a plain dict (as parsed from TOML)."""
+    cfg = _build(Config, data, "")
+    _check(cfg)
+    return cfg
+
+
+def _check(cfg: Config) -> None:
+    v = cfg.voxel
+    r, s = v.point_cloud_range, v.voxel_size
+    if any(r[i + 3] <= r[i] for i in range(3)):
+        raise ConfigError(f"voxel.point_cloud_range: each max must exceed its min, got {list(r)}")
+    if any(x <= 0 for x in s):
+        raise ConfigError(f"voxel.voxel_size: must be positive, got {list(s)}")
+    for i, axis in enumerate("xyz"):
+        n = (r[i + 3] - r[i]) / s[i]
+        if abs(n - round(n)) > 1e-6:
+            raise ConfigError(f"voxel: the {axis} range {r[i + 3] - r[i]:g} m is not a whole number of voxels")
+    if v.max_points_per_voxel < 1:
+        raise ConfigError("voxel.max_points_per_voxel: must be >= 1")
+    if not v.returns or any(x not in (1, 2) for x in v.returns) or len(set(v.returns)) != len(v.returns):
+        raise ConfigError(f"voxel.returns: must be [1], [2] or [1, 2], got {list(v.returns)}")
+    from conquer.classes import CLASS_NAMES
+
+    bad = [c for c in cfg.prepare.gt_database_classes if c not in CLASS_NAMES]
+    if bad:
+        raise ConfigError(f"prepare.gt_database_classes: unknown class {bad[0]!r} (known: {', '.join(CLASS_NAMES)})")
+
+
+def load_config(path: str | Path) -> Config:
+    """Load a TOML config file, with one clear error for a missing, malformed or invalid file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {path}") from None
+    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"cannot read config file {path}: {exc.__class__.__name__}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    try:
+        return config_from_dict(data)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None

@@ -1,0 +1,93 @@
+"""GT database for GT-Aug: the points of every labelled object of the train split.
+
+One parquet file per segment under ``<train split>/gt_database/``, one row per object:
+``frame_id``, ``object_id``, ``label`` (WOD type code), ``box`` (7 floats, vehicle
+frame), ``num_points``, ``difficulty``, and ``points`` (x, y, z, intensity, elongation,
+with x, y, z relative to the box centre, as OpenPCDet stores them). Objects of the
+configured classes with at least ``gt_database_min_points`` points are kept.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from conquer.classes import CLASS_NAMES, CLASS_TYPES
+from conquer.config import PrepareConfig
+from conquer.ops.boxes import points_in_boxes_mask
+
+GT_DATABASE_DIR = "gt_database"
+
+_SCHEMA = pa.schema(
+    [
+        ("frame_id", pa.string()),
+        ("object_id", pa.string()),
+        ("label", pa.int8()),
+        ("box", pa.list_(pa.float32(), 7)),
+        ("num_points", pa.int32()),
+        ("difficulty", pa.int8()),
+        ("points", pa.list_(pa.list_(pa.float32(), 5))),
+    ]
+)
+
+
+def gt_schema() -> pa.Schema:
+    """Arrow schema of a GT database file."""
+    return _SCHEMA
+
+
+def object_rows(frame: dict, cfg: PrepareConfig) -> pa.Table:
+    """The GT-database rows of one frame (see :func:`conquer.data.prepare.build_frame`)."""
+    types = {CLASS_TYPES[CLASS_NAMES.index(c)] for c in cfg.gt_database_classes}
+    boxes = frame["gt_boxes"].astype(np.float64)
+    points = frame["points"]
+    mask = points_in_boxes_mask(points, boxes)  # [N, M]
+    counts = mask.sum(axis=0)
+    keep = np.flatnonzero(np.isin(frame["gt_label"], list(types)) & (counts >= cfg.gt_database_min_points))
+    if len(keep) == 0:
+        return _SCHEMA.empty_table()
+    # Objects' points, concatenated object after object, relative to each box centre.
+    obj_idx, point_idx = np.nonzero(mask[:, keep].T)
+    rel = points[point_idx].copy()
+    rel[:, :3] -= boxes[keep][obj_idx, :3].astype(np.float32)
+    offsets = np.r_[0, np.cumsum(np.bincount(obj_idx, minlength=len(keep)))].astype(np.int32)
+    pts = pa.ListArray.from_arrays(
+        pa.array(offsets), pa.FixedSizeListArray.from_arrays(pa.array(rel.reshape(-1), pa.float32()), 5)
+    )
+    return pa.table(
+        {
+            "frame_id": pa.array([frame["frame_id"]] * len(keep), pa.string()),
+            "object_id": pa.array([str(frame["gt_id"][k]) for k in keep], pa.string()),
+            "label": pa.array(frame["gt_label"][keep], pa.int8()),
+            "box": pa.FixedSizeListArray.from_arrays(pa.array(boxes[keep].reshape(-1), pa.float32()), 7),
+            "num_points": pa.array(counts[keep], pa.int32()),
+            "difficulty": pa.array(frame["gt_difficulty"][keep], pa.int8()),
+            "points": pts,
+        },
+        schema=_SCHEMA,
+    )
+
+
+def read_gt_database(split_dir: str | Path, classes: Iterable[str] | None = None) -> pa.Table:
+    """All GT-database objects of a prepared train split (optionally of some classes)."""
+    folder = Path(split_dir) / GT_DATABASE_DIR
+    files = sorted(folder.glob("*.parquet"))
+    if not files:
+        return _SCHEMA.empty_table()
+    table = pa.concat_tables(pq.read_table(f, schema=_SCHEMA) for f in files)
+    if classes is not None:
+        codes = [CLASS_TYPES[CLASS_NAMES.index(c)] for c in classes]
+        table = table.filter(pc.is_in(table.column("label"), pa.array(codes, pa.int8())))
+    return table
+
+
+def gt_database_summary(split_dir: str | Path) -> dict[str, int]:
+    """Objects per class name in a split's GT database."""
+    table = read_gt_database(split_dir)
+    labels = table.column("label").to_numpy() if len(table) else np.zeros(0, np.int8)
+    return {name: int((labels == code).sum()) for name, code in zip(CLASS_NAMES, CLASS_TYPES)}

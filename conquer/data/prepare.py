@@ -1,0 +1,365 @@
+"""``conquer prepare``: WOD segments -> parquet voxel caches (+ GT database), parallel and resumable.
+
+Each segment is read as a stream of frames (one decoded frame in memory at a time) and
+written as row groups into a temporary parquet file that is renamed when the segment
+is complete, so a killed run never leaves a partial shard. The split's manifest is
+rewritten (atomically) after every finished segment; a second run skips every segment
+whose shard is in the manifest with a matching checksum and source size.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import queue as queue_mod
+import resource
+import shutil
+import time
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from conquer.config import Config
+from conquer.data.cache import (
+    MANIFEST,
+    SCHEMA_VERSION,
+    AtomicParquetWriter,
+    file_metadata,
+    frame_schema,
+    frame_table,
+    read_manifests,
+    sha256_file,
+    write_json_atomic,
+)
+from conquer.data.gt_database import GT_DATABASE_DIR, gt_schema, object_rows
+from conquer.data.voxelize import voxelize
+from conquer.errors import CacheMismatchError, ConquerError, DataError
+from conquer.wod.frame import FrameData, decode_frame
+from conquer.wod.tfrecord import count_records, read_records
+
+SPLITS = ("train", "val", "test")
+
+
+@dataclass
+class PrepareSummary:
+    """What a prepare run did."""
+
+    split: str
+    out_dir: Path
+    prepared: list[str] = field(default_factory=list)  # segments written by this run
+    resumed: list[str] = field(default_factory=list)  # segments already done, skipped
+    skipped: list[tuple[str, str]] = field(default_factory=list)  # (file, reason) of corrupt inputs
+    frames: int = 0  # frames written by this run
+    gt_objects: int = 0
+    seconds: float = 0.0
+    peak_rss_mib: float = 0.0  # largest peak RSS of one worker process
+
+
+def find_segments(src: str | Path) -> list[Path]:
+    """The ``.tfrecord`` files of ``src`` (a file, or a folder searched recursively), sorted."""
+    src = Path(src)
+    if not src.exists():
+        raise ConquerError(f"input not found: {src}")
+    if src.is_file():
+        return [src]
+    files = sorted(p for p in src.rglob("*.tfrecord") if p.is_file())
+    if not files:
+        raise ConquerError(f"no .tfrecord files in {src}")
+    return files
+
+
+def select_shard(files: list[Path], shard: tuple[int, int] | None) -> list[Path]:
+    """Files of shard ``i`` of ``n`` (round robin over the sorted list)."""
+    if shard is None:
+        return files
+    i, n = shard
+    return files[i::n]
+
+
+def build_frame(fd: FrameData, cfg: Config, with_labels: bool) -> dict:
+    """A decoded frame -> the dict of arrays one cache row is made of."""
+    vox = voxelize(fd.points, cfg.voxel)
+    frame = {
+        "frame_id": fd.frame_id,
+        "segment": fd.segment,
+        "timestamp_micros": fd.timestamp_micros,
+        "pose": fd.pose,
+        "points": fd.points,
+        "point_nlz": fd.nlz,
+        "voxel_coords": vox.coords,
+        "voxel_features": vox.features,
+        "voxel_num_points": vox.num_points,
+    }
+    if with_labels:
+        lab = fd.labels
+        frame.update(
+            gt_boxes=lab["boxes"],
+            gt_label=lab["label"],
+            gt_num_points=lab["num_points"],
+            gt_difficulty=lab["difficulty"],
+            gt_id=lab["id"],
+            gt_speed=lab["speed"],
+        )
+    return frame
+
+
+_progress_queue = None
+
+
+def _init_worker(q) -> None:
+    global _progress_queue
+    _progress_queue = q
+
+
+def _report(n: int) -> None:
+    if _progress_queue is not None:
+        _progress_queue.put(n)
+
+
+def prepare_segment(src: Path, split_dir: Path, cfg: Config, split: str, frame_stride: int) -> dict:
+    """Convert one segment; returns its manifest entry. Raises DataError for a damaged file."""
+    with_labels = split != "test"
+    meta = file_metadata(cfg.voxel, split, frame_stride, src.name)
+    writer = gt_writer = None
+    segment = None
+    frame_ids: list[str] = []
+    gt_objects = 0
+    offset = 0
+    try:
+        for index, (offset, record) in enumerate(read_records(src)):
+            if index % frame_stride:
+                continue
+            try:
+                fd = decode_frame(record, returns=cfg.voxel.returns)
+            except DataError as exc:
+                raise DataError(f"frame {index}: {exc.reason}", src, offset) from None
+            if segment is None:
+                segment = fd.segment or src.stem
+                writer = AtomicParquetWriter(
+                    split_dir / f"{segment}.parquet", frame_schema(with_labels), meta, cfg.prepare.compression_level
+                )
+                if split == "train":
+                    gt_writer = AtomicParquetWriter(
+                        split_dir / GT_DATABASE_DIR / f"{segment}.parquet", gt_schema(), meta
+                    )
+            elif fd.segment and fd.segment != segment:
+                raise DataError(f"frame {index} belongs to segment {fd.segment!r}, not {segment!r}", src, offset)
+            frame = build_frame(fd, cfg, with_labels)
+            writer.write(frame_table(frame, with_labels))
+            if gt_writer is not None:
+                rows = object_rows(frame, cfg.prepare)
+                if len(rows):
+                    gt_writer.write(rows)
+                gt_objects += len(rows)
+            frame_ids.append(fd.frame_id)
+            _report(1)
+        if writer is None:
+            raise DataError("no frames (empty file)", src)
+        writer.close()
+        if gt_writer is not None:
+            gt_writer.close()
+    except BaseException:
+        for w in (writer, gt_writer):
+            if w is not None and w.tmp.exists():
+                w.abort()
+        raise
+    out = writer.path
+    return {
+        "segment": segment,
+        "file": out.name,
+        "frames": len(frame_ids),
+        "frame_ids": frame_ids,
+        "sha256": sha256_file(out),
+        "source": src.name,
+        "source_size": src.stat().st_size,
+        "gt_objects": gt_objects,
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+    }
+
+
+def _manifest_name(shard: tuple[int, int] | None) -> str:
+    return MANIFEST if shard is None else f"manifest-shard{shard[0]}of{shard[1]}.json"
+
+
+def _check_writable(split_dir: Path) -> None:
+    try:
+        split_dir.mkdir(parents=True, exist_ok=True)
+        probe = split_dir / f".write-probe-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ConquerError(f"cannot write to output folder {split_dir}: {exc.strerror or exc}") from None
+
+
+def _clear_split(split_dir: Path) -> None:
+    for p in split_dir.glob("*.parquet"):
+        p.unlink()
+    for p in split_dir.glob("manifest*.json"):
+        p.unlink()
+    shutil.rmtree(split_dir / GT_DATABASE_DIR, ignore_errors=True)
+
+
+def _remove_stale_temps(split_dir: Path) -> None:
+    for folder in (split_dir, split_dir / GT_DATABASE_DIR):
+        for p in folder.glob(".*.tmp"):
+            p.unlink(missing_ok=True)
+
+
+def prepare(
+    src: str | Path,
+    out: str | Path,
+    split: str,
+    cfg: Config,
+    workers: int = 1,
+    frame_stride: int = 1,
+    shard: tuple[int, int] | None = None,
+    skip_corrupt: bool = False,
+    overwrite: bool = False,
+    on_progress: Callable[[int, int], None] | None = None,
+    on_segment: Callable[[str, str], None] | None = None,
+) -> PrepareSummary:
+    """Prepare the segments of ``src`` into ``out/<split>/``.
+
+    ``on_progress(frames_done, frames_total)`` is called as frames complete;
+    ``on_segment(file, status)`` once per segment ("done", "resumed", "skipped: ...").
+    """
+    t0 = time.perf_counter()
+    if split not in SPLITS:
+        raise ConquerError(f"--split must be one of {', '.join(SPLITS)}, got {split!r}")
+    if frame_stride < 1:
+        raise ConquerError("--frame-stride must be >= 1")
+    if shard is not None and not (0 <= shard[0] < shard[1]):
+        raise ConquerError(f"--shard i/n needs 0 <= i < n, got {shard[0]}/{shard[1]}")
+    files = select_shard(find_segments(src), shard)
+    split_dir = Path(out) / split
+    _check_writable(split_dir)
+    _remove_stale_temps(split_dir)
+
+    fingerprint = cfg.voxel.fingerprint()
+    existing = read_manifests(split_dir)
+    if existing and overwrite:
+        _clear_split(split_dir)
+        existing = []
+    for m in existing:
+        if m.get("voxel_fingerprint") != fingerprint or m.get("frame_stride") != frame_stride or (
+            m.get("schema_version") != SCHEMA_VERSION
+        ):
+            raise CacheMismatchError(
+                f"{split_dir} was prepared with another voxel config, frame stride or schema "
+                f"(voxel {m.get('voxel_fingerprint')}, stride {m.get('frame_stride')}, schema "
+                f"{m.get('schema_version')}; this run: voxel {fingerprint}, stride {frame_stride}, schema "
+                f"{SCHEMA_VERSION}); use another output folder or add --overwrite to rebuild it"
+            )
+    manifest_path = split_dir / _manifest_name(shard)
+    manifest = json.loads(manifest_path.read_text()) if existing and manifest_path.exists() else None
+    if manifest is None:
+        manifest = {
+            "schema_version": SCHEMA_VERSION,
+            "split": split,
+            "voxel_fingerprint": fingerprint,
+            "voxel_config": cfg.to_dict()["voxel"],
+            "frame_stride": frame_stride,
+            "shards": {},
+        }
+    done_shards = {}
+    for m in existing:
+        done_shards.update(m.get("shards", {}))
+    summary = PrepareSummary(split=split, out_dir=split_dir)
+
+    todo: list[Path] = []
+    for f in files:
+        entry = next((e for e in done_shards.values() if e.get("source") == f.name), None)
+        if (
+            entry is not None
+            and entry.get("source_size") == f.stat().st_size
+            and (split_dir / entry["file"]).exists()
+            and sha256_file(split_dir / entry["file"]) == entry.get("sha256")
+        ):
+            summary.resumed.append(entry["segment"])
+            if on_segment:
+                on_segment(str(f), "resumed")
+            continue
+        todo.append(f)
+
+    total = sum(-(-count_records(f) // frame_stride) for f in todo)
+    done_frames = 0
+    if on_progress:
+        on_progress(0, total)
+
+    def record(f: Path, entry: dict) -> None:
+        manifest["shards"][entry["segment"]] = {k: v for k, v in entry.items() if k not in ("segment", "peak_rss_mib")}
+        manifest["shards"][entry["segment"]]["segment"] = entry["segment"]
+        write_json_atomic(manifest_path, manifest)
+        summary.prepared.append(entry["segment"])
+        summary.frames += entry["frames"]
+        summary.gt_objects += entry["gt_objects"]
+        summary.peak_rss_mib = max(summary.peak_rss_mib, entry["peak_rss_mib"])
+        if on_segment:
+            on_segment(str(f), "done")
+
+    def failed(f: Path, exc: DataError) -> None:
+        if not skip_corrupt:
+            raise exc
+        summary.skipped.append((str(f), str(exc)))
+        if on_segment:
+            on_segment(str(f), f"skipped: {exc}")
+
+    if not manifest["shards"] and not todo:
+        write_json_atomic(manifest_path, manifest)
+    if workers <= 1 or len(todo) <= 1:
+        for f in todo:
+            try:
+                entry = prepare_segment(f, split_dir, cfg, split, frame_stride)
+            except DataError as exc:
+                failed(f, exc)
+                continue
+            done_frames += entry["frames"]
+            if on_progress:
+                on_progress(done_frames, total)
+            record(f, entry)
+    else:
+        ctx = mp.get_context("spawn")
+        q = ctx.Queue()
+        pool = ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx, initializer=_init_worker, initargs=(q,))
+        futures: dict[Future, Path] = {pool.submit(prepare_segment, f, split_dir, cfg, split, frame_stride): f for f in todo}
+        try:
+            pending = set(futures)
+            while pending:
+                finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                while True:
+                    try:
+                        done_frames += q.get_nowait()
+                    except queue_mod.Empty:
+                        break
+                if on_progress:
+                    on_progress(done_frames, total)
+                for fut in finished:
+                    exc = fut.exception()
+                    if exc is None:
+                        record(futures[fut], fut.result())
+                    elif isinstance(exc, DataError):
+                        failed(futures[fut], exc)
+                    else:
+                        raise exc
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)
+            # Segments that finished while we were stopping are kept, not lost.
+            for fut, f in futures.items():
+                if fut.done() and not fut.cancelled() and fut.exception() is None:
+                    entry = fut.result()
+                    if entry["segment"] not in manifest["shards"]:
+                        record(f, entry)
+            raise
+        pool.shutdown(wait=True)
+    if not manifest["shards"] and not summary.resumed:
+        raise ConquerError(f"no segment of {src} could be prepared (all {len(summary.skipped)} skipped as corrupt)")
+    summary.seconds = time.perf_counter() - t0
+    return summary
+
+
+def frames_per_second(summary: PrepareSummary) -> float:
+    """Frames written per wall-clock second."""
+    return summary.frames / summary.seconds if summary.seconds > 0 else float("nan")
+

@@ -1,0 +1,68 @@
+"""Points -> voxels with mean features (SECOND / CenterPoint "MeanVFE"), in numpy.
+
+Semantics follow spconv's ``PointToVoxel`` as the released code uses it: points outside
+the range are dropped, the first ``max_points_per_voxel`` points (in input order) of
+each voxel are kept and averaged. Written in numpy rather than calling spconv so the
+prepare workers need no torch, and so the choice of kept points is explicit;
+``tests/data/test_voxelize.py`` checks it against spconv's implementation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from conquer.config import VoxelConfig
+
+
+@dataclass
+class Voxels:
+    """Voxelized frame: ``coords`` [V, 3] int32 (z, y, x), ``features`` [V, C] float32
+    (mean of the kept points), ``num_points`` [V] int32 (points averaged, <= max)."""
+
+    coords: np.ndarray
+    features: np.ndarray
+    num_points: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.coords)
+
+
+def point_features(points: np.ndarray, cfg: VoxelConfig) -> np.ndarray:
+    """Per-point input features (x, y, z, intensity, elongation) with the configured intensity transform."""
+    feats = np.asarray(points, dtype=np.float32)
+    if cfg.intensity_transform == "tanh" and feats.shape[1] > 3:
+        feats = feats.copy()
+        feats[:, 3] = np.tanh(feats[:, 3])
+    return feats
+
+
+def voxelize(points: np.ndarray, cfg: VoxelConfig) -> Voxels:
+    """Voxelize ``points`` [N, C] (x, y, z first) on ``cfg``'s grid; voxels sorted by (z, y, x)."""
+    feats = point_features(points, cfg)
+    lo = np.asarray(cfg.point_cloud_range[:3], dtype=np.float64)
+    size = np.asarray(cfg.voxel_size, dtype=np.float64)
+    grid = np.asarray(cfg.grid_size, dtype=np.int64)
+    idx = np.floor((feats[:, :3].astype(np.float64) - lo) / size).astype(np.int64)
+    inside = np.all((idx >= 0) & (idx < grid), axis=1)
+    idx, feats = idx[inside], feats[inside]
+    if len(idx) == 0:
+        c = feats.shape[1]
+        return Voxels(np.zeros((0, 3), np.int32), np.zeros((0, c), np.float32), np.zeros(0, np.int32))
+    key = (idx[:, 2] * grid[1] + idx[:, 1]) * grid[0] + idx[:, 0]
+    order = np.argsort(key, kind="stable")  # stable: input order within a voxel decides who is kept
+    key_sorted = key[order]
+    starts = np.flatnonzero(np.r_[True, key_sorted[1:] != key_sorted[:-1]])
+    group = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(key_sorted)]))
+    rank = np.arange(len(key_sorted)) - starts[group]
+    keep = rank < cfg.max_points_per_voxel
+    kept_order, kept_group = order[keep], group[keep]
+    counts = np.bincount(kept_group, minlength=len(starts))
+    # Kept points are contiguous per voxel in sorted order, so a segmented sum does it.
+    kept_starts = np.r_[0, np.cumsum(counts)[:-1]]
+    sums = np.add.reduceat(feats[kept_order].astype(np.float64), kept_starts, axis=0)
+    means = (sums / counts[:, None]).astype(np.float32)
+    first = idx[order[starts]]
+    coords = first[:, ::-1].astype(np.int32)  # (z, y, x), as spconv expects
+    return Voxels(coords, means, counts.astype(np.int32))
