@@ -540,10 +540,27 @@ def segment_name(rng: np.random.Generator) -> str:
     return f"{digits}_{start}_000_{start + 20}_000"
 
 
-def write_segment(out_dir: str | Path, preset: SynthPreset, frames: int, seed: int) -> Path:
-    """Write one synthetic segment (``frames`` frames at 10 Hz) and return its path."""
+def segment_path(out_dir: str | Path, name: str) -> Path:
+    """WOD's file naming: ``segment-<context name>_with_camera_labels.tfrecord``."""
+    return Path(out_dir) / f"segment-{name}_with_camera_labels.tfrecord"
+
+
+def write_segment(out_dir: str | Path, preset: SynthPreset, frames: int, seed: int) -> tuple[Path, bool]:
+    """Write one synthetic segment (``frames`` frames at 10 Hz).
+
+    Returns ``(path, written)``; a complete segment already at ``path`` (same seed, same
+    frame count) is kept and ``written`` is False, so an interrupted ``synth`` resumes.
+    """
+    if frames < 1:
+        raise ValueError("frames must be >= 1")
     rng = np.random.default_rng(seed)
     name = segment_name(rng)
+    path = segment_path(out_dir, name)
+    if path.exists():
+        from conquer.wod.tfrecord import count_records
+
+        if count_records(path) == frames:
+            return path, False
     scene = make_scene(preset, rng, name)
     lidars = make_lidars(preset)
     start_micros = 1_550_000_000_000_000 + int(rng.integers(0, 10**12))
@@ -552,9 +569,55 @@ def write_segment(out_dir: str | Path, preset: SynthPreset, frames: int, seed: i
     for code in (TYPE_VEHICLE, TYPE_PEDESTRIAN, TYPE_CYCLIST, TYPE_SIGN):
         oc = stats.laser_object_counts.add()
         oc.type, oc.count = code, int((scene.kind == code).sum())
-    path = Path(out_dir) / f"segment-{name}_with_camera_labels.tfrecord"
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
     with RecordWriter(path) as writer:
         for i in range(frames):
             record, _ = render_frame(scene, lidars, name, i, start_micros, preset, rng, stats)
             writer.write(record)
-    return path
+    return path, True
+
+
+def segment_seed(seed: int, index: int) -> int:
+    """Seed of segment ``index`` of a ``synth --seed seed`` run (independent of worker count)."""
+    return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
+
+
+def _write_one(args: tuple) -> tuple[str, bool]:
+    out_dir, preset, frames, seed = args
+    path, written = write_segment(out_dir, preset, frames, seed)
+    return str(path), written
+
+
+def synthesize(
+    out_dir: str | Path,
+    segments: int,
+    frames: int,
+    preset: SynthPreset,
+    seed: int = 0,
+    workers: int = 1,
+    on_segment=None,
+) -> list[Path]:
+    """Write ``segments`` segments of ``frames`` frames each into ``out_dir``, in parallel."""
+    if segments < 1 or frames < 1:
+        raise ValueError("segments and frames must be >= 1")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [(out, preset, frames, segment_seed(seed, i)) for i in range(segments)]
+    paths: list[Path] = []
+    if workers <= 1 or segments == 1:
+        results = map(_write_one, jobs)
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        pool = ProcessPoolExecutor(max_workers=min(workers, segments), mp_context=mp.get_context("spawn"))
+        results = pool.map(_write_one, jobs)
+    try:
+        for path, written in results:
+            paths.append(Path(path))
+            if on_segment:
+                on_segment(path, written)
+    finally:
+        if workers > 1 and segments > 1:
+            pool.shutdown(wait=True, cancel_futures=True)
+    return paths

@@ -1,0 +1,1 @@
+"""The `conquer` command line: a thin typer layer over the conquer library."""

@@ -1,0 +1,78 @@
+"""The `conquer` typer app: global options, error handling, stage registration."""
+
+from __future__ import annotations
+
+import sys
+import traceback
+
+import typer
+
+from conquer.errors import ConquerError
+from conquer_cli import prepare, synth
+from conquer_cli.console import err_console, options
+
+app = typer.Typer(
+    name="conquer",
+    help="ConQueR / Voxel-DETR 3D object detection on the Waymo Open Dataset: stage commands that chain into a pipeline.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+
+@app.callback()
+def _global(
+    debug: bool = typer.Option(False, "--debug", help="Show full tracebacks on errors."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars or status lines (for scripts)."),
+) -> None:
+    options.debug = debug
+    options.quiet = quiet
+
+
+app.command("synth", help=synth.HELP, short_help="Write synthetic WOD-format segments (the embedded sample data).")(
+    synth.synth
+)
+app.command(
+    "prepare", help=prepare.HELP, short_help="WOD .tfrecord segments -> parquet voxel caches + GT database."
+)(prepare.prepare_command)
+app.command("info", help=prepare.INFO_HELP, short_help="Describe a prepared cache split.")(prepare.info_command)
+
+
+def _fail(message: str, code: int) -> None:
+    err_console.print(f"[bold red]error:[/] {message}", soft_wrap=True, markup=True, highlight=False)
+    sys.exit(code)
+
+
+def _is_cli_error(exc: BaseException) -> bool:
+    """Usage / parameter errors of typer's (vendored or external) click, by their interface."""
+    return hasattr(exc, "format_message") and isinstance(getattr(exc, "exit_code", None), int)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Console-script entry point: exit 0 ok, 1 runtime failure, 2 bad usage."""
+    try:
+        rc = app(args=argv, prog_name="conquer", standalone_mode=False)
+    except typer.Exit as exc:
+        sys.exit(exc.exit_code)
+    except (KeyboardInterrupt, typer.Abort):
+        _fail("interrupted; finished work is kept, re-run the same command to resume", 130)
+    except ConquerError as exc:
+        if options.debug:
+            traceback.print_exc()
+        _fail(str(exc), 1)
+    except Exception as exc:  # noqa: BLE001 - the one place that turns bugs into one line
+        if _is_cli_error(exc):
+            ctx = getattr(exc, "ctx", None)
+            name = getattr(ctx, "command_path", None) or "conquer"
+            code = exc.exit_code
+            _fail(f"{exc.format_message()} (see '{name} --help')", 2 if code == 2 else code)
+        if options.debug:
+            traceback.print_exc()
+            sys.exit(1)
+        _fail(f"internal error: {type(exc).__name__}: {exc} (re-run with --debug for the traceback)", 1)
+    sys.exit(rc if isinstance(rc, int) else 0)
+
+
+if __name__ == "__main__":
+    main()

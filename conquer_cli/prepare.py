@@ -1,0 +1,115 @@
+"""`conquer prepare` and `conquer info`: build and inspect parquet voxel caches."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import typer
+
+from conquer.config import load_config
+from conquer.data.cache import CacheSplit
+from conquer.data.gt_database import gt_database_summary
+from conquer.data.prepare import SPLITS, prepare
+from conquer_cli.console import console, info, progress
+
+HELP = """Convert WOD v1 .tfrecord segments into a parquet voxel cache (one file per segment).
+
+Writes OUT/SPLIT/<segment>.parquet (points, voxels at the config's voxel size, labels), OUT/SPLIT/manifest.json and, for train, OUT/train/gt_database/ (object points for GT-Aug). Parallel over segments; a re-run skips finished segments, so an interrupted run resumes. A cache built with another voxel config is refused (--overwrite rebuilds).
+
+Examples:
+
+conquer prepare data/demo/raw/train data/demo/cache --split train --config configs/voxel_detr_tiny.toml --workers 2
+
+conquer prepare /wod/validation cache --split val --config configs/voxel_detr_wod.toml --workers 16 --shard 0/4
+"""
+
+INFO_HELP = """Describe a prepared cache split: frames, shards, voxel config, GT database.
+
+Example:  conquer info data/demo/cache/train
+"""
+
+
+def _parse_shard(value: str | None) -> tuple[int, int] | None:
+    if value is None:
+        return None
+    try:
+        i, n = (int(x) for x in value.split("/"))
+    except ValueError:
+        raise typer.BadParameter(f"expected i/n (e.g. 0/4), got {value!r}") from None
+    if not 0 <= i < n:
+        raise typer.BadParameter(f"needs 0 <= i < n, got {value!r}")
+    return i, n
+
+
+def prepare_command(
+    src: Path = typer.Argument(..., help="A .tfrecord file or a folder of them (searched recursively)."),
+    out: Path = typer.Argument(..., help="Cache root; the split goes to OUT/SPLIT/."),
+    split: str = typer.Option(..., "--split", help=f"One of: {', '.join(SPLITS)} (test has no labels)."),
+    config: Path = typer.Option(..., "--config", help="Config TOML (its voxel section decides the cache)."),
+    workers: int = typer.Option(os.cpu_count() or 1, "--workers", min=1, help="Parallel processes (one segment each)."),
+    frame_stride: int = typer.Option(1, "--frame-stride", min=1, help="Keep every K-th frame."),
+    shard: str = typer.Option(None, "--shard", help="Only segment shard i of n (i/n), to split work across machines."),
+    skip_corrupt: bool = typer.Option(False, "--skip-corrupt", help="Skip damaged segments instead of stopping."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Delete an existing cache of this split first."),
+) -> None:
+    if split not in SPLITS:
+        raise typer.BadParameter(f"must be one of {', '.join(SPLITS)}, got {split!r}", param_hint="--split")
+    shard_t = _parse_shard(shard)
+    cfg = load_config(config)
+    # The bar starts on the first progress report, i.e. after prepare() has validated
+    # inputs, config and any existing cache, so a refusal prints no empty bar.
+    bar = progress("frames")
+    task = None
+
+    def on_progress(done: int, total: int) -> None:
+        nonlocal task
+        if task is None:
+            if total == 0:
+                return
+            bar.start()
+            task = bar.add_task(f"prepare {split}", total=total)
+        bar.update(task, completed=done, total=total)
+
+    try:
+        summary = prepare(
+            src,
+            out,
+            split,
+            cfg,
+            workers=workers,
+            frame_stride=frame_stride,
+            shard=shard_t,
+            skip_corrupt=skip_corrupt,
+            overwrite=overwrite,
+            on_progress=on_progress,
+        )
+    finally:
+        bar.stop()
+    if not summary.prepared and summary.resumed:
+        info(f"{split}: nothing to do, all {len(summary.resumed)} segments already prepared in {summary.out_dir}")
+    else:
+        rate = summary.frames / summary.seconds if summary.seconds else 0.0
+        info(
+            f"{split}: prepared {len(summary.prepared)} segments, {summary.frames} frames in {summary.seconds:.1f} s "
+            f"({rate:.1f} frames/s) -> {summary.out_dir}"
+            + (f"; {len(summary.resumed)} already done" if summary.resumed else "")
+            + (f"; GT database: {summary.gt_objects} objects" if split == "train" else "")
+        )
+    if summary.skipped:
+        console.print(f"[yellow]skipped {len(summary.skipped)} corrupt segment(s):[/]")
+        for _, reason in summary.skipped:
+            console.print(f"  {reason}", soft_wrap=True)
+
+
+def info_command(split_dir: Path = typer.Argument(..., help="A prepared split folder, e.g. cache/train.")) -> None:
+    cache = CacheSplit(split_dir)
+    v = cache.voxel_config
+    console.print(f"split        {cache.split}  ({len(cache.shards)} segments, {len(cache)} frames)")
+    console.print(f"voxel config {cache.manifest['voxel_fingerprint']}: range {list(v.point_cloud_range)}")
+    console.print(f"             voxel {list(v.voxel_size)} (grid {v.grid_size}), max {v.max_points_per_voxel} pts/voxel")
+    console.print(f"             returns {list(v.returns)}, intensity {v.intensity_transform}")
+    console.print(f"frame stride {cache.frame_stride}")
+    if cache.split == "train":
+        counts = gt_database_summary(split_dir)
+        console.print("gt database  " + ", ".join(f"{k} {n}" for k, n in counts.items()))
