@@ -1,0 +1,41 @@
+"""Shared fixtures: small synthetic WOD segments generated once per test session."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from conquer.config import config_from_dict
+from conquer.wod.synth_presets import PRESETS
+from conquer.wod.synthetic import synthesize
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def tiny_segments(tmp_path_factory) -> list[Path]:
+    """Three tiny-preset segments of three frames each."""
+    out = tmp_path_factory.mktemp("tiny_raw")
+    return synthesize(out, segments=3, frames=3, preset=PRESETS["tiny"], seed=7)
+
+
+@pytest.fixture(scope="session")
+def demo_segment(tmp_path_factory) -> Path:
+    """One demo-preset segment of two frames (64-beam TOP)."""
+    out = tmp_path_factory.mktemp("demo_raw")
+    return synthesize(out, segments=1, frames=2, preset=PRESETS["demo"], seed=11)[0]
+
+
+@pytest.fixture
+def small_cfg():
+    """A coarse voxel config covering the tiny preset's 30 m scenes."""
+    return config_from_dict(
+        {
+            "name": "test",
+            "voxel": {
+                "point_cloud_range": [-32.0, -32.0, -2.0, 32.0, 32.0, 4.0],
+                "voxel_size": [0.5, 0.5, 0.5],
+            },
+        }
+    )

@@ -1,0 +1,95 @@
+"""Pins every synthetic preset, so later work cannot make the data easier to hit a target.
+
+If a value here has to change, add a new preset instead and leave these as they are.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conquer.classes import TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_VEHICLE
+from conquer.wod.frame import frame_labels, frame_points
+from conquer.wod.synth_presets import PRESETS
+from conquer.wod.synthetic import make_lidars, make_scene, render_frame, segment_name
+
+PINNED = {
+    "tiny": dict(
+        top_rows=16, top_cols=256, side_rows=8, side_cols=64, scene_radius=30.0, min_distance=4.0,
+        vehicles=(3, 5), pedestrians=(3, 5), cyclists=(1, 2), max_group_size=3, poles=3, signs=1, walls=1,
+        moving_fraction=0.5, ego_speed=5.0, range_noise=0.01, second_return_prob=0.3, nlz_size=6.0,
+    ),
+    "demo": dict(
+        top_rows=64, top_cols=1024, side_rows=32, side_cols=128, scene_radius=40.0, min_distance=4.0,
+        vehicles=(6, 10), pedestrians=(6, 12), cyclists=(2, 4), max_group_size=4, poles=8, signs=2, walls=2,
+        moving_fraction=0.5, ego_speed=5.0, range_noise=0.01, second_return_prob=0.2, nlz_size=8.0,
+    ),
+    "full": dict(
+        top_rows=64, top_cols=2650, side_rows=200, side_cols=600, scene_radius=75.0, min_distance=4.0,
+        vehicles=(30, 45), pedestrians=(15, 30), cyclists=(2, 5), max_group_size=6, poles=25, signs=6, walls=6,
+        moving_fraction=0.5, ego_speed=8.0, range_noise=0.01, second_return_prob=0.2, nlz_size=10.0,
+    ),
+}
+
+# Measured object counts per segment (mean over seeds 0..19) and, for the rendered
+# presets, median lidar points per object and the LEVEL_2 fraction (seeds 0..3, frame 0).
+MEASURED = {
+    "tiny": {"counts": (4.25, 4.05, 1.55)},
+    "demo": {"counts": (8.2, 8.55, 2.75), "median_points": (225.0, 28.5, 87.5), "level2": 0.053},
+    "full": {"counts": (38.2, 20.9, 3.8)},
+}
+
+
+def test_presets_are_pinned():
+    assert set(PRESETS) == set(PINNED)
+    for name, values in PINNED.items():
+        got = PRESETS[name].to_dict()
+        got.pop("name"), got.pop("description")
+        assert got == values, f"preset {name!r} changed: add a new preset instead"
+
+
+@pytest.mark.parametrize("name", list(PINNED))
+def test_scene_statistics(name):
+    preset = PRESETS[name]
+    counts = np.zeros(3)
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        scene = make_scene(preset, rng, segment_name(rng))
+        per = [(scene.kind == t).sum() for t in (TYPE_VEHICLE, TYPE_PEDESTRIAN, TYPE_CYCLIST)]
+        for n, (lo, hi) in zip(per, (preset.vehicles, preset.pedestrians, preset.cyclists)):
+            assert n <= hi and n >= lo - 1  # placement may rarely fail for one object
+        counts += per
+        # Objects inside the scene annulus.
+        dist = np.hypot(scene.center[:, 0], scene.center[:, 1])
+        assert np.all((dist >= preset.min_distance - 1e-9) & (dist <= preset.scene_radius + 1e-9))
+    np.testing.assert_allclose(counts / 20, MEASURED[name]["counts"], rtol=0.05)
+
+
+def test_sensor_resolution():
+    for name, preset in PRESETS.items():
+        lidars = make_lidars(preset)
+        assert [(l.rows, l.cols) for l in lidars] == [(preset.top_rows, preset.top_cols)] + [
+            (preset.side_rows, preset.side_cols)
+        ] * 4
+        incl = lidars[0].beam_inclinations
+        gaps = np.diff(incl)
+        assert np.all(gaps > 0) and gaps.max() > 1.5 * gaps.min()  # TOP beams non-uniform
+
+
+def test_demo_rendered_statistics():
+    preset = PRESETS["demo"]
+    points = {TYPE_VEHICLE: [], TYPE_PEDESTRIAN: [], TYPE_CYCLIST: []}
+    level2 = []
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        name = segment_name(rng)
+        scene = make_scene(preset, rng, name)
+        record, _ = render_frame(scene, make_lidars(preset), name, 0, 10**15, preset, rng)
+        labels = frame_labels(record)
+        for t in points:
+            points[t] += list(labels["num_points"][labels["label"] == t])
+        level2 += list(labels["difficulty"] == 2)
+        assert 40_000 < len(frame_points(record)) < 70_000
+    medians = [np.median(points[t]) for t in (TYPE_VEHICLE, TYPE_PEDESTRIAN, TYPE_CYCLIST)]
+    np.testing.assert_allclose(medians, MEASURED["demo"]["median_points"], rtol=0.1)
+    assert abs(np.mean(level2) - MEASURED["demo"]["level2"]) < 0.03
