@@ -17,8 +17,8 @@ from rich.progress import (
 )
 from rich.text import Text
 
-console = Console(stderr=False, highlight=False)
-err_console = Console(stderr=True, highlight=False)
+console = Console(stderr=False, highlight=False, soft_wrap=True)
+err_console = Console(stderr=True, highlight=False, soft_wrap=True)
 
 
 @dataclass
@@ -43,7 +43,7 @@ class RateColumn(ProgressColumn):
 
 
 def progress(unit: str) -> Progress:
-    """A progress bar with count, rate, elapsed time and ETA (disabled with --quiet)."""
+    """A progress bar with count, rate, elapsed time and ETA (off with --quiet or when stderr is not a terminal)."""
     return Progress(
         TextColumn("[bold]{task.description}"),
         BarColumn(),
@@ -53,7 +53,7 @@ def progress(unit: str) -> Progress:
         TextColumn("ETA"),
         TimeRemainingColumn(),
         console=err_console,
-        disable=options.quiet,
+        disable=options.quiet or not err_console.is_terminal,
         transient=False,
     )
 

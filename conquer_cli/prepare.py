@@ -36,9 +36,9 @@ def _parse_shard(value: str | None) -> tuple[int, int] | None:
     try:
         i, n = (int(x) for x in value.split("/"))
     except ValueError:
-        raise typer.BadParameter(f"expected i/n (e.g. 0/4), got {value!r}") from None
+        raise typer.BadParameter(f"expected i/n (e.g. 0/4), got {value!r}", param_hint="--shard") from None
     if not 0 <= i < n:
-        raise typer.BadParameter(f"needs 0 <= i < n, got {value!r}")
+        raise typer.BadParameter(f"needs 0 <= i < n, got {value!r}", param_hint="--shard")
     return i, n
 
 

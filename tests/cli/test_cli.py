@@ -1,0 +1,98 @@
+"""The CLI as a user meets it: help, one-line errors, exit codes, the synth -> prepare chain."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+TINY = str(REPO / "configs" / "voxel_detr_tiny.toml")
+
+
+def conquer(*args: str, cwd: Path = REPO) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "conquer_cli", *args], cwd=cwd, capture_output=True, text=True, timeout=300
+    )
+
+
+def _one_line_error(proc: subprocess.CompletedProcess) -> str:
+    lines = [l for l in proc.stderr.strip().splitlines() if l.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("error: ") and "Traceback" not in proc.stderr
+    return lines[0]
+
+
+def test_help_lists_stages():
+    proc = conquer("--help")
+    assert proc.returncode == 0
+    for stage in ("synth", "prepare", "info"):
+        assert stage in proc.stdout
+    assert "Examples" in conquer("prepare", "--help").stdout
+
+
+def test_usage_errors_exit_2():
+    proc = conquer("prepare", "a", "b")
+    assert proc.returncode == 2 and "--split" in _one_line_error(proc)
+    proc = conquer("prepare", "a", "b", "--split", "dev", "--config", TINY)
+    assert proc.returncode == 2 and "train, val, test" in _one_line_error(proc)
+    proc = conquer("prepare", "a", "b", "--split", "train", "--config", TINY, "--shard", "3/2")
+    assert proc.returncode == 2 and "--shard" in _one_line_error(proc)
+    proc = conquer("frobnicate")
+    assert proc.returncode == 2 and "frobnicate" in _one_line_error(proc)
+
+
+def test_runtime_errors_exit_1(tmp_path):
+    proc = conquer("prepare", str(tmp_path / "missing"), str(tmp_path / "out"), "--split", "train", "--config", TINY)
+    assert proc.returncode == 1 and "input not found" in _one_line_error(proc)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[voxel]\nvoxel_size = 'big'\n")
+    (tmp_path / "raw").mkdir()
+    proc = conquer("prepare", str(tmp_path / "raw"), str(tmp_path / "out"), "--split", "train", "--config", str(bad))
+    assert proc.returncode == 1 and "voxel.voxel_size: expected a list" in _one_line_error(proc)
+    proc = conquer("info", str(tmp_path / "raw"))
+    assert proc.returncode == 1 and "not a prepared cache split" in _one_line_error(proc)
+    proc = conquer("synth", str(tmp_path / "s"), "--segments", "1", "--frames", "1", "--preset", "huge")
+    assert proc.returncode == 1 and "unknown synth preset" in _one_line_error(proc)
+
+
+def test_debug_shows_traceback(tmp_path):
+    proc = conquer("--debug", "info", str(tmp_path))
+    assert proc.returncode == 1 and "Traceback" in proc.stderr
+
+
+def test_synth_prepare_info_chain(tmp_path):
+    raw, cache = tmp_path / "raw", tmp_path / "cache"
+    proc = conquer("--quiet", "synth", str(raw), "--segments", "2", "--frames", "2", "--preset", "tiny", "--seed", "1")
+    assert proc.returncode == 0, proc.stderr
+    assert len(list(raw.glob("segment-*_with_camera_labels.tfrecord"))) == 2
+    args = ["prepare", str(raw), str(cache), "--split", "train", "--config", TINY, "--workers", "2"]
+    proc = conquer(*args)
+    assert proc.returncode == 0, proc.stderr
+    assert "prepared 2 segments, 4 frames" in proc.stdout and "GT database" in proc.stdout
+    proc = conquer(*args)
+    assert proc.returncode == 0 and "nothing to do" in proc.stdout
+    proc = conquer("info", str(cache / "train"))
+    assert proc.returncode == 0 and "4 frames" in proc.stdout and "Vehicle" in proc.stdout
+    # Another voxel config is refused before any work, with how to rebuild.
+    proc = conquer(*args[:-4], "--config", str(REPO / "configs" / "voxel_detr_wod.toml"))
+    assert proc.returncode == 1 and "--overwrite" in _one_line_error(proc)
+
+
+def test_skip_corrupt_summary(tmp_path):
+    raw, cache = tmp_path / "raw", tmp_path / "cache"
+    assert conquer("-q", "synth", str(raw), "--segments", "1", "--frames", "2", "--preset", "tiny").returncode == 0
+    (raw / "broken.tfrecord").write_bytes(b"\x00" * 64)
+    base = ["prepare", str(raw), str(cache), "--split", "val", "--config", TINY, "--workers", "1"]
+    proc = conquer(*base)
+    assert proc.returncode == 1 and "broken.tfrecord at byte 0" in _one_line_error(proc)
+    proc = conquer(*base, "--skip-corrupt")
+    assert proc.returncode == 0 and "skipped 1 corrupt segment" in proc.stdout and "broken.tfrecord" in proc.stdout
+
+
+@pytest.mark.parametrize("entry", [["-m", "conquer_cli"], ["-c", "from conquer_cli.app import main; main()"]])
+def test_entry_points(entry):
+    proc = subprocess.run([sys.executable, *entry, "--help"], capture_output=True, text=True, cwd=REPO)
+    assert proc.returncode == 0 and "prepare" in proc.stdout

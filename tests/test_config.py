@@ -1,0 +1,64 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from conquer.config import Config, config_from_dict, load_config
+from conquer.errors import ConfigError
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("path", sorted((REPO / "configs").glob("*.toml")), ids=lambda p: p.name)
+def test_shipped_configs_load(path):
+    cfg = load_config(path)
+    assert isinstance(cfg, Config)
+
+
+def test_paper_voxel_grid():
+    cfg = load_config(REPO / "configs" / "voxel_detr_wod.toml")
+    assert cfg.voxel.grid_size == (1504, 1504, 40)
+    assert cfg.voxel.returns == (1, 2) and cfg.voxel.max_points_per_voxel == 5
+
+
+@pytest.mark.parametrize(
+    "data, message",
+    [
+        ({"voxel": {"voxel_sizes": [1, 1, 1]}}, "unknown config key voxel.voxel_sizes"),
+        ({"bogus": 1}, "unknown config key bogus"),
+        ({"voxel": {"max_points_per_voxel": "5"}}, "voxel.max_points_per_voxel: expected an integer"),
+        ({"voxel": {"max_points_per_voxel": 5.5}}, "expected an integer"),
+        ({"voxel": {"voxel_size": [0.1, 0.1]}}, "expected 3 values"),
+        ({"voxel": {"voxel_size": "0.1"}}, "expected a list"),
+        ({"voxel": {"intensity_transform": "log"}}, "must be one of"),
+        ({"voxel": {"returns": [3]}}, "voxel.returns"),
+        ({"voxel": {"point_cloud_range": [0, 0, 0, -1, 1, 1]}}, "max must exceed"),
+        ({"voxel": {"voxel_size": [0.3, 0.3, 0.15]}}, "not a whole number of voxels"),
+        ({"voxel": 3}, "expected a table"),
+        ({"prepare": {"gt_database_classes": ["Truck"]}}, "unknown class"),
+    ],
+)
+def test_bad_values(data, message):
+    with pytest.raises(ConfigError, match=message):
+        config_from_dict(data)
+
+
+def test_file_errors(tmp_path):
+    with pytest.raises(ConfigError, match="config file not found"):
+        load_config(tmp_path / "nope.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("voxel = [")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(bad)
+    bad.write_text("[voxel]\nmax_points = 3\n")
+    with pytest.raises(ConfigError, match=r"bad.toml: unknown config key voxel.max_points"):
+        load_config(bad)
+
+
+def test_fingerprint_tracks_voxel_fields():
+    a = config_from_dict({})
+    b = config_from_dict({"voxel": {"max_points_per_voxel": 4}})
+    c = config_from_dict({"name": "other", "prepare": {"gt_database_min_points": 10}})
+    assert a.voxel.fingerprint() != b.voxel.fingerprint()
+    assert a.voxel.fingerprint() == c.voxel.fingerprint()
