@@ -152,7 +152,7 @@ def bench(args: argparse.Namespace, work: Path) -> int:
     prep2 = run_prepare(seg2, work / "cache2")
     prep_s = prep["seconds"] / prep["frames"]
     print(f"ours prepare: {prep_s * 1e3:.1f} ms/frame ({n} frames), "
-          f"{prep2['seconds'] / prep2['frames'] * 1e3:.1f} ms/frame ({2 * n} frames; per-segment costs amortised)")
+          f"{prep2['seconds'] / prep2['frames'] * 1e3:.1f} ms/frame ({2 * n} frames)")
 
     off_s = diff = None
     if args.skip_official:

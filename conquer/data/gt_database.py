@@ -19,7 +19,7 @@ import pyarrow.parquet as pq
 
 from conquer.classes import CLASS_NAMES, CLASS_TYPES
 from conquer.config import PrepareConfig
-from conquer.ops.boxes import points_in_boxes_mask
+from conquer.ops.boxes import points_in_boxes_pairs
 
 GT_DATABASE_DIR = "gt_database"
 
@@ -46,13 +46,16 @@ def object_rows(frame: dict, cfg: PrepareConfig) -> pa.Table:
     types = {CLASS_TYPES[CLASS_NAMES.index(c)] for c in cfg.gt_database_classes}
     boxes = frame["gt_boxes"].astype(np.float64)
     points = frame["points"]
-    mask = points_in_boxes_mask(points, boxes)  # [N, M]
-    counts = mask.sum(axis=0)
+    point_idx, box_idx = points_in_boxes_pairs(points, boxes)  # sorted by box
+    counts = np.bincount(box_idx, minlength=len(boxes))
     keep = np.flatnonzero(np.isin(frame["gt_label"], list(types)) & (counts >= cfg.gt_database_min_points))
     if len(keep) == 0:
         return _SCHEMA.empty_table()
     # Objects' points, concatenated object after object, relative to each box centre.
-    obj_idx, point_idx = np.nonzero(mask[:, keep].T)
+    new_index = np.full(len(boxes), -1)
+    new_index[keep] = np.arange(len(keep))
+    sel = new_index[box_idx] >= 0
+    point_idx, obj_idx = point_idx[sel], new_index[box_idx[sel]]
     rel = points[point_idx].copy()
     rel[:, :3] -= boxes[keep][obj_idx, :3].astype(np.float32)
     offsets = np.r_[0, np.cumsum(np.bincount(obj_idx, minlength=len(keep)))].astype(np.int32)

@@ -8,12 +8,24 @@ from __future__ import annotations
 
 import numpy as np
 
-# Points x boxes pairs handled at once: bounds the temporary arrays to a few tens of MB.
-_PAIRS_PER_CHUNK = 4_000_000
+# BEV grid cell (m) for candidate search: about one object across.
+_CELL = 2.0
 
 
-def points_in_boxes_mask(points: np.ndarray, boxes: np.ndarray, margin: float = 0.0) -> np.ndarray:
-    """Which points lie inside which boxes.
+def _ranks(counts: np.ndarray) -> np.ndarray:
+    """``concatenate([arange(c) for c in counts])``, vectorized."""
+    return np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+
+
+def points_in_boxes_pairs(
+    points: np.ndarray, boxes: np.ndarray, margin: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """All (point, box) pairs with the point inside the box, sorted by box then point.
+
+    Candidates come from a BEV grid: points are sorted by cell once, and each box reads
+    the cell ranges of its bounding square with ``searchsorted`` (all boxes at once),
+    so only points near a box are tested exactly -- a few hundred thousand pairs for a
+    300k-point frame with 80 boxes instead of 24 million.
 
     Args:
         points: [N, >=3] x, y, z in the boxes' frame.
@@ -21,39 +33,60 @@ def points_in_boxes_mask(points: np.ndarray, boxes: np.ndarray, margin: float = 
         margin: enlarge every box by this much on each side (metres).
 
     Returns:
-        [N, M] bool.
+        ``(point_idx [P], box_idx [P])`` int64.
     """
     points = np.asarray(points)
-    boxes = np.asarray(boxes, dtype=np.float64)
-    n, m = len(points), len(boxes)
-    out = np.zeros((n, m), dtype=bool)
-    if n == 0 or m == 0:
-        return out
-    cos_h, sin_h = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    empty = np.zeros(0, dtype=np.int64)
+    if len(points) == 0 or len(boxes) == 0:
+        return empty, empty
     half = boxes[:, 3:6] / 2.0 + margin
-    # Cull by each box's bounding circle so only nearby pairs pay for the rotation.
-    radius = np.hypot(half[:, 0], half[:, 1])
-    step = max(1, _PAIRS_PER_CHUNK // m)
-    for start in range(0, n, step):
-        p = points[start : start + step, :3].astype(np.float64)
-        dx = p[:, None, 0] - boxes[None, :, 0]
-        dy = p[:, None, 1] - boxes[None, :, 1]
-        # Exact test only on the (few) pairs inside a box's bounding circle.
-        ii, jj = np.nonzero((dx * dx + dy * dy) <= radius[None] ** 2)
-        if len(ii) == 0:
-            continue
-        pdx, pdy = dx[ii, jj], dy[ii, jj]
-        local_x = pdx * cos_h[jj] + pdy * sin_h[jj]
-        local_y = -pdx * sin_h[jj] + pdy * cos_h[jj]
-        dz = p[ii, 2] - boxes[jj, 2]
-        inside = (np.abs(local_x) <= half[jj, 0]) & (np.abs(local_y) <= half[jj, 1]) & (np.abs(dz) <= half[jj, 2])
-        out[start + ii[inside], jj[inside]] = True
+    radius = np.hypot(half[:, 0], half[:, 1])  # BEV bounding circle
+    xy = points[:, :2].astype(np.float64)
+    origin = xy.min(axis=0)
+    cells = np.floor((xy - origin) / _CELL).astype(np.int64)
+    ncx, ncy = cells[:, 0].max() + 1, cells[:, 1].max() + 1
+    key = cells[:, 1] * ncx + cells[:, 0]
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    lo_cell = np.floor((boxes[:, :2] - radius[:, None] - origin) / _CELL).astype(np.int64)
+    hi_cell = np.floor((boxes[:, :2] + radius[:, None] - origin) / _CELL).astype(np.int64)
+    x0 = np.clip(lo_cell[:, 0], 0, ncx - 1)
+    x1 = np.clip(hi_cell[:, 0], 0, ncx - 1)
+    y0 = np.clip(lo_cell[:, 1], 0, ncy - 1)
+    y1 = np.clip(hi_cell[:, 1], 0, ncy - 1)
+    # One contiguous key range per (box, grid row).
+    nrows = y1 - y0 + 1
+    row_box = np.repeat(np.arange(len(boxes)), nrows)
+    row_y = y0[row_box] + _ranks(nrows)
+    lo = np.searchsorted(sorted_key, row_y * ncx + x0[row_box], side="left")
+    hi = np.searchsorted(sorted_key, row_y * ncx + x1[row_box] + 1, side="left")
+    counts = hi - lo
+    box_idx = np.repeat(row_box, counts)
+    point_idx = order[np.repeat(lo, counts) + _ranks(counts)]
+    d = points[point_idx, :3].astype(np.float64) - boxes[box_idx, :3]
+    cos_h, sin_h = np.cos(boxes[box_idx, 6]), np.sin(boxes[box_idx, 6])
+    local_x = d[:, 0] * cos_h + d[:, 1] * sin_h
+    local_y = -d[:, 0] * sin_h + d[:, 1] * cos_h
+    h = half[box_idx]
+    inside = (np.abs(local_x) <= h[:, 0]) & (np.abs(local_y) <= h[:, 1]) & (np.abs(d[:, 2]) <= h[:, 2])
+    point_idx, box_idx = point_idx[inside], box_idx[inside]
+    resort = np.lexsort((point_idx, box_idx))
+    return point_idx[resort], box_idx[resort]
+
+
+def points_in_boxes_mask(points: np.ndarray, boxes: np.ndarray, margin: float = 0.0) -> np.ndarray:
+    """Which points lie inside which boxes: [N, M] bool (see :func:`points_in_boxes_pairs`)."""
+    out = np.zeros((len(points), len(boxes)), dtype=bool)
+    p, b = points_in_boxes_pairs(points, boxes, margin)
+    out[p, b] = True
     return out
 
 
 def count_points_in_boxes(points: np.ndarray, boxes: np.ndarray, margin: float = 0.0) -> np.ndarray:
     """Number of points inside each box, [M] int64."""
-    return points_in_boxes_mask(points, boxes, margin).sum(axis=0).astype(np.int64)
+    _, b = points_in_boxes_pairs(points, boxes, margin)
+    return np.bincount(b, minlength=len(boxes)).astype(np.int64)
 
 
 def box_corners_bev(boxes: np.ndarray) -> np.ndarray:

@@ -22,7 +22,13 @@ from conquer.classes import KEPT_TYPES
 from conquer.errors import DataError
 from conquer.frame_id import make_frame_id
 from conquer.wod import protos
-from conquer.wod.geometry import rotation_rpy
+from conquer.wod.geometry import rotate_rpy
+
+try:  # ISA-L's inflate is ~2x faster than zlib's on range images, with the same output.
+    from isal.isal_zlib import decompress as _inflate
+    from isal.isal_zlib import error as _InflateError
+except ImportError:  # pragma: no cover - isal is a dependency; plain zlib still works
+    _inflate, _InflateError = zlib.decompress, zlib.error
 
 #: Channels of the points returned by :func:`frame_points`.
 POINT_CHANNELS = ("x", "y", "z", "intensity", "elongation")
@@ -64,7 +70,7 @@ def decode_matrix_float(compressed: bytes) -> np.ndarray:
     going through the protobuf repeated-field container costs ~10x more for a
     range image of a few hundred thousand floats, and this is prepare's hot path.
     """
-    buf = zlib.decompress(compressed)
+    buf = _inflate(compressed)
     data: np.ndarray | None = None
     dims: list[int] = []
     pos, n = 0, len(buf)
@@ -132,19 +138,18 @@ def range_image_to_points(
     flat = np.flatnonzero(rng.reshape(-1) > 0)
     rows, cols = np.divmod(flat, width)
     r = rng.reshape(-1)[flat].astype(np.float64)
-    az = column_azimuths(extrinsic, width)[cols]
-    inc = inclination[rows]
-    cos_inc = np.cos(inc)
-    local = np.stack([np.cos(az) * cos_inc * r, np.sin(az) * cos_inc * r, np.sin(inc) * r], axis=1)
+    # Trig once per column / row, then gather: 3 gathers instead of 4 trig calls per point.
+    az = column_azimuths(extrinsic, width)
+    cos_az, sin_az = np.cos(az)[cols], np.sin(az)[cols]
+    r_cos_inc = r * np.cos(inclination)[rows]
+    local = np.stack([cos_az * r_cos_inc, sin_az * r_cos_inc, np.sin(inclination)[rows] * r], axis=1)
     xyz = local @ extrinsic[:3, :3].T + extrinsic[:3, 3]
     if pixel_pose is not None:
         if frame_pose is None:
             raise ValueError("frame_pose must be given with pixel_pose")
         pp = pixel_pose.reshape(-1, 6)[flat].astype(np.float64)
-        rot = rotation_rpy(pp[:, 0], pp[:, 1], pp[:, 2])  # [N, 3, 3]
-        world = np.einsum("nij,nj->ni", rot, xyz) + pp[:, 3:6]
-        inv_rot = frame_pose[:3, :3].T
-        xyz = (world - frame_pose[:3, 3]) @ inv_rot.T
+        world = rotate_rpy(xyz, pp[:, 0], pp[:, 1], pp[:, 2]) + pp[:, 3:6]
+        xyz = (world - frame_pose[:3, 3]) @ frame_pose[:3, :3]  # inverse of a rigid transform
     return xyz, flat
 
 
@@ -187,7 +192,7 @@ def _points_from_frame(frame, returns: Sequence[int]) -> tuple[np.ndarray, np.nd
                 extrinsic = np.asarray(calib.extrinsic.transform, dtype=np.float64).reshape(4, 4)
                 incl = inclinations(calib, image.shape[0])
                 xyz, flat = range_image_to_points(image[..., 0], extrinsic, incl, pixel_pose, frame_pose)
-            except (zlib.error, ValueError) as exc:
+            except (zlib.error, _InflateError, ValueError) as exc:
                 name = protos.LASER_NAMES.get(calib.name, str(calib.name))
                 raise DataError(f"bad range image of lidar {name}, return {ret}: {exc}") from None
             feats = image.reshape(-1, image.shape[2])[flat]

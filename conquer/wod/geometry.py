@@ -23,6 +23,18 @@ def rotation_rpy(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.nda
     return out
 
 
+def rotate_rpy(v: np.ndarray, roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """``rotation_rpy(roll, pitch, yaw) @ v`` per row of ``v`` [N, 3], without building matrices."""
+    x, y, z = v[:, 0], v[:, 1], v[:, 2]
+    cr, sr = np.cos(roll), np.sin(roll)
+    y, z = cr * y - sr * z, sr * y + cr * z  # Rx(roll)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    x, z = cp * x + sp * z, cp * z - sp * x  # Ry(pitch)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    x, y = cy * x - sy * y, sy * x + cy * y  # Rz(yaw)
+    return np.stack([x, y, z], axis=1)
+
+
 def transform_matrix(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
     """4x4 homogeneous matrix from a 3x3 rotation and a translation."""
     out = np.eye(4)

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from conquer.classes import TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_SIGN, TYPE_VEHICLE
-from conquer.ops.boxes import points_in_boxes_mask
+from conquer.ops.boxes import count_points_in_boxes
 from conquer.wod import protos
 from conquer.wod.frame import column_azimuths
 from conquer.wod.geometry import rotation_rpy, transform_matrix
@@ -505,7 +505,7 @@ def render_frame(
     dims = scene.dims[labelled] + 2 * LABEL_MARGIN
     boxes = np.concatenate([center[labelled], dims, heading[labelled, None]], axis=1)
     hits = np.concatenate(hits_by_return[0] + hits_by_return[1])
-    counts = points_in_boxes_mask(hits, boxes).sum(axis=0)
+    counts = count_points_in_boxes(hits, boxes)
     vel_frame = np.concatenate([scene.velocity[labelled], np.zeros((len(labelled), 1))], axis=1)
     vel_frame = vel_frame @ world_to_frame[:3, :3].T
     difficulty = np.where(
