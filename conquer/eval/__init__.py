@@ -1,0 +1,1 @@
+"""Evaluation: WOD-exact AP/APH, NMS-based selection, sparsity and false positives."""
