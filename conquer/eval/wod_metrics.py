@@ -107,7 +107,8 @@ def class_counts(
     Boxes are [N, 7] (x, y, z, length, width, height, heading), frames integer codes,
     ``gt_level`` effective levels (1 or 2; GTs without points already removed).
     With ``match_out`` (a dict), the matching at the lowest cutoff is returned in it
-    as ``pd_match`` (GT index or -1 per prediction) and ``pd_iou`` (best IoU to any GT).
+    as ``pd_match`` (GT index or -1 per prediction), ``pd_iou`` and ``pd_best_gt`` (the
+    best IoU to any GT of the class in the frame, and that GT's index, -1 if none).
     """
     pd_box = np.asarray(pd_box, np.float32).astype(np.float64)
     gt_box = np.asarray(gt_box, np.float32).astype(np.float64)
@@ -137,9 +138,15 @@ def class_counts(
         pi, gi = pi[near], gi[near]
     iou = iou_3d_pairs(pd_box[pi], gt_box[gi]).astype(np.float32)
     if match_out is not None:
+        # Each prediction's best-overlapping GT (any IoU > 0), for outcome labels.
         best = np.zeros(n_pd, np.float32)
-        np.maximum.at(best, pi, iou)
-        match_out["pd_iou"] = best
+        best_gt = np.full(n_pd, -1, dtype=np.int64)
+        pos = iou > 0
+        o = np.lexsort((-iou[pos].astype(np.float64), pi[pos]))
+        bp, bg, bi = pi[pos][o], gi[pos][o], iou[pos][o]
+        first = np.r_[True, bp[1:] != bp[:-1]] if len(bp) else np.zeros(0, bool)
+        best[bp[first]], best_gt[bp[first]] = bi[first], bg[first]
+        match_out["pd_iou"], match_out["pd_best_gt"] = best, best_gt
     edge = iou >= np.float32(iou_threshold)
     pi, gi, iou = pi[edge], gi[edge], iou[edge]
     weight = _quantize(iou)

@@ -3,8 +3,9 @@
 The BEV overlap of two rotated rectangles is found by clipping one rectangle by the
 four half-planes of the other (Sutherland-Hodgman), vectorised over pairs: at most 8
 vertices survive, so every pair is a fixed-size [8, 2] polygon with a vertex count.
-No library does this over arrays of pairs (shapely does one geometry pair per call;
-it is the reference in the tests).
+Written in torch so NMS can run it on CUDA too; numpy front ends serve the metric.
+No library does this over arrays of pairs (shapely clips one geometry pair per call,
+~3x slower here; it is the reference in the tests).
 
 Semantics follow the WOD metric: 3D IoU = BEV overlap area x z overlap / union
 volume; IoU is 0 when any length, width (or, in 3D, height) is <= 0.01 m or >= 1e6 m,
@@ -14,8 +15,7 @@ or when the union is <= 1e-6.
 from __future__ import annotations
 
 import numpy as np
-
-from conquer.ops.boxes import box_corners_bev
+import torch
 
 MIN_BOX_DIM = 1e-2
 MAX_BOX_DIM = 1e6
@@ -23,57 +23,64 @@ _EPS = 1e-6
 _MAX_VERTS = 8
 
 
-def _cross(ax, ay, bx, by):
-    return ax * by - ay * bx
+def _corners_bev(boxes: torch.Tensor) -> torch.Tensor:
+    """BEV corners [P, 4, 2], counter-clockwise (torch twin of ``boxes.box_corners_bev``)."""
+    signs = torch.tensor([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=boxes.dtype, device=boxes.device)
+    local = signs[None] * (boxes[:, None, 3:5] / 2.0)
+    c, s = torch.cos(boxes[:, 6])[:, None], torch.sin(boxes[:, 6])[:, None]
+    x = local[..., 0] * c - local[..., 1] * s + boxes[:, None, 0]
+    y = local[..., 0] * s + local[..., 1] * c + boxes[:, None, 1]
+    return torch.stack([x, y], dim=-1)
+
+
+def bev_intersection_area_torch(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Overlap area of rotated BEV rectangles ``a[i]`` and ``b[i]`` ([P, 7]) -> [P]; CPU or CUDA."""
+    p = a.shape[0]
+    dev, dt = a.device, a.dtype
+    if p == 0:
+        return torch.zeros(0, dtype=dt, device=dev)
+    poly = torch.zeros((p, _MAX_VERTS, 2), dtype=dt, device=dev)
+    poly[:, :4] = _corners_bev(a)
+    n = torch.full((p,), 4, dtype=torch.long, device=dev)
+    clip = _corners_bev(b)
+    rows = torch.arange(p, device=dev)[:, None]
+    slots = torch.arange(_MAX_VERTS, device=dev)[None, :]
+    for e in range(4):
+        e0 = clip[:, e]
+        ed = clip[:, (e + 1) % 4] - e0
+        valid = slots < n[:, None]
+        prev = poly[rows, (slots - 1) % n.clamp(min=1)[:, None]]
+        # Side of the clip line (>= 0: inside, the rectangles are counter-clockwise).
+        side_cur = ed[:, None, 0] * (poly[..., 1] - e0[:, None, 1]) - ed[:, None, 1] * (poly[..., 0] - e0[:, None, 0])
+        side_prev = ed[:, None, 0] * (prev[..., 1] - e0[:, None, 1]) - ed[:, None, 1] * (prev[..., 0] - e0[:, None, 0])
+        in_cur, in_prev = side_cur >= 0, side_prev >= 0
+        crossing = valid & (in_cur != in_prev)
+        denom = torch.where(crossing, side_prev - side_cur, torch.ones_like(side_cur))
+        t = torch.where(crossing, side_prev / denom, torch.zeros_like(side_cur))
+        inter = prev + t[..., None] * (poly - prev)
+        # Each input vertex emits [the crossing point if the edge crosses] then [itself if inside].
+        emit_cur = valid & in_cur
+        counts = crossing.long() + emit_cur.long()
+        start = torch.cumsum(counts, dim=1) - counts
+        new = torch.zeros_like(poly)
+        r_i, s_i = torch.nonzero(crossing, as_tuple=True)
+        new[r_i, start[r_i, s_i]] = inter[r_i, s_i]
+        r_c, s_c = torch.nonzero(emit_cur, as_tuple=True)
+        new[r_c, start[r_c, s_c] + crossing[r_c, s_c].long()] = poly[r_c, s_c]
+        poly = new
+        n = counts.sum(dim=1).clamp(max=_MAX_VERTS)
+    valid = slots < n[:, None]
+    nxt = poly[rows, (slots + 1) % n.clamp(min=1)[:, None]]
+    terms = torch.where(valid, poly[..., 0] * nxt[..., 1] - nxt[..., 0] * poly[..., 1], torch.zeros_like(poly[..., 0]))
+    area = 0.5 * terms.sum(dim=1)
+    return torch.where(n >= 3, area.abs(), torch.zeros_like(area))
 
 
 def bev_intersection_area(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Overlap area of rotated BEV rectangles ``a[i]`` and ``b[i]`` ([P, 7] boxes) -> [P]."""
-    p = len(a)
-    if p == 0:
-        return np.zeros(0)
-    poly = np.zeros((p, _MAX_VERTS, 2))
-    poly[:, :4] = box_corners_bev(a)  # counter-clockwise
-    n = np.full(p, 4, dtype=np.int64)
-    clip = box_corners_bev(b)
-    rows = np.arange(p)
-    slots = np.arange(_MAX_VERTS)
-    for e in range(4):
-        e0 = clip[:, e]
-        e1 = clip[:, (e + 1) % 4]
-        ex, ey = (e1 - e0).T
-        valid = slots[None, :] < n[:, None]  # [P, 8]
-        prev_idx = (slots[None, :] - 1) % np.maximum(n[:, None], 1)
-        cur = poly
-        prev = poly[rows[:, None], prev_idx]
-        side_cur = _cross(ex[:, None], ey[:, None], cur[..., 0] - e0[:, None, 0], cur[..., 1] - e0[:, None, 1])
-        side_prev = _cross(ex[:, None], ey[:, None], prev[..., 0] - e0[:, None, 0], prev[..., 1] - e0[:, None, 1])
-        in_cur = side_cur >= 0
-        in_prev = side_prev >= 0
-        crossing = valid & (in_cur != in_prev)
-        # Intersection of segment prev->cur with the clip line.
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = np.where(crossing, side_prev / (side_prev - side_cur), 0.0)
-        inter = prev + t[..., None] * (cur - prev)
-        # Each input vertex emits: [intersection if crossing] then [itself if inside].
-        emit_inter = crossing
-        emit_cur = valid & in_cur
-        counts = emit_inter.astype(np.int64) + emit_cur
-        start = np.cumsum(counts, axis=1) - counts
-        new = np.zeros_like(poly)
-        r_i, s_i = np.nonzero(emit_inter)
-        new[r_i, start[r_i, s_i]] = inter[r_i, s_i]
-        r_c, s_c = np.nonzero(emit_cur)
-        new[r_c, start[r_c, s_c] + emit_inter[r_c, s_c]] = cur[r_c, s_c]
-        poly = new
-        n = np.minimum(counts.sum(axis=1), _MAX_VERTS)
-    # Shoelace over the n vertices (wrapping at n).
-    valid = slots[None, :] < n[:, None]
-    nxt_idx = (slots[None, :] + 1) % np.maximum(n[:, None], 1)
-    nxt = poly[rows[:, None], nxt_idx]
-    terms = np.where(valid, poly[..., 0] * nxt[..., 1] - nxt[..., 0] * poly[..., 1], 0.0)
-    area = 0.5 * terms.sum(axis=1)
-    return np.where(n >= 3, np.abs(area), 0.0)
+    """numpy front end of :func:`bev_intersection_area_torch` (float64)."""
+    ta = torch.from_numpy(np.ascontiguousarray(a, dtype=np.float64)).reshape(-1, 7)
+    tb = torch.from_numpy(np.ascontiguousarray(b, dtype=np.float64)).reshape(-1, 7)
+    return bev_intersection_area_torch(ta, tb).numpy()
 
 
 def _dims_ok(boxes: np.ndarray, with_height: bool) -> np.ndarray:

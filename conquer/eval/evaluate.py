@@ -1,0 +1,452 @@
+"""`conquer eval`: load predictions and ground truth, select, score, write the variant folders.
+
+Prediction parquet columns (any detector): ``frame_id`` (``<segment>/<timestamp>``),
+``x, y, z, length, width, height, heading`` (vehicle frame, m / rad), ``score``,
+``label`` (WOD type code 1 Vehicle, 2 Pedestrian, 4 Cyclist). Ground truth: a prepared
+cache split, or a parquet with the same box columns plus ``num_points`` and the raw
+``difficulty`` (optionally ``id``); frames without objects are listed in the file's
+metadata key ``conquer.frame_ids`` (JSON), as :func:`write_ground_truth` writes it.
+
+Selection, always in this order: score threshold -> per-class NMS -> top-N per frame.
+Each variant folder holds ``metrics.json``, ``pr.parquet`` and ``predictions.parquet``
+(the selected predictions with their outcome: TP, FP or duplicate FP, matched GT id, IoU).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from conquer import __version__
+from conquer.classes import CLASS_NAMES, CLASS_SHORT, CLASS_TYPES
+from conquer.errors import ConquerError, DataError
+from conquer.eval.wod_metrics import (
+    LEVELS,
+    SCORE_CUTOFFS,
+    average_precision,
+    class_counts,
+    effective_level,
+    precision_recall,
+)
+
+BOX_COLUMNS = ("x", "y", "z", "length", "width", "height", "heading")
+PRED_COLUMNS = ("frame_id", *BOX_COLUMNS, "score", "label")
+GT_COLUMNS = ("frame_id", *BOX_COLUMNS, "label", "num_points", "difficulty")
+FRAME_IDS_META = b"conquer.frame_ids"
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Metric and selection settings (defaults: the WOD metric and the paper's appendix NMS)."""
+
+    # WOD: Vehicle 0.7, Pedestrian 0.5, Cyclist 0.5 (3D IoU).
+    iou_thresholds: tuple[float, float, float] = (0.7, 0.5, 0.5)
+    # WOD range breakdown shard edges (m, 3D distance from the vehicle origin).
+    range_edges: tuple[float, ...] = (30.0, 50.0)
+    # Paper: predictions with score >= 0.1 (ConQueR's final selection).
+    score_threshold: float = 0.1
+    # Paper appendix: NMS score 0.1, IoU 0.7; BEV IoU as CenterPoint / OpenPCDet mean it.
+    nms_classes: tuple[str, ...] = ()
+    nms_iou_threshold: float = 0.7
+    nms_score_threshold: float = 0.1
+    nms_mode: str = "bev"
+    # Top-N predictions per frame (Voxel-DETR's 300), 0 = off.
+    top_n: int = 0
+    # An FP is a duplicate when it overlaps (IoU >= this) a GT another prediction matched.
+    duplicate_iou: float = 0.5
+
+    def variant_name(self) -> str:
+        """Folder name of this selection, e.g. ``score0.1``, ``score0.1+nms-ped-cyc``, ``top300``."""
+        parts = []
+        if self.score_threshold > 0:
+            parts.append(f"score{self.score_threshold:g}")
+        if self.nms_classes:
+            parts.append("nms-" + "-".join(self.nms_classes))
+        if self.top_n:
+            parts.append(f"top{self.top_n}")
+        return "+".join(parts) or "all"
+
+
+def parse_nms_classes(value: str | None) -> tuple[str, ...]:
+    """``"ped,cyc"`` -> ``("ped", "cyc")``; names veh, ped, cyc, all, none."""
+    if value is None or value.strip().lower() in ("", "none"):
+        return ()
+    names = [v.strip().lower() for v in value.split(",") if v.strip()]
+    if names == ["all"]:
+        return CLASS_SHORT
+    bad = [n for n in names if n not in CLASS_SHORT]
+    if bad:
+        raise ConquerError(f"--nms: unknown class {bad[0]!r} (use veh, ped, cyc, all or none)")
+    return tuple(c for c in CLASS_SHORT if c in names)
+
+
+@dataclass
+class Boxes:
+    """A flat set of boxes over frames (predictions or ground truth)."""
+
+    frame: np.ndarray  # [N] int64 index into frame_ids
+    box: np.ndarray  # [N, 7] float32
+    label: np.ndarray  # [N] WOD type code
+    score: np.ndarray | None = None  # [N] float32, predictions only
+    num_points: np.ndarray | None = None
+    difficulty: np.ndarray | None = None
+    ids: np.ndarray | None = None
+
+    def take(self, mask: np.ndarray) -> "Boxes":
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return Boxes(**{k: (None if v is None else v[mask]) for k, v in values.items()})
+
+
+def _read_parquet(path: Path, what: str) -> pa.Table:
+    if not path.exists():
+        raise ConquerError(f"{what} file not found: {path}")
+    if path.is_file() and path.stat().st_size == 0:
+        raise DataError(f"empty file (0 bytes), expected a parquet {what} table", path)
+    try:
+        return pq.read_table(path)
+    except (pa.ArrowInvalid, OSError) as exc:
+        raise DataError(f"not a readable parquet file ({str(exc).splitlines()[0]})", path) from None
+
+
+def _check_columns(table: pa.Table, needed: tuple[str, ...], path: Path, what: str) -> None:
+    missing = [c for c in needed if c not in table.column_names]
+    if missing:
+        raise DataError(f"{what} table lacks column(s) {', '.join(missing)} (needs {', '.join(needed)})", path)
+
+
+def _finite(values: np.ndarray, name: str, path: Path, frame_ids: np.ndarray) -> None:
+    bad = ~np.isfinite(values).reshape(len(values), -1).all(axis=1)
+    if bad.any():
+        first = int(np.flatnonzero(bad)[0])
+        raise DataError(f"{int(bad.sum())} row(s) with NaN/inf {name} (first: row {first}, frame {frame_ids[first]})", path)
+
+
+def _box_array(table: pa.Table) -> np.ndarray:
+    return np.stack([table.column(c).to_numpy(zero_copy_only=False).astype(np.float64) for c in BOX_COLUMNS], 1)
+
+
+def load_predictions(path: str | Path, frame_index: dict[str, int], allow_extra_frames: bool) -> tuple[Boxes, int]:
+    """Read and validate a prediction parquet; returns (boxes, number of dropped extra-frame rows)."""
+    path = Path(path)
+    table = _read_parquet(path, "predictions")
+    _check_columns(table, PRED_COLUMNS, path, "predictions")
+    fids = np.asarray(table.column("frame_id").to_pylist(), dtype=object)
+    box = _box_array(table)
+    score = table.column("score").to_numpy(zero_copy_only=False).astype(np.float64)
+    label = table.column("label").to_numpy(zero_copy_only=False)
+    _finite(box, "box values", path, fids)
+    _finite(score, "scores", path, fids)
+    bad_label = ~np.isin(label, CLASS_TYPES)
+    if bad_label.any():
+        raise DataError(
+            f"unknown label {label[bad_label][0]!r} in {int(bad_label.sum())} row(s) "
+            f"(labels are WOD type codes: 1 Vehicle, 2 Pedestrian, 4 Cyclist)",
+            path,
+        )
+    frame = np.array([frame_index.get(f, -1) for f in fids], dtype=np.int64)
+    extra = frame < 0
+    if extra.any() and not allow_extra_frames:
+        raise DataError(
+            f"{int(extra.sum())} prediction(s) in {len(set(fids[extra]))} frame(s) not in the ground truth "
+            f"(first: {fids[extra][0]}); pass --allow-extra-frames to drop them",
+            path,
+        )
+    keep = ~extra
+    return (
+        Boxes(frame=frame[keep], box=box[keep].astype(np.float32), label=label[keep].astype(np.int64),
+              score=score[keep].astype(np.float32)),
+        int(extra.sum()),
+    )
+
+
+def load_ground_truth_table(path: str | Path) -> tuple[pa.Table, list[str]]:
+    """Ground-truth parquet -> (table, all frame ids incl. frames without objects)."""
+    path = Path(path)
+    table = _read_parquet(path, "ground truth")
+    _check_columns(table, GT_COLUMNS, path, "ground truth")
+    meta = (table.schema.metadata or {}).get(FRAME_IDS_META)
+    frames = list(dict.fromkeys(json.loads(meta) if meta else []))
+    seen = set(frames)
+    frames += [f for f in dict.fromkeys(table.column("frame_id").to_pylist()) if f not in seen]
+    return table, frames
+
+
+def ground_truth_from_table(table: pa.Table, frame_index: dict[str, int], path: str | Path) -> Boxes:
+    """Validate a GT table (cache labels or parquet) into :class:`Boxes`, signs dropped."""
+    path = Path(path)
+    fids = np.asarray(table.column("frame_id").to_pylist(), dtype=object)
+    box = _box_array(table)
+    _finite(box, "box values", path, fids)
+    label = table.column("label").to_numpy(zero_copy_only=False).astype(np.int64)
+    bad = ~np.isin(label, (*CLASS_TYPES, 3))
+    if bad.any():
+        raise DataError(f"unknown ground-truth label {label[bad][0]!r} in {int(bad.sum())} row(s)", path)
+    keep = label != 3  # signs are not evaluated
+    ids = table.column("id").to_pylist() if "id" in table.column_names else [f"gt{i}" for i in range(len(fids))]
+    return Boxes(
+        frame=np.array([frame_index[f] for f in fids[keep]], dtype=np.int64),
+        box=box[keep].astype(np.float32),
+        label=label[keep],
+        num_points=table.column("num_points").to_numpy(zero_copy_only=False).astype(np.int64)[keep],
+        difficulty=table.column("difficulty").to_numpy(zero_copy_only=False).astype(np.int64)[keep],
+        ids=np.asarray(ids, dtype=object)[keep],
+    )
+
+
+def write_ground_truth(table: pa.Table, frame_ids: list[str], path: str | Path) -> None:
+    """Write a GT table with the frame list in its metadata (frames without objects included)."""
+    meta = dict(table.schema.metadata or {})
+    meta[FRAME_IDS_META] = json.dumps(list(frame_ids)).encode()
+    _write_parquet(table.replace_schema_metadata(meta), Path(path))
+
+
+def _write_parquet(table: pa.Table, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    pq.write_table(table, tmp, compression="zstd")
+    os.replace(tmp, path)
+
+
+def select(pred: Boxes, cfg: EvalConfig, num_frames: int) -> Boxes:
+    """Score threshold -> per-class NMS -> top-N per frame."""
+    keep = pred.score >= np.float32(cfg.score_threshold)
+    sel = pred.take(keep)
+    if cfg.nms_classes:
+        import torch
+
+        from conquer.ops.nms import rotated_nms
+
+        nms_types = [CLASS_TYPES[CLASS_SHORT.index(c)] for c in cfg.nms_classes]
+        in_nms = np.isin(sel.label, nms_types)
+        keep = ~in_nms | (sel.score >= np.float32(cfg.nms_score_threshold))
+        sel = sel.take(keep)
+        in_nms = np.isin(sel.label, nms_types)
+        idx = np.flatnonzero(in_nms)
+        if len(idx):
+            group = sel.frame[idx] * 8 + sel.label[idx]
+            kept = rotated_nms(
+                torch.from_numpy(sel.box[idx].astype(np.float64)),
+                torch.from_numpy(sel.score[idx]),
+                torch.from_numpy(group),
+                cfg.nms_iou_threshold,
+                cfg.nms_mode,
+            ).numpy()
+            keep = np.ones(len(sel.frame), dtype=bool)
+            keep[idx[~kept]] = False
+            sel = sel.take(keep)
+    if cfg.top_n:
+        order = np.lexsort((-sel.score.astype(np.float64), sel.frame))
+        f = sel.frame[order]
+        starts = np.r_[0, np.flatnonzero(f[1:] != f[:-1]) + 1]
+        rank = np.arange(len(f)) - np.repeat(starts, np.diff(np.r_[starts, len(f)]))
+        keep = np.zeros(len(f), dtype=bool)
+        keep[order[rank < cfg.top_n]] = True
+        sel = sel.take(keep)
+    return sel
+
+
+def _range_of(box: np.ndarray, edges: tuple[float, ...]) -> np.ndarray:
+    dist = np.linalg.norm(box[:, :3].astype(np.float64), axis=1)
+    return np.searchsorted(np.asarray(edges), dist, side="right")
+
+
+def _ap_block(pred: Boxes, gt: Boxes, cfg: EvalConfig, collect: dict | None = None) -> dict:
+    """{level: {class: {AP, APH} | None, mAP, mAPH}} for one pair of box sets."""
+    out = {f"LEVEL_{L}": {} for L in LEVELS}
+    gt_level = effective_level(gt.difficulty, gt.num_points)
+    has_points = gt.num_points > 0
+    for ci, (name, code) in enumerate(zip(CLASS_NAMES, CLASS_TYPES)):
+        pm = pred.label == code
+        gm = has_points & (gt.label == code)
+        match: dict | None = {} if collect is not None else None
+        counts = class_counts(
+            pred.box[pm], pred.score[pm], pred.frame[pm], gt.box[gm], gt.frame[gm], gt_level[gm],
+            cfg.iou_thresholds[ci], match_out=match,
+        )
+        for L in LEVELS:
+            block = out[f"LEVEL_{L}"]
+            if counts.num_gt[L] == 0:
+                block[name] = None
+                continue
+            p, ph, r = precision_recall(counts, L)
+            block[name] = {"AP": average_precision(p, r), "APH": average_precision(ph, r), "num_gt": counts.num_gt[L]}
+            if collect is not None:
+                collect.setdefault("pr", []).append((name, L, p, ph, r))
+        if collect is not None:
+            collect.setdefault("match", {})[code] = (np.flatnonzero(pm), np.flatnonzero(gm), match, counts)
+    for L in LEVELS:
+        block = out[f"LEVEL_{L}"]
+        vals = [v for k, v in block.items() if k in CLASS_NAMES and v is not None]
+        block["mAP"] = float(np.mean([v["AP"] for v in vals])) if vals else None
+        block["mAPH"] = float(np.mean([v["APH"] for v in vals])) if vals else None
+    return out
+
+
+def _outcomes(pred: Boxes, gt: Boxes, matches: dict, cfg: EvalConfig) -> dict[str, np.ndarray]:
+    """Per selected prediction: outcome (TP / FP / duplicate_FP / matched_no_heading), matched GT id, IoU."""
+    n = len(pred.frame)
+    outcome = np.full(n, "FP", dtype=object)
+    matched_gt = np.full(n, None, dtype=object)
+    best_iou = np.zeros(n, dtype=np.float32)
+    for code, (pidx, gidx, match, _) in matches.items():
+        m = match["pd_match"]
+        best_iou[pidx] = match["pd_iou"]
+        hit = m >= 0
+        outcome[pidx[hit]] = "TP"
+        matched_gt[pidx[hit]] = gt.ids[gidx[m[hit]]]
+        # Duplicate FP: overlaps (IoU >= duplicate_iou) a GT that another prediction matched.
+        taken = np.zeros(len(gidx), dtype=bool)
+        taken[m[hit]] = True
+        best_gt = match["pd_best_gt"]
+        dup = (~hit) & (best_gt >= 0) & (match["pd_iou"] >= np.float32(cfg.duplicate_iou))
+        dup &= taken[np.maximum(best_gt, 0)]
+        outcome[pidx[dup]] = "duplicate_FP"
+    return {"outcome": outcome, "matched_gt_id": matched_gt, "iou": best_iou}
+
+
+def _sparsity(pred: Boxes, outcome: np.ndarray, num_frames: int) -> dict:
+    per_frame = np.bincount(pred.frame, minlength=num_frames) if num_frames else np.zeros(0)
+    out = {
+        "frames": num_frames,
+        "predictions": int(len(pred.frame)),
+        "predictions_per_scene_mean": float(per_frame.mean()) if num_frames else 0.0,
+        "predictions_per_scene_median": float(np.median(per_frame)) if num_frames else 0.0,
+        "false_positives": {},
+        "duplicate_false_positives": {},
+    }
+    fp = (outcome == "FP") | (outcome == "duplicate_FP")
+    dup = outcome == "duplicate_FP"
+    for name, code in zip(CLASS_NAMES, CLASS_TYPES):
+        c = pred.label == code
+        out["false_positives"][name] = int((fp & c).sum())
+        out["duplicate_false_positives"][name] = int((dup & c).sum())
+    out["false_positives_per_scene"] = float(fp.sum() / num_frames) if num_frames else 0.0
+    out["duplicate_false_positives_per_scene"] = float(dup.sum() / num_frames) if num_frames else 0.0
+    return out
+
+
+def evaluate_variant(pred_all: Boxes, gt: Boxes, frame_ids: list[str], cfg: EvalConfig, meta: dict) -> tuple[dict, pa.Table, pa.Table]:
+    """Metrics dict, P/R table and annotated selected predictions of one selection."""
+    pred = select(pred_all, cfg, len(frame_ids))
+    collect: dict = {}
+    metrics = _ap_block(pred, gt, cfg, collect)
+    # Range breakdown: GTs and predictions each by their own distance.
+    pr_shard, gt_shard = _range_of(pred.box, cfg.range_edges), _range_of(gt.box, cfg.range_edges)
+    edges = (0.0, *cfg.range_edges, math.inf)
+    metrics["range"] = {}
+    for s in range(len(edges) - 1):
+        name = f"[{edges[s]:g}, {edges[s + 1]:g})" if math.isfinite(edges[s + 1]) else f"[{edges[s]:g}, +inf)"
+        metrics["range"][name] = _ap_block(pred.take(pr_shard == s), gt.take(gt_shard == s), cfg)
+    outcomes = _outcomes(pred, gt, collect["match"], cfg)
+    metrics["sparsity"] = _sparsity(pred, outcomes["outcome"], len(frame_ids))
+    metrics["meta"] = {
+        **meta,
+        "variant": cfg.variant_name(),
+        "selection": {
+            "score_threshold": cfg.score_threshold,
+            "nms_classes": list(cfg.nms_classes),
+            "nms_iou_threshold": cfg.nms_iou_threshold if cfg.nms_classes else None,
+            "nms_score_threshold": cfg.nms_score_threshold if cfg.nms_classes else None,
+            "nms_mode": cfg.nms_mode if cfg.nms_classes else None,
+            "top_n": cfg.top_n or None,
+            "order": "score threshold -> NMS -> top-N",
+        },
+        "iou_thresholds": dict(zip(CLASS_NAMES, cfg.iou_thresholds)),
+        "conquer_version": __version__,
+    }
+    pr_rows = collect.get("pr", [])
+    pr = pa.table(
+        {
+            "class": pa.array([n for n, L, *_ in pr_rows for _ in SCORE_CUTOFFS], pa.string()),
+            "level": pa.array([L for n, L, *_ in pr_rows for _ in SCORE_CUTOFFS], pa.int8()),
+            "score_cutoff": pa.array(np.tile(SCORE_CUTOFFS, len(pr_rows)), pa.float32()),
+            "precision": pa.array(np.concatenate([r[2] for r in pr_rows]) if pr_rows else [], pa.float32()),
+            "precision_heading": pa.array(np.concatenate([r[3] for r in pr_rows]) if pr_rows else [], pa.float32()),
+            "recall": pa.array(np.concatenate([r[4] for r in pr_rows]) if pr_rows else [], pa.float32()),
+        }
+    )
+    fids = np.asarray(frame_ids, dtype=object)
+    selected = pa.table(
+        {
+            "frame_id": pa.array(fids[pred.frame].tolist(), pa.string()),
+            **{c: pa.array(pred.box[:, i]) for i, c in enumerate(BOX_COLUMNS)},
+            "score": pa.array(pred.score),
+            "label": pa.array(pred.label.astype(np.int8)),
+            **{k: pa.array(list(v) if k != "iou" else v) for k, v in outcomes.items()},
+        }
+    )
+    return metrics, pr, selected
+
+
+def file_digest(path: str | Path) -> str:
+    """Short sha256 of a file, for metrics.json meta."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 22), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+@dataclass
+class EvalResult:
+    variants: dict[str, dict] = field(default_factory=dict)  # variant name -> metrics
+    dropped_extra: int = 0
+
+
+def run_eval(
+    predictions: str | Path,
+    out_dir: str | Path,
+    cfg: EvalConfig,
+    cache: str | Path | None = None,
+    ground_truth: str | Path | None = None,
+    allow_extra_frames: bool = False,
+    meta: dict | None = None,
+) -> EvalResult:
+    """Evaluate a prediction file; writes ``out_dir/<variant>/`` for the selection and its no-NMS twin."""
+    if (cache is None) == (ground_truth is None):
+        raise ConquerError("give exactly one of --cache or --ground-truth")
+    if cache is not None:
+        from conquer.data.cache import CacheSplit
+
+        split = CacheSplit(cache)
+        frame_ids = list(split.frame_ids)
+        gt_table, gt_source = split.labels_table(), str(cache)
+    else:
+        gt_table, frame_ids = load_ground_truth_table(ground_truth)
+        gt_source = str(ground_truth)
+    frame_index = {f: i for i, f in enumerate(frame_ids)}
+    gt = ground_truth_from_table(gt_table, frame_index, ground_truth or cache)
+    pred, dropped = load_predictions(predictions, frame_index, allow_extra_frames)
+    base_meta = {
+        "predictions": str(predictions),
+        "predictions_sha256": file_digest(predictions),
+        "ground_truth": gt_source,
+        "frames": len(frame_ids),
+        "dropped_extra_frame_predictions": dropped,
+        **(meta or {}),
+    }
+    variants = [cfg]
+    if cfg.nms_classes:
+        variants.insert(0, dataclasses.replace(cfg, nms_classes=()))
+    result = EvalResult(dropped_extra=dropped)
+    out_dir = Path(out_dir)
+    for v in variants:
+        metrics, pr, selected = evaluate_variant(pred, gt, frame_ids, v, base_meta)
+        folder = out_dir / v.variant_name()
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = folder / ".metrics.json.tmp"
+        tmp.write_text(json.dumps(metrics, indent=2) + "\n")
+        os.replace(tmp, folder / "metrics.json")
+        _write_parquet(pr, folder / "pr.parquet")
+        _write_parquet(selected, folder / "predictions.parquet")
+        result.variants[v.variant_name()] = metrics
+    return result
