@@ -8,6 +8,7 @@ import traceback
 import typer
 
 from conquer.errors import ConquerError
+from conquer_cli import eval as eval_cmd
 from conquer_cli import prepare, synth
 from conquer_cli.console import err_console, options
 
@@ -37,6 +38,9 @@ app.command(
     "prepare", help=prepare.HELP, short_help="WOD .tfrecord segments -> parquet voxel caches + GT database."
 )(prepare.prepare_command)
 app.command("info", help=prepare.INFO_HELP, short_help="Describe a prepared cache split.")(prepare.info_command)
+app.command(
+    "eval", help=eval_cmd.HELP, short_help="WOD-exact AP/APH (L1/L2) with and without NMS, sparsity, false positives."
+)(eval_cmd.eval_command)
 
 
 def _fail(message: str, code: int) -> None:

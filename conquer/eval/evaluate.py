@@ -63,6 +63,8 @@ class EvalConfig:
     top_n: int = 0
     # An FP is a duplicate when it overlaps (IoU >= this) a GT another prediction matched.
     duplicate_iou: float = 0.5
+    # "ours" or "official" (the WOD op in the reference environment, for leaderboard-identical AP/APH).
+    metrics_backend: str = "ours"
 
     def variant_name(self) -> str:
         """Folder name of this selection, e.g. ``score0.1``, ``score0.1+nms-ped-cyc``, ``top300``."""
@@ -148,7 +150,7 @@ def load_predictions(path: str | Path, frame_index: dict[str, int], allow_extra_
     bad_label = ~np.isin(label, CLASS_TYPES)
     if bad_label.any():
         raise DataError(
-            f"unknown label {label[bad_label][0]!r} in {int(bad_label.sum())} row(s) "
+            f"unknown label {label[bad_label][0].item()!r} in {int(bad_label.sum())} row(s) "
             f"(labels are WOD type codes: 1 Vehicle, 2 Pedestrian, 4 Cyclist)",
             path,
         )
@@ -189,7 +191,7 @@ def ground_truth_from_table(table: pa.Table, frame_index: dict[str, int], path: 
     label = table.column("label").to_numpy(zero_copy_only=False).astype(np.int64)
     bad = ~np.isin(label, (*CLASS_TYPES, 3))
     if bad.any():
-        raise DataError(f"unknown ground-truth label {label[bad][0]!r} in {int(bad.sum())} row(s)", path)
+        raise DataError(f"unknown ground-truth label {label[bad][0].item()!r} in {int(bad.sum())} row(s)", path)
     keep = label != 3  # signs are not evaluated
     ids = table.column("id").to_pylist() if "id" in table.column_names else [f"gt{i}" for i in range(len(fids))]
     return Boxes(
@@ -291,6 +293,34 @@ def _ap_block(pred: Boxes, gt: Boxes, cfg: EvalConfig, collect: dict | None = No
     return out
 
 
+def _use_official_ap(pred: Boxes, gt: Boxes, metrics: dict) -> None:
+    """Replace AP / APH (main table and range breakdown) by the official op's numbers."""
+    from conquer.eval.official_backend import official_metrics
+
+    keep = gt.num_points > 0
+    off = official_metrics({
+        "pd_box": pred.box, "pd_type": pred.label, "pd_score": pred.score, "pd_frame": pred.frame,
+        "gt_box": gt.box[keep], "gt_type": gt.label[keep], "gt_frame": gt.frame[keep],
+        "gt_level": effective_level(gt.difficulty, gt.num_points)[keep],
+    })
+    wod = {"Vehicle": "VEHICLE", "Pedestrian": "PEDESTRIAN", "Cyclist": "CYCLIST"}
+
+    def patch(block: dict, key) -> None:
+        for L in LEVELS:
+            lv = block[f"LEVEL_{L}"]
+            for name in CLASS_NAMES:
+                if lv[name] is not None:
+                    lv[name].update(off[key(wod[name], L)])
+            vals = [lv[n] for n in CLASS_NAMES if lv[n] is not None]
+            if vals:
+                lv["mAP"] = float(np.mean([v["AP"] for v in vals]))
+                lv["mAPH"] = float(np.mean([v["APH"] for v in vals]))
+
+    patch(metrics, lambda n, L: f"OBJECT_TYPE_TYPE_{n}_LEVEL_{L}")
+    for shard, block in metrics["range"].items():
+        patch(block, lambda n, L, s=shard: f"RANGE_TYPE_{n}_{s}_LEVEL_{L}")
+
+
 def _outcomes(pred: Boxes, gt: Boxes, matches: dict, cfg: EvalConfig) -> dict[str, np.ndarray]:
     """Per selected prediction: outcome (TP / FP / duplicate_FP / matched_no_heading), matched GT id, IoU."""
     n = len(pred.frame)
@@ -308,7 +338,7 @@ def _outcomes(pred: Boxes, gt: Boxes, matches: dict, cfg: EvalConfig) -> dict[st
         taken[m[hit]] = True
         best_gt = match["pd_best_gt"]
         dup = (~hit) & (best_gt >= 0) & (match["pd_iou"] >= np.float32(cfg.duplicate_iou))
-        dup &= taken[np.maximum(best_gt, 0)]
+        dup[dup] = taken[best_gt[dup]]
         outcome[pidx[dup]] = "duplicate_FP"
     return {"outcome": outcome, "matched_gt_id": matched_gt, "iou": best_iou}
 
@@ -346,6 +376,8 @@ def evaluate_variant(pred_all: Boxes, gt: Boxes, frame_ids: list[str], cfg: Eval
     for s in range(len(edges) - 1):
         name = f"[{edges[s]:g}, {edges[s + 1]:g})" if math.isfinite(edges[s + 1]) else f"[{edges[s]:g}, +inf)"
         metrics["range"][name] = _ap_block(pred.take(pr_shard == s), gt.take(gt_shard == s), cfg)
+    if cfg.metrics_backend == "official":
+        _use_official_ap(pred, gt, metrics)
     outcomes = _outcomes(pred, gt, collect["match"], cfg)
     metrics["sparsity"] = _sparsity(pred, outcomes["outcome"], len(frame_ids))
     metrics["meta"] = {
@@ -361,6 +393,7 @@ def evaluate_variant(pred_all: Boxes, gt: Boxes, frame_ids: list[str], cfg: Eval
             "order": "score threshold -> NMS -> top-N",
         },
         "iou_thresholds": dict(zip(CLASS_NAMES, cfg.iou_thresholds)),
+        "metrics_backend": cfg.metrics_backend,
         "conquer_version": __version__,
     }
     pr_rows = collect.get("pr", [])

@@ -1,6 +1,9 @@
-"""Runs in the reference environment (.venv-wod): the official WOD detection metric op.
+"""Runs in the reference environment (.venv-wod), NOT in conquer's: the official WOD metric op.
 
-Usage: python official_metrics.py IN.npz OUT.json [--no-range] [--repeat N]
+Not imported by conquer (it needs TensorFlow and waymo_open_dataset); conquer runs it
+as a script through :mod:`conquer.eval.official_backend`.
+
+Usage: python official_op_runner.py IN.npz OUT.json [--no-range] [--repeat N]
 
 IN.npz holds ``pd_box`` [N, 7] float32, ``pd_type`` int, ``pd_score`` float32,
 ``pd_frame`` int64, ``gt_box`` [M, 7], ``gt_type``, ``gt_frame``, ``gt_level`` (the

@@ -1,0 +1,76 @@
+"""`conquer eval`: WOD-exact AP/APH (L1/L2), with and without per-class NMS, sparsity, false positives."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from conquer.classes import CLASS_NAMES
+from conquer.errors import ConquerError
+from conquer.eval.evaluate import EvalConfig, parse_nms_classes, run_eval
+from conquer_cli.console import console, info
+
+HELP = """Score predictions with the WOD detection metric (AP / APH at LEVEL_1 and LEVEL_2 per class), its range breakdown, predictions per scene and false-positive counts.
+
+Selection order: --score-threshold, then per-class NMS (--nms), then --top-n per frame. With --nms, the same selection without NMS is written too, so one call gives the with / without comparison. Each variant goes to OUT/<variant>/ (e.g. score0.1/, score0.1+nms-ped-cyc/, top300/) with metrics.json, pr.parquet and predictions.parquet (selected predictions with outcome TP / FP / duplicate_FP).
+
+Examples:
+
+conquer eval --predictions preds.parquet --cache data/demo/cache/val --nms ped,cyc
+
+conquer eval --predictions preds.parquet --ground-truth gt.parquet --score-threshold 0 --top-n 300 --out eval/
+"""
+
+
+def eval_command(
+    predictions: Path = typer.Option(..., "--predictions", help="Prediction parquet (frame_id, x..heading, score, label)."),
+    cache: Path = typer.Option(None, "--cache", help="Ground truth from a prepared split, e.g. cache/val."),
+    ground_truth: Path = typer.Option(None, "--ground-truth", help="Ground-truth parquet (box columns, label, num_points, difficulty)."),
+    out: Path = typer.Option(Path("eval"), "--out", help="Output folder for the variant folders."),
+    score_threshold: float = typer.Option(0.1, "--score-threshold", min=0.0, max=1.0, help="Keep predictions with score >= this (paper: 0.1)."),
+    nms: str = typer.Option("none", "--nms", help="Classes to NMS: comma list of veh, ped, cyc, or all / none (paper's best: ped,cyc)."),
+    nms_iou: float = typer.Option(0.7, "--nms-iou", min=0.0, max=1.0, help="NMS IoU threshold (paper appendix: 0.7)."),
+    nms_score: float = typer.Option(0.1, "--nms-score", min=0.0, max=1.0, help="Score threshold before NMS (paper appendix: 0.1)."),
+    nms_mode: str = typer.Option("bev", "--nms-mode", help="NMS overlap: bev (default, as OpenPCDet / CenterPoint) or 3d."),
+    top_n: int = typer.Option(0, "--top-n", min=0, help="Keep the N best predictions per frame (0: off; Voxel-DETR's top-300)."),
+    allow_extra_frames: bool = typer.Option(False, "--allow-extra-frames", help="Drop predictions of frames not in the ground truth instead of failing."),
+    metrics: str = typer.Option("ours", "--metrics", help="AP/APH backend: ours, or official (the WOD op in .venv-wod, leaderboard-identical)."),
+) -> None:
+    if metrics not in ("ours", "official"):
+        raise typer.BadParameter(f"must be ours or official, got {metrics!r}", param_hint="--metrics")
+    if (cache is None) == (ground_truth is None):
+        raise typer.BadParameter("give exactly one of --cache or --ground-truth", param_hint="--cache / --ground-truth")
+    if nms_mode not in ("bev", "3d"):
+        raise typer.BadParameter(f"must be bev or 3d, got {nms_mode!r}", param_hint="--nms-mode")
+    try:
+        classes = parse_nms_classes(nms)
+    except ConquerError as exc:
+        raise typer.BadParameter(str(exc).replace("--nms: ", ""), param_hint="--nms") from None
+    cfg = EvalConfig(
+        score_threshold=score_threshold,
+        nms_classes=classes,
+        nms_iou_threshold=nms_iou,
+        nms_score_threshold=nms_score,
+        nms_mode=nms_mode,
+        top_n=top_n,
+        metrics_backend=metrics,
+    )
+    result = run_eval(predictions, out, cfg, cache=cache, ground_truth=ground_truth, allow_extra_frames=allow_extra_frames)
+    if result.dropped_extra:
+        info(f"dropped {result.dropped_extra} predictions of frames not in the ground truth")
+    for name, m in result.variants.items():
+        info(f"[bold]{name}[/]  ->  {out / name}/metrics.json")
+        for level in ("LEVEL_1", "LEVEL_2"):
+            block = m[level]
+            cells = []
+            for c in CLASS_NAMES:
+                v = block[c]
+                cells.append(f"{c} -" if v is None else f"{c} {v['AP']:.4f}/{v['APH']:.4f}")
+            mean = "-" if block["mAP"] is None else f"{block['mAP']:.4f}/{block['mAPH']:.4f}"
+            console.print(f"  {level} AP/APH  " + "  ".join(cells) + f"  mAP/mAPH {mean}")
+        sp = m["sparsity"]
+        console.print(
+            f"  predictions/scene {sp['predictions_per_scene_mean']:.1f} (median {sp['predictions_per_scene_median']:g}), "
+            f"FP/scene {sp['false_positives_per_scene']:.1f}, duplicate FP/scene {sp['duplicate_false_positives_per_scene']:.1f}"
+        )

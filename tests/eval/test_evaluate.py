@@ -1,0 +1,139 @@
+"""`run_eval`: selection order, variant folders, outcomes, sparsity, and bad inputs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+import pytest
+
+from conquer.errors import ConquerError, DataError
+from conquer.eval.evaluate import BOX_COLUMNS, EvalConfig, parse_nms_classes, run_eval, write_ground_truth
+from conquer.eval.stress_frames import random_frames
+
+FIDS = [f"seg{i // 10:02d}/{1000 + i}" for i in range(60)]
+
+
+@pytest.fixture
+def files(tmp_path):
+    d = random_frames(60, seed=5)
+    gt = pa.table({"frame_id": [FIDS[i] for i in d["gt_frame"]], **{c: d["gt_box"][:, k] for k, c in enumerate(BOX_COLUMNS)},
+                   "label": d["gt_type"], "num_points": d["gt_num_points"], "difficulty": d["gt_difficulty"],
+                   "id": [f"obj{i}" for i in range(len(d["gt_frame"]))]})
+    write_ground_truth(gt, FIDS, tmp_path / "gt.parquet")
+    pred = pa.table({"frame_id": [FIDS[i] for i in d["pd_frame"]], **{c: d["pd_box"][:, k] for k, c in enumerate(BOX_COLUMNS)},
+                     "score": d["pd_score"], "label": d["pd_type"]})
+    pq.write_table(pred, tmp_path / "pred.parquet")
+    return tmp_path, pred, gt
+
+
+def test_variants_layout_and_meta(files):
+    tmp, pred, _ = files
+    res = run_eval(tmp / "pred.parquet", tmp / "out", EvalConfig(nms_classes=("ped", "cyc")), ground_truth=tmp / "gt.parquet")
+    assert list(res.variants) == ["score0.1", "score0.1+nms-ped-cyc"]
+    for name in res.variants:
+        folder = tmp / "out" / name
+        m = json.loads((folder / "metrics.json").read_text())
+        assert set(m) == {"LEVEL_1", "LEVEL_2", "range", "sparsity", "meta"}
+        for level in ("LEVEL_1", "LEVEL_2"):
+            vals = [m[level][c] for c in ("Vehicle", "Pedestrian", "Cyclist")]
+            assert all(0 <= v["AP"] <= 1 and 0 <= v["APH"] <= v["AP"] + 1e-6 for v in vals)
+            assert m[level]["mAP"] == pytest.approx(np.mean([v["AP"] for v in vals]))
+        assert set(m["range"]) == {"[0, 30)", "[30, 50)", "[50, +inf)"}
+        assert m["meta"]["variant"] == name and m["meta"]["frames"] == 60
+        pr = pq.read_table(folder / "pr.parquet")
+        assert set(pr.column_names) == {"class", "level", "score_cutoff", "precision", "precision_heading", "recall"}
+        assert pr.num_rows == 3 * 2 * 101
+        sel = pq.read_table(folder / "predictions.parquet")
+        assert set(sel.column("outcome").to_pylist()) <= {"TP", "FP", "duplicate_FP"}
+        assert min(sel.column("score").to_pylist()) >= np.float32(0.1)
+        tp = sel.filter(pc.equal(sel.column("outcome"), "TP"))
+        assert all(g is not None for g in tp.column("matched_gt_id").to_pylist())
+    a, b = (res.variants[k] for k in res.variants)
+    # NMS removes pedestrian / cyclist predictions only, duplicates first of all.
+    assert b["sparsity"]["predictions"] < a["sparsity"]["predictions"]
+    assert b["LEVEL_2"]["Vehicle"] == a["LEVEL_2"]["Vehicle"]
+    assert b["sparsity"]["duplicate_false_positives"]["Pedestrian"] < a["sparsity"]["duplicate_false_positives"]["Pedestrian"]
+    assert b["sparsity"]["false_positives"]["Vehicle"] == a["sparsity"]["false_positives"]["Vehicle"]
+
+
+def test_top_n_and_names(files):
+    tmp, _, _ = files
+    res = run_eval(tmp / "pred.parquet", tmp / "out", EvalConfig(score_threshold=0.0, top_n=5), ground_truth=tmp / "gt.parquet")
+    m = res.variants["top5"]
+    sel = pq.read_table(tmp / "out" / "top5" / "predictions.parquet")
+    counts = np.unique(sel.column("frame_id").to_pylist(), return_counts=True)[1]
+    assert counts.max() <= 5 and m["sparsity"]["predictions"] == len(sel)
+    assert EvalConfig(score_threshold=0.1, nms_classes=("ped",), top_n=300).variant_name() == "score0.1+nms-ped+top300"
+    assert parse_nms_classes("ped,cyc") == ("ped", "cyc") and parse_nms_classes("all") == ("veh", "ped", "cyc")
+    assert parse_nms_classes("none") == ()
+    with pytest.raises(ConquerError):
+        parse_nms_classes("ped,bus")
+
+
+def test_class_without_gt_is_null(files):
+    tmp, pred, gt = files
+    gt2 = gt.filter(pc.not_equal(gt.column("label"), 4))
+    write_ground_truth(gt2, FIDS, tmp / "gt2.parquet")
+    m = run_eval(tmp / "pred.parquet", tmp / "o2", EvalConfig(), ground_truth=tmp / "gt2.parquet").variants["score0.1"]
+    assert m["LEVEL_2"]["Cyclist"] is None
+    assert m["LEVEL_2"]["mAP"] == pytest.approx((m["LEVEL_2"]["Vehicle"]["AP"] + m["LEVEL_2"]["Pedestrian"]["AP"]) / 2)
+
+
+def test_bad_inputs(files):
+    tmp, pred, gt = files
+    gtp = tmp / "gt.parquet"
+    cfg = EvalConfig()
+
+    def write(table, name):
+        pq.write_table(table, tmp / name)
+        return tmp / name
+
+    with pytest.raises(DataError, match="lacks column.*score"):
+        run_eval(write(pred.drop(["score"]), "a.parquet"), tmp / "o", cfg, ground_truth=gtp)
+    x = pred.column("x").to_numpy().copy()
+    x[3] = np.nan
+    with pytest.raises(DataError, match="NaN/inf box"):
+        run_eval(write(pred.set_column(pred.column_names.index("x"), "x", pa.array(x)), "b.parquet"), tmp / "o", cfg,
+                 ground_truth=gtp)
+    lab = pred.column("label").to_numpy().copy()
+    lab[0] = 7
+    with pytest.raises(DataError, match="unknown label 7"):
+        run_eval(write(pred.set_column(pred.column_names.index("label"), "label", pa.array(lab)), "c.parquet"),
+                 tmp / "o", cfg, ground_truth=gtp)
+    fid = pred.column("frame_id").to_pylist()
+    fid[0] = "other/1"
+    extra = write(pred.set_column(0, "frame_id", pa.array(fid)), "d.parquet")
+    with pytest.raises(DataError, match="not in the ground truth.*--allow-extra-frames"):
+        run_eval(extra, tmp / "o", cfg, ground_truth=gtp)
+    assert run_eval(extra, tmp / "o", cfg, ground_truth=gtp, allow_extra_frames=True).dropped_extra == 1
+    (tmp / "empty.parquet").write_bytes(b"")
+    with pytest.raises(DataError, match="empty file"):
+        run_eval(tmp / "empty.parquet", tmp / "o", cfg, ground_truth=gtp)
+    (tmp / "text.parquet").write_text("frame_id,x\n")
+    with pytest.raises(DataError, match="not a readable parquet"):
+        run_eval(tmp / "text.parquet", tmp / "o", cfg, ground_truth=gtp)
+    with pytest.raises(ConquerError, match="not found"):
+        run_eval(tmp / "nope.parquet", tmp / "o", cfg, ground_truth=gtp)
+    with pytest.raises(ConquerError, match="exactly one"):
+        run_eval(tmp / "pred.parquet", tmp / "o", cfg)
+    with pytest.raises(DataError, match="lacks column.*num_points"):
+        run_eval(tmp / "pred.parquet", tmp / "o", cfg, ground_truth=write(gt.drop(["num_points"]), "g.parquet"))
+
+
+def test_eval_on_a_prepared_cache(tmp_path, tiny_segments, small_cfg):
+    """GT straight from a cache split; perfect predictions give AP 1."""
+    from conquer.data.cache import CacheSplit
+    from conquer.data.prepare import prepare
+
+    prepare(tiny_segments[0], tmp_path / "cache", "val", small_cfg)
+    labels = CacheSplit(tmp_path / "cache" / "val").labels_table()
+    pred = pa.table({"frame_id": labels.column("frame_id"), **{c: labels.column(c) for c in BOX_COLUMNS},
+                     "score": pa.array(np.full(labels.num_rows, 0.9, np.float32)), "label": labels.column("label")})
+    pq.write_table(pred, tmp_path / "p.parquet")
+    m = run_eval(tmp_path / "p.parquet", tmp_path / "o", EvalConfig(), cache=tmp_path / "cache" / "val").variants["score0.1"]
+    assert m["LEVEL_2"]["mAP"] == pytest.approx(1.0)
+    assert m["sparsity"]["false_positives_per_scene"] == 0

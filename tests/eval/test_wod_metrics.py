@@ -1,0 +1,148 @@
+"""The metric on hand-computed cases, and its fast matching against a brute-force reference."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.optimize import linear_sum_assignment
+
+from conquer.eval.stress_frames import random_frames
+from conquer.eval.wod_metrics import (
+    SCORE_CUTOFFS,
+    average_precision,
+    class_counts,
+    effective_level,
+    heading_accuracy,
+    precision_recall,
+)
+from conquer.ops.iou3d import iou_3d_pairs
+
+BOX = np.array([10.0, 5.0, 1.0, 4.0, 2.0, 1.5, 0.3], dtype=np.float32)
+
+
+def _ap(pd_box, pd_score, pd_frame, gt_box, gt_frame, gt_level, level=2, thr=0.7):
+    c = class_counts(np.asarray(pd_box).reshape(-1, 7), np.asarray(pd_score, np.float32), np.asarray(pd_frame),
+                     np.asarray(gt_box).reshape(-1, 7), np.asarray(gt_frame), np.asarray(gt_level), thr)
+    p, ph, r = precision_recall(c, level)
+    return average_precision(p, r), average_precision(ph, r), c
+
+
+def test_perfect_detection():
+    ap, aph, c = _ap([BOX], [0.9], [0], [BOX], [0], [1])
+    assert ap == pytest.approx(1.0) and aph == pytest.approx(1.0)
+    j = np.searchsorted(SCORE_CUTOFFS, np.float32(0.9), side="right")
+    assert c.tp[:j].tolist() == [1] * j and c.tp[j:].sum() == 0
+
+
+def test_one_tp_one_fp_two_gts():
+    # TP at 0.9; an FP at 0.8; a second GT never found: P/R = (1, .5) then (.5, .5) -> AP 0.5.
+    other = BOX.copy()
+    other[0] += 20
+    far = BOX.copy()
+    far[1] += 30
+    ap, _, c = _ap([BOX, far], [0.9, 0.8], [0, 0], [BOX, other], [0, 0], [1, 1])
+    assert ap == pytest.approx(0.5, abs=1e-6)
+    assert c.fp[0] == 1 and c.fn[2][0] == 1
+
+
+def test_heading_weighting():
+    turned = BOX.copy()
+    turned[6] += np.pi / 2  # IoU of a 4 x 2 box turned 90 deg about its centre is 1/3 < 0.7
+    ap, aph, _ = _ap([turned], [0.9], [0], [BOX], [0], [1], thr=0.3)
+    assert ap == pytest.approx(1.0) and aph == pytest.approx(0.5, abs=1e-6)
+    assert heading_accuracy(np.array([3.1]), np.array([-3.1]))[0] == pytest.approx(1 - (2 * np.pi - 6.2) / np.pi, abs=1e-6)
+
+
+def test_heading_flip_counts_as_tp_with_near_zero_heading_weight():
+    flipped = BOX.copy()
+    flipped[6] = BOX[6] - np.float32(np.pi)
+    assert 0.0 <= heading_accuracy(flipped[6:], BOX[6:])[0] < 1e-6
+    ap, aph, c = _ap([flipped], [0.9], [0], [BOX], [0], [1])
+    assert c.tp[0] == 1 and c.fp[0] == 0 and ap == pytest.approx(1.0) and aph < 1e-5
+
+
+def test_zero_heading_accuracy_match_is_neither_tp_nor_fp(monkeypatch):
+    """The official code skips a match whose heading accuracy is <= 0: its GT is matched, no TP, no FP."""
+    import conquer.eval.wod_metrics as wm
+
+    monkeypatch.setattr(wm, "heading_accuracy", lambda a, b: np.zeros(len(np.atleast_1d(a)), np.float32))
+    _, _, c = _ap([BOX], [0.9], [0], [BOX], [0], [1])
+    assert c.tp[0] == 0 and c.fp[0] == 0 and c.fn[2][0] == 0
+
+
+def test_levels():
+    np.testing.assert_array_equal(effective_level([0, 2, 0, 1, 0], [6, 100, 5, 3, 1000]), [1, 2, 2, 2, 1])
+    # A prediction matched to a LEVEL_2 GT is a TP at LEVEL_1 too, and that GT is no FN there.
+    ap1, _, c = _ap([BOX], [0.9], [0], [BOX], [0], [2], level=1)
+    assert c.num_gt[1] == 0 and c.tp[0] == 1 and c.fn[1][0] == 0
+    ap2, _, _ = _ap([BOX], [0.9], [0], [BOX], [0], [2], level=2)
+    assert ap2 == pytest.approx(1.0)
+
+
+def test_no_predictions():
+    ap, aph, c = _ap(np.zeros((0, 7)), [], [], [BOX], [0], [1])
+    assert ap == 0.0 and c.fn[2][0] == 1
+
+
+def test_other_frame_does_not_match():
+    ap, _, c = _ap([BOX], [0.9], [1], [BOX], [0], [1])
+    assert ap == 0.0 and c.fp[0] == 1
+
+
+def _brute_force(pd_box, score, pd_frame, gt_box, gt_frame, gt_level, thr):
+    """The official algorithm literally: one Hungarian per frame and cutoff."""
+    n = len(SCORE_CUTOFFS)
+    tp, fp, ha = np.zeros(n), np.zeros(n), np.zeros(n)
+    fn = {1: np.zeros(n), 2: np.zeros(n)}
+    for f in np.unique(np.r_[pd_frame, gt_frame]):
+        P = np.flatnonzero(pd_frame == f)
+        G = np.flatnonzero(gt_frame == f)
+        I = np.zeros((len(P), len(G)), np.float32)
+        if len(P) and len(G):
+            ii, jj = np.meshgrid(P, G, indexing="ij")
+            I = iou_3d_pairs(pd_box[ii.ravel()].astype(np.float64), gt_box[jj.ravel()].astype(np.float64))
+            I = I.astype(np.float32).reshape(len(P), len(G))
+        W = np.where(I >= np.float32(thr), np.floor(I * np.float32(1e6) + np.float32(0.5)), 0)
+        for j, cut in enumerate(SCORE_CUTOFFS):
+            act = score[P] >= cut
+            matched_gt = np.zeros(len(G), bool)
+            n_tp = n_ghost = 0
+            if act.any() and len(G):
+                r, c = linear_sum_assignment(W[act], maximize=True)
+                ok = I[act][r, c] >= np.float32(thr)
+                for rr, cc in zip(r[ok], c[ok]):
+                    h = heading_accuracy(pd_box[P[act][rr], 6:7], gt_box[G[cc], 6:7])[0]
+                    matched_gt[cc] = True
+                    if h > 0:
+                        n_tp += 1
+                        ha[j] += h
+                    else:
+                        n_ghost += 1
+            tp[j] += n_tp
+            fp[j] += act.sum() - n_tp - n_ghost
+            for L in (1, 2):
+                fn[L][j] += ((gt_level[G] <= L) & ~matched_gt).sum()
+    return tp, fp, fn, ha
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_fast_matching_equals_brute_force(seed):
+    d = random_frames(25, seed=seed, gt_per_frame=14)
+    keep = d["gt_num_points"] > 0
+    lvl = effective_level(d["gt_difficulty"], d["gt_num_points"])
+    for t, thr in ((1, 0.7), (2, 0.5)):
+        pm, gm = d["pd_type"] == t, keep & (d["gt_type"] == t)
+        args = (d["pd_box"][pm], d["pd_score"][pm], d["pd_frame"][pm], d["gt_box"][gm], d["gt_frame"][gm], lvl[gm])
+        c = class_counts(*args, thr)
+        tp, fp, fn, ha = _brute_force(*args, thr)
+        np.testing.assert_array_equal(c.tp, tp)
+        np.testing.assert_array_equal(c.fp, fp)
+        np.testing.assert_array_equal(c.fn[1], fn[1])
+        np.testing.assert_array_equal(c.fn[2], fn[2])
+        np.testing.assert_allclose(c.sum_ha, ha, atol=1e-4)
+
+
+def test_ap_envelope_and_interpolation():
+    # P/R points (1.0, 0.2), (0.5, 0.6), (0.8, 0.4): envelope 1 on [0, .2], .8 on (.2, .4], .5 on (.4, .6].
+    ap = average_precision(np.array([1.0, 0.5, 0.8]), np.array([0.2, 0.6, 0.4]))
+    assert ap == pytest.approx(0.2 * 1.0 + 0.05 * 0.9 + 0.15 * 0.8 + 0.05 * 0.65 + 0.15 * 0.5, abs=1e-6)
