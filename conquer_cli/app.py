@@ -9,6 +9,7 @@ import typer
 
 from conquer.errors import ConquerError
 from conquer_cli import eval as eval_cmd
+from conquer_cli import export as export_cmd
 from conquer_cli import prepare, synth
 from conquer_cli.console import err_console, options
 
@@ -41,6 +42,9 @@ app.command("info", help=prepare.INFO_HELP, short_help="Describe a prepared cach
 app.command(
     "eval", help=eval_cmd.HELP, short_help="WOD-exact AP/APH (L1/L2) with and without NMS, sparsity, false positives."
 )(eval_cmd.eval_command)
+app.command(
+    "export", help=export_cmd.HELP, short_help="Predictions parquet -> WOD submission file (metrics_pb2.Objects .bin)."
+)(export_cmd.export_command)
 
 
 def _fail(message: str, code: int) -> None:

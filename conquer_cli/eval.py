@@ -8,7 +8,6 @@ import typer
 
 from conquer.classes import CLASS_NAMES
 from conquer.errors import ConquerError
-from conquer.eval.evaluate import EvalConfig, parse_nms_classes, run_eval
 from conquer_cli.console import console, info
 
 HELP = """Score predictions with the WOD detection metric (AP / APH at LEVEL_1 and LEVEL_2 per class), its range breakdown, predictions per scene and false-positive counts.
@@ -37,6 +36,8 @@ def eval_command(
     allow_extra_frames: bool = typer.Option(False, "--allow-extra-frames", help="Drop predictions of frames not in the ground truth instead of failing."),
     metrics: str = typer.Option("ours", "--metrics", help="AP/APH backend: ours, or official (the WOD op in .venv-wod, leaderboard-identical)."),
 ) -> None:
+    from conquer.eval.evaluate import EvalConfig, parse_nms_classes, run_eval  # scipy: load on use only
+
     if metrics not in ("ours", "official"):
         raise typer.BadParameter(f"must be ours or official, got {metrics!r}", param_hint="--metrics")
     if (cache is None) == (ground_truth is None):

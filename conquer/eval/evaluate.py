@@ -36,6 +36,7 @@ from conquer.eval.wod_metrics import (
     class_counts,
     effective_level,
     precision_recall,
+    subset_pairs,
 )
 
 BOX_COLUMNS = ("x", "y", "z", "length", "width", "height", "heading")
@@ -261,8 +262,18 @@ def _range_of(box: np.ndarray, edges: tuple[float, ...]) -> np.ndarray:
     return np.searchsorted(np.asarray(edges), dist, side="right")
 
 
-def _ap_block(pred: Boxes, gt: Boxes, cfg: EvalConfig, collect: dict | None = None) -> dict:
-    """{level: {class: {AP, APH} | None, mAP, mAPH}} for one pair of box sets."""
+def _ap_block(
+    pred: Boxes,
+    gt: Boxes,
+    cfg: EvalConfig,
+    collect: dict | None = None,
+    subset_of: tuple[dict, np.ndarray, np.ndarray] | None = None,
+) -> dict:
+    """{level: {class: {AP, APH} | None, mAP, mAPH}} for one pair of box sets.
+
+    ``subset_of = (collect of the full sets, pred mask, gt mask)`` reuses the full sets'
+    IoU pairs for a subset (the range breakdown) instead of recomputing them.
+    """
     out = {f"LEVEL_{L}": {} for L in LEVELS}
     gt_level = effective_level(gt.difficulty, gt.num_points)
     has_points = gt.num_points > 0
@@ -270,9 +281,14 @@ def _ap_block(pred: Boxes, gt: Boxes, cfg: EvalConfig, collect: dict | None = No
         pm = pred.label == code
         gm = has_points & (gt.label == code)
         match: dict | None = {} if collect is not None else None
+        pairs = None
+        if subset_of is not None:
+            full, pmask, gmask = subset_of
+            fp_idx, fg_idx, fmatch, _ = full["match"][code]
+            pairs = subset_pairs(fmatch["pairs"], pmask[fp_idx], gmask[fg_idx])
         counts = class_counts(
             pred.box[pm], pred.score[pm], pred.frame[pm], gt.box[gm], gt.frame[gm], gt_level[gm],
-            cfg.iou_thresholds[ci], match_out=match,
+            cfg.iou_thresholds[ci], match_out=match, pairs=pairs, min_iou_of_interest=cfg.duplicate_iou,
         )
         for L in LEVELS:
             block = out[f"LEVEL_{L}"]
@@ -375,7 +391,8 @@ def evaluate_variant(pred_all: Boxes, gt: Boxes, frame_ids: list[str], cfg: Eval
     metrics["range"] = {}
     for s in range(len(edges) - 1):
         name = f"[{edges[s]:g}, {edges[s + 1]:g})" if math.isfinite(edges[s + 1]) else f"[{edges[s]:g}, +inf)"
-        metrics["range"][name] = _ap_block(pred.take(pr_shard == s), gt.take(gt_shard == s), cfg)
+        pm, gm = pr_shard == s, gt_shard == s
+        metrics["range"][name] = _ap_block(pred.take(pm), gt.take(gm), cfg, subset_of=(collect, pm, gm))
     if cfg.metrics_backend == "official":
         _use_official_ap(pred, gt, metrics)
     outcomes = _outcomes(pred, gt, collect["match"], cfg)

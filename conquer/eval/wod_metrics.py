@@ -35,7 +35,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from conquer.ops.iou3d import iou_3d_pairs
+from conquer.ops.iou3d import iou_3d_pairs, iou_upper_bound
 
 #: The standard WOD score cutoffs: 0.00 .. 0.99 and 1.0, as float32.
 SCORE_CUTOFFS = np.array([x * 0.01 for x in range(100)] + [1.0], dtype=np.float32)
@@ -101,11 +101,19 @@ def class_counts(
     iou_threshold: float,
     cutoffs: np.ndarray = SCORE_CUTOFFS,
     match_out: dict | None = None,
+    pairs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    min_iou_of_interest: float | None = None,
 ) -> ClassCounts:
     """Per-cutoff TP / FP / FN / heading-accuracy sums of one class over all frames.
 
     Boxes are [N, 7] (x, y, z, length, width, height, heading), frames integer codes,
     ``gt_level`` effective levels (1 or 2; GTs without points already removed).
+    Exact IoU is only computed for pairs whose cheap upper bound (axis-aligned overlap of
+    the rotated footprints x z overlap) reaches ``min_iou_of_interest`` (default: the
+    matching threshold; lower IoUs cannot change the matching).
+    ``pairs`` = ``(pd index, gt index, float32 IoU)`` of every such pair skips the
+    IoU computation (a subset's pairs are a filter of the full set's, see
+    :func:`subset_pairs`); ``match_out["pairs"]`` returns them.
     With ``match_out`` (a dict), the matching at the lowest cutoff is returned in it
     as ``pd_match`` (GT index or -1 per prediction), ``pd_iou`` and ``pd_best_gt`` (the
     best IoU to any GT of the class in the frame, and that GT's index, -1 if none).
@@ -128,16 +136,25 @@ def class_counts(
     ha_d = np.zeros(n_cut + 1)
     matched_d = {lvl: np.zeros(n_cut + 1) for lvl in LEVELS}  # matched GTs of each level
 
-    # Candidate pairs in the same frame whose BEV circles touch, then exact IoU.
-    pi, gi = _frame_pairs(np.asarray(pd_frame), np.asarray(gt_frame))
-    if len(pi):
-        rp = np.hypot(pd_box[pi, 3], pd_box[pi, 4]) / 2
-        rg = np.hypot(gt_box[gi, 3], gt_box[gi, 4]) / 2
-        d2 = (pd_box[pi, 0] - gt_box[gi, 0]) ** 2 + (pd_box[pi, 1] - gt_box[gi, 1]) ** 2
-        near = d2 <= (rp + rg) ** 2
-        pi, gi = pi[near], gi[near]
-    iou = iou_3d_pairs(pd_box[pi], gt_box[gi]).astype(np.float32)
+    if pairs is None:
+        # Candidate pairs in the same frame whose BEV circles touch, then exact IoU.
+        pi, gi = _frame_pairs(np.asarray(pd_frame), np.asarray(gt_frame))
+        if len(pi):
+            rp = np.hypot(pd_box[pi, 3], pd_box[pi, 4]) / 2
+            rg = np.hypot(gt_box[gi, 3], gt_box[gi, 4]) / 2
+            d2 = (pd_box[pi, 0] - gt_box[gi, 0]) ** 2 + (pd_box[pi, 1] - gt_box[gi, 1]) ** 2
+            near = d2 <= (rp + rg) ** 2
+            pi, gi = pi[near], gi[near]
+        floor = iou_threshold if min_iou_of_interest is None else min(iou_threshold, min_iou_of_interest)
+        reach = iou_upper_bound(pd_box[pi], gt_box[gi]) >= floor - 1e-4
+        pi, gi = pi[reach], gi[reach]
+        iou = iou_3d_pairs(pd_box[pi], gt_box[gi]).astype(np.float32)
+        overlap = iou > 0
+        pi, gi, iou = pi[overlap], gi[overlap], iou[overlap]
+    else:
+        pi, gi, iou = pairs
     if match_out is not None:
+        match_out["pairs"] = (pi, gi, iou)
         # Each prediction's best-overlapping GT (any IoU > 0), for outcome labels.
         best = np.zeros(n_pd, np.float32)
         best_gt = np.full(n_pd, -1, dtype=np.int64)
@@ -220,6 +237,17 @@ def class_counts(
         match_out["pd_match"] = pd_match_low
     return ClassCounts(tp=np.rint(tp), fp=np.rint(fp), fn={L: np.rint(v) for L, v in fn.items()},
                        sum_ha=sum_ha, num_gt=num_gt)
+
+
+def subset_pairs(
+    pairs: tuple[np.ndarray, np.ndarray, np.ndarray], pd_keep: np.ndarray, gt_keep: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The pairs among kept predictions / GTs (boolean masks), re-indexed into the subsets."""
+    pi, gi, iou = pairs
+    new_p = np.cumsum(pd_keep) - 1
+    new_g = np.cumsum(gt_keep) - 1
+    ok = pd_keep[pi] & gt_keep[gi]
+    return new_p[pi[ok]], new_g[gi[ok]], iou[ok]
 
 
 def _solve_component(p, g, w, ha, score, active_until, gt_level, tp_d, ghost_d, ha_d, matched_d, match_low):

@@ -7,6 +7,7 @@ the box, length along the heading direction, heading about +z from +x).
 from __future__ import annotations
 
 import numpy as np
+from array_api_compat import array_namespace, device
 
 # BEV grid cell (m) for candidate search: about one object across.
 _CELL = 2.0
@@ -89,12 +90,15 @@ def count_points_in_boxes(points: np.ndarray, boxes: np.ndarray, margin: float =
     return np.bincount(b, minlength=len(boxes)).astype(np.int64)
 
 
-def box_corners_bev(boxes: np.ndarray) -> np.ndarray:
-    """BEV corners [M, 4, 2] of 7-DoF boxes, counter-clockwise from front-left."""
-    boxes = np.asarray(boxes, dtype=np.float64)
-    signs = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=np.float64)
-    local = signs[None] * (boxes[:, None, 3:5] / 2.0)
-    c, s = np.cos(boxes[:, 6])[:, None], np.sin(boxes[:, 6])[:, None]
+def box_corners_bev(boxes):
+    """BEV corners [M, 4, 2] of 7-DoF boxes, counter-clockwise from front-left.
+
+    Works on numpy arrays and torch tensors alike (through the array API).
+    """
+    xp = array_namespace(boxes)
+    signs = xp.asarray([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]], dtype=boxes.dtype, device=device(boxes))
+    local = signs[None, ...] * (boxes[:, None, 3:5] / 2.0)
+    c, s = xp.cos(boxes[:, 6])[:, None], xp.sin(boxes[:, 6])[:, None]
     x = local[..., 0] * c - local[..., 1] * s + boxes[:, None, 0]
     y = local[..., 0] * s + local[..., 1] * c + boxes[:, None, 1]
-    return np.stack([x, y], axis=-1)
+    return xp.stack([x, y], axis=-1)

@@ -3,8 +3,8 @@
 The BEV overlap of two rotated rectangles is found by clipping one rectangle by the
 four half-planes of the other (Sutherland-Hodgman), vectorised over pairs: at most 8
 vertices survive, so every pair is a fixed-size [8, 2] polygon with a vertex count.
-Written in torch so NMS can run it on CUDA too; numpy front ends serve the metric.
-No library does this over arrays of pairs (shapely clips one geometry pair per call,
+Written once against the array API (array-api-compat): numpy for the metric, torch
+for NMS on CPU or CUDA. No library does this over arrays of pairs (shapely clips one geometry pair per call,
 ~3x slower here; it is the reference in the tests).
 
 Semantics follow the WOD metric: 3D IoU = BEV overlap area x z overlap / union
@@ -15,7 +15,9 @@ or when the union is <= 1e-6.
 from __future__ import annotations
 
 import numpy as np
-import torch
+from array_api_compat import array_namespace, device
+
+from conquer.ops.boxes import box_corners_bev
 
 MIN_BOX_DIM = 1e-2
 MAX_BOX_DIM = 1e6
@@ -23,64 +25,53 @@ _EPS = 1e-6
 _MAX_VERTS = 8
 
 
-def _corners_bev(boxes: torch.Tensor) -> torch.Tensor:
-    """BEV corners [P, 4, 2], counter-clockwise (torch twin of ``boxes.box_corners_bev``)."""
-    signs = torch.tensor([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=boxes.dtype, device=boxes.device)
-    local = signs[None] * (boxes[:, None, 3:5] / 2.0)
-    c, s = torch.cos(boxes[:, 6])[:, None], torch.sin(boxes[:, 6])[:, None]
-    x = local[..., 0] * c - local[..., 1] * s + boxes[:, None, 0]
-    y = local[..., 0] * s + local[..., 1] * c + boxes[:, None, 1]
-    return torch.stack([x, y], dim=-1)
+def bev_intersection_area(a, b):
+    """Overlap area of rotated BEV rectangles ``a[i]`` and ``b[i]`` ([P, 7] boxes) -> [P].
 
-
-def bev_intersection_area_torch(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Overlap area of rotated BEV rectangles ``a[i]`` and ``b[i]`` ([P, 7]) -> [P]; CPU or CUDA."""
+    One implementation for numpy arrays (the metric, no torch import) and torch
+    tensors (NMS, CPU or CUDA), written against the array API.
+    """
+    xp = array_namespace(a, b)
+    dev = device(a)
     p = a.shape[0]
-    dev, dt = a.device, a.dtype
     if p == 0:
-        return torch.zeros(0, dtype=dt, device=dev)
-    poly = torch.zeros((p, _MAX_VERTS, 2), dtype=dt, device=dev)
-    poly[:, :4] = _corners_bev(a)
-    n = torch.full((p,), 4, dtype=torch.long, device=dev)
-    clip = _corners_bev(b)
-    rows = torch.arange(p, device=dev)[:, None]
-    slots = torch.arange(_MAX_VERTS, device=dev)[None, :]
+        return xp.zeros((0,), dtype=a.dtype, device=dev)
+    poly = xp.zeros((p, _MAX_VERTS, 2), dtype=a.dtype, device=dev)
+    poly[:, :4, :] = box_corners_bev(a)
+    n = xp.full((p,), 4, dtype=xp.int64, device=dev)
+    clip = box_corners_bev(b)
+    rows = xp.arange(p, device=dev)[:, None]
+    slots = xp.arange(_MAX_VERTS, device=dev)[None, :]
     for e in range(4):
-        e0 = clip[:, e]
-        ed = clip[:, (e + 1) % 4] - e0
+        e0 = clip[:, e, :]
+        ed = clip[:, (e + 1) % 4, :] - e0
         valid = slots < n[:, None]
-        prev = poly[rows, (slots - 1) % n.clamp(min=1)[:, None]]
-        # Side of the clip line (>= 0: inside, the rectangles are counter-clockwise).
+        prev = poly[rows, xp.remainder(slots - 1, xp.clip(n, min=1)[:, None]), :]
+        # Side of the clip line (>= 0: inside; both rectangles are counter-clockwise).
         side_cur = ed[:, None, 0] * (poly[..., 1] - e0[:, None, 1]) - ed[:, None, 1] * (poly[..., 0] - e0[:, None, 0])
         side_prev = ed[:, None, 0] * (prev[..., 1] - e0[:, None, 1]) - ed[:, None, 1] * (prev[..., 0] - e0[:, None, 0])
         in_cur, in_prev = side_cur >= 0, side_prev >= 0
         crossing = valid & (in_cur != in_prev)
-        denom = torch.where(crossing, side_prev - side_cur, torch.ones_like(side_cur))
-        t = torch.where(crossing, side_prev / denom, torch.zeros_like(side_cur))
+        denom = xp.where(crossing, side_prev - side_cur, xp.ones_like(side_cur))
+        t = xp.where(crossing, side_prev / denom, xp.zeros_like(side_cur))
         inter = prev + t[..., None] * (poly - prev)
-        # Each input vertex emits [the crossing point if the edge crosses] then [itself if inside].
+        # Each input vertex emits [the crossing point if its edge crosses] then [itself if inside].
         emit_cur = valid & in_cur
-        counts = crossing.long() + emit_cur.long()
-        start = torch.cumsum(counts, dim=1) - counts
-        new = torch.zeros_like(poly)
-        r_i, s_i = torch.nonzero(crossing, as_tuple=True)
-        new[r_i, start[r_i, s_i]] = inter[r_i, s_i]
-        r_c, s_c = torch.nonzero(emit_cur, as_tuple=True)
-        new[r_c, start[r_c, s_c] + crossing[r_c, s_c].long()] = poly[r_c, s_c]
+        cross_i = xp.astype(crossing, xp.int64)
+        counts = cross_i + xp.astype(emit_cur, xp.int64)
+        start = xp.cumsum(counts, axis=1) - counts
+        new = xp.zeros_like(poly)
+        r_i, s_i = xp.nonzero(crossing)
+        new[r_i, start[r_i, s_i], :] = inter[r_i, s_i, :]
+        r_c, s_c = xp.nonzero(emit_cur)
+        new[r_c, start[r_c, s_c] + cross_i[r_c, s_c], :] = poly[r_c, s_c, :]
         poly = new
-        n = counts.sum(dim=1).clamp(max=_MAX_VERTS)
+        n = xp.clip(xp.sum(counts, axis=1), max=_MAX_VERTS)
     valid = slots < n[:, None]
-    nxt = poly[rows, (slots + 1) % n.clamp(min=1)[:, None]]
-    terms = torch.where(valid, poly[..., 0] * nxt[..., 1] - nxt[..., 0] * poly[..., 1], torch.zeros_like(poly[..., 0]))
-    area = 0.5 * terms.sum(dim=1)
-    return torch.where(n >= 3, area.abs(), torch.zeros_like(area))
-
-
-def bev_intersection_area(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """numpy front end of :func:`bev_intersection_area_torch` (float64)."""
-    ta = torch.from_numpy(np.ascontiguousarray(a, dtype=np.float64)).reshape(-1, 7)
-    tb = torch.from_numpy(np.ascontiguousarray(b, dtype=np.float64)).reshape(-1, 7)
-    return bev_intersection_area_torch(ta, tb).numpy()
+    nxt = poly[rows, xp.remainder(slots + 1, xp.clip(n, min=1)[:, None]), :]
+    terms = xp.where(valid, poly[..., 0] * nxt[..., 1] - nxt[..., 0] * poly[..., 1], xp.zeros_like(poly[..., 0]))
+    area = 0.5 * xp.sum(terms, axis=1)
+    return xp.where(n >= 3, xp.abs(area), xp.zeros_like(area))
 
 
 def _dims_ok(boxes: np.ndarray, with_height: bool) -> np.ndarray:
@@ -117,6 +108,31 @@ def iou_3d_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         iou = np.where(ok & (union > _EPS), inter / union, 0.0)
     return np.clip(iou, 0.0, 1.0)
+
+
+def iou_upper_bound(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """A cheap upper bound of the 3D IoU of pairs: the overlap of the footprints' axis-aligned
+    bounding boxes (capped by the smaller footprint) stands in for the rotated overlap."""
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 7)
+    b = np.asarray(b, dtype=np.float64).reshape(-1, 7)
+
+    def half_extent(box):
+        c, s = np.abs(np.cos(box[:, 6])), np.abs(np.sin(box[:, 6]))
+        return box[:, 3] / 2 * c + box[:, 4] / 2 * s, box[:, 3] / 2 * s + box[:, 4] / 2 * c
+
+    ax, ay = half_extent(a)
+    bx, by = half_extent(b)
+    ox = np.clip(np.minimum(a[:, 0] + ax, b[:, 0] + bx) - np.maximum(a[:, 0] - ax, b[:, 0] - bx), 0, None)
+    oy = np.clip(np.minimum(a[:, 1] + ay, b[:, 1] + by) - np.maximum(a[:, 1] - ay, b[:, 1] - by), 0, None)
+    area = np.minimum(ox * oy, np.minimum(a[:, 3] * a[:, 4], b[:, 3] * b[:, 4]))
+    oz = np.clip(
+        np.minimum(a[:, 2] + a[:, 5] / 2, b[:, 2] + b[:, 5] / 2) - np.maximum(a[:, 2] - a[:, 5] / 2, b[:, 2] - b[:, 5] / 2),
+        0, None,
+    )
+    inter = area * oz
+    union = a[:, 3] * a[:, 4] * a[:, 5] + b[:, 3] * b[:, 4] * b[:, 5] - inter
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(union > 0, inter / union, 0.0)
 
 
 def iou_matrix(a: np.ndarray, b: np.ndarray, mode: str = "3d") -> np.ndarray:

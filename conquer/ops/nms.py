@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import torch
 
-from conquer.ops.iou3d import bev_intersection_area_torch
+from conquer.ops.iou3d import bev_intersection_area
 
 
 def _pairs_within_reach(boxes: torch.Tensor, group: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -42,7 +42,7 @@ def _pairs_within_reach(boxes: torch.Tensor, group: torch.Tensor) -> tuple[torch
 
 def pair_iou(a: torch.Tensor, b: torch.Tensor, mode: str) -> torch.Tensor:
     """IoU of box pairs, BEV or 3D (no size checks: these are a detector's own boxes)."""
-    inter = bev_intersection_area_torch(a, b)
+    inter = bev_intersection_area(a, b)
     if mode == "bev":
         union = a[:, 3] * a[:, 4] + b[:, 3] * b[:, 4] - inter
     elif mode == "3d":

@@ -59,3 +59,13 @@ def test_iou_matrix_matches_pairs():
     m = iou_matrix(a[:40], b[:60])
     i, j = np.meshgrid(np.arange(40), np.arange(60), indexing="ij")
     np.testing.assert_allclose(m, iou_3d_pairs(a[i.ravel()], b[j.ravel()]).reshape(40, 60), atol=1e-12)
+
+
+def test_upper_bound_is_an_upper_bound():
+    from conquer.ops.iou3d import iou_upper_bound
+
+    a, b = _random_pairs(seed=3)
+    ub = iou_upper_bound(a, b)
+    exact = iou_3d_pairs(a, b)
+    assert np.all(ub >= exact - 1e-12)
+    assert (ub < 0.5).mean() > 0.3  # and it prunes
