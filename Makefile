@@ -13,7 +13,7 @@ SPCONV_EXTRA ?= cpu
 DEMO ?= data/demo
 TEST_WORKERS ?= 2
 
-.PHONY: demo test reference-env venv bench-prepare clean-demo
+.PHONY: demo test reference-env venv bench-prepare bench-eval clean-demo
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
@@ -41,6 +41,9 @@ demo: $(VENV)/.installed
 
 test: $(VENV)/.installed $(REF)/.installed
 	$(VENV)/bin/python -m pytest -n $(TEST_WORKERS) --durations=15
+
+bench-eval: $(VENV)/.installed $(REF)/.installed
+	$(VENV)/bin/python benchmarks/eval.py --frames 10000
 
 bench-prepare: $(VENV)/.installed $(REF)/.installed
 	$(VENV)/bin/python benchmarks/prepare.py

@@ -28,7 +28,7 @@ def _one_line_error(proc: subprocess.CompletedProcess) -> str:
 def test_help_lists_stages():
     proc = conquer("--help")
     assert proc.returncode == 0
-    for stage in ("synth", "prepare", "info"):
+    for stage in ("synth", "prepare", "info", "eval", "export"):
         assert stage in proc.stdout
     assert "Examples" in conquer("prepare", "--help").stdout
 
@@ -96,3 +96,34 @@ def test_skip_corrupt_summary(tmp_path):
 def test_entry_points(entry):
     proc = subprocess.run([sys.executable, *entry, "--help"], capture_output=True, text=True, cwd=REPO)
     assert proc.returncode == 0 and "prepare" in proc.stdout
+
+
+def test_eval_command(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from conquer.eval.evaluate import BOX_COLUMNS, write_ground_truth
+    from conquer.eval.stress_frames import random_frames
+
+    d = random_frames(30, seed=2)
+    fids = [f"s/{i}" for i in range(30)]
+    write_ground_truth(
+        pa.table({"frame_id": [fids[i] for i in d["gt_frame"]], **{c: d["gt_box"][:, k] for k, c in enumerate(BOX_COLUMNS)},
+                  "label": d["gt_type"], "num_points": d["gt_num_points"], "difficulty": d["gt_difficulty"]}),
+        fids, tmp_path / "gt.parquet",
+    )
+    pq.write_table(pa.table({"frame_id": [fids[i] for i in d["pd_frame"]],
+                             **{c: d["pd_box"][:, k] for k, c in enumerate(BOX_COLUMNS)},
+                             "score": d["pd_score"], "label": d["pd_type"]}), tmp_path / "p.parquet")
+    base = ["eval", "--predictions", str(tmp_path / "p.parquet"), "--ground-truth", str(tmp_path / "gt.parquet")]
+    proc = conquer(*base, "--nms", "ped,cyc", "--out", str(tmp_path / "ev"))
+    assert proc.returncode == 0, proc.stderr
+    assert "LEVEL_2 AP/APH" in proc.stdout and "duplicate FP/scene" in proc.stdout
+    assert (tmp_path / "ev" / "score0.1" / "metrics.json").exists()
+    assert (tmp_path / "ev" / "score0.1+nms-ped-cyc" / "predictions.parquet").exists()
+    proc = conquer(*base, "--nms", "ped,bus")
+    assert proc.returncode == 2 and "--nms" in _one_line_error(proc)
+    proc = conquer(*base, "--cache", str(tmp_path))
+    assert proc.returncode == 2 and "exactly one" in _one_line_error(proc)
+    proc = conquer("eval", "--predictions", str(tmp_path / "missing.parquet"), "--ground-truth", str(tmp_path / "gt.parquet"))
+    assert proc.returncode == 1 and "not found" in _one_line_error(proc)

@@ -1,0 +1,1 @@
+"""Detector modules: sparse 3D backbone, BEV neck, transformer decoder and heads."""
