@@ -1,0 +1,1 @@
+"""Losses: Hungarian matching, detection losses (focal, box, GIoU), query contrast."""

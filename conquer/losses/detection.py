@@ -1,0 +1,111 @@
+"""Detection losses at every head (encoder proposals, each decoder layer), DETR style.
+
+Per head: Hungarian matching, then ``w_cls * focal + w_bbox * box regression
+(smooth L1 per the paper, L1 per the code) + w_giou * (1 - GIoU)`` [+ heading L1 with the
+code's axis-aligned GIoU], each normalised by the number of GTs in the batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from conquer.losses.matcher import HungarianMatcher, MatchCosts, box_cost_dims
+from conquer.ops.box_coder import BoxCoder
+from conquer.ops.giou import giou_3d
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    cls: float = 1.0
+    bbox: float = 4.0
+    giou: float = 2.0
+    heading: float = 0.0  # code: 4 with the axis-aligned GIoU
+    box_loss: str = "smooth_l1"  # paper: smooth L1; code: l1
+    smooth_l1_beta: float = 1.0 / 9.0
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    giou_mode: str = "rotated"  # paper: "3D GIoU"; code: axis_aligned
+
+
+def sigmoid_focal_loss(logits: torch.Tensor, targets: torch.Tensor, alpha: float, gamma: float) -> torch.Tensor:
+    """Element-wise focal loss (RetinaNet); written here because torchvision is not a dependency."""
+    prob = logits.sigmoid()
+    ce = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
+    p_t = prob * targets + (1 - prob) * (1 - targets)
+    loss = ce * (1 - p_t) ** gamma
+    alpha_t = alpha * targets + (1 - alpha) * (1 - targets)
+    return alpha_t * loss
+
+
+class DetectionCriterion:
+    """Losses of all heads of a Voxel-DETR output; also returns each head's matching."""
+
+    def __init__(self, num_classes: int, weights: LossWeights, coder: BoxCoder):
+        self.num_classes = num_classes
+        self.w = weights
+        self.coder = coder
+        self.matcher = HungarianMatcher(
+            MatchCosts(weights.cls, weights.bbox, weights.giou, weights.heading, weights.focal_alpha,
+                       weights.focal_gamma, weights.giou_mode),
+            coder,
+        )
+
+    def head_loss(self, logits: torch.Tensor, codes: torch.Tensor, targets: list[dict], num_boxes: float,
+                  indices=None) -> tuple[dict[str, torch.Tensor], list]:
+        """Losses of one head: ``logits`` [B, Q, K], ``codes`` [B, Q, 8]."""
+        if indices is None:
+            indices = self.matcher(logits, codes, targets)
+        b_idx = torch.cat([torch.full_like(q, b) for b, (q, _) in enumerate(indices)])
+        q_idx = torch.cat([q for q, _ in indices])
+        onehot = torch.zeros_like(logits)
+        labels = torch.cat([t["labels"][g] for t, (_, g) in zip(targets, indices)]).to(logits.device)
+        onehot[b_idx, q_idx, labels] = 1.0
+        loss_cls = sigmoid_focal_loss(logits, onehot, self.w.focal_alpha, self.w.focal_gamma).sum() / num_boxes
+        src = codes[b_idx, q_idx]
+        tgt = torch.cat([t["codes"][g] for t, (_, g) in zip(targets, indices)]).to(src)
+        dims = box_cost_dims(self.w.giou_mode)
+        if self.w.box_loss == "smooth_l1":
+            box = F.smooth_l1_loss(src[:, dims], tgt[:, dims], reduction="sum", beta=self.w.smooth_l1_beta)
+        else:
+            box = F.l1_loss(src[:, dims], tgt[:, dims], reduction="sum")
+        tgt_boxes = torch.cat([t["boxes"][g] for t, (_, g) in zip(targets, indices)]).to(src)
+        if len(src):
+            giou, _ = giou_3d(self.coder.decode(src), tgt_boxes, self.w.giou_mode)
+            loss_giou = (1 - giou).sum() / num_boxes
+        else:
+            loss_giou = codes.sum() * 0.0
+        losses = {"cls": loss_cls, "bbox": box / num_boxes, "giou": loss_giou}
+        if self.w.heading:
+            losses["heading"] = F.l1_loss(src[:, 6:8], tgt[:, 6:8], reduction="sum") / num_boxes
+        return losses, indices
+
+    def weighted(self, losses: dict[str, torch.Tensor]) -> torch.Tensor:
+        w = {"cls": self.w.cls, "bbox": self.w.bbox, "giou": self.w.giou, "heading": self.w.heading}
+        return sum(w[k] * v for k, v in losses.items())
+
+    def __call__(self, outputs: dict, targets: list[dict], num_boxes: float) -> tuple[torch.Tensor, dict, dict]:
+        """Total loss, per-head loss parts (``{head}/{part}``), and per-head matched indices.
+
+        ``outputs``: ``heads`` = list of decoder-layer dicts (``logits``, ``codes``) and
+        optionally ``enc`` = the encoder proposals' dict (class-agnostic, one class).
+        """
+        num_boxes = max(float(num_boxes), 1.0)
+        parts: dict[str, torch.Tensor] = {}
+        indices: dict[str, list] = {}
+        total = 0.0
+        heads = {f"dec{i}": h for i, h in enumerate(outputs["heads"])}
+        if "enc" in outputs:
+            agnostic = [{**t, "labels": torch.zeros_like(t["labels"])} for t in targets]
+            losses, idx = self.head_loss(outputs["enc"]["logits"], outputs["enc"]["codes"], agnostic, num_boxes)
+            total = total + self.weighted(losses)
+            parts.update({f"enc/{k}": v.detach() for k, v in losses.items()})
+            indices["enc"] = idx
+        for name, h in heads.items():
+            losses, idx = self.head_loss(h["logits"], h["codes"], targets, num_boxes)
+            total = total + self.weighted(losses)
+            parts.update({f"{name}/{k}": v.detach() for k, v in losses.items()})
+            indices[name] = idx
+        return total, parts, indices

@@ -1,0 +1,83 @@
+"""Hungarian matching between queries and ground truth (DETR), with the detection costs.
+
+Cost = w_class * focal class cost + w_bbox * L1 on box codes + w_giou * (-GIoU)
+[+ w_heading * L1 on (sin, cos) when the GIoU is axis-aligned, as the released code].
+Solved per sample with ``scipy.optimize.linear_sum_assignment``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from scipy.optimize import linear_sum_assignment
+
+from conquer.ops.box_coder import BoxCoder
+from conquer.ops.giou import pairwise_giou_3d
+
+
+@dataclass(frozen=True)
+class MatchCosts:
+    """Cost weights (paper: focal 1, box 4, GIoU 2; code adds heading L1 4 with axis-aligned GIoU)."""
+
+    cls: float = 1.0
+    bbox: float = 4.0
+    giou: float = 2.0
+    heading: float = 0.0
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    giou_mode: str = "rotated"
+
+
+def focal_class_cost(logits: torch.Tensor, labels: torch.Tensor, alpha: float, gamma: float) -> torch.Tensor:
+    """[Q, K] logits, [M] labels -> [Q, M] focal matching cost (Deformable DETR's)."""
+    prob = logits.sigmoid()
+    neg = (1 - alpha) * prob.pow(gamma) * -(1 - prob + 1e-8).log()
+    pos = alpha * (1 - prob).pow(gamma) * -(prob + 1e-8).log()
+    return pos[:, labels] - neg[:, labels]
+
+
+def box_cost_dims(giou_mode: str) -> slice:
+    """Code dims the box L1 covers: centre + size, plus (sin, cos) unless a heading term does."""
+    return slice(0, 6) if giou_mode == "axis_aligned" else slice(0, 8)
+
+
+class HungarianMatcher:
+    """Match each sample's queries to its GTs minimising the total cost."""
+
+    def __init__(self, costs: MatchCosts, coder: BoxCoder):
+        self.costs = costs
+        self.coder = coder
+
+    @torch.no_grad()
+    def cost_matrix(self, logits: torch.Tensor, codes: torch.Tensor, target: dict) -> torch.Tensor:
+        """[Q, K] logits, [Q, 8] codes, target dict -> [Q, M] cost."""
+        c = self.costs
+        labels, t_codes, t_boxes = target["labels"], target["codes"], target["boxes"]
+        dims = box_cost_dims(c.giou_mode)
+        cost = c.cls * focal_class_cost(logits, labels, c.focal_alpha, c.focal_gamma)
+        cost = cost + c.bbox * torch.cdist(codes[:, dims], t_codes[:, dims].to(codes), p=1)
+        if c.heading:
+            cost = cost + c.heading * torch.cdist(codes[:, 6:8], t_codes[:, 6:8].to(codes), p=1)
+        giou = pairwise_giou_3d(self.coder.decode(codes.double()), t_boxes.double(), c.giou_mode)
+        return cost - c.giou * giou.to(cost)
+
+    @torch.no_grad()
+    def __call__(self, logits: torch.Tensor, codes: torch.Tensor, targets: list[dict]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Per sample ``(query indices, target indices)``, both int64 [min(Q, M)].
+
+        Args:
+            logits: [B, Q, K] class logits.
+            codes: [B, Q, 8] box codes.
+            targets: B dicts with ``labels`` [M] (class index), ``codes`` [M, 8], ``boxes`` [M, 7].
+        """
+        out = []
+        for b, target in enumerate(targets):
+            if len(target["labels"]) == 0:
+                empty = torch.zeros(0, dtype=torch.int64)
+                out.append((empty, empty))
+                continue
+            cost = self.cost_matrix(logits[b], codes[b], target).cpu()
+            rows, cols = linear_sum_assignment(cost.numpy())
+            out.append((torch.as_tensor(rows, dtype=torch.int64), torch.as_tensor(cols, dtype=torch.int64)))
+        return out

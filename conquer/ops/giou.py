@@ -1,0 +1,68 @@
+"""Differentiable 3D GIoU of box pairs (torch), rotated or axis-aligned.
+
+- ``rotated`` (the paper's "3D GIoU"): the rotated BEV overlap (``iou3d.
+  bev_intersection_area``, differentiable through the clipped vertices) x z overlap.
+  The enclosing region is the smaller of the two oriented rectangles that contain all
+  eight BEV corners, one aligned with each box (a tight, differentiable stand-in for
+  the convex hull, which it contains), times the enclosing z range.
+- ``axis_aligned`` (the released code): boxes are taken axis-aligned (length along x,
+  width along y) for IoU and enclosure alike; the heading is then learnt by a separate
+  L1 term (see ``conquer.losses.detection``).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from conquer.ops.boxes import box_corners_bev
+from conquer.ops.iou3d import bev_intersection_area
+
+_EPS = 1e-7
+
+
+def _enclosing_area(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    pts = torch.cat([box_corners_bev(a), box_corners_bev(b)], dim=1)  # [P, 8, 2]
+    areas = []
+    for theta in (a[:, 6], b[:, 6]):
+        c, s = torch.cos(theta)[:, None], torch.sin(theta)[:, None]
+        u = pts[..., 0] * c + pts[..., 1] * s
+        v = -pts[..., 0] * s + pts[..., 1] * c
+        areas.append((u.amax(1) - u.amin(1)) * (v.amax(1) - v.amin(1)))
+    return torch.minimum(areas[0], areas[1])
+
+
+def giou_3d(a: torch.Tensor, b: torch.Tensor, mode: str = "rotated") -> tuple[torch.Tensor, torch.Tensor]:
+    """(GIoU, IoU) of pairs ``a[i]``, ``b[i]`` ([P, 7] boxes) -> two [P] tensors."""
+    za0, za1 = a[:, 2] - a[:, 5] / 2, a[:, 2] + a[:, 5] / 2
+    zb0, zb1 = b[:, 2] - b[:, 5] / 2, b[:, 2] + b[:, 5] / 2
+    z_inter = (torch.minimum(za1, zb1) - torch.maximum(za0, zb0)).clamp(min=0)
+    z_encl = torch.maximum(za1, zb1) - torch.minimum(za0, zb0)
+    if mode == "rotated":
+        inter_bev = bev_intersection_area(a, b)
+        encl_bev = _enclosing_area(a, b)
+    elif mode == "axis_aligned":
+        ax0, ax1 = a[:, 0] - a[:, 3] / 2, a[:, 0] + a[:, 3] / 2
+        ay0, ay1 = a[:, 1] - a[:, 4] / 2, a[:, 1] + a[:, 4] / 2
+        bx0, bx1 = b[:, 0] - b[:, 3] / 2, b[:, 0] + b[:, 3] / 2
+        by0, by1 = b[:, 1] - b[:, 4] / 2, b[:, 1] + b[:, 4] / 2
+        ix = (torch.minimum(ax1, bx1) - torch.maximum(ax0, bx0)).clamp(min=0)
+        iy = (torch.minimum(ay1, by1) - torch.maximum(ay0, by0)).clamp(min=0)
+        inter_bev = ix * iy
+        encl_bev = (torch.maximum(ax1, bx1) - torch.minimum(ax0, bx0)) * (torch.maximum(ay1, by1) - torch.minimum(ay0, by0))
+    else:
+        raise ValueError(f"GIoU mode must be 'rotated' or 'axis_aligned', got {mode!r}")
+    inter = inter_bev * z_inter
+    union = a[:, 3] * a[:, 4] * a[:, 5] + b[:, 3] * b[:, 4] * b[:, 5] - inter
+    iou = inter / union.clamp(min=_EPS)
+    enclosing = (encl_bev * z_encl).clamp(min=_EPS)
+    return iou - (enclosing - union) / enclosing, iou
+
+
+def pairwise_giou_3d(a: torch.Tensor, b: torch.Tensor, mode: str = "rotated") -> torch.Tensor:
+    """GIoU of every box of ``a`` [N, 7] with every box of ``b`` [M, 7] -> [N, M]."""
+    n, m = a.shape[0], b.shape[0]
+    if n == 0 or m == 0:
+        return a.new_zeros((n, m))
+    ia = torch.arange(n, device=a.device).repeat_interleave(m)
+    ib = torch.arange(m, device=a.device).repeat(n)
+    return giou_3d(a[ia], b[ib], mode)[0].reshape(n, m)

@@ -1,0 +1,55 @@
+from __future__ import annotations
+
+import itertools
+
+import torch
+
+from conquer.losses.detection import DetectionCriterion, LossWeights
+from conquer.losses.matcher import HungarianMatcher, MatchCosts
+from conquer.ops.box_coder import BoxCoder
+
+CODER = BoxCoder((-40, -40, -2, 40, 40, 4))
+
+
+def _targets(m, seed):
+    g = torch.Generator().manual_seed(seed)
+    boxes = torch.cat([torch.rand(m, 2, generator=g) * 60 - 30, torch.rand(m, 1, generator=g), 1 + 3 * torch.rand(m, 3, generator=g),
+                       torch.rand(m, 1, generator=g) * 6 - 3], 1).double()
+    return {"labels": torch.randint(0, 3, (m,), generator=g), "boxes": boxes, "codes": CODER.encode(boxes)}
+
+
+def test_matcher_equals_brute_force():
+    for seed in range(5):
+        q, m = 5, 3
+        g = torch.Generator().manual_seed(100 + seed)
+        logits = torch.randn(1, q, 3, generator=g).double()
+        t = _targets(m, seed)
+        codes = (t["codes"][torch.randint(0, m, (q,), generator=g)] + 0.02 * torch.randn(q, 8, generator=g).double())[None]
+        codes[..., :6] = codes[..., :6].clamp(0.01, 0.99)
+        matcher = HungarianMatcher(MatchCosts(), CODER)
+        (rows, cols), = matcher(logits, codes, [t])
+        cost = matcher.cost_matrix(logits[0], codes[0], t)
+        best = min(
+            (sum(cost[p[j], j].item() for j in range(m)), p) for p in itertools.permutations(range(q), m)
+        )
+        got = sum(cost[r, c].item() for r, c in zip(rows.tolist(), cols.tolist()))
+        assert abs(got - best[0]) < 1e-9
+
+
+def test_criterion_empty_targets_and_gradients():
+    crit = DetectionCriterion(3, LossWeights(), CODER)
+    logits = torch.randn(2, 6, 3, requires_grad=True)
+    raw = torch.randn(2, 6, 8, requires_grad=True)
+    codes = torch.cat([raw[..., :6].sigmoid(), raw[..., 6:]], -1)
+    targets = [_targets(2, 0), {"labels": torch.zeros(0, dtype=torch.long), "boxes": torch.zeros(0, 7).double(),
+                                "codes": torch.zeros(0, 8).double()}]
+    out = {"heads": [{"logits": logits, "codes": codes}], "enc": {"logits": logits[..., :1], "codes": codes}}
+    total, parts, idx = crit(out, targets, num_boxes=2)
+    total.backward()
+    assert torch.isfinite(total) and logits.grad.abs().sum() > 0 and raw.grad.abs().sum() > 0
+    assert len(idx["dec0"][0][0]) == 2 and len(idx["dec0"][1][0]) == 0
+    assert set(parts) == {f"{h}/{p}" for h in ("enc", "dec0") for p in ("cls", "bbox", "giou")}
+    # All-empty batch still gives a finite loss (focal on negatives only).
+    empty = [targets[1], targets[1]]
+    total, _, _ = crit({"heads": [{"logits": logits, "codes": codes}]}, empty, num_boxes=0)
+    assert torch.isfinite(total)
