@@ -65,12 +65,71 @@ class PrepareConfig:
 
 
 @dataclass(frozen=True)
+class BackboneConfig:
+    """Sparse 3D ResNet-18 + BEV FPN (released code: stem 16->32, stages 64/128/256, FPN 256)."""
+
+    stem_channels: tuple[int, ...] = (16, 32)  # code
+    stage_channels: tuple[int, ...] = (32, 64, 128, 256)  # code (the "dagger" wide model doubles them)
+    blocks_per_stage: tuple[int, ...] = (2, 2, 2, 2)  # ResNet-18: two BasicBlocks per stage
+    fpn_channels: int = 256  # code
+    bev_stride: int = 8  # code: only the stride-8 map (P3) enters the transformer; wide: 4
+
+
+@dataclass(frozen=True)
+class TransformerConfig:
+    """BoxAttention encoder / decoder (code: d 256, 8 heads, FFN 1024, dropout 0, 5 x 5 points)."""
+
+    d_model: int = 256
+    num_heads: int = 8
+    ffn_dim: int = 1024
+    dropout: float = 0.0
+    encoder_layers: int = 3  # paper
+    decoder_layers: int = 3  # paper
+    box_points: int = 5  # code: 5 x 5 sampling points per head
+    num_queries: int = 1000  # paper: top-k = 1000 proposals
+    # Encoder reference windows and initial proposal size, in BEV cells (paper and code
+    # silent on our reading; our choice).
+    encoder_window_cells: float = 4.0
+    proposal_size_cells: float = 2.0
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Hungarian cost and loss weights (paper: focal 1, box 4, GIoU 2)."""
+
+    cls_weight: float = 1.0
+    bbox_weight: float = 4.0
+    giou_weight: float = 2.0
+    # Paper: rotated "3D GIoU"; code: axis-aligned GIoU plus a heading L1 (weight 4).
+    giou_mode: Literal["rotated", "axis_aligned"] = "rotated"
+    heading_weight: float = 0.0
+    # Paper: smooth L1; code: L1.
+    box_loss: Literal["smooth_l1", "l1"] = "smooth_l1"
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Voxel-DETR: backbone, transformer, losses, voxel caps."""
+
+    num_classes: int = 3
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    transformer: TransformerConfig = field(default_factory=TransformerConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    # Code: at most 120k voxels per training frame, 150k at evaluation.
+    max_voxels_train: int = 120_000
+    max_voxels_eval: int = 150_000
+
+
+@dataclass(frozen=True)
 class Config:
     """A whole experiment config (sections are added by later stages)."""
 
     name: str = "unnamed"
     voxel: VoxelConfig = field(default_factory=VoxelConfig)
     prepare: PrepareConfig = field(default_factory=PrepareConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -175,6 +234,14 @@ def _check(cfg: Config) -> None:
         raise ConfigError(f"voxel.returns: must be [1], [2] or [1, 2], got {list(v.returns)}")
     from conquer.classes import CLASS_NAMES
 
+    t = cfg.model.transformer
+    if t.d_model % t.num_heads:
+        raise ConfigError(f"model.transformer: d_model {t.d_model} is not divisible by num_heads {t.num_heads}")
+    b = cfg.model.backbone
+    if len(b.blocks_per_stage) != len(b.stage_channels):
+        raise ConfigError("model.backbone: blocks_per_stage and stage_channels must have the same length")
+    if b.bev_stride not in [2**i for i in range(len(b.stage_channels))]:
+        raise ConfigError(f"model.backbone.bev_stride must be a stage stride (1, 2, 4, ...), got {b.bev_stride}")
     bad = [c for c in cfg.prepare.gt_database_classes if c not in CLASS_NAMES]
     if bad:
         raise ConfigError(f"prepare.gt_database_classes: unknown class {bad[0]!r} (known: {', '.join(CLASS_NAMES)})")

@@ -1,0 +1,111 @@
+"""Training / evaluation samples from the parquet cache, and their collation into sparse batches.
+
+A sample is one cached frame: its voxels (coordinates + mean features, from the cache,
+capped at ``max_voxels``) and its targets (boxes of the detected classes inside the point
+range with at least one point, their model class indices and box codes). Augmentation
+(issue 5) re-voxelizes points; without it the cached voxels are used as they are.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from conquer.classes import type_to_index
+from conquer.config import VoxelConfig
+from conquer.data.cache import CacheSplit
+from conquer.ops.box_coder import BoxCoder
+
+
+@dataclass
+class Sample:
+    frame_id: str
+    voxel_coords: np.ndarray  # [V, 3] int32 (z, y, x)
+    voxel_features: np.ndarray  # [V, 5] float32
+    boxes: np.ndarray  # [M, 7] float32
+    labels: np.ndarray  # [M] int64 model class index
+
+
+def select_targets(boxes: np.ndarray, types: np.ndarray, num_points: np.ndarray, cfg: VoxelConfig) -> np.ndarray:
+    """Mask of GTs used for training: detected classes, centre in the BEV range, >= 1 point."""
+    r = cfg.point_cloud_range
+    inside = (boxes[:, 0] >= r[0]) & (boxes[:, 0] < r[3]) & (boxes[:, 1] >= r[1]) & (boxes[:, 1] < r[4])
+    return (type_to_index(types) >= 0) & inside & (num_points > 0)
+
+
+class CacheDataset(Dataset):
+    """Frames of a prepared split as :class:`Sample` s (voxels straight from the cache)."""
+
+    def __init__(self, split_dir: str | Path, voxel: VoxelConfig, max_voxels: int, shuffle_voxels: bool = False,
+                 seed: int = 0):
+        self.split_dir = Path(split_dir)
+        self.voxel = voxel
+        self.max_voxels = max_voxels
+        self.shuffle_voxels = shuffle_voxels
+        self.seed = seed
+        self.cache: CacheSplit | None = None
+        self._ids = CacheSplit(self.split_dir, expect=voxel).frame_ids
+
+    def __len__(self) -> int:
+        return len(self._ids)
+
+    def _split(self) -> CacheSplit:
+        # Opened lazily so that each loader worker has its own file handles.
+        if self.cache is None:
+            self.cache = CacheSplit(self.split_dir, expect=self.voxel)
+        return self.cache
+
+    def __getitem__(self, index: int) -> Sample:
+        frame = self._split().read_frame(index)
+        coords, feats = frame.voxel_coords, frame.voxel_features
+        if len(coords) > self.max_voxels:
+            if self.shuffle_voxels:  # as spconv's random voxel dropping in training
+                keep = np.random.default_rng((self.seed, index)).choice(len(coords), self.max_voxels, replace=False)
+                keep.sort()
+            else:
+                keep = np.arange(self.max_voxels)
+            coords, feats = coords[keep], feats[keep]
+        if frame.labels is None:
+            boxes, labels = np.zeros((0, 7), np.float32), np.zeros(0, np.int64)
+        else:
+            lab = frame.labels
+            keep = select_targets(lab["boxes"], lab["label"], lab["num_points"], self.voxel)
+            boxes, labels = lab["boxes"][keep].astype(np.float32), type_to_index(lab["label"][keep])
+        return Sample(frame.frame_id, coords, feats, boxes, labels)
+
+
+def collate(samples: list[Sample], coder: BoxCoder) -> dict:
+    """Samples -> a batch: ``voxel_coords`` [V, 4] int32 (batch, z, y, x), ``voxel_features``
+    [V, 5], ``targets`` (per sample: ``labels``, ``boxes``, ``codes``), ``frame_ids``."""
+    coords = [np.concatenate([np.full((len(s.voxel_coords), 1), b, np.int32), s.voxel_coords], 1)
+              for b, s in enumerate(samples)]
+    targets = []
+    for s in samples:
+        boxes = torch.from_numpy(s.boxes).double()
+        targets.append({"labels": torch.from_numpy(s.labels), "boxes": boxes, "codes": coder.encode(boxes)})
+    return {
+        "voxel_coords": torch.from_numpy(np.concatenate(coords) if coords else np.zeros((0, 4), np.int32)),
+        "voxel_features": torch.from_numpy(np.concatenate([s.voxel_features for s in samples])),
+        "batch_size": len(samples),
+        "targets": targets,
+        "frame_ids": [s.frame_id for s in samples],
+    }
+
+
+def make_loader(dataset: CacheDataset, batch_size: int, shuffle: bool, workers: int, coder: BoxCoder,
+                generator: torch.Generator | None = None) -> DataLoader:
+    """A DataLoader yielding :func:`collate` batches."""
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        shuffle=shuffle,
+        num_workers=workers,
+        collate_fn=partial(collate, coder=coder),
+        generator=generator,
+        persistent_workers=workers > 0,
+    )
