@@ -240,6 +240,8 @@ def _check(cfg: Config) -> None:
     b = cfg.model.backbone
     if len(b.blocks_per_stage) != len(b.stage_channels):
         raise ConfigError("model.backbone: blocks_per_stage and stage_channels must have the same length")
+    if b.fpn_channels != t.d_model:
+        raise ConfigError(f"model.backbone.fpn_channels ({b.fpn_channels}) must equal model.transformer.d_model ({t.d_model})")
     if b.bev_stride not in [2**i for i in range(len(b.stage_channels))]:
         raise ConfigError(f"model.backbone.bev_stride must be a stage stride (1, 2, 4, ...), got {b.bev_stride}")
     bad = [c for c in cfg.prepare.gt_database_classes if c not in CLASS_NAMES]

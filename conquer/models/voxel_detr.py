@@ -1,0 +1,203 @@
+"""Voxel-DETR: sparse 3D ResNet -> BEV FPN -> BoxAttention encoder -> top-k proposals ->
+decoder with iterative box refinement; a prediction head after every decoder layer.
+
+Two-stage (Deformable DETR): a class-agnostic head on the encoder memory scores every
+BEV cell and regresses a box (relative to a cell anchor); the top-k boxes become the
+queries. Query content starts at zero; before each decoder layer the previous boxes and
+class part (the agnostic score copied to every class for the first layer, then the
+previous layer's sigmoid probabilities) go through a 3-layer MLP whose output is added
+to the query features. References are detached between layers.
+
+Hooks for Query Contrast (issue 6): :meth:`VoxelDETR.decode` accepts extra query groups
+(content, boxes, class part) and an attention mask; every layer's head returns logits,
+codes, and its embedding (the head's last-layer output, logits and box).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from conquer.classes import CLASS_TYPES
+from conquer.config import Config
+from conquer.models.bev_fpn import BEVFPN
+from conquer.models.sparse_resnet import SparseResNet3d
+from conquer.models.transformer import MLP, DecoderLayer, Encoder
+from conquer.ops.box_coder import CODE_SIZE, BoxCoder, inverse_sigmoid
+
+
+def _refine(ref: Tensor, delta: Tensor) -> Tensor:
+    """Apply predicted deltas to reference codes: centre/size in inverse-sigmoid space, heading renormalised."""
+    box = (inverse_sigmoid(ref[..., :6]) + delta[..., :6]).sigmoid()
+    sc = ref[..., 6:8] + delta[..., 6:8]
+    sc = sc / sc.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+    return torch.cat([box, sc], dim=-1)
+
+
+class PredictionHead(nn.Module):
+    """Class logits + box deltas of one decoder layer."""
+
+    def __init__(self, d_model: int, num_classes: int):
+        super().__init__()
+        self.cls = nn.Linear(d_model, num_classes)
+        self.box = MLP(d_model, d_model, CODE_SIZE, 3)
+        nn.init.constant_(self.cls.bias, -math.log((1 - 0.01) / 0.01))  # prior 0.01 (RetinaNet)
+        nn.init.zeros_(self.box.layers[-1].weight)
+        nn.init.zeros_(self.box.layers[-1].bias)
+
+    def forward(self, hidden: Tensor, ref: Tensor) -> dict[str, Tensor]:
+        logits = self.cls(hidden)
+        delta = self.box(hidden)
+        codes = _refine(ref, delta)
+        return {"logits": logits, "codes": codes, "embed": torch.cat([logits, delta], dim=-1)}
+
+
+class VoxelDETR(nn.Module):
+    """The Voxel-DETR detector (all sizes from :class:`~conquer.config.Config`)."""
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        m, v = cfg.model, cfg.voxel
+        b, t = m.backbone, m.transformer
+        self.cfg = cfg
+        self.num_classes = m.num_classes
+        self.coder = BoxCoder(v.point_cloud_range)
+        self.backbone = SparseResNet3d(
+            in_channels=5,
+            stem_channels=b.stem_channels,
+            stage_channels=b.stage_channels,
+            blocks_per_stage=b.blocks_per_stage,
+            grid_size=v.grid_size,
+            out_strides=[s for s in (2**i for i in range(len(b.stage_channels))) if s >= b.bev_stride],
+        )
+        strides = [s for s in self.backbone.strides if s >= b.bev_stride]
+        self.fpn = BEVFPN([self.backbone.out_channels[s] for s in strides], strides, b.fpn_channels, b.bev_stride)
+        self.encoder = Encoder(t.encoder_layers, t.d_model, t.num_heads, t.ffn_dim, t.dropout, t.box_points,
+                               t.encoder_window_cells)
+        self.enc_proj = nn.Sequential(nn.Linear(t.d_model, t.d_model), nn.LayerNorm(t.d_model))
+        self.enc_head = PredictionHead(t.d_model, 1)  # class-agnostic proposals
+        self.decoder_layers = nn.ModuleList(
+            DecoderLayer(t.d_model, t.num_heads, t.ffn_dim, t.dropout, t.box_points) for _ in range(t.decoder_layers)
+        )
+        self.query_pos = nn.ModuleList(
+            MLP(m.num_classes + CODE_SIZE, t.d_model, t.d_model, 3) for _ in range(t.decoder_layers)
+        )
+        self.heads = nn.ModuleList(PredictionHead(t.d_model, m.num_classes) for _ in range(t.decoder_layers))
+        self.num_queries = t.num_queries
+        self.proposal_cells = t.proposal_size_cells
+        z0, z1 = v.point_cloud_range[2], v.point_cloud_range[5]
+        # Anchor height: a 1.7 m tall object standing on z = 0 (the WOD vehicle frame's ground).
+        self._anchor_z = (0.85 - z0) / (z1 - z0)
+        self._anchor_h = 1.7 / (z1 - z0)
+
+    # -- stages ---------------------------------------------------------------------------
+    def bev(self, batch: dict) -> Tensor:
+        """Sparse voxels -> the BEV map the transformer reads, [B, C, H, W]."""
+        feats = batch["voxel_features"].float()
+        coords = batch["voxel_coords"].int()
+        maps = self.backbone(feats, coords, batch["batch_size"])
+        return self.fpn(maps)
+
+    def proposals(self, bev: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+        """Encoder + class-agnostic head: (memory map [B, C, H, W], head output over all cells)."""
+        b, c, h, w = bev.shape
+        memory, centres = self.encoder(bev)
+        anchors = torch.zeros(h * w, CODE_SIZE, dtype=bev.dtype, device=bev.device)
+        anchors[:, 0:2] = centres
+        anchors[:, 2] = self._anchor_z
+        anchors[:, 3] = self.proposal_cells / w
+        anchors[:, 4] = self.proposal_cells / h
+        anchors[:, 5] = self._anchor_h
+        anchors[:, 7] = 1.0  # heading 0: (sin, cos) = (0, 1)
+        enc = self.enc_head(self.enc_proj(memory), anchors[None].expand(b, -1, -1))
+        memory_map = memory.transpose(1, 2).reshape(b, c, h, w)
+        return memory_map, enc
+
+    def decode(
+        self,
+        memory: Tensor,
+        ref: Tensor,
+        cls_part: Tensor,
+        tgt: Tensor | None = None,
+        extra: dict | None = None,
+    ) -> list[dict[str, Tensor]]:
+        """Run the decoder layers with iterative refinement.
+
+        Args:
+            memory: [B, C, H, W] encoder memory.
+            ref: [B, Q, 8] initial box codes of the queries (detached).
+            cls_part: [B, Q, K] class part of the first layer's query embedding input.
+            tgt: [B, Q, C] initial content (zeros by default).
+            extra: optional extra query groups appended after the queries, with keys
+                ``ref`` [B, G, 8], ``cls_part`` [B, G, K], optional ``tgt``, and
+                ``attn_mask`` [Q+G, Q+G] bool (True = may not attend).
+
+        Returns:
+            one dict per layer: ``logits`` [B, Q(+G), K], ``codes`` [B, Q(+G), 8],
+            ``embed`` [B, Q(+G), K + 8], ``hidden`` [B, Q(+G), C].
+        """
+        b, q, _ = ref.shape
+        c = memory.shape[1]
+        if tgt is None:
+            tgt = ref.new_zeros(b, q, c)
+        mask = None
+        if extra is not None:
+            g = extra["ref"].shape[1]
+            ref = torch.cat([ref, extra["ref"]], dim=1)
+            cls_part = torch.cat([cls_part, extra["cls_part"]], dim=1)
+            tgt = torch.cat([tgt, extra.get("tgt", ref.new_zeros(b, g, c))], dim=1)
+            mask = extra.get("attn_mask")
+        outs = []
+        for layer, box_mlp, head in zip(self.decoder_layers, self.query_pos, self.heads):
+            # The paper: the previous boxes (class part + box) through a 3-layer MLP, added
+            # to the query features before each layer (the content starts at zero).
+            tgt = tgt + box_mlp(torch.cat([cls_part, ref], dim=-1))
+            tgt = layer(tgt, memory, self.coder.bev_reference(ref), mask)
+            out = head(tgt, ref)
+            out["hidden"] = tgt
+            outs.append(out)
+            ref = out["codes"].detach()
+            cls_part = out["logits"].sigmoid().detach()
+        return outs
+
+    def forward(self, batch: dict) -> dict:
+        """Training / inference forward: ``{"enc": proposals head, "heads": decoder layers, "query_index"}``."""
+        bev = self.bev(batch)
+        memory, enc = self.proposals(bev)
+        k = min(self.num_queries, enc["logits"].shape[1])
+        top = enc["logits"][..., 0].topk(k, dim=1).indices  # [B, k]
+        ref = torch.gather(enc["codes"], 1, top[..., None].expand(-1, -1, CODE_SIZE)).detach()
+        score = torch.gather(enc["logits"][..., 0], 1, top).sigmoid().detach()
+        cls_part = score[..., None].expand(-1, -1, self.num_classes)
+        heads = self.decode(memory, ref, cls_part)
+        return {"enc": enc, "heads": heads, "query_index": top}
+
+    @torch.no_grad()
+    def predict(self, batch: dict, max_detections: int | None = None) -> list[dict[str, Tensor]]:
+        """Per frame: the last layer's top (query, class) pairs by sigmoid score.
+
+        Returns per frame ``boxes`` [N, 7] (metric, vehicle frame), ``scores`` [N],
+        ``labels`` [N] (WOD type codes); selection (threshold / NMS / top-N) is eval's.
+        """
+        out = self.forward(batch)["heads"][-1]
+        probs = out["logits"].sigmoid()  # [B, Q, K]
+        b, q, k = probs.shape
+        n = min(max_detections or q, q * k)
+        scores, flat = probs.reshape(b, -1).topk(n, dim=1)
+        query, cls = flat // k, flat % k
+        codes = torch.gather(out["codes"], 1, query[..., None].expand(-1, -1, CODE_SIZE))
+        boxes = self.coder.decode(codes)
+        types = torch.as_tensor(CLASS_TYPES, device=cls.device)[cls]
+        return [{"boxes": boxes[i], "scores": scores[i], "labels": types[i]} for i in range(b)]
+
+
+def count_parameters(model: nn.Module) -> dict[str, int]:
+    """Parameters per top-level part and in total."""
+    parts: dict[str, int] = {}
+    for name, p in model.named_parameters():
+        key = name.split(".")[0]
+        parts[key] = parts.get(key, 0) + p.numel()
+    parts["total"] = sum(parts.values())
+    return parts

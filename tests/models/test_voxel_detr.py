@@ -1,0 +1,92 @@
+"""Voxel-DETR end to end on CPU: gradients, empty scenes, the paper config on a cropped range."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from conquer.config import load_config
+from conquer.data.dataset import Sample, collate
+from conquer.losses.detection import DetectionCriterion, LossWeights
+from conquer.models.voxel_detr import VoxelDETR, count_parameters
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _sample(cfg, n_vox=3000, n_gt=4, seed=0) -> Sample:
+    rng = np.random.default_rng(seed)
+    nx, ny, nz = cfg.voxel.grid_size
+    coords = np.unique(np.stack([rng.integers(0, nz, n_vox), rng.integers(0, ny, n_vox), rng.integers(0, nx, n_vox)], 1), axis=0)
+    feats = rng.normal(size=(len(coords), 5)).astype(np.float32)
+    boxes = np.concatenate([rng.uniform(-20, 20, (n_gt, 2)), np.full((n_gt, 1), 0.9), rng.uniform(0.8, 4.5, (n_gt, 3)),
+                            rng.uniform(-3, 3, (n_gt, 1))], 1).astype(np.float32)
+    return Sample("s/1", coords.astype(np.int32), feats, boxes, rng.integers(0, 3, n_gt))
+
+
+@pytest.fixture(scope="module")
+def tiny_cfg():
+    return load_config(REPO / "configs" / "voxel_detr_tiny.toml")
+
+
+def _loss(model, batch):
+    crit = DetectionCriterion(model.num_classes, LossWeights(), model.coder)
+    out = model(batch)
+    return crit(out, batch["targets"], sum(len(t["labels"]) for t in batch["targets"]))
+
+
+def test_every_parameter_gets_a_gradient(tiny_cfg):
+    torch.manual_seed(0)
+    model = VoxelDETR(tiny_cfg)
+    batch = collate([_sample(tiny_cfg, seed=1), _sample(tiny_cfg, seed=2)], model.coder)
+    # One step first: the zero-initialised last box layers block gradients upstream at init only.
+    opt = torch.optim.SGD(model.parameters(), lr=1e-2)
+    _loss(model, batch)[0].backward()
+    opt.step()
+    opt.zero_grad()
+    loss, parts, indices = _loss(model, batch)
+    loss.backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()
+               or p.grad.abs().sum() == 0]
+    assert not missing
+    assert set(indices) == {"enc", "dec0", "dec1", "dec2"}
+    assert all(len(q) == 4 for q, _ in indices["dec2"])
+
+
+def test_empty_scenes(tiny_cfg):
+    model = VoxelDETR(tiny_cfg)
+    no_gt = dataclasses.replace(_sample(tiny_cfg, seed=3), boxes=np.zeros((0, 7), np.float32), labels=np.zeros(0, np.int64))
+    no_vox = dataclasses.replace(_sample(tiny_cfg, seed=4), voxel_coords=np.zeros((0, 3), np.int32),
+                                 voxel_features=np.zeros((0, 5), np.float32))
+    loss, _, _ = _loss(model, collate([no_gt, no_vox], model.coder))
+    loss.backward()
+    assert torch.isfinite(loss)
+    model.eval()
+    preds = model.predict(collate([no_vox], model.coder), max_detections=20)
+    assert preds[0]["boxes"].shape == (20, 7) and torch.isfinite(preds[0]["boxes"]).all()
+
+
+def test_predictions_are_valid_boxes(tiny_cfg):
+    model = VoxelDETR(tiny_cfg).eval()
+    pred = model.predict(collate([_sample(tiny_cfg)], model.coder), max_detections=50)[0]
+    assert (pred["boxes"][:, 3:6] > 0).all() and set(pred["labels"].tolist()) <= {1, 2, 4}
+    assert (pred["scores"] >= 0).all() and (pred["scores"] <= 1).all()
+    r = tiny_cfg.voxel.point_cloud_range
+    assert (pred["boxes"][:, 0] >= r[0]).all() and (pred["boxes"][:, 0] <= r[3]).all()
+
+
+def test_paper_config_forward_on_a_cropped_range():
+    """The paper-size network (channels, layers, 1000 queries, 0.1 m voxels) on a 30 m crop of the range."""
+    cfg = load_config(REPO / "configs" / "voxel_detr_wod.toml")
+    cropped = dataclasses.replace(cfg, voxel=dataclasses.replace(cfg.voxel, point_cloud_range=(-15.2, -15.2, -2.0, 15.2, 15.2, 4.0)))
+    torch.manual_seed(0)
+    model = VoxelDETR(cropped).eval()
+    parts = count_parameters(model)
+    assert 12e6 < parts["total"] < 20e6 and parts["backbone"] == 10_582_352
+    with torch.no_grad():
+        out = model(collate([_sample(cropped, n_vox=20000)], model.coder))
+    assert out["heads"][-1]["logits"].shape == (1, 1000, 3)
+    assert out["enc"]["logits"].shape[1] == 38 * 38  # 304 x 304 grid / 8
