@@ -6,7 +6,6 @@ from pathlib import Path
 
 import typer
 
-from conquer.eval.export import FORMATS, export_wod_bin
 from conquer_cli.console import info
 
 HELP = """Write predictions in a format of the WOD evaluation server.
@@ -24,6 +23,8 @@ def export_command(
     fmt: str = typer.Option("wod-bin", "--format", help="Output format: wod-bin (metrics_pb2.Objects, the create_submission input)."),
     out: Path = typer.Option(..., "--out", help="Output file, e.g. preds.bin."),
 ) -> None:
+    from conquer.eval.export import FORMATS, export_wod_bin  # scipy / pyarrow: load on use only
+
     if fmt not in FORMATS:
         raise typer.BadParameter(f"must be {' or '.join(FORMATS)}, got {fmt!r}", param_hint="--format")
     n = export_wod_bin(predictions, out)

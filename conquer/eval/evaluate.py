@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from conquer import __version__
@@ -126,7 +127,7 @@ def _check_columns(table: pa.Table, needed: tuple[str, ...], path: Path, what: s
         raise DataError(f"{what} table lacks column(s) {', '.join(missing)} (needs {', '.join(needed)})", path)
 
 
-def _finite(values: np.ndarray, name: str, path: Path, frame_ids: np.ndarray) -> None:
+def _finite(values: np.ndarray, name: str, path: Path, frame_ids) -> None:
     bad = ~np.isfinite(values).reshape(len(values), -1).all(axis=1)
     if bad.any():
         first = int(np.flatnonzero(bad)[0])
@@ -137,12 +138,24 @@ def _box_array(table: pa.Table) -> np.ndarray:
     return np.stack([table.column(c).to_numpy(zero_copy_only=False).astype(np.float64) for c in BOX_COLUMNS], 1)
 
 
+def _frame_codes(table: pa.Table, frame_index: dict[str, int]) -> np.ndarray:
+    """frame_id column -> frame index per row (-1 for unknown frames), in Arrow's C++ kernels."""
+    known = pa.array(list(frame_index), pa.string())
+    codes = pc.index_in(table.column("frame_id").cast(pa.string()), value_set=known)
+    order = np.asarray(list(frame_index.values()), dtype=np.int64)
+    idx = codes.to_numpy(zero_copy_only=False)
+    out = np.full(len(idx), -1, dtype=np.int64)
+    ok = ~np.isnan(idx.astype(np.float64)) if idx.dtype.kind == "f" else np.ones(len(idx), bool)
+    out[ok] = order[idx[ok].astype(np.int64)]
+    return out
+
+
 def load_predictions(path: str | Path, frame_index: dict[str, int], allow_extra_frames: bool) -> tuple[Boxes, int]:
     """Read and validate a prediction parquet; returns (boxes, number of dropped extra-frame rows)."""
     path = Path(path)
     table = _read_parquet(path, "predictions")
     _check_columns(table, PRED_COLUMNS, path, "predictions")
-    fids = np.asarray(table.column("frame_id").to_pylist(), dtype=object)
+    fids = _LazyFrameIds(table)
     box = _box_array(table)
     score = table.column("score").to_numpy(zero_copy_only=False).astype(np.float64)
     label = table.column("label").to_numpy(zero_copy_only=False)
@@ -155,12 +168,14 @@ def load_predictions(path: str | Path, frame_index: dict[str, int], allow_extra_
             f"(labels are WOD type codes: 1 Vehicle, 2 Pedestrian, 4 Cyclist)",
             path,
         )
-    frame = np.array([frame_index.get(f, -1) for f in fids], dtype=np.int64)
+    frame = _frame_codes(table, frame_index)
     extra = frame < 0
     if extra.any() and not allow_extra_frames:
+        rows = np.flatnonzero(extra)
+        names = {fids[int(r)] for r in rows[:10000]}
         raise DataError(
-            f"{int(extra.sum())} prediction(s) in {len(set(fids[extra]))} frame(s) not in the ground truth "
-            f"(first: {fids[extra][0]}); pass --allow-extra-frames to drop them",
+            f"{int(extra.sum())} prediction(s) in {len(names)}{'+' if len(rows) > 10000 else ''} frame(s) not in the "
+            f"ground truth (first: {fids[int(rows[0])]}); pass --allow-extra-frames to drop them",
             path,
         )
     keep = ~extra
@@ -169,6 +184,16 @@ def load_predictions(path: str | Path, frame_index: dict[str, int], allow_extra_
               score=score[keep].astype(np.float32)),
         int(extra.sum()),
     )
+
+
+class _LazyFrameIds:
+    """Row -> frame id, read from the table only when an error message needs one."""
+
+    def __init__(self, table: pa.Table):
+        self.col = table.column("frame_id")
+
+    def __getitem__(self, row: int) -> str:
+        return self.col[row].as_py()
 
 
 def load_ground_truth_table(path: str | Path) -> tuple[pa.Table, list[str]]:
@@ -186,7 +211,7 @@ def load_ground_truth_table(path: str | Path) -> tuple[pa.Table, list[str]]:
 def ground_truth_from_table(table: pa.Table, frame_index: dict[str, int], path: str | Path) -> Boxes:
     """Validate a GT table (cache labels or parquet) into :class:`Boxes`, signs dropped."""
     path = Path(path)
-    fids = np.asarray(table.column("frame_id").to_pylist(), dtype=object)
+    fids = _LazyFrameIds(table)
     box = _box_array(table)
     _finite(box, "box values", path, fids)
     label = table.column("label").to_numpy(zero_copy_only=False).astype(np.int64)
@@ -194,9 +219,9 @@ def ground_truth_from_table(table: pa.Table, frame_index: dict[str, int], path: 
     if bad.any():
         raise DataError(f"unknown ground-truth label {label[bad][0].item()!r} in {int(bad.sum())} row(s)", path)
     keep = label != 3  # signs are not evaluated
-    ids = table.column("id").to_pylist() if "id" in table.column_names else [f"gt{i}" for i in range(len(fids))]
+    ids = table.column("id").to_pylist() if "id" in table.column_names else [f"gt{i}" for i in range(table.num_rows)]
     return Boxes(
-        frame=np.array([frame_index[f] for f in fids[keep]], dtype=np.int64),
+        frame=_frame_codes(table, frame_index)[keep],
         box=box[keep].astype(np.float32),
         label=label[keep],
         num_points=table.column("num_points").to_numpy(zero_copy_only=False).astype(np.int64)[keep],

@@ -1,8 +1,7 @@
 """Rotated box IoU (BEV and 3D) for many box pairs at once, in numpy float64.
 
-The BEV overlap of two rotated rectangles is found by clipping one rectangle by the
-four half-planes of the other (Sutherland-Hodgman), vectorised over pairs: at most 8
-vertices survive, so every pair is a fixed-size [8, 2] polygon with a vertex count.
+The BEV overlap area of two rotated rectangles is computed from the parts of each
+one's edges inside the other (Green's theorem), vectorised over pairs with fixed shapes.
 Written once against the array API (array-api-compat): numpy for the metric, torch
 for NMS on CPU or CUDA. No library does this over arrays of pairs (shapely clips one geometry pair per call,
 ~3x slower here; it is the reference in the tests).
@@ -14,6 +13,8 @@ or when the union is <= 1e-6.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from array_api_compat import array_namespace, device
 
@@ -22,56 +23,56 @@ from conquer.ops.boxes import box_corners_bev
 MIN_BOX_DIM = 1e-2
 MAX_BOX_DIM = 1e6
 _EPS = 1e-6
-_MAX_VERTS = 8
+
+
+def _inside_parts(p: Any, q: Any, strict: bool, xp: Any) -> Any:
+    """Sum over the edges of polygons ``p`` of ``cross(s, e) / 2`` for the part of each edge
+    inside polygon ``q`` ([P, 4, 2] counter-clockwise corners) -> [P]."""
+    p0 = p  # edge starts
+    p1 = xp.concat([p[:, 1:, :], p[:, :1, :]], axis=1)  # edge ends
+    d = p1 - p0
+    t_lo = xp.zeros(p.shape[:2], dtype=p.dtype, device=device(p))
+    t_hi = xp.ones(p.shape[:2], dtype=p.dtype, device=device(p))
+    empty = xp.zeros(p.shape[:2], dtype=xp.bool, device=device(p))
+    for e in range(4):
+        e0 = q[:, e : e + 1, :]
+        ed = q[:, (e + 1) % 4 : (e + 1) % 4 + 1, :] - e0
+        # Signed side of the clip line along the edge: s0 + t * ds (>= 0 is inside).
+        s0 = ed[..., 0] * (p0[..., 1] - e0[..., 1]) - ed[..., 1] * (p0[..., 0] - e0[..., 0])
+        ds = ed[..., 0] * d[..., 1] - ed[..., 1] * d[..., 0]
+        safe = xp.where(ds == 0, xp.ones_like(ds), ds)
+        t = -s0 / safe
+        t_lo = xp.where(ds > 0, xp.maximum(t_lo, t), t_lo)
+        t_hi = xp.where(ds < 0, xp.minimum(t_hi, t), t_hi)
+        outside = (s0 <= 0) if strict else (s0 < 0)
+        empty = empty | ((ds == 0) & outside)
+    keep = (~empty) & (t_hi > t_lo)
+    a0 = p0 + t_lo[..., None] * d
+    a1 = p0 + t_hi[..., None] * d
+    parts = 0.5 * (a0[..., 0] * a1[..., 1] - a1[..., 0] * a0[..., 1])
+    return xp.sum(xp.where(keep, parts, xp.zeros_like(parts)), axis=1)
 
 
 def bev_intersection_area(a, b):
     """Overlap area of rotated BEV rectangles ``a[i]`` and ``b[i]`` ([P, 7] boxes) -> [P].
 
-    One implementation for numpy arrays (the metric, no torch import) and torch
-    tensors (NMS, CPU or CUDA), written against the array API.
+    Green's theorem: the overlap's boundary is the parts of each rectangle's edges that
+    lie inside the other, so the area is the sum of ``cross(start, end) / 2`` over those
+    parts, each found by clipping the edge's parameter range against the other's four
+    half-planes. Fixed shapes, no scatter: fast on numpy and torch. Edges lying on the
+    other rectangle's boundary are counted once (inclusive for ``a``, strict for ``b``).
+    One implementation for numpy arrays (the metric, no torch import) and torch tensors
+    (NMS, CPU or CUDA), written against the array API.
     """
     xp = array_namespace(a, b)
-    dev = device(a)
-    p = a.shape[0]
-    if p == 0:
-        return xp.zeros((0,), dtype=a.dtype, device=dev)
-    poly = xp.zeros((p, _MAX_VERTS, 2), dtype=a.dtype, device=dev)
-    poly[:, :4, :] = box_corners_bev(a)
-    n = xp.full((p,), 4, dtype=xp.int64, device=dev)
-    clip = box_corners_bev(b)
-    rows = xp.arange(p, device=dev)[:, None]
-    slots = xp.arange(_MAX_VERTS, device=dev)[None, :]
-    for e in range(4):
-        e0 = clip[:, e, :]
-        ed = clip[:, (e + 1) % 4, :] - e0
-        valid = slots < n[:, None]
-        prev = poly[rows, xp.remainder(slots - 1, xp.clip(n, min=1)[:, None]), :]
-        # Side of the clip line (>= 0: inside; both rectangles are counter-clockwise).
-        side_cur = ed[:, None, 0] * (poly[..., 1] - e0[:, None, 1]) - ed[:, None, 1] * (poly[..., 0] - e0[:, None, 0])
-        side_prev = ed[:, None, 0] * (prev[..., 1] - e0[:, None, 1]) - ed[:, None, 1] * (prev[..., 0] - e0[:, None, 0])
-        in_cur, in_prev = side_cur >= 0, side_prev >= 0
-        crossing = valid & (in_cur != in_prev)
-        denom = xp.where(crossing, side_prev - side_cur, xp.ones_like(side_cur))
-        t = xp.where(crossing, side_prev / denom, xp.zeros_like(side_cur))
-        inter = prev + t[..., None] * (poly - prev)
-        # Each input vertex emits [the crossing point if its edge crosses] then [itself if inside].
-        emit_cur = valid & in_cur
-        cross_i = xp.astype(crossing, xp.int64)
-        counts = cross_i + xp.astype(emit_cur, xp.int64)
-        start = xp.cumsum(counts, axis=1) - counts
-        new = xp.zeros_like(poly)
-        r_i, s_i = xp.nonzero(crossing)
-        new[r_i, start[r_i, s_i], :] = inter[r_i, s_i, :]
-        r_c, s_c = xp.nonzero(emit_cur)
-        new[r_c, start[r_c, s_c] + cross_i[r_c, s_c], :] = poly[r_c, s_c, :]
-        poly = new
-        n = xp.clip(xp.sum(counts, axis=1), max=_MAX_VERTS)
-    valid = slots < n[:, None]
-    nxt = poly[rows, xp.remainder(slots + 1, xp.clip(n, min=1)[:, None]), :]
-    terms = xp.where(valid, poly[..., 0] * nxt[..., 1] - nxt[..., 0] * poly[..., 1], xp.zeros_like(poly[..., 0]))
-    area = 0.5 * xp.sum(terms, axis=1)
-    return xp.where(n >= 3, xp.abs(area), xp.zeros_like(area))
+    if a.shape[0] == 0:
+        return xp.zeros((0,), dtype=a.dtype, device=device(a))
+    ca, cb = box_corners_bev(a), box_corners_bev(b)
+    # Translate to a common local origin: the cross products then stay well conditioned.
+    origin = a[:, None, 0:2]
+    ca, cb = ca - origin, cb - origin
+    area = _inside_parts(ca, cb, False, xp) + _inside_parts(cb, ca, True, xp)
+    return xp.clip(area, min=0.0)
 
 
 def _dims_ok(boxes: np.ndarray, with_height: bool) -> np.ndarray:
