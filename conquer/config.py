@@ -105,6 +105,7 @@ class LossConfig:
     heading_weight: float = 0.0
     # Paper: smooth L1; code: L1.
     box_loss: Literal["smooth_l1", "l1"] = "smooth_l1"
+    smooth_l1_beta: float = 1.0 / 9.0
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
 

@@ -134,6 +134,17 @@ def _finite(values: np.ndarray, name: str, path: Path, frame_ids) -> None:
         raise DataError(f"{int(bad.sum())} row(s) with NaN/inf {name} (first: row {first}, frame {frame_ids[first]})", path)
 
 
+def check_labels(label: np.ndarray, path: Path) -> None:
+    """Prediction labels must be WOD type codes of the detected classes."""
+    bad = ~np.isin(label, CLASS_TYPES)
+    if bad.any():
+        raise DataError(
+            f"unknown label {label[bad][0].item()!r} in {int(bad.sum())} row(s) "
+            f"(labels are WOD type codes: 1 Vehicle, 2 Pedestrian, 4 Cyclist)",
+            path,
+        )
+
+
 def _box_array(table: pa.Table) -> np.ndarray:
     return np.stack([table.column(c).to_numpy(zero_copy_only=False).astype(np.float64) for c in BOX_COLUMNS], 1)
 
@@ -161,13 +172,7 @@ def load_predictions(path: str | Path, frame_index: dict[str, int], allow_extra_
     label = table.column("label").to_numpy(zero_copy_only=False)
     _finite(box, "box values", path, fids)
     _finite(score, "scores", path, fids)
-    bad_label = ~np.isin(label, CLASS_TYPES)
-    if bad_label.any():
-        raise DataError(
-            f"unknown label {label[bad_label][0].item()!r} in {int(bad_label.sum())} row(s) "
-            f"(labels are WOD type codes: 1 Vehicle, 2 Pedestrian, 4 Cyclist)",
-            path,
-        )
+    check_labels(label, path)
     frame = _frame_codes(table, frame_index)
     extra = frame < 0
     if extra.any() and not allow_extra_frames:

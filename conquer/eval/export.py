@@ -25,7 +25,7 @@ import pyarrow.compute as pc
 
 from conquer.classes import CLASS_TYPES
 from conquer.errors import ConquerError, DataError
-from conquer.eval.evaluate import BOX_COLUMNS, PRED_COLUMNS, _check_columns, _finite, _read_parquet
+from conquer.eval.evaluate import BOX_COLUMNS, PRED_COLUMNS, _check_columns, _finite, _read_parquet, check_labels
 from conquer.frame_id import split_frame_id
 from conquer.wod.submission_protos import Object, Objects
 
@@ -83,13 +83,7 @@ def export_wod_bin(predictions: str | Path, out: str | Path) -> int:
             f"(first: row {first}, score {score[first]:g})",
             predictions,
         )
-    bad_label = ~np.isin(label, CLASS_TYPES)
-    if bad_label.any():
-        raise DataError(
-            f"unknown label {label[bad_label][0].item()!r} in {int(bad_label.sum())} row(s) "
-            f"(labels are WOD type codes: 1 Vehicle, 2 Pedestrian, 4 Cyclist)",
-            predictions,
-        )
+    check_labels(label, predictions)
 
     if out.is_dir():
         raise ConquerError(f"--out is a directory, expected a file path: {out}")

@@ -7,27 +7,13 @@ code's axis-aligned GIoU], each normalised by the number of GTs in the batch.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 import torch.nn.functional as F
 
-from conquer.losses.matcher import HungarianMatcher, MatchCosts, box_cost_dims
+from conquer.config import LossConfig
+from conquer.losses.matcher import HungarianMatcher, box_cost_dims
 from conquer.ops.box_coder import BoxCoder
 from conquer.ops.giou import giou_3d
-
-
-@dataclass(frozen=True)
-class LossWeights:
-    cls: float = 1.0
-    bbox: float = 4.0
-    giou: float = 2.0
-    heading: float = 0.0  # code: 4 with the axis-aligned GIoU
-    box_loss: str = "smooth_l1"  # paper: smooth L1; code: l1
-    smooth_l1_beta: float = 1.0 / 9.0
-    focal_alpha: float = 0.25
-    focal_gamma: float = 2.0
-    giou_mode: str = "rotated"  # paper: "3D GIoU"; code: axis_aligned
 
 
 def sigmoid_focal_loss(logits: torch.Tensor, targets: torch.Tensor, alpha: float, gamma: float) -> torch.Tensor:
@@ -43,15 +29,11 @@ def sigmoid_focal_loss(logits: torch.Tensor, targets: torch.Tensor, alpha: float
 class DetectionCriterion:
     """Losses of all heads of a Voxel-DETR output; also returns each head's matching."""
 
-    def __init__(self, num_classes: int, weights: LossWeights, coder: BoxCoder):
+    def __init__(self, num_classes: int, weights: LossConfig, coder: BoxCoder):
         self.num_classes = num_classes
         self.w = weights
         self.coder = coder
-        self.matcher = HungarianMatcher(
-            MatchCosts(weights.cls, weights.bbox, weights.giou, weights.heading, weights.focal_alpha,
-                       weights.focal_gamma, weights.giou_mode),
-            coder,
-        )
+        self.matcher = HungarianMatcher(weights, coder)
 
     def head_loss(self, logits: torch.Tensor, codes: torch.Tensor, targets: list[dict], num_boxes: float,
                   indices=None) -> tuple[dict[str, torch.Tensor], list]:
@@ -78,12 +60,13 @@ class DetectionCriterion:
         else:
             loss_giou = codes.sum() * 0.0
         losses = {"cls": loss_cls, "bbox": box / num_boxes, "giou": loss_giou}
-        if self.w.heading:
+        if self.w.heading_weight:
             losses["heading"] = F.l1_loss(src[:, 6:8], tgt[:, 6:8], reduction="sum") / num_boxes
         return losses, indices
 
     def weighted(self, losses: dict[str, torch.Tensor]) -> torch.Tensor:
-        w = {"cls": self.w.cls, "bbox": self.w.bbox, "giou": self.w.giou, "heading": self.w.heading}
+        w = {"cls": self.w.cls_weight, "bbox": self.w.bbox_weight, "giou": self.w.giou_weight,
+             "heading": self.w.heading_weight}
         return sum(w[k] * v for k, v in losses.items())
 
     def __call__(self, outputs: dict, targets: list[dict], num_boxes: float) -> tuple[torch.Tensor, dict, dict]:

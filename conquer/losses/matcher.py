@@ -7,26 +7,12 @@ Solved per sample with ``scipy.optimize.linear_sum_assignment``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from scipy.optimize import linear_sum_assignment
 
+from conquer.config import LossConfig
 from conquer.ops.box_coder import BoxCoder
 from conquer.ops.giou import pairwise_giou_3d
-
-
-@dataclass(frozen=True)
-class MatchCosts:
-    """Cost weights (paper: focal 1, box 4, GIoU 2; code adds heading L1 4 with axis-aligned GIoU)."""
-
-    cls: float = 1.0
-    bbox: float = 4.0
-    giou: float = 2.0
-    heading: float = 0.0
-    focal_alpha: float = 0.25
-    focal_gamma: float = 2.0
-    giou_mode: str = "rotated"
 
 
 def focal_class_cost(logits: torch.Tensor, labels: torch.Tensor, alpha: float, gamma: float) -> torch.Tensor:
@@ -45,7 +31,8 @@ def box_cost_dims(giou_mode: str) -> slice:
 class HungarianMatcher:
     """Match each sample's queries to its GTs minimising the total cost."""
 
-    def __init__(self, costs: MatchCosts, coder: BoxCoder):
+    def __init__(self, costs: LossConfig, coder: BoxCoder):
+        # The matching costs use the loss weights (as DETR and the released code do).
         self.costs = costs
         self.coder = coder
 
@@ -55,12 +42,12 @@ class HungarianMatcher:
         c = self.costs
         labels, t_codes, t_boxes = target["labels"], target["codes"], target["boxes"]
         dims = box_cost_dims(c.giou_mode)
-        cost = c.cls * focal_class_cost(logits, labels, c.focal_alpha, c.focal_gamma)
-        cost = cost + c.bbox * torch.cdist(codes[:, dims], t_codes[:, dims].to(codes), p=1)
-        if c.heading:
-            cost = cost + c.heading * torch.cdist(codes[:, 6:8], t_codes[:, 6:8].to(codes), p=1)
+        cost = c.cls_weight * focal_class_cost(logits, labels, c.focal_alpha, c.focal_gamma)
+        cost = cost + c.bbox_weight * torch.cdist(codes[:, dims], t_codes[:, dims].to(codes), p=1)
+        if c.heading_weight:
+            cost = cost + c.heading_weight * torch.cdist(codes[:, 6:8], t_codes[:, 6:8].to(codes), p=1)
         giou = pairwise_giou_3d(self.coder.decode(codes.double()), t_boxes.double(), c.giou_mode)
-        return cost - c.giou * giou.to(cost)
+        return cost - c.giou_weight * giou.to(cost)
 
     @torch.no_grad()
     def __call__(self, logits: torch.Tensor, codes: torch.Tensor, targets: list[dict]) -> list[tuple[torch.Tensor, torch.Tensor]]:

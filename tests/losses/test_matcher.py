@@ -4,8 +4,9 @@ import itertools
 
 import torch
 
-from conquer.losses.detection import DetectionCriterion, LossWeights
-from conquer.losses.matcher import HungarianMatcher, MatchCosts
+from conquer.config import LossConfig
+from conquer.losses.detection import DetectionCriterion
+from conquer.losses.matcher import HungarianMatcher
 from conquer.ops.box_coder import BoxCoder
 
 CODER = BoxCoder((-40, -40, -2, 40, 40, 4))
@@ -26,7 +27,7 @@ def test_matcher_equals_brute_force():
         t = _targets(m, seed)
         codes = (t["codes"][torch.randint(0, m, (q,), generator=g)] + 0.02 * torch.randn(q, 8, generator=g).double())[None]
         codes[..., :6] = codes[..., :6].clamp(0.01, 0.99)
-        matcher = HungarianMatcher(MatchCosts(), CODER)
+        matcher = HungarianMatcher(LossConfig(), CODER)
         (rows, cols), = matcher(logits, codes, [t])
         cost = matcher.cost_matrix(logits[0], codes[0], t)
         best = min(
@@ -37,7 +38,7 @@ def test_matcher_equals_brute_force():
 
 
 def test_criterion_empty_targets_and_gradients():
-    crit = DetectionCriterion(3, LossWeights(), CODER)
+    crit = DetectionCriterion(3, LossConfig(), CODER)
     logits = torch.randn(2, 6, 3, requires_grad=True)
     raw = torch.randn(2, 6, 8, requires_grad=True)
     codes = torch.cat([raw[..., :6].sigmoid(), raw[..., 6:]], -1)

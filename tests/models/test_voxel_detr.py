@@ -11,7 +11,8 @@ import torch
 
 from conquer.config import load_config
 from conquer.data.dataset import Sample, collate
-from conquer.losses.detection import DetectionCriterion, LossWeights
+from conquer.config import LossConfig
+from conquer.losses.detection import DetectionCriterion
 from conquer.models.voxel_detr import VoxelDETR, count_parameters
 
 REPO = Path(__file__).resolve().parents[2]
@@ -33,7 +34,7 @@ def tiny_cfg():
 
 
 def _loss(model, batch):
-    crit = DetectionCriterion(model.num_classes, LossWeights(), model.coder)
+    crit = DetectionCriterion(model.num_classes, LossConfig(), model.coder)
     out = model(batch)
     return crit(out, batch["targets"], sum(len(t["labels"]) for t in batch["targets"]))
 
