@@ -289,8 +289,7 @@ def prepare(
         on_progress(0, total)
 
     def record(f: Path, entry: dict) -> None:
-        manifest["shards"][entry["segment"]] = {k: v for k, v in entry.items() if k not in ("segment", "peak_rss_mib")}
-        manifest["shards"][entry["segment"]]["segment"] = entry["segment"]
+        manifest["shards"][entry["segment"]] = {k: v for k, v in entry.items() if k != "peak_rss_mib"}
         write_json_atomic(manifest_path, manifest)
         summary.prepared.append(entry["segment"])
         summary.frames += entry["frames"]

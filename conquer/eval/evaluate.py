@@ -249,7 +249,7 @@ def _write_parquet(table: pa.Table, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def select(pred: Boxes, cfg: EvalConfig, num_frames: int) -> Boxes:
+def select(pred: Boxes, cfg: EvalConfig) -> Boxes:
     """Score threshold -> per-class NMS -> top-N per frame."""
     keep = pred.score >= np.float32(cfg.score_threshold)
     sel = pred.take(keep)
@@ -412,7 +412,7 @@ def _sparsity(pred: Boxes, outcome: np.ndarray, num_frames: int) -> dict:
 
 def evaluate_variant(pred_all: Boxes, gt: Boxes, frame_ids: list[str], cfg: EvalConfig, meta: dict) -> tuple[dict, pa.Table, pa.Table]:
     """Metrics dict, P/R table and annotated selected predictions of one selection."""
-    pred = select(pred_all, cfg, len(frame_ids))
+    pred = select(pred_all, cfg)
     collect: dict = {}
     metrics = _ap_block(pred, gt, cfg, collect)
     # Range breakdown: GTs and predictions each by their own distance.

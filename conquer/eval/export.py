@@ -23,7 +23,6 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from conquer.classes import CLASS_TYPES
 from conquer.errors import ConquerError, DataError
 from conquer.eval.evaluate import BOX_COLUMNS, PRED_COLUMNS, _check_columns, _finite, _read_parquet, check_labels
 from conquer.frame_id import split_frame_id

@@ -174,7 +174,7 @@ def class_counts(
         # Connected components of the bipartite graph (predictions, then GTs).
         graph = coo_matrix((np.ones(len(pi)), (pi, n_pd + gi)), shape=(n_pd + n_gt, n_pd + n_gt))
         _, comp = connected_components(graph, directed=False)
-        pd_comp, gt_comp = comp[:n_pd], comp[n_pd:]
+        gt_comp = comp[n_pd:]
         gts_per_comp = np.bincount(gt_comp[np.unique(gi)], minlength=comp.max() + 1)
         pair_comp = gt_comp[gi]
         single = gts_per_comp[pair_comp] == 1

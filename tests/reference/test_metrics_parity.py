@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conquer.classes import CLASS_NAMES, CLASS_TYPES
+from conquer.classes import CLASS_NAMES
 from conquer.eval.evaluate import Boxes, EvalConfig, _ap_block, _range_of
 from conquer.eval.official_backend import official_metrics
 from conquer.eval.stress_frames import random_frames
