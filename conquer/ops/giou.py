@@ -32,22 +32,13 @@ def _enclosing_area(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def giou_3d(a: torch.Tensor, b: torch.Tensor, mode: str = "rotated") -> tuple[torch.Tensor, torch.Tensor]:
-    """(GIoU, IoU) of pairs ``a[i]``, ``b[i]`` ([P, 7] boxes) -> two [P] tensors (float64 inside:
-    the overlap is a sum of large, cancelling edge terms, too noisy in float32 for gradients)."""
-    dtype = a.dtype
-    a, b = a.double(), b.double()
-    g, i = _giou_3d(a, b, mode)
-    return g.to(dtype), i.to(dtype)
-
-
-def _giou_3d(a: torch.Tensor, b: torch.Tensor, mode: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """(GIoU, IoU) of pairs ``a[i]``, ``b[i]`` ([P, 7] boxes) -> two [P] tensors."""
     za0, za1 = a[:, 2] - a[:, 5] / 2, a[:, 2] + a[:, 5] / 2
     zb0, zb1 = b[:, 2] - b[:, 5] / 2, b[:, 2] + b[:, 5] / 2
     z_inter = (torch.minimum(za1, zb1) - torch.maximum(za0, zb0)).clamp(min=0)
     z_encl = torch.maximum(za1, zb1) - torch.minimum(za0, zb0)
     if mode == "rotated":
-        # Near-parallel edges (a converged heading) make the crossing points ill-conditioned.
-        inter_bev = bev_intersection_area(a, b, parallel_tol=1e-6)
+        inter_bev = bev_intersection_area(a, b)
         encl_bev = _enclosing_area(a, b)
     elif mode == "axis_aligned":
         ax0, ax1 = a[:, 0] - a[:, 3] / 2, a[:, 0] + a[:, 3] / 2

@@ -25,13 +25,9 @@ MAX_BOX_DIM = 1e6
 _EPS = 1e-6
 
 
-def _inside_parts(p: Any, q: Any, strict: bool, xp: Any, parallel_tol: float = 0.0) -> Any:
+def _inside_parts(p: Any, q: Any, strict: bool, xp: Any) -> Any:
     """Sum over the edges of polygons ``p`` of ``cross(s, e) / 2`` for the part of each edge
-    inside polygon ``q`` ([P, 4, 2] counter-clockwise corners) -> [P].
-
-    Edges within ``parallel_tol`` (radians, as sin of the angle) of parallel to a clip line
-    are treated as parallel: their crossing parameter is ill-conditioned (its gradient
-    grows as 1 / angle^2), which matters for losses, not for the metric (tol 0)."""
+    inside polygon ``q`` ([P, 4, 2] counter-clockwise corners) -> [P]."""
     p0 = p  # edge starts
     p1 = xp.concat([p[:, 1:, :], p[:, :1, :]], axis=1)  # edge ends
     d = p1 - p0
@@ -44,9 +40,6 @@ def _inside_parts(p: Any, q: Any, strict: bool, xp: Any, parallel_tol: float = 0
         # Signed side of the clip line along the edge: s0 + t * ds (>= 0 is inside).
         s0 = ed[..., 0] * (p0[..., 1] - e0[..., 1]) - ed[..., 1] * (p0[..., 0] - e0[..., 0])
         ds = ed[..., 0] * d[..., 1] - ed[..., 1] * d[..., 0]
-        if parallel_tol > 0:
-            lengths = xp.sqrt(xp.sum(ed * ed, axis=-1) * xp.sum(d * d, axis=-1))
-            ds = xp.where(xp.abs(ds) <= parallel_tol * lengths, xp.zeros_like(ds), ds)
         safe = xp.where(ds == 0, xp.ones_like(ds), ds)
         t = -s0 / safe
         t_lo = xp.where(ds > 0, xp.maximum(t_lo, t), t_lo)
@@ -60,7 +53,7 @@ def _inside_parts(p: Any, q: Any, strict: bool, xp: Any, parallel_tol: float = 0
     return xp.sum(xp.where(keep, parts, xp.zeros_like(parts)), axis=1)
 
 
-def bev_intersection_area(a, b, parallel_tol: float = 0.0):
+def bev_intersection_area(a, b):
     """Overlap area of rotated BEV rectangles ``a[i]`` and ``b[i]`` ([P, 7] boxes) -> [P].
 
     Green's theorem: the overlap's boundary is the parts of each rectangle's edges that
@@ -78,7 +71,7 @@ def bev_intersection_area(a, b, parallel_tol: float = 0.0):
     # Translate to a common local origin: the cross products then stay well conditioned.
     origin = a[:, None, 0:2]
     ca, cb = ca - origin, cb - origin
-    area = _inside_parts(ca, cb, False, xp, parallel_tol) + _inside_parts(cb, ca, True, xp, parallel_tol)
+    area = _inside_parts(ca, cb, False, xp) + _inside_parts(cb, ca, True, xp)
     return xp.clip(area, min=0.0)
 
 
