@@ -32,7 +32,14 @@ def _enclosing_area(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def giou_3d(a: torch.Tensor, b: torch.Tensor, mode: str = "rotated") -> tuple[torch.Tensor, torch.Tensor]:
-    """(GIoU, IoU) of pairs ``a[i]``, ``b[i]`` ([P, 7] boxes) -> two [P] tensors."""
+    """(GIoU, IoU) of pairs ``a[i]``, ``b[i]`` ([P, 7] boxes) -> two [P] tensors, computed in
+    float64 (the overlap is a sum of cancelling edge terms) and returned in the input dtype."""
+    dtype = a.dtype
+    g, i = _giou_3d(a.double(), b.double(), mode)
+    return g.to(dtype), i.to(dtype)
+
+
+def _giou_3d(a: torch.Tensor, b: torch.Tensor, mode: str) -> tuple[torch.Tensor, torch.Tensor]:
     za0, za1 = a[:, 2] - a[:, 5] / 2, a[:, 2] + a[:, 5] / 2
     zb0, zb1 = b[:, 2] - b[:, 5] / 2, b[:, 2] + b[:, 5] / 2
     z_inter = (torch.minimum(za1, zb1) - torch.maximum(za0, zb0)).clamp(min=0)
