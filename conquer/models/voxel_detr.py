@@ -29,11 +29,17 @@ from conquer.ops.box_coder import CODE_SIZE, BoxCoder, inverse_sigmoid
 
 
 def _refine(ref: Tensor, delta: Tensor) -> Tensor:
-    """Apply predicted deltas to reference codes: centre/size in inverse-sigmoid space, heading renormalised."""
+    """Apply predicted deltas to reference codes.
+
+    Centre and size are refined in inverse-sigmoid space (Deformable DETR). The heading is
+    refined as a rotation, ``angle(ref) + delta[6]``, and re-encoded as (sin, cos): adding
+    deltas to (sin, cos) and renormalising passes near the origin when a heading flips by
+    ~pi, where its gradient (1 / norm) explodes -- seen as growing gradient norms and
+    collapsing boxes when overfitting one scene. ``delta[7]`` is unused.
+    """
     box = (inverse_sigmoid(ref[..., :6]) + delta[..., :6]).sigmoid()
-    sc = ref[..., 6:8] + delta[..., 6:8]
-    sc = sc / sc.norm(dim=-1, keepdim=True).clamp(min=1e-6)
-    return torch.cat([box, sc], dim=-1)
+    angle = torch.atan2(ref[..., 6], ref[..., 7]) + delta[..., 6]
+    return torch.cat([box, angle.sin()[..., None], angle.cos()[..., None]], dim=-1)
 
 
 class PredictionHead(nn.Module):
