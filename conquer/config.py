@@ -106,6 +106,9 @@ class LossConfig:
     # Paper: smooth L1; code: L1.
     box_loss: Literal["smooth_l1", "l1"] = "smooth_l1"
     smooth_l1_beta: float = 1.0 / 9.0
+    # Sizes in the box regression: "code" (fractions of the range, as the released code)
+    # or "log" (log sizes: scale-free, so small objects' size errors count; ours).
+    size_regression: Literal["code", "log"] = "code"
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
 
@@ -124,6 +127,36 @@ class ModelConfig:
 
 
 @dataclass(frozen=True)
+class OptimConfig:
+    """AdamW + OneCycle (paper: AdamW, OneCycle, max lr 1e-3; the rest from the released code)."""
+
+    lr: float = 1e-3  # paper
+    weight_decay: float = 0.01  # code
+    betas: tuple[float, float] = (0.9, 0.99)  # code
+    # OneCycle (code, OpenPCDet's adam_onecycle): warm up over pct_start of the steps
+    # from lr / div_factor, anneal to lr / div_factor / final_div_factor, momentum
+    # (Adam's beta1) cycled between the two values.
+    pct_start: float = 0.4
+    div_factor: float = 10.0
+    final_div_factor: float = 1e4
+    momentum_range: tuple[float, float] = (0.85, 0.95)
+    # Code: 0.1x learning rate on the BoxAttention sampling offsets.
+    offset_lr_mult: float = 0.1
+    # Code: no gradient clipping (0 = off).
+    grad_clip: float = 0.0
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training loop settings."""
+
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    batch_size: int = 6  # code: 6 frames per GPU (x 8 GPUs)
+    epochs: int = 6  # paper
+    seed: int = 0
+
+
+@dataclass(frozen=True)
 class Config:
     """A whole experiment config (sections are added by later stages)."""
 
@@ -131,6 +164,7 @@ class Config:
     voxel: VoxelConfig = field(default_factory=VoxelConfig)
     prepare: PrepareConfig = field(default_factory=PrepareConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

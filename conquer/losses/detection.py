@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 
 from conquer.config import LossConfig
-from conquer.losses.matcher import HungarianMatcher, box_cost_dims
+from conquer.losses.matcher import HungarianMatcher, regression_vector
 from conquer.ops.box_coder import BoxCoder
 from conquer.ops.giou import giou_3d
 
@@ -48,11 +48,11 @@ class DetectionCriterion:
         loss_cls = sigmoid_focal_loss(logits, onehot, self.w.focal_alpha, self.w.focal_gamma).sum() / num_boxes
         src = codes[b_idx, q_idx]
         tgt = torch.cat([t["codes"][g] for t, (_, g) in zip(targets, indices)]).to(src)
-        dims = box_cost_dims(self.w.giou_mode)
+        src_v, tgt_v = regression_vector(src, self.w), regression_vector(tgt, self.w)
         if self.w.box_loss == "smooth_l1":
-            box = F.smooth_l1_loss(src[:, dims], tgt[:, dims], reduction="sum", beta=self.w.smooth_l1_beta)
+            box = F.smooth_l1_loss(src_v, tgt_v, reduction="sum", beta=self.w.smooth_l1_beta)
         else:
-            box = F.l1_loss(src[:, dims], tgt[:, dims], reduction="sum")
+            box = F.l1_loss(src_v, tgt_v, reduction="sum")
         tgt_boxes = torch.cat([t["boxes"][g] for t, (_, g) in zip(targets, indices)]).to(src)
         if len(src):
             giou, _ = giou_3d(self.coder.decode(src), tgt_boxes, self.w.giou_mode)

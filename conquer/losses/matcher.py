@@ -11,7 +11,7 @@ import torch
 from scipy.optimize import linear_sum_assignment
 
 from conquer.config import LossConfig
-from conquer.ops.box_coder import BoxCoder
+from conquer.ops.box_coder import MIN_SIZE, BoxCoder
 from conquer.ops.giou import pairwise_giou_3d
 
 
@@ -28,6 +28,21 @@ def box_cost_dims(giou_mode: str) -> slice:
     return slice(0, 6) if giou_mode == "axis_aligned" else slice(0, 8)
 
 
+def regression_vector(codes: torch.Tensor, cfg: LossConfig) -> torch.Tensor:
+    """The values the box L1 / smooth L1 compares: the codes' centre, size and (sin, cos)
+    (heading dims only without the separate heading term), sizes as codes or as logs.
+
+    ``size_regression = "log"`` compares ``log`` sizes: a size code is a fraction of the
+    range extent (an 0.7 m pedestrian is 0.009 of an 80 m range), so an L1 on codes barely
+    sees size errors of small objects, and boxes drift large; in log space a 10 % size
+    error costs the same for every object.
+    """
+    v = codes[..., box_cost_dims(cfg.giou_mode)]
+    if cfg.size_regression == "log":
+        v = torch.cat([v[..., :3], v[..., 3:6].clamp(min=MIN_SIZE).log(), v[..., 6:]], dim=-1)
+    return v
+
+
 class HungarianMatcher:
     """Match each sample's queries to its GTs minimising the total cost."""
 
@@ -41,9 +56,8 @@ class HungarianMatcher:
         """[Q, K] logits, [Q, 8] codes, target dict -> [Q, M] cost."""
         c = self.costs
         labels, t_codes, t_boxes = target["labels"], target["codes"], target["boxes"]
-        dims = box_cost_dims(c.giou_mode)
         cost = c.cls_weight * focal_class_cost(logits, labels, c.focal_alpha, c.focal_gamma)
-        cost = cost + c.bbox_weight * torch.cdist(codes[:, dims], t_codes[:, dims].to(codes), p=1)
+        cost = cost + c.bbox_weight * torch.cdist(regression_vector(codes, c), regression_vector(t_codes.to(codes), c), p=1)
         if c.heading_weight:
             cost = cost + c.heading_weight * torch.cdist(codes[:, 6:8], t_codes[:, 6:8].to(codes), p=1)
         giou = pairwise_giou_3d(self.coder.decode(codes.double()), t_boxes.double(), c.giou_mode)

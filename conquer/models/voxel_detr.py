@@ -43,13 +43,13 @@ def _refine(ref: Tensor, delta: Tensor) -> Tensor:
 
 
 class PredictionHead(nn.Module):
-    """Class logits + box deltas of one decoder layer."""
+    """Class logits + box deltas of one decoder layer: two 3-layer MLPs (released code)."""
 
     def __init__(self, d_model: int, num_classes: int):
         super().__init__()
-        self.cls = nn.Linear(d_model, num_classes)
+        self.cls = MLP(d_model, d_model, num_classes, 3)
         self.box = MLP(d_model, d_model, CODE_SIZE, 3)
-        nn.init.constant_(self.cls.bias, -math.log((1 - 0.01) / 0.01))  # prior 0.01 (RetinaNet)
+        nn.init.constant_(self.cls.layers[-1].bias, -math.log((1 - 0.01) / 0.01))  # prior 0.01 (RetinaNet)
         nn.init.zeros_(self.box.layers[-1].weight)
         nn.init.zeros_(self.box.layers[-1].bias)
 

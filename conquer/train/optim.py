@@ -1,0 +1,51 @@
+"""AdamW with per-parameter-group learning rates, and the OneCycle schedule.
+
+The released code (OpenPCDet's ``adam_onecycle``) gives the BoxAttention sampling
+offsets a 0.1x learning rate and cycles Adam's beta1 between 0.95 and 0.85 against the
+learning rate; torch's ``OneCycleLR`` does both when each group carries its own max lr
+and the optimiser has ``betas``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from conquer.config import OptimConfig
+from conquer.models.box_attention import BoxAttention
+
+
+def parameter_groups(model: nn.Module, cfg: OptimConfig) -> list[dict]:
+    """Two groups: BoxAttention sampling offsets (``lr * offset_lr_mult``) and the rest."""
+    offsets, rest = [], []
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        (offsets if BoxAttention.offset_lr_key in name else rest).append(p)
+    groups = [{"params": rest, "lr": cfg.lr, "name": "default"}]
+    if offsets:
+        groups.append({"params": offsets, "lr": cfg.lr * cfg.offset_lr_mult, "name": "box_attention_offsets"})
+    return groups
+
+
+def build_optimizer(model: nn.Module, cfg: OptimConfig) -> torch.optim.AdamW:
+    """AdamW over :func:`parameter_groups`."""
+    return torch.optim.AdamW(parameter_groups(model, cfg), lr=cfg.lr, betas=tuple(cfg.betas),
+                             weight_decay=cfg.weight_decay)
+
+
+def build_scheduler(optimizer: torch.optim.Optimizer, cfg: OptimConfig, total_steps: int) -> torch.optim.lr_scheduler.OneCycleLR:
+    """OneCycle over ``total_steps`` optimiser steps; each group peaks at its own lr."""
+    lo, hi = cfg.momentum_range
+    return torch.optim.lr_scheduler.OneCycleLR(
+        optimizer,
+        max_lr=[g["lr"] for g in optimizer.param_groups],
+        total_steps=max(int(total_steps), 2),
+        pct_start=cfg.pct_start,
+        div_factor=cfg.div_factor,
+        final_div_factor=cfg.final_div_factor,
+        cycle_momentum=True,
+        base_momentum=lo,
+        max_momentum=hi,
+        anneal_strategy="cos",
+    )
