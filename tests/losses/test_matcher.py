@@ -54,3 +54,22 @@ def test_criterion_empty_targets_and_gradients():
     empty = [targets[1], targets[1]]
     total, _, _ = crit({"heads": [{"logits": logits, "codes": codes}]}, empty, num_boxes=0)
     assert torch.isfinite(total)
+
+
+def test_log_size_regression_weighs_relative_size_errors():
+    """With ``size_regression = "log"`` a 2x size error costs the same for a pedestrian and a
+    vehicle; with range-normalised codes the pedestrian's error is 6x cheaper."""
+    from conquer.losses.matcher import regression_vector
+    from conquer.ops.box_coder import BoxCoder
+
+    coder = BoxCoder((-40.0, -40.0, -2.0, 40.0, 40.0, 4.0))
+    gt = torch.tensor([[0.0, 0.0, 0.9, 0.7, 0.7, 1.8, 0.3], [10.0, 0.0, 0.9, 4.5, 2.0, 1.7, 0.3]], dtype=torch.float64)
+    pred = gt.clone()
+    pred[:, 3:5] *= 2.0
+    costs = {}
+    for mode in ("code", "log"):
+        cfg = LossConfig(size_regression=mode)
+        diff = (regression_vector(coder.encode(pred), cfg) - regression_vector(coder.encode(gt), cfg)).abs().sum(-1)
+        costs[mode] = diff
+    assert torch.allclose(costs["log"][0], costs["log"][1])
+    assert costs["code"][0] < costs["code"][1] / 4
