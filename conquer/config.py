@@ -154,6 +154,17 @@ class TrainConfig:
     batch_size: int = 6  # code: 6 frames per GPU (x 8 GPUs)
     epochs: int = 6  # paper
     seed: int = 0
+    # Mixed precision on CUDA (ignored on CPU).
+    amp: bool = True
+    # Loader worker processes per rank.
+    workers: int = 2
+    # Log every N steps; save checkpoints/last.pt every N steps (and at the end);
+    # keep checkpoints/step_<N>.pt every N steps (0 = never).
+    log_every: int = 10
+    checkpoint_every: int = 100
+    keep_every: int = 0
+    # Evaluate on --val every N epochs (and at the end); 0 = only at the end.
+    eval_every_epochs: int = 1
 
 
 @dataclass(frozen=True)
@@ -301,3 +312,18 @@ def load_config(path: str | Path) -> Config:
         return config_from_dict(data)
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
+
+
+def config_to_toml(cfg: Config) -> str:
+    """The resolved config (every value, defaults included) as TOML; loads back to ``cfg``."""
+    import tomli_w
+
+    def plain(x: Any) -> Any:
+        if isinstance(x, dict):
+            return {k: plain(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [plain(v) for v in x]
+        return x
+
+    header = f"# Resolved config of run {cfg.name!r}: every value, defaults included (written by conquer train).\n"
+    return header + tomli_w.dumps(plain(cfg.to_dict()))

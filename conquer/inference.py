@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -37,3 +38,36 @@ def write_predictions(table: pa.Table, path: str | Path) -> Path:
     pq.write_table(table, tmp, compression="zstd")
     os.replace(tmp, path)
     return path
+
+
+@torch.no_grad()
+def predict_split(model, cfg, split_dir: str | Path, out: str | Path, device: torch.device | str = "cpu",
+                  batch_size: int = 4, max_per_frame: int = 300, workers: int = 0,
+                  on_progress=None) -> Path:
+    """Predict every frame of a prepared split (labels not needed) into a prediction parquet.
+
+    Per frame the ``max_per_frame`` best (query, class) pairs by score are kept (the
+    paper's Voxel-DETR keeps the top 300; ``conquer eval`` then applies its selection).
+    """
+    from torch.utils.data import DataLoader
+
+    from conquer.data.dataset import CacheDataset, collate
+
+    dataset = CacheDataset(split_dir, cfg.voxel, cfg.model.max_voxels_eval)
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=workers,
+                        collate_fn=partial(collate, coder=model.coder))
+    was_training = model.training
+    model.eval()
+    frame_ids: list[str] = []
+    preds: list[dict] = []
+    done = 0
+    for batch in loader:
+        batch["voxel_coords"] = batch["voxel_coords"].to(device)
+        batch["voxel_features"] = batch["voxel_features"].to(device)
+        preds += [{k: v.cpu() for k, v in p.items()} for p in model.predict(batch, max_detections=max_per_frame)]
+        frame_ids += batch["frame_ids"]
+        done += len(batch["frame_ids"])
+        if on_progress:
+            on_progress(done, len(dataset))
+    model.train(was_training)
+    return write_predictions(predictions_table(frame_ids, preds), out)

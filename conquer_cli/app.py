@@ -10,7 +10,8 @@ import typer
 from conquer.errors import ConquerError
 from conquer_cli import eval as eval_cmd
 from conquer_cli import export as export_cmd
-from conquer_cli import prepare, synth
+from conquer_cli import predict, prepare, synth
+from conquer_cli import train as train_cmd
 from conquer_cli.console import err_console, options
 
 app = typer.Typer(
@@ -39,6 +40,12 @@ app.command(
     "prepare", help=prepare.HELP, short_help="WOD .tfrecord segments -> parquet voxel caches + GT database."
 )(prepare.prepare_command)
 app.command("info", help=prepare.INFO_HELP, short_help="Describe a prepared cache split.")(prepare.info_command)
+app.command("train", help=train_cmd.HELP, short_help="Train Voxel-DETR / ConQueR from a prepared cache (resumable, DDP).")(
+    train_cmd.train_command
+)
+app.command("predict", help=predict.HELP, short_help="A checkpoint's predictions for a prepared split (eval's schema).")(
+    predict.predict_command
+)
 app.command(
     "eval", help=eval_cmd.HELP, short_help="WOD-exact AP/APH (L1/L2) with and without NMS, sparsity, false positives."
 )(eval_cmd.eval_command)

@@ -19,14 +19,25 @@ Examples:
 conquer eval --predictions preds.parquet --cache data/demo/cache/val --nms ped,cyc
 
 conquer eval --predictions preds.parquet --ground-truth gt.parquet --score-threshold 0 --top-n 300 --out eval/
+
+conquer eval --checkpoint runs/tiny/checkpoints/best.pt --cache data/demo/cache/val --nms ped,cyc
 """
 
 
+def default_out_dir(checkpoint: Path | None) -> Path:
+    """``runs/NAME/eval/`` for ``runs/NAME/checkpoints/X.pt``, else ``./eval/``."""
+    if checkpoint is not None and checkpoint.parent.name == "checkpoints":
+        return checkpoint.parent.parent / "eval"
+    return Path("eval")
+
+
 def eval_command(
-    predictions: Path = typer.Option(..., "--predictions", help="Prediction parquet (frame_id, x..heading, score, label)."),
+    predictions: Path = typer.Option(None, "--predictions", help="Prediction parquet (frame_id, x..heading, score, label)."),
+    checkpoint: Path = typer.Option(None, "--checkpoint", help="Predict with this checkpoint first (needs --cache)."),
+    device: str = typer.Option("auto", "--device", help="With --checkpoint: auto, cpu or cuda."),
     cache: Path = typer.Option(None, "--cache", help="Ground truth from a prepared split, e.g. cache/val."),
     ground_truth: Path = typer.Option(None, "--ground-truth", help="Ground-truth parquet (box columns, label, num_points, difficulty)."),
-    out: Path = typer.Option(Path("eval"), "--out", help="Output folder for the variant folders."),
+    out: Path = typer.Option(None, "--out", help="Output folder for the variant folders (default: runs/NAME/eval/ beside a checkpoint, else ./eval/)."),
     score_threshold: float = typer.Option(0.1, "--score-threshold", min=0.0, max=1.0, help="Keep predictions with score >= this (paper: 0.1)."),
     nms: str = typer.Option("none", "--nms", help="Classes to NMS: comma list of veh, ped, cyc, or all / none (paper's best: ped,cyc)."),
     nms_iou: float = typer.Option(0.7, "--nms-iou", min=0.0, max=1.0, help="NMS IoU threshold (paper appendix: 0.7)."),
@@ -42,6 +53,12 @@ def eval_command(
         raise typer.BadParameter(f"must be ours or official, got {metrics!r}", param_hint="--metrics")
     if (cache is None) == (ground_truth is None):
         raise typer.BadParameter("give exactly one of --cache or --ground-truth", param_hint="--cache / --ground-truth")
+    if (predictions is None) == (checkpoint is None):
+        raise typer.BadParameter("give exactly one of --predictions or --checkpoint", param_hint="--predictions / --checkpoint")
+    if checkpoint is not None and cache is None:
+        raise typer.BadParameter("--checkpoint predicts on a prepared split: give --cache", param_hint="--cache")
+    if out is None:
+        out = default_out_dir(checkpoint)
     if nms_mode not in ("bev", "3d"):
         raise typer.BadParameter(f"must be bev or 3d, got {nms_mode!r}", param_hint="--nms-mode")
     try:
@@ -57,7 +74,20 @@ def eval_command(
         top_n=top_n,
         metrics_backend=metrics,
     )
-    result = run_eval(predictions, out, cfg, cache=cache, ground_truth=ground_truth, allow_extra_frames=allow_extra_frames)
+    meta = {}
+    if checkpoint is not None:
+        from conquer.train.checkpoint import load_checkpoint
+        from conquer_cli.predict import run_predict
+
+        state = load_checkpoint(checkpoint)
+        predictions = run_predict(checkpoint, cache, out / "predictions.parquet", device, 4, 300, label="predict")
+        import hashlib
+        import json as _json
+
+        meta = {"checkpoint": str(checkpoint), "checkpoint_step": state.get("step"),
+                "config_sha256": hashlib.sha256(_json.dumps(state["config"], sort_keys=True).encode()).hexdigest()[:16]}
+    result = run_eval(predictions, out, cfg, cache=cache, ground_truth=ground_truth, allow_extra_frames=allow_extra_frames,
+                      meta=meta)
     if result.dropped_extra:
         info(f"dropped {result.dropped_extra} predictions of frames not in the ground truth")
     for name, m in result.variants.items():

@@ -60,7 +60,9 @@ class CacheDataset(Dataset):
             self.cache = CacheSplit(self.split_dir, expect=self.voxel)
         return self.cache
 
-    def __getitem__(self, index: int) -> Sample:
+    def __getitem__(self, key: int | tuple[int, int]) -> Sample:
+        # Training samplers pass (frame index, epoch): augmentation is seeded by both.
+        index, _epoch = key if isinstance(key, tuple) else (key, 0)
         frame = self._split().read_frame(index)
         coords, feats = frame.voxel_coords, frame.voxel_features
         if len(coords) > self.max_voxels:

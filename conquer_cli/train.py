@@ -1,0 +1,98 @@
+"""`conquer train`: train Voxel-DETR (ConQueR with issue 6) from a prepared cache."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import typer
+
+from conquer.config import load_config
+from conquer.errors import ConquerError
+from conquer_cli.console import err_console, info, options
+
+HELP = """Train a detector on a prepared cache split.
+
+Writes runs/NAME/: config.toml (the resolved config), checkpoints/ (last.pt, step_<N>.pt, best.pt by val mAPH/L2 when --val is given), metrics.jsonl (loss parts, lr, frames/s, val metrics), eval/ (the last validation). --resume continues an interrupted run exactly (model, optimiser, schedule, RNG, data order). Multi-GPU: the same command under torchrun.
+
+Examples:
+
+conquer train --config configs/voxel_detr_tiny.toml --cache data/demo/cache/train --val data/demo/cache/val --name tiny
+
+conquer train --name tiny --resume
+
+conquer train --config configs/voxel_detr_tiny.toml --cache data/demo/cache/train --name smoke --max-steps 20
+
+torchrun --nproc-per-node 8 -m conquer_cli train --config configs/voxel_detr_wod.toml --cache cache/train --val cache/val --name paper
+"""
+
+
+def train_command(
+    name: str = typer.Option(..., "--name", help="Run name: outputs go to RUNS/NAME/."),
+    config: Path = typer.Option(None, "--config", help="Config TOML (with --resume: the run's own config.toml is used)."),
+    cache: Path = typer.Option(None, "--cache", help="Prepared training split, e.g. data/demo/cache/train."),
+    val: Path = typer.Option(None, "--val", help="Prepared validation split: evaluated every epoch, best.pt kept."),
+    runs: Path = typer.Option(Path("runs"), "--runs", help="Folder holding the run folders."),
+    resume: bool = typer.Option(False, "--resume", help="Continue RUNS/NAME from checkpoints/last.pt."),
+    max_steps: int = typer.Option(None, "--max-steps", min=1, help="Train this many steps instead of the config's epochs."),
+    epochs: int = typer.Option(None, "--epochs", min=1, help="Override train.epochs."),
+    batch_size: int = typer.Option(None, "--batch-size", min=1, help="Override train.batch_size (per process)."),
+    workers: int = typer.Option(None, "--workers", min=0, help="Override train.workers (loader processes)."),
+    seed: int = typer.Option(None, "--seed", help="Override train.seed."),
+    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
+    time_limit: float = typer.Option(None, "--time-limit", min=0.0, help="Stop cleanly after this many minutes (resumable)."),
+) -> None:
+    from conquer.train.trainer import StepInfo, TrainOptions, Trainer, replace_train
+
+    run_dir = runs / name
+    if resume:
+        cfg_file = run_dir / "config.toml"
+        if not cfg_file.exists():
+            raise ConquerError(f"--resume: {run_dir} is not a run folder (no config.toml)")
+        cfg = load_config(cfg_file)
+        if cache is None:
+            raise typer.BadParameter("give the training split again when resuming", param_hint="--cache")
+    else:
+        if config is None:
+            raise typer.BadParameter("required (or --resume)", param_hint="--config")
+        if cache is None:
+            raise typer.BadParameter("required", param_hint="--cache")
+        cfg = load_config(config)
+        overrides = {k: v for k, v in {"epochs": epochs, "batch_size": batch_size, "workers": workers,
+                                        "seed": seed}.items() if v is not None}
+        cfg = replace_train(cfg, **overrides)
+    if device not in ("auto", "cpu", "cuda"):
+        raise typer.BadParameter(f"must be auto, cpu or cuda, got {device!r}", param_hint="--device")
+    opts = TrainOptions(cache=cache, val=val, run_dir=run_dir, max_steps=max_steps, resume=resume, device=device,
+                        time_limit_s=None if time_limit is None else time_limit * 60)
+    rank = int(os.environ.get("RANK", "0"))
+    show = rank == 0 and not options.quiet and err_console.is_terminal
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    bar = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[status]}"),
+                   TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), console=err_console, disable=not show)
+    task = None
+
+    def on_step(s: StepInfo) -> None:
+        nonlocal task
+        if task is None:
+            bar.start()
+            task = bar.add_task("train", total=s.total_steps, completed=s.step - 1, status="")
+        bar.update(task, completed=s.step,
+                   status=f"epoch {s.epoch}  loss {s.loss:.3f}  lr {s.lr:.2e}  {s.frames_per_s:.1f} frames/s")
+
+    def on_event(msg: str) -> None:
+        if rank == 0:
+            (bar.console.print if task is not None else info)(msg)
+
+    trainer = Trainer(cfg, opts, on_step=on_step, on_event=on_event)
+    if rank == 0:
+        info(f"training {cfg.name}: {trainer.total_steps} steps ({trainer.spe} per epoch, batch {cfg.train.batch_size}"
+             f" x {trainer.world_size} process(es)) on {trainer.device} -> {run_dir}")
+    try:
+        result = trainer.run()
+    finally:
+        bar.stop()
+    if rank == 0:
+        info(f"done: {result.steps} steps; last checkpoint {result.last_checkpoint}"
+             + (f"; best {result.best_checkpoint}" if result.best_checkpoint else ""))

@@ -1,0 +1,154 @@
+"""conquer train: run folder, exact resume, non-finite losses, bad inputs, predict / eval --checkpoint."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tomllib
+from pathlib import Path
+
+import pytest
+import torch
+
+from conquer.config import config_from_dict, load_config
+from conquer.data.prepare import prepare
+from conquer.errors import ConquerError
+from conquer.train.checkpoint import load_checkpoint
+from conquer.train.trainer import TrainingError, TrainOptions, Trainer, replace_train
+from conquer_cli.app import main
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def tiny_cfg():
+    cfg = load_config(REPO / "configs" / "voxel_detr_tiny.toml")
+    return replace_train(cfg, batch_size=2, workers=0, log_every=1, checkpoint_every=2, eval_every_epochs=0)
+
+
+@pytest.fixture(scope="module")
+def caches(tiny_segments, tiny_cfg, tmp_path_factory):
+    root = tmp_path_factory.mktemp("train_cache")
+    prepare(tiny_segments[0].parent, root, split="train", cfg=tiny_cfg)
+    prepare(tiny_segments[0].parent, root, split="val", cfg=tiny_cfg)
+    return root / "train", root / "val"
+
+
+def _run(cfg, caches, run_dir, **kw):
+    opts = TrainOptions(cache=caches[0], run_dir=run_dir, **kw)
+    return Trainer(cfg, opts).run()
+
+
+def test_run_folder_contents(tiny_cfg, caches, tmp_path):
+    result = _run(tiny_cfg, caches, tmp_path / "r", max_steps=3, val=caches[1])
+    run = tmp_path / "r"
+    cfg_back = config_from_dict(tomllib.loads((run / "config.toml").read_text()))
+    assert cfg_back == tiny_cfg
+    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    steps = [r for r in records if "loss" in r]
+    assert [r["step"] for r in steps] == [1, 2, 3]
+    assert all(r["frames_per_s"] > 0 and r["lr"] > 0 and "dec2/giou" in r for r in steps)
+    assert any("val" in r for r in records)
+    assert (run / "eval" / "score0.1" / "metrics.json").exists()
+    state = load_checkpoint(result.last_checkpoint)
+    assert state["step"] == 3 and result.best_checkpoint is not None
+    assert not list(run.rglob(".*.tmp"))
+    with pytest.raises(ConquerError, match="already holds a run"):
+        _run(tiny_cfg, caches, run, max_steps=3)
+
+
+def test_resume_reaches_the_same_weights(tiny_cfg, caches, tmp_path):
+    k = 4  # checkpoint_every = 2 and 9 frames / batch 2 = 4 steps per epoch: crosses an epoch
+    straight = Trainer(tiny_cfg, TrainOptions(cache=caches[0], run_dir=tmp_path / "a", max_steps=2 * k))
+    straight.run()
+
+    class Interrupt(Exception):
+        pass
+
+    def stop_after_k(info):
+        if info.step == k:
+            raise Interrupt
+
+    first = Trainer(tiny_cfg, TrainOptions(cache=caches[0], run_dir=tmp_path / "b", max_steps=2 * k), on_step=stop_after_k)
+    with pytest.raises(Interrupt):
+        first.run()
+    assert load_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt")["step"] == k
+    resumed = Trainer(tiny_cfg, TrainOptions(cache=caches[0], run_dir=tmp_path / "b", max_steps=2 * k, resume=True))
+    resumed.run()
+    a, b = straight.model.state_dict(), resumed.model.state_dict()
+    diff = max((a[n].double() - b[n].double()).abs().max().item() for n in a)
+    assert diff == 0.0
+    # ... and the optimiser state and schedule too.
+    assert straight.scheduler.state_dict()["last_epoch"] == resumed.scheduler.state_dict()["last_epoch"] == 2 * k
+    with pytest.raises(TrainingError, match="planned 8 steps"):
+        Trainer(tiny_cfg, TrainOptions(cache=caches[0], run_dir=tmp_path / "b", max_steps=5, resume=True)).run()
+
+
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tiny_cfg, caches, tmp_path, monkeypatch):
+    trainer = Trainer(replace_train(tiny_cfg, checkpoint_every=1), TrainOptions(cache=caches[0], run_dir=tmp_path / "n", max_steps=6))
+    real = trainer.criterion.__call__
+    calls = {"n": 0}
+
+    def poisoned(outputs, targets, num_boxes):
+        calls["n"] += 1
+        loss, parts, idx = real(outputs, targets, num_boxes)
+        if calls["n"] == 3:
+            parts = {**parts, "dec1/giou": torch.tensor(float("nan"))}
+            loss = loss + parts["dec1/giou"]
+        return loss, parts, idx
+
+    monkeypatch.setattr(trainer, "criterion", poisoned)
+    with pytest.raises(TrainingError, match=r"at step 3 in dec1/giou.*last good checkpoint"):
+        trainer.run()
+    assert load_checkpoint(tmp_path / "n" / "checkpoints" / "last.pt")["step"] == 2
+
+
+def test_bad_inputs_fail_before_any_work(tiny_cfg, caches, tmp_path, capsys):
+    other = dataclasses.replace(tiny_cfg, voxel=dataclasses.replace(tiny_cfg.voxel, voxel_size=(0.4, 0.4, 0.3)))
+    with pytest.raises(ConquerError, match="voxel config"):
+        Trainer(other, TrainOptions(cache=caches[0], run_dir=tmp_path / "x", max_steps=1))
+    assert not (tmp_path / "x").exists()
+    bad = tmp_path / "bad.toml"
+    bad.write_text((REPO / "configs" / "voxel_detr_tiny.toml").read_text().replace("[train.optim]\n", "[train.optim]\nlearning_rate = 1\n"))
+    for argv, message in [
+        (["train", "--config", str(bad), "--cache", str(caches[0]), "--name", "x", "--runs", str(tmp_path)], "unknown config key"),
+        (["train", "--name", "nope", "--runs", str(tmp_path), "--resume", "--cache", str(caches[0])], "not a run folder"),
+        (["predict", "--checkpoint", str(tmp_path / "missing.pt"), "--cache", str(caches[1]), "--out", str(tmp_path / "p.parquet")],
+         "checkpoint not found"),
+    ]:
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 1
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    wrong_type = tmp_path / "wrong.toml"
+    wrong_type.write_text((REPO / "configs" / "voxel_detr_tiny.toml").read_text().replace("batch_size = 2", 'batch_size = "two"'))
+    with pytest.raises(SystemExit):
+        main(["train", "--config", str(wrong_type), "--cache", str(caches[0]), "--name", "y", "--runs", str(tmp_path)])
+    assert "train.batch_size" in capsys.readouterr().err
+    assert not (tmp_path / "y").exists()
+
+
+def _cli(argv: list[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 0
+
+
+def test_cli_train_predict_and_eval_checkpoint(caches, tmp_path, capsys):
+    runs = tmp_path / "runs"
+    _cli(["--quiet", "train", "--config", str(REPO / "configs" / "voxel_detr_tiny.toml"), "--cache", str(caches[0]),
+          "--name", "smoke", "--runs", str(runs), "--max-steps", "2", "--workers", "0"])
+    ckpt = runs / "smoke" / "checkpoints" / "last.pt"
+    assert ckpt.exists()
+    _cli(["--quiet", "predict", "--checkpoint", str(ckpt), "--cache", str(caches[1]), "--out", str(tmp_path / "p.parquet")])
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(tmp_path / "p.parquet")
+    assert table.column_names == ["frame_id", "x", "y", "z", "length", "width", "height", "heading", "score", "label"]
+    assert table.num_rows == 9 * 300
+    _cli(["--quiet", "eval", "--checkpoint", str(ckpt), "--cache", str(caches[1]), "--nms", "ped,cyc"])
+    out = runs / "smoke" / "eval"
+    meta = json.loads((out / "score0.1+nms-ped-cyc" / "metrics.json").read_text())["meta"]
+    assert meta["checkpoint"] == str(ckpt) and meta["checkpoint_step"] == 2 and meta["config_sha256"]
+    assert (out / "score0.1" / "metrics.json").exists()
