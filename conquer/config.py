@@ -147,10 +147,29 @@ class OptimConfig:
 
 
 @dataclass(frozen=True)
+class AugmentConfig:
+    """Training augmentation (paper: GT-Aug, flip, rotation, scaling, as CenterPoint; values: code)."""
+
+    enabled: bool = True
+    gt_aug: bool = True  # paper
+    # Code: objects pasted per frame for Vehicle / Pedestrian / Cyclist, min 5 points each.
+    gt_aug_samples: tuple[int, int, int] = (15, 10, 10)
+    gt_aug_min_points: int = 5
+    # Code (the "fade strategy"): no GT-Aug in the last N epochs.
+    gt_aug_fade_epochs: int = 1
+    # Code: flip across each axis with probability 0.5, rotation +/- pi/4, scaling 0.8-1.2.
+    flip_axes: tuple[Literal["x", "y"], ...] = ("x", "y")
+    flip_prob: float = 0.5
+    rotation_range: tuple[float, float] = (-0.7853981633974483, 0.7853981633974483)
+    scale_range: tuple[float, float] = (0.8, 1.2)
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """Training loop settings."""
 
     optim: OptimConfig = field(default_factory=OptimConfig)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
     batch_size: int = 6  # code: 6 frames per GPU (x 8 GPUs)
     epochs: int = 6  # paper
     seed: int = 0

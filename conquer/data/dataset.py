@@ -17,7 +17,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from conquer.classes import type_to_index
-from conquer.config import VoxelConfig
+from conquer.config import AugmentConfig, VoxelConfig
 from conquer.data.cache import CacheSplit
 from conquer.ops.box_coder import BoxCoder
 
@@ -42,14 +42,27 @@ class CacheDataset(Dataset):
     """Frames of a prepared split as :class:`Sample` s (voxels straight from the cache)."""
 
     def __init__(self, split_dir: str | Path, voxel: VoxelConfig, max_voxels: int, shuffle_voxels: bool = False,
-                 seed: int = 0):
+                 seed: int = 0, augment: AugmentConfig | None = None, total_epochs: int = 0):
         self.split_dir = Path(split_dir)
         self.voxel = voxel
         self.max_voxels = max_voxels
         self.shuffle_voxels = shuffle_voxels
         self.seed = seed
+        self.augment = augment if augment is not None and augment.enabled else None
+        self.total_epochs = total_epochs
         self.cache: CacheSplit | None = None
         self._ids = CacheSplit(self.split_dir, expect=voxel).frame_ids
+        self._sampler = None
+        if self.augment is not None and self.augment.gt_aug:
+            from conquer.data.augment import GTSampler
+
+            self._sampler = GTSampler(self.split_dir, self.augment)
+
+    def gt_aug_active(self, epoch: int) -> bool:
+        """GT-Aug is on except in the last ``gt_aug_fade_epochs`` epochs (the fade strategy)."""
+        if self._sampler is None:
+            return False
+        return not (self.total_epochs and epoch >= self.total_epochs - self.augment.gt_aug_fade_epochs)
 
     def __len__(self) -> int:
         return len(self._ids)
@@ -62,8 +75,10 @@ class CacheDataset(Dataset):
 
     def __getitem__(self, key: int | tuple[int, int]) -> Sample:
         # Training samplers pass (frame index, epoch): augmentation is seeded by both.
-        index, _epoch = key if isinstance(key, tuple) else (key, 0)
+        index, epoch = key if isinstance(key, tuple) else (key, 0)
         frame = self._split().read_frame(index)
+        if self.augment is not None and frame.labels is not None:
+            return self._augmented(frame, index, epoch)
         coords, feats = frame.voxel_coords, frame.voxel_features
         if len(coords) > self.max_voxels:
             if self.shuffle_voxels:  # as spconv's random voxel dropping in training
@@ -79,6 +94,27 @@ class CacheDataset(Dataset):
             keep = select_targets(lab["boxes"], lab["label"], lab["num_points"], self.voxel)
             boxes, labels = lab["boxes"][keep].astype(np.float32), type_to_index(lab["label"][keep])
         return Sample(frame.frame_id, coords, feats, boxes, labels)
+
+
+    def _augmented(self, frame, index: int, epoch: int) -> Sample:
+        from conquer.data.augment import global_augment
+        from conquer.data.voxelize import voxelize
+
+        rng = np.random.default_rng((self.seed, epoch, index))
+        lab = frame.labels
+        points, boxes = frame.points, lab["boxes"].astype(np.float32)
+        types, num_points = lab["label"].astype(np.int64), lab["num_points"].astype(np.int64)
+        if self.gt_aug_active(epoch):
+            points, boxes, types, pasted_points = self._sampler.sample(frame.frame_id, points, boxes, types, rng)
+            num_points = np.concatenate([num_points, pasted_points])
+        points, boxes = global_augment(points, boxes, self.augment, rng)
+        vox = voxelize(points, self.voxel)
+        coords, feats = vox.coords, vox.features
+        if len(coords) > self.max_voxels:
+            keep = np.sort(rng.choice(len(coords), self.max_voxels, replace=False))
+            coords, feats = coords[keep], feats[keep]
+        keep = select_targets(boxes, types, num_points, self.voxel)
+        return Sample(frame.frame_id, coords, feats, boxes[keep].astype(np.float32), type_to_index(types[keep]))
 
 
 def collate(samples: list[Sample], coder: BoxCoder) -> dict:

@@ -101,7 +101,7 @@ class VoxelDETR(nn.Module):
     # -- stages ---------------------------------------------------------------------------
     def bev(self, batch: dict) -> Tensor:
         """Sparse voxels -> the BEV map the transformer reads, [B, C, H, W]."""
-        feats = batch["voxel_features"].float()
+        feats = batch["voxel_features"].to(self.enc_proj[0].weight.dtype)  # the model's dtype (float64 in exactness tests)
         coords = batch["voxel_coords"].int()
         maps = self.backbone(feats, coords, batch["batch_size"])
         return self.fpn(maps)

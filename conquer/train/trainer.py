@@ -185,7 +185,7 @@ class Trainer:
         t = cfg.train
         # Open the caches first: a wrong path or another voxel config fails before any work.
         self.dataset = CacheDataset(opts.cache, cfg.voxel, cfg.model.max_voxels_train, shuffle_voxels=True,
-                                    seed=t.seed)
+                                    seed=t.seed, augment=t.augment)
         if opts.val is not None:
             CacheDataset(opts.val, cfg.voxel, cfg.model.max_voxels_eval)
         self.spe = steps_per_epoch(len(self.dataset), t.batch_size, self.world_size)
@@ -194,6 +194,7 @@ class Trainer:
                                f"{t.batch_size * self.world_size}")
         self.total_steps = opts.max_steps if opts.max_steps else t.epochs * self.spe
         self.planned_epochs = math.ceil(self.total_steps / self.spe)
+        self.dataset.total_epochs = self.planned_epochs  # GT-Aug fade: the last epoch(s) of this run
         seed_everything(t.seed)
         self.model = VoxelDETR(cfg).to(self.device)
         self.criterion = DetectionCriterion(self.model.num_classes, cfg.model.loss, self.model.coder)

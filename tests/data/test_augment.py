@@ -1,0 +1,109 @@
+"""Augmentation keeps points and boxes consistent; GT-Aug pastes without collisions; fade follows the epoch."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conquer.config import AugmentConfig, load_config
+from conquer.data.augment import GTSampler, flip, global_augment, rotate, scale
+from conquer.data.cache import CacheSplit
+from conquer.data.dataset import CacheDataset
+from conquer.data.prepare import prepare
+from conquer.ops.boxes import points_in_boxes_mask
+from conquer.ops.iou3d import iou_matrix
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _scene(seed=0, n_boxes=6):
+    rng = np.random.default_rng(seed)
+    boxes = np.concatenate([rng.uniform(-25, 25, (n_boxes, 2)), rng.uniform(0, 1.5, (n_boxes, 1)),
+                            rng.uniform(0.6, 5, (n_boxes, 3)), rng.uniform(-np.pi, np.pi, (n_boxes, 1))], 1).astype(np.float32)
+    points = np.concatenate([rng.uniform(-30, 30, (20000, 2)), rng.uniform(-1, 3, (20000, 1)), rng.random((20000, 2))], 1)
+    return points.astype(np.float32), boxes
+
+
+@pytest.mark.parametrize("op", ["flip_x", "flip_y", "rotate", "scale", "all"])
+def test_points_in_boxes_are_preserved(op):
+    points, boxes = _scene()
+    before = points_in_boxes_mask(points[:, :3], boxes)
+    assert before.sum() > 50
+    rng = np.random.default_rng(3)
+    if op == "flip_x":
+        p, b = flip(points, boxes, "x")
+    elif op == "flip_y":
+        p, b = flip(points, boxes, "y")
+    elif op == "rotate":
+        p, b = rotate(points, boxes, 0.7)
+    elif op == "scale":
+        p, b = scale(points, boxes, 1.17)
+    else:
+        p, b = global_augment(points, boxes, AugmentConfig(flip_prob=1.0), rng)
+    after = points_in_boxes_mask(p[:, :3], b)
+    # Points within float error of a face may flip membership; nothing else may.
+    assert (before != after).sum() <= 2
+    assert np.all(np.abs(b[:, 6]) <= np.pi + 1e-6)
+    assert not np.allclose(p[:, :2], points[:, :2])
+
+
+def test_flip_and_rotation_conventions():
+    box = np.array([[10.0, 5.0, 0.0, 4.0, 2.0, 1.5, 0.3]], np.float32)
+    pt = np.zeros((1, 5), np.float32)
+    _, b = flip(pt, box, "x")
+    assert np.allclose(b[0, [0, 1, 6]], [10.0, -5.0, -0.3])
+    _, b = flip(pt, box, "y")
+    assert np.allclose(b[0, [0, 1, 6]], [-10.0, 5.0, np.pi - 0.3])
+    _, b = rotate(pt, box, np.pi / 2)
+    assert np.allclose(b[0, [0, 1, 6]], [-5.0, 10.0, 0.3 + np.pi / 2], atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def train_split(tiny_segments, tmp_path_factory):
+    cfg = load_config(REPO / "configs" / "voxel_detr_tiny.toml")
+    root = tmp_path_factory.mktemp("aug_cache")
+    prepare(tiny_segments[0].parent, root, split="train", cfg=cfg)
+    return cfg, root / "train"
+
+
+def test_gt_aug_pastes_objects_without_collisions(train_split):
+    cfg, split = train_split
+    frame = CacheSplit(split).read_frame(0)
+    lab = frame.labels
+    aug = AugmentConfig(gt_aug_samples=(6, 6, 3), gt_aug_min_points=1)
+    sampler = GTSampler(split, aug)
+    points, boxes, types, pasted_n = sampler.sample(frame.frame_id, frame.points, lab["boxes"], lab["label"].astype(np.int64),
+                                                    np.random.default_rng(0))
+    m = len(lab["boxes"])
+    new = boxes[m:]
+    assert len(new) > 0 and len(pasted_n) == len(new) and set(types[m:].tolist()) <= {1, 2, 4}
+    assert np.allclose(boxes[:m], lab["boxes"])
+    iou = iou_matrix(new, boxes[:m], mode="bev")
+    assert (iou == 0).all()
+    among = iou_matrix(new, new, mode="bev")
+    assert (among[~np.eye(len(new), dtype=bool)] == 0).all()
+    # Every pasted box holds exactly its own object's points (scene points inside it were removed).
+    inside = points_in_boxes_mask(points[:, :3], new, margin=0.01).sum(0)
+    assert np.array_equal(inside, pasted_n)
+    # Existing objects keep their points.
+    old_before = points_in_boxes_mask(frame.points[:, :3], lab["boxes"]).sum(0)
+    old_after = points_in_boxes_mask(points[:, :3], lab["boxes"]).sum(0)
+    assert np.array_equal(old_before, old_after)
+
+
+def test_dataset_augmentation_is_seeded_by_epoch_and_fades(train_split):
+    cfg, split = train_split
+    aug = dataclasses.replace(cfg.train.augment, gt_aug_min_points=1, gt_aug_fade_epochs=1)
+    ds = CacheDataset(split, cfg.voxel, cfg.model.max_voxels_train, augment=aug, total_epochs=3, seed=5)
+    plain = CacheDataset(split, cfg.voxel, cfg.model.max_voxels_train)
+    a0, a0_again, a1 = ds[(0, 0)], ds[(0, 0)], ds[(0, 1)]
+    assert np.array_equal(a0.boxes, a0_again.boxes) and np.array_equal(a0.voxel_coords, a0_again.voxel_coords)
+    assert not np.array_equal(a0.boxes, a1.boxes)
+    assert ds.gt_aug_active(0) and ds.gt_aug_active(1) and not ds.gt_aug_active(2)
+    n_plain = len(plain[0].boxes)
+    assert len(a0.boxes) > n_plain  # pasted objects
+    faded = ds[(0, 2)]  # last epoch: global augmentation only
+    assert len(faded.boxes) <= n_plain + 0 and len(faded.boxes) >= n_plain - 2
