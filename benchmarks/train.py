@@ -15,7 +15,6 @@ are synchronised and AMP follows the config; the CUDA path is written but unveri
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import itertools
 import sys
 import time
