@@ -184,6 +184,9 @@ class TrainConfig:
     keep_every: int = 0
     # Evaluate on --val every N epochs (and at the end); 0 = only at the end.
     eval_every_epochs: int = 1
+    # Re-estimate BatchNorm statistics on N training batches before validating (and in
+    # best.pt); 0 = off. Short runs need it: the sparse backbone's BN momentum is 0.01.
+    precise_bn_batches: int = 0
 
 
 @dataclass(frozen=True)

@@ -41,6 +41,7 @@ def train_command(
     seed: int = typer.Option(None, "--seed", help="Override train.seed."),
     device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
     time_limit: float = typer.Option(None, "--time-limit", min=0.0, help="Stop cleanly after this many minutes (resumable)."),
+    tensorboard: bool = typer.Option(False, "--tensorboard", help="Also write TensorBoard events to RUNS/NAME/tensorboard/."),
 ) -> None:
     from conquer.train.trainer import StepInfo, TrainOptions, Trainer, replace_train
 
@@ -64,7 +65,7 @@ def train_command(
     if device not in ("auto", "cpu", "cuda"):
         raise typer.BadParameter(f"must be auto, cpu or cuda, got {device!r}", param_hint="--device")
     opts = TrainOptions(cache=cache, val=val, run_dir=run_dir, max_steps=max_steps, resume=resume, device=device,
-                        time_limit_s=None if time_limit is None else time_limit * 60)
+                        time_limit_s=None if time_limit is None else time_limit * 60, tensorboard=tensorboard)
     rank = int(os.environ.get("RANK", "0"))
     show = rank == 0 and not options.quiet and err_console.is_terminal
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn

@@ -8,6 +8,7 @@
     metrics.jsonl        one JSON object per logged step (loss parts, lr, frames/s) and
                          per validation (``"val"``: L1/L2 mAP/mAPH)
     eval/                the last validation's ``conquer eval`` output
+    tensorboard/         with ``--tensorboard``: the same scalars as TensorBoard events
 
 Resume restores model, optimiser, scheduler, AMP scaler, RNG states and the position in
 the data order (epoch, batch), so an interrupted run continues exactly where it stopped.
@@ -62,6 +63,8 @@ class TrainOptions:
     device: str = "auto"
     #: Stop cleanly (checkpoint written) after this many seconds of training.
     time_limit_s: float | None = None
+    #: Also write TensorBoard event files to ``run_dir/tensorboard/`` (needs the tensorboard package).
+    tensorboard: bool = False
 
 
 @dataclass
@@ -205,6 +208,14 @@ class Trainer:
         self.step = 0
         self.best: float | None = None
         self.val_history: list[dict] = []
+        self.tb = None
+        if opts.tensorboard and self.rank == 0:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:
+                raise ConquerError("--tensorboard needs the tensorboard package: pip install tensorboard "
+                                   "(or pip install -e '.[tensorboard]')") from None
+            self._summary_writer = SummaryWriter
         self.ddp_model = self.model
         if self.world_size > 1:
             from torch.nn.parallel import DistributedDataParallel as DDP
@@ -302,19 +313,40 @@ class Trainer:
         from conquer.eval.evaluate import EvalConfig, run_eval
         from conquer.inference import predict_split
 
+        model = self.eval_model()
         pred_path = self.run_dir / "eval" / "predictions.parquet"
-        predict_split(self.model, self.cfg, self.opts.val, pred_path, self.device, batch_size=self.cfg.train.batch_size)
+        predict_split(model, self.cfg, self.opts.val, pred_path, self.device, batch_size=self.cfg.train.batch_size)
         result = run_eval(pred_path, self.run_dir / "eval", EvalConfig(), cache=self.opts.val,
                           meta={"checkpoint_step": self.step})
         m = next(iter(result.variants.values()))
         record = {"step": self.step, **{f"{lv}/{k}": m[lv][k] for lv in ("LEVEL_1", "LEVEL_2") for k in ("mAP", "mAPH")}}
         self.val_history.append(record)
+        self._eval_model = model
         return record
+
+    def eval_model(self) -> VoxelDETR:
+        """The model to validate / keep as best.pt: with ``train.precise_bn_batches`` a copy
+        whose BatchNorm statistics are re-estimated on that many training batches (the
+        training state itself is untouched, so resumes stay exact)."""
+        n = self.cfg.train.precise_bn_batches
+        if n <= 0:
+            return self.model
+        import copy
+        import itertools
+
+        from conquer.train.precise_bn import update_bn_stats
+
+        model = copy.deepcopy(self.model)
+        # A fixed, far-away epoch index: the same batches whenever this step is validated.
+        loader = self._loader(epoch=10**6 + self.step, start=0)
+        update_bn_stats(model, itertools.islice(iter(loader), n), forward=lambda m, b: m(to_device(b, self.device)))
+        return model
 
     def run(self) -> TrainResult:
         self._prepare_run_dir()
         if self.opts.resume:
             self.restore(self.ckpt_dir / "last.pt")
+            self._truncate_metrics(self.run_dir / "metrics.jsonl")
             self.on_event(f"resumed at step {self.step} of {self.total_steps}")
         t = self.cfg.train
         metrics_file = self.run_dir / "metrics.jsonl"
@@ -337,6 +369,8 @@ class Trainer:
                     if self.rank == 0:
                         _append_jsonl(metrics_file, {"step": self.step, "epoch": epoch, "loss": float(loss), "lr": lr,
                                                      "frames_per_s": fps, **info.parts})
+                        self._tb_scalars({"loss": float(loss), "lr": lr, "frames_per_s": fps,
+                                          **{f"loss/{k}": v for k, v in info.parts.items()}})
                     window_t, window_frames = now, 0
                 if t.keep_every and self.step % t.keep_every == 0:
                     self.save(f"step_{self.step}.pt")
@@ -347,6 +381,7 @@ class Trainer:
                     epoch_done = self.step // self.spe
                     if done or (t.eval_every_epochs and end_of_epoch and epoch_done % t.eval_every_epochs == 0):
                         self._validate_and_keep_best(metrics_file)
+                        window_t, window_frames = time.perf_counter(), 0  # frames/s without validation time
                 if self.step % t.checkpoint_every == 0 or done or over_time:
                     last_ckpt = self.save("last.pt") or last_ckpt
                 self.on_step(info)
@@ -356,19 +391,41 @@ class Trainer:
                     break
                 if done:
                     break
+        if self.tb is not None:
+            self.tb.close()
         best = self.ckpt_dir / "best.pt"
         return TrainResult(self.run_dir, self.step, last_ckpt, best if best.exists() else None, self.val_history, stopped)
+
+    def _tb_scalars(self, values: dict[str, float]) -> None:
+        if not self.opts.tensorboard or self.rank != 0:
+            return
+        if self.tb is None:
+            self.tb = self._summary_writer(log_dir=str(self.run_dir / "tensorboard"), purge_step=self.step)
+        for k, v in values.items():
+            self.tb.add_scalar(k, v, self.step)
+
+    def _truncate_metrics(self, path: Path) -> None:
+        """Drop log lines written after the checkpoint we resume from (they will be redone)."""
+        if self.rank != 0 or not path.exists():
+            return
+        kept = [line for line in path.read_text().splitlines() if line.strip() and json.loads(line).get("step", 0) <= self.step]
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text("".join(line + "\n" for line in kept))
+        os.replace(tmp, path)
 
     def _validate_and_keep_best(self, metrics_file: Path) -> None:
         record = self.validate()
         if record is None:
             return
         _append_jsonl(metrics_file, {"step": self.step, "val": record})
+        self._tb_scalars({f"val/{k}": v for k, v in record.items() if k != "step" and v is not None})
         self.on_event(f"val step {self.step}: L2 mAP {record['LEVEL_2/mAP'] or 0:.4f} mAPH {record['LEVEL_2/mAPH'] or 0:.4f}")
         score = record["LEVEL_2/mAPH"]
         if score is not None and (self.best is None or score > self.best):
             self.best = score
-            self.save("best.pt")
+            state = self.state()
+            state["model"] = self._eval_model.state_dict()
+            save_checkpoint(self.ckpt_dir / "best.pt", state)
         self.model.train()
 
 

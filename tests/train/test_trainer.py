@@ -66,7 +66,7 @@ def test_resume_reaches_the_same_weights(tiny_cfg, caches, tmp_path):
         pass
 
     def stop_after_k(info):
-        if info.step == k:
+        if info.step == k + 1:  # after step k+1 was logged, but its checkpoint was not written
             raise Interrupt
 
     first = Trainer(tiny_cfg, TrainOptions(cache=caches[0], run_dir=tmp_path / "b", max_steps=2 * k), on_step=stop_after_k)
@@ -75,6 +75,8 @@ def test_resume_reaches_the_same_weights(tiny_cfg, caches, tmp_path):
     assert load_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt")["step"] == k
     resumed = Trainer(tiny_cfg, TrainOptions(cache=caches[0], run_dir=tmp_path / "b", max_steps=2 * k, resume=True))
     resumed.run()
+    logged = [json.loads(x)["step"] for x in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
+    assert logged == list(range(1, 2 * k + 1))  # no step logged twice across the interruption
     a, b = straight.model.state_dict(), resumed.model.state_dict()
     diff = max((a[n].double() - b[n].double()).abs().max().item() for n in a)
     assert diff == 0.0
@@ -152,3 +154,15 @@ def test_cli_train_predict_and_eval_checkpoint(caches, tmp_path, capsys):
     meta = json.loads((out / "score0.1+nms-ped-cyc" / "metrics.json").read_text())["meta"]
     assert meta["checkpoint"] == str(ckpt) and meta["checkpoint_step"] == 2 and meta["config_sha256"]
     assert (out / "score0.1" / "metrics.json").exists()
+
+
+def test_tensorboard_option(tiny_cfg, caches, tmp_path):
+    try:
+        import torch.utils.tensorboard  # noqa: F401
+    except ImportError:
+        with pytest.raises(ConquerError, match="pip install tensorboard"):
+            Trainer(tiny_cfg, TrainOptions(cache=caches[0], run_dir=tmp_path / "tb", max_steps=1, tensorboard=True))
+        assert not (tmp_path / "tb").exists()
+        return
+    _run(tiny_cfg, caches, tmp_path / "tb", max_steps=2, tensorboard=True)
+    assert list((tmp_path / "tb" / "tensorboard").glob("events.out.tfevents.*"))
