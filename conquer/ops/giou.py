@@ -45,7 +45,17 @@ def _giou_3d(a: torch.Tensor, b: torch.Tensor, mode: str) -> tuple[torch.Tensor,
     z_inter = (torch.minimum(za1, zb1) - torch.maximum(za0, zb0)).clamp(min=0)
     z_encl = torch.maximum(za1, zb1) - torch.minimum(za0, zb0)
     if mode == "rotated":
-        inter_bev = bev_intersection_area(a, b)
+        # Clipping is the costly part: only pairs whose BEV bounding circles touch can
+        # overlap; the others have an intersection of exactly 0.
+        reach = (torch.hypot(a[:, 3], a[:, 4]) + torch.hypot(b[:, 3], b[:, 4])) / 2
+        near = torch.hypot(a[:, 0] - b[:, 0], a[:, 1] - b[:, 1]) <= reach
+        if bool(near.all()):
+            inter_bev = bev_intersection_area(a, b)
+        else:
+            inter_bev = torch.zeros_like(a[:, 0])
+            idx = near.nonzero().squeeze(1)
+            if len(idx):
+                inter_bev = inter_bev.index_put((idx,), bev_intersection_area(a[idx], b[idx]))
         encl_bev = _enclosing_area(a, b)
     elif mode == "axis_aligned":
         ax0, ax1 = a[:, 0] - a[:, 3] / 2, a[:, 0] + a[:, 3] / 2
