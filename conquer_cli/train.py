@@ -94,6 +94,10 @@ def train_command(
         result = trainer.run()
     finally:
         bar.stop()
+        import torch.distributed as dist
+
+        if dist.is_available() and dist.is_initialized():
+            dist.destroy_process_group()
     if rank == 0:
         info(f"done: {result.steps} steps; last checkpoint {result.last_checkpoint}"
              + (f"; best {result.best_checkpoint}" if result.best_checkpoint else ""))
