@@ -91,3 +91,35 @@ def test_paper_config_forward_on_a_cropped_range():
         out = model(collate([_sample(cropped, n_vox=20000)], model.coder))
     assert out["heads"][-1]["logits"].shape == (1, 1000, 3)
     assert out["enc"]["logits"].shape[1] == 38 * 38  # 304 x 304 grid / 8
+
+
+def test_extra_query_groups_do_not_change_the_queries(tiny_cfg):
+    """Issue 6's hook: extra groups behind an attention mask leave the queries' outputs alone."""
+    torch.manual_seed(0)
+    model = VoxelDETR(tiny_cfg).eval()
+    # Non-zero box heads so that every layer's refinement depends on its input.
+    for head in model.heads:
+        torch.nn.init.normal_(head.box.layers[-1].weight, std=0.01)
+    batch = collate([_sample(tiny_cfg, seed=5)], model.coder)
+    with torch.no_grad():
+        memory, enc = model.proposals(model.bev(batch))
+        q = 30
+        ref = enc["codes"][:, :q].detach()
+        cls_part = enc["logits"][:, :q, :1].sigmoid().expand(-1, -1, 3)
+        plain = model.decode(memory, ref, cls_part)
+        g = 7
+        extra_ref = torch.rand(1, g, 8)
+        mask = torch.zeros(q + g, q + g, dtype=torch.bool)
+        mask[:q, q:] = True  # queries never see the group
+        mask[q:, :q] = True  # the group sees only itself
+        grouped = model.decode(memory, ref, cls_part, extra={"ref": extra_ref, "cls_part": torch.rand(1, g, 3),
+                                                             "attn_mask": mask})
+    assert len(grouped) == len(plain) == tiny_cfg.model.transformer.decoder_layers
+    for a, b in zip(plain, grouped):
+        assert b["logits"].shape[1] == q + g and b["embed"].shape[-1] == 3 + 8
+        for key in ("logits", "codes", "embed", "hidden"):
+            assert (a[key] - b[key][:, :q]).abs().max() <= 1e-5
+    # Without the mask the group does change the queries (the test can fail).
+    with torch.no_grad():
+        unmasked = model.decode(memory, ref, cls_part, extra={"ref": extra_ref, "cls_part": torch.rand(1, g, 3)})
+    assert (plain[-1]["logits"] - unmasked[-1]["logits"][:, :q]).abs().max() > 1e-4
