@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-import os
 from functools import partial
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 import torch
 
-from conquer.eval.evaluate import BOX_COLUMNS
+from conquer.eval.evaluate import BOX_COLUMNS, write_parquet_atomic
 
 
 def predictions_table(frame_ids: list[str], preds: list[dict[str, torch.Tensor]]) -> pa.Table:
@@ -33,10 +31,7 @@ def predictions_table(frame_ids: list[str], preds: list[dict[str, torch.Tensor]]
 def write_predictions(table: pa.Table, path: str | Path) -> Path:
     """Write a prediction table atomically (temp file + rename)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    pq.write_table(table, tmp, compression="zstd")
-    os.replace(tmp, path)
+    write_parquet_atomic(table, path)
     return path
 
 

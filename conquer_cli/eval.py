@@ -76,16 +76,10 @@ def eval_command(
     )
     meta = {}
     if checkpoint is not None:
-        from conquer.train.checkpoint import load_checkpoint
         from conquer_cli.predict import run_predict
 
-        state = load_checkpoint(checkpoint)
-        predictions = run_predict(checkpoint, cache, out / "predictions.parquet", device, 4, 300, label="predict")
-        import hashlib
-        import json as _json
-
-        meta = {"checkpoint": str(checkpoint), "checkpoint_step": state.get("step"),
-                "config_sha256": hashlib.sha256(_json.dumps(state["config"], sort_keys=True).encode()).hexdigest()[:16]}
+        predictions, model_cfg, state = run_predict(checkpoint, cache, out / "predictions.parquet", device, 4, 300)
+        meta = {"checkpoint": str(checkpoint), "checkpoint_step": state.get("step"), "config_sha256": model_cfg.digest()}
     result = run_eval(predictions, out, cfg, cache=cache, ground_truth=ground_truth, allow_extra_frames=allow_extra_frames,
                       meta=meta)
     if result.dropped_extra:

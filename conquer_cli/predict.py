@@ -6,6 +6,7 @@ from pathlib import Path
 
 import typer
 
+from conquer.config import Config
 from conquer_cli.console import info, progress
 
 HELP = """Predict every frame of a prepared split (test splits included: no labels needed).
@@ -37,18 +38,18 @@ def load_model(checkpoint: Path, device: str):
 
 
 def run_predict(checkpoint: Path, cache: Path, out: Path, device: str, batch_size: int, max_per_frame: int,
-                label: str = "predict") -> Path:
-    from conquer.data.cache import CacheSplit
+                label: str = "predict") -> tuple[Path, Config, dict]:
+    """Predict ``cache`` with ``checkpoint`` into ``out``: (path, config, checkpoint state)."""
     from conquer.inference import predict_split
 
-    model, cfg, _, dev = load_model(checkpoint, device)
-    total = len(CacheSplit(cache, expect=cfg.voxel).frame_ids)  # refuses another voxel config before any work
+    model, cfg, state, dev = load_model(checkpoint, device)
     bar = progress("frames")
     with bar:
-        task = bar.add_task(label, total=total)
+        task = bar.add_task(label, total=None)
+        # predict_split opens the split first (refusing another voxel config before any work).
         path = predict_split(model, cfg, cache, out, dev, batch_size=batch_size, max_per_frame=max_per_frame,
-                             on_progress=lambda d, t: bar.update(task, completed=d))
-    return path
+                             on_progress=lambda d, t: bar.update(task, completed=d, total=t))
+    return path, cfg, state
 
 
 def predict_command(
@@ -59,5 +60,5 @@ def predict_command(
     batch_size: int = typer.Option(4, "--batch-size", min=1),
     max_per_frame: int = typer.Option(300, "--max-per-frame", min=1, help="Best (query, class) pairs kept per frame (Voxel-DETR: 300)."),
 ) -> None:
-    path = run_predict(checkpoint, cache, out, device, batch_size, max_per_frame)
+    path, _, _ = run_predict(checkpoint, cache, out, device, batch_size, max_per_frame)
     info(f"predictions -> {path}")

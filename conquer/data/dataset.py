@@ -79,14 +79,9 @@ class CacheDataset(Dataset):
         frame = self._split().read_frame(index)
         if self.augment is not None and frame.labels is not None:
             return self._augmented(frame, index, epoch)
-        coords, feats = frame.voxel_coords, frame.voxel_features
-        if len(coords) > self.max_voxels:
-            if self.shuffle_voxels:  # as spconv's random voxel dropping in training
-                keep = np.random.default_rng((self.seed, index)).choice(len(coords), self.max_voxels, replace=False)
-                keep.sort()
-            else:
-                keep = np.arange(self.max_voxels)
-            coords, feats = coords[keep], feats[keep]
+        # Random voxel dropping in training, as spconv's; the first voxels otherwise.
+        rng = np.random.default_rng((self.seed, index)) if self.shuffle_voxels else None
+        coords, feats = self._cap_voxels(frame.voxel_coords, frame.voxel_features, rng)
         if frame.labels is None:
             boxes, labels = np.zeros((0, 7), np.float32), np.zeros(0, np.int64)
         else:
@@ -95,6 +90,16 @@ class CacheDataset(Dataset):
             boxes, labels = lab["boxes"][keep].astype(np.float32), type_to_index(lab["label"][keep])
         return Sample(frame.frame_id, coords, feats, boxes, labels)
 
+    def _cap_voxels(self, coords: np.ndarray, feats: np.ndarray,
+                    rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:
+        """At most ``max_voxels`` voxels: a random subset (in grid order) with ``rng``, else the first."""
+        if len(coords) <= self.max_voxels:
+            return coords, feats
+        if rng is None:
+            keep = np.arange(self.max_voxels)
+        else:
+            keep = np.sort(rng.choice(len(coords), self.max_voxels, replace=False))
+        return coords[keep], feats[keep]
 
     def _augmented(self, frame, index: int, epoch: int) -> Sample:
         from conquer.data.augment import global_augment
@@ -109,10 +114,7 @@ class CacheDataset(Dataset):
             num_points = np.concatenate([num_points, pasted_points])
         points, boxes = global_augment(points, boxes, self.augment, rng)
         vox = voxelize(points, self.voxel)
-        coords, feats = vox.coords, vox.features
-        if len(coords) > self.max_voxels:
-            keep = np.sort(rng.choice(len(coords), self.max_voxels, replace=False))
-            coords, feats = coords[keep], feats[keep]
+        coords, feats = self._cap_voxels(vox.coords, vox.features, rng)
         keep = select_targets(boxes, types, num_points, self.voxel)
         return Sample(frame.frame_id, coords, feats, boxes[keep].astype(np.float32), type_to_index(types[keep]))
 

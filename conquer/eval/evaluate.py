@@ -239,10 +239,11 @@ def write_ground_truth(table: pa.Table, frame_ids: list[str], path: str | Path) 
     """Write a GT table with the frame list in its metadata (frames without objects included)."""
     meta = dict(table.schema.metadata or {})
     meta[FRAME_IDS_META] = json.dumps(list(frame_ids)).encode()
-    _write_parquet(table.replace_schema_metadata(meta), Path(path))
+    write_parquet_atomic(table.replace_schema_metadata(meta), Path(path))
 
 
-def _write_parquet(table: pa.Table, path: Path) -> None:
+def write_parquet_atomic(table: pa.Table, path: Path) -> None:
+    """Write a parquet table atomically (temp file + rename), creating the folder."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
     pq.write_table(table, tmp, compression="zstd")
@@ -526,7 +527,7 @@ def run_eval(
         tmp = folder / ".metrics.json.tmp"
         tmp.write_text(json.dumps(metrics, indent=2) + "\n")
         os.replace(tmp, folder / "metrics.json")
-        _write_parquet(pr, folder / "pr.parquet")
-        _write_parquet(selected, folder / "predictions.parquet")
+        write_parquet_atomic(pr, folder / "pr.parquet")
+        write_parquet_atomic(selected, folder / "predictions.parquet")
         result.variants[v.variant_name()] = metrics
     return result

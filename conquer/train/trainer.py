@@ -29,6 +29,7 @@ import random
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -162,11 +163,11 @@ def _append_jsonl(path: Path, record: dict) -> None:
         f.write(json.dumps(record) + "\n")
 
 
-def _check_finite(loss: torch.Tensor, parts: dict[str, torch.Tensor], step: int, last_good: Path | None) -> None:
+def _check_finite(loss: torch.Tensor, parts: dict[str, torch.Tensor], step: int, last_good: Path) -> None:
     if torch.isfinite(loss):
         return
     bad = [k for k, v in parts.items() if not torch.isfinite(v)]
-    keep = f"; the last good checkpoint is {last_good}" if last_good else "; no checkpoint was written yet"
+    keep = f"; the last good checkpoint is {last_good}" if last_good.exists() else "; no checkpoint was written yet"
     part = f" in {', '.join(bad)}" if bad else ""
     raise TrainingError(f"non-finite loss ({loss.item()}) at step {step}{part}: training stopped{keep}")
 
@@ -284,7 +285,7 @@ class Trainer:
         t = self.cfg.train
         sampler = EpochBatchSampler(len(self.dataset), t.batch_size, t.seed, epoch, start, self.rank, self.world_size)
         return DataLoader(self.dataset, batch_sampler=sampler, num_workers=t.workers,
-                          collate_fn=_Collate(self.model.coder), pin_memory=self.device.type == "cuda")
+                          collate_fn=partial(collate, coder=self.model.coder), pin_memory=self.device.type == "cuda")
 
     def train_step(self, batch: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """One optimiser step on one (local) batch; returns the loss and its parts."""
@@ -294,7 +295,7 @@ class Trainer:
         with torch.autocast(device_type=self.device.type, dtype=torch.float16, enabled=self.use_amp):
             outputs = self.ddp_model(batch)
         loss, parts, _ = self.criterion(_float32(outputs), batch["targets"], num_boxes)
-        _check_finite(loss, parts, self.step + 1, self.ckpt_dir / "last.pt" if (self.ckpt_dir / "last.pt").exists() else None)
+        _check_finite(loss, parts, self.step + 1, self.ckpt_dir / "last.pt")
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()
         if t.optim.grad_clip > 0:
@@ -306,14 +307,11 @@ class Trainer:
         self.step += 1
         return loss.detach(), parts
 
-    def validate(self) -> dict | None:
-        """Predict on --val and evaluate (rank 0); returns L1/L2 mAP/mAPH."""
-        if self.opts.val is None or self.rank != 0:
-            return None
+    def validate(self, model: VoxelDETR) -> dict:
+        """Predict on --val with ``model`` and evaluate; returns L1/L2 mAP/mAPH."""
         from conquer.eval.evaluate import EvalConfig, run_eval
         from conquer.inference import predict_split
 
-        model = self.eval_model()
         pred_path = self.run_dir / "eval" / "predictions.parquet"
         predict_split(model, self.cfg, self.opts.val, pred_path, self.device, batch_size=self.cfg.train.batch_size)
         result = run_eval(pred_path, self.run_dir / "eval", EvalConfig(), cache=self.opts.val,
@@ -321,7 +319,6 @@ class Trainer:
         m = next(iter(result.variants.values()))
         record = {"step": self.step, **{f"{lv}/{k}": m[lv][k] for lv in ("LEVEL_1", "LEVEL_2") for k in ("mAP", "mAPH")}}
         self.val_history.append(record)
-        self._eval_model = model
         return record
 
     def eval_model(self) -> VoxelDETR:
@@ -414,9 +411,10 @@ class Trainer:
         os.replace(tmp, path)
 
     def _validate_and_keep_best(self, metrics_file: Path) -> None:
-        record = self.validate()
-        if record is None:
+        if self.opts.val is None or self.rank != 0:
             return
+        model = self.eval_model()
+        record = self.validate(model)
         _append_jsonl(metrics_file, {"step": self.step, "val": record})
         self._tb_scalars({f"val/{k}": v for k, v in record.items() if k != "step" and v is not None})
         self.on_event(f"val step {self.step}: L2 mAP {record['LEVEL_2/mAP'] or 0:.4f} mAPH {record['LEVEL_2/mAPH'] or 0:.4f}")
@@ -424,19 +422,9 @@ class Trainer:
         if score is not None and (self.best is None or score > self.best):
             self.best = score
             state = self.state()
-            state["model"] = self._eval_model.state_dict()
+            state["model"] = model.state_dict()
             save_checkpoint(self.ckpt_dir / "best.pt", state)
         self.model.train()
-
-
-class _Collate:
-    """Picklable collate for loader workers."""
-
-    def __init__(self, coder):
-        self.coder = coder
-
-    def __call__(self, samples):
-        return collate(samples, self.coder)
 
 
 def _float32(outputs: dict) -> dict:
@@ -450,11 +438,6 @@ def _float32(outputs: dict) -> dict:
             return [conv(v) for v in x]
         return x
     return conv(outputs)
-
-
-def train(cfg: Config, opts: TrainOptions, **callbacks) -> TrainResult:
-    """Build a :class:`Trainer` and run it."""
-    return Trainer(cfg, opts, **callbacks).run()
 
 
 def replace_train(cfg: Config, **changes) -> Config:

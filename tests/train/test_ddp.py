@@ -6,29 +6,19 @@ import os
 import socket
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
 from conquer.config import load_config
-from conquer.data.dataset import Sample, collate
+from conquer.data.dataset import collate
 from conquer.losses.detection import DetectionCriterion
 from conquer.models.voxel_detr import VoxelDETR
 from conquer.train.trainer import global_num_boxes
+from tests.models.test_voxel_detr import _sample
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def _sample(cfg, seed: int, n_gt: int) -> Sample:
-    rng = np.random.default_rng(seed)
-    nx, ny, nz = cfg.voxel.grid_size
-    coords = np.unique(np.stack([rng.integers(0, nz, 3000), rng.integers(0, ny, 3000), rng.integers(0, nx, 3000)], 1), axis=0)
-    feats = rng.normal(size=(len(coords), 5)).astype(np.float32)
-    boxes = np.concatenate([rng.uniform(-20, 20, (n_gt, 2)), np.full((n_gt, 1), 0.9), rng.uniform(0.8, 4.5, (n_gt, 3)),
-                            rng.uniform(-3, 3, (n_gt, 1))], 1).astype(np.float32)
-    return Sample(f"s/{seed}", coords.astype(np.int32), feats, boxes, rng.integers(0, 3, n_gt))
 
 
 def _model(cfg) -> VoxelDETR:
@@ -59,7 +49,7 @@ def _worker(rank: int, world: int, port: int, out: str) -> None:
         cfg = load_config(REPO / "configs" / "voxel_detr_tiny.toml")
         model = _model(cfg)
         ddp = torch.nn.parallel.DistributedDataParallel(model)
-        batch = collate([_sample(cfg, *SAMPLES[rank])], model.coder)
+        batch = collate([_sample(cfg, seed=SAMPLES[rank][0], n_gt=SAMPLES[rank][1])], model.coder)
         num_boxes = global_num_boxes(len(batch["targets"][0]["labels"]), torch.device("cpu"))
         crit = DetectionCriterion(3, cfg.model.loss, model.coder)
         loss = crit(ddp(batch), batch["targets"], num_boxes)[0]
@@ -84,7 +74,7 @@ def test_two_processes_match_one_process_on_the_combined_batch(tmp_path):
     torch.set_num_threads(1)
     cfg = load_config(REPO / "configs" / "voxel_detr_tiny.toml")
     model = _model(cfg)
-    batch = collate([_sample(cfg, *s) for s in SAMPLES], model.coder)
+    batch = collate([_sample(cfg, seed=seed, n_gt=n) for seed, n in SAMPLES], model.coder)
     loss = _loss(model, batch, sum(n for _, n in SAMPLES))
     loss.backward()
     ref = {n: p.grad for n, p in model.named_parameters() if p.grad is not None}
