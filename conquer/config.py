@@ -109,8 +109,54 @@ class LossConfig:
     # Sizes in the box regression: "code" (fractions of the range, as the released code)
     # or "log" (log sizes: scale-free, so small objects' size errors count; ours).
     size_regression: Literal["code", "log"] = "code"
+    # Centres in the box regression: "code" (fractions of the range, as the released code)
+    # or "metric" (metres; ours).
+    centre_regression: Literal["code", "metric"] = "code"
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
+
+
+@dataclass(frozen=True)
+class ContrastConfig:
+    """Query Contrast (ConQueR): noised GT groups through an EMA decoder, InfoNCE on query
+    embeddings, auxiliary denoising. Off = Voxel-DETR. Paper-vs-code choices are named
+    in the comments; the default follows the paper where it is explicit."""
+
+    enabled: bool = False
+    groups: int = 3  # paper: T = 3 noised copies of every GT
+    include_original_gts: bool = False  # paper: adding the original GTs to the contrast hurts
+    # Box noise. "dn_detr" (paper, DN-DETR): centre shifted by up to scale/2 x size, size
+    # scaled by 1 +/- scale; "corners" (code): the box corners moved by +/- scale x size/2.
+    box_noise: Literal["dn_detr", "corners"] = "dn_detr"
+    box_noise_scale: float = 0.4  # paper and code
+    heading_noise_turns: float = 0.04  # code: heading +/- 0.04 turn (paper silent)
+    label_flip_prob: float = 0.5  # paper "label noise ratio 0.5" (DN-DETR); code: 0.25
+    ema_momentum: float = 0.999  # paper; 0 = the online decoder itself
+    tau: float = 0.7  # paper
+    weight: float = 0.2  # code (paper silent)
+    positives: Literal["each_layer", "last_layer"] = "each_layer"  # paper | code
+    negatives: Literal["all", "unmatched"] = "all"  # paper | code
+    group_reduction: Literal["sum", "mean"] = "sum"  # paper (equation) | code
+    similarity: Literal["cos", "giou", "kd_mse"] = "cos"  # paper default; the others its ablation
+    projection: Literal["none", "query", "both"] = "query"  # paper: projector g on queries only
+    contrast_layer: Literal["last_ffn", "last_decoder", "second_last_ffn"] = "last_ffn"  # paper
+    embed_dim: int = 0  # width of h and g; 0 = d_model (ours: paper and code silent on our reading)
+    # Components (the paper's ablation): the contrast itself, its multiple noised positives
+    # (off = the original GTs are the only positives), the auxiliary denoising loss.
+    contrast: bool = True
+    multi_positive: bool = True
+    denoising: bool = True
+    denoising_weight: float = 1.0  # DN-DETR: the same weights as the detection loss
+
+    def validate(self) -> None:
+        if not 1 <= self.groups <= 16:
+            raise ConfigError(f"model.contrast.groups: must be in 1..16, got {self.groups}")
+        if not 0.0 <= self.ema_momentum < 1.0:
+            raise ConfigError(f"model.contrast.ema_momentum: must be in [0, 1), got {self.ema_momentum}")
+        if self.tau <= 0:
+            raise ConfigError(f"model.contrast.tau: must be positive, got {self.tau}")
+        if not 0.0 <= self.label_flip_prob <= 1.0:
+            raise ConfigError(f"model.contrast.label_flip_prob: must be in [0, 1], got {self.label_flip_prob}")
 
 
 @dataclass(frozen=True)
@@ -121,6 +167,7 @@ class ModelConfig:
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     transformer: TransformerConfig = field(default_factory=TransformerConfig)
     loss: LossConfig = field(default_factory=LossConfig)
+    contrast: ContrastConfig = field(default_factory=ContrastConfig)
     # Code: at most 120k voxels per training frame, 150k at evaluation.
     max_voxels_train: int = 120_000
     max_voxels_eval: int = 150_000
@@ -321,9 +368,8 @@ def _check(cfg: Config) -> None:
         raise ConfigError(f"prepare.gt_database_classes: unknown class {bad[0]!r} (known: {', '.join(CLASS_NAMES)})")
 
 
-def load_config(path: str | Path) -> Config:
-    """Load a TOML config file, with one clear error for a missing, malformed or invalid file."""
-    path = Path(path)
+def _read_toml(path: Path, chain: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """A config file as a dict, with its ``base = "other.toml"`` (relative to it) merged underneath."""
     try:
         text = path.read_text()
     except FileNotFoundError:
@@ -334,8 +380,58 @@ def load_config(path: str | Path) -> Config:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    base = data.pop("base", None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise ConfigError(f"{path}: base: expected a file name, got {base!r}")
+    base_path = (path.parent / base).resolve()
+    if base_path in chain or base_path == path.resolve():
+        raise ConfigError(f"{path}: base files form a cycle through {base_path.name}")
+    return merge_dicts(_read_toml(base_path, chain + (path.resolve(),)), data)
+
+
+def merge_dicts(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    """``top`` over ``base``, tables merged key by key (a value in ``top`` wins)."""
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = merge_dicts(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def apply_overrides(data: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """Dotted-key overrides (``{"model.contrast.tau": 0.5}``) applied to a config dict."""
+    out = data
+    for key, value in overrides.items():
+        parts = key.split(".")
+        if not all(parts):
+            raise ConfigError(f"bad override key {key!r}")
+        nested: Any = value
+        for part in reversed(parts):
+            nested = {part: nested}
+        out = merge_dicts(out, nested)
+    return out
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``"model.contrast.tau=0.5"`` -> ``("model.contrast.tau", 0.5)``; the value is read as TOML."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError(f"--set expects KEY=VALUE, got {text!r}")
     try:
-        return config_from_dict(data)
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()  # a bare word: a string
+    return key.strip(), value
+
+
+def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> Config:
+    """Load a TOML config file (its ``base`` file underneath, ``overrides`` on top), with
+    one clear error for a missing, malformed or invalid file."""
+    path = Path(path)
+    data = _read_toml(path)
+    try:
+        return config_from_dict(apply_overrides(data, overrides or {}))
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
 

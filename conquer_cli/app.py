@@ -10,7 +10,7 @@ import typer
 from conquer.errors import ConquerError
 from conquer_cli import eval as eval_cmd
 from conquer_cli import export as export_cmd
-from conquer_cli import predict, prepare, synth
+from conquer_cli import pipeline_cmd, predict, prepare, report, synth
 from conquer_cli import train as train_cmd
 from conquer_cli.console import err_console, options
 
@@ -49,6 +49,15 @@ app.command("predict", help=predict.HELP, short_help="A checkpoint's predictions
 app.command(
     "eval", help=eval_cmd.HELP, short_help="WOD-exact AP/APH (L1/L2) with and without NMS, sparsity, false positives."
 )(eval_cmd.eval_command)
+app.command("report", help=report.HELP, short_help="The paper's tables and plots from eval results.")(
+    report.report_command
+)
+app.command("show", help=report.SHOW_HELP, short_help="Bird's-eye view of one frame with GT and predictions.")(
+    report.show_command
+)
+app.command("run", help=pipeline_cmd.HELP, short_help="Run a pipeline (pipelines/*.toml): stages in order, unchanged ones skipped.")(
+    pipeline_cmd.run_command
+)
 app.command(
     "export", help=export_cmd.HELP, short_help="Predictions parquet -> WOD submission file (metrics_pb2.Objects .bin)."
 )(export_cmd.export_command)

@@ -79,7 +79,9 @@ def eval_command(
         from conquer_cli.predict import run_predict
 
         predictions, model_cfg, state = run_predict(checkpoint, cache, out / "predictions.parquet", device, 4, 300)
-        meta = {"checkpoint": str(checkpoint), "checkpoint_step": state.get("step"), "config_sha256": model_cfg.digest()}
+        # The whole config travels with the metrics: `conquer report` names runs by how they differ.
+        meta = {"checkpoint": str(checkpoint), "checkpoint_step": state.get("step"), "config_sha256": model_cfg.digest(),
+                "config_name": model_cfg.name, "config": model_cfg.to_dict()}
     result = run_eval(predictions, out, cfg, cache=cache, ground_truth=ground_truth, allow_extra_frames=allow_extra_frames,
                       meta=meta)
     if result.dropped_extra:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from conquer.config import load_config
+from conquer.config import load_config, parse_override
 from conquer.errors import ConquerError
 from conquer_cli.console import err_console, info, options
 
@@ -18,6 +18,8 @@ Writes runs/NAME/: config.toml (the resolved config), checkpoints/ (last.pt, ste
 Examples:
 
 conquer train --config configs/voxel_detr_tiny.toml --cache data/demo/cache/train --val data/demo/cache/val --name tiny
+
+conquer train --config configs/conquer_tiny.toml --cache data/demo/cache/train --name qc-tau05 --set model.contrast.tau=0.5
 
 conquer train --name tiny --resume
 
@@ -42,6 +44,7 @@ def train_command(
     device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
     time_limit: float = typer.Option(None, "--time-limit", min=0.0, help="Stop cleanly after this many minutes (resumable)."),
     tensorboard: bool = typer.Option(False, "--tensorboard", help="Also write TensorBoard events to RUNS/NAME/tensorboard/."),
+    set_: list[str] = typer.Option([], "--set", help="Override any config value, e.g. --set model.contrast.tau=0.5 (repeatable)."),
 ) -> None:
     from conquer.train.trainer import StepInfo, TrainOptions, Trainer, replace_train
 
@@ -58,7 +61,7 @@ def train_command(
             raise typer.BadParameter("required (or --resume)", param_hint="--config")
         if cache is None:
             raise typer.BadParameter("required", param_hint="--cache")
-        cfg = load_config(config)
+        cfg = load_config(config, dict(parse_override(x) for x in set_))
         overrides = {k: v for k, v in {"epochs": epochs, "batch_size": batch_size, "workers": workers,
                                         "seed": seed}.items() if v is not None}
         cfg = replace_train(cfg, **overrides)

@@ -62,3 +62,27 @@ def test_fingerprint_tracks_voxel_fields():
     c = config_from_dict({"name": "other", "prepare": {"gt_database_min_points": 10}})
     assert a.voxel.fingerprint() != b.voxel.fingerprint()
     assert a.voxel.fingerprint() == c.voxel.fingerprint()
+
+
+def test_base_file_and_overrides(tmp_path):
+    from conquer.config import parse_override
+
+    (tmp_path / "a.toml").write_text('name = "a"\n[model.transformer]\nd_model = 32\nnum_heads = 4\n'
+                                     '[model.backbone]\nfpn_channels = 32\n')
+    (tmp_path / "b.toml").write_text('base = "a.toml"\nname = "b"\n[model.transformer]\nnum_heads = 2\n')
+    cfg = load_config(tmp_path / "b.toml")
+    assert (cfg.name, cfg.model.transformer.d_model, cfg.model.transformer.num_heads) == ("b", 32, 2)
+    cfg = load_config(tmp_path / "b.toml", dict([parse_override("model.contrast.tau=0.5"),
+                                                 parse_override("model.contrast.similarity=giou")]))
+    assert cfg.model.contrast.tau == 0.5 and cfg.model.contrast.similarity == "giou"
+    with pytest.raises(ConfigError, match="unknown config key model.contrast.taux"):
+        load_config(tmp_path / "b.toml", {"model.contrast.taux": 1.0})
+    with pytest.raises(ConfigError, match="KEY=VALUE"):
+        parse_override("model.contrast.tau")
+    (tmp_path / "c.toml").write_text('base = "d.toml"\n')
+    (tmp_path / "d.toml").write_text('base = "c.toml"\n')
+    with pytest.raises(ConfigError, match="cycle"):
+        load_config(tmp_path / "c.toml")
+    (tmp_path / "e.toml").write_text('base = "missing.toml"\n')
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(tmp_path / "e.toml")

@@ -36,8 +36,9 @@ class DetectionCriterion:
         self.matcher = HungarianMatcher(weights, coder)
 
     def head_loss(self, logits: torch.Tensor, codes: torch.Tensor, targets: list[dict], num_boxes: float,
-                  indices=None) -> tuple[dict[str, torch.Tensor], list]:
-        """Losses of one head: ``logits`` [B, Q, K], ``codes`` [B, Q, 8]."""
+                  indices=None, valid: torch.Tensor | None = None) -> tuple[dict[str, torch.Tensor], list]:
+        """Losses of one head: ``logits`` [B, Q, K], ``codes`` [B, Q, 8]; ``indices`` skips the
+        matching, ``valid`` [B, Q] leaves the other rows out of the class loss (padding)."""
         if indices is None:
             indices = self.matcher(logits, codes, targets)
         b_idx = torch.cat([torch.full_like(q, b) for b, (q, _) in enumerate(indices)])
@@ -45,10 +46,13 @@ class DetectionCriterion:
         onehot = torch.zeros_like(logits)
         labels = torch.cat([t["labels"][g] for t, (_, g) in zip(targets, indices)]).to(logits.device)
         onehot[b_idx, q_idx, labels] = 1.0
-        loss_cls = sigmoid_focal_loss(logits, onehot, self.w.focal_alpha, self.w.focal_gamma).sum() / num_boxes
+        focal = sigmoid_focal_loss(logits, onehot, self.w.focal_alpha, self.w.focal_gamma)
+        if valid is not None:
+            focal = focal * valid[..., None].to(focal)
+        loss_cls = focal.sum() / num_boxes
         src = codes[b_idx, q_idx]
         tgt = torch.cat([t["codes"][g] for t, (_, g) in zip(targets, indices)]).to(src)
-        src_v, tgt_v = regression_vector(src, self.w), regression_vector(tgt, self.w)
+        src_v, tgt_v = regression_vector(src, self.w, self.coder), regression_vector(tgt, self.w, self.coder)
         if self.w.box_loss == "smooth_l1":
             box = F.smooth_l1_loss(src_v, tgt_v, reduction="sum", beta=self.w.smooth_l1_beta)
         else:

@@ -28,16 +28,23 @@ def box_cost_dims(giou_mode: str) -> slice:
     return slice(0, 6) if giou_mode == "axis_aligned" else slice(0, 8)
 
 
-def regression_vector(codes: torch.Tensor, cfg: LossConfig) -> torch.Tensor:
+def regression_vector(codes: torch.Tensor, cfg: LossConfig, coder: BoxCoder | None = None) -> torch.Tensor:
     """The values the box L1 / smooth L1 compares: the codes' centre, size and (sin, cos)
-    (heading dims only without the separate heading term), sizes as codes or as logs.
+    (heading dims only without the separate heading term), sizes as codes or as logs,
+    centres as codes or in metres.
 
     ``size_regression = "log"`` compares ``log`` sizes: a size code is a fraction of the
     range extent (an 0.7 m pedestrian is 0.009 of an 80 m range), so an L1 on codes barely
     sees size errors of small objects, and boxes drift large; in log space a 10 % size
-    error costs the same for every object.
+    error costs the same for every object. ``centre_regression = "metric"`` compares
+    centres in metres for the same reason (a 1 m miss is 0.0125 of an 80 m range: inside
+    the smooth L1's quadratic zone, where its gradient all but vanishes).
     """
     v = codes[..., box_cost_dims(cfg.giou_mode)]
+    if cfg.centre_regression == "metric":
+        if coder is None:
+            raise ValueError("centre_regression = 'metric' needs the box coder (the range extent)")
+        v = torch.cat([v[..., :3] * coder.extent.to(v), v[..., 3:]], dim=-1)
     if cfg.size_regression == "log":
         v = torch.cat([v[..., :3], v[..., 3:6].clamp(min=MIN_SIZE).log(), v[..., 6:]], dim=-1)
     return v
@@ -57,7 +64,8 @@ class HungarianMatcher:
         c = self.costs
         labels, t_codes, t_boxes = target["labels"], target["codes"], target["boxes"]
         cost = c.cls_weight * focal_class_cost(logits, labels, c.focal_alpha, c.focal_gamma)
-        cost = cost + c.bbox_weight * torch.cdist(regression_vector(codes, c), regression_vector(t_codes.to(codes), c), p=1)
+        cost = cost + c.bbox_weight * torch.cdist(regression_vector(codes, c, self.coder),
+                                                  regression_vector(t_codes.to(codes), c, self.coder), p=1)
         if c.heading_weight:
             cost = cost + c.heading_weight * torch.cdist(codes[:, 6:8], t_codes[:, 6:8].to(codes), p=1)
         giou = pairwise_giou_3d(self.coder.decode(codes.double()), t_boxes.double(), c.giou_mode)

@@ -27,11 +27,13 @@ class MLP(nn.Module):
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
 
     def forward(self, x: Tensor) -> Tensor:
-        for i, layer in enumerate(self.layers):
-            x = layer(x)
-            if i < len(self.layers) - 1:
-                x = F.relu(x)
-        return x
+        return self.forward_with_hidden(x)[1]
+
+    def forward_with_hidden(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """(the input of the last layer, the output)."""
+        for layer in self.layers[:-1]:
+            x = F.relu(layer(x))
+        return x, self.layers[-1](x)
 
 
 def sine_embedding(xy: Tensor, channels: int, temperature: float = 10000.0) -> Tensor:

@@ -23,6 +23,7 @@ from torch import Tensor, nn
 from conquer.classes import CLASS_TYPES
 from conquer.config import Config
 from conquer.models.bev_fpn import BEVFPN
+from conquer.models.query_contrast import QueryContrast, make_groups
 from conquer.models.sparse_resnet import SparseResNet3d
 from conquer.models.transformer import MLP, DecoderLayer, Encoder
 from conquer.ops.box_coder import CODE_SIZE, BoxCoder, inverse_sigmoid
@@ -54,10 +55,13 @@ class PredictionHead(nn.Module):
         nn.init.zeros_(self.box.layers[-1].bias)
 
     def forward(self, hidden: Tensor, ref: Tensor) -> dict[str, Tensor]:
-        logits = self.cls(hidden)
-        delta = self.box(hidden)
+        """``embed``: the heads' last-layer outputs (logits, box deltas); ``penult``: their
+        second-to-last layers' activations (Query Contrast's layer choices)."""
+        cls_hidden, logits = self.cls.forward_with_hidden(hidden)
+        box_hidden, delta = self.box.forward_with_hidden(hidden)
         codes = _refine(ref, delta)
-        return {"logits": logits, "codes": codes, "embed": torch.cat([logits, delta], dim=-1)}
+        return {"logits": logits, "codes": codes, "embed": torch.cat([logits, delta], dim=-1),
+                "penult": torch.cat([cls_hidden, box_hidden], dim=-1)}
 
 
 class VoxelDETR(nn.Module):
@@ -91,6 +95,8 @@ class VoxelDETR(nn.Module):
             MLP(m.num_classes + CODE_SIZE, t.d_model, t.d_model, 3) for _ in range(t.decoder_layers)
         )
         self.heads = nn.ModuleList(PredictionHead(t.d_model, m.num_classes) for _ in range(t.decoder_layers))
+        # ConQueR = Voxel-DETR + this (built last: its EMA decoder copies the layers above).
+        self.contrast = QueryContrast(self, m.contrast, t.d_model, m.num_classes) if m.contrast.enabled else None
         self.num_queries = t.num_queries
         self.proposal_cells = t.proposal_size_cells
         z0, z1 = v.point_cloud_range[2], v.point_cloud_range[5]
@@ -128,6 +134,8 @@ class VoxelDETR(nn.Module):
         cls_part: Tensor,
         tgt: Tensor | None = None,
         extra: dict | None = None,
+        stack: nn.Module | None = None,
+        mask: Tensor | None = None,
     ) -> list[dict[str, Tensor]]:
         """Run the decoder layers with iterative refinement.
 
@@ -139,6 +147,9 @@ class VoxelDETR(nn.Module):
             extra: optional extra query groups appended after the queries, with keys
                 ``ref`` [B, G, 8], ``cls_part`` [B, G, K], optional ``tgt``, and
                 ``attn_mask`` [Q+G, Q+G] bool (True = may not attend).
+            stack: the module whose ``decoder_layers``, ``query_pos`` and ``heads`` run
+                (default: this model's; Query Contrast passes its EMA copy).
+            mask: [Q, Q] self-attention mask without ``extra`` (True = may not attend).
 
         Returns:
             one dict per layer: ``logits`` [B, Q(+G), K], ``codes`` [B, Q(+G), 8],
@@ -148,15 +159,15 @@ class VoxelDETR(nn.Module):
         c = memory.shape[1]
         if tgt is None:
             tgt = ref.new_zeros(b, q, c)
-        mask = None
         if extra is not None:
             g = extra["ref"].shape[1]
             ref = torch.cat([ref, extra["ref"]], dim=1)
             cls_part = torch.cat([cls_part, extra["cls_part"]], dim=1)
             tgt = torch.cat([tgt, extra.get("tgt", ref.new_zeros(b, g, c))], dim=1)
             mask = extra.get("attn_mask")
+        stack = self if stack is None else stack
         outs = []
-        for layer, box_mlp, head in zip(self.decoder_layers, self.query_pos, self.heads):
+        for layer, box_mlp, head in zip(stack.decoder_layers, stack.query_pos, stack.heads):
             # The paper: the previous boxes (class part + box) through a 3-layer MLP, added
             # to the query features before each layer (the content starts at zero).
             tgt = tgt + box_mlp(torch.cat([cls_part, ref], dim=-1))
@@ -177,8 +188,18 @@ class VoxelDETR(nn.Module):
         ref = torch.gather(enc["codes"], 1, top[..., None].expand(-1, -1, CODE_SIZE)).detach()
         score = torch.gather(enc["logits"][..., 0], 1, top).sigmoid().detach()
         cls_part = score[..., None].expand(-1, -1, self.num_classes)
-        heads = self.decode(memory, ref, cls_part)
-        return {"enc": enc, "heads": heads, "query_index": top}
+        groups = None
+        if self.contrast is not None and self.training and batch.get("targets") is not None:
+            groups = make_groups(batch["targets"], self.contrast.cfg, self.coder, self.num_classes, memory.dtype)
+        if groups is None:
+            return {"enc": enc, "heads": self.decode(memory, ref, cls_part), "query_index": top}
+        heads, group_out = self.contrast(self, memory, ref, cls_part, groups)
+        return {"enc": enc, "heads": heads, "query_index": top, "groups": group_out}
+
+    def update_ema(self) -> None:
+        """After each optimiser step: move the EMA decoder towards the online one (ConQueR)."""
+        if self.contrast is not None:
+            self.contrast.ema.update(self, self.contrast.cfg.ema_momentum)
 
     @torch.no_grad()
     def predict(self, batch: dict, max_detections: int | None = None) -> list[dict[str, Tensor]]:

@@ -41,7 +41,7 @@ from torch.utils.data import DataLoader
 from conquer.config import Config, config_to_toml
 from conquer.data.dataset import CacheDataset, collate
 from conquer.errors import ConquerError
-from conquer.losses.detection import DetectionCriterion
+from conquer.losses.contrast import build_criterion
 from conquer.models.voxel_detr import VoxelDETR
 from conquer.train.checkpoint import load_checkpoint, save_checkpoint
 from conquer.train.optim import build_optimizer, build_scheduler
@@ -201,7 +201,7 @@ class Trainer:
         self.dataset.total_epochs = self.planned_epochs  # GT-Aug fade: the last epoch(s) of this run
         seed_everything(t.seed)
         self.model = VoxelDETR(cfg).to(self.device)
-        self.criterion = DetectionCriterion(self.model.num_classes, cfg.model.loss, self.model.coder)
+        self.criterion = build_criterion(self.model.num_classes, cfg.model.loss, self.model.coder, cfg.model.contrast)
         self.optimizer = build_optimizer(self.model, t.optim)
         self.scheduler = build_scheduler(self.optimizer, t.optim, self.total_steps)
         self.use_amp = t.amp and self.device.type == "cuda"
@@ -303,6 +303,7 @@ class Trainer:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.optim.grad_clip)
         self.scaler.step(self.optimizer)
         self.scaler.update()
+        self.model.update_ema()  # ConQueR's EMA decoder follows the step (no-op for Voxel-DETR)
         self.scheduler.step()
         self.step += 1
         return loss.detach(), parts

@@ -57,7 +57,12 @@ def test_run_folder_contents(tiny_cfg, caches, tmp_path):
         _run(tiny_cfg, caches, run, max_steps=3)
 
 
-def test_resume_reaches_the_same_weights(tiny_cfg, caches, tmp_path):
+@pytest.mark.parametrize("config", ["voxel_detr_tiny", "conquer_tiny"])
+def test_resume_reaches_the_same_weights(config, tiny_cfg, caches, tmp_path):
+    # ConQueR adds the EMA decoder (in the model's state) and the noise of its GT groups
+    # (torch's RNG, in the checkpoint) to what a resume must restore.
+    tiny_cfg = replace_train(load_config(REPO / "configs" / f"{config}.toml"), **{
+        f.name: getattr(tiny_cfg.train, f.name) for f in dataclasses.fields(tiny_cfg.train)})
     k = 4  # checkpoint_every = 2 and 9 frames / batch 2 = 4 steps per epoch: crosses an epoch
     straight = Trainer(tiny_cfg, TrainOptions(cache=caches[0], run_dir=tmp_path / "a", max_steps=2 * k))
     straight.run()
@@ -80,6 +85,9 @@ def test_resume_reaches_the_same_weights(tiny_cfg, caches, tmp_path):
     a, b = straight.model.state_dict(), resumed.model.state_dict()
     diff = max((a[n].double() - b[n].double()).abs().max().item() for n in a)
     assert diff == 0.0
+    if config == "conquer_tiny":  # the EMA decoder is in the compared state, and it moved
+        ema = [n for n in a if n.startswith("contrast.ema.")]
+        assert ema and any((a[n] != a[n.replace("contrast.ema.", "")]).any() for n in ema)
     # ... and the optimiser state and schedule too.
     assert straight.scheduler.state_dict()["last_epoch"] == resumed.scheduler.state_dict()["last_epoch"] == 2 * k
     with pytest.raises(TrainingError, match="planned 8 steps"):

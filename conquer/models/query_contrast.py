@@ -1,0 +1,240 @@
+"""Query Contrast (ConQueR): noised GT groups, the EMA decoder, the embedding MLPs.
+
+During training, every GT of a scene gets ``T`` noised copies (DN-DETR style). The copies
+go through
+
+* the **online** decoder, concatenated after the queries behind an attention mask
+  (queries never see the groups, each group sees only itself): their outputs feed the
+  auxiliary denoising loss (recover each GT from its copies);
+* the **EMA** copy of every decoder layer and prediction head (no gradients, reading
+  the online encoder memory): their embeddings are the contrast's GT side.
+
+Embeddings (per decoder layer): a prediction head's output (``last_ffn``: class logits +
+box deltas; or the decoder layer's output, or the heads' second-to-last layer) -> the
+shared MLP ``h`` (GTs and queries alike) -> the projector ``g`` (queries only, or both,
+or neither). The InfoNCE loss on them is in :mod:`conquer.losses.contrast`.
+
+Inference is Voxel-DETR's: no groups, no EMA decoder.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from conquer.config import ContrastConfig
+from conquer.models.transformer import MLP
+from conquer.ops.box_coder import MIN_SIZE, BoxCoder
+
+
+@dataclass
+class GTGroups:
+    """GT groups of one batch, ``n`` groups of ``M`` slots (``M`` = most GTs in a sample).
+
+    Slot ``(b, j, m)`` is group ``j``'s copy of GT ``m`` of sample ``b``; slots with
+    ``m >= len(targets[b])`` are padding (``valid`` False).
+    """
+
+    codes: Tensor  # [B, n, M, 8] (noised) box codes: the groups' reference boxes
+    cls_part: Tensor  # [B, n, M, K] one-hot (noised) labels
+    labels: Tensor  # [B, M] original class index (0 on padding)
+    target_codes: Tensor  # [B, M, 8] original codes
+    target_boxes: Tensor  # [B, M, 7] original metric boxes
+    valid: Tensor  # [B, M] bool
+    noised: list[bool]  # per group: a noised copy (True) or the original GTs
+
+    @property
+    def num_slots(self) -> int:
+        return self.codes.shape[2]
+
+    def select(self, groups: list[int]) -> tuple[Tensor, Tensor]:
+        """(codes [B, len(groups) * M, 8], cls_part [B, len(groups) * M, K]) of those groups."""
+        idx = torch.as_tensor(groups, device=self.codes.device, dtype=torch.long)
+        b = self.codes.shape[0]
+        return (self.codes[:, idx].reshape(b, -1, self.codes.shape[-1]),
+                self.cls_part[:, idx].reshape(b, -1, self.cls_part.shape[-1]))
+
+
+def noise_boxes(boxes: Tensor, cfg: ContrastConfig, generator: torch.Generator | None = None) -> Tensor:
+    """Noised copies of metric boxes [..., 7] (shifts in each box's own frame).
+
+    ``dn_detr`` (paper): centre moved by up to ``scale / 2`` x size along each box axis,
+    size scaled by ``1 +/- scale``. ``corners`` (released code): each face moved by up
+    to ``scale`` x size / 2, so centre and size change together. Both: heading moved by up
+    to ``heading_noise_turns`` turns.
+    """
+    s = cfg.box_noise_scale
+    size = boxes[..., 3:6]
+
+    def uniform() -> Tensor:
+        return torch.rand(size.shape, generator=generator, device=boxes.device, dtype=boxes.dtype) * 2 - 1
+
+    if cfg.box_noise == "dn_detr":
+        shift = uniform() * size * (s / 2)
+        new_size = size * (1 + uniform() * s)
+    else:
+        lo, hi = uniform() * size * (s / 2), uniform() * size * (s / 2)
+        shift = (lo + hi) / 2
+        new_size = size + hi - lo
+    new_size = torch.maximum(new_size, size * 0.05)  # never degenerate
+    heading = boxes[..., 6]
+    c, sn = heading.cos(), heading.sin()
+    dx = shift[..., 0] * c - shift[..., 1] * sn
+    dy = shift[..., 0] * sn + shift[..., 1] * c
+    dh = torch.rand(heading.shape, generator=generator, device=boxes.device, dtype=boxes.dtype) * 2 - 1
+    heading = heading + dh * cfg.heading_noise_turns * 2 * math.pi
+    centre = boxes[..., 0:3] + torch.stack([dx, dy, shift[..., 2]], dim=-1)
+    return torch.cat([centre, new_size, heading[..., None]], dim=-1)
+
+
+def make_groups(targets: list[dict], cfg: ContrastConfig, coder: BoxCoder, num_classes: int,
+                dtype: torch.dtype, generator: torch.Generator | None = None) -> GTGroups | None:
+    """The batch's GT groups: ``cfg.groups`` noised copies, then the original GTs when the
+    contrast uses them (``include_original_gts``, or ``multi_positive`` off). None without GTs."""
+    m = max((len(t["labels"]) for t in targets), default=0)
+    if m == 0:
+        return None
+    b = len(targets)
+    device = targets[0]["boxes"].device
+    boxes = torch.zeros(b, m, 7, dtype=torch.float64, device=device)
+    boxes[..., 3:6] = 1.0  # padding: a unit box at the range's corner (never in a loss)
+    labels = torch.zeros(b, m, dtype=torch.long, device=device)
+    valid = torch.zeros(b, m, dtype=torch.bool, device=device)
+    for i, t in enumerate(targets):  # B samples: their GTs into the padded block
+        n = len(t["labels"])
+        boxes[i, :n] = t["boxes"].double()
+        labels[i, :n] = t["labels"]
+        valid[i, :n] = True
+    noised = [True] * cfg.groups
+    if cfg.include_original_gts or not cfg.multi_positive:
+        noised.append(False)
+    reps = boxes[:, None].expand(b, len(noised), m, 7)
+    copies = noise_boxes(reps, cfg, generator)
+    keep = torch.as_tensor(noised, device=device)[None, :, None, None]
+    copies = torch.where(keep, copies, reps)
+    flip = torch.rand(b, len(noised), m, generator=generator, device=device) < cfg.label_flip_prob
+    flip &= keep[..., 0]
+    random_labels = torch.randint(0, num_classes, (b, len(noised), m), generator=generator, device=device)
+    noisy_labels = torch.where(flip, random_labels, labels[:, None].expand(b, len(noised), m))
+    codes = coder.encode(copies)
+    # Keep the references inside the range and the sizes valid (the sigmoid space's domain).
+    codes = torch.cat([codes[..., :3].clamp(0.0, 1.0), codes[..., 3:6].clamp(MIN_SIZE, 1.0), codes[..., 6:]], dim=-1)
+    return GTGroups(
+        codes=codes.to(dtype),
+        cls_part=nn.functional.one_hot(noisy_labels, num_classes).to(dtype),
+        labels=labels,
+        target_codes=coder.encode(boxes).to(dtype),
+        target_boxes=boxes.to(dtype),
+        valid=valid,
+        noised=noised,
+    )
+
+
+def group_attention_mask(num_queries: int, num_groups: int, slots: int, device: torch.device) -> Tensor:
+    """[Q + n*M, Q + n*M] bool, True = may not attend: queries and groups never see each
+    other (as the released code; DN-DETR lets its groups see the queries), each group
+    sees only itself."""
+    group_of = torch.cat([torch.full((num_queries,), -1, device=device),
+                          torch.arange(num_groups, device=device).repeat_interleave(slots)])
+    return group_of[:, None] != group_of[None, :]
+
+
+class EMADecoder(nn.Module):
+    """An exponential-moving-average copy of the decoder layers, box MLPs and prediction heads."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.decoder_layers = copy.deepcopy(model.decoder_layers)
+        self.query_pos = copy.deepcopy(model.query_pos)
+        self.heads = copy.deepcopy(model.heads)
+        for p in self.parameters():
+            p.requires_grad_(False)
+
+    def _online(self, model: nn.Module) -> list[nn.Module]:
+        return [model.decoder_layers, model.query_pos, model.heads]
+
+    @torch.no_grad()
+    def update(self, model: nn.Module, momentum: float) -> None:
+        """``ema = momentum * ema + (1 - momentum) * online`` (momentum 0: a copy)."""
+        mine = [self.decoder_layers, self.query_pos, self.heads]
+        ema = [p for m in mine for p in m.parameters()]
+        online = [p.detach() for m in self._online(model) for p in m.parameters()]
+        torch._foreach_mul_(ema, momentum)
+        torch._foreach_add_(ema, online, alpha=1.0 - momentum)
+        for e, o in zip((b for m in mine for b in m.buffers()), (b for m in self._online(model) for b in m.buffers())):
+            e.copy_(o)
+
+
+def embed_dim_in(cfg: ContrastConfig, d_model: int, num_classes: int) -> int:
+    """Width of the features the contrast embeds, for its layer choice."""
+    from conquer.ops.box_coder import CODE_SIZE
+
+    return {"last_ffn": num_classes + CODE_SIZE, "last_decoder": d_model, "second_last_ffn": 2 * d_model}[cfg.contrast_layer]
+
+
+class QueryContrast(nn.Module):
+    """Everything ConQueR adds to Voxel-DETR: EMA decoder, shared MLP ``h``, projector ``g``."""
+
+    FEATURE_KEY = {"last_ffn": "embed", "last_decoder": "hidden", "second_last_ffn": "penult"}
+
+    def __init__(self, model: nn.Module, cfg: ContrastConfig, d_model: int, num_classes: int):
+        super().__init__()
+        self.cfg = cfg
+        dim = cfg.embed_dim or d_model
+        self.ema = EMADecoder(model)
+        self.h = MLP(embed_dim_in(cfg, d_model, num_classes), dim, dim, 2)
+        self.g = MLP(dim, dim, dim, 2) if cfg.projection != "none" else None
+        self.feature = self.FEATURE_KEY[cfg.contrast_layer]
+
+    @property
+    def contrast_groups(self) -> list[int]:
+        """Groups whose EMA embeddings are positives: the noised ones (multi-positive), and
+        the original GTs when included or the only ones."""
+        t = self.cfg.groups
+        groups = list(range(t)) if self.cfg.multi_positive else []
+        if self.cfg.include_original_gts or not self.cfg.multi_positive:
+            groups.append(t)
+        return groups
+
+    def embed_queries(self, x: Tensor) -> Tensor:
+        e = self.h(x)
+        return self.g(e) if self.g is not None else e
+
+    def embed_gts(self, x: Tensor) -> Tensor:
+        e = self.h(x)
+        return self.g(e) if self.g is not None and self.cfg.projection == "both" else e
+
+    def forward(self, model: nn.Module, memory: Tensor, ref: Tensor, cls_part: Tensor,
+                groups: GTGroups) -> tuple[list[dict], dict]:
+        """Decode queries (+ noised groups for denoising) online and the contrast groups
+        with the EMA copy; returns (query outputs per layer, the groups' outputs)."""
+        q = ref.shape[1]
+        m = groups.num_slots
+        dn_groups = [j for j, n in enumerate(groups.noised) if n] if self.cfg.denoising else []
+        if dn_groups:
+            codes, cls = groups.select(dn_groups)
+            mask = group_attention_mask(q, len(dn_groups), m, ref.device)
+            outs = model.decode(memory, ref, cls_part, extra={"ref": codes, "cls_part": cls, "attn_mask": mask})
+            heads = [{k: v[:, :q] for k, v in o.items()} for o in outs]
+            online = [{k: v[:, q:] for k, v in o.items()} for o in outs]
+        else:
+            heads = model.decode(memory, ref, cls_part)
+            online = None
+        out: dict = {"info": groups, "dn_groups": dn_groups, "online": online}
+        if self.cfg.contrast:
+            cg = self.contrast_groups
+            codes, cls = groups.select(cg)
+            with torch.no_grad():
+                mask = group_attention_mask(0, len(cg), m, ref.device)
+                ema = model.decode(memory.detach(), codes, cls, extra=None, stack=self.ema, mask=mask)
+            out.update(
+                contrast_groups=cg,
+                ema_codes=[e["codes"] for e in ema],
+                query_embed=[self.embed_queries(h[self.feature]) for h in heads],
+                gt_embed=[self.embed_gts(e[self.feature]) for e in ema],
+            )
+        return heads, out

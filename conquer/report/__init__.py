@@ -1,0 +1,1 @@
+"""`conquer report` / `conquer show`: tables, plots and pictures from eval results."""

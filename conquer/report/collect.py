@@ -1,0 +1,144 @@
+"""Find eval results (``metrics.json`` variant folders) and describe each: run, model, selection.
+
+A run's label is its config name plus how its config differs from the run it is
+compared with (e.g. ``conquer_tiny [model.contrast.tau=0.5]``), read from the config that
+``conquer eval --checkpoint`` stores in ``metrics.json``'s ``meta``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from conquer.errors import ConquerError
+
+
+@dataclass
+class EvalRecord:
+    """One variant folder: ``metrics.json`` (+ ``pr.parquet``, ``predictions.parquet``)."""
+
+    path: Path
+    metrics: dict
+    config: dict | None = None
+    label: str = ""
+    diff: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def meta(self) -> dict:
+        return self.metrics.get("meta", {})
+
+    @property
+    def config_name(self) -> str:
+        return self.meta.get("config_name") or (self.config or {}).get("name") or self.path.parent.parent.name
+
+    @property
+    def selection(self) -> dict:
+        return self.meta.get("selection", {})
+
+    @property
+    def nms(self) -> tuple[str, ...]:
+        return tuple(self.selection.get("nms_classes") or ())
+
+    @property
+    def selection_label(self) -> str:
+        """``top-300`` / ``score >= 0.1`` / ``all`` (without the NMS part)."""
+        s = self.selection
+        if s.get("top_n"):
+            return f"top-{s['top_n']}"
+        if s.get("score_threshold"):
+            return f"score >= {s['score_threshold']:g}"
+        return "all"
+
+    @property
+    def contrast(self) -> bool:
+        return bool(((self.config or {}).get("model", {}).get("contrast", {}) or {}).get("enabled"))
+
+    @property
+    def model_label(self) -> str:
+        return "ConQueR" if self.contrast else "Voxel-DETR"
+
+    @property
+    def run_key(self) -> str:
+        """What identifies the trained model: the config digest, else the predictions' hash."""
+        return self.meta.get("config_sha256") or self.meta.get("predictions_sha256") or str(self.path.parent)
+
+
+def flatten(d: dict, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flatten(v, key + "."))
+        else:
+            out[key] = tuple(v) if isinstance(v, list) else v
+    return out
+
+
+#: Keys that name a run or only affect how long / where it ran, not what it is.
+_IGNORED = ("name", "train.workers", "train.log_every", "train.checkpoint_every", "train.keep_every",
+            "train.eval_every_epochs")
+
+
+def config_diff(config: dict, reference: dict) -> dict[str, Any]:
+    """Flattened keys whose values differ from ``reference`` (``name`` and bookkeeping ignored)."""
+    a, b = flatten(config), flatten(reference)
+    return {k: a.get(k) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k) and k not in _IGNORED}
+
+
+def collect(inputs: list[Path]) -> list[EvalRecord]:
+    """Every variant folder under ``inputs`` (variant folders, eval folders or any folder above)."""
+    found: list[Path] = []
+    for p in inputs:
+        p = Path(p)
+        if not p.exists():
+            raise ConquerError(f"report input not found: {p}")
+        if (p / "metrics.json").is_file():
+            found.append(p / "metrics.json")
+        else:
+            found += sorted(p.rglob("metrics.json"))
+    records = []
+    for f in dict.fromkeys(found):
+        try:
+            metrics = json.loads(f.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ConquerError(f"{f}: not a readable metrics file ({exc.__class__.__name__})") from None
+        if "LEVEL_2" not in metrics or "sparsity" not in metrics:
+            raise ConquerError(f"{f}: not a `conquer eval` metrics.json (no LEVEL_2 / sparsity)")
+        records.append(EvalRecord(f.parent, metrics, metrics.get("meta", {}).get("config")))
+    if not records:
+        raise ConquerError(f"no metrics.json under {', '.join(map(str, inputs))}: run `conquer eval` first")
+    label_runs(records)
+    return records
+
+
+def label_runs(records: list[EvalRecord]) -> None:
+    """Label each run by config name + its difference from the baseline of its family
+    (the Voxel-DETR / ConQueR run with the fewest differences to the others)."""
+    by_run: dict[str, EvalRecord] = {}
+    for r in records:
+        by_run.setdefault(r.run_key, r)
+    names: dict[str, list[EvalRecord]] = {}
+    for r in by_run.values():
+        names.setdefault(r.config_name, []).append(r)
+    for name, runs in names.items():
+        configs = [r for r in runs if r.config is not None]
+        if len(runs) == 1 or not configs:
+            for r in runs:
+                r.label = name
+            continue
+        # The reference of a family: the run differing least from the others (the default).
+        ref = min(configs, key=lambda r: sum(len(config_diff(r.config, o.config)) for o in configs))
+        for r in runs:
+            r.diff = config_diff(r.config, ref.config) if r.config is not None else {}
+            r.label = name + (" [" + ", ".join(f"{k}={_fmt(v)}" for k, v in r.diff.items()) + "]" if r.diff else "")
+    for r in records:
+        head = by_run[r.run_key]
+        r.label, r.diff = head.label, head.diff
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, tuple):
+        return "[" + ",".join(map(str, v)) + "]"
+    return str(v)

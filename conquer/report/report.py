@@ -1,0 +1,85 @@
+"""`conquer report`: eval folders -> ``tables.md``, ``tables.csv`` and PNG plots.
+
+Outputs (all written atomically)::
+
+    tables.md                 the tables below, the plots and the picture linked in
+    tables.csv                the same tables, one CSV block each
+    pr_curves.png             per-class precision-recall at LEVEL_2
+    predictions_per_scene.png histogram per run and selection
+    nms_effects.png           APH/L2 per class with / without NMS
+    crowded_frame.png         the most crowded val frame, Voxel-DETR beside ConQueR
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from conquer.report import plots
+from conquer.report.collect import EvalRecord, collect
+from conquer.report.tables import Table, all_tables, to_csv, to_markdown
+
+
+@dataclass
+class ReportResult:
+    out: Path
+    records: list[EvalRecord]
+    tables: list[Table]
+    files: list[Path] = field(default_factory=list)
+
+
+def _write(path: Path, text: str) -> Path:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+    return path
+
+
+def _picture_records(records: list[EvalRecord]) -> list[EvalRecord]:
+    """One record per model family for the picture: score >= 0.1 without NMS (the same
+    selection for both, so duplicates are compared like for like), the family's default run."""
+    chosen: dict[str, EvalRecord] = {}
+    for r in records:
+        if r.nms or r.selection_label != "score >= 0.1" or not (r.path / "predictions.parquet").exists():
+            continue
+        best = chosen.get(r.model_label)
+        if best is None or len(r.diff) < len(best.diff):
+            chosen[r.model_label] = r
+    return [chosen[k] for k in ("Voxel-DETR", "ConQueR") if k in chosen]
+
+
+def make_report(inputs: list[Path], out: Path, paper: bool = True, picture: bool = True,
+                title: str = "ConQueR / Voxel-DETR report") -> ReportResult:
+    """Collect eval records under ``inputs`` and write the report to ``out``."""
+    records = collect(inputs)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    tables = all_tables(records, paper)
+    files = [plots.pr_curves(records, out / "pr_curves.png"),
+             plots.predictions_per_scene(records, out / "predictions_per_scene.png")]
+    nms = plots.nms_bars(records, out / "nms_effects.png")
+    if nms is not None:
+        files.append(nms)
+    extra = [f"{len({r.run_key for r in records})} run(s), {len(records)} evaluation(s): "
+             + ", ".join(sorted({str(r.path.parent) for r in records})) + "\n"]
+    pics = _picture_records(records) if picture else []
+    if pics:
+        from conquer.data.cache import CacheSplit
+        from conquer.report.bev import crowded_frame, show
+
+        cache = Path(pics[0].meta.get("ground_truth", ""))
+        if (cache / "manifest.json").exists():
+            frame = crowded_frame(CacheSplit(cache))
+            shown = show(cache, frame, out / "crowded_frame.png",
+                         [(f"{r.model_label}: {r.label}, {r.selection_label}", r.path / "predictions.parquet") for r in pics])
+            files.append(out / "crowded_frame.png")
+            dup = {k: v.get("duplicate_FP", 0) for k, v in shown["counts"].items()}
+            extra.append(f"\n## The most crowded val frame\n\n![crowded frame](crowded_frame.png)\n\n"
+                         f"Frame `{shown['frame_id']}`; duplicate false positives: "
+                         + ", ".join(f"{k.split(':')[0]} {v}" for k, v in dup.items()) + ".\n")
+    extra.append("\n## Plots\n\n" + "".join(f"![{f.stem}]({f.name})\n" for f in files if f.name != "crowded_frame.png")
+                 + "\n")
+    files.append(_write(out / "tables.md", to_markdown(tables, title, "".join(extra))))
+    files.append(_write(out / "tables.csv", to_csv(tables)))
+    return ReportResult(out, records, tables, files)

@@ -1,0 +1,178 @@
+"""The paper's comparison tables from eval records: main, NMS effects, sparsity, ablations.
+
+Values are in percent (AP x 100) with one decimal, as the paper prints them. Every
+table is also a CSV block (``tables.csv``: a ``table`` column names it).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from dataclasses import dataclass, field
+
+from conquer.classes import CLASS_NAMES
+from conquer.report.collect import EvalRecord, flatten
+from conquer.report.paper import paper_row
+
+#: The paper's ablation tables: the config keys each one varies.
+ABLATIONS: dict[str, tuple[str, ...]] = {
+    "Components of Query Contrast": ("model.contrast.contrast", "model.contrast.multi_positive",
+                                     "model.contrast.denoising", "model.contrast.enabled"),
+    "Similarity": ("model.contrast.similarity",),
+    "Noised groups": ("model.contrast.groups", "model.contrast.include_original_gts"),
+    "Projection": ("model.contrast.projection",),
+    "Layer to contrast": ("model.contrast.contrast_layer",),
+    "Number of queries": ("model.transformer.num_queries",),
+    "EMA momentum": ("model.contrast.ema_momentum",),
+    "Temperature": ("model.contrast.tau",),
+    "Positives / negatives / reduction (paper vs code)": ("model.contrast.positives", "model.contrast.negatives",
+                                                          "model.contrast.group_reduction"),
+}
+
+
+@dataclass
+class Table:
+    title: str
+    header: list[str]
+    rows: list[list[str]] = field(default_factory=list)
+    note: str = ""
+
+    def markdown(self) -> str:
+        lines = [f"## {self.title}", ""]
+        if self.note:
+            lines += [self.note, ""]
+        lines.append("| " + " | ".join(self.header) + " |")
+        lines.append("|" + "|".join("---" for _ in self.header) + "|")
+        lines += ["| " + " | ".join(r) + " |" for r in self.rows]
+        return "\n".join(lines) + "\n"
+
+
+def pct(v: float | None) -> str:
+    return "-" if v is None else f"{100 * v:.1f}"
+
+
+def ap_aph(block: dict | None) -> str:
+    return "-" if not block else f"{pct(block['AP'])}/{pct(block['APH'])}"
+
+
+def _variant(r: EvalRecord) -> str:
+    nms = f" + NMS {','.join(r.nms)}" if r.nms else ""
+    return r.selection_label + nms
+
+
+def _ordered(records: list[EvalRecord]) -> list[EvalRecord]:
+    return sorted(records, key=lambda r: (r.contrast, r.label, r.selection_label, r.nms))
+
+
+def main_table(records: list[EvalRecord], paper: bool) -> Table:
+    header = ["model", "run", "selection"]
+    header += [f"{c} L1" for c in CLASS_NAMES] + [f"{c} L2" for c in CLASS_NAMES]
+    header += ["mAP/mAPH L1", "mAP/mAPH L2"]
+    if paper:
+        header.append("paper, WOD val (mAP/mAPH L2)")
+    t = Table("Main comparison (AP/APH, %)", header,
+              note="WOD metric, LEVEL_1 / LEVEL_2; rows name a run by its config and how it differs from its family's default.")
+    for r in _ordered(records):
+        m = r.metrics
+        row = [r.model_label, r.label, _variant(r)]
+        row += [ap_aph(m["LEVEL_1"].get(c)) for c in CLASS_NAMES] + [ap_aph(m["LEVEL_2"].get(c)) for c in CLASS_NAMES]
+        row += [f"{pct(m[lv]['mAP'])}/{pct(m[lv]['mAPH'])}" for lv in ("LEVEL_1", "LEVEL_2")]
+        if paper:
+            p = paper_row(r.model_label, r.config, r.nms, r.selection_label)
+            row.append("-" if p is None else f"{p['mAP']:.1f}/{p['mAPH']:.1f}")
+        t.rows.append(row)
+    return t
+
+
+def nms_table(records: list[EvalRecord]) -> Table | None:
+    """Per class APH/L2 without and with NMS, for every run + selection evaluated both ways."""
+    pairs: dict[tuple, dict[bool, EvalRecord]] = {}
+    for r in records:
+        pairs.setdefault((r.run_key, r.selection_label), {})[bool(r.nms)] = r
+    header = ["model", "run", "selection", "NMS classes"]
+    for c in CLASS_NAMES:
+        header += [f"{c} w/o", f"{c} with", f"{c} delta"]
+    header += ["mAPH w/o", "mAPH with", "mAPH delta"]
+    t = Table("NMS effects (APH/L2, %)", header,
+              note="Per-class NMS (score 0.1, IoU 0.7, paper appendix) on the classes named; delta = with - without.")
+    for (_, _), both in sorted(pairs.items(), key=lambda kv: (next(iter(kv[1].values())).contrast, kv[0])):
+        if set(both) != {False, True}:
+            continue
+        off, on = both[False], both[True]
+        row = [on.model_label, on.label, on.selection_label, ",".join(on.nms)]
+        for c in CLASS_NAMES:
+            a, b = off.metrics["LEVEL_2"].get(c), on.metrics["LEVEL_2"].get(c)
+            a_v, b_v = (a or {}).get("APH"), (b or {}).get("APH")
+            row += [pct(a_v), pct(b_v), "-" if a_v is None or b_v is None else f"{100 * (b_v - a_v):+.1f}"]
+        a_v, b_v = off.metrics["LEVEL_2"]["mAPH"], on.metrics["LEVEL_2"]["mAPH"]
+        row += [pct(a_v), pct(b_v), "-" if a_v is None or b_v is None else f"{100 * (b_v - a_v):+.1f}"]
+        t.rows.append(row)
+    return t if t.rows else None
+
+
+def sparsity_table(records: list[EvalRecord]) -> Table:
+    header = ["model", "run", "selection", "preds/scene", "FP/scene", "duplicate FP/scene"]
+    header += [f"{c} APH/L2" for c in CLASS_NAMES] + ["mAPH/L2"]
+    t = Table("Sparsity (predictions per scene, false positives)", header,
+              note="Paper: Voxel-DETR keeps the top 300 per scene; ConQueR at score >= 0.1 keeps 131 on WOD val "
+                   "(CenterPoint with NMS: 192). A duplicate FP overlaps (IoU >= 0.5) a GT another prediction matched.")
+    for r in _ordered(records):
+        s = r.metrics["sparsity"]
+        row = [r.model_label, r.label, _variant(r), f"{s['predictions_per_scene_mean']:.1f}",
+               f"{s['false_positives_per_scene']:.1f}", f"{s['duplicate_false_positives_per_scene']:.1f}"]
+        row += [pct((r.metrics["LEVEL_2"].get(c) or {}).get("APH")) for c in CLASS_NAMES]
+        row.append(pct(r.metrics["LEVEL_2"]["mAPH"]))
+        t.rows.append(row)
+    return t
+
+
+def ablation_tables(records: list[EvalRecord], selection: str = "score >= 0.1") -> list[Table]:
+    """One table per ablation whose variants were run: the reference row (no difference)
+    and every run differing from it only in that ablation's keys. Selection: ``selection``
+    without NMS (the paper's ConQueR setting)."""
+    pool = [r for r in records if not r.nms and r.selection_label == selection and r.config is not None]
+    if not any(r.diff for r in pool):
+        return []
+    tables = []
+    covered: set[str] = set()
+    for title, keys in ABLATIONS.items():
+        rows = [r for r in pool if r.diff and set(r.diff) <= set(keys)]
+        if not rows:
+            continue
+        covered |= {r.run_key for r in rows}
+        refs = [r for r in pool if not r.diff and r.config_name == rows[0].config_name]
+        shown = sorted({k for r in rows for k in r.diff})
+        header = [k.split(".")[-1] for k in shown] + ["run"] + [f"{c} APH/L2" for c in CLASS_NAMES] + ["mAPH/L2"]
+        t = Table(f"Ablation: {title}", header, note=f"Selection {selection}, no NMS; the first row is the default.")
+        for r in refs + rows:
+            flat = flatten(r.config)
+            t.rows.append([str(flat.get(k)) for k in shown] + [r.label]
+                          + [pct((r.metrics["LEVEL_2"].get(c) or {}).get("APH")) for c in CLASS_NAMES]
+                          + [pct(r.metrics["LEVEL_2"]["mAPH"])])
+        tables.append(t)
+    return tables
+
+
+def all_tables(records: list[EvalRecord], paper: bool = True) -> list[Table]:
+    tables = [main_table(records, paper)]
+    nms = nms_table(records)
+    if nms is not None:
+        tables.append(nms)
+    tables.append(sparsity_table(records))
+    tables += ablation_tables(records)
+    return tables
+
+
+def to_markdown(tables: list[Table], title: str, extra: str = "") -> str:
+    return f"# {title}\n\n" + extra + "\n".join(t.markdown() for t in tables)
+
+
+def to_csv(tables: list[Table]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    for t in tables:
+        w.writerow(["table"] + t.header)
+        for r in t.rows:
+            w.writerow([t.title] + r)
+        w.writerow([])
+    return buf.getvalue()

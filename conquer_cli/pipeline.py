@@ -1,0 +1,303 @@
+"""Declarative pipelines: ``pipelines/*.toml`` stages, each one `conquer` command.
+
+A stage is a table ``[stage.NAME]`` with ``kind`` (synth / prepare / train / eval /
+report) and the command's own options under their CLI names (``max_steps = 600`` is
+``--max-steps 600``; positionals by their names: synth ``out_dir``, prepare ``src`` and
+``out``, report ``inputs``). A value ``"@other"`` is the output of stage ``other``
+(``"@other/checkpoints/last.pt"`` a path inside it) and makes ``other`` a dependency.
+
+Outputs: synth ``out_dir``; prepare ``out/<split>``; train ``<runs>/<name>``; eval and
+report ``out``. After a stage succeeds its output gets ``.conquer-stage.json`` with the
+stage's key: a hash of its kind, its resolved command, the contents of the files it
+reads from outside the pipeline (configs) and the keys of the stages it depends on. A
+stage whose stamp holds the current key is skipped; a stale output is removed and
+rebuilt; an interrupted train resumes (``--resume``) when its key is unchanged.
+
+Written here rather than on a workflow tool (doit, Snakemake): those hash input files,
+and our inputs are multi-GB caches whose identity is the upstream stage's key; the
+runner is ~250 lines with no dependency beyond the CLI it drives.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+import tomllib
+from dataclasses import dataclass, field
+from graphlib import CycleError, TopologicalSorter
+from pathlib import Path
+from typing import Any, Callable
+
+from conquer.errors import ConquerError
+
+STAMP = ".conquer-stage.json"
+KINDS = ("synth", "prepare", "train", "eval", "report")
+#: Options naming files the stage reads: outside the pipeline they must exist before anything runs.
+INPUT_OPTIONS = ("src", "config", "cache", "val", "checkpoint", "predictions", "ground_truth", "inputs")
+
+
+class PipelineError(ConquerError):
+    """A pipeline file that cannot run, or a stage that failed."""
+
+
+@dataclass
+class Stage:
+    name: str
+    kind: str
+    args: dict[str, Any]
+    deps: list[str] = field(default_factory=list)
+    output: Path | None = None
+    argv: list[str] = field(default_factory=list)
+    key: str = ""
+
+
+def _command_params(kind: str) -> dict[str, Any]:
+    """The click parameters of ``conquer KIND`` by pipeline key (``set_`` -> ``set``)."""
+    import typer
+
+    from conquer_cli.app import app
+
+    command = typer.main.get_command(app).commands[kind]
+    return {p.name.rstrip("_"): p for p in command.params}
+
+
+def _refs(value: Any) -> list[str]:
+    values = value if isinstance(value, list) else [value]
+    return [v[1:].split("/", 1)[0] for v in values if isinstance(v, str) and v.startswith("@")]
+
+
+def load_pipeline(path: str | Path) -> tuple[dict, list[Stage]]:
+    """Parse and check a pipeline file; stages in run order. Every error is raised here,
+    before anything runs: unknown kind or option, a reference to a missing stage, a cycle,
+    an input file that does not exist."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise PipelineError(f"pipeline file not found: {path}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise PipelineError(f"{path}: not valid TOML ({exc})") from None
+    unknown = set(data) - {"pipeline", "stage"}
+    if unknown:
+        raise PipelineError(f"{path}: unknown table {sorted(unknown)[0]!r} (expected [pipeline] and [stage.NAME])")
+    raw = data.get("stage") or {}
+    if not raw:
+        raise PipelineError(f"{path}: no stages ([stage.NAME] tables)")
+    stages: dict[str, Stage] = {}
+    for name, table in raw.items():
+        if not isinstance(table, dict):
+            raise PipelineError(f"{path}: stage.{name} must be a table")
+        args = dict(table)
+        kind = args.pop("kind", None)
+        if kind not in KINDS:
+            raise PipelineError(f"{path}: stage {name!r}: unknown kind {kind!r} (known: {', '.join(KINDS)})")
+        params = _command_params(kind)
+        for key in args:
+            if key not in params:
+                raise PipelineError(f"{path}: stage {name!r}: `conquer {kind}` has no option {key!r} "
+                                    f"(known: {', '.join(sorted(params))})")
+        deps = [d for v in args.values() for d in _refs(v)]
+        for d in deps:
+            if d not in raw:
+                raise PipelineError(f"{path}: stage {name!r} uses the output of {d!r}, which is not a stage "
+                                    f"(stages: {', '.join(raw)})")
+        stages[name] = Stage(name, kind, args, list(dict.fromkeys(deps)))
+    order = _order(path, stages)
+    for st in order:
+        st.output = _output(path, st)
+        st.argv = _argv(st, stages)
+        for key in INPUT_OPTIONS:
+            values = st.args.get(key)
+            for v in values if isinstance(values, list) else [values]:
+                if isinstance(v, str) and not v.startswith("@") and not Path(v).exists():
+                    raise PipelineError(f"{path}: stage {st.name!r}: {key} {v} does not exist")
+    owners: dict[Path, str] = {}
+    for st in order:
+        other = owners.setdefault(st.output.resolve(), st.name)
+        if other != st.name:
+            raise PipelineError(f"{path}: stages {other!r} and {st.name!r} write the same output {st.output}")
+    for st in order:
+        st.key = _key(st, stages)
+    return data.get("pipeline", {}), order
+
+
+def _order(path: Path, stages: dict[str, Stage]) -> list[Stage]:
+    """Dependencies first, otherwise the file's order."""
+    sorter = TopologicalSorter({n: s.deps for n, s in stages.items()})
+    try:
+        sorter.prepare()
+    except CycleError as exc:
+        cycle = " -> ".join(exc.args[1])
+        raise PipelineError(f"{path}: the stages form a cycle: {cycle}") from None
+    position = {n: i for i, n in enumerate(stages)}
+    order = []
+    while sorter.is_active():
+        ready = sorted(sorter.get_ready(), key=position.get)
+        for n in ready:
+            order.append(stages[n])
+            sorter.done(n)
+    return order
+
+
+def _output(path: Path, st: Stage) -> Path:
+    a = st.args
+    need = {"synth": "out_dir", "prepare": "out", "eval": "out", "report": "out", "train": "name"}[st.kind]
+    if need not in a:
+        raise PipelineError(f"{path}: stage {st.name!r} ({st.kind}) needs {need!r}: it names the stage's output")
+    if st.kind == "prepare":
+        if "split" not in a:
+            raise PipelineError(f"{path}: stage {st.name!r} (prepare) needs 'split'")
+        return Path(a["out"]) / a["split"]
+    if st.kind == "train":
+        return Path(a.get("runs", "runs")) / a["name"]
+    return Path(a[need])
+
+
+def _resolve(value: Any, stages: dict[str, Stage]) -> Any:
+    if isinstance(value, list):
+        return [_resolve(v, stages) for v in value]
+    if isinstance(value, str) and value.startswith("@"):
+        name, _, sub = value[1:].partition("/")
+        out = stages[name].output
+        return str(out / sub) if sub else str(out)
+    return value
+
+
+def _argv(st: Stage, stages: dict[str, Stage]) -> list[str]:
+    """``[kind, positionals in the command's order..., --option value...]``."""
+    params = _command_params(st.kind)
+    as_list = lambda v: v if isinstance(v, list) else [v]  # noqa: E731
+    positional = [str(v) for k, p in params.items() if p.param_type_name == "argument" and k in st.args
+                  for v in as_list(_resolve(st.args[k], stages))]
+    options: list[str] = []
+    for key, value in st.args.items():
+        p = params[key]
+        if p.param_type_name == "argument":
+            continue
+        value = _resolve(value, stages)
+        if getattr(p, "is_flag", False):
+            if value:
+                options.append(p.opts[0])
+            elif p.secondary_opts:
+                options.append(p.secondary_opts[0])
+            continue
+        for v in as_list(value):
+            options += [p.opts[0], str(v)]
+    return [st.kind, *positional, *options]
+
+
+def _file_digest(path: Path) -> str:
+    if path.is_file():
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    manifest = path / "manifest.json"
+    return hashlib.sha256(manifest.read_bytes()).hexdigest() if manifest.is_file() else str(path.resolve())
+
+
+def _key(st: Stage, stages: dict[str, Stage]) -> str:
+    external = {}
+    for key in INPUT_OPTIONS:
+        values = st.args.get(key)
+        for v in values if isinstance(values, list) else [values]:
+            if isinstance(v, str) and not v.startswith("@"):
+                external[v] = _file_digest(Path(v))
+                if key == "config":  # a config's base file counts too
+                    external.update(_config_bases(Path(v)))
+    blob = {"kind": st.kind, "argv": st.argv, "external": external, "deps": {d: stages[d].key for d in st.deps}}
+    return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _config_bases(path: Path) -> dict[str, str]:
+    out = {}
+    seen = set()
+    while path.is_file() and path not in seen:
+        seen.add(path)
+        base = tomllib.loads(path.read_text()).get("base")
+        if not isinstance(base, str):
+            break
+        path = (path.parent / base).resolve()
+        out[str(path)] = _file_digest(path)
+    return out
+
+
+def read_stamp(output: Path) -> dict | None:
+    try:
+        return json.loads((output / STAMP).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def _write_stamp(output: Path, record: dict) -> None:
+    output.mkdir(parents=True, exist_ok=True)
+    tmp = output / f".{STAMP}.tmp"
+    tmp.write_text(json.dumps(record, indent=1) + "\n")
+    os.replace(tmp, output / STAMP)
+
+
+def run_pipeline(path: str | Path, force: bool = False, from_stage: str | None = None, dry_run: bool = False,
+                 execute: Callable[[list[str]], None] | None = None,
+                 log: Callable[[str], None] = print) -> list[tuple[str, str]]:
+    """Run the stages in order; returns ``(stage, "ran" | "skipped" | "would run")`` per stage.
+
+    ``execute`` runs one command's argv (default: the `conquer` app in this process).
+    """
+    _, stages = load_pipeline(path)
+    names = [s.name for s in stages]
+    if from_stage is not None and from_stage not in names:
+        raise PipelineError(f"--from {from_stage}: no such stage (stages: {', '.join(names)})")
+    start = names.index(from_stage) if from_stage else len(names)
+    execute = execute or _execute
+    done = []
+    for i, st in enumerate(stages):
+        stamp = read_stamp(st.output)
+        fresh = stamp is not None and stamp.get("key") == st.key and stamp.get("status") == "done"
+        if fresh and not force and i < start:
+            log(f"[skip] {st.name} ({st.kind}): up to date -> {st.output}")
+            done.append((st.name, "skipped"))
+            continue
+        argv = list(st.argv)
+        resumable = (st.kind == "train" and stamp is not None and stamp.get("key") == st.key
+                     and stamp.get("status") == "running" and (st.output / "checkpoints" / "last.pt").exists()
+                     and not force and i < start)
+        if dry_run:
+            log(f"[plan] {st.name} ({st.kind}): conquer {' '.join(argv)}{' --resume' if resumable else ''}")
+            done.append((st.name, "would run"))
+            continue
+        if resumable:
+            argv.append("--resume")
+        elif st.output.exists() and st.kind in ("train", "eval", "report", "synth"):
+            shutil.rmtree(st.output)  # a stale or partial output of this stage: rebuilt from scratch
+        if st.kind == "prepare" and stamp is not None and stamp.get("key") != st.key and st.output.exists():
+            shutil.rmtree(st.output)  # prepare resumes by itself, but not across a change of inputs
+        log(f"[run ] {st.name} ({st.kind}): conquer {' '.join(argv)}")
+        _write_stamp(st.output, {"stage": st.name, "key": st.key, "status": "running", "argv": argv})
+        t0 = time.perf_counter()
+        try:
+            execute(argv)
+        except PipelineError:
+            raise
+        except ConquerError as exc:
+            raise PipelineError(f"stage {st.name!r} ({st.kind}) failed: {exc}; fix it and re-run "
+                                f"(finished stages are kept)") from None
+        _write_stamp(st.output, {"stage": st.name, "key": st.key, "status": "done", "argv": argv,
+                                 "seconds": round(time.perf_counter() - t0, 1)})
+        done.append((st.name, "ran"))
+    return done
+
+
+def _execute(argv: list[str]) -> None:
+    """Run one `conquer` command in this process; any failure as a ConquerError."""
+    from conquer_cli.app import app
+
+    try:
+        app(args=argv, prog_name="conquer", standalone_mode=False)
+    except ConquerError:
+        raise
+    except SystemExit as exc:
+        if exc.code not in (0, None):
+            raise ConquerError(f"`conquer {argv[0]}` exited with {exc.code}") from None
+    except Exception as exc:  # noqa: BLE001 - click usage errors and bugs alike become one line
+        message = exc.format_message() if hasattr(exc, "format_message") else f"{type(exc).__name__}: {exc}"
+        raise ConquerError(message) from None

@@ -1,0 +1,206 @@
+"""`conquer run` on a miniature pipeline, `conquer report` checked against the metrics files,
+`conquer show`, and pipeline files that must fail before anything runs."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from conquer_cli.pipeline import PipelineError, load_pipeline, run_pipeline
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _mini(root: Path) -> str:
+    """synth -> prepare -> 4 trainings (Voxel-DETR, ConQueR, two ablation variants) of one
+    step -> eval (top-300 and score >= 0.1, with and without NMS) -> report."""
+    tiny, qc = REPO / "configs" / "voxel_detr_tiny.toml", REPO / "configs" / "conquer_tiny.toml"
+    text = f'''
+[pipeline]
+name = "mini"
+
+[stage.synth_train]
+kind = "synth"
+out_dir = "{root}/raw/train"
+segments = 2
+frames = 2
+preset = "tiny"
+seed = 3
+
+[stage.synth_val]
+kind = "synth"
+out_dir = "{root}/raw/val"
+segments = 1
+frames = 2
+preset = "tiny"
+seed = 4
+
+[stage.prepare_train]
+kind = "prepare"
+src = "@synth_train"
+out = "{root}/cache"
+split = "train"
+config = "{tiny}"
+
+[stage.prepare_val]
+kind = "prepare"
+src = "@synth_val"
+out = "{root}/cache"
+split = "val"
+config = "{tiny}"
+'''
+    trains = {"vd": (tiny, []), "qc": (qc, []), "qc_kd": (qc, ['model.contrast.similarity="kd_mse"']),
+              "qc_tau": (qc, ["model.contrast.tau=0.2"])}
+    for name, (cfg, sets) in trains.items():
+        text += f'''
+[stage.train_{name}]
+kind = "train"
+config = "{cfg}"
+cache = "@prepare_train"
+name = "{name}"
+runs = "{root}/runs"
+max_steps = 1
+batch_size = 2
+workers = 0
+set = {json.dumps(sets)}
+'''
+        for sel, opts in (("top300", "score_threshold = 0.0\ntop_n = 300"), ("score", "score_threshold = 0.1")):
+            text += f'''
+[stage.eval_{name}_{sel}]
+kind = "eval"
+checkpoint = "@train_{name}/checkpoints/last.pt"
+cache = "@prepare_val"
+out = "{root}/runs/{name}/eval_{sel}"
+nms = "ped,cyc"
+{opts}
+'''
+    text += f'''
+[stage.report]
+kind = "report"
+inputs = [{", ".join(f'"@eval_{n}_{s}"' for n in trains for s in ("top300", "score"))}]
+out = "{root}/report"
+'''
+    return text
+
+
+def test_miniature_pipeline_runs_skips_and_reports(tmp_path):
+    path = tmp_path / "mini.toml"
+    path.write_text(_mini(tmp_path))
+    first = run_pipeline(path, log=lambda m: None)
+    assert all(s == "ran" for _, s in first) and len(first) == 17
+    again = run_pipeline(path, log=lambda m: None)
+    assert all(s == "skipped" for _, s in again)
+
+    report = tmp_path / "report"
+    for name in ("tables.md", "tables.csv", "pr_curves.png", "predictions_per_scene.png", "nms_effects.png",
+                 "crowded_frame.png"):
+        assert (report / name).stat().st_size > 0, name
+    md = (report / "tables.md").read_text()
+    for title in ("Main comparison", "NMS effects", "Sparsity", "Ablation: Similarity", "Ablation: Temperature"):
+        assert title in md
+    assert "paper, WOD val" in md and "70.3/67.7" in md and "68.8/66.1" in md
+    # Every main-table row against its metrics.json.
+    rows = [r for r in csv.reader(io.StringIO((report / "tables.csv").read_text())) if r and r[0].startswith("Main")]
+    assert len(rows) == 4 * 4  # 4 runs x (top-300, score >= 0.1) x (with, without NMS)
+    header = next(r for r in csv.reader(io.StringIO((report / "tables.csv").read_text())) if r and r[0] == "table")
+    col = header.index("mAP/mAPH L2")
+    labels = {r[2] for r in rows}
+    assert any("tau=0.2" in label for label in labels) and any("kd_mse" in label for label in labels)
+    for run in ("vd", "qc"):
+        for variant, selection in (("top300", "top-300"), ("nms-ped-cyc+top300", "top-300 + NMS ped,cyc"),
+                                   ("score0.1", "score >= 0.1"), ("score0.1+nms-ped-cyc", "score >= 0.1 + NMS ped,cyc")):
+            sel = "eval_top300" if "top300" in variant else "eval_score"
+            m = json.loads((tmp_path / "runs" / run / sel / variant / "metrics.json").read_text())
+            want = f"{100 * m['LEVEL_2']['mAP']:.1f}/{100 * m['LEVEL_2']['mAPH']:.1f}"
+            name = "voxel_detr_tiny" if run == "vd" else "conquer_tiny"
+            row = next(r for r in rows if r[2] == name and r[3] == selection)
+            assert row[col] == want, (run, variant)
+
+    # conquer show: the crowded frame with two prediction files side by side; a bad frame id is one error line.
+    from conquer_cli.app import main
+
+    preds = [tmp_path / "runs" / r / "eval_score" / "score0.1" / "predictions.parquet" for r in ("vd", "qc")]
+    with pytest.raises(SystemExit) as exit_ok:
+        main(["show", "--cache", str(tmp_path / "cache" / "val"), "--frame", "crowded", "--out", str(tmp_path / "f.png"),
+              "--predictions", str(preds[0]), "--predictions", str(preds[1])])
+    assert exit_ok.value.code == 0 and (tmp_path / "f.png").stat().st_size > 10_000
+    with pytest.raises(SystemExit) as exit_bad:
+        main(["show", "--cache", str(tmp_path / "cache" / "val"), "--frame", "nope", "--out", str(tmp_path / "g.png")])
+    assert exit_bad.value.code == 1 and not (tmp_path / "g.png").exists()
+
+    # A changed option re-runs that stage and what depends on it, nothing else.
+    path.write_text(_mini(tmp_path).replace("top_n = 300", "top_n = 200", 1))
+    changed = dict(run_pipeline(path, log=lambda m: None))
+    assert changed["eval_vd_top300"] == "ran" and changed["report"] == "ran"
+    assert changed["train_vd"] == "skipped" and changed["eval_qc_top300"] == "skipped"
+    # --from re-runs that stage and every later one.
+    again = dict(run_pipeline(path, from_stage="eval_qc_tau_score", log=lambda m: None))
+    assert again["eval_qc_tau_score"] == "ran" and again["report"] == "ran" and again["train_qc_tau"] == "skipped"
+
+
+def test_interrupted_training_stage_resumes(tmp_path):
+    path = tmp_path / "p.toml"
+    path.write_text(_mini(tmp_path))
+    calls = []
+
+    def execute(argv):
+        from conquer_cli.pipeline import _execute
+
+        calls.append(argv)
+        if argv[0] == "train" and "vd" in argv and "--resume" not in argv:
+            _execute(argv)
+            raise KeyboardInterrupt  # killed after its checkpoint was written, before the stamp
+
+        _execute(argv)
+
+    with pytest.raises(KeyboardInterrupt):
+        run_pipeline(path, execute=execute, log=lambda m: None)
+    assert not (tmp_path / "runs" / "vd" / "metrics.jsonl").read_text() == ""
+    result = dict(run_pipeline(path, execute=execute, log=lambda m: None))
+    assert result["train_vd"] == "ran" and result["synth_train"] == "skipped"
+    assert any(a[0] == "train" and "--resume" in a for a in calls)
+
+
+@pytest.mark.parametrize("text, message", [
+    ('[stage.a]\nkind = "train"\nname = "x"\ncache = "@nope"\n', "uses the output of 'nope', which is not a stage"),
+    ('[stage.a]\nkind = "eval"\nout = "o"\ncache = "@b"\n[stage.b]\nkind = "eval"\nout = "p"\ncache = "@a"\n',
+     "cycle"),
+    ('[stage.a]\nkind = "bake"\n', "unknown kind 'bake'"),
+    ('[stage.a]\nkind = "synth"\nout_dir = "o"\nsegmentz = 2\n', "has no option 'segmentz'"),
+    ('[stage.a]\nkind = "prepare"\nsrc = "/no/such/raw"\nout = "o"\nsplit = "train"\n', "src /no/such/raw does not exist"),
+    ('[stage.a]\nkind = "report"\ninputs = ["x"]\n', "needs 'out'"),
+    ('[stages.a]\nkind = "synth"\n', "unknown table 'stages'"),
+])
+def test_bad_pipelines_fail_before_anything_runs(tmp_path, text, message, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    ran = []
+    with pytest.raises(PipelineError, match=message):
+        run_pipeline(path, execute=ran.append, log=lambda m: None)
+    assert not ran and sorted(os.listdir(tmp_path)) == ["bad.toml"]
+
+
+def test_a_failing_stage_stops_with_its_message(tmp_path):
+    path = tmp_path / "f.toml"
+    path.write_text(f'[stage.a]\nkind = "synth"\nout_dir = "{tmp_path}/raw"\nsegments = 1\nframes = 1\npreset = "tiny"\n'
+                    f'[stage.b]\nkind = "prepare"\nsrc = "@a"\nout = "{tmp_path}/cache"\nsplit = "train"\n'
+                    f'config = "{REPO}/configs/voxel_detr_tiny.toml"\nshard = "5/2"\n'
+                    f'[stage.c]\nkind = "report"\ninputs = ["@b"]\nout = "{tmp_path}/rep"\n')
+    with pytest.raises(PipelineError, match="stage 'b' \\(prepare\\) failed"):
+        run_pipeline(path, log=lambda m: None)
+    assert not (tmp_path / "rep").exists()
+
+
+def test_shipped_pipelines_parse(monkeypatch):
+    monkeypatch.chdir(REPO)
+    for name in ("demo", "ablations"):
+        _, stages = load_pipeline(REPO / "pipelines" / f"{name}.toml")
+        assert stages[-1].kind == "report"
+    text = (REPO / "pipelines" / "paper.toml").read_text()
+    assert "conquer_wod.toml" in text and "voxel_detr_wod.toml" in text

@@ -1,0 +1,209 @@
+"""ConQueR on top of Voxel-DETR: GT groups leave the queries alone, gradients reach h, g and
+the online decoder but not the EMA copy, the noise stays in its bounds, every switch
+changes the computation."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from conquer.config import ContrastConfig, load_config
+from conquer.data.dataset import collate
+from conquer.losses.contrast import QueryContrastCriterion, contrast_loss
+from conquer.models.query_contrast import group_attention_mask, make_groups, noise_boxes
+from conquer.models.voxel_detr import VoxelDETR
+from conquer.ops.box_coder import BoxCoder
+from tests.models.test_voxel_detr import _sample
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def qc_cfg():
+    return load_config(REPO / "configs" / "conquer_tiny.toml")
+
+
+def _with(cfg, **contrast):
+    return dataclasses.replace(cfg, model=dataclasses.replace(
+        cfg.model, contrast=dataclasses.replace(cfg.model.contrast, **contrast)))
+
+
+def _batch(cfg, model):
+    return collate([_sample(cfg, n_gt=5, seed=1), _sample(cfg, n_gt=3, seed=2)], model.coder)
+
+
+def _loss(cfg, model, batch, seed=0):
+    torch.manual_seed(seed)  # the same noised groups for every variant
+    crit = QueryContrastCriterion(model.num_classes, cfg.model.loss, model.coder, cfg.model.contrast)
+    out = model(batch)
+    return crit(out, batch["targets"], sum(len(t["labels"]) for t in batch["targets"])), out
+
+
+def test_config_is_voxel_detr_plus_contrast(qc_cfg):
+    base = load_config(REPO / "configs" / "voxel_detr_tiny.toml")
+    assert qc_cfg.model.contrast.enabled and not base.model.contrast.enabled
+    assert dataclasses.replace(qc_cfg, name=base.name, model=dataclasses.replace(
+        qc_cfg.model, contrast=base.model.contrast)) == base
+
+
+def test_groups_do_not_change_the_query_outputs(qc_cfg):
+    torch.manual_seed(0)
+    model = VoxelDETR(qc_cfg).train()
+    batch = _batch(qc_cfg, model)
+    with torch.no_grad():
+        with_groups = model(batch)
+        without = model({**batch, "targets": None})
+    assert "groups" in with_groups and "groups" not in without
+    assert with_groups["groups"]["online"][0]["logits"].shape[1] == 3 * 5  # T = 3 groups of 5 slots
+    for a, b in zip(with_groups["heads"], without["heads"]):
+        for key in ("logits", "codes", "embed"):
+            assert (a[key] - b[key]).abs().max() <= 1e-5
+    # Inference is Voxel-DETR's: no groups in eval mode.
+    model.eval()
+    with torch.no_grad():
+        assert "groups" not in model(batch)
+
+
+def test_gradients_reach_h_g_and_the_online_decoder_not_the_ema(qc_cfg):
+    torch.manual_seed(0)
+    model = VoxelDETR(qc_cfg)
+    batch = _batch(qc_cfg, model)
+    opt = torch.optim.SGD([p for p in model.parameters() if p.requires_grad], lr=1e-2)
+    (loss, _, _), _ = _loss(qc_cfg, model, batch)
+    loss.backward()  # one step first: the zero-initialised box layers block gradients at init only
+    opt.step()
+    opt.zero_grad()
+    (loss, parts, _), _ = _loss(qc_cfg, model, batch)
+    assert {"qc0", "qc1", "qc2", "dn2/cls", "dn2/giou"} <= set(parts)
+    loss.backward()
+    named = dict(model.named_parameters())
+    for prefix in ("contrast.h.", "contrast.g.", "decoder_layers.", "heads.", "query_pos."):
+        params = [p for n, p in named.items() if n.startswith(prefix)]
+        assert params and all(p.grad is not None and p.grad.abs().sum() > 0 for p in params), prefix
+    ema = [p for n, p in named.items() if n.startswith("contrast.ema.")]
+    assert ema and all(p.grad is None and not p.requires_grad for p in ema)
+    # The optimiser never sees the EMA copy.
+    from conquer.train.optim import parameter_groups
+
+    ids = {id(p) for g in parameter_groups(model, qc_cfg.train.optim) for p in g["params"]}
+    assert not ids & {id(p) for p in ema}
+
+
+def test_ema_update_rule(qc_cfg):
+    torch.manual_seed(0)
+    model = VoxelDETR(qc_cfg)
+    with torch.no_grad():
+        for p in model.decoder_layers.parameters():
+            p.add_(torch.randn_like(p))
+    ema_before = [p.clone() for p in model.contrast.ema.decoder_layers.parameters()]
+    model.contrast.ema.update(model, 0.9)
+    for e0, e, o in zip(ema_before, model.contrast.ema.decoder_layers.parameters(), model.decoder_layers.parameters()):
+        assert torch.allclose(e, 0.9 * e0 + 0.1 * o, atol=1e-6)
+    model.contrast.ema.update(model, 0.0)  # momentum 0: the online decoder itself
+    assert all(torch.equal(e, o) for e, o in zip(model.contrast.ema.parameters(),
+               [p for m in (model.decoder_layers, model.query_pos, model.heads) for p in m.parameters()]))
+
+
+def _local(shift_xy, heading):
+    c, s = torch.cos(heading), torch.sin(heading)
+    return torch.stack([shift_xy[..., 0] * c + shift_xy[..., 1] * s, -shift_xy[..., 0] * s + shift_xy[..., 1] * c], -1)
+
+
+@pytest.mark.parametrize("mode", ["dn_detr", "corners"])
+def test_box_noise_stays_in_its_bounds(mode):
+    g = torch.Generator().manual_seed(0)
+    boxes = torch.tensor([[10.0, -5.0, 1.0, 4.5, 2.0, 1.6, 0.7], [0.0, 3.0, 0.9, 0.8, 0.7, 1.8, -2.5]], dtype=torch.float64)
+    boxes = boxes.repeat(500, 1)
+    cfg = ContrastConfig(box_noise=mode, box_noise_scale=0.4, heading_noise_turns=0.04)
+    noised = noise_boxes(boxes, cfg, g)
+    size = boxes[:, 3:6]
+    local = _local(noised[:, :2] - boxes[:, :2], boxes[:, 6])
+    shift = torch.cat([local, noised[:, 2:3] - boxes[:, 2:3]], 1)
+    dh = noised[:, 6] - boxes[:, 6]
+    assert dh.abs().max() <= 0.04 * 2 * math.pi + 1e-9 and dh.abs().max() > 0.2
+    if mode == "dn_detr":
+        assert (shift.abs() <= 0.2 * size + 1e-9).all()
+        ratio = noised[:, 3:6] / size
+        assert ratio.min() >= 0.6 - 1e-9 and ratio.max() <= 1.4 + 1e-9 and ratio.max() > 1.3
+    else:  # each face moved by at most 0.4 * size / 2
+        lo = shift - noised[:, 3:6] / 2 + size / 2
+        hi = shift + noised[:, 3:6] / 2 - size / 2
+        assert (lo.abs() <= 0.2 * size + 1e-9).all() and (hi.abs() <= 0.2 * size + 1e-9).all()
+        assert lo.abs().max() > 0.15 * size.min()
+
+
+def test_groups_labels_and_padding():
+    coder = BoxCoder((-40.0, -40.0, -2.0, 40.0, 40.0, 4.0))
+    targets = [{"labels": torch.tensor([0, 1, 2] * 100), "boxes": torch.tensor([[1.0, 2.0, 0.5, 2, 1, 1, 0.3]] * 300)},
+               {"labels": torch.tensor([1]), "boxes": torch.tensor([[3.0, 2.0, 0.5, 2, 1, 1, 0.3]])}]
+    torch.manual_seed(0)
+    groups = make_groups(targets, ContrastConfig(groups=3, label_flip_prob=0.5), coder, 3, torch.float32)
+    assert groups.codes.shape == (2, 3, 300, 8) and groups.noised == [True, True, True]
+    assert groups.valid[1].sum() == 1 and groups.valid[0].all()
+    noisy = groups.cls_part[0].argmax(-1)  # [3, 300]
+    changed = (noisy != targets[0]["labels"]).float().mean().item()
+    assert abs(changed - 0.5 * 2 / 3) < 0.05  # a flip draws any of the 3 classes
+    with_original = make_groups(targets, ContrastConfig(include_original_gts=True), coder, 3, torch.float64)
+    assert with_original.noised == [True, True, True, False]
+    assert torch.allclose(with_original.codes[:, 3], with_original.target_codes)
+    assert make_groups([{"labels": torch.zeros(0, dtype=torch.long), "boxes": torch.zeros(0, 7)}],
+                       ContrastConfig(), coder, 3, torch.float32) is None
+
+
+def test_attention_mask():
+    mask = group_attention_mask(4, 2, 3, torch.device("cpu"))
+    assert mask.shape == (10, 10)
+    assert not mask[:4, :4].any() and mask[:4, 4:].all() and mask[4:, :4].all()
+    assert not mask[4:7, 4:7].any() and mask[4:7, 7:].all() and not mask[7:, 7:].any()
+
+
+def test_positives_from_each_layer_or_the_last(qc_cfg):
+    torch.manual_seed(0)
+    model = VoxelDETR(qc_cfg)
+    batch = _batch(qc_cfg, model)
+    for positives in ("each_layer", "last_layer"):
+        cfg = _with(qc_cfg, positives=positives)
+        (_, parts, indices), out = _loss(cfg, model, batch)
+        g = out["groups"]
+        for layer in range(3):
+            match = indices[f"dec{layer}" if positives == "each_layer" else "dec2"]
+            b, _, e = g["gt_embed"][layer].shape
+            want = contrast_loss(g["query_embed"][layer], g["gt_embed"][layer].reshape(b, 3, -1, e), g["info"].valid,
+                                 match, cfg.model.contrast, 8.0)
+            assert abs(parts[f"qc{layer}"].item() - want.item()) < 1e-6
+
+
+@pytest.mark.parametrize("change", [
+    {"projection": "none"}, {"projection": "both"}, {"contrast_layer": "last_decoder"},
+    {"contrast_layer": "second_last_ffn"}, {"groups": 1}, {"include_original_gts": True},
+    {"multi_positive": False}, {"similarity": "giou"}, {"box_noise": "corners"}, {"label_flip_prob": 0.0},
+])
+def test_each_model_switch_changes_the_computation(qc_cfg, change):
+    def run(cfg):
+        torch.manual_seed(0)
+        model = VoxelDETR(cfg)
+        (loss, parts, _), out = _loss(cfg, model, _batch(cfg, model))
+        return float(loss), parts, out
+    base_loss, _, _ = run(qc_cfg)
+    loss, parts, out = run(_with(qc_cfg, **change))
+    assert abs(loss - base_loss) > 1e-6
+    if "multi_positive" in change:
+        assert out["groups"]["contrast_groups"] == [3]  # the original GTs only
+    if "projection" in change:
+        model = VoxelDETR(_with(qc_cfg, **change))
+        assert (model.contrast.g is None) == (change["projection"] == "none")
+
+
+@pytest.mark.parametrize("component,prefix", [("contrast", "qc"), ("denoising", "dn")])
+def test_components_switch_off(qc_cfg, component, prefix):
+    torch.manual_seed(0)
+    cfg = _with(qc_cfg, **{component: False})
+    model = VoxelDETR(cfg)
+    (_, parts, _), out = _loss(cfg, model, _batch(cfg, model))
+    assert not any(k.startswith(prefix) for k in parts)
+    other = "dn" if prefix == "qc" else "qc"
+    assert any(k.startswith(other) for k in parts)
