@@ -33,11 +33,7 @@ $(REF)/.installed:
 reference-env: $(REF)/.installed
 
 demo: $(VENV)/.installed
-	$(VENV)/bin/conquer synth $(DEMO)/raw/train --segments 8 --frames 20 --preset demo --seed 1 --workers 2
-	$(VENV)/bin/conquer synth $(DEMO)/raw/val --segments 2 --frames 20 --preset demo --seed 2 --workers 2
-	$(VENV)/bin/conquer prepare $(DEMO)/raw/train $(DEMO)/cache --split train --config configs/voxel_detr_tiny.toml --workers 2
-	$(VENV)/bin/conquer prepare $(DEMO)/raw/val $(DEMO)/cache --split val --config configs/voxel_detr_tiny.toml --workers 2
-	$(VENV)/bin/conquer info $(DEMO)/cache/train
+	$(VENV)/bin/conquer run pipelines/demo.toml
 
 test: $(VENV)/.installed $(REF)/.installed
 	$(VENV)/bin/python -m pytest -n $(TEST_WORKERS) --durations=15

@@ -73,6 +73,10 @@ class BackboneConfig:
     blocks_per_stage: tuple[int, ...] = (2, 2, 2, 2)  # ResNet-18: two BasicBlocks per stage
     fpn_channels: int = 256  # code
     bev_stride: int = 8  # code: only the stride-8 map (P3) enters the transformer; wide: 4
+    # Voxel features' x, y: "absolute" (code: MeanVFE, the points' mean in the vehicle
+    # frame) or "offset" (ours: relative to the voxel centre, so the sparse convolutions see
+    # the same input for the same shape anywhere: no position to memorise).
+    voxel_xy: Literal["absolute", "offset"] = "absolute"
 
 
 @dataclass(frozen=True)
