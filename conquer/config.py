@@ -116,6 +116,10 @@ class LossConfig:
     # Centres in the box regression: "code" (fractions of the range, as the released code)
     # or "metric" (metres; ours).
     centre_regression: Literal["code", "metric"] = "code"
+    # Positives per GT in the encoder's class-agnostic proposal head: 1 = Hungarian (code,
+    # Deformable DETR two-stage); k > 1 = the k lowest-cost BEV cells (ours: one-to-many,
+    # denser supervision for proposals; the decoder layers stay one-to-one).
+    encoder_positives: int = 1
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
 

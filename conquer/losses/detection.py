@@ -86,7 +86,11 @@ class DetectionCriterion:
         heads = {f"dec{i}": h for i, h in enumerate(outputs["heads"])}
         if "enc" in outputs:
             agnostic = [{**t, "labels": torch.zeros_like(t["labels"])} for t in targets]
-            losses, idx = self.head_loss(outputs["enc"]["logits"], outputs["enc"]["codes"], agnostic, num_boxes)
+            enc_idx = None
+            if self.w.encoder_positives > 1:
+                enc_idx = self.matcher.one_to_many(outputs["enc"]["logits"], outputs["enc"]["codes"], agnostic,
+                                                   self.w.encoder_positives)
+            losses, idx = self.head_loss(outputs["enc"]["logits"], outputs["enc"]["codes"], agnostic, num_boxes, enc_idx)
             total = total + self.weighted(losses)
             parts.update({f"enc/{k}": v.detach() for k, v in losses.items()})
             indices["enc"] = idx

@@ -7,6 +7,7 @@ Solved per sample with ``scipy.optimize.linear_sum_assignment``.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
@@ -89,4 +90,25 @@ class HungarianMatcher:
             cost = self.cost_matrix(logits[b], codes[b], target).cpu()
             rows, cols = linear_sum_assignment(cost.numpy())
             out.append((torch.as_tensor(rows, dtype=torch.int64), torch.as_tensor(cols, dtype=torch.int64)))
+        return out
+
+    @torch.no_grad()
+    def one_to_many(self, logits: torch.Tensor, codes: torch.Tensor, targets: list[dict],
+                    k: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Per sample the ``k`` lowest-cost queries of every GT (a query claimed by several
+        GTs goes to the cheapest), as ``(query indices, target indices)``."""
+        out = []
+        for b, target in enumerate(targets):
+            m = len(target["labels"])
+            if m == 0:
+                empty = torch.zeros(0, dtype=torch.int64)
+                out.append((empty, empty))
+                continue
+            cost = self.cost_matrix(logits[b], codes[b], target).cpu()
+            vals, rows = cost.topk(min(k, cost.shape[0]), dim=0, largest=False)  # [k, M]
+            cols = torch.arange(m).expand_as(rows)
+            order = torch.argsort(vals.flatten(), stable=True)
+            rows, cols = rows.flatten()[order].numpy(), cols.flatten()[order].numpy()
+            _, first = np.unique(rows, return_index=True)  # each query's cheapest GT
+            out.append((torch.as_tensor(rows[first], dtype=torch.int64), torch.as_tensor(cols[first], dtype=torch.int64)))
         return out

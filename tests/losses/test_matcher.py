@@ -73,3 +73,20 @@ def test_log_size_regression_weighs_relative_size_errors():
         costs[mode] = diff
     assert torch.allclose(costs["log"][0], costs["log"][1])
     assert costs["code"][0] < costs["code"][1] / 4
+
+
+def test_one_to_many_gives_each_gt_its_cheapest_free_queries(monkeypatch):
+    torch.manual_seed(0)
+    cost = torch.rand(30, 4, dtype=torch.float64)
+    matcher = HungarianMatcher(LossConfig(), CODER)
+    monkeypatch.setattr(matcher, "cost_matrix", lambda logits, codes, target: cost)
+    target = {"labels": torch.zeros(4, dtype=torch.long)}
+    (rows, cols), = matcher.one_to_many(torch.zeros(1, 30, 1), torch.zeros(1, 30, 8), [target], k=5)
+    assert len(set(rows.tolist())) == len(rows)  # a query has one GT at most
+    top = cost.topk(5, dim=0, largest=False).indices  # [5, M]
+    for q, g in zip(rows.tolist(), cols.tolist()):
+        assert q in top[:, g].tolist()  # among its GT's 5 cheapest
+        claim = [m for m in range(4) if q in top[:, m].tolist()]
+        assert g == min(claim, key=lambda m: cost[q, m].item())  # and the cheapest of the GTs that want it
+    # every (query, GT) pair of the top-5 lists is either assigned or lost to a cheaper GT
+    assert len(rows) == len({q for m in range(4) for q in top[:, m].tolist()})
