@@ -71,21 +71,29 @@ def draw_frame(ax, split: CacheSplit, index: int, predictions: str | Path | None
     """Draw frame ``index`` of ``split`` on a matplotlib axis; returns outcome counts."""
     frame = split.read_frame(index)
     pts = frame.points
-    if extent is None:
-        extent = float(np.percentile(np.abs(pts[:, :2]), 99.5)) + 5.0 if len(pts) else 50.0
+    if extent is None:  # frame the objects (ground rings reach far beyond them)
+        if frame.labels is not None and len(frame.labels["boxes"]):
+            extent = float(np.abs(frame.labels["boxes"][:, :2]).max()) + 8.0
+        else:
+            extent = float(np.percentile(np.abs(pts[:, :2]), 99.5)) + 5.0 if len(pts) else 50.0
     keep = (np.abs(pts[:, 0]) < extent) & (np.abs(pts[:, 1]) < extent)
     ax.scatter(pts[keep, 0], pts[keep, 1], c=pts[keep, 2], s=0.2, cmap="viridis", vmin=-2, vmax=4, linewidths=0)
     counts: dict[str, int] = {}
     if frame.labels is not None:
-        gt = frame.labels["boxes"]
-        _draw_boxes(ax, gt, ["#444444"] * len(gt), 1.6, "--")
-        counts["GT"] = len(gt)
+        counts["GT"] = len(frame.labels["boxes"])
     if predictions is not None:
         p = frame_predictions(predictions, frame.frame_id)
-        colours = [OUTCOME_COLOURS.get(o, "#1f77b4") for o in p["outcome"]]
-        _draw_boxes(ax, p["boxes"], colours, 0.9)
-        for o in p["outcome"]:
-            counts[o or "prediction"] = counts.get(o or "prediction", 0) + 1
+        outcome = np.asarray([o or "prediction" for o in p["outcome"]], dtype=object)
+        # FPs first, then duplicates and TPs on top, so the rarer outcomes stay visible.
+        for kind in ("FP", "prediction", "duplicate_FP", "TP"):
+            sel = outcome == kind
+            if sel.any():
+                _draw_boxes(ax, p["boxes"][sel], [OUTCOME_COLOURS.get(kind, "#1f77b4")] * int(sel.sum()),
+                            1.3 if kind in ("TP", "duplicate_FP") else 0.7)
+                counts[kind] = int(sel.sum())
+    if frame.labels is not None:  # GT last: dashed outlines over the predictions
+        gt = frame.labels["boxes"]
+        _draw_boxes(ax, gt, ["#111111"] * len(gt), 1.2, "--")
     ax.set_xlim(-extent, extent)
     ax.set_ylim(-extent, extent)
     ax.set_aspect("equal")
@@ -111,10 +119,10 @@ def show(cache: str | Path, frame: str, out: str | Path, predictions: list[tuple
     counts = {}
     for ax, (title, path) in zip(axes[0], panels):
         counts[title] = draw_frame(ax, split, index, path, title or None)
-    handles = [Line2D([], [], color="#444444", ls="--", label="ground truth")]
+    handles = [Line2D([], [], color="#111111", ls="--", label="ground truth")]
     handles += [Line2D([], [], color=c, label=k.replace("_", " ")) for k, c in OUTCOME_COLOURS.items()]
     fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=8)
-    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    fig.tight_layout(rect=(0, 0.05, 1, 0.97))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp.png")
