@@ -107,21 +107,54 @@ def load_pipeline(path: str | Path) -> tuple[dict, list[Stage]]:
         stages[name] = Stage(name, kind, args, list(dict.fromkeys(deps)))
     order = _order(path, stages)
     for st in order:
-        st.output = _output(path, st)
+        st.output = _output(path, st, stages)
         st.argv = _argv(st, stages)
         for key in INPUT_OPTIONS:
             values = st.args.get(key)
             for v in values if isinstance(values, list) else [values]:
                 if isinstance(v, str) and not v.startswith("@") and not Path(v).exists():
                     raise PipelineError(f"{path}: stage {st.name!r}: {key} {v} does not exist")
-    owners: dict[Path, str] = {}
-    for st in order:
-        other = owners.setdefault(st.output.resolve(), st.name)
-        if other != st.name:
-            raise PipelineError(f"{path}: stages {other!r} and {st.name!r} write the same output {st.output}")
+    _check_outputs(path, order, stages)
     for st in order:
         st.key = _key(st, stages)
     return data.get("pipeline", {}), order
+
+
+def _upstream(name: str, stages: dict[str, Stage]) -> set[str]:
+    seen: set[str] = set()
+    todo = list(stages[name].deps)
+    while todo:
+        d = todo.pop()
+        if d not in seen:
+            seen.add(d)
+            todo += stages[d].deps
+    return seen
+
+
+def _check_outputs(path: Path, order: list[Stage], stages: dict[str, Stage]) -> None:
+    """Outputs are distinct, never the working folder or above it, and a stage's output
+    holds another's only when that one depends on it (it is rebuilt whenever its parent is);
+    an existing output must carry a pipeline stamp (we never delete what we did not make)."""
+    cwd = Path.cwd().resolve()
+    owners: dict[Path, str] = {}
+    for st in order:
+        out = st.output.resolve()
+        if out == cwd or out in cwd.parents or out == Path(out.anchor):
+            raise PipelineError(f"{path}: stage {st.name!r} would write into {st.output} (the working folder or "
+                                "above it): give it a folder of its own")
+        other = owners.setdefault(out, st.name)
+        if other != st.name:
+            raise PipelineError(f"{path}: stages {other!r} and {st.name!r} write the same output {st.output}")
+    for st in order:
+        for other in order:
+            inner = other.output.resolve()
+            if other is not st and st.output.resolve() in inner.parents and st.name not in _upstream(other.name, stages):
+                raise PipelineError(f"{path}: stage {other.name!r} writes inside the output of {st.name!r} "
+                                    f"({other.output}) without depending on it")
+        if st.output.exists() and any(st.output.iterdir()) and read_stamp(st.output) is None:
+            raise PipelineError(f"{path}: stage {st.name!r}: {st.output} exists but was not written by a conquer "
+                                "pipeline (no .conquer-stage.json): move it away, or delete it to let the stage "
+                                "rebuild it")
 
 
 def _order(path: Path, stages: dict[str, Stage]) -> list[Stage]:
@@ -142,8 +175,8 @@ def _order(path: Path, stages: dict[str, Stage]) -> list[Stage]:
     return order
 
 
-def _output(path: Path, st: Stage) -> Path:
-    a = st.args
+def _output(path: Path, st: Stage, stages: dict[str, Stage]) -> Path:
+    a = {k: _resolve(v, stages) for k, v in st.args.items()}
     need = {"synth": "out_dir", "prepare": "out", "eval": "out", "report": "out", "train": "name"}[st.kind]
     if need not in a:
         raise PipelineError(f"{path}: stage {st.name!r} ({st.kind}) needs {need!r}: it names the stage's output")
@@ -250,27 +283,32 @@ def run_pipeline(path: str | Path, force: bool = False, from_stage: str | None =
     start = names.index(from_stage) if from_stage else len(names)
     execute = execute or _execute
     done = []
+    ran: set[str] = set()
     for i, st in enumerate(stages):
         stamp = read_stamp(st.output)
         fresh = stamp is not None and stamp.get("key") == st.key and stamp.get("status") == "done"
-        if fresh and not force and i < start:
+        # A stage whose upstream ran in this call is stale even with the same key (e.g. a
+        # deleted run folder retrained: its results are new).
+        upstream_ran = bool(ran & set(st.deps))
+        if fresh and not force and i < start and not upstream_ran:
             log(f"[skip] {st.name} ({st.kind}): up to date -> {st.output}")
             done.append((st.name, "skipped"))
             continue
         argv = list(st.argv)
         resumable = (st.kind == "train" and stamp is not None and stamp.get("key") == st.key
                      and stamp.get("status") == "running" and (st.output / "checkpoints" / "last.pt").exists()
-                     and not force and i < start)
+                     and not force and i < start and not upstream_ran)
         if dry_run:
             log(f"[plan] {st.name} ({st.kind}): conquer {' '.join(argv)}{' --resume' if resumable else ''}")
             done.append((st.name, "would run"))
             continue
         if resumable:
             argv.append("--resume")
-        elif st.output.exists() and st.kind in ("train", "eval", "report", "synth"):
-            shutil.rmtree(st.output)  # a stale or partial output of this stage: rebuilt from scratch
-        if st.kind == "prepare" and stamp is not None and stamp.get("key") != st.key and st.output.exists():
-            shutil.rmtree(st.output)  # prepare resumes by itself, but not across a change of inputs
+        elif stamp is not None and st.output.exists():
+            # Our own stale or partial output (it has a stamp: _check_outputs refused any other).
+            # prepare resumes by itself when its command is unchanged.
+            if not (st.kind == "prepare" and stamp.get("key") == st.key):
+                shutil.rmtree(st.output)
         log(f"[run ] {st.name} ({st.kind}): conquer {' '.join(argv)}")
         _write_stamp(st.output, {"stage": st.name, "key": st.key, "status": "running", "argv": argv})
         t0 = time.perf_counter()
@@ -284,6 +322,7 @@ def run_pipeline(path: str | Path, force: bool = False, from_stage: str | None =
         _write_stamp(st.output, {"stage": st.name, "key": st.key, "status": "done", "argv": argv,
                                  "seconds": round(time.perf_counter() - t0, 1)})
         done.append((st.name, "ran"))
+        ran.add(st.name)
     return done
 
 
@@ -292,7 +331,7 @@ def _execute(argv: list[str]) -> None:
     from conquer_cli.app import app
 
     try:
-        app(args=argv, prog_name="conquer", standalone_mode=False)
+        rc = app(args=argv, prog_name="conquer", standalone_mode=False)
     except ConquerError:
         raise
     except SystemExit as exc:
@@ -301,3 +340,5 @@ def _execute(argv: list[str]) -> None:
     except Exception as exc:  # noqa: BLE001 - click usage errors and bugs alike become one line
         message = exc.format_message() if hasattr(exc, "format_message") else f"{type(exc).__name__}: {exc}"
         raise ConquerError(message) from None
+    if isinstance(rc, int) and rc != 0:
+        raise ConquerError(f"`conquer {argv[0]}` exited with {rc}")

@@ -49,6 +49,8 @@ def train_command(
     from conquer.train.trainer import StepInfo, TrainOptions, Trainer, replace_train
 
     run_dir = runs / name
+    if resume and set_:
+        raise typer.BadParameter("a resumed run keeps its config.toml: --set cannot change it", param_hint="--set")
     if resume:
         cfg_file = run_dir / "config.toml"
         if not cfg_file.exists():

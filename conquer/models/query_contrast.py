@@ -186,8 +186,11 @@ class QueryContrast(nn.Module):
         self.cfg = cfg
         dim = cfg.embed_dim or d_model
         self.ema = EMADecoder(model)
-        self.h = MLP(embed_dim_in(cfg, d_model, num_classes), dim, dim, 2)
-        self.g = MLP(dim, dim, dim, 2) if cfg.projection != "none" else None
+        # Only what the loss uses gets built (DDP wants every parameter in every step's graph):
+        # the GIoU similarity compares boxes, not embeddings.
+        uses_embeddings = cfg.contrast and cfg.similarity != "giou"
+        self.h = MLP(embed_dim_in(cfg, d_model, num_classes), dim, dim, 2) if uses_embeddings else None
+        self.g = MLP(dim, dim, dim, 2) if uses_embeddings and cfg.projection != "none" else None
         self.feature = self.FEATURE_KEY[cfg.contrast_layer]
 
     @property
@@ -201,12 +204,22 @@ class QueryContrast(nn.Module):
         return groups
 
     def embed_queries(self, x: Tensor) -> Tensor:
+        if self.h is None:
+            return x
         e = self.h(x)
         return self.g(e) if self.g is not None else e
 
     def embed_gts(self, x: Tensor) -> Tensor:
+        if self.h is None:
+            return x
         e = self.h(x)
         return self.g(e) if self.g is not None and self.cfg.projection == "both" else e
+
+    def unused_term(self) -> Tensor | float:
+        """0 x the embedding MLPs' parameters: keeps them in the graph of a batch without GTs
+        (no groups), so DDP ranks agree on which parameters get gradients."""
+        params = [p for m in (self.h, self.g) if m is not None for p in m.parameters()]
+        return sum(p.sum() for p in params) * 0.0 if params else 0.0
 
     def forward(self, model: nn.Module, memory: Tensor, ref: Tensor, cls_part: Tensor,
                 groups: GTGroups) -> tuple[list[dict], dict]:

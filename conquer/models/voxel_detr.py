@@ -197,7 +197,10 @@ class VoxelDETR(nn.Module):
         if self.contrast is not None and self.training and batch.get("targets") is not None:
             groups = make_groups(batch["targets"], self.contrast.cfg, self.coder, self.num_classes, memory.dtype)
         if groups is None:
-            return {"enc": enc, "heads": self.decode(memory, ref, cls_part), "query_index": top}
+            heads = self.decode(memory, ref, cls_part)
+            if self.contrast is not None and self.training:
+                heads[-1]["logits"] = heads[-1]["logits"] + self.contrast.unused_term()
+            return {"enc": enc, "heads": heads, "query_index": top}
         heads, group_out = self.contrast(self, memory, ref, cls_part, groups)
         return {"enc": enc, "heads": heads, "query_index": top, "groups": group_out}
 

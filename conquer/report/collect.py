@@ -61,8 +61,13 @@ class EvalRecord:
 
     @property
     def run_key(self) -> str:
-        """What identifies the trained model: the config digest, else the predictions' hash."""
-        return self.meta.get("config_sha256") or self.meta.get("predictions_sha256") or str(self.path.parent)
+        """What identifies the evaluated model: checkpoint file, its step and config digest
+        (two runs of one config, or best.pt / last.pt of one run, stay apart), else the
+        predictions' hash."""
+        m = self.meta
+        if m.get("checkpoint"):
+            return f"{m['checkpoint']}@{m.get('checkpoint_step')}:{m.get('config_sha256')}"
+        return m.get("predictions_sha256") or str(self.path.parent)
 
 
 def flatten(d: dict, prefix: str = "") -> dict[str, Any]:
@@ -133,6 +138,14 @@ def label_runs(records: list[EvalRecord]) -> None:
         for r in runs:
             r.diff = config_diff(r.config, ref.config) if r.config is not None else {}
             r.label = name + (" [" + ", ".join(f"{k}={_fmt(v)}" for k, v in r.diff.items()) + "]" if r.diff else "")
+    # Same label, different models (e.g. two runs of one config): add the run folder.
+    labels: dict[str, set[str]] = {}
+    for r in by_run.values():
+        labels.setdefault(r.label, set()).add(r.run_key)
+    for r in by_run.values():
+        if len(labels[r.label]) > 1 and r.meta.get("checkpoint"):
+            ckpt = Path(r.meta["checkpoint"])
+            r.label += f" ({ckpt.parent.parent.name}/{ckpt.name})"
     for r in records:
         head = by_run[r.run_key]
         r.label, r.diff = head.label, head.diff

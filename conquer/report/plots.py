@@ -87,22 +87,21 @@ def predictions_per_scene(records: list[EvalRecord], out: Path) -> Path:
 
 def nms_bars(records: list[EvalRecord], out: Path) -> Path | None:
     """APH/L2 per class without and with NMS, grouped bars per run + selection."""
-    pairs: dict[tuple, dict[bool, EvalRecord]] = {}
-    for r in records:
-        pairs.setdefault((r.run_key, r.selection_label), {})[bool(r.nms)] = r
-    pairs = {k: v for k, v in pairs.items() if set(v) == {False, True}}
+    from conquer.report.tables import nms_pairs
+
+    pairs = nms_pairs(records)
     if not pairs:
         return None
     plt = _plt()
     fig, axes = plt.subplots(1, len(pairs), figsize=(4.8 * len(pairs), 4), squeeze=False)
     x = np.arange(len(CLASS_NAMES))
-    for ax, both in zip(axes[0], pairs.values()):
-        for shift, key, name in ((-0.2, False, "without NMS"), (0.2, True, f"NMS {','.join(both[True].nms)}")):
-            vals = [100 * ((both[key].metrics["LEVEL_2"].get(c) or {}).get("APH") or 0.0) for c in CLASS_NAMES]
+    for ax, (off, on) in zip(axes[0], pairs):
+        for shift, rec, name in ((-0.2, off, "without NMS"), (0.2, on, f"NMS {','.join(on.nms)}")):
+            vals = [100 * ((rec.metrics["LEVEL_2"].get(c) or {}).get("APH") or 0.0) for c in CLASS_NAMES]
             ax.bar(x + shift, vals, width=0.4, label=name)
         ax.set_xticks(x, CLASS_NAMES)
         ax.set_ylabel("APH/L2 (%)")
-        ax.set_title(f"{both[True].label}\n{both[True].selection_label}", fontsize=8)
+        ax.set_title(f"{on.label}\n{on.selection_label}", fontsize=8)
         ax.legend(fontsize=7)
     fig.tight_layout()
     return _save(fig, out)

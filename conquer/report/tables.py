@@ -84,21 +84,23 @@ def main_table(records: list[EvalRecord], paper: bool) -> Table:
     return t
 
 
+def nms_pairs(records: list[EvalRecord]) -> list[tuple[EvalRecord, EvalRecord]]:
+    """(without NMS, with NMS) twins: the same run and selection, one per NMS class set."""
+    off = {(r.run_key, r.selection_label): r for r in records if not r.nms}
+    pairs = [(off[(r.run_key, r.selection_label)], r) for r in records
+             if r.nms and (r.run_key, r.selection_label) in off]
+    return sorted(pairs, key=lambda p: (p[1].contrast, p[1].label, p[1].selection_label, p[1].nms))
+
+
 def nms_table(records: list[EvalRecord]) -> Table | None:
     """Per class APH/L2 without and with NMS, for every run + selection evaluated both ways."""
-    pairs: dict[tuple, dict[bool, EvalRecord]] = {}
-    for r in records:
-        pairs.setdefault((r.run_key, r.selection_label), {})[bool(r.nms)] = r
     header = ["model", "run", "selection", "NMS classes"]
     for c in CLASS_NAMES:
         header += [f"{c} w/o", f"{c} with", f"{c} delta"]
     header += ["mAPH w/o", "mAPH with", "mAPH delta"]
     t = Table("NMS effects (APH/L2, %)", header,
               note="Per-class NMS (score 0.1, IoU 0.7, paper appendix) on the classes named; delta = with - without.")
-    for (_, _), both in sorted(pairs.items(), key=lambda kv: (next(iter(kv[1].values())).contrast, kv[0])):
-        if set(both) != {False, True}:
-            continue
-        off, on = both[False], both[True]
+    for off, on in nms_pairs(records):
         row = [on.model_label, on.label, on.selection_label, ",".join(on.nms)]
         for c in CLASS_NAMES:
             a, b = off.metrics["LEVEL_2"].get(c), on.metrics["LEVEL_2"].get(c)

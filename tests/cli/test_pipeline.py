@@ -138,6 +138,13 @@ def test_miniature_pipeline_runs_skips_and_reports(tmp_path):
     changed = dict(run_pipeline(path, log=lambda m: None))
     assert changed["eval_vd_top300"] == "ran" and changed["report"] == "ran"
     assert changed["train_vd"] == "skipped" and changed["eval_qc_top300"] == "skipped"
+    # A deleted run folder is retrained, and everything downstream of it re-runs (same keys, new results).
+    import shutil
+
+    shutil.rmtree(tmp_path / "runs" / "vd")
+    redone = dict(run_pipeline(path, log=lambda m: None))
+    assert redone["train_vd"] == redone["eval_vd_score"] == redone["report"] == "ran"
+    assert redone["train_qc"] == redone["eval_qc_score"] == "skipped"
     # --from re-runs that stage and every later one.
     again = dict(run_pipeline(path, from_stage="eval_qc_tau_score", log=lambda m: None))
     assert again["eval_qc_tau_score"] == "ran" and again["report"] == "ran" and again["train_qc_tau"] == "skipped"
@@ -175,6 +182,9 @@ def test_interrupted_training_stage_resumes(tmp_path):
     ('[stage.a]\nkind = "prepare"\nsrc = "/no/such/raw"\nout = "o"\nsplit = "train"\n', "src /no/such/raw does not exist"),
     ('[stage.a]\nkind = "report"\ninputs = ["x"]\n', "needs 'out'"),
     ('[stages.a]\nkind = "synth"\n', "unknown table 'stages'"),
+    ('[stage.a]\nkind = "synth"\nout_dir = "."\n', "the working folder or above it"),
+    ('[stage.a]\nkind = "synth"\nout_dir = "o"\n[stage.b]\nkind = "synth"\nout_dir = "o/inner"\n',
+     "writes inside the output of 'a'"),
 ])
 def test_bad_pipelines_fail_before_anything_runs(tmp_path, text, message, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -204,3 +214,27 @@ def test_shipped_pipelines_parse(monkeypatch):
         assert stages[-1].kind == "report"
     text = (REPO / "pipelines" / "paper.toml").read_text()
     assert "conquer_wod.toml" in text and "voxel_detr_wod.toml" in text
+
+
+def test_outputs_not_made_by_a_pipeline_are_never_deleted(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "raw").mkdir()
+    (tmp_path / "raw" / "mine.txt").write_text("keep me")
+    path = tmp_path / "p.toml"
+    path.write_text('[stage.a]\nkind = "synth"\nout_dir = "raw"\nsegments = 1\nframes = 1\npreset = "tiny"\n')
+    with pytest.raises(PipelineError, match="was not written by a conquer pipeline"):
+        run_pipeline(path, execute=lambda argv: None, log=lambda m: None)
+    assert (tmp_path / "raw" / "mine.txt").read_text() == "keep me"
+
+
+def test_references_resolve_in_outputs_too(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    path = tmp_path / "p.toml"
+    path.write_text('[stage.t]\nkind = "train"\nname = "x"\nruns = "r"\nconfig = "c.toml"\ncache = "@s"\n'
+                    '[stage.s]\nkind = "synth"\nout_dir = "raw"\n'
+                    '[stage.e]\nkind = "eval"\nout = "@t/eval_a"\ncheckpoint = "@t/checkpoints/last.pt"\ncache = "@s"\n')
+    (tmp_path / "c.toml").write_text("")
+    _, stages = load_pipeline(path)
+    by_name = {s.name: s for s in stages}
+    assert [s.name for s in stages] == ["s", "t", "e"]
+    assert by_name["e"].output == Path("r/x/eval_a") and "r/x/eval_a" in by_name["e"].argv

@@ -207,3 +207,18 @@ def test_components_switch_off(qc_cfg, component, prefix):
     assert not any(k.startswith(prefix) for k in parts)
     other = "dn" if prefix == "qc" else "qc"
     assert any(k.startswith(other) for k in parts)
+
+
+def test_embedding_mlps_exist_only_when_used_and_stay_in_the_graph_without_gts(qc_cfg):
+    assert VoxelDETR(_with(qc_cfg, similarity="giou")).contrast.h is None
+    assert VoxelDETR(_with(qc_cfg, contrast=False)).contrast.h is None
+    torch.manual_seed(0)
+    model = VoxelDETR(qc_cfg)
+    sample = _sample(qc_cfg, n_gt=0, seed=3)
+    batch = collate([sample, sample], model.coder)
+    (loss, parts, _), out = _loss(qc_cfg, model, batch)
+    assert "groups" not in out and not any(k.startswith(("qc", "dn")) for k in parts)
+    loss.backward()
+    # DDP needs the same parameters in every rank's graph: h and g take part with a zero gradient.
+    for p in list(model.contrast.h.parameters()) + list(model.contrast.g.parameters()):
+        assert p.grad is not None and p.grad.abs().sum() == 0

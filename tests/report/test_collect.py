@@ -1,0 +1,67 @@
+"""Report records: run identity, labels by config difference, NMS twins, the paper column."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from conquer.config import load_config
+from conquer.report.collect import collect
+from conquer.report.paper import paper_row
+from conquer.report.tables import main_table, nms_pairs
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _metrics(aph: float, ckpt: str, cfg, nms=(), top_n=0, score=0.1, sha="x"):
+    block = {c: {"AP": aph, "APH": aph, "num_gt": 3} for c in ("Vehicle", "Pedestrian", "Cyclist")}
+    block["Cyclist"] = None  # a class without GT
+    level = {**block, "mAP": aph, "mAPH": aph}
+    sparsity = {"frames": 2, "predictions": 4, "predictions_per_scene_mean": 2.0, "predictions_per_scene_median": 2.0,
+                "false_positives": {}, "duplicate_false_positives": {}, "false_positives_per_scene": 1.0,
+                "duplicate_false_positives_per_scene": 0.5}
+    meta = {"checkpoint": ckpt, "checkpoint_step": 5, "config_sha256": sha, "config_name": cfg.name,
+            "config": cfg.to_dict(), "selection": {"score_threshold": score, "nms_classes": list(nms), "top_n": top_n}}
+    return {"LEVEL_1": level, "LEVEL_2": level, "sparsity": sparsity, "meta": meta}
+
+
+def _write(root: Path, name: str, metrics: dict) -> None:
+    (root / name).mkdir(parents=True)
+    (root / name / "metrics.json").write_text(json.dumps(metrics))
+
+
+def test_two_runs_of_one_config_stay_apart(tmp_path):
+    cfg = load_config(REPO / "configs" / "conquer_tiny.toml")
+    _write(tmp_path, "a/score0.1", _metrics(0.2, "runs/a/checkpoints/last.pt", cfg))
+    _write(tmp_path, "a/score0.1+nms-ped-cyc", _metrics(0.3, "runs/a/checkpoints/last.pt", cfg, nms=("ped", "cyc")))
+    _write(tmp_path, "b/score0.1", _metrics(0.4, "runs/b/checkpoints/last.pt", cfg))
+    _write(tmp_path, "b/score0.1+nms-ped-cyc", _metrics(0.1, "runs/b/checkpoints/last.pt", cfg, nms=("ped", "cyc")))
+    records = collect([tmp_path])
+    assert len({r.run_key for r in records}) == 2
+    assert {r.label for r in records} == {"conquer_tiny (a/last.pt)", "conquer_tiny (b/last.pt)"}
+    pairs = nms_pairs(records)
+    assert len(pairs) == 2 and all(off.run_key == on.run_key for off, on in pairs)
+    assert {(off.metrics["LEVEL_2"]["mAPH"], on.metrics["LEVEL_2"]["mAPH"]) for off, on in pairs} == {(0.2, 0.3), (0.4, 0.1)}
+    table = main_table(records, paper=True)
+    assert all(row[-1] in ("70.3/67.7", "-") for row in table.rows)  # R18 ConQueR, score >= 0.1 without NMS only
+    assert sum(row[-1] == "70.3/67.7" for row in table.rows) == 2
+    assert any("-" == cell for row in table.rows for cell in row)  # the Cyclist None renders as "-"
+
+
+def test_labels_name_the_config_difference(tmp_path):
+    cfg = load_config(REPO / "configs" / "conquer_tiny.toml")
+    tau = load_config(REPO / "configs" / "conquer_tiny.toml", {"model.contrast.tau": 0.2})
+    _write(tmp_path, "d", _metrics(0.2, "runs/d/checkpoints/last.pt", cfg, sha="d"))
+    _write(tmp_path, "t", _metrics(0.2, "runs/t/checkpoints/last.pt", tau, sha="t"))
+    _write(tmp_path, "u", _metrics(0.2, "runs/u/checkpoints/last.pt", cfg, sha="d2"))
+    labels = sorted(r.label for r in collect([tmp_path]))
+    assert labels[-1] == "conquer_tiny [model.contrast.tau=0.2]"
+
+
+def test_paper_rows():
+    wide = load_config(REPO / "configs" / "conquer_wide_wod.toml").to_dict()
+    assert paper_row("ConQueR", wide, ("ped", "cyc"), "score >= 0.1")["mAPH"] == 71.6
+    assert paper_row("ConQueR", wide, (), "score >= 0.1")["mAP"] == 73.1
+    assert paper_row("ConQueR", wide, ("veh",), "score >= 0.1") is None
+    assert paper_row("Voxel-DETR", {"name": "voxel_detr_wod"}, (), "top-300")["mAP"] == 68.8
+    assert paper_row("Voxel-DETR", {"name": "voxel_detr_wod"}, (), "score >= 0.1") is None
