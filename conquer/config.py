@@ -376,8 +376,11 @@ def _check(cfg: Config) -> None:
         raise ConfigError(f"prepare.gt_database_classes: unknown class {bad[0]!r} (known: {', '.join(CLASS_NAMES)})")
 
 
-def _read_toml(path: Path, chain: tuple[Path, ...] = ()) -> dict[str, Any]:
-    """A config file as a dict, with its ``base = "other.toml"`` (relative to it) merged underneath."""
+def _read_toml(path: Path, chain: tuple[Path, ...] = (), visited: list[Path] | None = None) -> dict[str, Any]:
+    """A config file as a dict, with its ``base = "other.toml"`` (relative to it) merged
+    underneath; ``visited`` collects the files read, the file itself first."""
+    if visited is not None:
+        visited.append(path.resolve())
     try:
         text = path.read_text()
     except FileNotFoundError:
@@ -396,7 +399,14 @@ def _read_toml(path: Path, chain: tuple[Path, ...] = ()) -> dict[str, Any]:
     base_path = (path.parent / base).resolve()
     if base_path in chain or base_path == path.resolve():
         raise ConfigError(f"{path}: base files form a cycle through {base_path.name}")
-    return merge_dicts(_read_toml(base_path, chain + (path.resolve(),)), data)
+    return merge_dicts(_read_toml(base_path, chain + (path.resolve(),), visited), data)
+
+
+def config_files(path: str | Path) -> list[Path]:
+    """A config file and the base files under it (what its contents depend on)."""
+    visited: list[Path] = []
+    _read_toml(Path(path), visited=visited)
+    return visited
 
 
 def merge_dicts(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:

@@ -20,9 +20,9 @@ runner is ~250 lines with no dependency beyond the CLI it drives.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
-import os
 import shutil
 import time
 import tomllib
@@ -31,6 +31,8 @@ from graphlib import CycleError, TopologicalSorter
 from pathlib import Path
 from typing import Any, Callable
 
+from conquer.config import config_files
+from conquer.data.cache import write_json_atomic
 from conquer.errors import ConquerError
 
 STAMP = ".conquer-stage.json"
@@ -54,6 +56,7 @@ class Stage:
     key: str = ""
 
 
+@functools.cache
 def _command_params(kind: str) -> dict[str, Any]:
     """The click parameters of ``conquer KIND`` by pipeline key (``set_`` -> ``set``)."""
     import typer
@@ -64,9 +67,18 @@ def _command_params(kind: str) -> dict[str, Any]:
     return {p.name.rstrip("_"): p for p in command.params}
 
 
+def _as_list(value: Any) -> list:
+    return value if isinstance(value, list) else [value]
+
+
 def _refs(value: Any) -> list[str]:
-    values = value if isinstance(value, list) else [value]
-    return [v[1:].split("/", 1)[0] for v in values if isinstance(v, str) and v.startswith("@")]
+    return [v[1:].split("/", 1)[0] for v in _as_list(value) if isinstance(v, str) and v.startswith("@")]
+
+
+def _external_inputs(st: Stage) -> list[tuple[str, str]]:
+    """``(option, path)`` of the files a stage reads from outside the pipeline."""
+    return [(key, v) for key in INPUT_OPTIONS for v in _as_list(st.args.get(key))
+            if isinstance(v, str) and not v.startswith("@")]
 
 
 def load_pipeline(path: str | Path) -> tuple[dict, list[Stage]]:
@@ -109,11 +121,9 @@ def load_pipeline(path: str | Path) -> tuple[dict, list[Stage]]:
     for st in order:
         st.output = _output(path, st, stages)
         st.argv = _argv(st, stages)
-        for key in INPUT_OPTIONS:
-            values = st.args.get(key)
-            for v in values if isinstance(values, list) else [values]:
-                if isinstance(v, str) and not v.startswith("@") and not Path(v).exists():
-                    raise PipelineError(f"{path}: stage {st.name!r}: {key} {v} does not exist")
+        for key, v in _external_inputs(st):
+            if not Path(v).exists():
+                raise PipelineError(f"{path}: stage {st.name!r}: {key} {v} does not exist")
     _check_outputs(path, order, stages)
     for st in order:
         st.key = _key(st, stages)
@@ -136,6 +146,7 @@ def _check_outputs(path: Path, order: list[Stage], stages: dict[str, Stage]) -> 
     holds another's only when that one depends on it (it is rebuilt whenever its parent is);
     an existing output must carry a pipeline stamp (we never delete what we did not make)."""
     cwd = Path.cwd().resolve()
+    upstream = {st.name: _upstream(st.name, stages) for st in order}
     owners: dict[Path, str] = {}
     for st in order:
         out = st.output.resolve()
@@ -148,7 +159,7 @@ def _check_outputs(path: Path, order: list[Stage], stages: dict[str, Stage]) -> 
     for st in order:
         for other in order:
             inner = other.output.resolve()
-            if other is not st and st.output.resolve() in inner.parents and st.name not in _upstream(other.name, stages):
+            if other is not st and st.output.resolve() in inner.parents and st.name not in upstream[other.name]:
                 raise PipelineError(f"{path}: stage {other.name!r} writes inside the output of {st.name!r} "
                                     f"({other.output}) without depending on it")
         if st.output.exists() and any(st.output.iterdir()) and read_stamp(st.output) is None:
@@ -202,9 +213,8 @@ def _resolve(value: Any, stages: dict[str, Stage]) -> Any:
 def _argv(st: Stage, stages: dict[str, Stage]) -> list[str]:
     """``[kind, positionals in the command's order..., --option value...]``."""
     params = _command_params(st.kind)
-    as_list = lambda v: v if isinstance(v, list) else [v]  # noqa: E731
     positional = [str(v) for k, p in params.items() if p.param_type_name == "argument" and k in st.args
-                  for v in as_list(_resolve(st.args[k], stages))]
+                  for v in _as_list(_resolve(st.args[k], stages))]
     options: list[str] = []
     for key, value in st.args.items():
         p = params[key]
@@ -217,7 +227,7 @@ def _argv(st: Stage, stages: dict[str, Stage]) -> list[str]:
             elif p.secondary_opts:
                 options.append(p.secondary_opts[0])
             continue
-        for v in as_list(value):
+        for v in _as_list(value):
             options += [p.opts[0], str(v)]
     return [st.kind, *positional, *options]
 
@@ -231,28 +241,12 @@ def _file_digest(path: Path) -> str:
 
 def _key(st: Stage, stages: dict[str, Stage]) -> str:
     external = {}
-    for key in INPUT_OPTIONS:
-        values = st.args.get(key)
-        for v in values if isinstance(values, list) else [values]:
-            if isinstance(v, str) and not v.startswith("@"):
-                external[v] = _file_digest(Path(v))
-                if key == "config":  # a config's base file counts too
-                    external.update(_config_bases(Path(v)))
+    for key, v in _external_inputs(st):
+        external[v] = _file_digest(Path(v))
+        if key == "config":  # a config counts with its base files
+            external.update({str(f): _file_digest(f) for f in config_files(v)[1:]})
     blob = {"kind": st.kind, "argv": st.argv, "external": external, "deps": {d: stages[d].key for d in st.deps}}
     return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()[:16]
-
-
-def _config_bases(path: Path) -> dict[str, str]:
-    out = {}
-    seen = set()
-    while path.is_file() and path not in seen:
-        seen.add(path)
-        base = tomllib.loads(path.read_text()).get("base")
-        if not isinstance(base, str):
-            break
-        path = (path.parent / base).resolve()
-        out[str(path)] = _file_digest(path)
-    return out
 
 
 def read_stamp(output: Path) -> dict | None:
@@ -264,9 +258,7 @@ def read_stamp(output: Path) -> dict | None:
 
 def _write_stamp(output: Path, record: dict) -> None:
     output.mkdir(parents=True, exist_ok=True)
-    tmp = output / f".{STAMP}.tmp"
-    tmp.write_text(json.dumps(record, indent=1) + "\n")
-    os.replace(tmp, output / STAMP)
+    write_json_atomic(output / STAMP, record)
 
 
 def run_pipeline(path: str | Path, force: bool = False, from_stage: str | None = None, dry_run: bool = False,

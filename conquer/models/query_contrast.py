@@ -193,15 +193,10 @@ class QueryContrast(nn.Module):
         self.g = MLP(dim, dim, dim, 2) if uses_embeddings and cfg.projection != "none" else None
         self.feature = self.FEATURE_KEY[cfg.contrast_layer]
 
-    @property
-    def contrast_groups(self) -> list[int]:
-        """Groups whose EMA embeddings are positives: the noised ones (multi-positive), and
-        the original GTs when included or the only ones."""
-        t = self.cfg.groups
-        groups = list(range(t)) if self.cfg.multi_positive else []
-        if self.cfg.include_original_gts or not self.cfg.multi_positive:
-            groups.append(t)
-        return groups
+    def contrast_groups(self, groups: GTGroups) -> list[int]:
+        """Groups whose EMA embeddings are positives: the noised ones (multi-positive) and the
+        original GTs where :func:`make_groups` added them (included, or the only positives)."""
+        return [j for j, noised in enumerate(groups.noised) if not noised or self.cfg.multi_positive]
 
     def embed_queries(self, x: Tensor) -> Tensor:
         if self.h is None:
@@ -239,7 +234,7 @@ class QueryContrast(nn.Module):
             online = None
         out: dict = {"info": groups, "dn_groups": dn_groups, "online": online}
         if self.cfg.contrast:
-            cg = self.contrast_groups
+            cg = self.contrast_groups(groups)
             codes, cls = groups.select(cg)
             with torch.no_grad():
                 mask = group_attention_mask(0, len(cg), m, ref.device)

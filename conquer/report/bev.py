@@ -16,14 +16,14 @@ import pyarrow.parquet as pq
 from conquer.data.cache import CacheSplit
 from conquer.errors import ConquerError
 from conquer.ops.boxes import box_corners_bev
+from conquer.report.plots import save_figure
 
 OUTCOME_COLOURS = {"TP": "#2ca02c", "FP": "#d62728", "duplicate_FP": "#ff7f0e"}
 
 
 def frame_predictions(path: str | Path, frame_id: str) -> dict[str, np.ndarray]:
     """The rows of a prediction parquet for one frame: boxes [N, 7], scores, outcomes."""
-    table = pq.read_table(path)
-    table = table.filter(pc.equal(table.column("frame_id"), frame_id))
+    table = pq.read_table(path, filters=[("frame_id", "==", frame_id)])
     boxes = np.stack([table.column(c).to_numpy() for c in ("x", "y", "z", "length", "width", "height", "heading")], 1) \
         if table.num_rows else np.zeros((0, 7))
     outcome = table.column("outcome").to_pylist() if "outcome" in table.column_names else [None] * table.num_rows
@@ -123,10 +123,5 @@ def show(cache: str | Path, frame: str, out: str | Path, predictions: list[tuple
     handles += [Line2D([], [], color=c, label=k.replace("_", " ")) for k, c in OUTCOME_COLOURS.items()]
     fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=8)
     fig.tight_layout(rect=(0, 0.05, 1, 0.97))
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(out)
+    save_figure(fig, Path(out))
     return {"frame_id": split.frame_ids[index], "counts": counts}

@@ -52,6 +52,11 @@ class EvalRecord:
         return "all"
 
     @property
+    def variant_label(self) -> str:
+        """``score >= 0.1 + NMS ped,cyc`` etc.: the selection with its NMS classes."""
+        return self.selection_label + (f" + NMS {','.join(self.nms)}" if self.nms else "")
+
+    @property
     def contrast(self) -> bool:
         return bool(((self.config or {}).get("model", {}).get("contrast", {}) or {}).get("enabled"))
 

@@ -21,7 +21,9 @@ def _plt():
     return plt
 
 
-def _save(fig, path: Path) -> Path:
+def save_figure(fig, path: Path) -> Path:
+    """Save a figure as PNG atomically (temp file + rename) and close it."""
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp.png")
     fig.savefig(tmp, dpi=110)
     _plt().close(fig)
@@ -30,8 +32,7 @@ def _save(fig, path: Path) -> Path:
 
 
 def _name(r: EvalRecord) -> str:
-    nms = f" +NMS {','.join(r.nms)}" if r.nms else ""
-    return f"{r.label} | {r.selection_label}{nms}"
+    return f"{r.label} | {r.variant_label}"
 
 
 def pr_curves(records: list[EvalRecord], out: Path) -> Path:
@@ -61,7 +62,7 @@ def pr_curves(records: list[EvalRecord], out: Path) -> Path:
     if handles:
         fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=7)
     fig.tight_layout(rect=(0, 0.12, 1, 1))
-    return _save(fig, out)
+    return save_figure(fig, out)
 
 
 def predictions_per_scene(records: list[EvalRecord], out: Path) -> Path:
@@ -82,7 +83,7 @@ def predictions_per_scene(records: list[EvalRecord], out: Path) -> Path:
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    return _save(fig, out)
+    return save_figure(fig, out)
 
 
 def nms_bars(records: list[EvalRecord], out: Path) -> Path | None:
@@ -104,4 +105,4 @@ def nms_bars(records: list[EvalRecord], out: Path) -> Path | None:
         ax.set_title(f"{on.label}\n{on.selection_label}", fontsize=8)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    return _save(fig, out)
+    return save_figure(fig, out)

@@ -55,11 +55,6 @@ def ap_aph(block: dict | None) -> str:
     return "-" if not block else f"{pct(block['AP'])}/{pct(block['APH'])}"
 
 
-def _variant(r: EvalRecord) -> str:
-    nms = f" + NMS {','.join(r.nms)}" if r.nms else ""
-    return r.selection_label + nms
-
-
 def _ordered(records: list[EvalRecord]) -> list[EvalRecord]:
     return sorted(records, key=lambda r: (r.contrast, r.label, r.selection_label, r.nms))
 
@@ -74,7 +69,7 @@ def main_table(records: list[EvalRecord], paper: bool) -> Table:
               note="WOD metric, LEVEL_1 / LEVEL_2; rows name a run by its config and how it differs from its family's default.")
     for r in _ordered(records):
         m = r.metrics
-        row = [r.model_label, r.label, _variant(r)]
+        row = [r.model_label, r.label, r.variant_label]
         row += [ap_aph(m["LEVEL_1"].get(c)) for c in CLASS_NAMES] + [ap_aph(m["LEVEL_2"].get(c)) for c in CLASS_NAMES]
         row += [f"{pct(m[lv]['mAP'])}/{pct(m[lv]['mAPH'])}" for lv in ("LEVEL_1", "LEVEL_2")]
         if paper:
@@ -120,7 +115,7 @@ def sparsity_table(records: list[EvalRecord]) -> Table:
                    "(CenterPoint with NMS: 192). A duplicate FP overlaps (IoU >= 0.5) a GT another prediction matched.")
     for r in _ordered(records):
         s = r.metrics["sparsity"]
-        row = [r.model_label, r.label, _variant(r), f"{s['predictions_per_scene_mean']:.1f}",
+        row = [r.model_label, r.label, r.variant_label, f"{s['predictions_per_scene_mean']:.1f}",
                f"{s['false_positives_per_scene']:.1f}", f"{s['duplicate_false_positives_per_scene']:.1f}"]
         row += [pct((r.metrics["LEVEL_2"].get(c) or {}).get("APH")) for c in CLASS_NAMES]
         row.append(pct(r.metrics["LEVEL_2"]["mAPH"]))
@@ -136,12 +131,10 @@ def ablation_tables(records: list[EvalRecord], selection: str = "score >= 0.1") 
     if not any(r.diff for r in pool):
         return []
     tables = []
-    covered: set[str] = set()
     for title, keys in ABLATIONS.items():
         rows = [r for r in pool if r.diff and set(r.diff) <= set(keys)]
         if not rows:
             continue
-        covered |= {r.run_key for r in rows}
         refs = [r for r in pool if not r.diff and r.config_name == rows[0].config_name]
         shown = sorted({k for r in rows for k in r.diff})
         header = [k.split(".")[-1] for k in shown] + ["run"] + [f"{c} APH/L2" for c in CLASS_NAMES] + ["mAPH/L2"]
