@@ -95,6 +95,16 @@ class TransformerConfig:
     # silent on our reading; our choice).
     encoder_window_cells: float = 4.0
     proposal_size_cells: float = 2.0
+    # Which encoder proposals become queries. "topk" (paper, code): the k best-scoring BEV
+    # cells, so an object's neighbouring cells all become queries and the decoder must
+    # learn to suppress the duplicates. "local_max" (ours): cells that are the maximum of
+    # their 3 x 3 neighbourhood first (CenterPoint's peak pick), then the rest by score.
+    # "nms" (ours, as a two-stage detector's RPN): rotated BEV NMS at
+    # ``proposal_nms_iou`` over the best ``proposal_nms_candidates`` x k proposal boxes,
+    # survivors first; unlike a fixed 3 x 3 window it keeps adjacent small objects.
+    proposal_selection: Literal["topk", "local_max", "nms"] = "topk"
+    proposal_nms_iou: float = 0.3
+    proposal_nms_candidates: int = 4
 
 
 @dataclass(frozen=True)
@@ -120,6 +130,14 @@ class LossConfig:
     # Deformable DETR two-stage); k > 1 = the k lowest-cost BEV cells (ours: one-to-many,
     # denser supervision for proposals; the decoder layers stay one-to-one).
     encoder_positives: int = 1
+    # Heading in the box regression and matching cost: "sincos" (paper and code: the
+    # (sin, cos) of the heading) or "axis" (ours, SECOND / OpenPCDet style): (sin 2h, cos 2h),
+    # blind to a pi turn, plus a binary direction classifier per query (BCE, weight
+    # ``direction_weight``, no matching cost) that says whether to turn the box by pi.
+    # Where front and back look alike (the synthetic boxes), "sincos" targets for one look
+    # alternate between two opposite vectors and blur the axis itself.
+    heading_regression: Literal["sincos", "axis"] = "sincos"
+    direction_weight: float = 0.2  # OpenPCDet's dir_weight
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
 

@@ -144,7 +144,8 @@ class QueryContrastCriterion(DetectionCriterion):
                    for i in range(b)]
         total, parts = 0.0, {}
         for layer, out in enumerate(online):
-            losses, _ = self.head_loss(out["logits"], out["codes"], targets, num_boxes * num_groups, indices, valid)
+            losses, _ = self.head_loss(out["logits"], out["codes"], targets, num_boxes * num_groups, indices, valid,
+                                       direction=out.get("direction"))
             total = total + self.weighted(losses)
             parts.update({f"dn{layer}/{k}": v.detach() for k, v in losses.items()})
         return total, parts

@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 
 from conquer.config import LossConfig
-from conquer.losses.matcher import HungarianMatcher, regression_vector
+from conquer.losses.matcher import HungarianMatcher, direction_target, regression_vector
 from conquer.ops.box_coder import BoxCoder
 from conquer.ops.giou import giou_3d
 
@@ -36,9 +36,11 @@ class DetectionCriterion:
         self.matcher = HungarianMatcher(weights, coder)
 
     def head_loss(self, logits: torch.Tensor, codes: torch.Tensor, targets: list[dict], num_boxes: float,
-                  indices=None, valid: torch.Tensor | None = None) -> tuple[dict[str, torch.Tensor], list]:
+                  indices=None, valid: torch.Tensor | None = None,
+                  direction: torch.Tensor | None = None) -> tuple[dict[str, torch.Tensor], list]:
         """Losses of one head: ``logits`` [B, Q, K], ``codes`` [B, Q, 8]; ``indices`` skips the
-        matching, ``valid`` [B, Q] leaves the other rows out of the class loss (padding)."""
+        matching, ``valid`` [B, Q] leaves the other rows out of the class loss (padding);
+        ``direction`` [B, Q] are the direction logits (``heading_regression = "axis"``)."""
         if indices is None:
             indices = self.matcher(logits, codes, targets)
         b_idx = torch.cat([torch.full_like(q, b) for b, (q, _) in enumerate(indices)])
@@ -64,13 +66,19 @@ class DetectionCriterion:
         else:
             loss_giou = codes.sum() * 0.0
         losses = {"cls": loss_cls, "bbox": box / num_boxes, "giou": loss_giou}
+        if self.w.heading_regression == "axis":
+            if direction is None:
+                raise ValueError("heading_regression = 'axis' needs the heads' direction logits")
+            flip = direction_target(src[:, 6:8].detach(), tgt[:, 6:8])
+            losses["direction"] = F.binary_cross_entropy_with_logits(
+                direction[b_idx, q_idx], flip, reduction="sum") / num_boxes
         if self.w.heading_weight:
             losses["heading"] = F.l1_loss(src[:, 6:8], tgt[:, 6:8], reduction="sum") / num_boxes
         return losses, indices
 
     def weighted(self, losses: dict[str, torch.Tensor]) -> torch.Tensor:
         w = {"cls": self.w.cls_weight, "bbox": self.w.bbox_weight, "giou": self.w.giou_weight,
-             "heading": self.w.heading_weight}
+             "heading": self.w.heading_weight, "direction": self.w.direction_weight}
         return sum(w[k] * v for k, v in losses.items())
 
     def __call__(self, outputs: dict, targets: list[dict], num_boxes: float) -> tuple[torch.Tensor, dict, dict]:
@@ -90,12 +98,14 @@ class DetectionCriterion:
             if self.w.encoder_positives > 1:
                 enc_idx = self.matcher.one_to_many(outputs["enc"]["logits"], outputs["enc"]["codes"], agnostic,
                                                    self.w.encoder_positives)
-            losses, idx = self.head_loss(outputs["enc"]["logits"], outputs["enc"]["codes"], agnostic, num_boxes, enc_idx)
+            enc = outputs["enc"]
+            losses, idx = self.head_loss(enc["logits"], enc["codes"], agnostic, num_boxes, enc_idx,
+                                         direction=enc.get("direction"))
             total = total + self.weighted(losses)
             parts.update({f"enc/{k}": v.detach() for k, v in losses.items()})
             indices["enc"] = idx
         for name, h in heads.items():
-            losses, idx = self.head_loss(h["logits"], h["codes"], targets, num_boxes)
+            losses, idx = self.head_loss(h["logits"], h["codes"], targets, num_boxes, direction=h.get("direction"))
             total = total + self.weighted(losses)
             parts.update({f"{name}/{k}": v.detach() for k, v in losses.items()})
             indices[name] = idx

@@ -34,6 +34,7 @@ def regression_vector(codes: torch.Tensor, cfg: LossConfig, coder: BoxCoder | No
     (heading dims only without the separate heading term), sizes as codes or as logs,
     centres as codes or in metres.
 
+    ``heading_regression = "axis"`` compares (sin 2h, cos 2h) instead of (sin h, cos h).
     ``size_regression = "log"`` compares ``log`` sizes: a size code is a fraction of the
     range extent (an 0.7 m pedestrian is 0.009 of an 80 m range), so an L1 on codes barely
     sees size errors of small objects, and boxes drift large; in log space a 10 % size
@@ -42,6 +43,8 @@ def regression_vector(codes: torch.Tensor, cfg: LossConfig, coder: BoxCoder | No
     the smooth L1's quadratic zone, where its gradient all but vanishes).
     """
     v = codes[..., box_cost_dims(cfg.giou_mode)]
+    if cfg.heading_regression == "axis" and v.shape[-1] == 8:
+        v = torch.cat([v[..., :6], axis_vector(v[..., 6:8])], dim=-1)
     if cfg.centre_regression == "metric":
         if coder is None:
             raise ValueError("centre_regression = 'metric' needs the box coder (the range extent)")
@@ -49,6 +52,20 @@ def regression_vector(codes: torch.Tensor, cfg: LossConfig, coder: BoxCoder | No
     if cfg.size_regression == "log":
         v = torch.cat([v[..., :3], v[..., 3:6].clamp(min=MIN_SIZE).log(), v[..., 6:]], dim=-1)
     return v
+
+
+def axis_vector(sincos: torch.Tensor) -> torch.Tensor:
+    """(sin h, cos h) [..., 2] -> (sin 2h, cos 2h): the box axis, the same for h and h + pi."""
+    s, c = sincos[..., 0], sincos[..., 1]
+    norm = (s * s + c * c).clamp(min=1e-12)
+    return torch.stack([2 * s * c / norm, (c * c - s * s) / norm], dim=-1)
+
+
+def direction_target(pred_sincos: torch.Tensor, gt_sincos: torch.Tensor) -> torch.Tensor:
+    """1 where the predicted heading points away from the GT's (cos of the difference < 0):
+    the box must be turned by pi."""
+    cos_diff = pred_sincos[..., 1] * gt_sincos[..., 1] + pred_sincos[..., 0] * gt_sincos[..., 0]
+    return (cos_diff < 0).to(pred_sincos.dtype)
 
 
 class HungarianMatcher:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from conquer.classes import CLASS_TYPES
@@ -26,7 +27,8 @@ from conquer.models.bev_fpn import BEVFPN
 from conquer.models.query_contrast import QueryContrast, make_groups
 from conquer.models.sparse_resnet import SparseResNet3d
 from conquer.models.transformer import MLP, DecoderLayer, Encoder
-from conquer.ops.box_coder import CODE_SIZE, BoxCoder, inverse_sigmoid
+from conquer.ops.box_coder import CODE_SIZE, BoxCoder, inverse_sigmoid, wrap_angle
+from conquer.ops.nms import rotated_nms
 
 
 def _refine(ref: Tensor, delta: Tensor) -> Tensor:
@@ -36,11 +38,43 @@ def _refine(ref: Tensor, delta: Tensor) -> Tensor:
     refined as a rotation, ``angle(ref) + delta[6]``, and re-encoded as (sin, cos): adding
     deltas to (sin, cos) and renormalising passes near the origin when a heading flips by
     ~pi, where its gradient (1 / norm) explodes -- seen as growing gradient norms and
-    collapsing boxes when overfitting one scene. ``delta[7]`` is unused.
+    collapsing boxes when overfitting one scene. ``delta[7]`` is not a code delta: it is
+    the direction logit (see :class:`PredictionHead`).
     """
     box = (inverse_sigmoid(ref[..., :6]) + delta[..., :6]).sigmoid()
     angle = torch.atan2(ref[..., 6], ref[..., 7]) + delta[..., 6]
     return torch.cat([box, angle.sin()[..., None], angle.cos()[..., None]], dim=-1)
+
+
+def select_queries(logits: Tensor, shape: tuple[int, int], k: int, mode: str = "topk",
+                   boxes: Tensor | None = None, nms_iou: float = 0.3, candidates: int = 4) -> Tensor:
+    """Indices [B, k] of the BEV cells whose proposals become queries.
+
+    ``logits`` [B, H*W] are the class-agnostic proposal scores over the ``shape`` = (H, W)
+    map. ``"topk"``: the k best. ``"local_max"``: cells that are the maximum of their 3 x 3
+    neighbourhood first, then the others, each group by score. ``"nms"``: among the best
+    ``candidates * k`` cells, the survivors of rotated BEV NMS at ``nms_iou`` on their
+    proposal ``boxes`` [B, H*W, 7] (metric) first, then the suppressed, each by score.
+    """
+    k = min(k, logits.shape[1])
+    key = logits.detach()
+    bonus = key.max() - key.min() + 1.0  # lifts a cell above every cell without it
+    if mode == "local_max":
+        grid = key.reshape(-1, 1, *shape)
+        peak = (grid == F.max_pool2d(grid, 3, stride=1, padding=1)).flatten(1)
+        key = key + peak.to(key) * bonus
+    elif mode == "nms":
+        if boxes is None:
+            raise ValueError("proposal_selection = 'nms' needs the proposal boxes")
+        b = key.shape[0]
+        cand = key.topk(min(candidates * k, key.shape[1]), dim=1).indices  # [B, C]
+        cand_boxes = torch.gather(boxes.detach(), 1, cand[..., None].expand(-1, -1, boxes.shape[-1]))
+        frame = torch.arange(b, device=key.device)[:, None].expand_as(cand)
+        keep = rotated_nms(cand_boxes.reshape(-1, boxes.shape[-1]), torch.gather(key, 1, cand).flatten(),
+                           frame.flatten(), nms_iou, "bev").reshape(b, -1)
+        cand_key = torch.gather(key, 1, cand) + keep.to(key) * bonus
+        return torch.gather(cand, 1, cand_key.topk(k, dim=1).indices)
+    return key.topk(k, dim=1).indices
 
 
 class PredictionHead(nn.Module):
@@ -56,11 +90,12 @@ class PredictionHead(nn.Module):
 
     def forward(self, hidden: Tensor, ref: Tensor) -> dict[str, Tensor]:
         """``embed``: the heads' last-layer outputs (logits, box deltas); ``penult``: their
-        second-to-last layers' activations (Query Contrast's layer choices)."""
+        second-to-last layers' activations (Query Contrast's layer choices); ``direction``:
+        the logit that the box must turn by pi (trained with ``heading_regression = "axis"``)."""
         cls_hidden, logits = self.cls.forward_with_hidden(hidden)
         box_hidden, delta = self.box.forward_with_hidden(hidden)
         codes = _refine(ref, delta)
-        return {"logits": logits, "codes": codes, "embed": torch.cat([logits, delta], dim=-1),
+        return {"logits": logits, "codes": codes, "direction": delta[..., 7], "embed": torch.cat([logits, delta], dim=-1),
                 "penult": torch.cat([cls_hidden, box_hidden], dim=-1)}
 
 
@@ -188,8 +223,10 @@ class VoxelDETR(nn.Module):
         """Training / inference forward: ``{"enc": proposals head, "heads": decoder layers, "query_index"}``."""
         bev = self.bev(batch)
         memory, enc = self.proposals(bev)
-        k = min(self.num_queries, enc["logits"].shape[1])
-        top = enc["logits"][..., 0].topk(k, dim=1).indices  # [B, k]
+        t = self.cfg.model.transformer
+        boxes = self.coder.decode(enc["codes"].detach()) if t.proposal_selection == "nms" else None
+        top = select_queries(enc["logits"][..., 0], memory.shape[-2:], self.num_queries, t.proposal_selection,
+                             boxes, t.proposal_nms_iou, t.proposal_nms_candidates)  # [B, k]
         ref = torch.gather(enc["codes"], 1, top[..., None].expand(-1, -1, CODE_SIZE)).detach()
         score = torch.gather(enc["logits"][..., 0], 1, top).sigmoid().detach()
         cls_part = score[..., None].expand(-1, -1, self.num_classes)
@@ -224,6 +261,9 @@ class VoxelDETR(nn.Module):
         query, cls = flat // k, flat % k
         codes = torch.gather(out["codes"], 1, query[..., None].expand(-1, -1, CODE_SIZE))
         boxes = self.coder.decode(codes)
+        if self.cfg.model.loss.heading_regression == "axis":
+            turn = torch.gather(out["direction"], 1, query) > 0
+            boxes[..., 6] = wrap_angle(boxes[..., 6] + turn.to(boxes) * math.pi)
         types = torch.as_tensor(CLASS_TYPES, device=cls.device)[cls]
         return [{"boxes": boxes[i], "scores": scores[i], "labels": types[i]} for i in range(b)]
 

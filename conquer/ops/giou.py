@@ -31,6 +31,24 @@ def _enclosing_area(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.minimum(areas[0], areas[1])
 
 
+def _pairwise_enclosing_area(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """:func:`_enclosing_area` of every ``a`` [N, 7] with every ``b`` [M, 7] -> [N, M], with
+    each box's corners and axes computed once (the matcher's N x M pairs would repeat them)."""
+    ca, cb = box_corners_bev(a), box_corners_bev(b)  # [N, 4, 2], [M, 4, 2]
+
+    def extent_area(own: torch.Tensor, own_corners: torch.Tensor, other_corners: torch.Tensor) -> torch.Tensor:
+        # Extent of both boxes' corners along ``own``'s axes: [len(own), len(other)].
+        c, s = torch.cos(own[:, 6]), torch.sin(own[:, 6])
+        axes = torch.stack([torch.stack([c, s], -1), torch.stack([-s, c], -1)], 1)  # [n, 2, 2]
+        mine = torch.einsum("npk,nak->nap", own_corners, axes)  # [n, 2, 4]
+        theirs = torch.einsum("mpk,nak->nmap", other_corners, axes)  # [n, m, 2, 4]
+        hi = torch.maximum(mine.amax(-1)[:, None], theirs.amax(-1))
+        lo = torch.minimum(mine.amin(-1)[:, None], theirs.amin(-1))
+        return (hi - lo).prod(-1)
+
+    return torch.minimum(extent_area(a, ca, cb), extent_area(b, cb, ca).T)
+
+
 def giou_3d(a: torch.Tensor, b: torch.Tensor, mode: str = "rotated") -> tuple[torch.Tensor, torch.Tensor]:
     """(GIoU, IoU) of pairs ``a[i]``, ``b[i]`` ([P, 7] boxes) -> two [P] tensors, computed in
     float64 (the overlap is a sum of cancelling edge terms) and returned in the input dtype."""
@@ -39,7 +57,8 @@ def giou_3d(a: torch.Tensor, b: torch.Tensor, mode: str = "rotated") -> tuple[to
     return g.to(dtype), i.to(dtype)
 
 
-def _giou_3d(a: torch.Tensor, b: torch.Tensor, mode: str) -> tuple[torch.Tensor, torch.Tensor]:
+def _giou_3d(a: torch.Tensor, b: torch.Tensor, mode: str,
+             encl_bev: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     za0, za1 = a[:, 2] - a[:, 5] / 2, a[:, 2] + a[:, 5] / 2
     zb0, zb1 = b[:, 2] - b[:, 5] / 2, b[:, 2] + b[:, 5] / 2
     z_inter = (torch.minimum(za1, zb1) - torch.maximum(za0, zb0)).clamp(min=0)
@@ -56,7 +75,8 @@ def _giou_3d(a: torch.Tensor, b: torch.Tensor, mode: str) -> tuple[torch.Tensor,
             idx = near.nonzero().squeeze(1)
             if len(idx):
                 inter_bev = inter_bev.index_put((idx,), bev_intersection_area(a[idx], b[idx]))
-        encl_bev = _enclosing_area(a, b)
+        if encl_bev is None:
+            encl_bev = _enclosing_area(a, b)
     elif mode == "axis_aligned":
         ax0, ax1 = a[:, 0] - a[:, 3] / 2, a[:, 0] + a[:, 3] / 2
         ay0, ay1 = a[:, 1] - a[:, 4] / 2, a[:, 1] + a[:, 4] / 2
@@ -82,4 +102,7 @@ def pairwise_giou_3d(a: torch.Tensor, b: torch.Tensor, mode: str = "rotated") ->
         return a.new_zeros((n, m))
     ia = torch.arange(n, device=a.device).repeat_interleave(m)
     ib = torch.arange(m, device=a.device).repeat(n)
-    return giou_3d(a[ia], b[ib], mode)[0].reshape(n, m)
+    dtype = a.dtype
+    a, b = a.double(), b.double()
+    encl = _pairwise_enclosing_area(a, b).reshape(-1) if mode == "rotated" else None
+    return _giou_3d(a[ia], b[ib], mode, encl)[0].reshape(n, m).to(dtype)

@@ -1,12 +1,13 @@
 from __future__ import annotations
 
 import itertools
+import math
 
 import torch
 
 from conquer.config import LossConfig
 from conquer.losses.detection import DetectionCriterion
-from conquer.losses.matcher import HungarianMatcher
+from conquer.losses.matcher import HungarianMatcher, axis_vector, direction_target, regression_vector
 from conquer.ops.box_coder import BoxCoder
 
 CODER = BoxCoder((-40, -40, -2, 40, 40, 4))
@@ -90,3 +91,26 @@ def test_one_to_many_gives_each_gt_its_cheapest_free_queries(monkeypatch):
         assert g == min(claim, key=lambda m: cost[q, m].item())  # and the cheapest of the GTs that want it
     # every (query, GT) pair of the top-5 lists is either assigned or lost to a cheaper GT
     assert len(rows) == len({q for m in range(4) for q in top[:, m].tolist()})
+
+
+def test_axis_heading_is_blind_to_a_pi_turn():
+    coder = BoxCoder((-40.0, -40.0, -2.0, 40.0, 40.0, 4.0))
+    box = torch.tensor([[3.0, -5.0, 0.8, 4.5, 1.9, 1.6, 0.4]], dtype=torch.float64)
+    turned, quarter = box.clone(), box.clone()
+    turned[:, 6] += math.pi
+    quarter[:, 6] += math.pi / 2
+    codes = [coder.encode(b) for b in (box, turned, quarter)]
+    axis, sincos = LossConfig(heading_regression="axis"), LossConfig()
+    v = [regression_vector(c, axis, coder) for c in codes]
+    torch.testing.assert_close(v[0], v[1])
+    assert (v[0] - v[2]).abs().max() > 1.0  # a quarter turn is a different axis
+    assert (regression_vector(codes[0], sincos, coder) - regression_vector(codes[1], sincos, coder)).abs().max() > 1.0
+    torch.testing.assert_close(axis_vector(codes[0][:, 6:8]), torch.tensor([[math.sin(0.8), math.cos(0.8)]],
+                                                                            dtype=torch.float64))
+
+
+def test_direction_target():
+    h = torch.tensor([0.3, 0.3, 3.0, -3.0], dtype=torch.float64)
+    gt = torch.tensor([0.5, 0.3 + math.pi - 0.4, -3.1, 3.1], dtype=torch.float64)
+    sc = lambda a: torch.stack([a.sin(), a.cos()], -1)  # noqa: E731
+    assert direction_target(sc(h), sc(gt)).tolist() == [0.0, 1.0, 0.0, 0.0]

@@ -13,7 +13,7 @@ from conquer.config import load_config
 from conquer.data.dataset import Sample, collate
 from conquer.config import LossConfig
 from conquer.losses.detection import DetectionCriterion
-from conquer.models.voxel_detr import VoxelDETR, count_parameters
+from conquer.models.voxel_detr import VoxelDETR, count_parameters, select_queries
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -123,3 +123,62 @@ def test_extra_query_groups_do_not_change_the_queries(tiny_cfg):
     with torch.no_grad():
         unmasked = model.decode(memory, ref, cls_part, extra={"ref": extra_ref, "cls_part": torch.rand(1, g, 3)})
     assert (plain[-1]["logits"] - unmasked[-1]["logits"][:, :q]).abs().max() > 1e-4
+
+
+def test_select_queries_topk_and_local_max():
+    # One 4 x 4 map: a bump at (1, 1) with a high neighbour, a lone peak at (3, 3).
+    grid = -5.0 - 0.01 * torch.arange(16.0).reshape(4, 4)  # background without plateaus
+    grid[1, 1], grid[1, 2], grid[0, 1] = 3.0, 2.5, 2.0
+    grid[3, 3] = 1.0
+    logits = grid.flatten()[None]
+    top = select_queries(logits, (4, 4), 3, "topk")[0].tolist()
+    assert top == [5, 6, 1]  # the bump's three cells
+    lm = select_queries(logits, (4, 4), 4, "local_max")[0].tolist()
+    assert lm[:2] == [5, 15]  # the two peaks first, by score
+    assert lm[2:] == [6, 1]  # then the rest by score
+    assert select_queries(logits, (4, 4), 100, "local_max").shape == (1, 16)
+
+
+def test_select_queries_nms_keeps_adjacent_small_objects():
+    logits = -5.0 - 0.01 * torch.arange(16.0)
+    boxes = torch.zeros(16, 7)
+    boxes[:, 0] = torch.arange(16.0) * 20.0  # background cells: far apart
+    boxes[:, 3:6] = 1.0
+    logits[5], boxes[5] = 3.0, torch.tensor([0.0, 0.0, 1.0, 4.5, 1.9, 1.6, 0.1])  # a vehicle
+    logits[6], boxes[6] = 2.5, torch.tensor([0.5, 0.1, 1.0, 4.4, 1.9, 1.6, 0.0])  # its duplicate
+    logits[1], boxes[1] = 2.0, torch.tensor([100.0, 10.0, 1.0, 0.7, 0.7, 1.7, 0.0])  # two pedestrians,
+    logits[2], boxes[2] = 1.5, torch.tensor([101.2, 10.0, 1.0, 0.7, 0.7, 1.7, 0.0])  # one cell apart
+    order = select_queries(logits[None], (4, 4), 16, "nms", boxes[None], nms_iou=0.3, candidates=4)[0].tolist()
+    assert order[:3] == [5, 1, 2]
+    assert order[-1] == 6  # suppressed: after every survivor
+    assert sorted(order) == list(range(16))
+    few = select_queries(logits[None], (4, 4), 2, "nms", boxes[None], nms_iou=0.3, candidates=2)[0].tolist()
+    assert few == [5, 1]  # candidates = the best 4 cells; 6 suppressed among them
+    with pytest.raises(ValueError, match="proposal boxes"):
+        select_queries(logits[None], (4, 4), 4, "nms")
+
+
+def test_axis_heading_with_direction_classifier(tiny_cfg):
+    loss_cfg = dataclasses.replace(tiny_cfg.model.loss, heading_regression="axis")
+    cfg = dataclasses.replace(tiny_cfg, model=dataclasses.replace(tiny_cfg.model, loss=loss_cfg))
+    torch.manual_seed(0)
+    model = VoxelDETR(cfg)
+    batch = collate([_sample(cfg, seed=1)], model.coder)
+    crit = DetectionCriterion(model.num_classes, loss_cfg, model.coder)
+    loss, parts, _ = crit(model(batch), batch["targets"], 4)
+    assert {f"{h}/direction" for h in ("enc", "dec0", "dec1", "dec2")} <= set(parts)
+    loss.backward()
+    assert model.heads[-1].box.layers[-1].weight.grad[7].abs().sum() > 0  # the direction logit learns
+    # The last head's direction logit turns predicted boxes by pi and changes nothing else.
+    model.eval()
+    last = model.heads[-1].box.layers[-1]
+    with torch.no_grad():
+        last.bias[7] = -20.0
+        keep = model.predict(batch, max_detections=30)[0]
+        last.bias[7] = 20.0
+        turn = model.predict(batch, max_detections=30)[0]
+    torch.testing.assert_close(keep["boxes"][:, :6], turn["boxes"][:, :6])
+    torch.testing.assert_close(keep["scores"], turn["scores"])
+    diff = torch.remainder(turn["boxes"][:, 6] - keep["boxes"][:, 6], 2 * torch.pi)
+    torch.testing.assert_close(diff, torch.full_like(diff, torch.pi), atol=1e-5, rtol=0)
+    assert (turn["boxes"][:, 6].abs() <= torch.pi + 1e-6).all()

@@ -62,3 +62,9 @@ def test_pairwise():
     m = pairwise_giou_3d(a, b[:5])
     assert m.shape == (7, 5)
     np.testing.assert_allclose(m[2, 3].item(), giou_3d(a[2:3], b[3:4])[0].item(), atol=1e-12)
+    # Every pair as the elementwise function computes it (the pairwise enclosing area is
+    # its own code path), both modes.
+    for mode in ("rotated", "axis_aligned"):
+        m = pairwise_giou_3d(a, b[:5], mode)
+        ia, ib = torch.arange(7).repeat_interleave(5), torch.arange(5).repeat(7)
+        np.testing.assert_allclose(m.numpy(), giou_3d(a[ia], b[ib], mode)[0].reshape(7, 5).numpy(), atol=1e-12)

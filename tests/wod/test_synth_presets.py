@@ -5,6 +5,8 @@ If a value here has to change, add a new preset instead and leave these as they 
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -93,3 +95,24 @@ def test_demo_rendered_statistics():
     medians = [np.median(points[t]) for t in (TYPE_VEHICLE, TYPE_PEDESTRIAN, TYPE_CYCLIST)]
     np.testing.assert_allclose(medians, MEASURED["demo"]["median_points"], rtol=0.1)
     assert abs(np.mean(level2) - MEASURED["demo"]["level2"]) < 0.03
+
+
+def test_demo_heading_is_known_only_up_to_pi():
+    """Turning every object by pi leaves a demo frame's points unchanged (objects are
+    plain boxes of one intensity), and the generator draws headings pi-symmetrically
+    (road axis +/- pi, uniform otherwise). So no detector can tell a heading from its
+    reverse: on average half its true positives are flipped (APH weight 0), which caps
+    mAPH at about mAP / 2 on the synthetic presets (the cap issue 5's note reports)."""
+    preset = PRESETS["demo"]
+    rng = np.random.default_rng(3)
+    name = segment_name(rng)
+    scene = make_scene(preset, rng, name)
+    turned = dataclasses.replace(scene, heading=scene.heading + np.pi)
+    lidars = make_lidars(preset)
+    _, a = render_frame(scene, lidars, name, 5, 10**15, preset, np.random.default_rng(7))
+    _, b = render_frame(turned, lidars, name, 5, 10**15, preset, np.random.default_rng(7))
+    assert len(a["hit_points"]) > 40_000
+    np.testing.assert_allclose(a["hit_points"], b["hit_points"], atol=1e-6)
+    np.testing.assert_array_equal(a["num_points"], b["num_points"])
+    turn = np.angle(np.exp(1j * (b["boxes"][:, 6] - a["boxes"][:, 6])))
+    np.testing.assert_allclose(np.abs(turn), np.pi, atol=1e-9)
