@@ -106,6 +106,12 @@ class TransformerConfig:
     proposal_nms_iou: float = 0.3
     proposal_nms_candidates: int = 4
 
+    def validate(self) -> None:
+        if not 0.0 < self.proposal_nms_iou <= 1.0:
+            raise ConfigError(f"model.transformer.proposal_nms_iou: must be in (0, 1], got {self.proposal_nms_iou}")
+        if self.proposal_nms_candidates < 1:
+            raise ConfigError(f"model.transformer.proposal_nms_candidates: must be >= 1, got {self.proposal_nms_candidates}")
+
 
 @dataclass(frozen=True)
 class LossConfig:

@@ -37,6 +37,10 @@ def test_paper_voxel_grid():
         ({"voxel": {"voxel_size": [0.3, 0.3, 0.15]}}, "not a whole number of voxels"),
         ({"voxel": 3}, "expected a table"),
         ({"prepare": {"gt_database_classes": ["Truck"]}}, "unknown class"),
+        ({"model": {"transformer": {"proposal_selection": "greedy"}}}, "must be one of"),
+        ({"model": {"transformer": {"proposal_nms_iou": 0.0}}}, "proposal_nms_iou: must be in"),
+        ({"model": {"transformer": {"proposal_nms_candidates": 0}}}, "proposal_nms_candidates: must be >= 1"),
+        ({"model": {"loss": {"heading_regression": "cos"}}}, "must be one of"),
     ],
 )
 def test_bad_values(data, message):

@@ -57,7 +57,8 @@ def select_queries(logits: Tensor, shape: tuple[int, int], k: int, mode: str = "
     proposal ``boxes`` [B, H*W, 7] (metric) first, then the suppressed, each by score.
     """
     k = min(k, logits.shape[1])
-    key = logits.detach()
+    # At least float32: under AMP, fp16 scores plus the bonus below would tie close scores.
+    key = logits.detach().to(torch.promote_types(logits.dtype, torch.float32))
     bonus = key.max() - key.min() + 1.0  # lifts a cell above every cell without it
     if mode == "local_max":
         grid = key.reshape(-1, 1, *shape)
