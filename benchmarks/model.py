@@ -25,7 +25,7 @@ sys.path.insert(0, str(ROOT))
 from conquer.config import load_config  # noqa: E402
 from conquer.data.dataset import Sample, collate  # noqa: E402
 from conquer.data.voxelize import voxelize  # noqa: E402
-from conquer.models.voxel_detr import CODE_SIZE, VoxelDETR, count_parameters  # noqa: E402
+from conquer.models.voxel_detr import VoxelDETR, count_parameters  # noqa: E402
 from conquer.wod.frame import decode_frame  # noqa: E402
 from conquer.wod.synth_presets import PRESETS  # noqa: E402
 from conquer.wod.synthetic import make_lidars, make_scene, render_frame, segment_name  # noqa: E402
@@ -68,10 +68,7 @@ def main() -> None:
             _sync(args.device)
             t1 = time.perf_counter()
             memory, enc = model.proposals(bev)
-            k = min(model.num_queries, enc["logits"].shape[1])
-            top = enc["logits"][..., 0].topk(k, dim=1).indices
-            ref = torch.gather(enc["codes"], 1, top[..., None].expand(-1, -1, CODE_SIZE))
-            cls_part = torch.gather(enc["logits"][..., 0], 1, top).sigmoid()[..., None].expand(-1, -1, model.num_classes)
+            _, ref, cls_part = model.queries(memory, enc)  # the config's selection (top-k / NMS)
             _sync(args.device)
             t2 = time.perf_counter()
             model.decode(memory, ref, cls_part)

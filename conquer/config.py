@@ -147,6 +147,11 @@ class LossConfig:
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
 
+    def validate(self) -> None:
+        for name in ("cls_weight", "bbox_weight", "giou_weight", "heading_weight", "direction_weight"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"model.loss.{name}: must be >= 0, got {getattr(self, name)}")
+
 
 @dataclass(frozen=True)
 class ContrastConfig:

@@ -144,8 +144,9 @@ class QueryContrastCriterion(DetectionCriterion):
                    for i in range(b)]
         total, parts = 0.0, {}
         for layer, out in enumerate(online):
-            losses, _ = self.head_loss(out["logits"], out["codes"], targets, num_boxes * num_groups, indices, valid,
-                                       direction=out.get("direction"))
+            # No direction loss: a noised copy keeps its GT's heading (+/- 0.04 turn), so its
+            # target would always be "do not turn" and bias the classifier.
+            losses, _ = self.head_loss(out["logits"], out["codes"], targets, num_boxes * num_groups, indices, valid)
             total = total + self.weighted(losses)
             parts.update({f"dn{layer}/{k}": v.detach() for k, v in losses.items()})
         return total, parts

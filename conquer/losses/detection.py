@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 
 from conquer.config import LossConfig
-from conquer.losses.matcher import HungarianMatcher, direction_target, regression_vector
+from conquer.losses.matcher import HungarianMatcher, direction_target, heading_vector, regression_vector
 from conquer.ops.box_coder import BoxCoder
 from conquer.ops.giou import giou_3d
 
@@ -40,7 +40,7 @@ class DetectionCriterion:
                   direction: torch.Tensor | None = None) -> tuple[dict[str, torch.Tensor], list]:
         """Losses of one head: ``logits`` [B, Q, K], ``codes`` [B, Q, 8]; ``indices`` skips the
         matching, ``valid`` [B, Q] leaves the other rows out of the class loss (padding);
-        ``direction`` [B, Q] are the direction logits (``heading_regression = "axis"``)."""
+        ``direction`` [B, Q] are the direction logits, trained when ``heading_regression = "axis"``."""
         if indices is None:
             indices = self.matcher(logits, codes, targets)
         b_idx = torch.cat([torch.full_like(q, b) for b, (q, _) in enumerate(indices)])
@@ -66,14 +66,13 @@ class DetectionCriterion:
         else:
             loss_giou = codes.sum() * 0.0
         losses = {"cls": loss_cls, "bbox": box / num_boxes, "giou": loss_giou}
-        if self.w.heading_regression == "axis":
-            if direction is None:
-                raise ValueError("heading_regression = 'axis' needs the heads' direction logits")
+        if self.w.heading_regression == "axis" and direction is not None:
             flip = direction_target(src[:, 6:8].detach(), tgt[:, 6:8])
             losses["direction"] = F.binary_cross_entropy_with_logits(
                 direction[b_idx, q_idx], flip, reduction="sum") / num_boxes
         if self.w.heading_weight:
-            losses["heading"] = F.l1_loss(src[:, 6:8], tgt[:, 6:8], reduction="sum") / num_boxes
+            losses["heading"] = F.l1_loss(heading_vector(src[:, 6:8], self.w), heading_vector(tgt[:, 6:8], self.w),
+                                          reduction="sum") / num_boxes
         return losses, indices
 
     def weighted(self, losses: dict[str, torch.Tensor]) -> torch.Tensor:

@@ -43,8 +43,8 @@ def regression_vector(codes: torch.Tensor, cfg: LossConfig, coder: BoxCoder | No
     the smooth L1's quadratic zone, where its gradient all but vanishes).
     """
     v = codes[..., box_cost_dims(cfg.giou_mode)]
-    if cfg.heading_regression == "axis" and v.shape[-1] == 8:
-        v = torch.cat([v[..., :6], axis_vector(v[..., 6:8])], dim=-1)
+    if v.shape[-1] == 8:
+        v = torch.cat([v[..., :6], heading_vector(v[..., 6:8], cfg)], dim=-1)
     if cfg.centre_regression == "metric":
         if coder is None:
             raise ValueError("centre_regression = 'metric' needs the box coder (the range extent)")
@@ -59,6 +59,11 @@ def axis_vector(sincos: torch.Tensor) -> torch.Tensor:
     s, c = sincos[..., 0], sincos[..., 1]
     norm = (s * s + c * c).clamp(min=1e-12)
     return torch.stack([2 * s * c / norm, (c * c - s * s) / norm], dim=-1)
+
+
+def heading_vector(sincos: torch.Tensor, cfg: LossConfig) -> torch.Tensor:
+    """What heading regressions and costs compare: the axis or the (sin, cos) itself."""
+    return axis_vector(sincos) if cfg.heading_regression == "axis" else sincos
 
 
 def direction_target(pred_sincos: torch.Tensor, gt_sincos: torch.Tensor) -> torch.Tensor:
@@ -85,7 +90,8 @@ class HungarianMatcher:
         cost = cost + c.bbox_weight * torch.cdist(regression_vector(codes, c, self.coder),
                                                   regression_vector(t_codes.to(codes), c, self.coder), p=1)
         if c.heading_weight:
-            cost = cost + c.heading_weight * torch.cdist(codes[:, 6:8], t_codes[:, 6:8].to(codes), p=1)
+            cost = cost + c.heading_weight * torch.cdist(heading_vector(codes[:, 6:8], c),
+                                                         heading_vector(t_codes[:, 6:8].to(codes), c), p=1)
         giou = pairwise_giou_3d(self.coder.decode(codes.double()), t_boxes.double(), c.giou_mode)
         return cost - c.giou_weight * giou.to(cost)
 

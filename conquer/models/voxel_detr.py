@@ -1,9 +1,10 @@
-"""Voxel-DETR: sparse 3D ResNet -> BEV FPN -> BoxAttention encoder -> top-k proposals ->
+"""Voxel-DETR: sparse 3D ResNet -> BEV FPN -> BoxAttention encoder -> k proposals ->
 decoder with iterative box refinement; a prediction head after every decoder layer.
 
 Two-stage (Deformable DETR): a class-agnostic head on the encoder memory scores every
-BEV cell and regresses a box (relative to a cell anchor); the top-k boxes become the
-queries. Query content starts at zero; before each decoder layer the previous boxes and
+BEV cell and regresses a box (relative to a cell anchor); k of those boxes become the
+queries (:func:`select_queries`: the top-k as the paper, or 3 x 3 peaks / rotated-NMS
+survivors first). Query content starts at zero; before each decoder layer the previous boxes and
 class part (the agnostic score copied to every class for the first layer, then the
 previous layer's sigmoid probabilities) go through a 3-layer MLP whose output is added
 to the query features. References are detached between layers.
@@ -194,7 +195,8 @@ class VoxelDETR(nn.Module):
 
         Returns:
             one dict per layer: ``logits`` [B, Q(+G), K], ``codes`` [B, Q(+G), 8],
-            ``embed`` [B, Q(+G), K + 8], ``hidden`` [B, Q(+G), C].
+            ``direction`` [B, Q(+G)], ``embed`` [B, Q(+G), K + 8], ``penult`` [B, Q(+G), 2C],
+            ``hidden`` [B, Q(+G), C].
         """
         b, q, _ = ref.shape
         c = memory.shape[1]
@@ -220,17 +222,22 @@ class VoxelDETR(nn.Module):
             cls_part = out["logits"].sigmoid().detach()
         return outs
 
+    def queries(self, memory: Tensor, enc: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+        """The proposals that become queries: (cell indices [B, k], their box codes [B, k, 8]
+        and the first layer's class part [B, k, K], both detached)."""
+        t = self.cfg.model.transformer
+        boxes = self.coder.decode(enc["codes"].detach()) if t.proposal_selection == "nms" else None
+        top = select_queries(enc["logits"][..., 0], memory.shape[-2:], self.num_queries, t.proposal_selection,
+                             boxes, t.proposal_nms_iou, t.proposal_nms_candidates)
+        ref = torch.gather(enc["codes"], 1, top[..., None].expand(-1, -1, CODE_SIZE)).detach()
+        score = torch.gather(enc["logits"][..., 0], 1, top).sigmoid().detach()
+        return top, ref, score[..., None].expand(-1, -1, self.num_classes)
+
     def forward(self, batch: dict) -> dict:
         """Training / inference forward: ``{"enc": proposals head, "heads": decoder layers, "query_index"}``."""
         bev = self.bev(batch)
         memory, enc = self.proposals(bev)
-        t = self.cfg.model.transformer
-        boxes = self.coder.decode(enc["codes"].detach()) if t.proposal_selection == "nms" else None
-        top = select_queries(enc["logits"][..., 0], memory.shape[-2:], self.num_queries, t.proposal_selection,
-                             boxes, t.proposal_nms_iou, t.proposal_nms_candidates)  # [B, k]
-        ref = torch.gather(enc["codes"], 1, top[..., None].expand(-1, -1, CODE_SIZE)).detach()
-        score = torch.gather(enc["logits"][..., 0], 1, top).sigmoid().detach()
-        cls_part = score[..., None].expand(-1, -1, self.num_classes)
+        top, ref, cls_part = self.queries(memory, enc)
         groups = None
         if self.contrast is not None and self.training and batch.get("targets") is not None:
             groups = make_groups(batch["targets"], self.contrast.cfg, self.coder, self.num_classes, memory.dtype)
@@ -252,7 +259,8 @@ class VoxelDETR(nn.Module):
         """Per frame: the last layer's top (query, class) pairs by sigmoid score.
 
         Returns per frame ``boxes`` [N, 7] (metric, vehicle frame), ``scores`` [N],
-        ``labels`` [N] (WOD type codes); selection (threshold / NMS / top-N) is eval's.
+        ``labels`` [N] (WOD type codes); selection (threshold / NMS / top-N) is eval's. With
+        ``heading_regression = "axis"`` a box whose direction logit is > 0 is turned by pi.
         """
         out = self.forward(batch)["heads"][-1]
         probs = out["logits"].sigmoid()  # [B, Q, K]

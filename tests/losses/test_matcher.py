@@ -109,6 +109,27 @@ def test_axis_heading_is_blind_to_a_pi_turn():
                                                                             dtype=torch.float64))
 
 
+def test_axis_heading_term_and_cost_are_blind_to_a_pi_turn():
+    # With the axis-aligned GIoU the heading is a separate L1 term and matching cost: in
+    # "axis" mode both compare axes too.
+    boxes = torch.tensor([[3.0, -5.0, 0.8, 4.5, 1.9, 1.6, 0.4]], dtype=torch.float64)
+    turned = boxes.clone()
+    turned[:, 6] += math.pi
+    target = {"labels": torch.tensor([0]), "boxes": turned, "codes": CODER.encode(turned)}
+    pred = CODER.encode(boxes)
+    logits = torch.zeros(1, 3, dtype=torch.float64)
+    for mode, blind in (("axis", True), ("sincos", False)):
+        cfg = LossConfig(giou_mode="axis_aligned", heading_weight=4.0, heading_regression=mode)
+        same = {"labels": torch.tensor([0]), "boxes": boxes, "codes": pred}
+        cost = HungarianMatcher(cfg, CODER).cost_matrix(logits, pred, target)
+        ref = HungarianMatcher(cfg, CODER).cost_matrix(logits, pred, same)
+        assert torch.allclose(cost, ref) == blind
+        crit = DetectionCriterion(3, cfg, CODER)
+        idx = [(torch.tensor([0]), torch.tensor([0]))]
+        losses, _ = crit.head_loss(logits[None], pred[None], [target], 1.0, idx)
+        assert (losses["heading"].item() < 1e-9) == blind
+
+
 def test_direction_target():
     h = torch.tensor([0.3, 0.3, 3.0, -3.0], dtype=torch.float64)
     gt = torch.tensor([0.5, 0.3 + math.pi - 0.4, -3.1, 3.1], dtype=torch.float64)

@@ -222,3 +222,15 @@ def test_embedding_mlps_exist_only_when_used_and_stay_in_the_graph_without_gts(q
     # DDP needs the same parameters in every rank's graph: h and g take part with a zero gradient.
     for p in list(model.contrast.h.parameters()) + list(model.contrast.g.parameters()):
         assert p.grad is not None and p.grad.abs().sum() == 0
+
+
+def test_direction_loss_on_the_queries_not_on_the_noised_copies(qc_cfg):
+    # A noised copy keeps its GT's heading, so its direction target would always be "do not
+    # turn": the denoising loss leaves the direction classifier out.
+    assert qc_cfg.model.loss.heading_regression == "axis"
+    torch.manual_seed(0)
+    model = VoxelDETR(qc_cfg)
+    (_, parts, _), _ = _loss(qc_cfg, model, _batch(qc_cfg, model))
+    assert {"enc/direction", "dec0/direction", "dec2/direction"} <= set(parts)
+    assert any(k.startswith("dn") for k in parts)
+    assert not any(k.startswith("dn") and k.endswith("/direction") for k in parts)

@@ -182,3 +182,18 @@ def test_axis_heading_with_direction_classifier(tiny_cfg):
     diff = torch.remainder(turn["boxes"][:, 6] - keep["boxes"][:, 6], 2 * torch.pi)
     torch.testing.assert_close(diff, torch.full_like(diff, torch.pi), atol=1e-5, rtol=0)
     assert (turn["boxes"][:, 6].abs() <= torch.pi + 1e-6).all()
+
+
+def test_select_queries_nms_keeps_frames_apart():
+    # Two frames with the same boxes: each frame's selection is its own (no suppression
+    # across frames), and equals the selection of that frame alone.
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(1, 64, generator=g)
+    boxes = torch.cat([torch.rand(1, 64, 2, generator=g) * 20, torch.ones(1, 64, 1),
+                       torch.full((1, 64, 3), 2.0), torch.zeros(1, 64, 1)], -1)
+    alone = select_queries(logits, (8, 8), 10, "nms", boxes, nms_iou=0.1, candidates=3)
+    both = select_queries(torch.cat([logits, logits - 3.0]), (8, 8), 10, "nms", torch.cat([boxes, boxes]),
+                          nms_iou=0.1, candidates=3)
+    assert both[0].tolist() == alone[0].tolist() == both[1].tolist()
+    topk = logits.topk(10, dim=1).indices
+    assert alone[0].tolist() != topk[0].tolist()  # overlapping boxes were suppressed
