@@ -147,9 +147,10 @@ def _check_outputs(path: Path, order: list[Stage], stages: dict[str, Stage]) -> 
     an existing output must carry a pipeline stamp (we never delete what we did not make)."""
     cwd = Path.cwd().resolve()
     upstream = {st.name: _upstream(st.name, stages) for st in order}
+    resolved = {st.name: st.output.resolve() for st in order}
     owners: dict[Path, str] = {}
     for st in order:
-        out = st.output.resolve()
+        out = resolved[st.name]
         if out == cwd or out in cwd.parents or out == Path(out.anchor):
             raise PipelineError(f"{path}: stage {st.name!r} would write into {st.output} (the working folder or "
                                 "above it): give it a folder of its own")
@@ -158,8 +159,8 @@ def _check_outputs(path: Path, order: list[Stage], stages: dict[str, Stage]) -> 
             raise PipelineError(f"{path}: stages {other!r} and {st.name!r} write the same output {st.output}")
     for st in order:
         for other in order:
-            inner = other.output.resolve()
-            if other is not st and st.output.resolve() in inner.parents and st.name not in upstream[other.name]:
+            if (other is not st and resolved[st.name] in resolved[other.name].parents
+                    and st.name not in upstream[other.name]):
                 raise PipelineError(f"{path}: stage {other.name!r} writes inside the output of {st.name!r} "
                                     f"({other.output}) without depending on it")
         if st.output.exists() and any(st.output.iterdir()) and read_stamp(st.output) is None:

@@ -93,11 +93,10 @@ class DetectionCriterion:
         heads = {f"dec{i}": h for i, h in enumerate(outputs["heads"])}
         if "enc" in outputs:
             agnostic = [{**t, "labels": torch.zeros_like(t["labels"])} for t in targets]
+            enc = outputs["enc"]
             enc_idx = None
             if self.w.encoder_positives > 1:
-                enc_idx = self.matcher.one_to_many(outputs["enc"]["logits"], outputs["enc"]["codes"], agnostic,
-                                                   self.w.encoder_positives)
-            enc = outputs["enc"]
+                enc_idx = self.matcher.one_to_many(enc["logits"], enc["codes"], agnostic, self.w.encoder_positives)
             losses, idx = self.head_loss(enc["logits"], enc["codes"], agnostic, num_boxes, enc_idx,
                                          direction=enc.get("direction"))
             total = total + self.weighted(losses)

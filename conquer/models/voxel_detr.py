@@ -58,25 +58,26 @@ def select_queries(logits: Tensor, shape: tuple[int, int], k: int, mode: str = "
     proposal ``boxes`` [B, H*W, 7] (metric) first, then the suppressed, each by score.
     """
     k = min(k, logits.shape[1])
+    if mode == "topk":
+        return logits.detach().topk(k, dim=1).indices
     # At least float32: under AMP, fp16 scores plus the bonus below would tie close scores.
     key = logits.detach().to(torch.promote_types(logits.dtype, torch.float32))
     bonus = key.max() - key.min() + 1.0  # lifts a cell above every cell without it
     if mode == "local_max":
         grid = key.reshape(-1, 1, *shape)
         peak = (grid == F.max_pool2d(grid, 3, stride=1, padding=1)).flatten(1)
-        key = key + peak.to(key) * bonus
-    elif mode == "nms":
-        if boxes is None:
-            raise ValueError("proposal_selection = 'nms' needs the proposal boxes")
-        b = key.shape[0]
-        cand = key.topk(min(candidates * k, key.shape[1]), dim=1).indices  # [B, C]
-        cand_boxes = torch.gather(boxes.detach(), 1, cand[..., None].expand(-1, -1, boxes.shape[-1]))
-        frame = torch.arange(b, device=key.device)[:, None].expand_as(cand)
-        keep = rotated_nms(cand_boxes.reshape(-1, boxes.shape[-1]), torch.gather(key, 1, cand).flatten(),
-                           frame.flatten(), nms_iou, "bev").reshape(b, -1)
-        cand_key = torch.gather(key, 1, cand) + keep.to(key) * bonus
-        return torch.gather(cand, 1, cand_key.topk(k, dim=1).indices)
-    return key.topk(k, dim=1).indices
+        return (key + peak.to(key) * bonus).topk(k, dim=1).indices
+    if mode != "nms":
+        raise ValueError(f"unknown proposal selection {mode!r}")
+    if boxes is None:
+        raise ValueError("proposal_selection = 'nms' needs the proposal boxes")
+    b = key.shape[0]
+    cand_key, cand = key.topk(min(candidates * k, key.shape[1]), dim=1)  # [B, C]
+    cand_boxes = torch.gather(boxes.detach(), 1, cand[..., None].expand(-1, -1, boxes.shape[-1]))
+    frame = torch.arange(b, device=key.device)[:, None].expand_as(cand)
+    keep = rotated_nms(cand_boxes.reshape(-1, boxes.shape[-1]), cand_key.flatten(), frame.flatten(), nms_iou,
+                       "bev").reshape(b, -1)
+    return torch.gather(cand, 1, (cand_key + keep.to(key) * bonus).topk(k, dim=1).indices)
 
 
 class PredictionHead(nn.Module):
