@@ -1,12 +1,21 @@
-"""Forward latency of Voxel-DETR on one paper-range synthetic frame, split by stage.
+"""Forward latency of Voxel-DETR on one paper-range synthetic frame, split by stage, and
+the parameter count by module beside the released code's model built from its config.
 
 Usage: .venv/bin/python benchmarks/model.py [--config configs/voxel_detr_wod.toml] [--device cpu|cuda]
-       [--preset full] [--repeat 2]
+       [--preset full] [--repeat 2] [--params-only]
 
 Synthesizes one frame of the given preset (``full``: real WOD resolution, 75 m scenes),
-voxelizes it with the config's voxel grid, and times backbone (+ FPN), encoder (+
-proposals) and decoder separately (CUDA: synchronised). The CUDA path is written but
-unverified here (no GPU is lent to this project).
+voxelizes it with the config's voxel grid, and times backbone (+ FPN + input projection),
+encoder (+ proposals) and decoder separately (CUDA: synchronised). The CUDA path is
+written but unverified here (no GPU is lent to this project).
+
+The released code's counts (V2AI/EFG 421343e) are computed from its layer definitions
+with the config's numbers, not by importing it (it needs its own package and CUDA ops):
+``efg/modeling/backbones/sparse_net.py:79-413`` (stem, residual stages, z-reducing out
+layers for res2, res3 and res4), ``fpn.py:71-131`` (BN laterals and outputs for every
+level), ``playground/detection.3d/waymo/conquer/<exp>/voxel_detr.py:43-110`` (input
+projection, contrast projector / predictor, EMA decoder copy), ``transformer.py:177-292``
+(encoder / decoder layers), ``modules/box_attention.py:10-34``, ``heads.py:14-28``.
 """
 
 from __future__ import annotations
@@ -36,16 +45,102 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
+def _conv(cin: int, cout: int, taps: int, bias: bool = False) -> int:
+    return cin * cout * taps + (cout if bias else 0)
+
+
+def _mlp(din: int, hidden: int, dout: int, layers: int) -> int:
+    dims = [din] + [hidden] * (layers - 1) + [dout]
+    return sum(a * b + b for a, b in zip(dims[:-1], dims[1:]))
+
+
+def efg_parameter_counts(cfg) -> dict[str, int]:
+    """Parameters by module of the released code's model with this config's numbers.
+
+    Keys mirror :func:`count_parameters` where a module exists in both; ``"(ema)"`` marks
+    the EMA decoder copy (not trained, counted apart as ``count_parameters`` counts ours).
+    """
+    b, t, m = cfg.model.backbone, cfg.model.transformer, cfg.model
+    bn = 2  # affine BatchNorm / GroupNorm / LayerNorm: weight + bias per channel
+    stem_in, out = 5, {}
+    stem = _conv(stem_in, b.stem_channels[0], 27) + bn * b.stem_channels[0]
+    for cin, cout in zip(b.stem_channels[:-1], b.stem_channels[1:]):
+        stem += _conv(cin, cout, 27) + bn * cout
+    backbone, cin = stem, b.stem_channels[-1]
+    nz = cfg.voxel.grid_size[2] + b.z_pad
+    heights = []
+    d = (nz + 2 - 3) // 2 + 1  # after the strided stem
+    for cout, blocks in zip(b.stage_channels, b.blocks_per_stage):
+        # sparse_net.py:122-167: the first block strided, with a strided conv + BN shortcut.
+        backbone += 2 * _conv(cin, cout, 27) + _conv(cout, cout, 27) + 3 * bn * cout
+        backbone += (blocks - 1) * (2 * _conv(cout, cout, 27) + 2 * bn * cout)
+        d = (d + 2 - 3) // 2 + 1
+        heights.append((d + 2 - 3) // 2 + 1)  # after the z-reducing out layer
+        cin = cout
+    # sparse_net.py:285-294: a z-reducing out layer for every returned stage (res2-4).
+    backbone += sum(_conv(c, c, 3) + bn * c for c in b.stage_channels)
+    out["backbone"] = backbone
+    fpn_in = [c * h for c, h in zip(b.stage_channels, heights)]
+    c = b.fpn_channels
+    # fpn.py:88-112: a BN lateral and a BN 3x3 output conv for every level (all built and run).
+    out["fpn"] = sum(_conv(ci, c, 1) + bn * c + _conv(c, c, 9) + bn * c for ci in fpn_in)
+    out["input_proj"] = _conv(c, t.d_model, 1, bias=True) + bn * t.d_model
+    d_, h = t.d_model, t.num_heads
+    points = t.box_points**2
+    ffn = _mlp(d_, t.ffn_dim, d_, 2)
+
+    def box_attention(variables: int) -> int:
+        # box_attention.py:27-34: box and attention-weight projections, value / out projections.
+        return (h * variables * d_ + h * variables) + (h * points * d_ + h * points) + 2 * (d_ * d_ + d_)
+
+    out["encoder"] = t.encoder_layers * (box_attention(4) + ffn + 2 * bn * d_)
+    mha = 3 * d_ * d_ + 3 * d_ + d_ * d_ + d_
+    k = m.num_classes
+    dec_layer = mha + box_attention(5) + _mlp(7 + k, d_, d_, 3) + ffn + 3 * bn * d_
+    heads = t.decoder_layers * (_mlp(d_, d_, k, 3) + _mlp(d_, d_, 7, 3))
+    out["decoder_layers+query_pos"] = t.decoder_layers * dec_layer
+    out["heads"] = heads
+    out["enc_head"] = _mlp(d_, d_, 1, 3) + _mlp(d_, d_, 7, 3)
+    if m.contrast.enabled:
+        # voxel_detr.py:96-110: projector Linear(10, 256)-ReLU-Linear, predictor 256-256-256.
+        out["contrast (trained)"] = _mlp(7 + k, 256, 256, 2) + _mlp(256, 256, 256, 2)
+        out["contrast (ema)"] = t.decoder_layers * dec_layer + heads
+    out["total"] = sum(v for key, v in out.items() if key != "total")
+    return out
+
+
+def print_parameter_table(cfg, model) -> None:
+    """Ours by module beside the released code's (same config numbers)."""
+    ours = count_parameters(model)
+    if "decoder_layers" in ours:
+        ours["decoder_layers+query_pos"] = ours.pop("decoder_layers") + ours.pop("query_pos")
+    if "contrast" in ours:
+        ema = sum(p.numel() for n, p in model.contrast.named_parameters() if not p.requires_grad)
+        ours["contrast (trained)"] = ours["contrast"] - ema
+        ours["contrast (ema)"] = ours.pop("contrast") - ours["contrast (trained)"]
+    efg = efg_parameter_counts(cfg)
+    print(f"{'module':26s} {'ours':>12s} {'EFG':>12s}")
+    for key in [k for k in ours if k != "total"] + [k for k in efg if k not in ours and k != "total"] + ["total"]:
+        a = f"{ours[key]:,}" if key in ours else "-"
+        b = f"{efg[key]:,}" if key in efg else "-"
+        print(f"{key:26s} {a:>12s} {b:>12s}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default=str(ROOT / "configs" / "voxel_detr_wod.toml"))
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     ap.add_argument("--preset", default="full")
     ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--params-only", action="store_true", help="print the parameter table and stop")
     args = ap.parse_args()
     if args.device == "cuda" and not torch.cuda.is_available():
         sys.exit("--device cuda: no CUDA device here")
     cfg = load_config(args.config)
+    if args.params_only:
+        print(args.config)
+        print_parameter_table(cfg, VoxelDETR(cfg))
+        return
     preset = PRESETS[args.preset]
     rng = np.random.default_rng(0)
     name = segment_name(rng)

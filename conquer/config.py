@@ -66,13 +66,33 @@ class PrepareConfig:
 
 @dataclass(frozen=True)
 class BackboneConfig:
-    """Sparse 3D ResNet-18 + BEV FPN (released code: stem 16->32, stages 64/128/256, FPN 256)."""
+    """Sparse 3D ResNet-18 + BEV FPN (released code: stride-2 stem 16 -> 32, res2 / res3 / res4
+    at 64 / 128 / 256 channels and xy strides 4 / 8 / 16, z-reducing convs, FPN 256 with BN,
+    1x1 conv + GroupNorm input projection; EFG ``efg/modeling/backbones/sparse_net.py``,
+    ``fpn.py``, ``conquer/.../voxel_detr.py:43-54``)."""
 
-    stem_channels: tuple[int, ...] = (16, 32)  # code
-    stage_channels: tuple[int, ...] = (32, 64, 128, 256)  # code (the "dagger" wide model doubles them)
-    blocks_per_stage: tuple[int, ...] = (2, 2, 2, 2)  # ResNet-18: two BasicBlocks per stage
+    # Code: a strided 5 -> 16 conv, then 16 -> 16 and 16 -> 32 submanifold convs
+    # (sparse_net.py:79-99, stem width 16 for depth 18, stem_out_channels 32).
+    stem_channels: tuple[int, ...] = (16, 16, 32)
+    # Code: the stem's first conv has stride 2 in x, y and z (sparse_net.py:87); 1 = all
+    # stem convs submanifold.
+    stem_stride: Literal[1, 2] = 2
+    # Code: res2 / res3 / res4 (res1_out_channels 64, doubled per stage; the paper's
+    # "dagger" wide model doubles them). Stage i runs at xy stride stem_stride * 2 ** (i + 1).
+    stage_channels: tuple[int, ...] = (64, 128, 256)
+    blocks_per_stage: tuple[int, ...] = (2, 2, 2)  # paper / code: ResNet-18, two BasicBlocks per stage
+    # Code: the sparse grid is one voxel taller than the voxel grid (sparse_net.py:298).
+    z_pad: int = 1
+    # Code: a (3, 1, 1) stride-(2, 1, 1) conv + BN + ReLU on each map before its height is
+    # folded into channels (sparse_net.py:286-294).
+    z_reduce: bool = True
     fpn_channels: int = 256  # code
-    bev_stride: int = 8  # code: only the stride-8 map (P3) enters the transformer; wide: 4
+    # Code: BN after the FPN's lateral and output convs (config.yaml fpn.norm: BN); "none" =
+    # RetinaNet's biased convs.
+    fpn_norm: Literal["bn", "none"] = "bn"
+    # Code: only P3 (stride 8) enters the transformer (config.yaml backbone.out_features
+    # [p3]); the paper's wide variant decodes P2 (stride 4) from the same pyramid.
+    bev_stride: int = 8
     # Voxel features' x, y: "absolute" (code: MeanVFE, the points' mean in the vehicle
     # frame) or "offset" (ours: relative to the voxel centre, so the sparse convolutions see
     # the same input for the same shape anywhere: no position to memorise).
@@ -91,10 +111,11 @@ class TransformerConfig:
     decoder_layers: int = 3  # paper
     box_points: int = 5  # code: 5 x 5 sampling points per head
     num_queries: int = 1000  # paper: top-k = 1000 proposals
-    # Encoder reference windows and initial proposal size, in BEV cells (paper and code
-    # silent on our reading; our choice).
-    encoder_window_cells: float = 4.0
-    proposal_size_cells: float = 2.0
+    # Encoder reference windows and the proposals' anchor size, in BEV cells (paper silent).
+    # Code: both 0.025 of the range (EFG transformer.py:51, the proposal head refines those
+    # windows, transformer.py:63), 4.7 cells of P3's 188 (the wide model's P2: 9.4).
+    encoder_window_cells: float = 4.7
+    proposal_size_cells: float = 4.7
     # Which encoder proposals become queries. "topk" (paper, code): the k best-scoring BEV
     # cells, so an object's neighbouring cells all become queries and the decoder must
     # learn to suppress the duplicates. "local_max" (ours): cells that are the maximum of
@@ -105,6 +126,15 @@ class TransformerConfig:
     proposal_selection: Literal["topk", "local_max", "nms"] = "topk"
     proposal_nms_iou: float = 0.3
     proposal_nms_candidates: int = 4
+    # Where each decoder layer's box embedding (the previous class part + box through a
+    # 3-layer MLP) enters the layer. The paper: the boxes are "transformed by a 3-layer MLP
+    # and added with the updated query features (initialized as zero)" -- added, but not
+    # to which of the layer's inputs, so the code decides. "positional" (code): from the
+    # second layer on, DETR's query_pos: added to the self-attention queries / keys and the
+    # cross-attention query, never to the values or the residual stream (at the first
+    # layer the content is empty and the embedding is the content). "residual" (ours):
+    # added into the content before every layer, so it accumulates.
+    box_embedding: Literal["positional", "residual"] = "positional"
 
     def validate(self) -> None:
         if not 0.0 < self.proposal_nms_iou <= 1.0:
@@ -123,8 +153,10 @@ class LossConfig:
     # Paper: rotated "3D GIoU"; code: axis-aligned GIoU plus a heading L1 (weight 4).
     giou_mode: Literal["rotated", "axis_aligned"] = "rotated"
     heading_weight: float = 0.0
-    # Paper: smooth L1; code: L1.
-    box_loss: Literal["smooth_l1", "l1"] = "smooth_l1"
+    # Code: L1 (EFG losses.py:91-92). The paper names smooth L1 but gives neither its beta
+    # nor the box coding; on range-normalised codes with beta 1/9 a 1 m centre error (0.0066)
+    # sits deep in the quadratic zone, where the pull is ~0.06 of L1's: "smooth_l1" is a switch.
+    box_loss: Literal["smooth_l1", "l1"] = "l1"
     smooth_l1_beta: float = 1.0 / 9.0
     # Sizes in the box regression: "code" (fractions of the range, as the released code)
     # or "log" (log sizes: scale-free, so small objects' size errors count; ours).
@@ -133,16 +165,28 @@ class LossConfig:
     # or "metric" (metres; ours).
     centre_regression: Literal["code", "metric"] = "code"
     # Positives per GT in the encoder's class-agnostic proposal head: 1 = Hungarian (code,
-    # Deformable DETR two-stage); k > 1 = the k lowest-cost BEV cells (ours: one-to-many,
-    # denser supervision for proposals; the decoder layers stay one-to-one).
+    # Deformable DETR two-stage); k > 1 = the k lowest-cost candidate cells (ours: one-to-many,
+    # denser supervision for proposals; the decoder layers stay one-to-one). The candidates
+    # are ``encoder_matching``'s: the cells that became queries, or every BEV cell.
     encoder_positives: int = 1
-    # Heading in the box regression and matching cost: "sincos" (paper and code: the
-    # (sin, cos) of the heading) or "axis" (ours, SECOND / OpenPCDet style): (sin 2h, cos 2h),
+    # Where the encoder head's GTs are matched (paper silent). "topk" (code: the matcher and
+    # the box loss see the proposals at the selected top-k cells only; the focal loss still
+    # covers every cell, the unselected ones as background): among the cells that became
+    # queries (the forward's ``query_index``, whatever ``proposal_selection`` picked them).
+    # "all_cells" (ours): among every BEV cell.
+    encoder_matching: Literal["topk", "all_cells"] = "topk"
+    # Heading in the box regression and matching cost (paper silent). "code" (code): one
+    # number, (heading + pi) / 2 pi, under the box L1 / its matching cost (EFG
+    # box_coder.py:65-69; its "rad" L1 of weight 4, losses.py:91-92, matcher cost_rad 4 --
+    # the same weight as the box codes', so one L1 over both is the code's sum). The network
+    # still refines the heading as a rotation of the reference angle (stable across pi
+    # flips) and the code is computed from it. "sincos" (ours): the (sin, cos) of the
+    # heading. "axis" (ours, SECOND / OpenPCDet style): (sin 2h, cos 2h),
     # blind to a pi turn, plus a binary direction classifier per query (BCE, weight
     # ``direction_weight``, no matching cost) that says whether to turn the box by pi.
     # Where front and back look alike (the synthetic boxes), "sincos" targets for one look
     # alternate between two opposite vectors and blur the axis itself.
-    heading_regression: Literal["sincos", "axis"] = "sincos"
+    heading_regression: Literal["code", "sincos", "axis"] = "code"
     direction_weight: float = 0.2  # OpenPCDet's dir_weight
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
@@ -170,20 +214,50 @@ class ContrastConfig:
     label_flip_prob: float = 0.5  # paper "label noise ratio 0.5" (DN-DETR); code: 0.25
     ema_momentum: float = 0.999  # paper; 0 = the online decoder itself
     tau: float = 0.7  # paper
-    weight: float = 0.2  # code (paper silent)
+    # Code (paper silent): 0.2 per decoder layer (EFG conquer/.../voxel_detr.py:243, config.yaml
+    # contrastive.loss_coeff). The code takes the mean over the T copies (voxel_detr.py:242),
+    # the paper's equation the sum: with the default "sum" and T = 3 the effective weight is
+    # 3x the code's (0.6 per layer in the code's terms); "mean" gives the code's.
+    weight: float = 0.2
     positives: Literal["each_layer", "last_layer"] = "each_layer"  # paper | code
     negatives: Literal["all", "unmatched"] = "all"  # paper | code
     group_reduction: Literal["sum", "mean"] = "sum"  # paper (equation) | code
     similarity: Literal["cos", "giou", "kd_mse"] = "cos"  # paper default; the others its ablation
     projection: Literal["none", "query", "both"] = "query"  # paper: projector g on queries only
     contrast_layer: Literal["last_ffn", "last_decoder", "second_last_ffn"] = "last_ffn"  # paper
+    # What "last_ffn" embeds besides the class logits. "box" (code: the refined box,
+    # cat(outputs_class, outputs_coord), EFG conquer/.../voxel_detr.py:222 with heads.py:78,
+    # in code space, not metres: there 3 + 7 sigmoid-space codes, the projector's input width
+    # 10 at voxel_detr.py:102; here K + 8 codes, heading as (sin, cos)); the paper's Fig. 2
+    # also feeds the head's predictions. "delta" (ours, the ablation): the box MLP's raw
+    # output (refinement deltas and the direction logit), blind to where the query sits, so
+    # well-placed queries of one class look alike.
+    embed_input: Literal["box", "delta"] = "box"
+    # Head that turns the EMA decoder's hidden states into the GT side's features. "online"
+    # (code; paper silent): the online prediction heads, without gradient (EFG applies
+    # transformer.decoder.detection_head to the EMA rows, voxel_detr.py:170-175, and detaches
+    # them, voxel_detr.py:223); the EMA heads still refine the EMA decoder's boxes between
+    # layers (transformer.py:84 copies the decoder with its head, transformer.py:308).
+    # "ema" (ours): the EMA copy of the heads.
+    gt_head: Literal["online", "ema"] = "online"
     embed_dim: int = 0  # width of h and g; 0 = d_model (ours: paper and code silent on our reading)
     # Components (the paper's ablation): the contrast itself, its multiple noised positives
     # (off = the original GTs are the only positives), the auxiliary denoising loss.
     contrast: bool = True
     multi_positive: bool = True
     denoising: bool = True
-    denoising_weight: float = 1.0  # DN-DETR: the same weights as the detection loss
+    # Denoising negatives (code: DINO's contrastive denoising, EFG cdn.py:32-68; the paper
+    # says only "as DN-DETR"): every noised group gets a negative twin, noised by [1, 2) x the
+    # positive noise bound (cdn.py:64-65), trained to background (all-zero class target, no box
+    # loss: losses.py:174-179 trains only the positive slots' boxes), attending to its positive
+    # twin and itself only (cdn.py:93-107). Off (ours): DN-DETR's positive groups only.
+    dn_negatives: bool = True
+    # Weights of the denoising terms. "ones" (code): class, box, GIoU (and the separate
+    # heading L1 where on) all 1 -- EFG's "_dn" keys are absent from the weight dict
+    # (heads.py:40-45, 58-61, 84-87), so they enter the sum unweighted (efg/engine/trainer.py:293).
+    # "detection" (ours, DN-DETR): the detection loss weights (1 / 4 / 2).
+    dn_weights: Literal["ones", "detection"] = "ones"
+    denoising_weight: float = 1.0  # ours: a factor on the whole denoising loss (code: 1)
 
     def validate(self) -> None:
         if not 1 <= self.groups <= 16:
@@ -224,8 +298,14 @@ class OptimConfig:
     div_factor: float = 10.0
     final_div_factor: float = 1e4
     momentum_range: tuple[float, float] = (0.85, 0.95)
-    # Code: 0.1x learning rate on the BoxAttention sampling offsets.
-    offset_lr_mult: float = 0.1
+    # Code: AdamW eps 1e-9 (config.yaml solver.optimizer.eps; torch's default is 1e-8).
+    eps: float = 1e-9
+    # Learning-rate multiplier of the BoxAttention box projections. The code asks for 0.1x
+    # (config.yaml deform_lr_multi, modules/optimizer.py:41-46) but its OneCycleLR gets one
+    # max_lr (efg/solver/lr_schedulers.py:209-213), which resets every group to it: the
+    # multiplier has no effect, so the code's effective value, 1.0, is the default. 0.1
+    # gives the intended 0.1x (our OneCycle peaks each group at its own lr).
+    offset_lr_mult: float = 1.0
     # Code: no gradient clipping (0 = off).
     grad_clip: float = 0.0
 
@@ -238,9 +318,13 @@ class AugmentConfig:
     gt_aug: bool = True  # paper
     # Code: objects pasted per frame for Vehicle / Pedestrian / Cyclist, min 5 points each.
     gt_aug_samples: tuple[int, int, int] = (15, 10, 10)
+    # Code ("fill", EFG efg/data/db_sampler.py:114-118: sample N minus the class's objects
+    # already in the frame) or "fixed" (N pasted objects whatever the frame holds; ours).
+    gt_aug_count: Literal["fill", "fixed"] = "fill"
     gt_aug_min_points: int = 5
-    # Code (the "fade strategy"): no GT-Aug in the last N epochs.
-    gt_aug_fade_epochs: int = 1
+    # Code (the "fade strategy"): no GT-Aug in the last N epochs, a fraction allowed (code:
+    # ConQueR 1, Voxel-DETR 1/6: EFG trainer.fade in each experiment's config.yaml:173).
+    gt_aug_fade_epochs: float = 1.0
     # Code: flip across each axis with probability 0.5, rotation +/- pi/4, scaling 0.8-1.2.
     flip_axes: tuple[Literal["x", "y"], ...] = ("x", "y")
     flip_prob: float = 0.5
@@ -274,6 +358,28 @@ class TrainConfig:
 
 
 @dataclass(frozen=True)
+class PredictConfig:
+    """What ``conquer predict`` writes per frame: the union of the ``top_n`` best (query,
+    class) pairs and every pair scoring at least ``score_floor``, so that both of eval's
+    selections (top-N, score threshold) come from one file (both values go into its metadata)."""
+
+    # Voxel-DETR (paper): the 300 best pairs per frame, as Deformable DETR's post-process.
+    top_n: int = 300
+    # ConQueR (paper; code: voxel_detr.py:263 keeps every pair with sigmoid score >= 0.1).
+    score_floor: float = 0.1
+    # Frames per forward pass (memory only; the predictions do not depend on it).
+    batch_size: int = 4
+
+    def validate(self) -> None:
+        if self.top_n < 1:
+            raise ConfigError(f"predict.top_n: must be >= 1, got {self.top_n}")
+        if not 0.0 <= self.score_floor <= 1.0:
+            raise ConfigError(f"predict.score_floor: must be in [0, 1], got {self.score_floor}")
+        if self.batch_size < 1:
+            raise ConfigError(f"predict.batch_size: must be >= 1, got {self.batch_size}")
+
+
+@dataclass(frozen=True)
 class Config:
     """A whole experiment config (sections are added by later stages)."""
 
@@ -282,6 +388,7 @@ class Config:
     prepare: PrepareConfig = field(default_factory=PrepareConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    predict: PredictConfig = field(default_factory=PredictConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -396,10 +503,17 @@ def _check(cfg: Config) -> None:
     b = cfg.model.backbone
     if len(b.blocks_per_stage) != len(b.stage_channels):
         raise ConfigError("model.backbone: blocks_per_stage and stage_channels must have the same length")
+    if not b.stem_channels or not b.stage_channels or any(n < 1 for n in b.blocks_per_stage):
+        raise ConfigError("model.backbone: needs a stem layer and stages of at least one block each")
+    if b.z_pad < 0:
+        raise ConfigError(f"model.backbone.z_pad: must be >= 0, got {b.z_pad}")
     if b.fpn_channels != t.d_model:
         raise ConfigError(f"model.backbone.fpn_channels ({b.fpn_channels}) must equal model.transformer.d_model ({t.d_model})")
-    if b.bev_stride not in [2**i for i in range(len(b.stage_channels))]:
-        raise ConfigError(f"model.backbone.bev_stride must be a stage stride (1, 2, 4, ...), got {b.bev_stride}")
+    if t.d_model % 32:
+        raise ConfigError(f"model.transformer.d_model ({t.d_model}) must be a multiple of 32 (GroupNorm(32) input projection)")
+    strides = [b.stem_stride * 2 ** (i + 1) for i in range(len(b.stage_channels))]
+    if b.bev_stride not in strides:
+        raise ConfigError(f"model.backbone.bev_stride must be a stage stride ({', '.join(map(str, strides))}), got {b.bev_stride}")
     bad = [c for c in cfg.prepare.gt_database_classes if c not in CLASS_NAMES]
     if bad:
         raise ConfigError(f"prepare.gt_database_classes: unknown class {bad[0]!r} (known: {', '.join(CLASS_NAMES)})")

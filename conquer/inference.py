@@ -1,4 +1,10 @@
-"""Model outputs -> issue 3's prediction table (``frame_id``, box columns, ``score``, ``label``)."""
+"""Model outputs -> the prediction table (``frame_id``, box columns, ``score``, ``label``).
+
+``conquer predict`` keeps per frame the union of the ``predict.top_n`` best (query, class)
+pairs and every pair scoring at least ``predict.score_floor``, and records both in the
+file's metadata, so that eval's top-N and score-threshold selections come from one file
+(:mod:`conquer.eval.selection` says which selections it serves exactly).
+"""
 
 from __future__ import annotations
 
@@ -10,15 +16,25 @@ import pyarrow as pa
 import torch
 
 from conquer.eval.evaluate import BOX_COLUMNS, write_parquet_atomic
+from conquer.eval.selection import PREDICT_META, PredictionSource
 
 
-def predictions_table(frame_ids: list[str], preds: list[dict[str, torch.Tensor]]) -> pa.Table:
-    """Per-frame ``model.predict`` outputs -> one prediction table (WOD type codes as labels)."""
+def keep_mask(scores: torch.Tensor, top_n: int, score_floor: float) -> torch.Tensor:
+    """One frame's pairs to keep: the ``top_n`` best by score and every one scoring >= ``score_floor``."""
+    rank = torch.empty_like(scores, dtype=torch.long)
+    rank[torch.argsort(scores, descending=True, stable=True)] = torch.arange(len(scores), device=scores.device)
+    return (rank < top_n) | (scores >= score_floor)
+
+
+def predictions_table(frame_ids: list[str], preds: list[dict[str, torch.Tensor]],
+                      source: PredictionSource | None = None) -> pa.Table:
+    """Per-frame ``model.predict`` outputs -> one prediction table (WOD type codes as labels);
+    ``source`` (what was kept per frame) goes into the file's metadata."""
     counts = [len(p["scores"]) for p in preds]
     boxes = np.concatenate([p["boxes"].detach().cpu().numpy() for p in preds]) if preds else np.zeros((0, 7))
     scores = np.concatenate([p["scores"].detach().cpu().numpy() for p in preds]) if preds else np.zeros(0)
     labels = np.concatenate([p["labels"].detach().cpu().numpy() for p in preds]) if preds else np.zeros(0)
-    return pa.table(
+    table = pa.table(
         {
             "frame_id": pa.array(np.repeat(np.asarray(frame_ids, dtype=object), counts).tolist(), pa.string()),
             **{c: pa.array(boxes[:, i].astype(np.float32)) for i, c in enumerate(BOX_COLUMNS)},
@@ -26,6 +42,9 @@ def predictions_table(frame_ids: list[str], preds: list[dict[str, torch.Tensor]]
             "label": pa.array(labels.astype(np.int8)),
         }
     )
+    if source is not None:
+        table = table.replace_schema_metadata({**(table.schema.metadata or {}), PREDICT_META: source.to_json()})
+    return table
 
 
 def write_predictions(table: pa.Table, path: str | Path) -> Path:
@@ -37,17 +56,24 @@ def write_predictions(table: pa.Table, path: str | Path) -> Path:
 
 @torch.no_grad()
 def predict_split(model, cfg, split_dir: str | Path, out: str | Path, device: torch.device | str = "cpu",
-                  batch_size: int = 4, max_per_frame: int = 300, workers: int = 0,
-                  on_progress=None) -> Path:
+                  batch_size: int | None = None, top_n: int | None = None, score_floor: float | None = None,
+                  workers: int = 0, on_progress=None) -> Path:
     """Predict every frame of a prepared split (labels not needed) into a prediction parquet.
 
-    Per frame the ``max_per_frame`` best (query, class) pairs by score are kept (the
-    paper's Voxel-DETR keeps the top 300; ``conquer eval`` then applies its selection).
+    Per frame the union of the ``top_n`` best (query, class) pairs by score (Voxel-DETR's
+    top 300) and every pair scoring >= ``score_floor`` (ConQueR's 0.1) is kept; the
+    defaults are ``cfg.predict``'s. ``conquer eval`` then applies its selection.
     """
     from torch.utils.data import DataLoader
 
     from conquer.data.dataset import CacheDataset, collate
 
+    p = cfg.predict
+    batch_size = p.batch_size if batch_size is None else batch_size
+    top_n = p.top_n if top_n is None else top_n
+    score_floor = p.score_floor if score_floor is None else score_floor
+    # Every (query, class) pair: the floor must see them all, not a top-N first.
+    all_pairs = cfg.model.transformer.num_queries * cfg.model.num_classes
     dataset = CacheDataset(split_dir, cfg.voxel, cfg.model.max_voxels_eval)
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=workers,
                         collate_fn=partial(collate, coder=model.coder))
@@ -55,14 +81,19 @@ def predict_split(model, cfg, split_dir: str | Path, out: str | Path, device: to
     model.eval()
     frame_ids: list[str] = []
     preds: list[dict] = []
+    pairs = 0
     done = 0
     for batch in loader:
         batch["voxel_coords"] = batch["voxel_coords"].to(device)
         batch["voxel_features"] = batch["voxel_features"].to(device)
-        preds += [{k: v.cpu() for k, v in p.items()} for p in model.predict(batch, max_detections=max_per_frame)]
+        for pred in model.predict(batch, max_detections=all_pairs):
+            pairs = max(pairs, len(pred["scores"]))
+            keep = keep_mask(pred["scores"], top_n, score_floor)
+            preds.append({k: v[keep].cpu() for k, v in pred.items()})
         frame_ids += batch["frame_ids"]
         done += len(batch["frame_ids"])
         if on_progress:
             on_progress(done, len(dataset))
     model.train(was_training)
-    return write_predictions(predictions_table(frame_ids, preds), out)
+    source = PredictionSource(top_n=top_n, score_floor=float(score_floor), pairs_per_frame=pairs or all_pairs)
+    return write_predictions(predictions_table(frame_ids, preds, source), out)

@@ -8,11 +8,14 @@ import typer
 
 from conquer.classes import CLASS_NAMES
 from conquer.errors import ConquerError
+from conquer.eval.selection import EvalConfig
 from conquer_cli.console import console, info
+
+_DEFAULT = EvalConfig()
 
 HELP = """Score predictions with the WOD detection metric (AP / APH at LEVEL_1 and LEVEL_2 per class), its range breakdown, predictions per scene and false-positive counts.
 
-Selection order: --score-threshold, then per-class NMS (--nms), then --top-n per frame. With --nms, the same selection without NMS is written too, so one call gives the with / without comparison. Each variant goes to OUT/<variant>/ (e.g. score0.1/, score0.1+nms-ped-cyc/, top300/) with metrics.json, pr.parquet and predictions.parquet (selected predictions with outcome TP / FP / duplicate_FP).
+Selection order: --score-threshold, then per-class NMS (--nms), then --top-n per frame. With --nms, the same selection without NMS is written too, so one call gives the with / without comparison. A file of conquer predict holds per frame the top N pairs and every pair above a score floor (its metadata says which): a --score-threshold below the floor without a --top-n of at most N, or a --top-n above N with a threshold below the floor, is refused, since it would need pairs the file left out. With --checkpoint, the prediction keeps enough for the selection asked. Each variant goes to OUT/<variant>/ (e.g. score0.1/, score0.1+nms-ped-cyc/, top300/) with metrics.json, pr.parquet and predictions.parquet (selected predictions with outcome TP / FP / duplicate_FP).
 
 Examples:
 
@@ -38,16 +41,17 @@ def eval_command(
     cache: Path = typer.Option(None, "--cache", help="Ground truth from a prepared split, e.g. cache/val."),
     ground_truth: Path = typer.Option(None, "--ground-truth", help="Ground-truth parquet (box columns, label, num_points, difficulty)."),
     out: Path = typer.Option(None, "--out", help="Output folder for the variant folders (default: runs/NAME/eval/ beside a checkpoint, else ./eval/)."),
-    score_threshold: float = typer.Option(0.1, "--score-threshold", min=0.0, max=1.0, help="Keep predictions with score >= this (paper: 0.1)."),
+    score_threshold: float = typer.Option(_DEFAULT.score_threshold, "--score-threshold", min=0.0, max=1.0, help="Keep predictions with score >= this (paper: 0.1)."),
     nms: str = typer.Option("none", "--nms", help="Classes to NMS: comma list of veh, ped, cyc, or all / none (paper's best: ped,cyc)."),
-    nms_iou: float = typer.Option(0.7, "--nms-iou", min=0.0, max=1.0, help="NMS IoU threshold (paper appendix: 0.7)."),
-    nms_score: float = typer.Option(0.1, "--nms-score", min=0.0, max=1.0, help="Score threshold before NMS (paper appendix: 0.1)."),
-    nms_mode: str = typer.Option("bev", "--nms-mode", help="NMS overlap: bev (default, as OpenPCDet / CenterPoint) or 3d."),
-    top_n: int = typer.Option(0, "--top-n", min=0, help="Keep the N best predictions per frame (0: off; Voxel-DETR's top-300)."),
+    nms_iou: float = typer.Option(_DEFAULT.nms_iou_threshold, "--nms-iou", min=0.0, max=1.0, help="NMS IoU threshold (paper appendix: 0.7)."),
+    nms_score: float = typer.Option(_DEFAULT.nms_score_threshold, "--nms-score", min=0.0, max=1.0, help="Score threshold before NMS (paper appendix: 0.1)."),
+    nms_mode: str = typer.Option(_DEFAULT.nms_mode, "--nms-mode", help="NMS overlap: bev (default, as OpenPCDet / CenterPoint) or 3d."),
+    top_n: int = typer.Option(_DEFAULT.top_n, "--top-n", min=0, help="Keep the N best predictions per frame (0: off; Voxel-DETR's top-300)."),
     allow_extra_frames: bool = typer.Option(False, "--allow-extra-frames", help="Drop predictions of frames not in the ground truth instead of failing."),
-    metrics: str = typer.Option("ours", "--metrics", help="AP/APH backend: ours, or official (the WOD op in .venv-wod, leaderboard-identical)."),
+    metrics: str = typer.Option(_DEFAULT.metrics_backend, "--metrics", help="AP/APH backend: ours, or official (the WOD op in .venv-wod, leaderboard-identical)."),
 ) -> None:
-    from conquer.eval.evaluate import EvalConfig, parse_nms_classes, run_eval  # scipy: load on use only
+    from conquer.eval.evaluate import run_eval  # scipy: load on use only
+    from conquer.eval.selection import parse_nms_classes
 
     if metrics not in ("ours", "official"):
         raise typer.BadParameter(f"must be ours or official, got {metrics!r}", param_hint="--metrics")
@@ -76,9 +80,12 @@ def eval_command(
     )
     meta = {}
     if checkpoint is not None:
+        from conquer.eval.selection import covering_source
         from conquer_cli.predict import run_predict
 
-        predictions, model_cfg, state = run_predict(checkpoint, cache, out / "predictions.parquet", device, 4, 300)
+        # The checkpoint config's predict section, widened where this selection needs more.
+        predictions, model_cfg, state = run_predict(checkpoint, cache, out / "predictions.parquet", device,
+                                                    widen=lambda n, floor: covering_source(cfg, n, floor))
         # The whole config travels with the metrics: `conquer report` names runs by how they differ.
         meta = {"checkpoint": str(checkpoint), "checkpoint_step": state.get("step"), "config_sha256": model_cfg.digest(),
                 "config_name": model_cfg.name, "config": model_cfg.to_dict()}
@@ -86,6 +93,8 @@ def eval_command(
                       meta=meta)
     if result.dropped_extra:
         info(f"dropped {result.dropped_extra} predictions of frames not in the ground truth")
+    for note in result.notes:
+        info(f"note: {note}")
     for name, m in result.variants.items():
         info(f"[bold]{name}[/]  ->  {out / name}/metrics.json")
         for level in ("LEVEL_1", "LEVEL_2"):

@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import typer
 
-from conquer.config import Config
+from conquer.config import Config, PredictConfig
 from conquer_cli.console import info, progress
 
-HELP = """Predict every frame of a prepared split (test splits included: no labels needed).
+_DEFAULT = PredictConfig()
 
-Writes a parquet of frame_id, x, y, z, length, width, height, heading, score, label (WOD type codes), the input of conquer eval and conquer export.
+HELP = f"""Predict every frame of a prepared split (test splits included: no labels needed).
+
+Writes a parquet of frame_id, x, y, z, length, width, height, heading, score, label (WOD type codes), the input of conquer eval and conquer export. Per frame it keeps the union of the --top-n best (query, class) pairs and every pair scoring at least --score-floor (defaults: the checkpoint config's predict section, by default top_n = {_DEFAULT.top_n} and score_floor = {_DEFAULT.score_floor:g}), and records both in the file's metadata: conquer eval serves its top-N and its score-threshold selections from the one file and refuses a selection that would need pairs the file left out.
 
 Examples:
 
@@ -37,17 +40,26 @@ def load_model(checkpoint: Path, device: str):
     return model, cfg, state, dev
 
 
-def run_predict(checkpoint: Path, cache: Path, out: Path, device: str, batch_size: int, max_per_frame: int,
-                label: str = "predict") -> tuple[Path, Config, dict]:
-    """Predict ``cache`` with ``checkpoint`` into ``out``: (path, config, checkpoint state)."""
+def run_predict(checkpoint: Path, cache: Path, out: Path, device: str, batch_size: int | None = None,
+                top_n: int | None = None, score_floor: float | None = None, label: str = "predict",
+                widen: Callable[[int, float], tuple[int, float]] | None = None) -> tuple[Path, Config, dict]:
+    """Predict ``cache`` with ``checkpoint`` into ``out``: (path, config, checkpoint state).
+
+    Unset values come from the checkpoint config's ``predict`` section; ``widen(top_n,
+    score_floor) -> (top_n, score_floor)`` may then enlarge what is kept (eval --checkpoint).
+    """
     from conquer.inference import predict_split
 
     model, cfg, state, dev = load_model(checkpoint, device)
+    top_n = cfg.predict.top_n if top_n is None else top_n
+    score_floor = cfg.predict.score_floor if score_floor is None else score_floor
+    if widen is not None:
+        top_n, score_floor = widen(top_n, score_floor)
     bar = progress("frames")
     with bar:
         task = bar.add_task(label, total=None)
         # predict_split opens the split first (refusing another voxel config before any work).
-        path = predict_split(model, cfg, cache, out, dev, batch_size=batch_size, max_per_frame=max_per_frame,
+        path = predict_split(model, cfg, cache, out, dev, batch_size=batch_size, top_n=top_n, score_floor=score_floor,
                              on_progress=lambda d, t: bar.update(task, completed=d, total=t))
     return path, cfg, state
 
@@ -57,8 +69,14 @@ def predict_command(
     cache: Path = typer.Option(..., "--cache", help="Prepared split, e.g. data/demo/cache/val."),
     out: Path = typer.Option(..., "--out", help="Prediction parquet to write."),
     device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
-    batch_size: int = typer.Option(4, "--batch-size", min=1),
-    max_per_frame: int = typer.Option(300, "--max-per-frame", min=1, help="Best (query, class) pairs kept per frame (Voxel-DETR: 300)."),
+    batch_size: int = typer.Option(None, "--batch-size", min=1,
+                                   help=f"Frames per forward pass (default: the config's predict.batch_size, {_DEFAULT.batch_size})."),
+    top_n: int = typer.Option(None, "--top-n", min=1,
+                              help=f"Keep the N best (query, class) pairs per frame (default: the config's predict.top_n, "
+                                   f"{_DEFAULT.top_n}: Voxel-DETR's top-300)."),
+    score_floor: float = typer.Option(None, "--score-floor", min=0.0, max=1.0,
+                                      help=f"Also keep every pair scoring at least this (default: the config's "
+                                           f"predict.score_floor, {_DEFAULT.score_floor:g}: ConQueR's threshold)."),
 ) -> None:
-    path, _, _ = run_predict(checkpoint, cache, out, device, batch_size, max_per_frame)
+    path, _, _ = run_predict(checkpoint, cache, out, device, batch_size, top_n, score_floor)
     info(f"predictions -> {path}")

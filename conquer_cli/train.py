@@ -1,4 +1,4 @@
-"""`conquer train`: train Voxel-DETR (ConQueR with issue 6) from a prepared cache."""
+"""`conquer train`: train Voxel-DETR (and ConQueR) from a prepared cache."""
 
 from __future__ import annotations
 

@@ -127,6 +127,10 @@ class GTSampler:
         banks = self._load()
         cand_boxes, cand_types, cand_idx = [], [], []
         for code, count in zip(CLASS_TYPES, self.cfg.gt_aug_samples):
+            if self.cfg.gt_aug_count == "fill":
+                # The code (EFG efg/data/db_sampler.py:114-118): up to N objects of the class in
+                # the scene, so a crowded frame gets fewer pasted ones.
+                count = max(0, count - int((types == code).sum()))
             bank = banks.get(code)
             if not count or bank is None or len(bank.boxes) == 0:
                 continue

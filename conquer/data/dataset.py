@@ -1,13 +1,14 @@
 """Training / evaluation samples from the parquet cache, and their collation into sparse batches.
 
 A sample is one cached frame: its voxels (coordinates + mean features, from the cache,
-capped at ``max_voxels``) and its targets (boxes of the detected classes inside the point
-range with at least one point, their model class indices and box codes). Augmentation
-(issue 5) re-voxelizes points; without it the cached voxels are used as they are.
+capped at ``max_voxels`` by a random subset) and its targets (boxes of the detected
+classes inside the point range with at least one point, their model class indices and
+box codes). Augmentation re-voxelizes points; without it the cached voxels are used as they are.
 """
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -38,6 +39,11 @@ def select_targets(boxes: np.ndarray, types: np.ndarray, num_points: np.ndarray,
     return (type_to_index(types) >= 0) & inside & (num_points > 0)
 
 
+def frame_rng(frame_id: str) -> np.random.Generator:
+    """A generator seeded by the frame id alone: the same draws for a frame in any run, order or worker."""
+    return np.random.default_rng(int.from_bytes(hashlib.sha256(frame_id.encode()).digest()[:8], "little"))
+
+
 class CacheDataset(Dataset):
     """Frames of a prepared split as :class:`Sample` s (voxels straight from the cache)."""
 
@@ -50,6 +56,7 @@ class CacheDataset(Dataset):
         self.seed = seed
         self.augment = augment if augment is not None and augment.enabled else None
         self.total_epochs = total_epochs
+        self.steps_per_epoch = 0  # set by the trainer: places the fade within an epoch
         self.cache: CacheSplit | None = None
         self._ids = CacheSplit(self.split_dir, expect=voxel).frame_ids
         self._sampler = None
@@ -58,11 +65,14 @@ class CacheDataset(Dataset):
 
             self._sampler = GTSampler(self.split_dir, self.augment)
 
-    def gt_aug_active(self, epoch: int) -> bool:
-        """GT-Aug is on except in the last ``gt_aug_fade_epochs`` epochs (the fade strategy)."""
+    def gt_aug_active(self, epoch: int, step: int = 0) -> bool:
+        """GT-Aug is on except in the last ``gt_aug_fade_epochs`` epochs of the run (the fade
+        strategy; a fraction of an epoch, e.g. the code's 1/6 for Voxel-DETR, starts the
+        fade at that step of the last epoch, given ``steps_per_epoch``)."""
         if self._sampler is None:
             return False
-        return not (self.total_epochs and epoch >= self.total_epochs - self.augment.gt_aug_fade_epochs)
+        progress = epoch + (step / self.steps_per_epoch if self.steps_per_epoch else 0.0)
+        return not (self.total_epochs and progress >= self.total_epochs - self.augment.gt_aug_fade_epochs)
 
     def __len__(self) -> int:
         return len(self._ids)
@@ -73,14 +83,18 @@ class CacheDataset(Dataset):
             self.cache = CacheSplit(self.split_dir, expect=self.voxel)
         return self.cache
 
-    def __getitem__(self, key: int | tuple[int, int]) -> Sample:
-        # Training samplers pass (frame index, epoch): augmentation is seeded by both.
-        index, epoch = key if isinstance(key, tuple) else (key, 0)
+    def __getitem__(self, key: int | tuple[int, int] | tuple[int, int, int]) -> Sample:
+        # Training samplers pass (frame index, epoch, step in the epoch): augmentation is
+        # seeded by frame and epoch; the step places the GT-Aug fade.
+        index, epoch, step = (tuple(key) + (0,))[:3] if isinstance(key, tuple) else (key, 0, 0)
         frame = self._split().read_frame(index)
         if self.augment is not None and frame.labels is not None:
-            return self._augmented(frame, index, epoch)
-        # Random voxel dropping in training, as spconv's; the first voxels otherwise.
-        rng = np.random.default_rng((self.seed, index)) if self.shuffle_voxels else None
+            return self._augmented(frame, index, epoch, step)
+        # Above the cap a random subset, in training and at eval alike: the released code
+        # shuffles the points before voxelising in both (EFG config.yaml:41-58), where the
+        # first voxels in grid (z-major) order would drop the highest ones. At eval it is
+        # seeded by the frame id, so predictions do not depend on order, workers or seed.
+        rng = np.random.default_rng((self.seed, index)) if self.shuffle_voxels else frame_rng(frame.frame_id)
         coords, feats = self._cap_voxels(frame.voxel_coords, frame.voxel_features, rng)
         if frame.labels is None:
             boxes, labels = np.zeros((0, 7), np.float32), np.zeros(0, np.int64)
@@ -91,17 +105,14 @@ class CacheDataset(Dataset):
         return Sample(frame.frame_id, coords, feats, boxes, labels)
 
     def _cap_voxels(self, coords: np.ndarray, feats: np.ndarray,
-                    rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:
-        """At most ``max_voxels`` voxels: a random subset (in grid order) with ``rng``, else the first."""
+                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """At most ``max_voxels`` voxels: a uniform random subset drawn with ``rng``, kept in grid order."""
         if len(coords) <= self.max_voxels:
             return coords, feats
-        if rng is None:
-            keep = np.arange(self.max_voxels)
-        else:
-            keep = np.sort(rng.choice(len(coords), self.max_voxels, replace=False))
+        keep = np.sort(rng.choice(len(coords), self.max_voxels, replace=False))
         return coords[keep], feats[keep]
 
-    def _augmented(self, frame, index: int, epoch: int) -> Sample:
+    def _augmented(self, frame, index: int, epoch: int, step: int = 0) -> Sample:
         from conquer.data.augment import global_augment
         from conquer.data.voxelize import voxelize
 
@@ -109,7 +120,7 @@ class CacheDataset(Dataset):
         lab = frame.labels
         points, boxes = frame.points, lab["boxes"].astype(np.float32)
         types, num_points = lab["label"].astype(np.int64), lab["num_points"].astype(np.int64)
-        if self.gt_aug_active(epoch):
+        if self.gt_aug_active(epoch, step):
             points, boxes, types, pasted_points = self._sampler.sample(frame.frame_id, points, boxes, types, rng)
             num_points = np.concatenate([num_points, pasted_points])
         points, boxes = global_augment(points, boxes, self.augment, rng)

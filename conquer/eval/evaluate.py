@@ -8,6 +8,9 @@ cache split, or a parquet with the same box columns plus ``num_points`` and the 
 metadata key ``conquer.frame_ids`` (JSON), as :func:`write_ground_truth` writes it.
 
 Selection, always in this order: score threshold -> per-class NMS -> top-N per frame.
+A file of ``conquer predict`` records in its metadata what it kept per frame (top N pairs
+and every pair above a score floor, see :mod:`conquer.eval.selection`); a selection that
+would need pairs it left out is refused.
 Each variant folder holds ``metrics.json``, ``pr.parquet`` and ``predictions.parquet``
 (the selected predictions with their outcome: TP, FP or duplicate FP, matched GT id, IoU).
 """
@@ -30,6 +33,11 @@ import pyarrow.parquet as pq
 from conquer import __version__
 from conquer.classes import CLASS_NAMES, CLASS_SHORT, CLASS_TYPES
 from conquer.errors import ConquerError, DataError
+from conquer.eval.selection import (
+    EvalConfig,
+    PredictionSource,
+    check_servable,
+)
 from conquer.eval.wod_metrics import (
     LEVELS,
     SCORE_CUTOFFS,
@@ -44,53 +52,6 @@ BOX_COLUMNS = ("x", "y", "z", "length", "width", "height", "heading")
 PRED_COLUMNS = ("frame_id", *BOX_COLUMNS, "score", "label")
 GT_COLUMNS = ("frame_id", *BOX_COLUMNS, "label", "num_points", "difficulty")
 FRAME_IDS_META = b"conquer.frame_ids"
-
-
-@dataclass(frozen=True)
-class EvalConfig:
-    """Metric and selection settings (defaults: the WOD metric and the paper's appendix NMS)."""
-
-    # WOD: Vehicle 0.7, Pedestrian 0.5, Cyclist 0.5 (3D IoU).
-    iou_thresholds: tuple[float, float, float] = (0.7, 0.5, 0.5)
-    # WOD range breakdown shard edges (m, 3D distance from the vehicle origin).
-    range_edges: tuple[float, ...] = (30.0, 50.0)
-    # Paper: predictions with score >= 0.1 (ConQueR's final selection).
-    score_threshold: float = 0.1
-    # Paper appendix: NMS score 0.1, IoU 0.7; BEV IoU as CenterPoint / OpenPCDet mean it.
-    nms_classes: tuple[str, ...] = ()
-    nms_iou_threshold: float = 0.7
-    nms_score_threshold: float = 0.1
-    nms_mode: str = "bev"
-    # Top-N predictions per frame (Voxel-DETR's 300), 0 = off.
-    top_n: int = 0
-    # An FP is a duplicate when it overlaps (IoU >= this) a GT another prediction matched.
-    duplicate_iou: float = 0.5
-    # "ours" or "official" (the WOD op in the reference environment, for leaderboard-identical AP/APH).
-    metrics_backend: str = "ours"
-
-    def variant_name(self) -> str:
-        """Folder name of this selection, e.g. ``score0.1``, ``score0.1+nms-ped-cyc``, ``top300``."""
-        parts = []
-        if self.score_threshold > 0:
-            parts.append(f"score{self.score_threshold:g}")
-        if self.nms_classes:
-            parts.append("nms-" + "-".join(self.nms_classes))
-        if self.top_n:
-            parts.append(f"top{self.top_n}")
-        return "+".join(parts) or "all"
-
-
-def parse_nms_classes(value: str | None) -> tuple[str, ...]:
-    """``"ped,cyc"`` -> ``("ped", "cyc")``; names veh, ped, cyc, all, none."""
-    if value is None or value.strip().lower() in ("", "none"):
-        return ()
-    names = [v.strip().lower() for v in value.split(",") if v.strip()]
-    if names == ["all"]:
-        return CLASS_SHORT
-    bad = [n for n in names if n not in CLASS_SHORT]
-    if bad:
-        raise ConquerError(f"--nms: unknown class {bad[0]!r} (use veh, ped, cyc, all or none)")
-    return tuple(c for c in CLASS_SHORT if c in names)
 
 
 @dataclass
@@ -468,6 +429,30 @@ def evaluate_variant(pred_all: Boxes, gt: Boxes, frame_ids: list[str], cfg: Eval
     return metrics, pr, selected
 
 
+def prediction_source(path: str | Path) -> PredictionSource | None:
+    """What ``conquer predict`` recorded it kept (from the schema only); None without a record."""
+    path = Path(path)
+    if not path.is_file() or path.stat().st_size == 0:
+        return None  # load_predictions says what is wrong with it
+    try:
+        schema = pq.read_schema(path)
+    except (pa.ArrowInvalid, OSError):
+        return None
+    return PredictionSource.from_metadata(schema.metadata, path)
+
+
+def frames_maybe_short(pred_all: Boxes, selected: pa.Table, frame_index: dict[str, int], cfg: EvalConfig,
+                       source: PredictionSource | None) -> int:
+    """Frames where a top-N after NMS could differ from the one over all pairs: NMS left fewer
+    than N, the threshold admits pairs below the floor, and the file lacks some of the frame's pairs."""
+    if source is None or not (cfg.nms_classes and cfg.top_n) or source.covers(cfg)[0]:
+        return 0
+    n = len(frame_index)
+    kept = np.bincount(_frame_codes(selected, frame_index), minlength=n)
+    held = np.bincount(pred_all.frame, minlength=n)
+    return int(((kept < cfg.top_n) & (held < source.pairs_per_frame)).sum())
+
+
 def file_digest(path: str | Path) -> str:
     """Short sha256 of a file, for metrics.json meta."""
     h = hashlib.sha256()
@@ -481,6 +466,7 @@ def file_digest(path: str | Path) -> str:
 class EvalResult:
     variants: dict[str, dict] = field(default_factory=dict)  # variant name -> metrics
     dropped_extra: int = 0
+    notes: list[str] = field(default_factory=list)  # caveats for the user, one line each
 
 
 def run_eval(
@@ -495,6 +481,13 @@ def run_eval(
     """Evaluate a prediction file; writes ``out_dir/<variant>/`` for the selection and its no-NMS twin."""
     if (cache is None) == (ground_truth is None):
         raise ConquerError("give exactly one of --cache or --ground-truth")
+    variants = [cfg]
+    if cfg.nms_classes:
+        variants.insert(0, dataclasses.replace(cfg, nms_classes=()))
+    # Refuse a selection the file cannot serve before reading anything else.
+    source = prediction_source(predictions)
+    for v in variants:
+        check_servable(v, source, predictions)
     if cache is not None:
         from conquer.data.cache import CacheSplit
 
@@ -513,15 +506,19 @@ def run_eval(
         "ground_truth": gt_source,
         "frames": len(frame_ids),
         "dropped_extra_frame_predictions": dropped,
+        "prediction_source": None if source is None else dataclasses.asdict(source),
         **(meta or {}),
     }
-    variants = [cfg]
-    if cfg.nms_classes:
-        variants.insert(0, dataclasses.replace(cfg, nms_classes=()))
     result = EvalResult(dropped_extra=dropped)
     out_dir = Path(out_dir)
     for v in variants:
         metrics, pr, selected = evaluate_variant(pred, gt, frame_ids, v, base_meta)
+        short = frames_maybe_short(pred, selected, frame_index, v, source)
+        metrics["meta"]["selection"]["frames_maybe_short_of_top_n"] = short
+        if short:
+            result.notes.append(
+                f"{v.variant_name()}: in {short} frame(s) NMS left fewer than {v.top_n} predictions, and pairs "
+                f"below the file's floor {source.score_floor:g} that the file left out could have filled them")
         folder = out_dir / v.variant_name()
         folder.mkdir(parents=True, exist_ok=True)
         tmp = folder / ".metrics.json.tmp"

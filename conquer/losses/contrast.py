@@ -13,7 +13,9 @@ mean over ``t``; similarity cosine, GIoU of the boxes, or ``kd_mse`` (MSE to the
 positive's embedding, no negatives).
 
 Denoising: each noised copy's online-decoder output must recover its GT (the detection
-losses with the matching fixed to the copy's GT), normalised by GTs x groups.
+losses with the matching fixed to the copy's GT), each negative copy's must be background
+(``dn_negatives``), normalised by GTs x positive groups, the terms weighted 1 each (the
+released code) or as the detection loss (``dn_weights``).
 """
 
 from __future__ import annotations
@@ -114,7 +116,7 @@ class QueryContrastCriterion(DetectionCriterion):
         layers = len(outputs["heads"])
         info = groups["info"]
         if groups["online"] is not None:
-            dn_total, dn_parts = self.denoising(groups["online"], info, len(groups["dn_groups"]), num_boxes)
+            dn_total, dn_parts = self.denoising(groups["online"], info, groups["dn_negative"], num_boxes)
             total = total + self.c.denoising_weight * dn_total
             parts.update(dn_parts)
         if "query_embed" in groups:
@@ -133,21 +135,34 @@ class QueryContrastCriterion(DetectionCriterion):
                 parts[f"qc{layer}"] = loss.detach()
         return total, parts, indices
 
-    def denoising(self, online: list[dict], info, num_groups: int, num_boxes: float) -> tuple[torch.Tensor, dict]:
-        """Detection losses of the noised copies against their own GTs, every decoder layer."""
+    def denoising(self, online: list[dict], info, negative: list[bool], num_boxes: float) -> tuple[torch.Tensor, dict]:
+        """Detection losses of the noised copies against their own GTs, every decoder layer.
+
+        ``online``: per layer the denoising groups' outputs, ``logits`` [B, n*M, K] and
+        ``codes`` [B, n*M, 8], group after group; ``negative`` [n]: which groups are
+        negatives. A positive copy is matched to its GT; a negative's real slots stay in the
+        class loss with an all-zero target (background) and out of the box terms (the
+        released code: the focal loss covers every denoising slot, the box terms only the
+        positives, losses.py:174-179). Normalised by GTs x positive groups (losses.py:178).
+        """
         m = info.num_slots
         b = info.valid.shape[0]
-        slot_gt = torch.arange(m, device=info.valid.device).repeat(num_groups)  # [n*M] GT index of each slot
-        valid = info.valid[:, slot_gt]  # [B, n*M]
-        indices = [(valid[i].nonzero()[:, 0].cpu(), slot_gt[valid[i]].cpu()) for i in range(b)]  # B samples
+        device = info.valid.device
+        slot_gt = torch.arange(m, device=device).repeat(len(negative))  # [n*M] GT index of each slot
+        slot_neg = torch.as_tensor(negative, dtype=torch.bool, device=device).repeat_interleave(m)  # [n*M]
+        valid = info.valid[:, slot_gt]  # [B, n*M] real slots: in the class loss
+        pos = valid & ~slot_neg  # [B, n*M] the slots matched to their GT
+        indices = [(pos[i].nonzero()[:, 0].cpu(), slot_gt[pos[i]].cpu()) for i in range(b)]  # B samples
         targets = [{"labels": info.labels[i], "codes": info.target_codes[i], "boxes": info.target_boxes[i]}
                    for i in range(b)]
+        num_positive_groups = max(len(negative) - sum(negative), 1)
         total, parts = 0.0, {}
         for layer, out in enumerate(online):
             # No direction loss: a noised copy keeps its GT's heading (+/- 0.04 turn), so its
             # target would always be "do not turn" and bias the classifier.
-            losses, _ = self.head_loss(out["logits"], out["codes"], targets, num_boxes * num_groups, indices, valid)
-            total = total + self.weighted(losses)
+            losses, _ = self.head_loss(out["logits"], out["codes"], targets, num_boxes * num_positive_groups, indices,
+                                       valid)
+            total = total + (sum(losses.values()) if self.c.dn_weights == "ones" else self.weighted(losses))
             parts.update({f"dn{layer}/{k}": v.detach() for k, v in losses.items()})
         return total, parts
 

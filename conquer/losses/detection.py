@@ -2,7 +2,9 @@
 
 Per head: Hungarian matching, then ``w_cls * focal + w_bbox * box regression
 (smooth L1 per the paper, L1 per the code) + w_giou * (1 - GIoU)`` [+ heading L1 with the
-code's axis-aligned GIoU], each normalised by the number of GTs in the batch.
+code's axis-aligned GIoU], each normalised by the number of GTs in the batch. The
+encoder head is matched among the cells that became queries (released code) or among all
+cells (``model.loss.encoder_matching``); its focal loss covers every cell either way.
 """
 
 from __future__ import annotations
@@ -75,6 +77,32 @@ class DetectionCriterion:
                                           reduction="sum") / num_boxes
         return losses, indices
 
+    def encoder_indices(self, enc: dict[str, torch.Tensor], targets: list[dict],
+                        query_index: torch.Tensor | None) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The encoder head's matching, per sample ``(cell indices, GT indices)``.
+
+        ``enc``: ``logits`` [B, H*W, 1], ``codes`` [B, H*W, 8]; ``query_index`` [B, k]: the
+        cells that became queries. With ``encoder_matching = "topk"`` only those cells are
+        candidates (the released code gathers them before its matcher and box loss);
+        ``encoder_positives`` > 1 gives each GT that many of the candidates.
+        """
+        logits, codes = enc["logits"].detach(), enc["codes"].detach()
+        top = None
+        if self.w.encoder_matching == "topk":
+            if query_index is None:
+                raise ValueError("model.loss.encoder_matching = 'topk' needs the forward's query_index")
+            top = query_index.detach()
+            logits = torch.gather(logits, 1, top[..., None].expand(-1, -1, logits.shape[-1]))
+            codes = torch.gather(codes, 1, top[..., None].expand(-1, -1, codes.shape[-1]))
+        if self.w.encoder_positives > 1:
+            idx = self.matcher.one_to_many(logits, codes, targets, self.w.encoder_positives)
+        else:
+            idx = self.matcher(logits, codes, targets)
+        if top is None:
+            return idx
+        top = top.cpu()  # the matcher's indices are on the CPU
+        return [(top[b][q], g) for b, (q, g) in enumerate(idx)]
+
     def weighted(self, losses: dict[str, torch.Tensor]) -> torch.Tensor:
         w = {"cls": self.w.cls_weight, "bbox": self.w.bbox_weight, "giou": self.w.giou_weight,
              "heading": self.w.heading_weight, "direction": self.w.direction_weight}
@@ -84,7 +112,9 @@ class DetectionCriterion:
         """Total loss, per-head loss parts (``{head}/{part}``), and per-head matched indices.
 
         ``outputs``: ``heads`` = list of decoder-layer dicts (``logits``, ``codes``) and
-        optionally ``enc`` = the encoder proposals' dict (class-agnostic, one class).
+        optionally ``enc`` = the encoder proposals' dict (class-agnostic, one class) with
+        ``query_index`` [B, k] (the cells that became queries; needed by
+        ``encoder_matching = "topk"``). ``indices["enc"]`` are cell indices.
         """
         num_boxes = max(float(num_boxes), 1.0)
         parts: dict[str, torch.Tensor] = {}
@@ -94,9 +124,7 @@ class DetectionCriterion:
         if "enc" in outputs:
             agnostic = [{**t, "labels": torch.zeros_like(t["labels"])} for t in targets]
             enc = outputs["enc"]
-            enc_idx = None
-            if self.w.encoder_positives > 1:
-                enc_idx = self.matcher.one_to_many(enc["logits"], enc["codes"], agnostic, self.w.encoder_positives)
+            enc_idx = self.encoder_indices(enc, agnostic, outputs.get("query_index"))
             losses, idx = self.head_loss(enc["logits"], enc["codes"], agnostic, num_boxes, enc_idx,
                                          direction=enc.get("direction"))
             total = total + self.weighted(losses)

@@ -7,6 +7,8 @@ Solved per sample with ``scipy.optimize.linear_sum_assignment``.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
@@ -34,7 +36,8 @@ def regression_vector(codes: torch.Tensor, cfg: LossConfig, coder: BoxCoder | No
     (heading dims only without the separate heading term), sizes as codes or as logs,
     centres as codes or in metres.
 
-    ``heading_regression = "axis"`` compares (sin 2h, cos 2h) instead of (sin h, cos h).
+    ``heading_regression = "axis"`` compares (sin 2h, cos 2h) instead of (sin h, cos h);
+    ``"code"`` the released code's single heading code (h + pi) / 2 pi.
     ``size_regression = "log"`` compares ``log`` sizes: a size code is a fraction of the
     range extent (an 0.7 m pedestrian is 0.009 of an 80 m range), so an L1 on codes barely
     sees size errors of small objects, and boxes drift large; in log space a 10 % size
@@ -61,8 +64,17 @@ def axis_vector(sincos: torch.Tensor) -> torch.Tensor:
     return torch.stack([2 * s * c / norm, (c * c - s * s) / norm], dim=-1)
 
 
+def heading_code(sincos: torch.Tensor) -> torch.Tensor:
+    """(sin h, cos h) [..., 2] -> [..., 1] the released code's heading code (h + pi) / 2 pi in
+    [0, 1] (EFG box_coder.py:65-69): one number, discontinuous where h wraps at +/- pi."""
+    return ((torch.atan2(sincos[..., 0], sincos[..., 1]) + math.pi) / (2 * math.pi))[..., None]
+
+
 def heading_vector(sincos: torch.Tensor, cfg: LossConfig) -> torch.Tensor:
-    """What heading regressions and costs compare: the axis or the (sin, cos) itself."""
+    """What heading regressions and costs compare: the code's heading code, the axis, or the
+    (sin, cos) itself."""
+    if cfg.heading_regression == "code":
+        return heading_code(sincos)
     return axis_vector(sincos) if cfg.heading_regression == "axis" else sincos
 
 

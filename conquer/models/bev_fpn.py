@@ -1,10 +1,14 @@
 """RetinaNet-style FPN over the backbone's BEV maps, returning one level.
 
 Voxel-DETR decodes from a single BEV map: the stride-8 one (their "P3"); the "wide"
-variant uses stride 4. So the FPN only builds the levels from ``out_stride`` upward:
-for each a 1x1 lateral conv, then the top-down path (nearest 2x upsampling + add) from
-the coarsest level down to ``out_stride``, and one 3x3 output conv on that level. Finer
-maps are never touched, which matters because they are the big ones.
+variant uses stride 4 ("P2"). So the FPN only builds the levels from ``out_stride``
+upward: for each a 1x1 lateral conv (+ BN, as the released code's FPN with ``norm: BN``,
+EFG ``efg/modeling/backbones/fpn.py:88-112``), then the top-down path (nearest 2x
+upsampling + add) from the coarsest level down to ``out_stride``, and one 3x3 output
+conv (+ BN) on that level: P3 = out(lat(res3) + up(lat(res4))), P2 = out(lat(res2) +
+up(lat(res3) + up(lat(res4)))), as ``fpn.py:151-165``. The code also builds and runs the
+other levels' output convs and a max-pooled P5, which nothing reads; finer maps than
+``out_stride`` are never touched, which matters because they are the big ones.
 """
 
 from __future__ import annotations
@@ -25,14 +29,17 @@ class BEVFPN(nn.Module):
         out_channels: channels of the laterals and of the output map (256 in the paper).
         out_stride: the level returned; must be one of ``in_strides``. Levels with
             stride >= ``out_stride`` get laterals; finer ones are ignored.
+        norm: ``"bn"`` (code: BatchNorm2d after every conv, convs without bias) or
+            ``"none"`` (RetinaNet: convs with bias).
     """
 
     def __init__(
         self,
         in_channels: Sequence[int],
-        in_strides: Sequence[int] = (1, 2, 4, 8),
+        in_strides: Sequence[int] = (4, 8, 16),
         out_channels: int = 256,
         out_stride: int = 8,
+        norm: str = "bn",
     ) -> None:
         super().__init__()
         if len(in_channels) != len(in_strides):
@@ -45,10 +52,24 @@ class BEVFPN(nn.Module):
         self.strides: tuple[int, ...] = tuple(s for s, _ in used)  # levels used, fine to coarse
         self.out_stride = out_stride
         self.out_channels = out_channels
+        if norm not in ("bn", "none"):
+            raise ValueError(f"norm must be 'bn' or 'none', got {norm!r}")
+        for a, b in zip(in_strides[:-1], in_strides[1:]):
+            if b != 2 * a:
+                raise ValueError(f"in_strides must double from level to level, got {list(in_strides)}")
+
+        def conv(cin: int, kernel: int) -> nn.Module:
+            layer = nn.Conv2d(cin, out_channels, kernel, padding=kernel // 2, bias=norm == "none")
+            # Caffe2's xavier fill, as the code (fpn.py:105-106, c2_xavier_fill).
+            nn.init.kaiming_uniform_(layer.weight, a=1)
+            if layer.bias is not None:
+                nn.init.zeros_(layer.bias)
+            return nn.Sequential(layer, nn.BatchNorm2d(out_channels)) if norm == "bn" else layer
+
         # Keys are strings because nn.ModuleDict needs them; one lateral per used level.
-        self.lateral = nn.ModuleDict({str(s): nn.Conv2d(c, out_channels, 1) for s, c in used})
+        self.lateral = nn.ModuleDict({str(s): conv(c, 1) for s, c in used})
         # Only the returned level is smoothed: the other levels' 3x3 convs would be unused.
-        self.output = nn.Conv2d(out_channels, out_channels, 3, padding=1)
+        self.output = conv(out_channels, 3)
 
     def forward(self, feats: Mapping[int, Tensor]) -> Tensor:
         """Fuse the maps into one at ``out_stride``.

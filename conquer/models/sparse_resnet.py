@@ -1,21 +1,23 @@
 """Sparse 3D ResNet backbone of Voxel-DETR / ConQueR, with dense BEV outputs.
 
-Layout (ResNet-18 with sparse convs, as the released code):
+Layout (ResNet-18 with sparse convs, as the released code's ``SparseResNet``, EFG
+``efg/modeling/backbones/sparse_net.py:79-413``):
 
-* **stem** at stride 1: one ``SubMConv3d(k=3) + BN + ReLU`` per entry of
-  ``stem_channels`` (default 5 -> 16 -> 32);
-* **stage 0** at stride 1 with ``stage_channels[0]`` channels; every later stage ``i``
-  starts with a strided ``SparseConv3d(k=3, stride=2, padding=1) + BN + ReLU`` (stride
-  2 in x, y *and* z) and so runs at stride ``2**i``;
-* each stage then has ``blocks_per_stage[i]`` :class:`SparseBasicBlock` s (two
-  ``SubMConv3d(k=3)`` with BN, ReLU and an identity residual).
+* **stem**: one conv + BN + ReLU per entry of ``stem_channels`` (code: 5 -> 16 -> 16 -> 32);
+  with ``stem_stride = 2`` (code) the first one is a strided ``SparseConv3d(k=3, stride=2)``
+  (x, y *and* z), the others ``SubMConv3d(k=3)``;
+* **stages** ``res2, res3, ...`` with ``stage_channels`` (code: 64 / 128 / 256): stage ``i``
+  runs at xy stride ``stem_stride * 2 ** (i + 1)`` (code: 4 / 8 / 16, Fig. 2's 1/4, 1/8,
+  1/16 maps). Its first :class:`SparseBasicBlock` is strided (a strided conv in the main
+  branch and a strided conv + BN shortcut), the others keep the sites (submanifold);
+* per returned stage, a **z-reducing** ``SparseConv3d(k=(3, 1, 1), stride=(2, 1, 1))`` +
+  BN + ReLU (code: ``sparse_net.py:286-294``) halves the height before it is folded into
+  channels (``[B, C, D, H, W] -> [B, C * D, H, W]``) for the 2D neck
+  (:class:`conquer.models.bev_fpn.BEVFPN`).
 
-Every stage's sparse output is made dense and its height folded into channels
-(``[B, C, D, H, W] -> [B, C * D, H, W]``), which is how the released code turns the 3D
-features into BEV maps for the 2D neck (:class:`conquer.models.bev_fpn.BEVFPN`).
-
-Submanifold convs of one stride share an ``indice_key``, so spconv builds the
-neighbour index pairs once per stride and reuses them in every block.
+The sparse grid is one voxel taller than the voxel grid (``z_pad``, code and OpenPCDet:
+``sparse_shape = grid[::-1] + [1, 0, 0]``, ``sparse_net.py:298``), which is what makes the
+code's folded channels 6 x 64, 3 x 128, 2 x 256 at the paper's 40 voxels of height.
 """
 
 from __future__ import annotations
@@ -30,25 +32,17 @@ import spconv.pytorch as spconv
 
 
 def _norm(channels: int) -> nn.BatchNorm1d:
-    # OpenPCDet's sparse backbones: BN on the [V, C] feature matrix, eps 1e-3, momentum 0.01.
+    # OpenPCDet's sparse backbones: BN on the [V, C] feature matrix, eps 1e-3, momentum 0.01
+    # (EFG's BatchNorm1d keeps torch's 1e-5 / 0.1; at batch 6 per GPU the slower running
+    # average is the steadier one, and precise BN re-estimates it for short runs anyway).
     return nn.BatchNorm1d(channels, eps=1e-3, momentum=0.01)
 
 
-def _subm_bn_relu(cin: int, cout: int, indice_key: str) -> spconv.SparseSequential:
+def _conv_bn_relu(cin: int, cout: int, stride: int, indice_key: str) -> spconv.SparseSequential:
     # No conv bias: the following BN has its own shift.
-    return spconv.SparseSequential(
-        spconv.SubMConv3d(cin, cout, 3, padding=1, bias=False, indice_key=indice_key),
-        _norm(cout),
-        nn.ReLU(inplace=True),
-    )
-
-
-def _down_bn_relu(cin: int, cout: int, indice_key: str) -> spconv.SparseSequential:
-    return spconv.SparseSequential(
-        spconv.SparseConv3d(cin, cout, 3, stride=2, padding=1, bias=False, indice_key=indice_key),
-        _norm(cout),
-        nn.ReLU(inplace=True),
-    )
+    conv = (spconv.SparseConv3d(cin, cout, 3, stride=2, padding=1, bias=False) if stride == 2 else
+            spconv.SubMConv3d(cin, cout, 3, padding=1, bias=False, indice_key=indice_key))
+    return spconv.SparseSequential(conv, _norm(cout), nn.ReLU(inplace=True))
 
 
 def conv_out_size(size: int, kernel: int = 3, stride: int = 2, padding: int = 1) -> int:
@@ -57,56 +51,82 @@ def conv_out_size(size: int, kernel: int = 3, stride: int = 2, padding: int = 1)
 
 
 class SparseBasicBlock(spconv.SparseModule):
-    """ResNet BasicBlock on a sparse tensor: ``relu(x + bn(subm(relu(bn(subm(x))))))``.
+    """ResNet BasicBlock on a sparse tensor: ``relu(shortcut(x) + bn(conv(relu(bn(conv(x))))))``.
 
-    Submanifold convs keep the active sites, so input and output share ``indices`` and
-    the residual is a plain sum of the ``[V, C]`` feature matrices.
+    ``stride = 1`` (and ``cin == cout``): two submanifold convs and an identity shortcut
+    (input and output share ``indices``). ``stride = 2`` (a stage's first block, code:
+    ``sparse_net.py:122-167``): the first conv is a strided ``SparseConv3d`` and the
+    shortcut a strided ``SparseConv3d`` + BN over the same input. Both strided convs
+    produce the same output sites, so they run as one conv with ``2 * cout`` filters
+    (the same parameters, one index build instead of two) whose outputs are split.
     """
 
-    def __init__(self, channels: int, indice_key: str) -> None:
+    def __init__(self, cin: int, cout: int, stride: int, indice_key: str) -> None:
         super().__init__()
-        self.conv1 = spconv.SubMConv3d(channels, channels, 3, padding=1, bias=False, indice_key=indice_key)
-        self.bn1 = _norm(channels)
-        self.conv2 = spconv.SubMConv3d(channels, channels, 3, padding=1, bias=False, indice_key=indice_key)
-        self.bn2 = _norm(channels)
+        if stride not in (1, 2):
+            raise ValueError(f"stride must be 1 or 2, got {stride}")
+        if stride == 1 and cin != cout:
+            raise ValueError("an unstrided block keeps its channels (identity shortcut)")
+        self.stride = stride
+        self.cout = cout
+        if stride == 2:
+            self.conv1 = spconv.SparseConv3d(cin, 2 * cout, 3, stride=2, padding=1, bias=False)
+            self.bn_short = _norm(cout)
+        else:
+            self.conv1 = spconv.SubMConv3d(cin, cout, 3, padding=1, bias=False, indice_key=indice_key)
+        self.bn1 = _norm(cout)
+        self.conv2 = spconv.SubMConv3d(cout, cout, 3, padding=1, bias=False, indice_key=indice_key)
+        self.bn2 = _norm(cout)
         self.relu = nn.ReLU(inplace=True)
 
     def forward(self, x: spconv.SparseConvTensor) -> spconv.SparseConvTensor:
-        identity = x.features
         out = self.conv1(x)
-        out = out.replace_feature(self.relu(self.bn1(out.features)))
+        if self.stride == 2:
+            main, short = out.features[:, : self.cout], out.features[:, self.cout :]
+            identity = self.bn_short(short)
+        else:
+            main, identity = out.features, x.features
+        out = out.replace_feature(self.relu(self.bn1(main)))
         out = self.conv2(out)
         return out.replace_feature(self.relu(self.bn2(out.features) + identity))
 
 
 class SparseResNet3d(nn.Module):
-    """Sparse 3D ResNet over a voxel grid, returning one dense BEV map per stage.
+    """Sparse 3D ResNet over a voxel grid, returning one dense BEV map per requested stage.
 
     Args:
         in_channels: voxel feature channels (5: mean x, y, z, intensity, elongation).
-        stem_channels: output channels of the stride-1 stem's SubMConv3d layers.
-        stage_channels: channels of each stage; stage ``i`` runs at stride ``2**i``.
-        blocks_per_stage: BasicBlocks per stage (ResNet-18: 2 each).
+        stem_channels: output channels of the stem's convs (code: 16, 16, 32).
+        stage_channels: channels of each stage (code: 64, 128, 256 = res2, res3, res4).
+        blocks_per_stage: BasicBlocks per stage (ResNet-18: 2 each), the first strided.
         grid_size: voxel grid (nx, ny, nz), as :attr:`conquer.config.VoxelConfig.grid_size`.
-        out_strides: BEV strides to return (each a power of two, one per stage); ``None``
-            returns every stage. All stages always run (so every parameter is used); only
-            the dense maps are restricted, because densifying is the memory cost: at paper
-            size the stride-1 map is 1280 x 1504 x 1504 floats (11.6 GB) per sample.
+        out_strides: BEV strides to return (each a stage stride); ``None`` returns every
+            stage. Stages up to the coarsest returned one run (a later stage needs the
+            earlier ones; coarser ones would feed nothing); only the returned ones get
+            their z-reducing conv and are made dense.
+        stem_stride: 2 (code: the stem's first conv is strided) or 1 (every stem conv
+            submanifold, so the first stage is at stride 2).
+        z_pad: extra voxel rows on top of the sparse grid (code: 1).
+        z_reduce: the code's z-halving conv before the height is folded into channels.
 
     Attributes:
-        strides: xy stride of each stage, ``(1, 2, 4, 8)`` for four stages.
-        spatial_shapes: sparse grid shape (D, H, W) = (z, y, x) of each stage.
-        out_channels: ``{stride: C * D}`` channels of each returned BEV map.
+        strides: xy stride of each stage, ``(4, 8, 16)`` in the code's layout.
+        spatial_shapes: sparse grid shape (D, H, W) = (z, y, x) of each stage's output.
+        out_channels: ``{stride: C * D'}`` channels of each returned BEV map (D' the height
+            after the z-reducing conv).
     """
 
     def __init__(
         self,
         in_channels: int = 5,
-        stem_channels: Sequence[int] = (16, 32),
-        stage_channels: Sequence[int] = (32, 64, 128, 256),
-        blocks_per_stage: Sequence[int] = (2, 2, 2, 2),
+        stem_channels: Sequence[int] = (16, 16, 32),
+        stage_channels: Sequence[int] = (64, 128, 256),
+        blocks_per_stage: Sequence[int] = (2, 2, 2),
         grid_size: Sequence[int] = (1504, 1504, 40),
         out_strides: Sequence[int] | None = None,
+        stem_stride: int = 2,
+        z_pad: int = 1,
+        z_reduce: bool = True,
     ) -> None:
         super().__init__()
         if len(stage_channels) != len(blocks_per_stage):
@@ -115,44 +135,51 @@ class SparseResNet3d(nn.Module):
             )
         if not stage_channels or not stem_channels:
             raise ValueError("need at least one stem layer and one stage")
+        if any(n < 1 for n in blocks_per_stage):
+            raise ValueError(f"every stage needs at least one block, got {list(blocks_per_stage)}")
+        if stem_stride not in (1, 2):
+            raise ValueError(f"stem_stride must be 1 or 2, got {stem_stride}")
         nx, ny, nz = (int(g) for g in grid_size)
         self.in_channels = in_channels
         self.grid_size = (nx, ny, nz)
-        self.strides: tuple[int, ...] = tuple(2**i for i in range(len(stage_channels)))
+        self.sparse_shape = (nz + z_pad, ny, nx)
+        self.strides: tuple[int, ...] = tuple(stem_stride * 2 ** (i + 1) for i in range(len(stage_channels)))
         self.out_strides: tuple[int, ...] = tuple(self.strides if out_strides is None else out_strides)
         bad = [s for s in self.out_strides if s not in self.strides]
         if bad:
             raise ValueError(f"out_strides {bad} not among the stage strides {self.strides}")
 
-        # Stride 1: stem and stage 0 see the same active sites, so they share one key.
         layers: list[nn.Module] = []
         cin = in_channels
-        for c in stem_channels:
-            layers.append(_subm_bn_relu(cin, c, "subm1"))
+        for i, c in enumerate(stem_channels):
+            layers.append(_conv_bn_relu(cin, c, stem_stride if i == 0 else 1, "stem"))
             cin = c
         self.stem = spconv.SparseSequential(*layers)
 
-        shapes = [(nz, ny, nx)]
+        shape = self.sparse_shape if stem_stride == 1 else tuple(conv_out_size(s) for s in self.sparse_shape)
+        shapes: list[tuple[int, int, int]] = []
         stages: list[spconv.SparseSequential] = []
         for i, (c, n_blocks) in enumerate(zip(stage_channels, blocks_per_stage)):
-            stride = self.strides[i]
-            key = f"subm{stride}"
-            layers = []
-            if i > 0:
-                layers.append(_down_bn_relu(cin, c, f"spconv{stride}"))
-                shapes.append(tuple(conv_out_size(s) for s in shapes[-1]))
-            elif cin != c:
-                # Stage 0 keeps the stride; a channel change needs a projection before the
-                # identity residuals (absent in the default layout, where stem ends at 32).
-                layers.append(_subm_bn_relu(cin, c, key))
-            layers.extend(SparseBasicBlock(c, key) for _ in range(n_blocks))
-            stages.append(spconv.SparseSequential(*layers))
+            key = f"res{i + 2}"
+            blocks = [SparseBasicBlock(cin, c, 2, key)] + [SparseBasicBlock(c, c, 1, key) for _ in range(n_blocks - 1)]
+            stages.append(spconv.SparseSequential(*blocks))
+            shape = tuple(conv_out_size(s) for s in shape)
+            shapes.append(shape)  # type: ignore[arg-type]
             cin = c
         self.stages = nn.ModuleList(stages)
         self.stage_channels = tuple(int(c) for c in stage_channels)
-        self.spatial_shapes: tuple[tuple[int, int, int], ...] = tuple(shapes)  # type: ignore[assignment]
+        self.spatial_shapes: tuple[tuple[int, int, int], ...] = tuple(shapes)
+        # Keys are strings because nn.ModuleDict needs them.
+        self.z_reduce = nn.ModuleDict({
+            str(s): spconv.SparseSequential(
+                spconv.SparseConv3d(c, c, (3, 1, 1), stride=(2, 1, 1), padding=(1, 0, 0), bias=False),
+                _norm(c), nn.ReLU(inplace=True))
+            for s, c in zip(self.strides, self.stage_channels) if z_reduce and s in self.out_strides
+        })
+        heights = {s: conv_out_size(d, 3, 2, 1) if str(s) in self.z_reduce else d
+                   for s, (d, _, _) in zip(self.strides, self.spatial_shapes)}
         self.out_channels: dict[int, int] = {
-            s: c * d for s, c, (d, _, _) in zip(self.strides, self.stage_channels, self.spatial_shapes)
+            s: c * heights[s] for s, c in zip(self.strides, self.stage_channels) if s in self.out_strides
         }
 
     def forward(self, voxel_features: Tensor, voxel_coords: Tensor, batch_size: int) -> dict[int, Tensor]:
@@ -165,9 +192,9 @@ class SparseResNet3d(nn.Module):
 
         Returns:
             ``{stride: bev}`` for each of :attr:`out_strides`, ascending, with ``bev`` a
-            [B, C_s * D_s, H_s, W_s] tensor (channel index ``c * D_s + d``), H_s, W_s the
-            y, x sizes of :attr:`spatial_shapes`. Sites without voxels are exactly zero,
-            so a sample without voxels gets an all-zero map.
+            [B, out_channels[stride], H_s, W_s] tensor (channel index ``c * D' + d``), H_s,
+            W_s the y, x sizes of :attr:`spatial_shapes`. Sites without voxels are exactly
+            zero, so a sample without voxels gets an all-zero map.
         """
         if voxel_features.shape[0] == 0:
             # spconv's strided conv asserts on empty inputs; nothing is active, so the
@@ -177,16 +204,18 @@ class SparseResNet3d(nn.Module):
                 for i, s in enumerate(self.strides)
                 if s in self.out_strides
             }
-        nx, ny, nz = self.grid_size
         x = spconv.SparseConvTensor(
-            voxel_features, voxel_coords.to(torch.int32).contiguous(), [nz, ny, nx], batch_size
+            voxel_features, voxel_coords.to(torch.int32).contiguous(), list(self.sparse_shape), batch_size
         )
         x = self.stem(x)
         out: dict[int, Tensor] = {}
         for stride, stage in zip(self.strides, self.stages):
             x = stage(x)
             if stride in self.out_strides:
-                dense = x.dense()  # [B, C, D, H, W]
+                y = self.z_reduce[str(stride)](x) if str(stride) in self.z_reduce else x
+                dense = y.dense()  # [B, C, D', H, W]
                 b, c, d, h, w = dense.shape
                 out[stride] = dense.reshape(b, c * d, h, w)  # fold height into channels
+            if stride >= max(self.out_strides):
+                break  # coarser stages would feed nothing returned
         return out

@@ -88,11 +88,18 @@ class DecoderLayer(nn.Module):
         self.drop = nn.Dropout(dropout)
         self.ffn = FFN(d_model, ffn_dim, dropout)
 
-    def forward(self, tgt: Tensor, memory: Tensor, ref: Tensor, attn_mask: Tensor | None = None) -> Tensor:
-        """tgt: [B, Q, C] (box embedding already added); memory: [B, C, H, W]; ref: [B, Q, 5];
-        attn_mask: [Q, Q] bool (True = may not attend)."""
-        tgt = self.norm1(tgt + self.drop(self.self_attn(tgt, tgt, tgt, attn_mask=attn_mask, need_weights=False)[0]))
-        tgt = self.norm2(tgt + self.drop(self.cross_attn(tgt, memory, ref)))
+    def forward(self, tgt: Tensor, memory: Tensor, ref: Tensor, attn_mask: Tensor | None = None,
+                pos: Tensor | None = None) -> Tensor:
+        """tgt: [B, Q, C] query content; memory: [B, C, H, W]; ref: [B, Q, 5]; attn_mask: [Q, Q]
+        bool (True = may not attend); pos: [B, Q, C] positional term (the box embedding) or None.
+
+        ``pos`` is DETR's query_pos: added to the self-attention queries and keys and to the
+        cross-attention query only; the self-attention values, the residuals and the FFN see
+        the content alone."""
+        qk = tgt if pos is None else tgt + pos
+        tgt = self.norm1(tgt + self.drop(self.self_attn(qk, qk, tgt, attn_mask=attn_mask, need_weights=False)[0]))
+        query = tgt if pos is None else tgt + pos
+        tgt = self.norm2(tgt + self.drop(self.cross_attn(query, memory, ref)))
         return self.ffn(tgt)
 
 

@@ -6,10 +6,11 @@ BEV cell and regresses a box (relative to a cell anchor); k of those boxes becom
 queries (:func:`select_queries`: the top-k as the paper, or 3 x 3 peaks / rotated-NMS
 survivors first). Query content starts at zero; before each decoder layer the previous boxes and
 class part (the agnostic score copied to every class for the first layer, then the
-previous layer's sigmoid probabilities) go through a 3-layer MLP whose output is added
-to the query features. References are detached between layers.
+previous layer's sigmoid probabilities) go through a 3-layer MLP: the box embedding, a
+positional term on the attention queries / keys (released code) or added into the query
+features (``box_embedding = "residual"``). References are detached between layers.
 
-Hooks for Query Contrast (issue 6): :meth:`VoxelDETR.decode` accepts extra query groups
+Hooks for Query Contrast: :meth:`VoxelDETR.decode` accepts extra query groups
 (content, boxes, class part) and an attention mask; every layer's head returns logits,
 codes, and its embedding (the head's last-layer output, logits and box).
 """
@@ -92,14 +93,20 @@ class PredictionHead(nn.Module):
         nn.init.zeros_(self.box.layers[-1].bias)
 
     def forward(self, hidden: Tensor, ref: Tensor) -> dict[str, Tensor]:
-        """``embed``: the heads' last-layer outputs (logits, box deltas); ``penult``: their
-        second-to-last layers' activations (Query Contrast's layer choices); ``direction``:
-        the logit that the box must turn by pi (trained with ``heading_regression = "axis"``)."""
+        """Head outputs for ``hidden`` [..., C] and reference codes ``ref`` [..., 8].
+
+        ``logits`` [..., K]; ``codes`` [..., 8] the refined boxes; ``delta`` [..., 8] the box
+        MLP's raw output (refinement deltas, the direction logit in slot 7); ``direction``
+        [...] the logit that the box must turn by pi (trained with ``heading_regression =
+        "axis"``); Query Contrast's layer choices: ``embed`` [..., K + 8] the prediction,
+        logits and refined codes (as the released code's cat(outputs_class, outputs_coord)),
+        ``penult`` [..., 2C] the MLPs' second-to-last activations.
+        """
         cls_hidden, logits = self.cls.forward_with_hidden(hidden)
         box_hidden, delta = self.box.forward_with_hidden(hidden)
         codes = _refine(ref, delta)
-        return {"logits": logits, "codes": codes, "direction": delta[..., 7], "embed": torch.cat([logits, delta], dim=-1),
-                "penult": torch.cat([cls_hidden, box_hidden], dim=-1)}
+        return {"logits": logits, "codes": codes, "delta": delta, "direction": delta[..., 7],
+                "embed": torch.cat([logits, codes], dim=-1), "penult": torch.cat([cls_hidden, box_hidden], dim=-1)}
 
 
 class VoxelDETR(nn.Module):
@@ -112,16 +119,28 @@ class VoxelDETR(nn.Module):
         self.cfg = cfg
         self.num_classes = m.num_classes
         self.coder = BoxCoder(v.point_cloud_range)
+        # The FPN fuses the output level with every coarser one (top-down), so those are
+        # the maps the backbone returns.
+        strides = [b.stem_stride * 2 ** (i + 1) for i in range(len(b.stage_channels))]
+        strides = [s for s in strides if s >= b.bev_stride]
         self.backbone = SparseResNet3d(
             in_channels=5,
             stem_channels=b.stem_channels,
             stage_channels=b.stage_channels,
             blocks_per_stage=b.blocks_per_stage,
             grid_size=v.grid_size,
-            out_strides=[s for s in (2**i for i in range(len(b.stage_channels))) if s >= b.bev_stride],
+            out_strides=strides,
+            stem_stride=b.stem_stride,
+            z_pad=b.z_pad,
+            z_reduce=b.z_reduce,
         )
-        strides = [s for s in self.backbone.strides if s >= b.bev_stride]
-        self.fpn = BEVFPN([self.backbone.out_channels[s] for s in strides], strides, b.fpn_channels, b.bev_stride)
+        self.fpn = BEVFPN([self.backbone.out_channels[s] for s in strides], strides, b.fpn_channels, b.bev_stride,
+                          b.fpn_norm)
+        # Code (voxel_detr.py:43-54): 1x1 conv + GroupNorm(32) from the neck to the
+        # transformer, xavier-initialised.
+        self.input_proj = nn.Sequential(nn.Conv2d(b.fpn_channels, t.d_model, 1), nn.GroupNorm(32, t.d_model))
+        nn.init.xavier_uniform_(self.input_proj[0].weight, gain=1)
+        nn.init.zeros_(self.input_proj[0].bias)
         self.encoder = Encoder(t.encoder_layers, t.d_model, t.num_heads, t.ffn_dim, t.dropout, t.box_points,
                                t.encoder_window_cells)
         self.enc_proj = nn.Sequential(nn.Linear(t.d_model, t.d_model), nn.LayerNorm(t.d_model))
@@ -153,7 +172,7 @@ class VoxelDETR(nn.Module):
             centre_y = (coords[:, 2].to(feats) + 0.5) * v.voxel_size[1] + v.point_cloud_range[1]
             feats = torch.cat([feats[:, :1] - centre_x[:, None], feats[:, 1:2] - centre_y[:, None], feats[:, 2:]], dim=1)
         maps = self.backbone(feats, coords, batch["batch_size"])
-        return self.fpn(maps)
+        return self.input_proj(self.fpn(maps))
 
     def proposals(self, bev: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         """Encoder + class-agnostic head: (memory map [B, C, H, W], head output over all cells)."""
@@ -181,6 +200,9 @@ class VoxelDETR(nn.Module):
         mask: Tensor | None = None,
     ) -> list[dict[str, Tensor]]:
         """Run the decoder layers with iterative refinement.
+
+        Before each layer the previous boxes and class part go through that layer's box MLP;
+        ``model.transformer.box_embedding`` says where the result enters the layer.
 
         Args:
             memory: [B, C, H, W] encoder memory.
@@ -210,12 +232,19 @@ class VoxelDETR(nn.Module):
             tgt = torch.cat([tgt, extra.get("tgt", ref.new_zeros(b, g, c))], dim=1)
             mask = extra.get("attn_mask")
         stack = self if stack is None else stack
+        positional = self.cfg.model.transformer.box_embedding == "positional"
         outs = []
-        for layer, box_mlp, head in zip(stack.decoder_layers, stack.query_pos, stack.heads):
-            # The paper: the previous boxes (class part + box) through a 3-layer MLP, added
-            # to the query features before each layer (the content starts at zero).
-            tgt = tgt + box_mlp(torch.cat([cls_part, ref], dim=-1))
-            tgt = layer(tgt, memory, self.coder.bev_reference(ref), mask)
+        for i, (layer, box_mlp, head) in enumerate(zip(stack.decoder_layers, stack.query_pos, stack.heads)):
+            # The previous boxes (class part + box) through a 3-layer MLP: the box embedding.
+            emb = box_mlp(torch.cat([cls_part, ref], dim=-1))
+            if positional and i > 0:
+                # Released code: a positional term on q / k and the cross-attention query.
+                tgt = layer(tgt, memory, self.coder.bev_reference(ref), mask, pos=emb)
+            else:
+                # "residual": added into the content before every layer. The first layer of
+                # "positional" too: the content is still empty there, and the released code
+                # makes the embedding the content (value and residual) of its first layer.
+                tgt = layer(tgt + emb, memory, self.coder.bev_reference(ref), mask)
             out = head(tgt, ref)
             out["hidden"] = tgt
             outs.append(out)

@@ -1,9 +1,9 @@
 """AdamW with per-parameter-group learning rates, and the OneCycle schedule.
 
-The released code (OpenPCDet's ``adam_onecycle``) gives the BoxAttention sampling
-offsets a 0.1x learning rate and cycles Adam's beta1 between 0.95 and 0.85 against the
-learning rate; torch's ``OneCycleLR`` does both when each group carries its own max lr
-and the optimiser has ``betas``.
+The released code cycles Adam's beta1 between 0.95 and 0.85 against the learning rate and
+asks for a 0.1x learning rate on the BoxAttention box projections, which its single-max_lr
+``OneCycleLR`` then overrides (see ``OptimConfig.offset_lr_mult``); torch's ``OneCycleLR``
+here gets one max lr per group, so a multiplier other than 1 takes effect.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ def parameter_groups(model: nn.Module, cfg: OptimConfig) -> list[dict]:
 def build_optimizer(model: nn.Module, cfg: OptimConfig) -> torch.optim.AdamW:
     """AdamW over :func:`parameter_groups`."""
     return torch.optim.AdamW(parameter_groups(model, cfg), lr=cfg.lr, betas=tuple(cfg.betas),
-                             weight_decay=cfg.weight_decay)
+                             weight_decay=cfg.weight_decay, eps=cfg.eps)
 
 
 def build_scheduler(optimizer: torch.optim.Optimizer, cfg: OptimConfig, total_steps: int) -> torch.optim.lr_scheduler.OneCycleLR:

@@ -1,8 +1,8 @@
 """Deterministic batch order: a fixed permutation per (seed, epoch), sharded over ranks.
 
-A batch is a list of ``(frame index, epoch)`` keys; the epoch travels with every key so
-that augmentation (seeded per key) and the GT-Aug fade follow the epoch counter in
-loader workers too, and a resumed run sees exactly the batches the interrupted one would
+A batch is a list of ``(frame index, epoch, step in the epoch)`` keys; epoch and step
+travel with every key so that augmentation (seeded per frame and epoch) and the GT-Aug
+fade (which may start within an epoch) follow the trainer's counters in loader workers too, and a resumed run sees exactly the batches the interrupted one would
 have seen.
 """
 
@@ -19,7 +19,7 @@ def steps_per_epoch(num_frames: int, batch_size: int, world_size: int = 1) -> in
     return num_frames // (batch_size * world_size)
 
 
-class EpochBatchSampler(Sampler[list[tuple[int, int]]]):
+class EpochBatchSampler(Sampler[list[tuple[int, int, int]]]):
     """Batches of one epoch for one rank, starting at batch ``start``."""
 
     def __init__(self, num_frames: int, batch_size: int, seed: int, epoch: int, start: int = 0,
@@ -36,10 +36,10 @@ class EpochBatchSampler(Sampler[list[tuple[int, int]]]):
     def __len__(self) -> int:
         return max(steps_per_epoch(self.n, self.bs, self.world) - self.start, 0)
 
-    def __iter__(self) -> Iterator[list[tuple[int, int]]]:
+    def __iter__(self) -> Iterator[list[tuple[int, int, int]]]:
         order = self.order()
         global_bs = self.bs * self.world
         for step in range(self.start, steps_per_epoch(self.n, self.bs, self.world)):
             chunk = order[step * global_bs:(step + 1) * global_bs]
             mine = chunk[self.rank * self.bs:(self.rank + 1) * self.bs]
-            yield [(int(i), self.epoch) for i in mine]
+            yield [(int(i), self.epoch, step) for i in mine]

@@ -199,6 +199,7 @@ class Trainer:
         self.total_steps = opts.max_steps if opts.max_steps else t.epochs * self.spe
         self.planned_epochs = math.ceil(self.total_steps / self.spe)
         self.dataset.total_epochs = self.planned_epochs  # GT-Aug fade: the last epoch(s) of this run
+        self.dataset.steps_per_epoch = self.spe
         seed_everything(t.seed)
         self.model = VoxelDETR(cfg).to(self.device)
         self.criterion = build_criterion(self.model.num_classes, cfg.model.loss, self.model.coder, cfg.model.contrast)
@@ -314,8 +315,11 @@ class Trainer:
         from conquer.inference import predict_split
 
         pred_path = self.run_dir / "eval" / "predictions.parquet"
-        predict_split(model, self.cfg, self.opts.val, pred_path, self.device, batch_size=self.cfg.train.batch_size)
-        result = run_eval(pred_path, self.run_dir / "eval", EvalConfig(), cache=self.opts.val,
+        selection = EvalConfig()
+        # The validation's score threshold must be covered by what the file keeps.
+        predict_split(model, self.cfg, self.opts.val, pred_path, self.device, batch_size=self.cfg.train.batch_size,
+                      score_floor=min(self.cfg.predict.score_floor, selection.score_threshold))
+        result = run_eval(pred_path, self.run_dir / "eval", selection, cache=self.opts.val,
                           meta={"checkpoint_step": self.step})
         m = next(iter(result.variants.values()))
         record = {"step": self.step, **{f"{lv}/{k}": m[lv][k] for lv in ("LEVEL_1", "LEVEL_2") for k in ("mAP", "mAPH")}}

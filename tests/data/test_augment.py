@@ -107,3 +107,39 @@ def test_dataset_augmentation_is_seeded_by_epoch_and_fades(train_split):
     assert len(a0.boxes) > n_plain  # pasted objects
     faded = ds[(0, 2)]  # last epoch: global augmentation only
     assert len(faded.boxes) <= n_plain + 0 and len(faded.boxes) >= n_plain - 2
+
+
+def test_fractional_fade_starts_within_the_last_epoch(train_split):
+    """The code's Voxel-DETR fades GT-Aug for the last 1/6 epoch: steps before 5/6 of the
+    last epoch still paste objects, steps after do not."""
+    cfg, split = train_split
+    aug = dataclasses.replace(cfg.train.augment, gt_aug_min_points=1, gt_aug_fade_epochs=1 / 6)
+    ds = CacheDataset(split, cfg.voxel, cfg.model.max_voxels_train, augment=aug, total_epochs=3, seed=5)
+    ds.steps_per_epoch = 12
+    assert ds.gt_aug_active(1, 11) and ds.gt_aug_active(2, 9)
+    assert not ds.gt_aug_active(2, 10) and not ds.gt_aug_active(2, 11)
+    n_plain = len(CacheDataset(split, cfg.voxel, cfg.model.max_voxels_train)[0].boxes)
+    assert len(ds[(0, 2, 9)].boxes) > n_plain >= len(ds[(0, 2, 10)].boxes) - 0
+
+
+def test_gt_aug_fill_samples_n_minus_the_frames_objects(train_split):
+    """The code pastes N minus the class's objects already in the frame ("fill"); "fixed"
+    pastes N whatever the frame holds."""
+    from conquer.classes import CLASS_TYPES
+
+    cfg, split = train_split
+    frame = CacheSplit(split).read_frame(0)
+    types = frame.labels["label"].astype(np.int64)
+    existing = int((types == CLASS_TYPES[0]).sum())
+    assert existing >= 1
+    n = existing + 2
+    counts = {}
+    for mode in ("fill", "fixed"):
+        aug = dataclasses.replace(cfg.train.augment, gt_aug_min_points=1, gt_aug_samples=(n, 0, 0), gt_aug_count=mode)
+        # The frame's label types with no box in the way: only overlaps among the drawn
+        # candidates themselves can drop one.
+        _, _, out_types, _ = GTSampler(split, aug).sample("other/0", np.zeros((0, 5), np.float32),
+                                                         np.zeros((0, 7), np.float32), types, np.random.default_rng(0))
+        counts[mode] = int((out_types[len(types):] == CLASS_TYPES[0]).sum())
+    assert 1 <= counts["fill"] <= n - existing == 2
+    assert counts["fixed"] > 2

@@ -11,7 +11,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from conquer.errors import ConquerError, DataError
-from conquer.eval.evaluate import BOX_COLUMNS, EvalConfig, parse_nms_classes, run_eval, write_ground_truth
+from conquer.eval.evaluate import BOX_COLUMNS, EvalConfig, run_eval, write_ground_truth
+from conquer.eval.selection import parse_nms_classes
 from conquer.eval.stress_frames import random_frames
 
 FIDS = [f"seg{i // 10:02d}/{1000 + i}" for i in range(60)]

@@ -1,4 +1,5 @@
-"""Query Contrast's InfoNCE against a hand computation, and each loss switch changes the value."""
+"""Query Contrast's InfoNCE against a hand computation, each loss switch changes the value, and
+the denoising loss: negatives trained to background, its terms' weights."""
 
 from __future__ import annotations
 
@@ -7,9 +8,13 @@ import math
 
 import pytest
 import torch
+import torch.nn.functional as F
 
-from conquer.config import ContrastConfig
-from conquer.losses.contrast import contrast_loss, info_nce
+from conquer.config import ContrastConfig, LossConfig
+from conquer.losses.contrast import QueryContrastCriterion, contrast_loss, info_nce
+from conquer.losses.detection import sigmoid_focal_loss
+from conquer.models.query_contrast import make_groups
+from conquer.ops.box_coder import BoxCoder
 
 
 def _hand_infonce(gt, qs, pos, allowed, tau):
@@ -106,3 +111,87 @@ def test_giou_similarity_uses_the_boxes():
     assert contrast_loss(query, gts, valid, indices, cfg, 2.0, g_boxes, moved).item() > loss.item()
     loss.backward()
     assert q_boxes.grad.abs().sum() > 0
+
+
+def _dn_setup(**contrast):
+    """Synthetic criterion inputs: 2 scenes (3 GTs, 1 GT), T = 3 denoising groups (+ their
+    negatives by default), 2 decoder layers, 5 queries; the contrast itself off."""
+    coder = BoxCoder((-40.0, -40.0, -2.0, 40.0, 40.0, 4.0))
+    g = torch.Generator().manual_seed(0)
+    boxes = torch.tensor([[1.0, 2.0, 0.5, 4, 2, 1.5, 0.3], [-8.0, 5.0, 0.8, 0.8, 0.7, 1.8, -1.0],
+                          [6.0, -6.0, 0.7, 1.8, 0.6, 1.7, 2.0], [3.0, 2.0, 0.5, 0.9, 0.8, 1.7, 0.3]], dtype=torch.float64)
+    targets = [{"labels": torch.tensor([0, 1, 2]), "boxes": boxes[:3]}, {"labels": torch.tensor([1]), "boxes": boxes[3:]}]
+    for t in targets:
+        t["codes"] = coder.encode(t["boxes"])
+    cfg = ContrastConfig(enabled=True, contrast=False, **contrast)
+    torch.manual_seed(0)
+    info = make_groups(targets, cfg, coder, 3, torch.float64)
+    n = len(info.noised)
+
+    def layer(slots):
+        angle = torch.rand(2, slots, generator=g, dtype=torch.float64) * 6.3
+        near = torch.rand(2, slots, 6, generator=g, dtype=torch.float64) * 0.05 + info.target_codes[:, :1, :6]
+        codes = torch.cat([near, angle.sin()[..., None], angle.cos()[..., None]], -1)
+        return {"logits": torch.randn(2, slots, 3, generator=g, dtype=torch.float64), "codes": codes}
+
+    online = [layer(n * info.num_slots) for _ in range(2)]
+    negative = list(getattr(info, "negative", [False] * n))  # a layout without negatives: none
+    groups = {"info": info, "dn_groups": list(range(n)), "online": online, "dn_negative": negative}
+    outputs = {"heads": [layer(5) for _ in range(2)], "groups": groups}
+    return outputs, targets, cfg, coder, info
+
+
+def _criterion(cfg, coder):
+    return QueryContrastCriterion(3, LossConfig(), coder, cfg)
+
+
+def test_denoising_negatives_are_trained_to_background():
+    outputs, targets, cfg, coder, info = _dn_setup()
+    # Negatives by default (the released code's CDN): 3 positive groups, then 3 negatives.
+    assert len(info.noised) == 6 and info.negative == [False] * 3 + [True] * 3
+    crit = _criterion(cfg, coder)
+    _, parts, _ = crit(outputs, targets, 4.0)
+    m = info.num_slots
+    slot_gt = torch.arange(m).repeat(6)
+    negative = torch.tensor(info.negative).repeat_interleave(m)  # [6 * M]
+    valid = info.valid[:, slot_gt]  # [B, 6 * M]
+    # The class target: the GT's one-hot on positive copies, all zero on negatives.
+    target = F.one_hot(info.labels[:, slot_gt], 3).double() * (valid & ~negative)[..., None]
+    assert target[:, negative].sum() == 0
+    for layer, out in enumerate(outputs["groups"]["online"]):
+        focal = sigmoid_focal_loss(out["logits"], target, 0.25, 2.0) * valid[..., None]
+        want = focal.sum() / (4.0 * 3)  # normalised by GTs x positive groups
+        assert abs(parts[f"dn{layer}/cls"].item() - want.item()) < 1e-10
+    # No box terms on negatives: moving their boxes changes nothing, their logits do.
+    moved = [{**o, "codes": torch.where(negative[None, :, None], o["codes"].flip(1), o["codes"])}
+             for o in outputs["groups"]["online"]]
+    _, parts2, _ = crit({**outputs, "groups": {**outputs["groups"], "online": moved}}, targets, 4.0)
+    for key in ("bbox", "giou"):
+        assert all(parts2[f"dn{layer}/{key}"] == parts[f"dn{layer}/{key}"] for layer in range(2))
+    assert parts["dn0/bbox"] > 0
+    flipped = [{**o, "logits": torch.where(negative[None, :, None], o["logits"] + 3.0, o["logits"])}
+               for o in outputs["groups"]["online"]]
+    _, parts3, _ = crit({**outputs, "groups": {**outputs["groups"], "online": flipped}}, targets, 4.0)
+    assert parts3["dn0/cls"] > parts["dn0/cls"] + 1e-3
+    # Switched off: positives only, and a different loss.
+    outputs_p, _, cfg_p, _, info_p = _dn_setup(dn_negatives=False)
+    assert info_p.negative == [False] * 3
+    total_p, _, _ = _criterion(cfg_p, coder)(outputs_p, targets, 4.0)
+    total, _, _ = crit(outputs, targets, 4.0)
+    assert abs(total.item() - total_p.item()) > 1e-6
+
+
+@pytest.mark.parametrize("dn_weights", ["ones", "detection"])
+def test_denoising_term_weights(dn_weights):
+    outputs, targets, cfg, coder, _ = _dn_setup(**({} if dn_weights == "ones" else {"dn_weights": dn_weights}))
+    crit = _criterion(cfg, coder)
+    total, parts, _ = crit(outputs, targets, 4.0)
+    assert {"dn0/cls", "dn0/bbox", "dn0/giou", "dec0/bbox"} <= set(parts)
+    # The total: detection weights on the query heads; on the denoising terms 1 each (the
+    # released code) or the detection weights.
+    want = 0.0
+    for key, v in parts.items():
+        head, term = key.split("/")
+        ones = head.startswith("dn") and dn_weights == "ones"
+        want += v.item() if ones else crit.weighted({term: v}).item()
+    assert abs(total.item() - want) < 1e-9

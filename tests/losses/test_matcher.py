@@ -3,11 +3,18 @@ from __future__ import annotations
 import itertools
 import math
 
+import pytest
 import torch
 
 from conquer.config import LossConfig
 from conquer.losses.detection import DetectionCriterion
-from conquer.losses.matcher import HungarianMatcher, axis_vector, direction_target, regression_vector
+from conquer.losses.matcher import (
+    HungarianMatcher,
+    axis_vector,
+    direction_target,
+    heading_code,
+    regression_vector,
+)
 from conquer.ops.box_coder import BoxCoder
 
 CODER = BoxCoder((-40, -40, -2, 40, 40, 4))
@@ -45,7 +52,8 @@ def test_criterion_empty_targets_and_gradients():
     codes = torch.cat([raw[..., :6].sigmoid(), raw[..., 6:]], -1)
     targets = [_targets(2, 0), {"labels": torch.zeros(0, dtype=torch.long), "boxes": torch.zeros(0, 7).double(),
                                 "codes": torch.zeros(0, 8).double()}]
-    out = {"heads": [{"logits": logits, "codes": codes}], "enc": {"logits": logits[..., :1], "codes": codes}}
+    out = {"heads": [{"logits": logits, "codes": codes}], "enc": {"logits": logits[..., :1], "codes": codes},
+           "query_index": torch.arange(6).expand(2, 6)}  # every cell a query
     total, parts, idx = crit(out, targets, num_boxes=2)
     total.backward()
     assert torch.isfinite(total) and logits.grad.abs().sum() > 0 and raw.grad.abs().sum() > 0
@@ -100,7 +108,7 @@ def test_axis_heading_is_blind_to_a_pi_turn():
     turned[:, 6] += math.pi
     quarter[:, 6] += math.pi / 2
     codes = [coder.encode(b) for b in (box, turned, quarter)]
-    axis, sincos = LossConfig(heading_regression="axis"), LossConfig()
+    axis, sincos = LossConfig(heading_regression="axis"), LossConfig(heading_regression="sincos")
     v = [regression_vector(c, axis, coder) for c in codes]
     torch.testing.assert_close(v[0], v[1])
     assert (v[0] - v[2]).abs().max() > 1.0  # a quarter turn is a different axis
@@ -128,6 +136,31 @@ def test_axis_heading_term_and_cost_are_blind_to_a_pi_turn():
         idx = [(torch.tensor([0]), torch.tensor([0]))]
         losses, _ = crit.head_loss(logits[None], pred[None], [target], 1.0, idx)
         assert (losses["heading"].item() < 1e-9) == blind
+
+
+def test_code_heading_is_the_released_codes_sigmoid_code():
+    """The code's heading: one number (h + pi) / 2 pi under the box L1 and its cost; with the
+    axis-aligned GIoU its separate "rad" L1 (weight 4) compares the same number."""
+    h = torch.tensor([0.4, -2.0, math.pi - 0.01, -math.pi + 0.01], dtype=torch.float64)
+    boxes = torch.zeros(4, 7, dtype=torch.float64)
+    boxes[:, 3:6] = torch.tensor([4.5, 1.9, 1.6], dtype=torch.float64)
+    boxes[:, 6] = h
+    codes = CODER.encode(boxes)
+    cfg = LossConfig(heading_regression="code")
+    v = regression_vector(codes, cfg, CODER)
+    assert v.shape == (4, 7)  # 6 box codes + 1 heading code (the code's 7-number box)
+    torch.testing.assert_close(v[:, 6], (h + math.pi) / (2 * math.pi))
+    torch.testing.assert_close(heading_code(codes[:, 6:8])[:, 0], (h + math.pi) / (2 * math.pi))
+    # The code's code jumps where the heading wraps: 0.02 rad apart, ~1 apart in code.
+    assert (v[2, 6] - v[3, 6]).abs() > 0.99
+    # The full released-code combination: box L1 on the 6 codes, heading L1 weight 4 on the code.
+    full = LossConfig(giou_mode="axis_aligned", heading_weight=4.0, heading_regression="code")
+    target = {"labels": torch.tensor([0]), "boxes": boxes[1:2], "codes": codes[1:2]}
+    crit = DetectionCriterion(3, full, CODER)
+    losses, _ = crit.head_loss(torch.zeros(1, 1, 3, dtype=torch.float64), codes[None, :1], [target], 1.0,
+                               [(torch.tensor([0]), torch.tensor([0]))])
+    assert losses["heading"].item() == pytest.approx(abs(0.4 + 2.0) / (2 * math.pi))
+    assert regression_vector(codes, full, CODER).shape == (4, 6)
 
 
 def test_direction_target():

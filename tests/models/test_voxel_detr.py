@@ -86,7 +86,8 @@ def test_paper_config_forward_on_a_cropped_range():
     torch.manual_seed(0)
     model = VoxelDETR(cropped).eval()
     parts = count_parameters(model)
-    assert 12e6 < parts["total"] < 20e6 and parts["backbone"] == 10_582_352
+    # The released code's R18 layout (res2_out is not built: P3 never reads res2's map).
+    assert 12e6 < parts["total"] < 20e6 and parts["backbone"] == 9_576_176 - (64 * 64 * 3 + 2 * 64)
     with torch.no_grad():
         out = model(collate([_sample(cropped, n_vox=20000)], model.coder))
     assert out["heads"][-1]["logits"].shape == (1, 1000, 3)
@@ -94,7 +95,7 @@ def test_paper_config_forward_on_a_cropped_range():
 
 
 def test_extra_query_groups_do_not_change_the_queries(tiny_cfg):
-    """Issue 6's hook: extra groups behind an attention mask leave the queries' outputs alone."""
+    """The Query Contrast hook: extra groups behind an attention mask leave the queries' outputs alone."""
     torch.manual_seed(0)
     model = VoxelDETR(tiny_cfg).eval()
     # Non-zero box heads so that every layer's refinement depends on its input.
@@ -197,3 +198,88 @@ def test_select_queries_nms_keeps_frames_apart():
     assert both[0].tolist() == alone[0].tolist() == both[1].tolist()
     topk = logits.topk(10, dim=1).indices
     assert alone[0].tolist() != topk[0].tolist()  # overlapping boxes were suppressed
+
+
+def _record_decoder_inputs(model) -> tuple[list[dict], list]:
+    """Hooks recording per decoder layer the self-attention (q, k, v) [B, Q, C] each, the
+    cross-attention query and the content after self-attention (norm1's output)."""
+    seen = [{} for _ in model.decoder_layers]
+    handles = []
+    for rec, layer in zip(seen, model.decoder_layers):
+        handles.append(layer.self_attn.register_forward_pre_hook(lambda m, a, rec=rec: rec.update(qkv=a[:3])))
+        handles.append(layer.cross_attn.register_forward_pre_hook(lambda m, a, rec=rec: rec.update(cross=a[0])))
+        handles.append(layer.norm1.register_forward_hook(lambda m, a, o, rec=rec: rec.update(content=o)))
+    return seen, handles
+
+
+def _decode_recorded(model, memory, ref, cls_part) -> tuple[list[dict], list[dict], list[torch.Tensor]]:
+    """(layer outputs, recorded inputs, each layer's box embedding)."""
+    seen, handles = _record_decoder_inputs(model)
+    try:
+        outs = model.decode(memory, ref, cls_part)
+    finally:
+        for h in handles:
+            h.remove()
+    refs = [ref] + [o["codes"] for o in outs[:-1]]
+    classes = [cls_part] + [o["logits"].sigmoid() for o in outs[:-1]]
+    embs = [mlp(torch.cat([c, r], -1)) for mlp, c, r in zip(model.query_pos, classes, refs)]
+    return outs, seen, embs
+
+
+def test_box_embedding_is_a_positional_term(tiny_cfg):
+    """Default (released code): after the first layer the box embedding is added to the
+    self-attention queries / keys and the cross-attention query, never to the values or the
+    residual stream; at the first layer (empty content) it is the content. ``"residual"``
+    adds it into the content before every layer."""
+    from conquer.config import TransformerConfig
+
+    assert TransformerConfig().box_embedding == "positional"
+    tiny_cfg = dataclasses.replace(tiny_cfg, model=dataclasses.replace(
+        tiny_cfg.model, transformer=dataclasses.replace(tiny_cfg.model.transformer, box_embedding="positional")))
+    torch.manual_seed(0)
+    model = VoxelDETR(tiny_cfg).eval()
+    batch = collate([_sample(tiny_cfg, seed=5)], model.coder)
+    close = torch.testing.assert_close
+    with torch.no_grad():
+        memory, enc = model.proposals(model.bev(batch))
+        _, ref, cls_part = model.queries(memory, enc)
+        outs, seen, embs = _decode_recorded(model, memory, ref, cls_part)
+    q, k, v = seen[0]["qkv"]
+    for x in (q, k, v):
+        close(x, embs[0])
+    close(seen[0]["cross"], seen[0]["content"])
+    for i in range(1, len(outs)):
+        q, k, v = seen[i]["qkv"]
+        close(v, outs[i - 1]["hidden"])  # the values: the content alone
+        close(q, outs[i - 1]["hidden"] + embs[i])
+        close(k, q)
+        close(seen[i]["cross"], seen[i]["content"] + embs[i])
+    # "residual", same weights: the same first layer, then the embedding in the values.
+    t = dataclasses.replace(tiny_cfg.model.transformer, box_embedding="residual")
+    res_model = VoxelDETR(dataclasses.replace(tiny_cfg, model=dataclasses.replace(tiny_cfg.model, transformer=t)))
+    res_model.load_state_dict(model.state_dict())
+    res_model.eval()
+    with torch.no_grad():
+        res, res_seen, res_embs = _decode_recorded(res_model, memory, ref, cls_part)
+    close(res[0]["hidden"], outs[0]["hidden"])
+    for i in range(1, len(res)):
+        q, k, v = res_seen[i]["qkv"]
+        close(v, res[i - 1]["hidden"] + res_embs[i])
+        close(q, v)
+        close(res_seen[i]["cross"], res_seen[i]["content"])
+    assert (res[-1]["hidden"] - outs[-1]["hidden"]).abs().max() > 1e-2
+
+
+def test_encoder_loss_matches_among_the_queries(tiny_cfg):
+    """Default (released code): the encoder head's GTs are matched to cells that became queries."""
+    assert LossConfig().encoder_matching == "topk"
+    tiny_cfg = dataclasses.replace(tiny_cfg, model=dataclasses.replace(
+        tiny_cfg.model, loss=dataclasses.replace(tiny_cfg.model.loss, encoder_matching="topk")))
+    torch.manual_seed(0)
+    model = VoxelDETR(tiny_cfg)
+    batch = collate([_sample(tiny_cfg, seed=1), _sample(tiny_cfg, seed=2)], model.coder)
+    out = model(batch)
+    crit = DetectionCriterion(model.num_classes, tiny_cfg.model.loss, model.coder)
+    _, _, indices = crit(out, batch["targets"], 8)
+    for b, (cells, _) in enumerate(indices["enc"]):
+        assert len(cells) == 4 and set(cells.tolist()) <= set(out["query_index"][b].tolist())

@@ -66,3 +66,9 @@ def test_precise_bn_recomputes_running_statistics():
     mean = model[1].running_mean.clone()
     assert update_bn_stats(model, []) == 0
     assert torch.equal(model[1].running_mean, mean)
+
+
+def test_adamw_eps_is_the_configs():
+    model = nn.Linear(2, 2)
+    assert build_optimizer(model, OptimConfig(eps=1e-9)).param_groups[0]["eps"] == 1e-9
+    assert OptimConfig().eps == 1e-9  # the code's (torch's default is 1e-8)

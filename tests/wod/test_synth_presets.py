@@ -102,7 +102,7 @@ def test_demo_heading_is_known_only_up_to_pi():
     plain boxes of one intensity), and the generator draws headings pi-symmetrically
     (road axis +/- pi, uniform otherwise). So no detector can tell a heading from its
     reverse: on average half its true positives are flipped (APH weight 0), which caps
-    mAPH at about mAP / 2 on the synthetic presets (the cap issue 5's note reports)."""
+    mAPH at about mAP / 2 on the synthetic presets (as the demo's training runs measured)."""
     preset = PRESETS["demo"]
     rng = np.random.default_rng(3)
     name = segment_name(rng)

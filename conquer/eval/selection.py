@@ -1,0 +1,146 @@
+"""Eval's selection settings, and which selections a prediction file can serve exactly.
+
+Light on purpose (no scipy / pyarrow): the CLI reads its option defaults from here.
+
+``conquer predict`` keeps per frame the union of the ``top_n`` best (query, class) pairs
+and every pair scoring at least ``score_floor`` (:class:`conquer.config.PredictConfig`),
+and records both, with the number of pairs per frame, in the file's metadata
+(:data:`PREDICT_META`). The pairs it leaves out all score below the floor and below every
+kept pair of their frame, so a selection is exact from the file when its lowest score
+threshold is at least the floor, or when it keeps at most ``top_n`` per frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from conquer.classes import CLASS_SHORT
+from conquer.errors import ConquerError, DataError
+
+#: Parquet metadata key of what ``conquer predict`` kept (JSON of :class:`PredictionSource`).
+PREDICT_META = b"conquer.predict"
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Metric and selection settings (defaults: the WOD metric and the paper's appendix NMS)."""
+
+    # WOD: Vehicle 0.7, Pedestrian 0.5, Cyclist 0.5 (3D IoU).
+    iou_thresholds: tuple[float, float, float] = (0.7, 0.5, 0.5)
+    # WOD range breakdown shard edges (m, 3D distance from the vehicle origin).
+    range_edges: tuple[float, ...] = (30.0, 50.0)
+    # Paper: predictions with score >= 0.1 (ConQueR's final selection).
+    score_threshold: float = 0.1
+    # Paper appendix: NMS score 0.1, IoU 0.7; BEV IoU as CenterPoint / OpenPCDet mean it.
+    nms_classes: tuple[str, ...] = ()
+    nms_iou_threshold: float = 0.7
+    nms_score_threshold: float = 0.1
+    nms_mode: str = "bev"
+    # Top-N predictions per frame (Voxel-DETR's 300), 0 = off.
+    top_n: int = 0
+    # An FP is a duplicate when it overlaps (IoU >= this) a GT another prediction matched.
+    duplicate_iou: float = 0.5
+    # "ours" or "official" (the WOD op in the reference environment, for leaderboard-identical AP/APH).
+    metrics_backend: str = "ours"
+
+    def variant_name(self) -> str:
+        """Folder name of this selection, e.g. ``score0.1``, ``score0.1+nms-ped-cyc``, ``top300``."""
+        parts = []
+        if self.score_threshold > 0:
+            parts.append(f"score{self.score_threshold:g}")
+        if self.nms_classes:
+            parts.append("nms-" + "-".join(self.nms_classes))
+        if self.top_n:
+            parts.append(f"top{self.top_n}")
+        return "+".join(parts) or "all"
+
+    def lowest_threshold(self) -> float:
+        """The lowest score any class can be selected with (NMS classes also need the NMS score)."""
+        nms = max(self.score_threshold, self.nms_score_threshold)
+        return min(nms if c in self.nms_classes else self.score_threshold for c in CLASS_SHORT)
+
+
+def parse_nms_classes(value: str | None) -> tuple[str, ...]:
+    """``"ped,cyc"`` -> ``("ped", "cyc")``; names veh, ped, cyc, all, none."""
+    if value is None or value.strip().lower() in ("", "none"):
+        return ()
+    names = [v.strip().lower() for v in value.split(",") if v.strip()]
+    if names == ["all"]:
+        return CLASS_SHORT
+    bad = [n for n in names if n not in CLASS_SHORT]
+    if bad:
+        raise ConquerError(f"--nms: unknown class {bad[0]!r} (use veh, ped, cyc, all or none)")
+    return tuple(c for c in CLASS_SHORT if c in names)
+
+
+@dataclass(frozen=True)
+class PredictionSource:
+    """What a prediction file holds per frame: the ``top_n`` best of ``pairs_per_frame``
+    (query, class) pairs and every pair scoring >= ``score_floor``."""
+
+    top_n: int
+    score_floor: float
+    pairs_per_frame: int
+
+    def to_json(self) -> bytes:
+        return json.dumps({"top_n": self.top_n, "score_floor": self.score_floor,
+                           "pairs_per_frame": self.pairs_per_frame}).encode()
+
+    @classmethod
+    def from_metadata(cls, metadata: dict[bytes, bytes] | None, path: str | Path) -> "PredictionSource | None":
+        """The recorded selection of a file's schema metadata; None for files without one (other detectors)."""
+        raw = (metadata or {}).get(PREDICT_META)
+        if raw is None:
+            return None
+        try:
+            d = json.loads(raw)
+            src = cls(int(d["top_n"]), float(d["score_floor"]), int(d["pairs_per_frame"]))
+        except (ValueError, TypeError, KeyError):
+            raise DataError(f"malformed {PREDICT_META.decode()} metadata {raw[:80]!r}", path) from None
+        return src
+
+    def holds_all_pairs(self) -> bool:
+        return self.top_n >= self.pairs_per_frame
+
+    def covers(self, cfg: EvalConfig) -> tuple[bool, bool]:
+        """(every pair above the selection's lowest threshold is in the file, its top-N is within the file's)."""
+        by_floor = self.holds_all_pairs() or bool(np.float32(cfg.lowest_threshold()) >= np.float32(self.score_floor))
+        by_top = 0 < cfg.top_n <= self.top_n
+        return by_floor, by_top
+
+
+def check_servable(cfg: EvalConfig, source: PredictionSource | None, path: str | Path) -> None:
+    """Refuse a selection that would need pairs the file does not hold (it would be silently incomplete)."""
+    if source is None:
+        return
+    by_floor, by_top = source.covers(cfg)
+    if by_floor or by_top:
+        return
+    held = (f"the file holds per frame the top {source.top_n} (query, class) pairs and every pair scoring "
+            f">= {source.score_floor:g} (predict.top_n / predict.score_floor)")
+    if cfg.top_n:
+        what = f"--top-n {cfg.top_n} above the file's {source.top_n} with scores down to {cfg.lowest_threshold():g}"
+        fix = f"use --top-n <= {source.top_n} or --score-threshold >= {source.score_floor:g}"
+    else:
+        what = f"score threshold {cfg.lowest_threshold():g} below the file's floor {source.score_floor:g}"
+        fix = f"use --score-threshold >= {source.score_floor:g} or --top-n <= {source.top_n}"
+    raise DataError(f"cannot evaluate {what}: {held}; {fix}, or predict again with a larger "
+                    f"predict.top_n / lower predict.score_floor", path)
+
+
+def covering_source(cfg: EvalConfig, top_n: int, score_floor: float) -> tuple[int, float]:
+    """The smallest widening of (top_n, score_floor) from which ``cfg`` and its no-NMS twin
+    (eval writes both) are served: eval --checkpoint predicts with it. A top-N selection
+    raises N, otherwise the floor drops to the threshold."""
+    cfg = dataclasses.replace(cfg, nms_classes=())  # the twin needs at least what cfg needs
+    by_floor = np.float32(cfg.lowest_threshold()) >= np.float32(score_floor)
+    if by_floor or 0 < cfg.top_n <= top_n:
+        return top_n, score_floor
+    if cfg.top_n:
+        return cfg.top_n, score_floor
+    return top_n, cfg.lowest_threshold()
