@@ -21,6 +21,26 @@ def tiny_segments(tmp_path_factory) -> list[Path]:
 
 
 @pytest.fixture(scope="session")
+def tiny_cache(tiny_segments, tmp_path_factory):
+    """``tiny_cache(split)``: the tiny segments prepared with the tiny config as that split,
+    once per session and split; returns (config, split folder)."""
+    from conquer.config import load_config
+    from conquer.data.prepare import prepare
+
+    cfg = load_config(REPO / "configs" / "voxel_detr_tiny.toml")
+    made: dict[str, Path] = {}
+
+    def get(split: str):
+        if split not in made:
+            root = tmp_path_factory.mktemp(f"tiny_cache_{split}")
+            prepare(tiny_segments[0].parent, root, split=split, cfg=cfg)
+            made[split] = root / split
+        return cfg, made[split]
+
+    return get
+
+
+@pytest.fixture(scope="session")
 def demo_segment(tmp_path_factory) -> Path:
     """One demo-preset segment of two frames (64-beam TOP)."""
     out = tmp_path_factory.mktemp("demo_raw")

@@ -8,11 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conquer.config import AugmentConfig, load_config
+from conquer.config import AugmentConfig
 from conquer.data.augment import GTSampler, flip, global_augment, rotate, scale
 from conquer.data.cache import CacheSplit
 from conquer.data.dataset import CacheDataset
-from conquer.data.prepare import prepare
 from conquer.ops.boxes import points_in_boxes_mask
 from conquer.ops.iou3d import iou_matrix
 
@@ -62,11 +61,8 @@ def test_flip_and_rotation_conventions():
 
 
 @pytest.fixture(scope="module")
-def train_split(tiny_segments, tmp_path_factory):
-    cfg = load_config(REPO / "configs" / "voxel_detr_tiny.toml")
-    root = tmp_path_factory.mktemp("aug_cache")
-    prepare(tiny_segments[0].parent, root, split="train", cfg=cfg)
-    return cfg, root / "train"
+def train_split(tiny_cache):
+    return tiny_cache("train")
 
 
 def test_gt_aug_pastes_objects_without_collisions(train_split):

@@ -7,20 +7,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conquer.config import load_config
 from conquer.data.cache import CacheSplit
 from conquer.data.dataset import CacheDataset
-from conquer.data.prepare import prepare
 
 REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
-def val_split(tiny_segments, tmp_path_factory):
-    cfg = load_config(REPO / "configs" / "voxel_detr_tiny.toml")
-    root = tmp_path_factory.mktemp("cap_cache")
-    prepare(tiny_segments[0].parent, root, split="val", cfg=cfg)
-    return cfg, root / "val"
+def val_split(tiny_cache):
+    return tiny_cache("val")
 
 
 def test_eval_cap_spans_the_height_and_is_seeded_by_frame(val_split):
