@@ -27,6 +27,8 @@ ABLATIONS: dict[str, tuple[str, ...]] = {
     "Temperature": ("model.contrast.tau",),
     "Positives / negatives / reduction (paper vs code)": ("model.contrast.positives", "model.contrast.negatives",
                                                           "model.contrast.group_reduction"),
+    "Embedding, GT-side head, denoising (code vs ours)": ("model.contrast.embed_input", "model.contrast.gt_head",
+                                                          "model.contrast.dn_negatives", "model.contrast.dn_weights"),
 }
 
 
