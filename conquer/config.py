@@ -98,6 +98,11 @@ class BackboneConfig:
     # the same input for the same shape anywhere: no position to memorise).
     voxel_xy: Literal["absolute", "offset"] = "absolute"
 
+    @property
+    def stage_strides(self) -> tuple[int, ...]:
+        """xy stride of each stage: ``stem_stride * 2 ** (i + 1)`` (code: 4, 8, 16)."""
+        return tuple(self.stem_stride * 2 ** (i + 1) for i in range(len(self.stage_channels)))
+
 
 @dataclass(frozen=True)
 class TransformerConfig:
@@ -511,9 +516,9 @@ def _check(cfg: Config) -> None:
         raise ConfigError(f"model.backbone.fpn_channels ({b.fpn_channels}) must equal model.transformer.d_model ({t.d_model})")
     if t.d_model % 32:
         raise ConfigError(f"model.transformer.d_model ({t.d_model}) must be a multiple of 32 (GroupNorm(32) input projection)")
-    strides = [b.stem_stride * 2 ** (i + 1) for i in range(len(b.stage_channels))]
-    if b.bev_stride not in strides:
-        raise ConfigError(f"model.backbone.bev_stride must be a stage stride ({', '.join(map(str, strides))}), got {b.bev_stride}")
+    if b.bev_stride not in b.stage_strides:
+        raise ConfigError(f"model.backbone.bev_stride must be a stage stride ({', '.join(map(str, b.stage_strides))}), "
+                          f"got {b.bev_stride}")
     bad = [c for c in cfg.prepare.gt_database_classes if c not in CLASS_NAMES]
     if bad:
         raise ConfigError(f"prepare.gt_database_classes: unknown class {bad[0]!r} (known: {', '.join(CLASS_NAMES)})")

@@ -78,6 +78,12 @@ def parse_nms_classes(value: str | None) -> tuple[str, ...]:
     return tuple(c for c in CLASS_SHORT if c in names)
 
 
+def floor_covers(threshold: float, score_floor: float) -> bool:
+    """Whether every pair scoring >= ``threshold`` is also >= ``score_floor``; compared as
+    float32, the dtype the scores are stored in (so 0.1 covers 0.1)."""
+    return bool(np.float32(threshold) >= np.float32(score_floor))
+
+
 @dataclass(frozen=True)
 class PredictionSource:
     """What a prediction file holds per frame: the ``top_n`` best of ``pairs_per_frame``
@@ -109,7 +115,7 @@ class PredictionSource:
 
     def covers(self, cfg: EvalConfig) -> tuple[bool, bool]:
         """(every pair above the selection's lowest threshold is in the file, its top-N is within the file's)."""
-        by_floor = self.holds_all_pairs() or bool(np.float32(cfg.lowest_threshold()) >= np.float32(self.score_floor))
+        by_floor = self.holds_all_pairs() or floor_covers(cfg.lowest_threshold(), self.score_floor)
         by_top = 0 < cfg.top_n <= self.top_n
         return by_floor, by_top
 
@@ -138,8 +144,7 @@ def covering_source(cfg: EvalConfig, top_n: int, score_floor: float) -> tuple[in
     (eval writes both) are served: eval --checkpoint predicts with it. A top-N selection
     raises N, otherwise the floor drops to the threshold."""
     cfg = dataclasses.replace(cfg, nms_classes=())  # the twin needs at least what cfg needs
-    by_floor = np.float32(cfg.lowest_threshold()) >= np.float32(score_floor)
-    if by_floor or 0 < cfg.top_n <= top_n:
+    if floor_covers(cfg.lowest_threshold(), score_floor) or 0 < cfg.top_n <= top_n:
         return top_n, score_floor
     if cfg.top_n:
         return cfg.top_n, score_floor

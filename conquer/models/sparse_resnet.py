@@ -176,7 +176,7 @@ class SparseResNet3d(nn.Module):
                 _norm(c), nn.ReLU(inplace=True))
             for s, c in zip(self.strides, self.stage_channels) if z_reduce and s in self.out_strides
         })
-        heights = {s: conv_out_size(d, 3, 2, 1) if str(s) in self.z_reduce else d
+        heights = {s: conv_out_size(d) if str(s) in self.z_reduce else d
                    for s, (d, _, _) in zip(self.strides, self.spatial_shapes)}
         self.out_channels: dict[int, int] = {
             s: c * heights[s] for s, c in zip(self.strides, self.stage_channels) if s in self.out_strides

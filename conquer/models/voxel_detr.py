@@ -121,8 +121,7 @@ class VoxelDETR(nn.Module):
         self.coder = BoxCoder(v.point_cloud_range)
         # The FPN fuses the output level with every coarser one (top-down), so those are
         # the maps the backbone returns.
-        strides = [b.stem_stride * 2 ** (i + 1) for i in range(len(b.stage_channels))]
-        strides = [s for s in strides if s >= b.bev_stride]
+        strides = [s for s in b.stage_strides if s >= b.bev_stride]
         self.backbone = SparseResNet3d(
             in_channels=5,
             stem_channels=b.stem_channels,

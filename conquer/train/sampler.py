@@ -2,8 +2,8 @@
 
 A batch is a list of ``(frame index, epoch, step in the epoch)`` keys; epoch and step
 travel with every key so that augmentation (seeded per frame and epoch) and the GT-Aug
-fade (which may start within an epoch) follow the trainer's counters in loader workers too, and a resumed run sees exactly the batches the interrupted one would
-have seen.
+fade (which may start within an epoch) follow the trainer's counters in loader workers
+too, and a resumed run sees exactly the batches the interrupted one would have seen.
 """
 
 from __future__ import annotations

@@ -312,13 +312,15 @@ class Trainer:
     def validate(self, model: VoxelDETR) -> dict:
         """Predict on --val with ``model`` and evaluate; returns L1/L2 mAP/mAPH."""
         from conquer.eval.evaluate import EvalConfig, run_eval
+        from conquer.eval.selection import covering_source
         from conquer.inference import predict_split
 
         pred_path = self.run_dir / "eval" / "predictions.parquet"
         selection = EvalConfig()
-        # The validation's score threshold must be covered by what the file keeps.
+        # What the file keeps must serve the validation's selection (as eval --checkpoint).
+        top_n, floor = covering_source(selection, self.cfg.predict.top_n, self.cfg.predict.score_floor)
         predict_split(model, self.cfg, self.opts.val, pred_path, self.device, batch_size=self.cfg.train.batch_size,
-                      score_floor=min(self.cfg.predict.score_floor, selection.score_threshold))
+                      top_n=top_n, score_floor=floor)
         result = run_eval(pred_path, self.run_dir / "eval", selection, cache=self.opts.val,
                           meta={"checkpoint_step": self.step})
         m = next(iter(result.variants.values()))
