@@ -4,11 +4,22 @@ A preset fixes everything that makes the data easy or hard: object counts per cl
 crowding, clutter, sensor resolution, scene radius. ``tests/wod/test_synth_presets.py``
 pins every value and the measured statistics of each preset, so later work cannot make
 the data easier to reach a training target. Add a new preset rather than editing one.
+
+``tiny``, ``demo`` and ``full`` draw every object as one box: a box looks the same from
+the front and the back, so their headings are only known up to pi. ``oriented`` is
+``demo`` with objects that have a front (Vehicles and Cyclists made of parts) and moving
+traffic that follows its side of the road, so a detector can learn the heading direction.
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+
+from conquer.errors import ConquerError
+
+#: Values of :attr:`SynthPreset.shapes` and :attr:`SynthPreset.traffic`.
+SHAPES = ("boxes", "parts")
+TRAFFIC = ("random", "lanes")
 
 
 @dataclass(frozen=True)
@@ -45,6 +56,19 @@ class SynthPreset:
     second_return_prob: float
     #: One no-label-zone rectangle per segment of this size (m), or 0 for none.
     nlz_size: float
+    #: Object geometry. "boxes": every object is one box (front and back look alike).
+    #: "parts": a Vehicle is a lower body plus a cabin set back from a longer bonnet, a
+    #: Cyclist a narrow bike plus a rider over the front wheel; the rest stay boxes.
+    shapes: str = "boxes"
+    #: Headings of Vehicles and Cyclists. "random": along the road axis either way (20%
+    #: any heading), moving or not. "lanes": moving ones drive their side's lane direction
+    #: (right-hand traffic); parked ones as "random".
+    traffic: str = "random"
+
+    def __post_init__(self) -> None:
+        for field, value, known in (("shapes", self.shapes, SHAPES), ("traffic", self.traffic, TRAFFIC)):
+            if value not in known:
+                raise ConquerError(f"synth preset {self.name!r}: unknown {field} {value!r} (known: {', '.join(known)})")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -119,6 +143,34 @@ PRESETS: dict[str, SynthPreset] = {
             second_return_prob=0.2,
             nlz_size=10.0,
         ),
+        SynthPreset(
+            name="oriented",
+            description=(
+                "demo's scenes with objects that have a front: vehicles with a cabin set back from a lower "
+                "bonnet, cyclists with the rider over the front wheel, moving traffic following the lane "
+                "direction of its side of the road"
+            ),
+            top_rows=64,
+            top_cols=1024,
+            side_rows=32,
+            side_cols=128,
+            scene_radius=40.0,
+            min_distance=4.0,
+            vehicles=(6, 10),
+            pedestrians=(6, 12),
+            cyclists=(2, 4),
+            max_group_size=4,
+            poles=8,
+            signs=2,
+            walls=2,
+            moving_fraction=0.5,
+            ego_speed=5.0,
+            range_noise=0.01,
+            second_return_prob=0.2,
+            nlz_size=8.0,
+            shapes="parts",
+            traffic="lanes",
+        ),
     )
 }
 
@@ -128,6 +180,4 @@ def get_preset(name: str) -> SynthPreset:
     try:
         return PRESETS[name]
     except KeyError:
-        from conquer.errors import ConquerError
-
         raise ConquerError(f"unknown synth preset {name!r} (known: {', '.join(PRESETS)})") from None

@@ -8,10 +8,20 @@ projections (zeros: there are no cameras), and laser labels with exact
 ``num_lidar_points_in_box`` and difficulty levels.
 
 Range images are produced by ray casting a scene -- ground plane, Vehicles, Pedestrians
-(in groups), Cyclists, poles, signs and walls, all oriented boxes -- along each pixel's
-ray exactly as the official conversion maps pixels to rays, so reading the segment
-with the official ``frame_utils`` (or :mod:`conquer.wod.frame`) gives the ray-cast hit
-points back. Objects move between frames; the ego drives straight at the preset speed.
+(in groups), Cyclists, poles, signs and walls -- along each pixel's ray exactly as the
+official conversion maps pixels to rays, so reading the segment with the official
+``frame_utils`` (or :mod:`conquer.wod.frame`) gives the ray-cast hit points back. Objects
+move between frames; the ego drives straight at the preset speed.
+
+Every object is ray cast as one or more oriented boxes, its surfaces. With the preset's
+``shapes = "boxes"`` each object is a single box, which looks the same from the front and
+the back. With ``"parts"`` a Vehicle is a lower body (full length and width, bonnet and
+boot level) plus a narrower cabin set back so the bonnet is longer than the boot, and a
+Cyclist is a narrow bike (full length, lower part) plus a rider over the front wheel
+(front half, full height); the rest stay single boxes. The parts of an object fill its
+box's extent, so its label box (that extent plus ``LABEL_MARGIN``) holds every point that
+hits it. With ``traffic = "lanes"`` moving Vehicles and Cyclists drive along their side of
+the road (right-hand traffic) instead of either way along it.
 """
 
 from __future__ import annotations
@@ -38,6 +48,38 @@ LABEL_MARGIN = 0.05
 GROUND_CLEARANCE = 0.1
 _CLUTTER = 0  # type code of unlabelled surfaces
 _COLUMNS_PER_CHUNK = 32
+#: Heading noise (rad) of road-aligned objects around their road / lane direction.
+_HEADING_NOISE = 0.08
+
+
+def _part_table() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Parts of each type code, as fractions of the object's (length, width, height).
+
+    Returns (offset [T, 2, 3], dims [T, 2, 3], used [T, 2]): up to two parts per type, the
+    part centre in the object frame (+x the front) and its size. Types without an entry
+    are one part filling the box.
+    """
+    n_types = max(TYPE_VEHICLE, TYPE_PEDESTRIAN, TYPE_CYCLIST, TYPE_SIGN, _CLUTTER) + 1
+    offset = np.zeros((n_types, 2, 3))
+    dims = np.ones((n_types, 2, 3))
+    used = np.zeros((n_types, 2), dtype=bool)
+    used[:, 0] = True
+    # Vehicle: body up to bonnet / boot level; cabin over [-0.4, 0.1] of the length, so
+    # the bonnet (0.4 L) is four times the boot (0.1 L) and the front is visible.
+    body_h, cabin = 0.52, (-0.4, 0.1)
+    offset[TYPE_VEHICLE, 0] = (0.0, 0.0, -0.5 + body_h / 2)
+    dims[TYPE_VEHICLE, 0] = (1.0, 1.0, body_h)
+    offset[TYPE_VEHICLE, 1] = ((cabin[0] + cabin[1]) / 2, 0.0, body_h / 2)
+    dims[TYPE_VEHICLE, 1] = (cabin[1] - cabin[0], 0.9, 1.0 - body_h)
+    used[TYPE_VEHICLE, 1] = True
+    # Cyclist: a narrow bike below the saddle; the rider sits over the front wheel.
+    bike_h = 0.55
+    offset[TYPE_CYCLIST, 0] = (0.0, 0.0, -0.5 + bike_h / 2)
+    dims[TYPE_CYCLIST, 0] = (1.0, 0.5, bike_h)
+    offset[TYPE_CYCLIST, 1] = (0.25, 0.0, 0.0)
+    dims[TYPE_CYCLIST, 1] = (0.5, 1.0, 1.0)
+    used[TYPE_CYCLIST, 1] = True
+    return offset, dims, used
 
 
 @dataclass
@@ -102,8 +144,51 @@ def make_lidars(preset: SynthPreset) -> list[LidarSpec]:
 
 
 @dataclass
+class Surfaces:
+    """The boxes that are ray cast for a scene's objects (arrays over surfaces).
+
+    Each object owns one or more surfaces, the surfaces of one object contiguous and
+    ordered by owner; offsets are in the owner's frame, so they turn with its heading.
+    """
+
+    owner: np.ndarray  # [S] index of the owning object, ascending
+    offset: np.ndarray  # [S, 3] surface centre relative to the owner's centre, owner frame
+    dims: np.ndarray  # [S, 3] surface length, width, height
+
+
+def object_surfaces(kind: np.ndarray, dims: np.ndarray, shapes: str) -> Surfaces:
+    """Expand objects (kind [M], dims [M, 3]) into their surfaces for ``shapes``.
+
+    "boxes" gives exactly the objects (offset 0, the same dims), so those presets' ray
+    casts do not change; "parts" splits Vehicles and Cyclists (see :func:`_part_table`).
+    """
+    m = len(kind)
+    if shapes == "boxes":
+        return Surfaces(owner=np.arange(m), offset=np.zeros((m, 3)), dims=dims)
+    if shapes != "parts":
+        raise ValueError(f"unknown shapes {shapes!r} (known: boxes, parts)")
+    frac_offset, frac_dims, used = _part_table()
+    keep = used[kind]  # [M, 2]; row-major flattening keeps each owner's parts together
+    owner = np.broadcast_to(np.arange(m)[:, None], keep.shape)[keep]
+    return Surfaces(
+        owner=owner,
+        offset=frac_offset[kind][keep] * dims[owner],
+        dims=frac_dims[kind][keep] * dims[owner],
+    )
+
+
+def place_surfaces(surfaces: Surfaces, center: np.ndarray, heading: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Surface centres [S, 3] and headings [S] from their owners' center [M, 3] and heading [M]."""
+    h = heading[surfaces.owner]
+    c, s = np.cos(h), np.sin(h)
+    off = surfaces.offset
+    turned = np.stack([c * off[:, 0] - s * off[:, 1], s * off[:, 0] + c * off[:, 1], off[:, 2]], axis=1)
+    return center[surfaces.owner] + turned, h
+
+
+@dataclass
 class Scene:
-    """All surfaces of a segment in world coordinates at t = 0 (arrays over objects)."""
+    """All objects of a segment in world coordinates at t = 0 (arrays over objects)."""
 
     kind: np.ndarray  # [M] WOD type code, 0 for unlabelled clutter
     center: np.ndarray  # [M, 3] hit-box centre
@@ -116,6 +201,7 @@ class Scene:
     ego_start: np.ndarray  # [3] x, y, yaw
     ego_speed: float
     nlz: np.ndarray | None  # [4, 2] world polygon, or None
+    surfaces: Surfaces  # the boxes ray cast for the objects, from kind and dims
 
 
 _SIZE_RANGES = {  # (length, width, height) lo, hi; class-typical sizes
@@ -124,6 +210,18 @@ _SIZE_RANGES = {  # (length, width, height) lo, hi; class-typical sizes
     TYPE_CYCLIST: ((1.6, 0.5, 1.6), (1.9, 0.8, 1.9)),
 }
 _SPEEDS = {TYPE_VEHICLE: (4.0, 10.0), TYPE_PEDESTRIAN: (0.8, 1.6), TYPE_CYCLIST: (3.0, 6.0)}
+
+
+def lane_heading(road_heading: float, xy: np.ndarray) -> np.ndarray:
+    """Driving direction [N] at BEV positions ``xy`` [N, 2] (world, ego start at the origin).
+
+    Right-hand traffic on a road whose axis runs through the ego start along
+    ``road_heading``: the right side (signed lateral offset < 0) drives the ego's way, the
+    left side is oncoming.
+    """
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    lateral = np.cos(road_heading) * xy[:, 1] - np.sin(road_heading) * xy[:, 0]
+    return np.where(lateral < 0, road_heading, road_heading + np.pi)
 
 
 class _Placer:
@@ -187,10 +285,22 @@ def make_scene(preset: SynthPreset, rng: np.random.Generator, segment: str) -> S
         base = road_heading + rng.choice([0.0, np.pi])
         if rng.random() < 0.2:  # parking-lot style: any heading
             return float(rng.uniform(-np.pi, np.pi))
-        return float(base + rng.normal(0.0, 0.08))
+        return float(base + rng.normal(0.0, _HEADING_NOISE))
 
     def moving(kind: int) -> float:
         return float(rng.uniform(*_SPEEDS[kind])) if rng.random() < preset.moving_fraction else 0.0
+
+    def traffic(kind: int, xy: np.ndarray) -> tuple[float, float]:
+        """(heading, speed) of a Vehicle or Cyclist at ``xy``."""
+        if preset.traffic == "random":
+            heading = road_aligned()  # before the speed, so these presets keep their rng draws
+            return heading, moving(kind)
+        if preset.traffic != "lanes":
+            raise ValueError(f"unknown traffic {preset.traffic!r} (known: random, lanes)")
+        speed = moving(kind)
+        if speed == 0.0:
+            return road_aligned(), speed
+        return float(lane_heading(road_heading, xy)[0] + rng.normal(0.0, _HEADING_NOISE)), speed
 
     def sized(kind: int) -> np.ndarray:
         lo, hi = _SIZE_RANGES[kind]
@@ -200,7 +310,7 @@ def make_scene(preset: SynthPreset, rng: np.random.Generator, segment: str) -> S
         dims = sized(TYPE_VEHICLE)
         xy = placer.sample(np.hypot(dims[0], dims[1]) / 2 + 0.3)
         if xy is not None:
-            add(TYPE_VEHICLE, xy, dims, road_aligned(), moving(TYPE_VEHICLE), False)
+            add(TYPE_VEHICLE, xy, dims, *traffic(TYPE_VEHICLE, xy), False)
     n_ped = rng.integers(preset.pedestrians[0], preset.pedestrians[1] + 1)
     while n_ped > 0:
         group = int(min(n_ped, rng.integers(1, preset.max_group_size + 1)))
@@ -221,7 +331,7 @@ def make_scene(preset: SynthPreset, rng: np.random.Generator, segment: str) -> S
         dims = sized(TYPE_CYCLIST)
         xy = placer.sample(np.hypot(dims[0], dims[1]) / 2 + 0.3)
         if xy is not None:
-            add(TYPE_CYCLIST, xy, dims, road_aligned(), moving(TYPE_CYCLIST), True)
+            add(TYPE_CYCLIST, xy, dims, *traffic(TYPE_CYCLIST, xy), True)
     for i in range(preset.poles + preset.signs):
         xy = placer.sample(0.5)
         if xy is not None:
@@ -250,6 +360,7 @@ def make_scene(preset: SynthPreset, rng: np.random.Generator, segment: str) -> S
         ego_start=np.array([0.0, 0.0, road_heading]),
         ego_speed=preset.ego_speed,
         nlz=nlz,
+        surfaces=object_surfaces(kind, dims, preset.shapes),
     )
 
 
@@ -304,6 +415,7 @@ class RenderedLidar:
     returns: tuple[np.ndarray, np.ndarray]
     pixel_pose: np.ndarray | None
     hit_points: list[np.ndarray]  # per return, [N, 3] exact hit points (frame vehicle coords)
+    hit_owner: list[np.ndarray]  # per return, [N] index of the object hit, -1 for the ground
 
 
 def render_lidar(
@@ -314,9 +426,14 @@ def render_lidar(
     preset: SynthPreset,
     rng: np.random.Generator,
 ) -> RenderedLidar:
-    """Ray-cast one lidar for the frame at ``frame_time``."""
-    center, heading = objects_now  # frame vehicle coordinates
-    half = scene.dims / 2.0
+    """Ray-cast one lidar for the frame at ``frame_time``.
+
+    ``objects_now`` holds the objects' centres [M, 3] and headings [M] in the frame's
+    vehicle coordinates; their surfaces are ray cast and a hit is reported as its owner's.
+    """
+    center, heading = place_surfaces(scene.surfaces, *objects_now)
+    owner = scene.surfaces.owner
+    half = scene.surfaces.dims / 2.0
     h, w = lidar.rows, lidar.cols
     incl = lidar.row_inclinations()
     az = column_azimuths(lidar.extrinsic, w)
@@ -353,13 +470,13 @@ def render_lidar(
     dirs = d_vehicle.reshape(-1, 3)
     n = len(dirs)
     first = np.full(n, np.inf)
-    first_idx = np.full(n, -2, dtype=np.int64)  # -2 none, -1 ground, k object
+    first_idx = np.full(n, -2, dtype=np.int64)  # -2 none, -1 ground, k object (surfaces' owner)
     second = np.full(n, np.inf)
     second_idx = np.full(n, -2, dtype=np.int64)
     with np.errstate(divide="ignore", invalid="ignore"):
         ground = np.where(dirs[:, 2] < -1e-9, -origins[:, 2] / dirs[:, 2], np.inf)
 
-    # Angular culling: each column chunk only tests boxes in its azimuth sector.
+    # Angular culling: each column chunk only tests surfaces in its azimuth sector.
     box_rel = center[:, :2] - lidar.extrinsic[:2, 3]
     box_dist = np.linalg.norm(box_rel, axis=1)
     box_az = np.arctan2(box_rel[:, 1], box_rel[:, 0])
@@ -382,8 +499,9 @@ def render_lidar(
             if len(cand)
             else np.zeros((len(idx), 0))
         )
-        t_all = np.concatenate([ground[idx, None], t_obj], axis=1)  # surface 0 = ground
-        surf_ids = np.concatenate([[-1], cand])
+        t_obj, cand_owner = _nearest_per_owner(t_obj, owner[cand])
+        t_all = np.concatenate([ground[idx, None], t_obj], axis=1)  # column 0 = ground
+        surf_ids = np.concatenate([[-1], cand_owner])
         order = np.argsort(t_all, axis=1)[:, :2]
         rows_ = np.arange(len(idx))
         first[idx] = t_all[rows_, order[:, 0]]
@@ -403,7 +521,7 @@ def render_lidar(
     ok2 = ok1 & porous_first & (rng.random(n) < preset.second_return_prob) & np.isfinite(second)
     ok2 &= second <= lidar.max_range
 
-    images, hits = [], []
+    images, hits, owners = [], [], []
     for ret, (t, sid, ok) in enumerate(((first, first_idx, ok1), (second, second_idx, ok2))):
         img = np.zeros((n, 4), dtype=np.float32)
         img[:, 3] = -1.0  # NLZ flag: -1 outside any no-label zone
@@ -418,7 +536,21 @@ def render_lidar(
             img[ok, 3] = np.where(_in_nlz(scene, pts, frame_time), 1.0, -1.0)
         images.append(img.reshape(h, w, 4))
         hits.append(pts)
-    return RenderedLidar((images[0], images[1]), pixel_pose, hits)
+        owners.append(sid[ok])
+    return RenderedLidar((images[0], images[1]), pixel_pose, hits, owners)
+
+
+def _nearest_per_owner(t: np.ndarray, owner: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Entry distance into each owner's union of surfaces.
+
+    ``t`` [R, C] distances to C surfaces whose ``owner`` [C] ascends -> ([R, K], [K]) over
+    the K distinct owners. Collapsing parts first keeps the second return on the next
+    object behind, as with one box per object, rather than on another part of the same.
+    """
+    if t.shape[1] == 0:
+        return t, owner
+    starts = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
+    return np.minimum.reduceat(t, starts, axis=1), owner[starts]
 
 
 def _in_nlz(scene: Scene, pts_frame: np.ndarray, frame_time: float) -> np.ndarray:
@@ -454,8 +586,9 @@ def render_frame(
 ) -> tuple[bytes, dict]:
     """Render and serialize frame ``frame_index`` of a segment.
 
-    Returns ``(serialized Frame, truth)`` where truth holds the exact hit points and the
-    label arrays the frame encodes (used by the round-trip tests).
+    Returns ``(serialized Frame, truth)`` where truth holds the exact hit points, the
+    label arrays the frame encodes and the labelled object each point hit (used by the
+    round-trip tests).
     """
     t = frame_index * FRAME_INTERVAL_S
     pose_xyyaw = ego_pose(scene, np.array([t]))[0]
@@ -475,6 +608,7 @@ def render_frame(
         frame.context.stats.CopyFrom(stats)
     # Truth in the reader's order: by return, then lidar name.
     hits_by_return: list[list[np.ndarray]] = [[], []]
+    owner_by_return: list[list[np.ndarray]] = [[], []]
     for lidar in sorted(lidars, key=lambda spec: spec.name):
         calib = frame.context.laser_calibrations.add()
         calib.name = lidar.name
@@ -494,6 +628,7 @@ def render_frame(
             laser.ri_return1.range_image_pose_compressed = _matrix_float_bytes(rendered.pixel_pose)
         for ret in range(2):
             hits_by_return[ret].append(rendered.hit_points[ret])
+            owner_by_return[ret].append(rendered.hit_owner[ret])
     if scene.nlz is not None:
         zone = frame.no_label_zones.add()
         zone.x.extend(scene.nlz[:, 0].tolist())
@@ -505,6 +640,9 @@ def render_frame(
     dims = scene.dims[labelled] + 2 * LABEL_MARGIN
     boxes = np.concatenate([center[labelled], dims, heading[labelled, None]], axis=1)
     hits = np.concatenate(hits_by_return[0] + hits_by_return[1])
+    hit_owner = np.concatenate(owner_by_return[0] + owner_by_return[1])
+    label_row = np.full(len(scene.kind), -1)
+    label_row[labelled] = np.arange(len(labelled))
     counts = count_points_in_boxes(hits, boxes)
     vel_frame = np.concatenate([scene.velocity[labelled], np.zeros((len(labelled), 1))], axis=1)
     vel_frame = vel_frame @ world_to_frame[:3, :3].T
@@ -529,6 +667,8 @@ def render_frame(
         "boxes": boxes,
         "type": scene.kind[labelled],
         "num_points": counts,
+        # Row of ``boxes`` of the labelled object each hit point is on, -1 for the ground or clutter.
+        "hit_label": np.where(hit_owner >= 0, label_row[np.maximum(hit_owner, 0)], -1),
     }
     return frame.SerializeToString(), truth
 

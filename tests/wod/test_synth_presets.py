@@ -20,16 +20,25 @@ PINNED = {
         top_rows=16, top_cols=256, side_rows=8, side_cols=64, scene_radius=30.0, min_distance=4.0,
         vehicles=(3, 5), pedestrians=(3, 5), cyclists=(1, 2), max_group_size=3, poles=3, signs=1, walls=1,
         moving_fraction=0.5, ego_speed=5.0, range_noise=0.01, second_return_prob=0.3, nlz_size=6.0,
+        shapes="boxes", traffic="random",
     ),
     "demo": dict(
         top_rows=64, top_cols=1024, side_rows=32, side_cols=128, scene_radius=40.0, min_distance=4.0,
         vehicles=(6, 10), pedestrians=(6, 12), cyclists=(2, 4), max_group_size=4, poles=8, signs=2, walls=2,
         moving_fraction=0.5, ego_speed=5.0, range_noise=0.01, second_return_prob=0.2, nlz_size=8.0,
+        shapes="boxes", traffic="random",
     ),
     "full": dict(
         top_rows=64, top_cols=2650, side_rows=200, side_cols=600, scene_radius=75.0, min_distance=4.0,
         vehicles=(30, 45), pedestrians=(15, 30), cyclists=(2, 5), max_group_size=6, poles=25, signs=6, walls=6,
         moving_fraction=0.5, ego_speed=8.0, range_noise=0.01, second_return_prob=0.2, nlz_size=10.0,
+        shapes="boxes", traffic="random",
+    ),
+    "oriented": dict(
+        top_rows=64, top_cols=1024, side_rows=32, side_cols=128, scene_radius=40.0, min_distance=4.0,
+        vehicles=(6, 10), pedestrians=(6, 12), cyclists=(2, 4), max_group_size=4, poles=8, signs=2, walls=2,
+        moving_fraction=0.5, ego_speed=5.0, range_noise=0.01, second_return_prob=0.2, nlz_size=8.0,
+        shapes="parts", traffic="lanes",
     ),
 }
 
@@ -39,6 +48,11 @@ MEASURED = {
     "tiny": {"counts": (4.25, 4.05, 1.55)},
     "demo": {"counts": (8.2, 8.55, 2.75), "median_points": (225.0, 28.5, 87.5), "level2": 0.053},
     "full": {"counts": (38.2, 20.9, 3.8)},
+    # demo's counts up to sampling (lanes draw a moving object's speed before its heading,
+    # so the layouts differ). Fewer points per Vehicle and Cyclist: above the bonnet and
+    # boot and beside the bike is empty now (same layouts drawn as boxes: mean 416 / 165
+    # points per Vehicle / Cyclist, as parts 338 / 129; demo 503 / 156).
+    "oriented": {"counts": (8.2, 9.25, 3.15), "median_points": (179.0, 43.0, 66.0), "level2": 0.045},
 }
 
 
@@ -78,8 +92,17 @@ def test_sensor_resolution():
         assert np.all(gaps > 0) and gaps.max() > 1.5 * gaps.min()  # TOP beams non-uniform
 
 
-def test_demo_rendered_statistics():
-    preset = PRESETS["demo"]
+def test_oriented_is_demo_with_parts_and_lanes():
+    demo, oriented = PRESETS["demo"].to_dict(), PRESETS["oriented"].to_dict()
+    for key in ("name", "description", "shapes", "traffic"):
+        demo.pop(key), oriented.pop(key)
+    assert oriented == demo
+    assert PRESETS["oriented"].shapes == "parts" and PRESETS["oriented"].traffic == "lanes"
+
+
+@pytest.mark.parametrize("preset_name", ["demo", "oriented"])
+def test_rendered_statistics(preset_name):
+    preset = PRESETS[preset_name]
     points = {TYPE_VEHICLE: [], TYPE_PEDESTRIAN: [], TYPE_CYCLIST: []}
     level2 = []
     for seed in range(4):
@@ -93,8 +116,8 @@ def test_demo_rendered_statistics():
         level2 += list(labels["difficulty"] == 2)
         assert 40_000 < len(frame_points(record)) < 70_000
     medians = [np.median(points[t]) for t in (TYPE_VEHICLE, TYPE_PEDESTRIAN, TYPE_CYCLIST)]
-    np.testing.assert_allclose(medians, MEASURED["demo"]["median_points"], rtol=0.1)
-    assert abs(np.mean(level2) - MEASURED["demo"]["level2"]) < 0.03
+    np.testing.assert_allclose(medians, MEASURED[preset_name]["median_points"], rtol=0.1)
+    assert abs(np.mean(level2) - MEASURED[preset_name]["level2"]) < 0.03
 
 
 def test_demo_heading_is_known_only_up_to_pi():
@@ -102,7 +125,8 @@ def test_demo_heading_is_known_only_up_to_pi():
     plain boxes of one intensity), and the generator draws headings pi-symmetrically
     (road axis +/- pi, uniform otherwise). So no detector can tell a heading from its
     reverse: on average half its true positives are flipped (APH weight 0), which caps
-    mAPH at about mAP / 2 on the synthetic presets (as the demo's training runs measured)."""
+    mAPH at about mAP / 2 on the box presets (as the demo's training runs measured);
+    ``oriented`` has objects with a front (see tests/wod/test_synthetic.py)."""
     preset = PRESETS["demo"]
     rng = np.random.default_rng(3)
     name = segment_name(rng)
