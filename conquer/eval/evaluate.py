@@ -11,8 +11,10 @@ Selection, always in this order: score threshold -> per-class NMS -> top-N per f
 A file of ``conquer predict`` records in its metadata what it kept per frame (top N pairs
 and every pair above a score floor, see :mod:`conquer.eval.selection`); a selection that
 would need pairs it left out is refused.
-Each variant folder holds ``metrics.json``, ``pr.parquet`` and ``predictions.parquet``
-(the selected predictions with their outcome: TP, FP or duplicate FP, matched GT id, IoU).
+Each variant folder holds ``metrics.json``, ``pr.parquet``, ``predictions.parquet``
+(the selected predictions with their outcome: TP, FP or duplicate FP, matched GT id, IoU)
+and ``segment_counts.parquet`` (the counts behind every figure, per segment: a bootstrap
+resample's figures are sums of them, see :mod:`conquer.eval.segment_counts`).
 """
 
 from __future__ import annotations
@@ -38,6 +40,8 @@ from conquer.eval.selection import (
     PredictionSource,
     check_servable,
 )
+from conquer.eval.segment_counts import FILE_NAME as SEGMENT_COUNTS_FILE
+from conquer.eval.segment_counts import SegmentCounts, build_segment_counts, segment_groups
 from conquer.eval.wod_metrics import (
     LEVELS,
     SCORE_CUTOFFS,
@@ -260,11 +264,14 @@ def _ap_block(
     cfg: EvalConfig,
     collect: dict | None = None,
     subset_of: tuple[dict, np.ndarray, np.ndarray] | None = None,
+    frame_group: tuple[np.ndarray, int] | None = None,
 ) -> dict:
     """{level: {class: {AP, APH} | None, mAP, mAPH}} for one pair of box sets.
 
     ``subset_of = (collect of the full sets, pred mask, gt mask)`` reuses the full sets'
     IoU pairs for a subset (the range breakdown) instead of recomputing them.
+    ``frame_group = (group of each frame, n_groups)`` keeps the counts per group (segment)
+    in ``collect["match"]``; the metrics are those of their sum.
     """
     out = {f"LEVEL_{L}": {} for L in LEVELS}
     gt_level = effective_level(gt.difficulty, gt.num_points)
@@ -278,10 +285,16 @@ def _ap_block(
             full, pmask, gmask = subset_of
             fp_idx, fg_idx, fmatch, _ = full["match"][code]
             pairs = subset_pairs(fmatch["pairs"], pmask[fp_idx], gmask[fg_idx])
-        counts = class_counts(
+        groups = None
+        if frame_group is not None:
+            fg, n_groups = frame_group
+            groups = (fg[pred.frame[pm]], fg[gt.frame[gm]], n_groups)
+        grouped = class_counts(
             pred.box[pm], pred.score[pm], pred.frame[pm], gt.box[gm], gt.frame[gm], gt_level[gm],
             cfg.iou_thresholds[ci], match_out=match, pairs=pairs, min_iou_of_interest=cfg.duplicate_iou,
+            groups=groups,
         )
+        counts = grouped.total()
         for L in LEVELS:
             block = out[f"LEVEL_{L}"]
             if counts.num_gt[L] == 0:
@@ -292,7 +305,7 @@ def _ap_block(
             if collect is not None:
                 collect.setdefault("pr", []).append((name, L, p, ph, r))
         if collect is not None:
-            collect.setdefault("match", {})[code] = (np.flatnonzero(pm), np.flatnonzero(gm), match, counts)
+            collect.setdefault("match", {})[code] = (np.flatnonzero(pm), np.flatnonzero(gm), match, grouped)
     for L in LEVELS:
         block = out[f"LEVEL_{L}"]
         vals = [v for k, v in block.items() if k in CLASS_NAMES and v is not None]
@@ -372,11 +385,13 @@ def _sparsity(pred: Boxes, outcome: np.ndarray, num_frames: int) -> dict:
     return out
 
 
-def evaluate_variant(pred_all: Boxes, gt: Boxes, frame_ids: list[str], cfg: EvalConfig, meta: dict) -> tuple[dict, pa.Table, pa.Table]:
-    """Metrics dict, P/R table and annotated selected predictions of one selection."""
+def evaluate_variant(pred_all: Boxes, gt: Boxes, frame_ids: list[str], cfg: EvalConfig,
+                     meta: dict) -> tuple[dict, pa.Table, pa.Table, SegmentCounts]:
+    """Metrics dict, P/R table, annotated selected predictions and per-segment counts of one selection."""
     pred = select(pred_all, cfg)
     collect: dict = {}
-    metrics = _ap_block(pred, gt, cfg, collect)
+    frame_segment, segments = segment_groups(frame_ids)
+    metrics = _ap_block(pred, gt, cfg, collect, frame_group=(frame_segment, len(segments)))
     # Range breakdown: GTs and predictions each by their own distance.
     pr_shard, gt_shard = _range_of(pred.box, cfg.range_edges), _range_of(gt.box, cfg.range_edges)
     edges = (0.0, *cfg.range_edges, math.inf)
@@ -389,6 +404,8 @@ def evaluate_variant(pred_all: Boxes, gt: Boxes, frame_ids: list[str], cfg: Eval
         _use_official_ap(pred, gt, metrics)
     outcomes = _outcomes(pred, gt, collect["match"], cfg)
     metrics["sparsity"] = _sparsity(pred, outcomes["outcome"], len(frame_ids))
+    by_segment = build_segment_counts(segments, frame_segment, pred.frame, pred.label, outcomes["outcome"],
+                                      {code: m[3] for code, m in collect["match"].items()}, CLASS_TYPES)
     metrics["meta"] = {
         **meta,
         "variant": cfg.variant_name(),
@@ -426,7 +443,7 @@ def evaluate_variant(pred_all: Boxes, gt: Boxes, frame_ids: list[str], cfg: Eval
             **{k: pa.array(list(v) if k != "iou" else v) for k, v in outcomes.items()},
         }
     )
-    return metrics, pr, selected
+    return metrics, pr, selected, by_segment
 
 
 def prediction_source(path: str | Path) -> PredictionSource | None:
@@ -512,7 +529,7 @@ def run_eval(
     result = EvalResult(dropped_extra=dropped)
     out_dir = Path(out_dir)
     for v in variants:
-        metrics, pr, selected = evaluate_variant(pred, gt, frame_ids, v, base_meta)
+        metrics, pr, selected, by_segment = evaluate_variant(pred, gt, frame_ids, v, base_meta)
         short = frames_maybe_short(pred, selected, frame_index, v, source)
         metrics["meta"]["selection"]["frames_maybe_short_of_top_n"] = short
         if short:
@@ -526,5 +543,6 @@ def run_eval(
         os.replace(tmp, folder / "metrics.json")
         write_parquet_atomic(pr, folder / "pr.parquet")
         write_parquet_atomic(selected, folder / "predictions.parquet")
+        write_parquet_atomic(by_segment.to_table(), folder / SEGMENT_COUNTS_FILE)
         result.variants[v.variant_name()] = metrics
     return result

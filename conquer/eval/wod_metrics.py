@@ -46,13 +46,25 @@ LEVELS = (1, 2)
 
 @dataclass
 class ClassCounts:
-    """Per-cutoff counts of one class summed over frames (arrays of length n_cutoffs)."""
+    """Per-cutoff counts of one class summed over frames (arrays of length n_cutoffs).
+
+    Counted by group (``class_counts(..., groups=...)``, e.g. one group per segment), every
+    array gains a leading group axis: ``tp`` [G, n_cutoffs], ``num_gt[L]`` [G]. Matching
+    is per frame, so the counts of any union of groups are the sums of theirs.
+    """
 
     tp: np.ndarray
     fp: np.ndarray
     fn: dict[int, np.ndarray]  # by evaluated level
     sum_ha: np.ndarray
-    num_gt: dict[int, int]  # GTs counted at each evaluated level
+    num_gt: dict[int, int | np.ndarray]  # GTs counted at each evaluated level
+
+    def total(self) -> "ClassCounts":
+        """The counts summed over groups (itself when not grouped)."""
+        if self.tp.ndim == 1:
+            return self
+        return ClassCounts(tp=self.tp.sum(0), fp=self.fp.sum(0), fn={L: v.sum(0) for L, v in self.fn.items()},
+                           sum_ha=self.sum_ha.sum(0), num_gt={L: int(v.sum()) for L, v in self.num_gt.items()})
 
 
 def effective_level(difficulty: np.ndarray, num_points: np.ndarray) -> np.ndarray:
@@ -103,6 +115,7 @@ def class_counts(
     match_out: dict | None = None,
     pairs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     min_iou_of_interest: float | None = None,
+    groups: tuple[np.ndarray, np.ndarray, int] | None = None,
 ) -> ClassCounts:
     """Per-cutoff TP / FP / FN / heading-accuracy sums of one class over all frames.
 
@@ -117,6 +130,8 @@ def class_counts(
     With ``match_out`` (a dict), the matching at the lowest cutoff is returned in it
     as ``pd_match`` (GT index or -1 per prediction), ``pd_iou`` and ``pd_best_gt`` (the
     best IoU to any GT of the class in the frame, and that GT's index, -1 if none).
+    ``groups = (pd group, gt group, n_groups)`` (integer codes; every frame's boxes in
+    one group) returns the counts per group, see :class:`ClassCounts`.
     """
     pd_box = np.asarray(pd_box, np.float32).astype(np.float64)
     gt_box = np.asarray(gt_box, np.float32).astype(np.float64)
@@ -125,16 +140,20 @@ def class_counts(
     n_pd, n_gt = len(pd_box), len(gt_box)
     # Number of cutoffs each prediction passes: it is active at cutoff j iff j < active_until.
     active_until = np.searchsorted(cutoffs, score, side="right")
+    if groups is None:
+        pd_group, gt_group, n_groups = np.zeros(n_pd, np.int64), np.zeros(n_gt, np.int64), 1
+    else:
+        pd_group, gt_group, n_groups = np.asarray(groups[0], np.int64), np.asarray(groups[1], np.int64), int(groups[2])
 
-    def diff_add(target: np.ndarray, start: np.ndarray, stop: np.ndarray, value) -> None:
-        """target[start:stop] += value for many ranges (difference array, length n_cut + 1)."""
-        np.add.at(target, start, value)
-        np.add.at(target, stop, -np.asarray(value))
+    def diff_add(target: np.ndarray, group: np.ndarray, start: np.ndarray, stop: np.ndarray, value) -> None:
+        """target[group, start:stop] += value for many ranges (difference arrays [G, n_cut + 1])."""
+        np.add.at(target, (group, start), value)
+        np.add.at(target, (group, stop), -np.asarray(value))
 
-    tp_d = np.zeros(n_cut + 1)
-    ghost_d = np.zeros(n_cut + 1)
-    ha_d = np.zeros(n_cut + 1)
-    matched_d = {lvl: np.zeros(n_cut + 1) for lvl in LEVELS}  # matched GTs of each level
+    tp_d = np.zeros((n_groups, n_cut + 1))
+    ghost_d = np.zeros((n_groups, n_cut + 1))
+    ha_d = np.zeros((n_groups, n_cut + 1))
+    matched_d = {lvl: np.zeros((n_groups, n_cut + 1)) for lvl in LEVELS}  # matched GTs of each level
 
     if pairs is None:
         # Candidate pairs in the same frame whose BEV circles touch, then exact IoU.
@@ -203,12 +222,13 @@ def class_counts(
             bp = best_pos[keep]
             lo_k, hi_k = lo[keep], hi[keep]
             real_tp = sha[bp] > 0
-            diff_add(tp_d, lo_k, hi_k, real_tp.astype(np.float64))
-            diff_add(ghost_d, lo_k, hi_k, (~real_tp).astype(np.float64))
-            diff_add(ha_d, lo_k, hi_k, np.where(real_tp, sha[bp], 0.0).astype(np.float64))
+            grp = gt_group[sg[bp]]
+            diff_add(tp_d, grp, lo_k, hi_k, real_tp.astype(np.float64))
+            diff_add(ghost_d, grp, lo_k, hi_k, (~real_tp).astype(np.float64))
+            diff_add(ha_d, grp, lo_k, hi_k, np.where(real_tp, sha[bp], 0.0).astype(np.float64))
             lvl = gt_level[sg[bp]]
             for L in LEVELS:
-                diff_add(matched_d[L], lo_k, hi_k, (lvl <= L).astype(np.float64))
+                diff_add(matched_d[L], grp, lo_k, hi_k, (lvl <= L).astype(np.float64))
             if match_out is not None:
                 at0 = lo_k == 0
                 pd_match_low[sp[bp[at0]]] = sg[bp[at0]]
@@ -221,22 +241,31 @@ def class_counts(
             mp, mg, mw, mha, mc = mp[order], mg[order], mw[order], mha[order], mc[order]
             bounds = np.flatnonzero(np.r_[True, mc[1:] != mc[:-1], True])
             for a, b in zip(bounds[:-1], bounds[1:]):
+                g = int(gt_group[mg[a]])  # a component lies in one frame, hence one group
                 _solve_component(
                     mp[a:b], mg[a:b], mw[a:b], mha[a:b], score, active_until, gt_level,
-                    tp_d, ghost_d, ha_d, matched_d, pd_match_low if match_out is not None else None,
+                    tp_d[g], ghost_d[g], ha_d[g], {L: v[g] for L, v in matched_d.items()},
+                    pd_match_low if match_out is not None else None,
                 )
 
-    active = np.bincount(active_until, minlength=n_cut + 1)[::-1].cumsum()[::-1][1:].astype(np.float64)
-    tp = np.cumsum(tp_d)[:n_cut]
-    ghost = np.cumsum(ghost_d)[:n_cut]
-    sum_ha = np.cumsum(ha_d)[:n_cut]
+    # Predictions active at cutoff j: those passing more than j cutoffs, per group.
+    passing = np.zeros((n_groups, n_cut + 1))
+    np.add.at(passing, (pd_group, active_until), 1.0)
+    active = passing[:, ::-1].cumsum(axis=1)[:, ::-1][:, 1:]
+    tp = np.cumsum(tp_d, axis=1)[:, :n_cut]
+    ghost = np.cumsum(ghost_d, axis=1)[:, :n_cut]
+    sum_ha = np.cumsum(ha_d, axis=1)[:, :n_cut]
     fp = active - tp - ghost
-    num_gt = {L: int((gt_level <= L).sum()) for L in LEVELS}
-    fn = {L: num_gt[L] - np.cumsum(matched_d[L])[:n_cut] for L in LEVELS}
+    num_gt = {L: np.bincount(gt_group[gt_level <= L], minlength=n_groups) for L in LEVELS}
+    fn = {L: num_gt[L][:, None] - np.cumsum(matched_d[L], axis=1)[:, :n_cut] for L in LEVELS}
     if match_out is not None:
         match_out["pd_match"] = pd_match_low
-    return ClassCounts(tp=np.rint(tp), fp=np.rint(fp), fn={L: np.rint(v) for L, v in fn.items()},
-                       sum_ha=sum_ha, num_gt=num_gt)
+    counts = ClassCounts(tp=np.rint(tp), fp=np.rint(fp), fn={L: np.rint(v) for L, v in fn.items()},
+                         sum_ha=sum_ha, num_gt={L: v.astype(np.int64) for L, v in num_gt.items()})
+    if groups is None:
+        return ClassCounts(tp=counts.tp[0], fp=counts.fp[0], fn={L: v[0] for L, v in counts.fn.items()},
+                           sum_ha=counts.sum_ha[0], num_gt={L: int(v[0]) for L, v in counts.num_gt.items()})
+    return counts
 
 
 def subset_pairs(

@@ -2,7 +2,9 @@
 
 A run's label is its config name plus how its config differs from the run it is
 compared with (e.g. ``conquer_tiny [model.contrast.tau=0.5]``), read from the config that
-``conquer eval --checkpoint`` stores in ``metrics.json``'s ``meta``.
+``conquer eval --checkpoint`` stores in ``metrics.json``'s ``meta``. The training seed is
+not part of the label: runs that differ only in ``train.seed`` share it and form a seed
+group (:func:`seed_groups`), which the tables show as mean +- std over the seeds.
 """
 
 from __future__ import annotations
@@ -65,6 +67,11 @@ class EvalRecord:
         return "ConQueR" if self.contrast else "Voxel-DETR"
 
     @property
+    def seed(self) -> int | None:
+        """The training seed from the stored config (None without one)."""
+        return ((self.config or {}).get("train", {}) or {}).get("seed")
+
+    @property
     def run_key(self) -> str:
         """What identifies the evaluated model: checkpoint file, its step and config digest
         (two runs of one config, or best.pt / last.pt of one run, stay apart), else the
@@ -86,9 +93,10 @@ def flatten(d: dict, prefix: str = "") -> dict[str, Any]:
     return out
 
 
-#: Keys that name a run or only affect how long / where it ran, not what it is.
+#: Keys that name a run or only affect how long / where it ran, not what it is; the seed
+#: makes runs of one setting a seed group instead.
 _IGNORED = ("name", "train.workers", "train.log_every", "train.checkpoint_every", "train.keep_every",
-            "train.eval_every_epochs")
+            "train.eval_every_epochs", "train.seed")
 
 
 def config_diff(config: dict, reference: dict) -> dict[str, Any]:
@@ -143,12 +151,13 @@ def label_runs(records: list[EvalRecord]) -> None:
         for r in runs:
             r.diff = config_diff(r.config, ref.config) if r.config is not None else {}
             r.label = name + (" [" + ", ".join(f"{k}={_fmt(v)}" for k, v in r.diff.items()) + "]" if r.diff else "")
-    # Same label, different models (e.g. two runs of one config): add the run folder.
-    labels: dict[str, set[str]] = {}
+    # Same label and seed, different models (two runs of one config and seed, or best.pt
+    # and last.pt of one run): add the run folder. Other seeds of a label are its seed group.
+    labels: dict[tuple[str, int | None], set[str]] = {}
     for r in by_run.values():
-        labels.setdefault(r.label, set()).add(r.run_key)
+        labels.setdefault((r.label, r.seed), set()).add(r.run_key)
     for r in by_run.values():
-        if len(labels[r.label]) > 1 and r.meta.get("checkpoint"):
+        if len(labels[(r.label, r.seed)]) > 1 and r.meta.get("checkpoint"):
             ckpt = Path(r.meta["checkpoint"])
             r.label += f" ({ckpt.parent.parent.name}/{ckpt.name})"
     for r in records:
@@ -160,3 +169,13 @@ def _fmt(v: Any) -> str:
     if isinstance(v, tuple):
         return "[" + ",".join(map(str, v)) + "]"
     return str(v)
+
+
+def seed_groups(records: list[EvalRecord]) -> list[list[EvalRecord]]:
+    """Records of one label and selection (variant), one per seed, in seed order; a group
+    keeps the first record of each seed (a seed evaluated twice is one run)."""
+    groups: dict[tuple, dict] = {}
+    for r in records:
+        seeds = groups.setdefault((r.label, r.variant_label, r.contrast), {})
+        seeds.setdefault(r.seed, r)
+    return [[g[k] for k in sorted(g, key=lambda x: (x is None, x or 0))] for g in groups.values()]

@@ -2,7 +2,7 @@
 
 Outputs (all written atomically)::
 
-    tables.md                 the tables below, the plots and the picture linked in
+    tables.md                 the claims (bootstrap intervals), the tables below, the plots and the picture
     tables.csv                the same tables, one CSV block each
     pr_curves.png             per-class precision-recall at LEVEL_2
     predictions_per_scene.png histogram per run and selection
@@ -16,7 +16,9 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from conquer.eval.bootstrap import DEFAULT_RESAMPLES, DEFAULT_SEED
 from conquer.report import plots
+from conquer.report.claims import claims_table
 from conquer.report.collect import EvalRecord, collect
 from conquer.report.tables import Table, all_tables, to_csv, to_markdown
 
@@ -50,12 +52,17 @@ def _picture_records(records: list[EvalRecord]) -> list[EvalRecord]:
 
 
 def make_report(inputs: list[Path], out: Path, paper: bool = True, picture: bool = True,
-                title: str = "ConQueR / Voxel-DETR report") -> ReportResult:
-    """Collect eval records under ``inputs`` and write the report to ``out``."""
+                title: str = "ConQueR / Voxel-DETR report", resamples: int = DEFAULT_RESAMPLES,
+                bootstrap_seed: int = DEFAULT_SEED) -> ReportResult:
+    """Collect eval records under ``inputs`` and write the report to ``out`` (the claims
+    table first when both sides of a claim were evaluated)."""
     records = collect(inputs)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tables = all_tables(records, paper)
+    claims = claims_table(records, resamples, bootstrap_seed)
+    if claims is not None:
+        tables.insert(0, claims)
     files = [plots.pr_curves(records, out / "pr_curves.png"),
              plots.predictions_per_scene(records, out / "predictions_per_scene.png")]
     nms = plots.nms_bars(records, out / "nms_effects.png")

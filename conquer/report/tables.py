@@ -1,7 +1,8 @@
 """The paper's comparison tables from eval records: main, NMS effects, sparsity, ablations.
 
-Values are in percent (AP x 100) with one decimal, as the paper prints them. Every
-table is also a CSV block (``tables.csv``: a ``table`` column names it).
+Values are in percent (AP x 100) with one decimal, as the paper prints them; a row of
+runs that differ only in the seed shows mean±std over them. Every table is also a CSV
+block (``tables.csv``: a ``table`` column names it).
 """
 
 from __future__ import annotations
@@ -10,8 +11,10 @@ import csv
 import io
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from conquer.classes import CLASS_NAMES
-from conquer.report.collect import EvalRecord, flatten
+from conquer.report.collect import EvalRecord, flatten, seed_groups
 from conquer.report.paper import paper_row
 
 #: The paper's ablation tables: the config keys each one varies.
@@ -57,23 +60,56 @@ def ap_aph(block: dict | None) -> str:
     return "-" if not block else f"{pct(block['AP'])}/{pct(block['APH'])}"
 
 
+def stat(values: list[float | None], scale: float = 100.0, signed: bool = False) -> str:
+    """One value as the paper prints it (x ``scale``, one decimal), or ``mean±std`` over seeds
+    (sample std); ``-`` if any seed lacks the value."""
+    if not values or any(v is None for v in values):
+        return "-"
+    a = np.asarray(values, np.float64) * scale
+    mean = f"{a.mean():+.1f}" if signed else f"{a.mean():.1f}"
+    return mean if len(a) == 1 else f"{mean}±{a.std(ddof=1):.1f}"
+
+
+def _block(r: EvalRecord, level: str, cls: str, key: str) -> float | None:
+    return (r.metrics[level].get(cls) or {}).get(key)
+
+
+def _ap_aph(group: list[EvalRecord], level: str, cls: str) -> str:
+    if any(not r.metrics[level].get(cls) for r in group):
+        return "-"
+    return f"{stat([_block(r, level, cls, 'AP') for r in group])}/{stat([_block(r, level, cls, 'APH') for r in group])}"
+
+
+def seeds_cell(group: list[EvalRecord]) -> str:
+    """``n`` and the seeds, e.g. ``3 (0,1,2)``; ``1`` for a single run."""
+    if len(group) == 1:
+        return "1"
+    return f"{len(group)} ({','.join('?' if r.seed is None else str(r.seed) for r in group)})"
+
+
 def _ordered(records: list[EvalRecord]) -> list[EvalRecord]:
     return sorted(records, key=lambda r: (r.contrast, r.label, r.selection_label, r.nms))
 
 
+def _ordered_groups(records: list[EvalRecord]) -> list[list[EvalRecord]]:
+    return sorted(seed_groups(records), key=lambda g: (g[0].contrast, g[0].label, g[0].selection_label, g[0].nms))
+
+
 def main_table(records: list[EvalRecord], paper: bool) -> Table:
-    header = ["model", "run", "selection"]
+    header = ["model", "run", "selection", "seeds"]
     header += [f"{c} L1" for c in CLASS_NAMES] + [f"{c} L2" for c in CLASS_NAMES]
     header += ["mAP/mAPH L1", "mAP/mAPH L2"]
     if paper:
         header.append("paper, WOD val (mAP/mAPH L2)")
     t = Table("Main comparison (AP/APH, %)", header,
-              note="WOD metric, LEVEL_1 / LEVEL_2; rows name a run by its config and how it differs from its family's default.")
-    for r in _ordered(records):
-        m = r.metrics
-        row = [r.model_label, r.label, r.variant_label]
-        row += [ap_aph(m["LEVEL_1"].get(c)) for c in CLASS_NAMES] + [ap_aph(m["LEVEL_2"].get(c)) for c in CLASS_NAMES]
-        row += [f"{pct(m[lv]['mAP'])}/{pct(m[lv]['mAPH'])}" for lv in ("LEVEL_1", "LEVEL_2")]
+              note="WOD metric, LEVEL_1 / LEVEL_2; rows name a run by its config and how it differs from its family's "
+                   "default. Runs differing only in the seed are one row: mean±std over the seeds (n in `seeds`).")
+    for g in _ordered_groups(records):
+        r = g[0]
+        row = [r.model_label, r.label, r.variant_label, seeds_cell(g)]
+        row += [_ap_aph(g, "LEVEL_1", c) for c in CLASS_NAMES] + [_ap_aph(g, "LEVEL_2", c) for c in CLASS_NAMES]
+        row += [f"{stat([x.metrics[lv]['mAP'] for x in g])}/{stat([x.metrics[lv]['mAPH'] for x in g])}"
+                for lv in ("LEVEL_1", "LEVEL_2")]
         if paper:
             p = paper_row(r.model_label, r.config, r.nms, r.selection_label)
             row.append("-" if p is None else f"{p['mAP']:.1f}/{p['mAPH']:.1f}")
@@ -90,37 +126,46 @@ def nms_pairs(records: list[EvalRecord]) -> list[tuple[EvalRecord, EvalRecord]]:
 
 
 def nms_table(records: list[EvalRecord]) -> Table | None:
-    """Per class APH/L2 without and with NMS, for every run + selection evaluated both ways."""
-    header = ["model", "run", "selection", "NMS classes"]
+    """Per class APH/L2 without and with NMS, for every run + selection evaluated both ways
+    (a seed group: mean±std of each side and of the per-seed deltas)."""
+    header = ["model", "run", "selection", "NMS classes", "seeds"]
     for c in CLASS_NAMES:
         header += [f"{c} w/o", f"{c} with", f"{c} delta"]
     header += ["mAPH w/o", "mAPH with", "mAPH delta"]
     t = Table("NMS effects (APH/L2, %)", header,
               note="Per-class NMS (score 0.1, IoU 0.7, paper appendix) on the classes named; delta = with - without.")
-    for off, on in nms_pairs(records):
-        row = [on.model_label, on.label, on.selection_label, ",".join(on.nms)]
+    twin = {on.path: off for off, on in nms_pairs(records)}
+    for g in _ordered_groups([r for r in records if r.path in twin]):
+        on = g[0]
+        offs = [twin[r.path] for r in g]
+        row = [on.model_label, on.label, on.selection_label, ",".join(on.nms), seeds_cell(g)]
+
+        def triple(get) -> list[str]:
+            a, b = [get(x) for x in offs], [get(x) for x in g]
+            d = None if any(v is None for v in a + b) else [y - x for x, y in zip(a, b)]
+            return [stat(a), stat(b), "-" if d is None else stat(d, signed=True)]
+
         for c in CLASS_NAMES:
-            a, b = off.metrics["LEVEL_2"].get(c), on.metrics["LEVEL_2"].get(c)
-            a_v, b_v = (a or {}).get("APH"), (b or {}).get("APH")
-            row += [pct(a_v), pct(b_v), "-" if a_v is None or b_v is None else f"{100 * (b_v - a_v):+.1f}"]
-        a_v, b_v = off.metrics["LEVEL_2"]["mAPH"], on.metrics["LEVEL_2"]["mAPH"]
-        row += [pct(a_v), pct(b_v), "-" if a_v is None or b_v is None else f"{100 * (b_v - a_v):+.1f}"]
+            row += triple(lambda r, c=c: _block(r, "LEVEL_2", c, "APH"))
+        row += triple(lambda r: r.metrics["LEVEL_2"]["mAPH"])
         t.rows.append(row)
     return t if t.rows else None
 
 
 def sparsity_table(records: list[EvalRecord]) -> Table:
-    header = ["model", "run", "selection", "preds/scene", "FP/scene", "duplicate FP/scene"]
+    header = ["model", "run", "selection", "seeds", "preds/scene", "FP/scene", "duplicate FP/scene"]
     header += [f"{c} APH/L2" for c in CLASS_NAMES] + ["mAPH/L2"]
     t = Table("Sparsity (predictions per scene, false positives)", header,
               note="Paper: Voxel-DETR keeps the top 300 per scene; ConQueR at score >= 0.1 keeps 131 on WOD val "
                    "(CenterPoint with NMS: 192). A duplicate FP overlaps (IoU >= 0.5) a GT another prediction matched.")
-    for r in _ordered(records):
-        s = r.metrics["sparsity"]
-        row = [r.model_label, r.label, r.variant_label, f"{s['predictions_per_scene_mean']:.1f}",
-               f"{s['false_positives_per_scene']:.1f}", f"{s['duplicate_false_positives_per_scene']:.1f}"]
-        row += [pct((r.metrics["LEVEL_2"].get(c) or {}).get("APH")) for c in CLASS_NAMES]
-        row.append(pct(r.metrics["LEVEL_2"]["mAPH"]))
+    for g in _ordered_groups(records):
+        r = g[0]
+        sp = [x.metrics["sparsity"] for x in g]
+        row = [r.model_label, r.label, r.variant_label, seeds_cell(g)]
+        row += [stat([s[k] for s in sp], scale=1.0) for k in
+                ("predictions_per_scene_mean", "false_positives_per_scene", "duplicate_false_positives_per_scene")]
+        row += [stat([_block(x, "LEVEL_2", c, "APH") for x in g]) for c in CLASS_NAMES]
+        row.append(stat([x.metrics["LEVEL_2"]["mAPH"] for x in g]))
         t.rows.append(row)
     return t
 

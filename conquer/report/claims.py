@@ -1,0 +1,92 @@
+"""The paper's claims, measured: each a paired segment-bootstrap interval and a verdict.
+
+A claim compares two seed groups evaluated on the same segments (two models, or one model
+with and without NMS); the statistic is ``figure(B) - figure(A)`` of the seed-averaged
+figures, its 95 % interval from resampling segments (:mod:`conquer.eval.bootstrap`). The
+verdict says what the interval says: ``holds`` (it excludes 0 on the claimed side),
+``does not hold`` (it excludes 0 on the other side) or ``undecided`` (it contains 0).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from conquer.errors import ConquerError, DataError
+from conquer.eval.bootstrap import DEFAULT_RESAMPLES, DEFAULT_SEED, paired_bootstrap
+from conquer.eval.segment_counts import FILE_NAME, figures, read_segment_counts
+from conquer.report.collect import EvalRecord, seed_groups
+from conquer.report.tables import Table, seeds_cell
+
+
+@dataclass(frozen=True)
+class Claim:
+    """``figure(B) - figure(A)`` is claimed > 0 (``larger``) or < 0."""
+
+    text: str
+    paper: str
+    figure: str  # a key of conquer.eval.segment_counts.FIGURES
+    larger: bool
+    a: tuple[str, str]  # (model label, variant label)
+    b: tuple[str, str]
+    percent: bool = True  # AP-like figures print x 100
+
+
+#: The selections: mAPH compared at top-300 without NMS for both (the same selection for
+#: both models); duplicates and sparsity at score >= 0.1 (the paper's ConQueR setting);
+#: NMS as the paper's best model applies it (ped, cyc at score >= 0.1).
+CLAIMS: tuple[Claim, ...] = (
+    Claim("ConQueR >= Voxel-DETR in mAPH/L2", "+1.6 (67.7 vs 66.1)", "mAPH/L2", True,
+          ("Voxel-DETR", "top-300"), ("ConQueR", "top-300")),
+    Claim("ConQueR has fewer duplicate FP/scene", "fewer (Fig. 1; ~60 % fewer FPs)", "duplicate FP/scene", False,
+          ("Voxel-DETR", "score >= 0.1"), ("ConQueR", "score >= 0.1"), percent=False),
+    Claim("ConQueR keeps fewer predictions/scene at score >= 0.1", "131 (vs top-300)", "predictions/scene", False,
+          ("Voxel-DETR", "score >= 0.1"), ("ConQueR", "score >= 0.1"), percent=False),
+    Claim("NMS on ped,cyc raises ConQueR's mAPH/L2", "+1.0 (wide: 70.6 -> 71.6)", "mAPH/L2", True,
+          ("ConQueR", "score >= 0.1"), ("ConQueR", "score >= 0.1 + NMS ped,cyc")),
+)
+
+
+def _group(records: list[EvalRecord], model: str, variant: str) -> list[EvalRecord] | None:
+    """The family-default seed group of ``model`` at ``variant`` (the one with the most seeds)."""
+    pool = [r for r in records if r.model_label == model and r.variant_label == variant and not r.diff]
+    groups = seed_groups(pool)
+    return max(groups, key=len) if groups else None
+
+
+def _fmt(v: float, percent: bool, signed: bool = True) -> str:
+    v = 100 * v if percent else v
+    return f"{v:+.1f}" if signed else f"{v:.1f}"
+
+
+def claims_table(records: list[EvalRecord], resamples: int = DEFAULT_RESAMPLES,
+                 seed: int = DEFAULT_SEED) -> Table | None:
+    """One row per claim whose two sides were evaluated (with per-segment counts); None if none."""
+    t = Table("Claims (paired segment bootstrap, 95 % interval)",
+              ["claim", "paper", "A", "B", "seeds", "ours: B - A", "95 % interval", "verdict", "segments"],
+              note=f"Each row: figure(B) - figure(A), figures averaged over seeds; interval from {resamples} "
+                   f"resamples of the evaluated segments (bootstrap seed {seed}), both sides on the same resample. "
+                   "holds / does not hold: the interval excludes 0 on the claimed / other side; undecided: it "
+                   "contains 0. mAPH in points (x100).")
+    for c in CLAIMS:
+        ga, gb = _group(records, *c.a), _group(records, *c.b)
+        if ga is None or gb is None or not all((r.path / FILE_NAME).is_file() for r in ga + gb):
+            continue
+        try:
+            iv = paired_bootstrap([read_segment_counts(r.path) for r in ga], [read_segment_counts(r.path) for r in gb],
+                                  stats=(c.figure,), resamples=resamples, seed=seed)[c.figure]
+        except (ConquerError, DataError) as exc:
+            t.rows.append([c.text, c.paper, c.a[0], c.b[0], "-", "-", "-", f"not computed: {exc}", "-"])
+            continue
+        t.rows.append([
+            c.text, c.paper, _side(ga, c.a, c), _side(gb, c.b, c),
+            f"{seeds_cell(ga)} / {seeds_cell(gb)}", _fmt(iv.estimate, c.percent),
+            f"[{_fmt(iv.low, c.percent)}, {_fmt(iv.high, c.percent)}]", iv.verdict(c.larger),
+            str(len(read_segment_counts(ga[0].path).segments)),
+        ])
+    return t if t.rows else None
+
+
+def _side(group: list[EvalRecord], side: tuple[str, str], claim: Claim) -> str:
+    """``model (run), selection: value`` with the seed-mean figure."""
+    value = sum(figures(read_segment_counts(r.path))[claim.figure] for r in group) / len(group)
+    return f"{side[0]} ({group[0].label}), {side[1]}: {_fmt(value, claim.percent, signed=False)}"
