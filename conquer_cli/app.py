@@ -5,14 +5,21 @@ from __future__ import annotations
 import sys
 import traceback
 
-import typer
+# Before anything can import torch: libgomp reads OMP_WAIT_POLICY once, when torch loads it
+# (a value already in the environment is kept; see conquer.train.threads).
+from conquer.train.threads import set_wait_policy_env
 
-from conquer.errors import ConquerError
-from conquer_cli import eval as eval_cmd
-from conquer_cli import export as export_cmd
-from conquer_cli import pipeline_cmd, predict, prepare, report, synth
-from conquer_cli import train as train_cmd
-from conquer_cli.console import err_console, options
+set_wait_policy_env()
+
+import typer  # noqa: E402
+from rich.markup import escape  # noqa: E402
+
+from conquer.errors import ConquerError  # noqa: E402
+from conquer_cli import eval as eval_cmd  # noqa: E402
+from conquer_cli import export as export_cmd  # noqa: E402
+from conquer_cli import pipeline_cmd, predict, prepare, report, synth  # noqa: E402
+from conquer_cli import train as train_cmd  # noqa: E402
+from conquer_cli.console import err_console, options  # noqa: E402
 
 app = typer.Typer(
     name="conquer",
@@ -64,7 +71,8 @@ app.command(
 
 
 def _fail(message: str, code: int) -> None:
-    err_console.print(f"[bold red]error:[/] {message}", soft_wrap=True, markup=True, highlight=False)
+    # The message is text, not markup: "[seed=0]" or "[...]" in it must print as written.
+    err_console.print(f"[bold red]error:[/] {escape(message)}", soft_wrap=True, markup=True, highlight=False)
     sys.exit(code)
 
 

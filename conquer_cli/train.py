@@ -13,7 +13,7 @@ from conquer_cli.console import err_console, info, options
 
 HELP = """Train a detector on a prepared cache split.
 
-Writes runs/NAME/: config.toml (the resolved config), checkpoints/ (last.pt, step_<N>.pt, best.pt by val mAPH/L2 when --val is given), metrics.jsonl (loss parts, lr, frames/s, val metrics), eval/ (the last validation). --resume continues an interrupted run exactly (model, optimiser, schedule, RNG, data order). Multi-GPU: the same command under torchrun.
+Writes runs/NAME/: config.toml (the resolved config), checkpoints/ (last.pt, step_<N>.pt, best.pt by val mAPH/L2 when --val is given), metrics.jsonl (loss parts, lr, frames/s, val metrics, the thread policy, a --time-budget plan), eval/ (the last validation). --resume continues an interrupted run exactly (model, optimiser, schedule, RNG, data order). Multi-GPU: the same command under torchrun.
 
 Examples:
 
@@ -24,6 +24,10 @@ conquer train --config configs/conquer_tiny.toml --cache data/demo/cache/train -
 conquer train --name tiny --resume
 
 conquer train --config configs/voxel_detr_tiny.toml --cache data/demo/cache/train --name smoke --max-steps 20
+
+conquer train --config configs/voxel_detr_tiny.toml --cache data/demo/cache/train --name ten --max-steps 540 --time-budget 10
+
+--time-budget sizes the run to the machine: it times the first steps, then plans as many steps as fit (at most --max-steps / the epochs), with the whole OneCycle schedule and the GT-Aug fade in them; the plan goes to metrics.jsonl and the checkpoints, and --resume follows it. --time-limit is a hard stop (the schedule is not shortened).
 
 torchrun --nproc-per-node 8 -m conquer_cli train --config configs/voxel_detr_wod.toml --cache cache/train --val cache/val --name paper
 """
@@ -42,7 +46,14 @@ def train_command(
     workers: int = typer.Option(None, "--workers", min=0, help="Override train.workers (loader processes)."),
     seed: int = typer.Option(None, "--seed", help="Override train.seed."),
     device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
-    time_limit: float = typer.Option(None, "--time-limit", min=0.0, help="Stop cleanly after this many minutes (resumable)."),
+    time_limit: float = typer.Option(
+        None, "--time-limit", min=0.0,
+        help="Stop cleanly after this many minutes (resumable; a hard stop, the schedule is not shortened)."),
+    time_budget: float = typer.Option(
+        None, "--time-budget", min=0.0,
+        help="Plan the step count to this many minutes of training: the first steps are timed, then the schedule "
+             "is fitted to the rest (at most --max-steps / the epochs). Validation time is not counted."),
+    threads: str = typer.Option("auto", "--threads", help="torch threads: N, or auto (start with the cores this process may use, keep whichever of all / half / one cores' worth of threads trains fastest, re-tried every few dozen steps; OMP_NUM_THREADS, when set, fixes the count). A fixed N makes runs and resumes bitwise reproducible."),
     tensorboard: bool = typer.Option(False, "--tensorboard", help="Also write TensorBoard events to RUNS/NAME/tensorboard/."),
     set_: list[str] = typer.Option([], "--set", help="Override any config value, e.g. --set model.contrast.tau=0.5 (repeatable)."),
 ) -> None:
@@ -67,10 +78,16 @@ def train_command(
         overrides = {k: v for k, v in {"epochs": epochs, "batch_size": batch_size, "workers": workers,
                                         "seed": seed}.items() if v is not None}
         cfg = replace_train(cfg, **overrides)
+    if time_budget is not None and time_budget <= 0:
+        raise typer.BadParameter("must be more than 0 minutes", param_hint="--time-budget")
     if device not in ("auto", "cpu", "cuda"):
         raise typer.BadParameter(f"must be auto, cpu or cuda, got {device!r}", param_hint="--device")
+    if threads != "auto" and not (threads.isdigit() and int(threads) >= 1):
+        raise typer.BadParameter(f"must be a positive integer or auto, got {threads!r}", param_hint="--threads")
     opts = TrainOptions(cache=cache, val=val, run_dir=run_dir, max_steps=max_steps, resume=resume, device=device,
-                        time_limit_s=None if time_limit is None else time_limit * 60, tensorboard=tensorboard)
+                        time_limit_s=None if time_limit is None else time_limit * 60, tensorboard=tensorboard,
+                        time_budget_s=None if time_budget is None else time_budget * 60,
+                        threads=None if threads == "auto" else int(threads), tune_threads=threads == "auto")
     rank = int(os.environ.get("RANK", "0"))
     show = rank == 0 and not options.quiet and err_console.is_terminal
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -84,7 +101,7 @@ def train_command(
         if task is None:
             bar.start()
             task = bar.add_task("train", total=s.total_steps, completed=s.step - 1, status="")
-        bar.update(task, completed=s.step,
+        bar.update(task, total=s.total_steps, completed=s.step,  # a time budget's plan changes the total
                    status=f"epoch {s.epoch}  loss {s.loss:.3f}  lr {s.lr:.2e}  {s.frames_per_s:.1f} frames/s")
 
     def on_event(msg: str) -> None:
@@ -93,7 +110,13 @@ def train_command(
 
     trainer = Trainer(cfg, opts, on_step=on_step, on_event=on_event)
     if rank == 0:
-        info(f"training {cfg.name}: {trainer.total_steps} steps ({trainer.spe} per epoch, batch {cfg.train.batch_size}"
+        if time_budget is None:
+            steps = f"{trainer.total_steps} steps"
+        elif resume:  # the run's recorded plan (if fixed) is read with the checkpoint
+            steps = f"up to {trainer.step_cap} steps, as the run's time-budget plan says"
+        else:
+            steps = f"up to {trainer.step_cap} steps, planned to a {time_budget:.1f}-minute budget after timing the first ones"
+        info(f"training {cfg.name}: {steps} ({trainer.spe} per epoch, batch {cfg.train.batch_size}"
              f" x {trainer.world_size} process(es)) on {trainer.device} -> {run_dir}")
     try:
         result = trainer.run()

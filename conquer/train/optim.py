@@ -4,6 +4,10 @@ The released code cycles Adam's beta1 between 0.95 and 0.85 against the learning
 asks for a 0.1x learning rate on the BoxAttention box projections, which its single-max_lr
 ``OneCycleLR`` then overrides (see ``OptimConfig.offset_lr_mult``); torch's ``OneCycleLR``
 here gets one max lr per group, so a multiplier other than 1 takes effect.
+
+Each group keeps its peak in ``peak_lr``: ``OneCycleLR`` overwrites ``lr`` with its
+starting value, so a schedule rebuilt later (a time budget re-planning the step count)
+must not read ``lr`` as the peak.
 """
 
 from __future__ import annotations
@@ -22,10 +26,20 @@ def parameter_groups(model: nn.Module, cfg: OptimConfig) -> list[dict]:
         if not p.requires_grad:
             continue
         (offsets if BoxAttention.offset_lr_key in name else rest).append(p)
-    groups = [{"params": rest, "lr": cfg.lr, "name": "default"}]
+    groups = [{"params": rest, "lr": cfg.lr, "peak_lr": cfg.lr, "name": "default"}]
     if offsets:
-        groups.append({"params": offsets, "lr": cfg.lr * cfg.offset_lr_mult, "name": "box_attention_offsets"})
+        lr = cfg.lr * cfg.offset_lr_mult
+        groups.append({"params": offsets, "lr": lr, "peak_lr": lr, "name": "box_attention_offsets"})
     return groups
+
+
+def peak_lr(group: dict) -> float:
+    """A group's peak learning rate: ``peak_lr``, else (optimiser state saved before that
+    key existed) OneCycle's own ``max_lr``, else ``lr`` (a group no schedule touched yet)."""
+    for key in ("peak_lr", "max_lr", "lr"):
+        if key in group:
+            return float(group[key])
+    raise KeyError("parameter group without a learning rate")
 
 
 def build_optimizer(model: nn.Module, cfg: OptimConfig) -> torch.optim.AdamW:
@@ -35,11 +49,11 @@ def build_optimizer(model: nn.Module, cfg: OptimConfig) -> torch.optim.AdamW:
 
 
 def build_scheduler(optimizer: torch.optim.Optimizer, cfg: OptimConfig, total_steps: int) -> torch.optim.lr_scheduler.OneCycleLR:
-    """OneCycle over ``total_steps`` optimiser steps; each group peaks at its own lr."""
+    """OneCycle over ``total_steps`` optimiser steps; each group peaks at its :func:`peak_lr`."""
     lo, hi = cfg.momentum_range
     return torch.optim.lr_scheduler.OneCycleLR(
         optimizer,
-        max_lr=[g["lr"] for g in optimizer.param_groups],
+        max_lr=[peak_lr(g) for g in optimizer.param_groups],
         total_steps=max(int(total_steps), 2),
         pct_start=cfg.pct_start,
         div_factor=cfg.div_factor,
@@ -49,3 +63,13 @@ def build_scheduler(optimizer: torch.optim.Optimizer, cfg: OptimConfig, total_st
         max_momentum=hi,
         anneal_strategy="cos",
     )
+
+
+def rebuild_scheduler(optimizer: torch.optim.Optimizer, cfg: OptimConfig, total_steps: int,
+                      done_steps: int) -> torch.optim.lr_scheduler.OneCycleLR:
+    """OneCycle over a new ``total_steps``, advanced past the ``done_steps`` already taken:
+    the next optimiser step gets the lr (and beta1) the new schedule gives step ``done_steps``."""
+    scheduler = build_scheduler(optimizer, cfg, total_steps)
+    for _ in range(done_steps):
+        scheduler.step()
+    return scheduler

@@ -5,13 +5,25 @@
     config.toml          the resolved config (every value, defaults included)
     checkpoints/         last.pt (every ``checkpoint_every`` steps and at the end),
                          step_<N>.pt (every ``keep_every``), best.pt (best val mAPH/L2)
-    metrics.jsonl        one JSON object per logged step (loss parts, lr, frames/s) and
-                         per validation (``"val"``: L1/L2 mAP/mAPH)
+    metrics.jsonl        one JSON object per logged step (loss parts, the lr that step used,
+                         frames/s), per validation (``"val"``: L1/L2 mAP/mAPH), per start
+                         (``"threads"``: the thread policy) and per time-budget plan (``"plan"``)
     eval/                the last validation's ``conquer eval`` output
     tensorboard/         with ``--tensorboard``: the same scalars as TensorBoard events
 
 Resume restores model, optimiser, scheduler, AMP scaler, RNG states and the position in
 the data order (epoch, batch), so an interrupted run continues exactly where it stopped.
+
+Time budget (``time_budget_s``): the step count is a plan, not a guess. The run starts on
+the step cap's schedule (``max_steps`` or ``epochs``), times :data:`PLAN_TIMED_STEPS` steps
+after :data:`PLAN_WARMUP_STEPS` warm-up steps (wall time per step, data loading and
+checkpoints included, validation excluded), then fixes ``total_steps`` to what fits the
+rest of the budget (at most the cap), rebuilds the OneCycle schedule for it and moves the
+GT-Aug fade with it. The plan is kept in the checkpoint, so a resumed run follows it
+instead of timing again; ``time_limit_s`` stays a hard stop.
+
+Threads: :mod:`conquer.train.threads` picks the torch thread counts at the start (and
+caps loader workers at one thread); the choice goes to ``metrics.jsonl`` and ``on_event``.
 
 Distributed: started by ``torchrun`` (``WORLD_SIZE`` > 1), each rank trains on its shard
 of every global batch under ``DistributedDataParallel``; the GT count that normalises the
@@ -44,8 +56,23 @@ from conquer.errors import ConquerError
 from conquer.losses.contrast import build_criterion
 from conquer.models.voxel_detr import VoxelDETR
 from conquer.train.checkpoint import load_checkpoint, save_checkpoint
-from conquer.train.optim import build_optimizer, build_scheduler
+from conquer.train.optim import build_optimizer, build_scheduler, rebuild_scheduler
 from conquer.train.sampler import EpochBatchSampler, steps_per_epoch
+from conquer.train.threads import (
+    ThreadPolicy,
+    ThreadTuner,
+    apply_thread_policy,
+    choose_thread_policy,
+    explicit_threads,
+    tuner_candidates,
+    worker_init,
+)
+
+#: Steps a time budget skips before timing (the first ones pay for allocations, loader
+#: start-up and one-off kernel choices).
+PLAN_WARMUP_STEPS = 2
+#: Steps a time budget times, after the warm-up, to plan the rest of the run.
+PLAN_TIMED_STEPS = 6
 
 
 class TrainingError(ConquerError):
@@ -64,6 +91,16 @@ class TrainOptions:
     device: str = "auto"
     #: Stop cleanly (checkpoint written) after this many seconds of training.
     time_limit_s: float | None = None
+    #: Size the run to this many seconds of training (validation excluded): the step count
+    #: is planned from the timed first steps (see the module docstring), at most the cap.
+    time_budget_s: float | None = None
+    #: Warm-up and timed steps of the budget's timing.
+    plan_warmup_steps: int = PLAN_WARMUP_STEPS
+    plan_timed_steps: int = PLAN_TIMED_STEPS
+    #: torch intra-op threads (None: :func:`choose_thread_policy`'s choice, or OMP_NUM_THREADS when set).
+    threads: int | None = None
+    #: Tune the count while training (:class:`ThreadTuner`; ``--threads auto``); not with ``threads``.
+    tune_threads: bool = False
     #: Also write TensorBoard event files to ``run_dir/tensorboard/`` (needs the tensorboard package).
     tensorboard: bool = False
 
@@ -89,6 +126,14 @@ class TrainResult:
     best_checkpoint: Path | None
     val_history: list[dict] = field(default_factory=list)
     stopped_early: str | None = None
+    #: The time budget's plan (None without a budget, or when the run stopped before it was fixed).
+    plan: dict | None = None
+    #: With a budget: whether the run reached the planned step count (None without one).
+    plan_met: bool | None = None
+    #: Training seconds so far, resumed parts included, validation excluded.
+    train_time_s: float = 0.0
+    #: The thread policy this process trained with (:meth:`ThreadPolicy.to_dict`).
+    threads: dict | None = None
 
 
 # -- distributed helpers --------------------------------------------------------------------
@@ -196,10 +241,27 @@ class Trainer:
         if self.spe == 0:
             raise ConquerError(f"{opts.cache}: {len(self.dataset)} frames is fewer than one batch of "
                                f"{t.batch_size * self.world_size}")
-        self.total_steps = opts.max_steps if opts.max_steps else t.epochs * self.spe
-        self.planned_epochs = math.ceil(self.total_steps / self.spe)
-        self.dataset.total_epochs = self.planned_epochs  # GT-Aug fade: the last epoch(s) of this run
-        self.dataset.steps_per_epoch = self.spe
+        #: The steps --max-steps / epochs allow; a time budget plans at most this many.
+        self.step_cap = opts.max_steps if opts.max_steps else t.epochs * self.spe
+        self.total_steps = self.step_cap
+        self.budget_s = opts.time_budget_s
+        if opts.time_budget_s is not None and (opts.time_budget_s <= 0 or opts.plan_timed_steps < 1
+                                               or opts.plan_warmup_steps < 0):
+            raise ConquerError("a time budget needs a positive budget, at least one timed step and no negative warm-up")
+        #: The budget's plan once fixed (see the module docstring).
+        self.plan: dict | None = None
+        #: The clock of step timing, the budget and the time limit (tests swap in a fake one).
+        self.clock: Callable[[], float] = time.perf_counter
+        self._train_time_before = 0.0  # training seconds of the runs this one resumes
+        self._t_run: float | None = None  # clock() when this process started training
+        self._val_s = 0.0  # seconds of validation since then (not training time)
+        self._set_fade()
+        threads = opts.threads if opts.threads is not None else explicit_threads()
+        source = "--threads" if opts.threads is not None else "OMP_NUM_THREADS"
+        self.thread_policy: ThreadPolicy = apply_thread_policy(choose_thread_policy(
+            t.workers, threads=threads, processes=int(os.environ.get("LOCAL_WORLD_SIZE", "1")), source=source))
+        tune = opts.tune_threads and threads is None and self.device.type == "cpu"
+        self.tuner = ThreadTuner(tuner_candidates(self.thread_policy.intra_op)) if tune else None
         seed_everything(t.seed)
         self.model = VoxelDETR(cfg).to(self.device)
         self.criterion = build_criterion(self.model.num_classes, cfg.model.loss, self.model.coder, cfg.model.contrast)
@@ -208,6 +270,7 @@ class Trainer:
         self.use_amp = t.amp and self.device.type == "cuda"
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp)
         self.step = 0
+        self.last_lr: float = self.optimizer.param_groups[0]["lr"]  # the lr of the last step taken
         self.best: float | None = None
         self.val_history: list[dict] = []
         self.tb = None
@@ -235,6 +298,11 @@ class Trainer:
             "rng": _rng_state(),
             "step": self.step,
             "total_steps": self.total_steps,
+            "step_cap": self.step_cap,
+            "time_budget_s": self.budget_s,
+            "plan": self.plan,
+            "thread_tuner": None if self.tuner is None else self.tuner.state(),
+            "train_time_s": self.train_time(),
             "best": self.best,
             "val_history": self.val_history,
             "config": self.cfg.to_dict(),
@@ -250,10 +318,24 @@ class Trainer:
         state = load_checkpoint(path, map_location=self.device)
         if state.get("voxel_fingerprint") != self.cfg.voxel.fingerprint():
             raise TrainingError(f"{path} was trained with another voxel config than {self.run_dir}/config.toml")
-        if state.get("total_steps") != self.total_steps:
+        plan = state.get("plan")
+        cap = plan["step_cap"] if plan is not None else state.get("total_steps")
+        if cap != self.step_cap:
             raise TrainingError(
-                f"{path} planned {state.get('total_steps')} steps, this call plans {self.total_steps}: resume with "
-                "the same --max-steps / epochs (the schedule depends on it)")
+                f"{path} planned {state.get('total_steps')} steps"
+                + (f" (of a {cap}-step cap, for its time budget)" if plan is not None else "")
+                + f", this call plans {self.step_cap}: resume with the same --max-steps / epochs (the schedule depends on it)")
+        if state.get("time_budget_s") is not None:
+            if self.budget_s != state["time_budget_s"]:
+                self.on_event(f"resuming with the run's own time budget, {state['time_budget_s'] / 60:.1f} minutes")
+            self.budget_s = state["time_budget_s"]
+        # The recorded plan is the schedule the checkpoint's scheduler state follows.
+        self.plan = plan
+        self.total_steps = plan["total_steps"] if plan is not None else self.step_cap
+        self._set_fade()
+        self._train_time_before = float(state.get("train_time_s") or 0.0)
+        if self.tuner is not None and state.get("thread_tuner"):
+            self.tuner.load_state(state["thread_tuner"])
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
@@ -285,8 +367,71 @@ class Trainer:
     def _loader(self, epoch: int, start: int) -> DataLoader:
         t = self.cfg.train
         sampler = EpochBatchSampler(len(self.dataset), t.batch_size, t.seed, epoch, start, self.rank, self.world_size)
-        return DataLoader(self.dataset, batch_sampler=sampler, num_workers=t.workers,
+        return DataLoader(self.dataset, batch_sampler=sampler, num_workers=t.workers, worker_init_fn=worker_init,
                           collate_fn=partial(collate, coder=self.model.coder), pin_memory=self.device.type == "cuda")
+
+    # -- time budget ----------------------------------------------------------------------
+    def train_time(self) -> float:
+        """Training seconds so far (resumed parts included, validation excluded)."""
+        if self._t_run is None:
+            return self._train_time_before
+        return self._train_time_before + (self.clock() - self._t_run) - self._val_s
+
+    def _set_fade(self) -> None:
+        # GT-Aug fade: the last gt_aug_fade_epochs epochs before the run's last step (a
+        # fraction when the step count is not a whole number of epochs, so that a planned
+        # or --max-steps run fades where it ends, not at the end of an epoch it never reaches).
+        self.dataset.total_epochs = self.total_steps / self.spe
+        self.dataset.steps_per_epoch = self.spe
+
+    def _fade_flags(self, total_epochs: float, epoch: int, start: int) -> list[bool]:
+        """Whether GT-Aug is on for steps ``start..`` of ``epoch`` if the run lasted ``total_epochs``."""
+        saved = self.dataset.total_epochs
+        self.dataset.total_epochs = total_epochs
+        try:
+            return [self.dataset.gt_aug_active(epoch, s) for s in range(start, self.spe)]
+        finally:
+            self.dataset.total_epochs = saved
+
+    def _agree(self, values: list[float]) -> list[float]:
+        """Rank 0's values on every rank (every rank must plan the same step count)."""
+        if self.world_size == 1:
+            return values
+        x = torch.tensor(values, dtype=torch.float64, device=self.device)
+        dist.broadcast(x, src=0)
+        return x.tolist()
+
+    def fix_plan(self, step_time_s: float | None, timed_steps: int) -> dict:
+        """Fix ``total_steps`` for the budget from the measured step time (None: not timed,
+        the cap is kept); rebuilds the schedule and the fade. Returns the plan."""
+        elapsed = self.train_time()
+        if step_time_s is None:
+            total = self.step_cap
+        else:
+            step_time_s, elapsed = self._agree([step_time_s, elapsed])
+            remaining = max(self.budget_s - elapsed, 0.0)
+            fits = math.floor(remaining / step_time_s) if step_time_s > 0 else self.step_cap
+            total = max(min(self.step_cap, self.step + fits), self.step + 1)
+        self.plan = {"budget_s": self.budget_s, "step_time_s": step_time_s, "timed_steps": timed_steps,
+                     "total_steps": int(total), "planned_at_step": self.step, "step_cap": self.step_cap,
+                     "elapsed_s": elapsed}
+        if total != self.total_steps:
+            self.total_steps = int(total)
+            self.scheduler = rebuild_scheduler(self.optimizer, self.cfg.train.optim, self.total_steps, self.step)
+            self._set_fade()
+        return self.plan
+
+    def _plan_message(self) -> str:
+        p = self.plan
+        budget = f"{p['budget_s'] / 60:.1f}-minute budget"
+        if p["step_time_s"] is None:
+            return (f"planned {p['total_steps']} of {p['step_cap']} steps: too few steps to time "
+                    f"({self.opts.plan_warmup_steps} warm-up + {self.opts.plan_timed_steps}) against the {budget}")
+        head = f"planned {p['total_steps']} of {p['step_cap']} steps: {p['step_time_s']:.2f} s/step"
+        if p["total_steps"] < p["step_cap"]:
+            return f"{head} fits a {budget}"
+        need = p["elapsed_s"] + (p["step_cap"] - p["planned_at_step"]) * p["step_time_s"]
+        return f"{head}, the step cap needs ~{need / 60:.1f} minutes of the {budget}"
 
     def train_step(self, batch: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """One optimiser step on one (local) batch; returns the loss and its parts."""
@@ -302,6 +447,7 @@ class Trainer:
         if t.optim.grad_clip > 0:
             self.scaler.unscale_(self.optimizer)
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.optim.grad_clip)
+        self.last_lr = self.optimizer.param_groups[0]["lr"]  # this step's lr (the scheduler moves on below)
         self.scaler.step(self.optimizer)
         self.scaler.update()
         self.model.update_ema()  # ConQueR's EMA decoder follows the step (no-op for Voxel-DETR)
@@ -354,19 +500,59 @@ class Trainer:
             self.on_event(f"resumed at step {self.step} of {self.total_steps}")
         t = self.cfg.train
         metrics_file = self.run_dir / "metrics.jsonl"
-        t_start = time.perf_counter()
+        if self.rank == 0:
+            _append_jsonl(metrics_file, {"step": self.step, "threads": self.thread_policy.to_dict()})
+        self.on_event(f"threads: {self.thread_policy.describe()}")
+        self._t_run, self._val_s = self.clock(), 0.0
+        t_start = self._t_run
         stopped = None
         last_ckpt: Path | None = self.ckpt_dir / "last.pt" if self.opts.resume else None
-        window_t, window_frames = time.perf_counter(), 0
+        window_t, window_frames = self.clock(), 0
+        # Budget timing: steps counted from this process's first one (a resume warms up again).
+        warmup, timed = self.opts.plan_warmup_steps, self.opts.plan_timed_steps
+        if self.tuner is not None:  # time the steps after the tuner's first choice
+            warmup = max(warmup, self.tuner.settle_steps)
+        logged_threads = None
+        first_step, timing_t0 = self.step, None
+        if self.budget_s is not None and self.plan is None:
+            if self.step_cap - self.step <= warmup + timed:
+                self._record_plan(metrics_file, self.fix_plan(None, 0))
+            elif warmup == 0:
+                timing_t0 = self.train_time()
         self.model.train()
         while self.step < self.total_steps and stopped is None:
             epoch, start = divmod(self.step, self.spe)
+            restart_loader = False
             for batch in self._loader(epoch, start):
+                if self.tuner is not None and self.tuner.next_threads() != torch.get_num_threads():
+                    torch.set_num_threads(self.tuner.next_threads())
+                t_step = self.clock()
                 loss, parts = self.train_step(batch)
+                if self.tuner is not None:
+                    chosen = self.tuner.observe(self.clock() - t_step)
+                    if chosen is not None and chosen != logged_threads:
+                        logged_threads = chosen
+                        if self.rank == 0:
+                            _append_jsonl(metrics_file, {"step": self.step, "threads_tuned": chosen})
+                        self.on_event(f"threads: {chosen} (fastest of {', '.join(map(str, self.tuner.candidates))} "
+                                      f"at step {self.step})")
+                if self.budget_s is not None and self.plan is None:
+                    n = self.step - first_step
+                    if n == warmup:
+                        timing_t0 = self.train_time()
+                    elif n == warmup + timed and timing_t0 is not None:
+                        old_epochs = self.dataset.total_epochs
+                        self._record_plan(metrics_file, self.fix_plan((self.train_time() - timing_t0) / timed, timed))
+                        # Loader workers hold the dataset as it was when they started: if the
+                        # new plan moves the fade into what is left of this epoch, restart them.
+                        next_epoch, next_start = divmod(self.step, self.spe)
+                        restart_loader = next_epoch == epoch and t.workers > 0 and (
+                            self._fade_flags(old_epochs, epoch, next_start)
+                            != self._fade_flags(self.dataset.total_epochs, epoch, next_start))
                 window_frames += len(batch["frame_ids"]) * self.world_size
-                now = time.perf_counter()
+                now = self.clock()
                 fps = window_frames / max(now - window_t, 1e-9)
-                lr = self.optimizer.param_groups[0]["lr"]
+                lr = self.last_lr
                 info = StepInfo(self.step, self.total_steps, epoch, float(loss), lr, fps)
                 if self.step % t.log_every == 0 or self.step == self.total_steps:
                     info.parts = {k: float(v) for k, v in parts.items()}
@@ -384,21 +570,36 @@ class Trainer:
                 if end_of_epoch or done or over_time:
                     epoch_done = self.step // self.spe
                     if done or (t.eval_every_epochs and end_of_epoch and epoch_done % t.eval_every_epochs == 0):
+                        t_val = self.clock()
                         self._validate_and_keep_best(metrics_file)
-                        window_t, window_frames = time.perf_counter(), 0  # frames/s without validation time
+                        self._val_s += self.clock() - t_val  # the budget counts training time only
+                        window_t, window_frames = self.clock(), 0  # frames/s without validation time
                 if self.step % t.checkpoint_every == 0 or done or over_time:
                     last_ckpt = self.save("last.pt") or last_ckpt
                 self.on_step(info)
                 if over_time and not done:
-                    stopped = f"time limit reached at step {self.step}"
+                    stopped = f"time limit reached at step {self.step} of {self.total_steps}"
+                    if self.budget_s is not None:
+                        stopped += ": the budget's plan was not met" if self.plan else ", before the budget's plan was fixed"
                     self.on_event(stopped + " (checkpoint written; --resume continues)")
                     break
-                if done:
+                if done or restart_loader:
                     break
         if self.tb is not None:
             self.tb.close()
+        plan_met = None if self.budget_s is None else self.plan is not None and self.step >= self.plan["total_steps"]
+        if plan_met:
+            self.on_event(f"plan met: {self.step} steps in {self.train_time() / 60:.2f} minutes of training "
+                          f"(budget {self.budget_s / 60:.2f})")
         best = self.ckpt_dir / "best.pt"
-        return TrainResult(self.run_dir, self.step, last_ckpt, best if best.exists() else None, self.val_history, stopped)
+        return TrainResult(self.run_dir, self.step, last_ckpt, best if best.exists() else None, self.val_history, stopped,
+                           plan=self.plan, plan_met=plan_met, train_time_s=self.train_time(),
+                           threads=self.thread_policy.to_dict())
+
+    def _record_plan(self, metrics_file: Path, plan: dict) -> None:
+        if self.rank == 0:
+            _append_jsonl(metrics_file, {"step": self.step, "plan": plan})
+        self.on_event(self._plan_message())
 
     def _tb_scalars(self, values: dict[str, float]) -> None:
         if not self.opts.tensorboard or self.rank != 0:
