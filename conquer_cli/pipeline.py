@@ -6,23 +6,41 @@ report) and the command's own options under their CLI names (``max_steps = 600``
 ``out``, report ``inputs``). A value ``"@other"`` is the output of stage ``other``
 (``"@other/checkpoints/last.pt"`` a path inside it) and makes ``other`` a dependency.
 
+Pipeline values write one stage for several values. ``[pipeline.values]`` names them:
+a list (``seed = [0, 1, 2]``) or a single constant (``max_steps = 300``). A stage with
+``for_each = "seed"`` (or a list of names: every combination) becomes one stage per
+value, named ``NAME[seed=0]`` (``NAME[seed=0,lr=0.1]``). In any string of a stage,
+``{seed}`` is replaced by the value; a whole string ``"{seed}"`` becomes the value itself
+(an int stays an int). A list value may be used only in a stage expanded over it; a
+constant anywhere. ``"@other"`` from an expanded stage means the expansion(s) of
+``other`` with the same values on the names both are expanded over: one stage when the
+referring stage is expanded over all of other's names, otherwise every matching
+expansion (a list; only for options that take several values, e.g. report ``inputs``).
+``"@other[seed=1]"`` names one expansion. ``--from NAME`` re-runs every expansion of
+NAME; ``--from 'NAME[seed=1]'`` that one (not its siblings), each with every later stage.
+
 Outputs: synth ``out_dir``; prepare ``out/<split>``; train ``<runs>/<name>``; eval and
 report ``out``. After a stage succeeds its output gets ``.conquer-stage.json`` with the
 stage's key: a hash of its kind, its resolved command, the contents of the files it
 reads from outside the pipeline (configs) and the keys of the stages it depends on. A
 stage whose stamp holds the current key is skipped; a stale output is removed and
-rebuilt; an interrupted train resumes (``--resume``) when its key is unchanged.
+rebuilt; an interrupted train resumes (``--resume``) when its key is unchanged. The
+stage's and pipeline's names are not in the key: two pipelines that declare the same
+command on the same output share it (the second finds it up to date).
 
 Written here rather than on a workflow tool (doit, Snakemake): those hash input files,
 and our inputs are multi-GB caches whose identity is the upstream stage's key; the
-runner is ~250 lines with no dependency beyond the CLI it drives.
+runner is ~500 lines with no dependency beyond the CLI it drives.
 """
 
 from __future__ import annotations
 
 import functools
 import hashlib
+import itertools
 import json
+import re
+import shlex
 import shutil
 import time
 import tomllib
@@ -54,6 +72,9 @@ class Stage:
     output: Path | None = None
     argv: list[str] = field(default_factory=list)
     key: str = ""
+    #: The ``[stage.NAME]`` it comes from, and its pipeline values (empty unless ``for_each``).
+    base: str = ""
+    values: dict[str, Any] = field(default_factory=dict)
 
 
 @functools.cache
@@ -82,9 +103,9 @@ def _external_inputs(st: Stage) -> list[tuple[str, str]]:
 
 
 def load_pipeline(path: str | Path) -> tuple[dict, list[Stage]]:
-    """Parse and check a pipeline file; stages in run order. Every error is raised here,
-    before anything runs: unknown kind or option, a reference to a missing stage, a cycle,
-    an input file that does not exist."""
+    """Parse and check a pipeline file; stages in run order (``for_each`` stages expanded).
+    Every error is raised here, before anything runs: unknown kind or option, a reference to
+    a missing stage, a cycle, an input file that does not exist, a bad pipeline value."""
     path = Path(path)
     try:
         data = tomllib.loads(path.read_text())
@@ -95,28 +116,43 @@ def load_pipeline(path: str | Path) -> tuple[dict, list[Stage]]:
     unknown = set(data) - {"pipeline", "stage"}
     if unknown:
         raise PipelineError(f"{path}: unknown table {sorted(unknown)[0]!r} (expected [pipeline] and [stage.NAME])")
+    meta = data.get("pipeline", {})
+    values = _pipeline_values(path, meta)
     raw = data.get("stage") or {}
     if not raw:
         raise PipelineError(f"{path}: no stages ([stage.NAME] tables)")
-    stages: dict[str, Stage] = {}
+    bases: dict[str, tuple[str, dict, list[str]]] = {}
     for name, table in raw.items():
         if not isinstance(table, dict):
             raise PipelineError(f"{path}: stage.{name} must be a table")
+        if re.search(r"[\[\]/@\s]", name):
+            raise PipelineError(f"{path}: stage name {name!r}: no spaces or any of [ ] / @ in a stage name")
         args = dict(table)
         kind = args.pop("kind", None)
         if kind not in KINDS:
             raise PipelineError(f"{path}: stage {name!r}: unknown kind {kind!r} (known: {', '.join(KINDS)})")
+        over = _for_each(path, name, args.pop("for_each", None), values)
         params = _command_params(kind)
         for key in args:
             if key not in params:
                 raise PipelineError(f"{path}: stage {name!r}: `conquer {kind}` has no option {key!r} "
                                     f"(known: {', '.join(sorted(params))})")
-        deps = [d for v in args.values() for d in _refs(v)]
-        for d in deps:
-            if d not in raw:
-                raise PipelineError(f"{path}: stage {name!r} uses the output of {d!r}, which is not a stage "
-                                    f"(stages: {', '.join(raw)})")
-        stages[name] = Stage(name, kind, args, list(dict.fromkeys(deps)))
+        bases[name] = (kind, args, over)
+    expansions: dict[str, list[Stage]] = {}
+    for name, (kind, args, over) in bases.items():
+        expansions[name] = []
+        for combo in itertools.product(*(values[v] for v in over)):
+            bound = dict(zip(over, combo))
+            label = name + ("[" + ",".join(f"{k}={_show(v)}" for k, v in bound.items()) + "]" if over else "")
+            sub = {k: _substitute(path, label, k, v, values, bound) for k, v in args.items()}
+            expansions[name].append(Stage(label, kind, sub, base=name, values=bound))
+    stages: dict[str, Stage] = {}
+    for group in expansions.values():
+        for st in group:
+            params = _command_params(st.kind)
+            st.args = {k: _bind_refs(path, st, k, v, params[k], expansions) for k, v in st.args.items()}
+            st.deps = list(dict.fromkeys(d for v in st.args.values() for d in _refs(v)))
+            stages[st.name] = st
     order = _order(path, stages)
     for st in order:
         st.output = _output(path, st, stages)
@@ -127,7 +163,119 @@ def load_pipeline(path: str | Path) -> tuple[dict, list[Stage]]:
     _check_outputs(path, order, stages)
     for st in order:
         st.key = _key(st, stages)
-    return data.get("pipeline", {}), order
+    return meta, order
+
+
+_SCALARS = (bool, int, float, str)
+_PLACEHOLDER = re.compile(r"\{([A-Za-z_][A-Za-z0-9_]*)\}")
+
+
+def _show(value: Any) -> str:
+    return str(value).lower() if isinstance(value, bool) else str(value)
+
+
+def _pipeline_values(path: Path, meta: Any) -> dict[str, Any]:
+    """``[pipeline.values]``: name -> a non-empty list of distinct scalars, or one scalar (a constant)."""
+    if not isinstance(meta, dict):
+        raise PipelineError(f"{path}: [pipeline] must be a table")
+    values = meta.get("values", {})
+    if not isinstance(values, dict):
+        raise PipelineError(f"{path}: [pipeline.values] must be a table of name = [values] (e.g. seed = [0, 1, 2])")
+    for name, vs in values.items():
+        if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name):
+            raise PipelineError(f"{path}: [pipeline.values] {name!r}: a name is letters, digits and _")
+        for v in _as_list(vs):
+            if not isinstance(v, _SCALARS):
+                raise PipelineError(f"{path}: [pipeline.values] {name}: {v!r} is not a number, string or boolean")
+            if isinstance(v, str) and (not v or re.search(r"[\[\],=/@{}\s]", v)):
+                raise PipelineError(f"{path}: [pipeline.values] {name}: {v!r} cannot be part of a stage name "
+                                    "(no spaces or any of [ ] , = / @ { }, not empty)")
+        if isinstance(vs, list):
+            if not vs:
+                raise PipelineError(f"{path}: [pipeline.values] {name} is an empty list: give it at least one value")
+            shown = [_show(v) for v in vs]
+            if len(set(shown)) != len(shown):
+                raise PipelineError(f"{path}: [pipeline.values] {name} lists a value twice: {vs}")
+    return values
+
+
+def _for_each(path: Path, name: str, over: Any, values: dict[str, Any]) -> list[str]:
+    if over is None:
+        return []
+    over = _as_list(over)
+    known = ", ".join(values) or "none: add [pipeline.values]"
+    for v in over:
+        if not isinstance(v, str) or v not in values:
+            raise PipelineError(f"{path}: stage {name!r}: for_each {v!r} is not a pipeline value (values: {known})")
+        if not isinstance(values[v], list):
+            raise PipelineError(f"{path}: stage {name!r}: for_each {v!r}: [pipeline.values] {v} is a single "
+                                "value (a constant); for_each needs a list")
+    if len(set(over)) != len(over):
+        raise PipelineError(f"{path}: stage {name!r}: for_each names a value twice: {over}")
+    return over
+
+
+def _substitute(path: Path, stage: str, option: str, value: Any, values: dict[str, Any],
+                bound: dict[str, Any]) -> Any:
+    """``{name}`` in the strings of ``value``: the stage's own value, or a constant."""
+    if isinstance(value, list):
+        return [_substitute(path, stage, option, v, values, bound) for v in value]
+    if not isinstance(value, str):
+        return value
+
+    def lookup(name: str) -> Any:
+        if name in bound:
+            return bound[name]
+        if name not in values:
+            known = ", ".join(values) or "none: add [pipeline.values]"
+            raise PipelineError(f"{path}: stage {stage!r}: {option} = {value!r} uses {{{name}}}, which is not a "
+                                f"pipeline value (values: {known})")
+        if isinstance(values[name], list):
+            raise PipelineError(f"{path}: stage {stage!r}: {option} = {value!r} uses {{{name}}}, but the stage "
+                                f"is not expanded over {name} (add for_each = \"{name}\")")
+        return values[name]
+
+    whole = _PLACEHOLDER.fullmatch(value)
+    if whole:
+        return lookup(whole.group(1))
+    return _PLACEHOLDER.sub(lambda m: _show(lookup(m.group(1))), value)
+
+
+def _takes_several(param: Any) -> bool:
+    return bool(getattr(param, "multiple", False)) or param.nargs == -1
+
+
+def _bind_refs(path: Path, st: Stage, option: str, value: Any, param: Any,
+               expansions: dict[str, list[Stage]]) -> Any:
+    """Rewrite ``"@base/sub"`` into the concrete ``"@base[v=..]/sub"`` it means for stage ``st``."""
+    items = _as_list(value)
+    if not any(isinstance(v, str) and v.startswith("@") for v in items):
+        return value
+    out: list = []
+    for v in items:
+        if not (isinstance(v, str) and v.startswith("@")):
+            out.append(v)
+            continue
+        target, slash, sub = v[1:].partition("/")
+        base = target.split("[", 1)[0]
+        group = expansions.get(base)
+        if group is None:
+            raise PipelineError(f"{path}: stage {st.name!r} uses the output of {target!r}, which is not a stage "
+                                f"(stages: {', '.join(expansions)})")
+        if target != base:  # one expansion by name
+            match = [e for e in group if e.name == target]
+            if not match:
+                raise PipelineError(f"{path}: stage {st.name!r} uses the output of {target!r}, which is not a stage "
+                                    f"({base!r} expands to {', '.join(e.name for e in group)})")
+        else:
+            match = [e for e in group if all(st.values.get(k, x) == x for k, x in e.values.items())]
+        if len(match) > 1 and not _takes_several(param):
+            over = sorted(set(group[0].values) - set(st.values))
+            raise PipelineError(f"{path}: stage {st.name!r}: {option} = {v!r} means {len(match)} stages "
+                                f"({', '.join(e.name for e in match)}) but --{option.replace('_', '-')} takes one: "
+                                f"expand {st.base!r} over {', '.join(over)} too (for_each), or name one expansion")
+        out += [f"@{e.name}{slash}{sub}" for e in match]
+    return out if isinstance(value, list) or len(out) != 1 else out[0]
 
 
 def _upstream(name: str, stages: dict[str, Stage]) -> set[str]:
@@ -156,7 +304,11 @@ def _check_outputs(path: Path, order: list[Stage], stages: dict[str, Stage]) -> 
                                 "above it): give it a folder of its own")
         other = owners.setdefault(out, st.name)
         if other != st.name:
-            raise PipelineError(f"{path}: stages {other!r} and {st.name!r} write the same output {st.output}")
+            hint = ""
+            if stages[other].base == st.base and st.values:
+                hint = (f": its output must differ for each value, e.g. with "
+                        f"{' '.join('{' + k + '}' for k in st.values)} in it")
+            raise PipelineError(f"{path}: stages {other!r} and {st.name!r} write the same output {st.output}{hint}")
     for st in order:
         for other in order:
             if (other is not st and resolved[st.name] in resolved[other.name].parents
@@ -177,7 +329,7 @@ def _order(path: Path, stages: dict[str, Stage]) -> list[Stage]:
     except CycleError as exc:
         cycle = " -> ".join(exc.args[1])
         raise PipelineError(f"{path}: the stages form a cycle: {cycle}") from None
-    position = {n: i for i, n in enumerate(stages)}
+    position = {n: i for i, n in enumerate(stages)}  # the file's order; a stage's expansions in value order
     order = []
     while sorter.is_active():
         ready = sorted(sorter.get_ready(), key=position.get)
@@ -271,29 +423,40 @@ def run_pipeline(path: str | Path, force: bool = False, from_stage: str | None =
     """
     _, stages = load_pipeline(path)
     names = [s.name for s in stages]
-    if from_stage is not None and from_stage not in names:
-        raise PipelineError(f"--from {from_stage}: no such stage (stages: {', '.join(names)})")
-    start = names.index(from_stage) if from_stage else len(names)
+    rerun: set[str] = set()
+    if from_stage is not None:
+        # A base name means all its expansions; one expansion leaves its siblings alone
+        # (unless they depend on it: then they re-run as its downstream).
+        picked = [s for s in stages if from_stage in (s.name, s.base)]
+        if not picked:
+            bases = list(dict.fromkeys(s.base for s in stages))
+            expanded = [s.name for s in stages if s.values]
+            raise PipelineError(f"--from {from_stage}: no such stage (stages: {', '.join(bases)}"
+                                + (f"; expansions: {', '.join(expanded)})" if expanded else ")"))
+        start = names.index(picked[0].name)
+        siblings = {s.name for s in stages if s.base == picked[0].base} - {s.name for s in picked}
+        rerun = set(names[start:]) - siblings
     execute = execute or _execute
     done = []
     ran: set[str] = set()
-    for i, st in enumerate(stages):
+    for st in stages:
         stamp = read_stamp(st.output)
         fresh = stamp is not None and stamp.get("key") == st.key and stamp.get("status") == "done"
         # A stage whose upstream ran in this call is stale even with the same key (e.g. a
         # deleted run folder retrained: its results are new).
         upstream_ran = bool(ran & set(st.deps))
-        if fresh and not force and i < start and not upstream_ran:
+        if fresh and not force and st.name not in rerun and not upstream_ran:
             log(f"[skip] {st.name} ({st.kind}): up to date -> {st.output}")
             done.append((st.name, "skipped"))
             continue
         argv = list(st.argv)
         resumable = (st.kind == "train" and stamp is not None and stamp.get("key") == st.key
                      and stamp.get("status") == "running" and (st.output / "checkpoints" / "last.pt").exists()
-                     and not force and i < start and not upstream_ran)
+                     and not force and st.name not in rerun and not upstream_ran)
         if dry_run:
-            log(f"[plan] {st.name} ({st.kind}): conquer {' '.join(argv)}{' --resume' if resumable else ''}")
+            log(f"[plan] {st.name} ({st.kind}): conquer {shlex.join(argv)}{' --resume' if resumable else ''}")
             done.append((st.name, "would run"))
+            ran.add(st.name)  # its downstream would re-run too
             continue
         if resumable:
             argv.append("--resume")
@@ -302,7 +465,7 @@ def run_pipeline(path: str | Path, force: bool = False, from_stage: str | None =
             # prepare resumes by itself when its command is unchanged.
             if not (st.kind == "prepare" and stamp.get("key") == st.key):
                 shutil.rmtree(st.output)
-        log(f"[run ] {st.name} ({st.kind}): conquer {' '.join(argv)}")
+        log(f"[run ] {st.name} ({st.kind}): conquer {shlex.join(argv)}")
         _write_stamp(st.output, {"stage": st.name, "key": st.key, "status": "running", "argv": argv})
         t0 = time.perf_counter()
         try:
