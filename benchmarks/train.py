@@ -176,7 +176,7 @@ def measure(args: argparse.Namespace, wait_policy: str) -> dict:
     import torch
 
     from conquer.config import load_config
-    from conquer.train.trainer import TrainOptions, Trainer, replace_train
+    from conquer.train.trainer import Trainer, TrainOptions, replace_train
 
     cfg = load_config(args.config)
     cfg = replace_train(cfg, workers=args.workers, **({"batch_size": args.batch_size} if args.batch_size else {}))

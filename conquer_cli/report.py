@@ -11,7 +11,7 @@ from conquer_cli.console import info
 
 HELP = """Tables and plots from eval results, in the paper's shape.
 
-INPUTS are variant folders (with metrics.json), eval folders, or any folder above them (a pipeline's output). Writes OUT/tables.md, OUT/tables.csv and PNG plots: per-class PR curves at LEVEL_2, predictions-per-scene histograms, NMS effects, and the most crowded val frame with Voxel-DETR beside ConQueR. Tables: the paper's claims measured (ConQueR vs Voxel-DETR mAPH/L2, duplicate FP/scene, predictions/scene, NMS on ped,cyc; each a 95 % interval from a paired bootstrap over segments and a verdict), main comparison (AP/APH L1/L2), NMS effects, sparsity, and each ablation whose variants were evaluated (rows named by their config difference). Runs that differ only in train.seed are one row: mean±std over the seeds.
+INPUTS are variant folders (with metrics.json), eval folders, or any folder above them (a pipeline's output). Writes OUT/tables.md, OUT/tables.csv and PNG plots: per-class PR curves at LEVEL_2, predictions-per-scene histograms, NMS effects, and the most crowded evaluated frame with Voxel-DETR beside ConQueR. Tables: the paper's claims measured (ConQueR vs Voxel-DETR mAPH/L2, duplicate FP/scene, predictions/scene, NMS on ped,cyc; each a 95 % interval from a paired bootstrap over segments and a verdict), main comparison (AP/APH L1/L2), NMS effects, sparsity, and each ablation whose variants were evaluated (rows named by their config difference). Runs that differ only in train.seed are one row: mean±std over the seeds.
 
 Examples:
 
@@ -34,7 +34,7 @@ def report_command(
     inputs: list[Path] = typer.Argument(..., help="Eval variant folders, eval folders or folders above them."),
     out: Path = typer.Option(..., "--out", help="Report folder (tables.md, tables.csv, *.png)."),
     paper: bool = typer.Option(True, "--paper/--no-paper", help="Add the paper's published numbers (WOD val) beside ours."),
-    picture: bool = typer.Option(True, "--picture/--no-picture", help="Draw the most crowded val frame."),
+    picture: bool = typer.Option(True, "--picture/--no-picture", help="Draw the most crowded evaluated frame."),
     title: str = typer.Option("ConQueR / Voxel-DETR report", "--title", help="Heading of tables.md."),
     resamples: int = typer.Option(DEFAULT_RESAMPLES, "--resamples", min=10, help="Bootstrap resamples of the claims table."),
     bootstrap_seed: int = typer.Option(DEFAULT_SEED, "--bootstrap-seed", help="Seed of the bootstrap resamples."),

@@ -57,7 +57,7 @@ def train_command(
     tensorboard: bool = typer.Option(False, "--tensorboard", help="Also write TensorBoard events to RUNS/NAME/tensorboard/."),
     set_: list[str] = typer.Option([], "--set", help="Override any config value, e.g. --set model.contrast.tau=0.5 (repeatable)."),
 ) -> None:
-    from conquer.train.trainer import StepInfo, TrainOptions, Trainer, replace_train
+    from conquer.train.trainer import StepInfo, Trainer, TrainOptions, replace_train
 
     run_dir = runs / name
     if resume and set_:
@@ -90,7 +90,14 @@ def train_command(
                         threads=None if threads == "auto" else int(threads), tune_threads=threads == "auto")
     rank = int(os.environ.get("RANK", "0"))
     show = rank == 0 and not options.quiet and err_console.is_terminal
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     bar = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[status]}"),
                    TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), console=err_console, disable=not show)

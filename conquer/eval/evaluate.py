@@ -35,13 +35,13 @@ import pyarrow.parquet as pq
 from conquer import __version__
 from conquer.classes import CLASS_NAMES, CLASS_SHORT, CLASS_TYPES
 from conquer.errors import ConquerError, DataError
+from conquer.eval.segment_counts import FILE_NAME as SEGMENT_COUNTS_FILE
+from conquer.eval.segment_counts import SegmentCounts, build_segment_counts, segment_groups
 from conquer.eval.selection import (
     EvalConfig,
     PredictionSource,
     check_servable,
 )
-from conquer.eval.segment_counts import FILE_NAME as SEGMENT_COUNTS_FILE
-from conquer.eval.segment_counts import SegmentCounts, build_segment_counts, segment_groups
 from conquer.eval.wod_metrics import (
     LEVELS,
     SCORE_CUTOFFS,

@@ -7,7 +7,7 @@ Outputs (all written atomically)::
     pr_curves.png             per-class precision-recall at LEVEL_2
     predictions_per_scene.png histogram per run and selection
     nms_effects.png           APH/L2 per class with / without NMS
-    crowded_frame.png         the most crowded val frame, Voxel-DETR beside ConQueR
+    crowded_frame.png         the most crowded evaluated frame, Voxel-DETR beside ConQueR
 """
 
 from __future__ import annotations
@@ -82,7 +82,7 @@ def make_report(inputs: list[Path], out: Path, paper: bool = True, picture: bool
                          [(f"{r.model_label}: {r.label}, {r.selection_label}", r.path / "predictions.parquet") for r in pics])
             files.append(out / "crowded_frame.png")
             dup = {k: v.get("duplicate_FP", 0) for k, v in shown["counts"].items()}
-            extra.append(f"\n## The most crowded val frame\n\n![crowded frame](crowded_frame.png)\n\n"
+            extra.append(f"\n## The most crowded evaluated frame\n\n![crowded frame](crowded_frame.png)\n\n"
                          f"Frame `{shown['frame_id']}`; duplicate false positives: "
                          + ", ".join(f"{k.split(':')[0]} {v}" for k, v in dup.items()) + ".\n")
     extra.append("\n## Plots\n\n" + "".join(f"![{f.stem}]({f.name})\n" for f in files if f.name != "crowded_frame.png")

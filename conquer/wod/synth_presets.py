@@ -13,7 +13,7 @@ traffic that follows its side of the road, so a detector can learn the heading d
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 from conquer.errors import ConquerError
 
@@ -143,36 +143,22 @@ PRESETS: dict[str, SynthPreset] = {
             second_return_prob=0.2,
             nlz_size=10.0,
         ),
-        SynthPreset(
-            name="oriented",
-            description=(
-                "demo's scenes with objects that have a front: vehicles with a cabin set back from a lower "
-                "bonnet, cyclists with the rider over the front wheel, moving traffic following the lane "
-                "direction of its side of the road"
-            ),
-            top_rows=64,
-            top_cols=1024,
-            side_rows=32,
-            side_cols=128,
-            scene_radius=40.0,
-            min_distance=4.0,
-            vehicles=(6, 10),
-            pedestrians=(6, 12),
-            cyclists=(2, 4),
-            max_group_size=4,
-            poles=8,
-            signs=2,
-            walls=2,
-            moving_fraction=0.5,
-            ego_speed=5.0,
-            range_noise=0.01,
-            second_return_prob=0.2,
-            nlz_size=8.0,
-            shapes="parts",
-            traffic="lanes",
-        ),
     )
 }
+
+
+# demo's values exactly (its scenes, sensors and noise), with objects that have a front.
+PRESETS["oriented"] = replace(
+    PRESETS["demo"],
+    name="oriented",
+    description=(
+        "demo's scenes with objects that have a front: vehicles with a cabin set back from a lower "
+        "bonnet, cyclists with the rider over the front wheel, moving traffic following the lane "
+        "direction of its side of the road"
+    ),
+    shapes="parts",
+    traffic="lanes",
+)
 
 
 def get_preset(name: str) -> SynthPreset:

@@ -11,10 +11,18 @@ import pytest
 import torch
 
 from conquer.train import threads
-from conquer.train.threads import (DEFAULT_WAIT_POLICY, ThreadPolicy, ThreadTuner, apply_thread_policy,
-                                   choose_thread_policy, explicit_threads, set_wait_policy_env, tuner_candidates,
-                                   worker_init)
-from conquer.train.trainer import TrainOptions, Trainer, replace_train
+from conquer.train.threads import (
+    DEFAULT_WAIT_POLICY,
+    ThreadPolicy,
+    ThreadTuner,
+    apply_thread_policy,
+    choose_thread_policy,
+    explicit_threads,
+    set_wait_policy_env,
+    tuner_candidates,
+    worker_init,
+)
+from conquer.train.trainer import Trainer, TrainOptions, replace_train
 
 REPO = Path(__file__).resolve().parents[2]
 

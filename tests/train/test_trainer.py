@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import tomllib
 from pathlib import Path
 
 import pytest
+import tomllib
 import torch
 
 from conquer.config import config_from_dict, load_config
@@ -17,7 +17,7 @@ from conquer.models.voxel_detr import VoxelDETR
 from conquer.train.checkpoint import load_checkpoint
 from conquer.train.optim import build_optimizer, build_scheduler, rebuild_scheduler
 from conquer.train.sampler import EpochBatchSampler
-from conquer.train.trainer import TrainingError, TrainOptions, Trainer, replace_train
+from conquer.train.trainer import Trainer, TrainingError, TrainOptions, replace_train
 from conquer_cli.app import main
 
 REPO = Path(__file__).resolve().parents[2]
