@@ -2,7 +2,18 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
+
+# `make test` runs two xdist workers on two cores. With torch's default of one thread per
+# core each worker's two OpenMP threads spin at every barrier for a partner the other
+# worker has descheduled (the contention conquer.train.threads describes): one thread per
+# worker, as OMP_NUM_THREADS, which the trainer's thread policy honours. A user's value wins.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import torch
+
+    torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
 import pytest
 
