@@ -188,6 +188,11 @@ def test_interrupted_training_stage_resumes(tmp_path):
      "writes inside the output of 'a'"),
 ])
 def test_bad_pipelines_fail_before_anything_runs(tmp_path, text, message, monkeypatch):
+    _fails_before_running(tmp_path, text, message, monkeypatch)
+
+
+def _fails_before_running(tmp_path, text: str, message: str, monkeypatch) -> None:
+    """The pipeline ``text`` fails with ``message`` and nothing ran or was written."""
     monkeypatch.chdir(tmp_path)
     path = tmp_path / "bad.toml"
     path.write_text(text)
@@ -414,10 +419,4 @@ def test_two_pipelines_share_an_output_with_the_same_command(tmp_path, monkeypat
      "uses the output of 'a\\[seed=2\\]', which is not a stage \\('a' expands to a\\[seed=0\\], a\\[seed=1\\]\\)"),
 ])
 def test_bad_pipeline_values_fail_before_anything_runs(tmp_path, text, message, monkeypatch):
-    monkeypatch.chdir(tmp_path)
-    path = tmp_path / "bad.toml"
-    path.write_text(text)
-    ran = []
-    with pytest.raises(PipelineError, match=message):
-        run_pipeline(path, execute=ran.append, log=lambda m: None)
-    assert not ran and sorted(os.listdir(tmp_path)) == ["bad.toml"]
+    _fails_before_running(tmp_path, text, message, monkeypatch)
