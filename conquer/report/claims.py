@@ -10,10 +10,11 @@ verdict says what the interval says: ``holds`` (it excludes 0 on the claimed sid
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 from conquer.errors import ConquerError, DataError
 from conquer.eval.bootstrap import DEFAULT_RESAMPLES, DEFAULT_SEED, paired_bootstrap
-from conquer.eval.segment_counts import FILE_NAME, figures, read_segment_counts
+from conquer.eval.segment_counts import FILE_NAME, SegmentCounts, figures, read_segment_counts
 from conquer.report.collect import EvalRecord, seed_groups
 from conquer.report.tables import Table, seeds_cell
 
@@ -67,26 +68,34 @@ def claims_table(records: list[EvalRecord], resamples: int = DEFAULT_RESAMPLES,
                    f"resamples of the evaluated segments (bootstrap seed {seed}), both sides on the same resample. "
                    "holds / does not hold: the interval excludes 0 on the claimed / other side; undecided: it "
                    "contains 0. mAPH in points (x100).")
+    cache: dict[Path, SegmentCounts] = {}  # several claims share a side: read each file once
+
+    def counts(group: list[EvalRecord]) -> list[SegmentCounts]:
+        for r in group:
+            if r.path not in cache:
+                cache[r.path] = read_segment_counts(r.path)
+        return [cache[r.path] for r in group]
+
     for c in CLAIMS:
         ga, gb = _group(records, *c.a), _group(records, *c.b)
         if ga is None or gb is None or not all((r.path / FILE_NAME).is_file() for r in ga + gb):
             continue
         try:
-            iv = paired_bootstrap([read_segment_counts(r.path) for r in ga], [read_segment_counts(r.path) for r in gb],
-                                  stats=(c.figure,), resamples=resamples, seed=seed)[c.figure]
+            ca, cb = counts(ga), counts(gb)
+            iv = paired_bootstrap(ca, cb, stats=(c.figure,), resamples=resamples, seed=seed)[c.figure]
         except (ConquerError, DataError) as exc:
             t.rows.append([c.text, c.paper, c.a[0], c.b[0], "-", "-", "-", f"not computed: {exc}", "-"])
             continue
         t.rows.append([
-            c.text, c.paper, _side(ga, c.a, c), _side(gb, c.b, c),
+            c.text, c.paper, _side(ga, ca, c.a, c), _side(gb, cb, c.b, c),
             f"{seeds_cell(ga)} / {seeds_cell(gb)}", _fmt(iv.estimate, c.percent),
             f"[{_fmt(iv.low, c.percent)}, {_fmt(iv.high, c.percent)}]", iv.verdict(c.larger),
-            str(len(read_segment_counts(ga[0].path).segments)),
+            str(len(ca[0].segments)),
         ])
     return t if t.rows else None
 
 
-def _side(group: list[EvalRecord], side: tuple[str, str], claim: Claim) -> str:
+def _side(group: list[EvalRecord], counts: list[SegmentCounts], side: tuple[str, str], claim: Claim) -> str:
     """``model (run), selection: value`` with the seed-mean figure."""
-    value = sum(figures(read_segment_counts(r.path))[claim.figure] for r in group) / len(group)
+    value = sum(figures(x, names=(claim.figure,))[claim.figure] for x in counts) / len(counts)
     return f"{side[0]} ({group[0].label}), {side[1]}: {_fmt(value, claim.percent, signed=False)}"

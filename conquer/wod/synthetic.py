@@ -295,9 +295,7 @@ def make_scene(preset: SynthPreset, rng: np.random.Generator, segment: str) -> S
         if preset.traffic == "random":
             heading = road_aligned()  # before the speed, so these presets keep their rng draws
             return heading, moving(kind)
-        if preset.traffic != "lanes":
-            raise ValueError(f"unknown traffic {preset.traffic!r} (known: random, lanes)")
-        speed = moving(kind)
+        speed = moving(kind)  # "lanes" (SynthPreset checked the value)
         if speed == 0.0:
             return road_aligned(), speed
         return float(lane_heading(road_heading, xy)[0] + rng.normal(0.0, _HEADING_NOISE)), speed
