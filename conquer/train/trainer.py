@@ -22,8 +22,9 @@ rest of the budget (at most the cap), rebuilds the OneCycle schedule for it and 
 GT-Aug fade with it. The plan is kept in the checkpoint, so a resumed run follows it
 instead of timing again; ``time_limit_s`` stays a hard stop.
 
-Threads: :mod:`conquer.train.threads` picks the torch thread counts at the start (and
-caps loader workers at one thread); the choice goes to ``metrics.jsonl`` and ``on_event``.
+Threads: :mod:`conquer.train.threads` picks the torch thread counts at the start (with
+``tune_threads`` its ThreadTuner keeps adjusting them; loader workers run one thread); the
+choice goes to ``metrics.jsonl`` and ``on_event``.
 
 Distributed: started by ``torchrun`` (``WORLD_SIZE`` > 1), each rank trains on its shard
 of every global batch under ``DistributedDataParallel``; the GT count that normalises the
@@ -508,47 +509,16 @@ class Trainer:
         stopped = None
         last_ckpt: Path | None = self.ckpt_dir / "last.pt" if self.opts.resume else None
         window_t, window_frames = self.clock(), 0
-        # Budget timing: steps counted from this process's first one (a resume warms up again).
-        warmup, timed = self.opts.plan_warmup_steps, self.opts.plan_timed_steps
-        if self.tuner is not None:  # time the steps after the tuner's first choice
-            warmup = max(warmup, self.tuner.settle_steps)
-        logged_threads = None
-        first_step, timing_t0 = self.step, None
-        if self.budget_s is not None and self.plan is None:
-            if self.step_cap - self.step <= warmup + timed:
-                self._record_plan(metrics_file, self.fix_plan(None, 0))
-            elif warmup == 0:
-                timing_t0 = self.train_time()
+        self._start_budget_timing(metrics_file)
+        self._logged_threads = None
         self.model.train()
         while self.step < self.total_steps and stopped is None:
             epoch, start = divmod(self.step, self.spe)
             restart_loader = False
             for batch in self._loader(epoch, start):
-                if self.tuner is not None and self.tuner.next_threads() != torch.get_num_threads():
-                    torch.set_num_threads(self.tuner.next_threads())
-                t_step = self.clock()
-                loss, parts = self.train_step(batch)
-                if self.tuner is not None:
-                    chosen = self.tuner.observe(self.clock() - t_step)
-                    if chosen is not None and chosen != logged_threads:
-                        logged_threads = chosen
-                        if self.rank == 0:
-                            _append_jsonl(metrics_file, {"step": self.step, "threads_tuned": chosen})
-                        self.on_event(f"threads: {chosen} (fastest of {', '.join(map(str, self.tuner.candidates))} "
-                                      f"at step {self.step})")
+                loss, parts = self._tuned_train_step(batch, metrics_file)
                 if self.budget_s is not None and self.plan is None:
-                    n = self.step - first_step
-                    if n == warmup:
-                        timing_t0 = self.train_time()
-                    elif n == warmup + timed and timing_t0 is not None:
-                        old_epochs = self.dataset.total_epochs
-                        self._record_plan(metrics_file, self.fix_plan((self.train_time() - timing_t0) / timed, timed))
-                        # Loader workers hold the dataset as it was when they started: if the
-                        # new plan moves the fade into what is left of this epoch, restart them.
-                        next_epoch, next_start = divmod(self.step, self.spe)
-                        restart_loader = next_epoch == epoch and t.workers > 0 and (
-                            self._fade_flags(old_epochs, epoch, next_start)
-                            != self._fade_flags(self.dataset.total_epochs, epoch, next_start))
+                    restart_loader = self._budget_after_step(metrics_file, epoch)
                 window_frames += len(batch["frame_ids"]) * self.world_size
                 now = self.clock()
                 fps = window_frames / max(now - window_t, 1e-9)
@@ -595,6 +565,55 @@ class Trainer:
         return TrainResult(self.run_dir, self.step, last_ckpt, best if best.exists() else None, self.val_history, stopped,
                            plan=self.plan, plan_met=plan_met, train_time_s=self.train_time(),
                            threads=self.thread_policy.to_dict())
+
+    def _tuned_train_step(self, batch: dict, metrics_file: Path) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """:meth:`train_step` with the thread tuner's count (if tuning), timed for it; a
+        changed choice is logged."""
+        if self.tuner is None:
+            return self.train_step(batch)
+        if self.tuner.next_threads() != torch.get_num_threads():
+            torch.set_num_threads(self.tuner.next_threads())
+        t_step = self.clock()
+        out = self.train_step(batch)
+        chosen = self.tuner.observe(self.clock() - t_step)
+        if chosen is not None and chosen != self._logged_threads:
+            self._logged_threads = chosen
+            if self.rank == 0:
+                _append_jsonl(metrics_file, {"step": self.step, "threads_tuned": chosen})
+            self.on_event(f"threads: {chosen} (fastest of {', '.join(map(str, self.tuner.candidates))} "
+                          f"at step {self.step})")
+        return out
+
+    def _start_budget_timing(self, metrics_file: Path) -> None:
+        """Set up the budget's timing for this process (a resume warms up again); a run too
+        short to time keeps the cap."""
+        self._plan_warmup = self.opts.plan_warmup_steps
+        if self.tuner is not None:  # time the steps after the tuner's first choice
+            self._plan_warmup = max(self._plan_warmup, self.tuner.settle_steps)
+        self._plan_first_step, self._timing_t0 = self.step, None
+        if self.budget_s is None or self.plan is not None:
+            return
+        if self.step_cap - self.step <= self._plan_warmup + self.opts.plan_timed_steps:
+            self._record_plan(metrics_file, self.fix_plan(None, 0))
+        elif self._plan_warmup == 0:
+            self._timing_t0 = self.train_time()
+
+    def _budget_after_step(self, metrics_file: Path, epoch: int) -> bool:
+        """Time the budget's steps and fix the plan after the last one; True when the loader
+        must restart (its workers hold the fade of the old plan for the rest of ``epoch``)."""
+        timed = self.opts.plan_timed_steps
+        n = self.step - self._plan_first_step
+        if n == self._plan_warmup:
+            self._timing_t0 = self.train_time()
+            return False
+        if n != self._plan_warmup + timed or self._timing_t0 is None:
+            return False
+        old_epochs = self.dataset.total_epochs
+        self._record_plan(metrics_file, self.fix_plan((self.train_time() - self._timing_t0) / timed, timed))
+        next_epoch, next_start = divmod(self.step, self.spe)
+        return next_epoch == epoch and self.cfg.train.workers > 0 and (
+            self._fade_flags(old_epochs, epoch, next_start)
+            != self._fade_flags(self.dataset.total_epochs, epoch, next_start))
 
     def _record_plan(self, metrics_file: Path, plan: dict) -> None:
         if self.rank == 0:
