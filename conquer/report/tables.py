@@ -56,10 +56,6 @@ def pct(v: float | None) -> str:
     return "-" if v is None else f"{100 * v:.1f}"
 
 
-def ap_aph(block: dict | None) -> str:
-    return "-" if not block else f"{pct(block['AP'])}/{pct(block['APH'])}"
-
-
 def stat(values: list[float | None], scale: float = 100.0, signed: bool = False) -> str:
     """One value as the paper prints it (x ``scale``, one decimal), or ``mean±std`` over seeds
     (sample std); ``-`` if any seed lacks the value."""
@@ -85,10 +81,6 @@ def seeds_cell(group: list[EvalRecord]) -> str:
     if len(group) == 1:
         return "1"
     return f"{len(group)} ({','.join('?' if r.seed is None else str(r.seed) for r in group)})"
-
-
-def _ordered(records: list[EvalRecord]) -> list[EvalRecord]:
-    return sorted(records, key=lambda r: (r.contrast, r.label, r.selection_label, r.nms))
 
 
 def _ordered_groups(records: list[EvalRecord]) -> list[list[EvalRecord]]:
