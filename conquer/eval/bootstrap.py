@@ -60,14 +60,16 @@ def _aligned(runs: list[SegmentCounts]) -> list[str]:
     return segments
 
 
-def _reorder(c: SegmentCounts, segments: list[str]) -> np.ndarray:
-    index = {s: i for i, s in enumerate(c.segments)}
-    return np.array([index[s] for s in segments])
+def _positions(c: SegmentCounts, segments: list[str]) -> np.ndarray:
+    """Where each of the run's segments stands in the common order: ``weights[positions]``
+    are the common weights in the run's own order."""
+    index = {s: j for j, s in enumerate(segments)}
+    return np.array([index[s] for s in c.segments])
 
 
-def _seed_mean(runs: list[SegmentCounts], orders: list[np.ndarray], weights: np.ndarray | None,
+def _seed_mean(runs: list[SegmentCounts], positions: list[np.ndarray], weights: np.ndarray | None,
                names: tuple[str, ...]) -> dict[str, float | None]:
-    per_run = [figures(r, None if weights is None else weights[o.argsort()], names) for r, o in zip(runs, orders)]
+    per_run = [figures(r, None if weights is None else weights[p], names) for r, p in zip(runs, positions)]
     out: dict[str, float | None] = {}
     for k in names:
         vals = [f[k] for f in per_run]
@@ -95,13 +97,13 @@ def paired_bootstrap(
     if unknown:
         raise ConquerError(f"unknown figure(s) {', '.join(unknown)} (known: {', '.join(FIGURES)})")
     segments = _aligned(a + b)
-    orders_a = [_reorder(r, segments) for r in a]
-    orders_b = [_reorder(r, segments) for r in b]
+    pos_a = [_positions(r, segments) for r in a]
+    pos_b = [_positions(r, segments) for r in b]
     W = resample_weights(len(segments), resamples, seed)
-    full_a, full_b = _seed_mean(a, orders_a, None, stats), _seed_mean(b, orders_b, None, stats)
+    full_a, full_b = _seed_mean(a, pos_a, None, stats), _seed_mean(b, pos_b, None, stats)
     diffs = {s: [] for s in stats}
     for w in W:
-        fa, fb = _seed_mean(a, orders_a, w, stats), _seed_mean(b, orders_b, w, stats)
+        fa, fb = _seed_mean(a, pos_a, w, stats), _seed_mean(b, pos_b, w, stats)
         for s in stats:
             if fa[s] is not None and fb[s] is not None:
                 diffs[s].append(fb[s] - fa[s])

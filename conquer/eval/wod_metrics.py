@@ -262,10 +262,7 @@ def class_counts(
         match_out["pd_match"] = pd_match_low
     counts = ClassCounts(tp=np.rint(tp), fp=np.rint(fp), fn={L: np.rint(v) for L, v in fn.items()},
                          sum_ha=sum_ha, num_gt={L: v.astype(np.int64) for L, v in num_gt.items()})
-    if groups is None:
-        return ClassCounts(tp=counts.tp[0], fp=counts.fp[0], fn={L: v[0] for L, v in counts.fn.items()},
-                           sum_ha=counts.sum_ha[0], num_gt={L: int(v[0]) for L, v in counts.num_gt.items()})
-    return counts
+    return counts.total() if groups is None else counts
 
 
 def subset_pairs(

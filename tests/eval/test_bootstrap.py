@@ -123,6 +123,15 @@ def test_bootstrap_is_seeded_and_paired(tmp_path):
     # A model against itself: every resample's difference is 0.
     same = paired_bootstrap(a, a, resamples=50, seed=1)
     assert all(iv.low == iv.high == iv.estimate == 0.0 for iv in same.values())
+    # A run whose segments come in another order is aligned by name: the same intervals.
+    b_rev = read_segment_counts(tmp_path / "b" / "top30")
+    perm = np.arange(len(b_rev.segments))[::-1]
+    b_rev.segments = [b_rev.segments[i] for i in perm]
+    for name in ("frames", "predictions", "false_positives", "duplicate_false_positives", "tp", "fp", "sum_ha"):
+        setattr(b_rev, name, getattr(b_rev, name)[perm])
+    b_rev.num_gt = {L: v[perm] for L, v in b_rev.num_gt.items()}
+    b_rev.fn = {L: v[perm] for L, v in b_rev.fn.items()}
+    assert paired_bootstrap(a, [b_rev], resamples=200, seed=7) == r1
     # Seeds: the statistic is the difference of the seed means (two copies of a run = that run).
     assert paired_bootstrap(a + a, b, resamples=50, seed=1) == paired_bootstrap(a, b, resamples=50, seed=1)
 
