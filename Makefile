@@ -1,6 +1,6 @@
 # Two commands on a fresh machine (see README.md):
 #   make demo   synthesize a small WOD-format dataset and run the pipeline on it
-#   make test   the whole test suite, conformance tests against the official WOD code included
+#   make test   lint (ruff) and the whole test suite, conformance tests against the official WOD code included
 # Each target creates / updates the virtualenvs it needs.
 
 PYTHON ?= python3
@@ -36,6 +36,7 @@ demo: $(VENV)/.installed
 	$(VENV)/bin/conquer run pipelines/demo.toml
 
 test: $(VENV)/.installed $(REF)/.installed
+	$(VENV)/bin/ruff check .
 	$(VENV)/bin/python -m pytest -n $(TEST_WORKERS) --durations=15
 
 bench-eval: $(VENV)/.installed $(REF)/.installed

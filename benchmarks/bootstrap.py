@@ -3,7 +3,7 @@
 Usage: .venv/bin/python benchmarks/bootstrap.py [--segments 12] [--frames-per-segment 5] [--seeds 3]
        [--resamples 1000]
 
-Builds two "models" (random stress frames, see conquer/eval/stress_frames.py) x ``--seeds``
+Builds two "models" (random stress frames, see tests/support/stress_frames.py) x ``--seeds``
 runs on the same segments, evaluates each once (writing segment_counts.parquet), then
 times in the same run:
   bootstrap   paired_bootstrap over all runs (mAPH/L2, duplicate FP/scene, preds/scene)
@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 from conquer.eval.bootstrap import paired_bootstrap, resample_weights  # noqa: E402
 from conquer.eval.evaluate import Boxes, EvalConfig, evaluate_variant  # noqa: E402
 from conquer.eval.segment_counts import SegmentCounts  # noqa: E402
-from conquer.eval.stress_frames import random_frames  # noqa: E402
+from tests.support.stress_frames import random_frames  # noqa: E402
 
 
 def _model(n_frames: int, seed: int) -> tuple[Boxes, Boxes]:
@@ -57,7 +57,7 @@ def main() -> None:
             _, pred = _model(n, seed=0)
             rng = np.random.default_rng(base + s)
             pred.score = np.clip(pred.score + rng.normal(0, 0.1, len(pred.score)), 0, 1).astype(np.float32)
-            runs[side].append(evaluate_variant(pred, gt, fids, cfg, {})[3])
+            runs[side].append(evaluate_variant(pred, gt, fids, cfg, {}).segment_counts)
     t_eval = (time.perf_counter() - t0) / (2 * args.seeds)
     t0 = time.perf_counter()
     res = paired_bootstrap(runs["A"], runs["B"], resamples=args.resamples, seed=0)
@@ -87,7 +87,8 @@ def main() -> None:
     print(f"{args.segments} segments x {args.frames_per_segment} frames, {len(gt.frame)} GTs, {len(pred.frame)} "
           f"predictions per run; 2 models x {args.seeds} seeds; {args.resamples} resamples")
     print(f"  eval once per run (writes the counts)  {t_eval:8.2f} s")
-    print(f"  bootstrap (sums of counts)             {t_boot:8.2f} s  ({1e3 * t_boot / args.resamples:.2f} ms/resample)")
+    per_resample = 1e3 * t_boot / args.resamples
+    print(f"  bootstrap (sums of counts)             {t_boot:8.2f} s  ({per_resample:.2f} ms/resample)")
     print(f"  re-match every resample (estimated)    {t_rematch:8.1f} s  ({t_direct:.2f} s per evaluation)")
     print(f"  ratio re-match / bootstrap             {t_rematch / t_boot:8.1f}x")
     for k, iv in res.items():

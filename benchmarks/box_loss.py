@@ -26,9 +26,8 @@ sys.path.insert(0, str(ROOT))
 
 from conquer.config import load_config  # noqa: E402
 from conquer.data.prepare import prepare  # noqa: E402
+from conquer.synth import PRESETS, synthesize  # noqa: E402
 from conquer.train.overfit import overfit_one_frame  # noqa: E402
-from conquer.wod.synth_presets import PRESETS  # noqa: E402
-from conquer.wod.synthetic import synthesize  # noqa: E402
 
 # The paper configs' box coding and loss settings (voxel_detr_wod.toml), on the tiny model.
 PAPER_LOSS = {
@@ -51,7 +50,8 @@ def main() -> None:
         m = overfit_one_frame(cfg, work / "cache" / "val", work / loss, steps=args.steps)
         l2 = m["LEVEL_2"]
         per_class = {k: l2[k] and round(l2[k]["AP"], 3) for k in ("Vehicle", "Pedestrian", "Cyclist")}
-        print(f"box_loss = {loss!r:12s} L2 mAP {l2['mAP']:.3f} {json.dumps(per_class)} ({m['num_gt']} GTs, {args.steps} steps)")
+        print(f"box_loss = {loss!r:12s} L2 mAP {l2['mAP']:.3f} {json.dumps(per_class)} "
+              f"({m['num_gt']} GTs, {args.steps} steps)")
 
 
 if __name__ == "__main__":

@@ -35,9 +35,8 @@ from conquer.config import load_config  # noqa: E402
 from conquer.data.dataset import Sample, collate  # noqa: E402
 from conquer.data.voxelize import voxelize  # noqa: E402
 from conquer.models.voxel_detr import VoxelDETR, count_parameters  # noqa: E402
+from conquer.synth import PRESETS, make_lidars, make_scene, render_frame, segment_name  # noqa: E402
 from conquer.wod.frame import decode_frame  # noqa: E402
-from conquer.wod.synth_presets import PRESETS  # noqa: E402
-from conquer.wod.synthetic import make_lidars, make_scene, render_frame, segment_name  # noqa: E402
 
 
 def _sync(device: str) -> None:

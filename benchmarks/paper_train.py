@@ -62,7 +62,8 @@ def main() -> None:
         import pyarrow.parquet as pq
 
         n = pq.read_metadata(out).num_rows
-        print(f"{name:22s} train {args.steps} steps (batch 1): {t_train:6.1f} s (loss {losses[-1] if losses else 'n/a'}); "
+        print(f"{name:22s} train {args.steps} steps (batch 1): {t_train:6.1f} s "
+              f"(loss {losses[-1] if losses else 'n/a'}); "
               f"predict {args.frames} frames: {t_pred:6.1f} s, {n} boxes")
 
 

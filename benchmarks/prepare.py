@@ -59,8 +59,7 @@ def run_prepare(src: Path, out: Path) -> dict:
 
 def synth(workdir: Path, preset: str, frames: int, seed: int) -> tuple[Path, float]:
     """Write one segment; returns its path and the generation seconds per frame."""
-    from conquer.wod.synth_presets import get_preset
-    from conquer.wod.synthetic import write_segment
+    from conquer.synth import get_preset, write_segment
 
     t0 = time.perf_counter()
     path, _ = write_segment(workdir / f"{preset}-{frames}f", get_preset(preset), frames, seed)

@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from conquer.config import load_config  # noqa: E402
-from conquer.train.trainer import TrainOptions, Trainer, replace_train, to_device  # noqa: E402
+from conquer.train.trainer import Trainer, TrainOptions, replace_train, to_device  # noqa: E402
 
 
 def _sync(device: torch.device) -> None:
@@ -72,13 +72,15 @@ def main() -> None:
                 t.model.eval()
                 with torch.no_grad():
                     times[name]["infer"].append(_time(
-                        lambda: [t.model.predict(to_device(b, t.device), max_detections=300) for b in batches], t.device))
+                        lambda: [t.model.predict(to_device(b, t.device), max_detections=300) for b in batches],
+                        t.device))
                 t.model.train()
     med = {n: {k: statistics.median(v) for k, v in d.items()} for n, d in times.items()}
     print(f"batch {first.cfg.train.batch_size}, {args.steps} steps x {args.repeats} repeats, device {first.device} "
           f"({torch.get_num_threads()} threads)")
     for name, m in med.items():
-        print(f"{name:11s} train {1000 * m['train'] / args.steps:7.0f} ms/step   infer {1000 * m['infer'] / frames:6.0f} ms/frame")
+        print(f"{name:11s} train {1000 * m['train'] / args.steps:7.0f} ms/step   "
+              f"infer {1000 * m['infer'] / frames:6.0f} ms/frame")
     base, qc = med["Voxel-DETR"], med["ConQueR"]
     print(f"ratios      train {qc['train'] / base['train']:.2f}x (target <= 1.3)   "
           f"infer {qc['infer'] / base['infer']:.2f}x (target 1.00)")

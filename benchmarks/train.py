@@ -18,7 +18,8 @@ timed steps) with the ratio contended / idle.
 --threads K sets torch's intra-op threads (default: conquer.train.threads' choice, the
 cores); --threads auto runs conquer.train.threads.ThreadTuner as `conquer train` does: a
 fresh tuner makes its first round of tries (untimed) at the start of each measurement,
-idle and contended, as a running one does within RECHECK_EVERY steps of a change; --wait-policy sets OMP_WAIT_POLICY (default: as `conquer train`,
+idle and contended, as a running one does within RECHECK_EVERY steps of a change; \
+--wait-policy sets OMP_WAIT_POLICY (default: as `conquer train`,
 i.e. the environment's value or conquer.train.threads.DEFAULT_WAIT_POLICY; "default" is
 libgomp's own). libgomp reads it when torch loads, so --policies "K:POLICY,..." measures
 each policy in a fresh subprocess of this script (idle and contended, --contend N or 1)
@@ -116,9 +117,11 @@ def _args() -> argparse.Namespace:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--threads", default=None, help="torch intra-op threads, or auto (default: the thread policy's)")
     ap.add_argument("--wait-policy", choices=list(WAIT_POLICIES), default=None,
-                    help=f"OMP_WAIT_POLICY (default: as conquer train, {DEFAULT_WAIT_POLICY} unless the environment sets it)")
+                    help=f"OMP_WAIT_POLICY (default: as conquer train, {DEFAULT_WAIT_POLICY} "
+                    "unless the environment sets it)")
     ap.add_argument("--contend", type=int, default=0, metavar="N", help="also measure beside N busy-loop processes")
-    ap.add_argument("--policies", default=None, help='compare "THREADS:POLICY,..." in subprocesses, e.g. "2:default,1:passive"')
+    ap.add_argument("--policies", default=None,
+                    help='compare "THREADS:POLICY,..." in subprocesses, e.g. "2:default,1:passive"')
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # a --policies subprocess
     return ap.parse_args()
 
@@ -206,7 +209,8 @@ def measure(args: argparse.Namespace, wait_policy: str) -> dict:
         step = _timed_steps(trainer, batches, sync, tuner)
         train = _timed_train(trainer, args.steps, sync, tuner)
         chosen = {"idle": None if tuner is None else tuner.current}
-        result = {"config": cfg.name, "batch_size": cfg.train.batch_size, "steps": args.steps, "device": str(trainer.device),
+        result = {"config": cfg.name, "batch_size": cfg.train.batch_size, "steps": args.steps,
+                  "device": str(trainer.device),
                   "threads": torch.get_num_threads(), "interop_threads": torch.get_num_interop_threads(),
                   "wait_policy": wait_policy, "workers": args.workers, "policy": trainer.thread_policy.to_dict(),
                   "auto": auto,
@@ -230,7 +234,8 @@ def report(r: dict) -> None:
     n = r["steps"] * r["batch_size"]
     data_fps, step_fps, train_fps = n / r["data_s"], n / sum(r["step_s"]), n / sum(r["train_s"])
     print(f"{r['config']}: batch {r['batch_size']}, {r['steps']} steps, device {r['device']} "
-          f"({r['threads']} threads, {r['interop_threads']} inter-op, OMP_WAIT_POLICY {r['wait_policy'] or 'default'}), "
+          f"({r['threads']} threads, {r['interop_threads']} inter-op, "
+          f"OMP_WAIT_POLICY {r['wait_policy'] or 'default'}), "
           f"loader workers {r['workers']}")
     print(f"data    {data_fps:8.2f} frames/s")
     print(f"step    {step_fps:8.2f} frames/s   ({1000 * sum(r['step_s']) / r['steps']:.0f} ms/step)")
@@ -264,7 +269,8 @@ def compare(args: argparse.Namespace) -> None:
     first = rows[0][1]
     print(f"{first['config']}: batch {first['batch_size']}, {args.steps} timed steps per cell (median s/step), "
           f"loader workers {args.workers}, {contend} busy loop(s) when contended, {os.cpu_count()} CPUs")
-    head = f"{'policy':14s} | {'idle step':>9s} | {'busy step':>9s} | {'ratio':>5s} | {'idle train':>10s} | {'busy train':>10s} | {'ratio':>5s}"
+    head = (f"{'policy':14s} | {'idle step':>9s} | {'busy step':>9s} | {'ratio':>5s} | "
+            f"{'idle train':>10s} | {'busy train':>10s} | {'ratio':>5s}")
     print(head)
     print("-" * len(head))
     for name, r in rows:

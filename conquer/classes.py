@@ -18,7 +18,6 @@ CLASS_TYPES: tuple[int, ...] = (TYPE_VEHICLE, TYPE_PEDESTRIAN, TYPE_CYCLIST)
 #: Short names used on the command line (``--nms ped,cyc``).
 CLASS_SHORT: tuple[str, ...] = ("veh", "ped", "cyc")
 
-TYPE_TO_NAME = {TYPE_VEHICLE: "Vehicle", TYPE_PEDESTRIAN: "Pedestrian", TYPE_CYCLIST: "Cyclist"}
 KEPT_TYPES = frozenset(CLASS_TYPES)
 
 _TYPE_TO_INDEX = np.full(8, -1, dtype=np.int64)

@@ -1,4 +1,4 @@
-"""Model outputs -> the prediction table (``frame_id``, box columns, ``score``, ``label``).
+"""A checkpoint's predictions: model outputs -> the prediction table (``frame_id``, box columns, ``score``, ``label``).
 
 ``conquer predict`` keeps per frame the union of the ``predict.top_n`` best (query, class)
 pairs and every pair scoring at least ``predict.score_floor``, and records both in the
@@ -8,15 +8,21 @@ file's metadata, so that eval's top-N and score-threshold selections come from o
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import partial
 from pathlib import Path
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 import pyarrow as pa
 import torch
 
-from conquer.eval.evaluate import BOX_COLUMNS, write_parquet_atomic
-from conquer.eval.selection import PREDICT_META, PredictionSource
+from conquer.box_table import PREDICT_META, PredictionSource, box_columns, write_parquet_atomic
+from conquer.device import resolve_device
+
+if TYPE_CHECKING:
+    from conquer.config import Config
+    from conquer.models.voxel_detr import VoxelDETR
 
 
 def keep_mask(scores: torch.Tensor, top_n: int, score_floor: float) -> torch.Tensor:
@@ -37,7 +43,7 @@ def predictions_table(frame_ids: list[str], preds: list[dict[str, torch.Tensor]]
     table = pa.table(
         {
             "frame_id": pa.array(np.repeat(np.asarray(frame_ids, dtype=object), counts).tolist(), pa.string()),
-            **{c: pa.array(boxes[:, i].astype(np.float32)) for i, c in enumerate(BOX_COLUMNS)},
+            **box_columns(boxes.astype(np.float32)),
             "score": pa.array(scores.astype(np.float32)),
             "label": pa.array(labels.astype(np.int8)),
         }
@@ -97,3 +103,46 @@ def predict_split(model, cfg, split_dir: str | Path, out: str | Path, device: to
     model.train(was_training)
     source = PredictionSource(top_n=top_n, score_floor=float(score_floor), pairs_per_frame=pairs or all_pairs)
     return write_predictions(predictions_table(frame_ids, preds, source), out)
+
+
+class LoadedModel(NamedTuple):
+    """A checkpoint's model (in eval mode, on ``device``), its config and the checkpoint's state dict."""
+
+    model: VoxelDETR
+    config: Config
+    state: dict
+    device: torch.device
+
+
+def load_model(checkpoint: str | Path, device: str) -> LoadedModel:
+    """The model of a ``conquer train`` checkpoint on the device named ``device`` (auto, cpu or cuda)."""
+    from conquer.config import config_from_dict
+    from conquer.models.voxel_detr import VoxelDETR
+    from conquer.train.checkpoint import load_checkpoint
+
+    dev = resolve_device(device)
+    state = load_checkpoint(checkpoint, map_location=dev)
+    cfg = config_from_dict(state["config"])
+    model = VoxelDETR(cfg).to(dev)
+    model.load_state_dict(state["model"])
+    model.eval()
+    return LoadedModel(model, cfg, state, dev)
+
+
+def predict_checkpoint(loaded: LoadedModel, split_dir: str | Path, out: str | Path, batch_size: int | None = None,
+                       top_n: int | None = None, score_floor: float | None = None,
+                       widen: Callable[[int, float], tuple[int, float]] | None = None,
+                       on_progress: Callable[[int, int], None] | None = None) -> Path:
+    """Predict a prepared split with a loaded checkpoint into ``out`` (see :func:`predict_split`).
+
+    Unset values come from the checkpoint config's ``predict`` section; ``widen(top_n,
+    score_floor) -> (top_n, score_floor)`` may then enlarge what is kept (eval --checkpoint).
+    """
+    cfg = loaded.config
+    top_n = cfg.predict.top_n if top_n is None else top_n
+    score_floor = cfg.predict.score_floor if score_floor is None else score_floor
+    if widen is not None:
+        top_n, score_floor = widen(top_n, score_floor)
+    # predict_split opens the split first (refusing another voxel config before any work).
+    return predict_split(loaded.model, cfg, split_dir, out, loaded.device, batch_size=batch_size, top_n=top_n,
+                         score_floor=score_floor, on_progress=on_progress)

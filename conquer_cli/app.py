@@ -23,7 +23,8 @@ from conquer_cli.console import err_console, options  # noqa: E402
 
 app = typer.Typer(
     name="conquer",
-    help="ConQueR / Voxel-DETR 3D object detection on the Waymo Open Dataset: stage commands that chain into a pipeline.",
+    help="ConQueR / Voxel-DETR 3D object detection on the Waymo Open Dataset: stage commands that chain into a "
+    "pipeline.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -47,12 +48,12 @@ app.command(
     "prepare", help=prepare.HELP, short_help="WOD .tfrecord segments -> parquet voxel caches + GT database."
 )(prepare.prepare_command)
 app.command("info", help=prepare.INFO_HELP, short_help="Describe a prepared cache split.")(prepare.info_command)
-app.command("train", help=train_cmd.HELP, short_help="Train Voxel-DETR / ConQueR from a prepared cache (resumable, DDP).")(
-    train_cmd.train_command
-)
-app.command("predict", help=predict.HELP, short_help="A checkpoint's predictions for a prepared split (eval's schema).")(
-    predict.predict_command
-)
+app.command(
+    "train", help=train_cmd.HELP, short_help="Train Voxel-DETR / ConQueR from a prepared cache (resumable, DDP)."
+)(train_cmd.train_command)
+app.command(
+    "predict", help=predict.HELP, short_help="A checkpoint's predictions for a prepared split (eval's schema)."
+)(predict.predict_command)
 app.command(
     "eval", help=eval_cmd.HELP, short_help="WOD-exact AP/APH (L1/L2) with and without NMS, sparsity, false positives."
 )(eval_cmd.eval_command)
@@ -62,9 +63,10 @@ app.command("report", help=report.HELP, short_help="The paper's tables and plots
 app.command("show", help=report.SHOW_HELP, short_help="Bird's-eye view of one frame with GT and predictions.")(
     report.show_command
 )
-app.command("run", help=pipeline_cmd.HELP, short_help="Run a pipeline (pipelines/*.toml): stages in order, unchanged ones skipped.")(
-    pipeline_cmd.run_command
-)
+app.command(
+    "run", help=pipeline_cmd.HELP,
+    short_help="Run a pipeline (pipelines/*.toml): stages in order, unchanged ones skipped.",
+)(pipeline_cmd.run_command)
 app.command(
     "export", help=export_cmd.HELP, short_help="Predictions parquet -> WOD submission file (metrics_pb2.Objects .bin)."
 )(export_cmd.export_command)

@@ -1,9 +1,11 @@
-"""Shared console, run options and progress bars of the CLI."""
+"""Shared console, run options, progress bars, help-text and option helpers of the CLI."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
+import typer
 from rich.console import Console
 from rich.progress import (
     BarColumn,
@@ -16,6 +18,8 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 from rich.text import Text
+
+from conquer.device import DEVICES
 
 console = Console(stderr=False, highlight=False, soft_wrap=True)
 err_console = Console(stderr=True, highlight=False, soft_wrap=True)
@@ -62,3 +66,27 @@ def info(message: str) -> None:
     """Print a status line unless --quiet."""
     if not options.quiet:
         console.print(message)
+
+
+def help_text(text: str) -> str:
+    """A help text written wrapped in the source, as one line per paragraph (typer keeps the line breaks of
+    later paragraphs).
+
+    Paragraphs are separated by blank lines; the lines of each are joined with single spaces. A trailing
+    newline is kept.
+    """
+    end = "\n" if text.endswith("\n") else ""
+    paragraphs = text.removesuffix("\n").split("\n\n")
+    return "\n\n".join(" ".join(p.split("\n")) for p in paragraphs) + end
+
+
+def _check_device(value: str) -> str:
+    if value not in DEVICES:
+        raise typer.BadParameter(f"must be {', '.join(DEVICES[:-1])} or {DEVICES[-1]}, got {value!r}")
+    return value
+
+
+def device_option(help: str = "auto, cpu or cuda.") -> Any:
+    """The ``--device`` option of every command: its name is checked against the library's
+    :data:`~conquer.device.DEVICES` while parsing (a usage error, exit 2)."""
+    return typer.Option("auto", "--device", help=help, callback=_check_device)

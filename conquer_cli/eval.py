@@ -2,20 +2,34 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
 from conquer.classes import CLASS_NAMES
 from conquer.errors import ConquerError
 from conquer.eval.selection import EvalConfig
-from conquer_cli.console import console, info
+from conquer_cli.console import console, device_option, help_text, info
 
+if TYPE_CHECKING:
+    from conquer.eval.evaluate import EvalResult
+
+# Option defaults are EvalConfig's; its field names -> the options that set them.
 _DEFAULT = EvalConfig()
+_OPTION = {"metrics_backend": "--metrics", "nms_mode": "--nms-mode"}
 
-HELP = """Score predictions with the WOD detection metric (AP / APH at LEVEL_1 and LEVEL_2 per class), its range breakdown, predictions per scene and false-positive counts.
+HELP = help_text("""Score predictions with the WOD detection metric (AP / APH at LEVEL_1 and LEVEL_2 per class), its
+range breakdown, predictions per scene and false-positive counts.
 
-Selection order: --score-threshold, then per-class NMS (--nms), then --top-n per frame. With --nms, the same selection without NMS is written too, so one call gives the with / without comparison. A file of conquer predict holds per frame the top N pairs and every pair above a score floor (its metadata says which): a --score-threshold below the floor without a --top-n of at most N, or a --top-n above N with a threshold below the floor, is refused, since it would need pairs the file left out. With --checkpoint, the prediction keeps enough for the selection asked. Each variant goes to OUT/<variant>/ (e.g. score0.1/, score0.1+nms-ped-cyc/, top300/) with metrics.json, pr.parquet and predictions.parquet (selected predictions with outcome TP / FP / duplicate_FP).
+Selection order: --score-threshold, then per-class NMS (--nms), then --top-n per frame. With --nms, the same selection
+without NMS is written too, so one call gives the with / without comparison. A file of conquer predict holds per frame
+the top N pairs and every pair above a score floor (its metadata says which): a --score-threshold below the floor
+without a --top-n of at most N, or a --top-n above N with a threshold below the floor, is refused, since it would need
+pairs the file left out. With --checkpoint, the prediction keeps enough for the selection asked. Each variant goes to
+OUT/<variant>/ (e.g. score0.1/, score0.1+nms-ped-cyc/, top300/) with metrics.json, pr.parquet and predictions.parquet
+(selected predictions with outcome TP / FP / duplicate_FP).
 
 Examples:
 
@@ -24,7 +38,7 @@ conquer eval --predictions preds.parquet --cache data/demo/cache/val --nms ped,c
 conquer eval --predictions preds.parquet --ground-truth gt.parquet --score-threshold 0 --top-n 300 --out eval/
 
 conquer eval --checkpoint runs/tiny/checkpoints/best.pt --cache data/demo/cache/val --nms ped,cyc
-"""
+""")
 
 
 def default_out_dir(checkpoint: Path | None) -> Path:
@@ -34,63 +48,50 @@ def default_out_dir(checkpoint: Path | None) -> Path:
     return Path("eval")
 
 
-def eval_command(
-    predictions: Path = typer.Option(None, "--predictions", help="Prediction parquet (frame_id, x..heading, score, label)."),
-    checkpoint: Path = typer.Option(None, "--checkpoint", help="Predict with this checkpoint first (needs --cache)."),
-    device: str = typer.Option("auto", "--device", help="With --checkpoint: auto, cpu or cuda."),
-    cache: Path = typer.Option(None, "--cache", help="Ground truth from a prepared split, e.g. cache/val."),
-    ground_truth: Path = typer.Option(None, "--ground-truth", help="Ground-truth parquet (box columns, label, num_points, difficulty)."),
-    out: Path = typer.Option(None, "--out", help="Output folder for the variant folders (default: runs/NAME/eval/ beside a checkpoint, else ./eval/)."),
-    score_threshold: float = typer.Option(_DEFAULT.score_threshold, "--score-threshold", min=0.0, max=1.0, help="Keep predictions with score >= this (paper: 0.1)."),
-    nms: str = typer.Option("none", "--nms", help="Classes to NMS: comma list of veh, ped, cyc, or all / none (paper's best: ped,cyc)."),
-    nms_iou: float = typer.Option(_DEFAULT.nms_iou_threshold, "--nms-iou", min=0.0, max=1.0, help="NMS IoU threshold (paper appendix: 0.7)."),
-    nms_score: float = typer.Option(_DEFAULT.nms_score_threshold, "--nms-score", min=0.0, max=1.0, help="Score threshold before NMS (paper appendix: 0.1)."),
-    nms_mode: str = typer.Option(_DEFAULT.nms_mode, "--nms-mode", help="NMS overlap: bev (default, as OpenPCDet / CenterPoint) or 3d."),
-    top_n: int = typer.Option(_DEFAULT.top_n, "--top-n", min=0, help="Keep the N best predictions per frame (0: off; Voxel-DETR's top-300)."),
-    allow_extra_frames: bool = typer.Option(False, "--allow-extra-frames", help="Drop predictions of frames not in the ground truth instead of failing."),
-    metrics: str = typer.Option(_DEFAULT.metrics_backend, "--metrics", help="AP/APH backend: ours, or official (the WOD op in .venv-wod, leaderboard-identical)."),
-) -> None:
-    from conquer.eval.evaluate import run_eval  # scipy: load on use only
-    from conquer.eval.selection import parse_nms_classes
+def _selection(score_threshold: float, nms: str, nms_iou: float, nms_score: float, nms_mode: str, top_n: int,
+               metrics: str) -> EvalConfig:
+    """The selection options -> EvalConfig, whose own checks report here as usage errors of the options."""
+    from conquer.eval.selection import SelectionError, parse_nms_classes
 
-    if metrics not in ("ours", "official"):
-        raise typer.BadParameter(f"must be ours or official, got {metrics!r}", param_hint="--metrics")
+    try:
+        cfg = EvalConfig(score_threshold=score_threshold, nms_iou_threshold=nms_iou, nms_score_threshold=nms_score,
+                         nms_mode=nms_mode, top_n=top_n, metrics_backend=metrics)
+    except SelectionError as exc:
+        raise typer.BadParameter(exc.reason, param_hint=_OPTION[exc.field]) from None
+    try:
+        return dataclasses.replace(cfg, nms_classes=parse_nms_classes(nms))
+    except ConquerError as exc:
+        raise typer.BadParameter(str(exc).replace("--nms: ", ""), param_hint="--nms") from None
+
+
+def _check_inputs(predictions: Path | None, checkpoint: Path | None, cache: Path | None,
+                  ground_truth: Path | None) -> None:
+    """Exactly one ground truth and one prediction source; a checkpoint predicts on a cache split."""
     if (cache is None) == (ground_truth is None):
         raise typer.BadParameter("give exactly one of --cache or --ground-truth", param_hint="--cache / --ground-truth")
     if (predictions is None) == (checkpoint is None):
-        raise typer.BadParameter("give exactly one of --predictions or --checkpoint", param_hint="--predictions / --checkpoint")
+        raise typer.BadParameter("give exactly one of --predictions or --checkpoint",
+                                 param_hint="--predictions / --checkpoint")
     if checkpoint is not None and cache is None:
         raise typer.BadParameter("--checkpoint predicts on a prepared split: give --cache", param_hint="--cache")
-    if out is None:
-        out = default_out_dir(checkpoint)
-    if nms_mode not in ("bev", "3d"):
-        raise typer.BadParameter(f"must be bev or 3d, got {nms_mode!r}", param_hint="--nms-mode")
-    try:
-        classes = parse_nms_classes(nms)
-    except ConquerError as exc:
-        raise typer.BadParameter(str(exc).replace("--nms: ", ""), param_hint="--nms") from None
-    cfg = EvalConfig(
-        score_threshold=score_threshold,
-        nms_classes=classes,
-        nms_iou_threshold=nms_iou,
-        nms_score_threshold=nms_score,
-        nms_mode=nms_mode,
-        top_n=top_n,
-        metrics_backend=metrics,
-    )
-    meta = {}
-    if checkpoint is not None:
-        from conquer.eval.selection import covering_source
-        from conquer_cli.predict import run_predict
 
-        # The checkpoint config's predict section, widened where this selection needs more.
-        predictions, model_cfg, state = run_predict(checkpoint, cache, out / "predictions.parquet", device,
-                                                    widen=lambda n, floor: covering_source(cfg, n, floor))
-        # The whole config travels with the metrics: `conquer report` names runs by how they differ.
-        meta = {"checkpoint": str(checkpoint), "checkpoint_step": state.get("step"), "config_sha256": model_cfg.digest(),
-                "config_name": model_cfg.name, "config": model_cfg.to_dict()}
-    result = run_eval(predictions, out, cfg, cache=cache, ground_truth=ground_truth, allow_extra_frames=allow_extra_frames,
-                      meta=meta)
+
+def _predict_first(checkpoint: Path, cache: Path, out: Path, device: str, cfg: EvalConfig) -> tuple[Path, dict]:
+    """Predict with the checkpoint (keeping what ``cfg`` needs): (prediction file, meta for the metrics)."""
+    from conquer.eval.selection import covering_source
+    from conquer_cli.predict import run_predict
+
+    # The checkpoint config's predict section, widened where this selection needs more.
+    predictions, model_cfg, state = run_predict(checkpoint, cache, out / "predictions.parquet", device,
+                                                widen=lambda n, floor: covering_source(cfg, n, floor))
+    # The whole config travels with the metrics: `conquer report` names runs by how they differ.
+    meta = {"checkpoint": str(checkpoint), "checkpoint_step": state.get("step"),
+            "config_sha256": model_cfg.digest(), "config_name": model_cfg.name, "config": model_cfg.to_dict()}
+    return predictions, meta
+
+
+def _print_result(result: EvalResult, out: Path) -> None:
+    """Notes, then per variant its folder, AP / APH per class and level, and the sparsity figures."""
     if result.dropped_extra:
         info(f"dropped {result.dropped_extra} predictions of frames not in the ground truth")
     for note in result.notes:
@@ -107,6 +108,51 @@ def eval_command(
             console.print(f"  {level} AP/APH  " + "  ".join(cells) + f"  mAP/mAPH {mean}")
         sp = m["sparsity"]
         console.print(
-            f"  predictions/scene {sp['predictions_per_scene_mean']:.1f} (median {sp['predictions_per_scene_median']:g}), "
-            f"FP/scene {sp['false_positives_per_scene']:.1f}, duplicate FP/scene {sp['duplicate_false_positives_per_scene']:.1f}"
+            f"  predictions/scene {sp['predictions_per_scene_mean']:.1f} "
+            f"(median {sp['predictions_per_scene_median']:g}), FP/scene {sp['false_positives_per_scene']:.1f}, "
+            f"duplicate FP/scene {sp['duplicate_false_positives_per_scene']:.1f}"
         )
+
+
+def eval_command(
+    predictions: Path = typer.Option(None, "--predictions",
+                                     help="Prediction parquet (frame_id, x..heading, score, label)."),
+    checkpoint: Path = typer.Option(None, "--checkpoint", help="Predict with this checkpoint first (needs --cache)."),
+    device: str = device_option("With --checkpoint: auto, cpu or cuda."),
+    cache: Path = typer.Option(None, "--cache", help="Ground truth from a prepared split, e.g. cache/val."),
+    ground_truth: Path = typer.Option(None, "--ground-truth",
+                                      help="Ground-truth parquet (box columns, label, num_points, difficulty)."),
+    out: Path = typer.Option(None, "--out", help="Output folder for the variant folders (default: runs/NAME/eval/ "
+                                                 "beside a checkpoint, else ./eval/)."),
+    score_threshold: float = typer.Option(_DEFAULT.score_threshold, "--score-threshold", min=0.0, max=1.0,
+                                          help=f"Keep predictions with score >= this "
+                                               f"(paper: {_DEFAULT.score_threshold:g})."),
+    nms: str = typer.Option(",".join(_DEFAULT.nms_classes) or "none", "--nms",
+                            help="Classes to NMS: comma list of veh, ped, cyc, or all / none (paper's best: ped,cyc)."),
+    nms_iou: float = typer.Option(_DEFAULT.nms_iou_threshold, "--nms-iou", min=0.0, max=1.0,
+                                  help=f"NMS IoU threshold (paper appendix: {_DEFAULT.nms_iou_threshold:g})."),
+    nms_score: float = typer.Option(_DEFAULT.nms_score_threshold, "--nms-score", min=0.0, max=1.0,
+                                    help=f"Score threshold before NMS "
+                                         f"(paper appendix: {_DEFAULT.nms_score_threshold:g})."),
+    nms_mode: str = typer.Option(_DEFAULT.nms_mode, "--nms-mode",
+                                 help="NMS overlap: bev (default, as OpenPCDet / CenterPoint) or 3d."),
+    top_n: int = typer.Option(_DEFAULT.top_n, "--top-n", min=0,
+                              help="Keep the N best predictions per frame (0: off; Voxel-DETR's top-300)."),
+    allow_extra_frames: bool = typer.Option(
+        False, "--allow-extra-frames", help="Drop predictions of frames not in the ground truth instead of failing."),
+    metrics: str = typer.Option(
+        _DEFAULT.metrics_backend, "--metrics",
+        help="AP/APH backend: ours, or official (the WOD op in .venv-wod, leaderboard-identical)."),
+) -> None:
+    from conquer.eval.evaluate import run_eval  # scipy: load on use only
+
+    _check_inputs(predictions, checkpoint, cache, ground_truth)
+    cfg = _selection(score_threshold, nms, nms_iou, nms_score, nms_mode, top_n, metrics)
+    if out is None:
+        out = default_out_dir(checkpoint)
+    meta = {}
+    if checkpoint is not None:
+        predictions, meta = _predict_first(checkpoint, cache, out, device, cfg)
+    result = run_eval(predictions, out, cfg, cache=cache, ground_truth=ground_truth,
+                      allow_extra_frames=allow_extra_frames, meta=meta)
+    _print_result(result, out)

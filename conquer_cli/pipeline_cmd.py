@@ -1,16 +1,27 @@
-"""`conquer run`: execute a pipeline file (see conquer_cli/pipeline.py for the format)."""
+"""`conquer run`: execute a pipeline file (the format: :mod:`conquer.pipeline`).
+
+The runner lives in the library and is handed this CLI's own commands: their options
+(:func:`command_tree`) and a way to run one in this process (:func:`executor`).
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import typer
+from rich.markup import escape
+from typer.core import TyperGroup
 
-from conquer_cli.console import info
+from conquer.errors import ConquerError
+from conquer.pipeline import CommandTree, Execute, Param, run_pipeline
+from conquer_cli.console import help_text, info
 
-HELP = """Run a pipeline: its stages (synth / prepare / train / eval / report) in dependency order.
+HELP = help_text("""Run a pipeline: its stages (synth / prepare / train / eval / report) in dependency order.
 
-A stage whose command, config files and upstream stages are unchanged since it last finished is skipped; an interrupted training resumes; the first failure stops the run with its message (finished stages are kept, so re-running continues). All pipeline errors (unknown stage kind or option, a reference to a missing stage, a cycle, a missing input file) are reported before anything runs.
+A stage whose command, config files and upstream stages are unchanged since it last finished is skipped; an interrupted
+training resumes; the first failure stops the run with its message (finished stages are kept, so re-running continues).
+All pipeline errors (unknown stage kind or option, a reference to a missing stage, a cycle, a missing input file) are
+reported before anything runs.
 
 Examples:
 
@@ -19,20 +30,59 @@ conquer run pipelines/demo.toml
 conquer run pipelines/demo.toml --from train_conquer
 
 conquer run pipelines/ablations.toml --dry-run
-"""
+""")
+
+
+def command_tree(root: TyperGroup) -> CommandTree:
+    """The options of every `conquer` command, as pipeline stages name them (``set_`` -> ``set``)."""
+    tree: dict[str, dict[str, Param]] = {}
+    for name, command in root.commands.items():
+        tree[name] = {}
+        for p in command.params:
+            key = p.name.rstrip("_")
+            positional = p.param_type_name == "argument"
+            tree[name][key] = Param(
+                key=key,
+                positional=positional,
+                flag=bool(getattr(p, "is_flag", False)),
+                opt="" if positional else p.opts[0],
+                off_opt=(p.secondary_opts or [None])[0] if not positional else None,
+                several=bool(getattr(p, "multiple", False)) or p.nargs == -1,
+            )
+    return tree
+
+
+def executor(root: TyperGroup) -> Execute:
+    """Run one `conquer` command line in this process; any failure becomes a ConquerError."""
+
+    def execute(argv: list[str]) -> None:
+        try:
+            rc = root.main(args=argv, prog_name="conquer", standalone_mode=False)
+        except ConquerError:
+            raise
+        except SystemExit as exc:
+            if exc.code not in (0, None):
+                raise ConquerError(f"`conquer {argv[0]}` exited with {exc.code}") from None
+            return
+        except Exception as exc:  # noqa: BLE001 - click usage errors and bugs alike become one line
+            message = exc.format_message() if hasattr(exc, "format_message") else f"{type(exc).__name__}: {exc}"
+            raise ConquerError(message) from None
+        if isinstance(rc, int) and rc != 0:
+            raise ConquerError(f"`conquer {argv[0]}` exited with {rc}")
+
+    return execute
 
 
 def run_command(
+    ctx: typer.Context,
     pipeline: Path = typer.Argument(..., help="Pipeline TOML, e.g. pipelines/demo.toml."),
     force: bool = typer.Option(False, "--force", help="Re-run every stage, up to date or not."),
     from_stage: str = typer.Option(None, "--from", help="Re-run this stage and every stage after it."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Print what would run, run nothing."),
 ) -> None:
-    from conquer_cli.pipeline import run_pipeline
-
-    from rich.markup import escape
-
-    result = run_pipeline(pipeline, force=force, from_stage=from_stage, dry_run=dry_run, log=lambda m: info(escape(m)))
+    root = ctx.find_root().command
+    result = run_pipeline(pipeline, command_tree(root), executor(root), force=force, from_stage=from_stage,
+                          dry_run=dry_run, log=lambda m: info(escape(m)))
     ran = sum(1 for _, s in result if s == "ran")
     skipped = sum(1 for _, s in result if s == "skipped")
     info(f"{pipeline}: {ran} stage(s) ran, {skipped} up to date" + (" (dry run)" if dry_run else ""))

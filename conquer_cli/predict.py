@@ -8,72 +8,55 @@ from pathlib import Path
 import typer
 
 from conquer.config import Config, PredictConfig
-from conquer_cli.console import info, progress
+from conquer_cli.console import device_option, help_text, info, progress
 
 _DEFAULT = PredictConfig()
 
-HELP = f"""Predict every frame of a prepared split (test splits included: no labels needed).
+HELP = help_text(f"""Predict every frame of a prepared split (test splits included: no labels needed).
 
-Writes a parquet of frame_id, x, y, z, length, width, height, heading, score, label (WOD type codes), the input of conquer eval and conquer export. Per frame it keeps the union of the --top-n best (query, class) pairs and every pair scoring at least --score-floor (defaults: the checkpoint config's predict section, by default top_n = {_DEFAULT.top_n} and score_floor = {_DEFAULT.score_floor:g}), and records both in the file's metadata: conquer eval serves its top-N and its score-threshold selections from the one file and refuses a selection that would need pairs the file left out.
+Writes a parquet of frame_id, x, y, z, length, width, height, heading, score, label (WOD type codes), the input of
+conquer eval and conquer export. Per frame it keeps the union of the --top-n best (query, class) pairs and every pair
+scoring at least --score-floor (defaults: the checkpoint config's predict section, by default top_n = {_DEFAULT.top_n}
+and score_floor = {_DEFAULT.score_floor:g}), and records both in the file's metadata: conquer eval serves its top-N and
+its score-threshold selections from the one file and refuses a selection that would need pairs the file left out.
 
 Examples:
 
 conquer predict --checkpoint runs/tiny/checkpoints/best.pt --cache data/demo/cache/val --out preds.parquet
 
 conquer predict --checkpoint runs/paper/checkpoints/last.pt --cache cache/test --out test.parquet --device cuda
-"""
-
-
-def load_model(checkpoint: Path, device: str):
-    """(model, config, checkpoint state) from a checkpoint, on ``device``."""
-    from conquer.config import config_from_dict
-    from conquer.models.voxel_detr import VoxelDETR
-    from conquer.train.checkpoint import load_checkpoint
-    from conquer.train.trainer import resolve_device
-
-    dev = resolve_device(device)
-    state = load_checkpoint(checkpoint, map_location=dev)
-    cfg = config_from_dict(state["config"])
-    model = VoxelDETR(cfg).to(dev)
-    model.load_state_dict(state["model"])
-    model.eval()
-    return model, cfg, state, dev
+""")
 
 
 def run_predict(checkpoint: Path, cache: Path, out: Path, device: str, batch_size: int | None = None,
                 top_n: int | None = None, score_floor: float | None = None, label: str = "predict",
                 widen: Callable[[int, float], tuple[int, float]] | None = None) -> tuple[Path, Config, dict]:
-    """Predict ``cache`` with ``checkpoint`` into ``out``: (path, config, checkpoint state).
+    """Predict ``cache`` with ``checkpoint`` into ``out``, with a progress bar: (path, config, checkpoint state).
 
-    Unset values come from the checkpoint config's ``predict`` section; ``widen(top_n,
-    score_floor) -> (top_n, score_floor)`` may then enlarge what is kept (eval --checkpoint).
+    See :func:`conquer.inference.predict_checkpoint` for the defaults and ``widen``.
     """
-    from conquer.inference import predict_split
+    from conquer.inference import load_model, predict_checkpoint
 
-    model, cfg, state, dev = load_model(checkpoint, device)
-    top_n = cfg.predict.top_n if top_n is None else top_n
-    score_floor = cfg.predict.score_floor if score_floor is None else score_floor
-    if widen is not None:
-        top_n, score_floor = widen(top_n, score_floor)
+    loaded = load_model(checkpoint, device)
     bar = progress("frames")
     with bar:
         task = bar.add_task(label, total=None)
-        # predict_split opens the split first (refusing another voxel config before any work).
-        path = predict_split(model, cfg, cache, out, dev, batch_size=batch_size, top_n=top_n, score_floor=score_floor,
-                             on_progress=lambda d, t: bar.update(task, completed=d, total=t))
-    return path, cfg, state
+        path = predict_checkpoint(loaded, cache, out, batch_size=batch_size, top_n=top_n, score_floor=score_floor,
+                                  widen=widen, on_progress=lambda d, t: bar.update(task, completed=d, total=t))
+    return path, loaded.config, loaded.state
 
 
 def predict_command(
     checkpoint: Path = typer.Option(..., "--checkpoint", help="A checkpoint .pt of conquer train."),
     cache: Path = typer.Option(..., "--cache", help="Prepared split, e.g. data/demo/cache/val."),
     out: Path = typer.Option(..., "--out", help="Prediction parquet to write."),
-    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
+    device: str = device_option(),
     batch_size: int = typer.Option(None, "--batch-size", min=1,
-                                   help=f"Frames per forward pass (default: the config's predict.batch_size, {_DEFAULT.batch_size})."),
+                                   help=f"Frames per forward pass (default: the config's predict.batch_size, "
+                                        f"{_DEFAULT.batch_size})."),
     top_n: int = typer.Option(None, "--top-n", min=1,
-                              help=f"Keep the N best (query, class) pairs per frame (default: the config's predict.top_n, "
-                                   f"{_DEFAULT.top_n}: Voxel-DETR's top-300)."),
+                              help=f"Keep the N best (query, class) pairs per frame (default: the config's "
+                                   f"predict.top_n, {_DEFAULT.top_n}: Voxel-DETR's top-300)."),
     score_floor: float = typer.Option(None, "--score-floor", min=0.0, max=1.0,
                                       help=f"Also keep every pair scoring at least this (default: the config's "
                                            f"predict.score_floor, {_DEFAULT.score_floor:g}: ConQueR's threshold)."),

@@ -11,23 +11,25 @@ from conquer.config import load_config
 from conquer.data.cache import CacheSplit
 from conquer.data.gt_database import gt_database_summary
 from conquer.data.prepare import SPLITS, prepare
-from conquer_cli.console import console, info, progress
+from conquer_cli.console import console, help_text, info, progress
 
-HELP = """Convert WOD v1 .tfrecord segments into a parquet voxel cache (one file per segment).
+HELP = help_text("""Convert WOD v1 .tfrecord segments into a parquet voxel cache (one file per segment).
 
-Writes OUT/SPLIT/<segment>.parquet (points, voxels at the config's voxel size, labels), OUT/SPLIT/manifest.json and, for train, OUT/train/gt_database/ (object points for GT-Aug). Parallel over segments; a re-run skips finished segments, so an interrupted run resumes. A cache built with another voxel config is refused (--overwrite rebuilds).
+Writes OUT/SPLIT/<segment>.parquet (points, voxels at the config's voxel size, labels), OUT/SPLIT/manifest.json and, for
+train, OUT/train/gt_database/ (object points for GT-Aug). Parallel over segments; a re-run skips finished segments, so
+an interrupted run resumes. A cache built with another voxel config is refused (--overwrite rebuilds).
 
 Examples:
 
 conquer prepare data/demo/raw/train data/demo/cache --split train --config configs/voxel_detr_tiny.toml --workers 2
 
 conquer prepare /wod/validation cache --split val --config configs/voxel_detr_wod.toml --workers 16 --shard 0/4
-"""
+""")
 
-INFO_HELP = """Describe a prepared cache split: frames, shards, voxel config, GT database.
+INFO_HELP = help_text("""Describe a prepared cache split: frames, shards, voxel config, GT database.
 
 Example:  conquer info data/demo/cache/train
-"""
+""")
 
 
 def _parse_shard(value: str | None) -> tuple[int, int] | None:
@@ -107,7 +109,8 @@ def info_command(split_dir: Path = typer.Argument(..., help="A prepared split fo
     v = cache.voxel_config
     console.print(f"split        {cache.split}  ({len(cache.shards)} segments, {len(cache)} frames)")
     console.print(f"voxel config {cache.manifest['voxel_fingerprint']}: range {list(v.point_cloud_range)}")
-    console.print(f"             voxel {list(v.voxel_size)} (grid {v.grid_size}), max {v.max_points_per_voxel} pts/voxel")
+    console.print(f"             voxel {list(v.voxel_size)} (grid {v.grid_size}), "
+                  f"max {v.max_points_per_voxel} pts/voxel")
     console.print(f"             returns {list(v.returns)}, intensity {v.intensity_transform}")
     console.print(f"frame stride {cache.frame_stride}")
     if cache.split == "train":

@@ -8,16 +8,17 @@ from pathlib import Path
 import typer
 
 from conquer.errors import ConquerError
-from conquer.wod.synth_presets import PRESETS, get_preset
-from conquer.wod.synthetic import synthesize
-from conquer_cli.console import info, progress
+from conquer.synth import PRESETS, get_preset, synthesize
+from conquer_cli.console import help_text, info, progress
 
-HELP = f"""Write valid WOD v1 segments (.tfrecord of Frame protos) of synthetic scenes.
+HELP = help_text(f"""Write valid WOD v1 segments (.tfrecord of Frame protos) of synthetic scenes.
 
-Scenes hold Vehicles, Pedestrians (in groups), Cyclists, poles, signs and walls; range images are ray-cast for all five lidars. Presets: {", ".join(f"{n} ({p.description})" for n, p in PRESETS.items())}. Existing complete segments are kept, so an interrupted run resumes.
+Scenes hold Vehicles, Pedestrians (in groups), Cyclists, poles, signs and walls; range images are ray-cast for all five
+lidars. Presets: {", ".join(f"{n} ({p.description})" for n, p in PRESETS.items())}. Existing complete segments are kept,
+so an interrupted run resumes.
 
 Example:  conquer synth data/demo/raw/train --segments 8 --frames 20 --preset demo --seed 1
-"""
+""")
 
 
 def synth(

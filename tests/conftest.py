@@ -18,8 +18,7 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
 import pytest
 
 from conquer.config import config_from_dict
-from conquer.wod.synth_presets import PRESETS
-from conquer.wod.synthetic import synthesize
+from conquer.synth import PRESETS, synthesize
 
 REPO = Path(__file__).resolve().parents[1]
 

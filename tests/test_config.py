@@ -90,3 +90,27 @@ def test_base_file_and_overrides(tmp_path):
     (tmp_path / "e.toml").write_text('base = "missing.toml"\n')
     with pytest.raises(ConfigError, match="not found"):
         load_config(tmp_path / "e.toml")
+
+
+def test_sections_check_themselves_however_they_are_built():
+    """A section built in code (or by dataclasses.replace) is held to the rules a file is."""
+    import dataclasses
+
+    from conquer.config import AugmentConfig, TransformerConfig, VoxelConfig
+
+    with pytest.raises(ConfigError, match="model.transformer.proposal_selection: must be one of"):
+        TransformerConfig(proposal_selection="best")
+    with pytest.raises(ConfigError, match="not a whole number of voxels"):
+        dataclasses.replace(VoxelConfig(), voxel_size=(0.3, 0.3, 0.15))
+    with pytest.raises(ConfigError, match=r"train.augment.flip_axes: must be one of 'x', 'y', got 'z'"):
+        AugmentConfig(flip_axes=("x", "z"))
+    with pytest.raises(ConfigError, match="must equal model.transformer.d_model"):
+        config_from_dict({"model": {"transformer": {"d_model": 64, "num_heads": 4}}})
+    assert TransformerConfig(proposal_selection="nms").proposal_selection == "nms"
+
+
+def test_a_retired_key_of_an_old_run_config_still_loads():
+    old = config_from_dict({"prepare": {"frames_per_row_group": 1, "gt_database_min_points": 7}})
+    assert old.prepare.gt_database_min_points == 7
+    with pytest.raises(ConfigError, match="unknown config key prepare.frames_per_rowgroup"):
+        config_from_dict({"prepare": {"frames_per_rowgroup": 1}})

@@ -37,9 +37,7 @@ expects, with a message saying how to rebuild.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
-import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,8 +47,10 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from conquer.box_table import BOX_COLUMNS
 from conquer.config import VoxelConfig
 from conquer.errors import CacheMismatchError, ConquerError, DataError
+from conquer.files import commit, temp_path
 
 SCHEMA_VERSION = 1
 MANIFEST = "manifest.json"
@@ -146,11 +146,11 @@ def read_file_metadata(path: str | Path) -> dict[str, str]:
 
 
 class AtomicParquetWriter:
-    """Stream row groups into ``<dir>/.<name>.tmp``; rename to ``path`` on success only."""
+    """Stream row groups into a hidden temp file beside ``path``; renamed to ``path`` on success only."""
 
     def __init__(self, path: Path, schema: pa.Schema, metadata: dict[bytes, bytes], compression_level: int = 3):
         self.path = Path(path)
-        self.tmp = self.path.with_name(f".{self.path.name}.tmp")
+        self.tmp = temp_path(self.path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._writer = pq.ParquetWriter(
             self.tmp,
@@ -170,31 +170,13 @@ class AtomicParquetWriter:
 
     def close(self) -> None:
         self._writer.close()
-        with open(self.tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(self.tmp, self.path)
+        commit(self.tmp, self.path, fsync=True)
 
     def abort(self) -> None:
         try:
             self._writer.close()
         finally:
             self.tmp.unlink(missing_ok=True)
-
-
-def sha256_file(path: str | Path, chunk: int = 1 << 22) -> str:
-    """Hex sha256 of a file, streamed."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
-
-
-def write_json_atomic(path: Path, data: dict) -> None:
-    """Write JSON to a temp file and rename it over ``path``."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
 
 
 def read_manifests(split_dir: Path) -> list[dict]:
@@ -289,7 +271,8 @@ class CacheSplit:
             if m.get("voxel_fingerprint") != first.get("voxel_fingerprint"):
                 raise CacheMismatchError(f"{self.path}: its manifests disagree on the voxel config; rebuild it")
         self.manifest = first
-        self.voxel_config = VoxelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in first["voxel_config"].items()})
+        self.voxel_config = VoxelConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                           for k, v in first["voxel_config"].items()})
         if expect is not None and expect.fingerprint() != first["voxel_fingerprint"]:
             raise CacheMismatchError(
                 f"{self.path} was prepared with voxel config {first['voxel_fingerprint']} "
@@ -369,9 +352,6 @@ class CacheSplit:
                 )
             )
         return pa.concat_tables(parts) if parts else pa.table({})
-
-
-BOX_COLUMNS = ("x", "y", "z", "length", "width", "height", "heading")
 
 
 def _describe(v: VoxelConfig) -> str:

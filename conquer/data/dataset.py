@@ -10,12 +10,11 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import Dataset
 
 from conquer.classes import type_to_index
 from conquer.config import AugmentConfig, VoxelConfig
@@ -146,17 +145,3 @@ def collate(samples: list[Sample], coder: BoxCoder) -> dict:
         "targets": targets,
         "frame_ids": [s.frame_id for s in samples],
     }
-
-
-def make_loader(dataset: CacheDataset, batch_size: int, shuffle: bool, workers: int, coder: BoxCoder,
-                generator: torch.Generator | None = None) -> DataLoader:
-    """A DataLoader yielding :func:`collate` batches."""
-    return DataLoader(
-        dataset,
-        batch_size=batch_size,
-        shuffle=shuffle,
-        num_workers=workers,
-        collate_fn=partial(collate, coder=coder),
-        generator=generator,
-        persistent_workers=workers > 0,
-    )

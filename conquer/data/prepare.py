@@ -30,12 +30,11 @@ from conquer.data.cache import (
     frame_schema,
     frame_table,
     read_manifests,
-    sha256_file,
-    write_json_atomic,
 )
 from conquer.data.gt_database import GT_DATABASE_DIR, gt_schema, object_rows
 from conquer.data.voxelize import voxelize
 from conquer.errors import CacheMismatchError, ConquerError, DataError
+from conquer.files import TEMP_GLOB, sha256_file, write_json_atomic
 from conquer.wod.frame import FrameData, decode_frame
 from conquer.wod.tfrecord import count_records, read_records
 
@@ -203,7 +202,7 @@ def _clear_split(split_dir: Path) -> None:
 
 def _remove_stale_temps(split_dir: Path) -> None:
     for folder in (split_dir, split_dir / GT_DATABASE_DIR):
-        for p in folder.glob(".*.tmp"):
+        for p in folder.glob(TEMP_GLOB):
             p.unlink(missing_ok=True)
 
 
@@ -226,17 +225,49 @@ def prepare(
     ``on_segment(file, status)`` once per segment ("done", "resumed", "skipped: ...").
     """
     t0 = time.perf_counter()
+    _check_arguments(split, frame_stride, shard)
+    files = select_shard(find_segments(src), shard)
+    split_dir = Path(out) / split
+    _check_writable(split_dir)
+    _remove_stale_temps(split_dir)
+    manifest_path = split_dir / _manifest_name(shard)
+    manifest, done = _open_manifest(split_dir, manifest_path, cfg, split, frame_stride, overwrite)
+    book = _Book(manifest, manifest_path, PrepareSummary(split=split, out_dir=split_dir), skip_corrupt, on_segment)
+    todo = _still_to_do(files, done, split_dir, book)
+    total = sum(-(-count_records(f) // frame_stride) for f in todo)
+
+    def progress(frames_done: int) -> None:
+        if on_progress:
+            on_progress(frames_done, total)
+
+    progress(0)
+    if not manifest["shards"] and not todo:
+        write_json_atomic(manifest_path, manifest)
+    job = (split_dir, cfg, split, frame_stride)
+    if workers <= 1 or len(todo) <= 1:
+        _prepare_serially(todo, job, book, progress)
+    else:
+        _prepare_in_pool(todo, job, book, workers, progress)
+    if not manifest["shards"] and not book.summary.resumed:
+        raise ConquerError(f"no segment of {src} could be prepared "
+                           f"(all {len(book.summary.skipped)} skipped as corrupt)")
+    book.summary.seconds = time.perf_counter() - t0
+    return book.summary
+
+
+def _check_arguments(split: str, frame_stride: int, shard: tuple[int, int] | None) -> None:
     if split not in SPLITS:
         raise ConquerError(f"--split must be one of {', '.join(SPLITS)}, got {split!r}")
     if frame_stride < 1:
         raise ConquerError("--frame-stride must be >= 1")
     if shard is not None and not (0 <= shard[0] < shard[1]):
         raise ConquerError(f"--shard i/n needs 0 <= i < n, got {shard[0]}/{shard[1]}")
-    files = select_shard(find_segments(src), shard)
-    split_dir = Path(out) / split
-    _check_writable(split_dir)
-    _remove_stale_temps(split_dir)
 
+
+def _open_manifest(split_dir: Path, manifest_path: Path, cfg: Config, split: str, frame_stride: int,
+                   overwrite: bool) -> tuple[dict, dict]:
+    """This shard's manifest (read, or new) and every segment entry the split's manifests hold.
+    A split prepared with another voxel config, stride or schema is refused (or cleared with ``overwrite``)."""
     fingerprint = cfg.voxel.fingerprint()
     existing = read_manifests(split_dir)
     if existing and overwrite:
@@ -252,7 +283,6 @@ def prepare(
                 f"{m.get('schema_version')}; this run: voxel {fingerprint}, stride {frame_stride}, schema "
                 f"{SCHEMA_VERSION}); use another output folder or add --overwrite to rebuild it"
             )
-    manifest_path = split_dir / _manifest_name(shard)
     manifest = json.loads(manifest_path.read_text()) if existing and manifest_path.exists() else None
     if manifest is None:
         manifest = {
@@ -263,102 +293,107 @@ def prepare(
             "frame_stride": frame_stride,
             "shards": {},
         }
-    done_shards = {}
+    done: dict = {}
     for m in existing:
-        done_shards.update(m.get("shards", {}))
-    summary = PrepareSummary(split=split, out_dir=split_dir)
+        done.update(m.get("shards", {}))
+    return manifest, done
 
+
+@dataclass
+class _Book:
+    """The manifest and summary of a prepare run, written as each segment finishes."""
+
+    manifest: dict
+    path: Path
+    summary: PrepareSummary
+    skip_corrupt: bool
+    on_segment: Callable[[str, str], None] | None
+
+    def record(self, f: Path, entry: dict) -> None:
+        self.manifest["shards"][entry["segment"]] = {k: v for k, v in entry.items() if k != "peak_rss_mib"}
+        write_json_atomic(self.path, self.manifest)
+        s = self.summary
+        s.prepared.append(entry["segment"])
+        s.frames += entry["frames"]
+        s.gt_objects += entry["gt_objects"]
+        s.peak_rss_mib = max(s.peak_rss_mib, entry["peak_rss_mib"])
+        self.tell(f, "done")
+
+    def failed(self, f: Path, exc: DataError) -> None:
+        if not self.skip_corrupt:
+            raise exc
+        self.summary.skipped.append((str(f), str(exc)))
+        self.tell(f, f"skipped: {exc}")
+
+    def tell(self, f: Path, status: str) -> None:
+        if self.on_segment:
+            self.on_segment(str(f), status)
+
+
+def _still_to_do(files: list[Path], done: dict, split_dir: Path, book: _Book) -> list[Path]:
+    """The files without a finished, intact shard (same source size, same checksum)."""
     todo: list[Path] = []
     for f in files:
-        entry = next((e for e in done_shards.values() if e.get("source") == f.name), None)
+        entry = next((e for e in done.values() if e.get("source") == f.name), None)
         if (
             entry is not None
             and entry.get("source_size") == f.stat().st_size
             and (split_dir / entry["file"]).exists()
             and sha256_file(split_dir / entry["file"]) == entry.get("sha256")
         ):
-            summary.resumed.append(entry["segment"])
-            if on_segment:
-                on_segment(str(f), "resumed")
+            book.summary.resumed.append(entry["segment"])
+            book.tell(f, "resumed")
             continue
         todo.append(f)
+    return todo
 
-    total = sum(-(-count_records(f) // frame_stride) for f in todo)
+
+def _prepare_serially(todo: list[Path], job: tuple, book: _Book, progress: Callable[[int], None]) -> None:
     done_frames = 0
-    if on_progress:
-        on_progress(0, total)
-
-    def record(f: Path, entry: dict) -> None:
-        manifest["shards"][entry["segment"]] = {k: v for k, v in entry.items() if k != "peak_rss_mib"}
-        write_json_atomic(manifest_path, manifest)
-        summary.prepared.append(entry["segment"])
-        summary.frames += entry["frames"]
-        summary.gt_objects += entry["gt_objects"]
-        summary.peak_rss_mib = max(summary.peak_rss_mib, entry["peak_rss_mib"])
-        if on_segment:
-            on_segment(str(f), "done")
-
-    def failed(f: Path, exc: DataError) -> None:
-        if not skip_corrupt:
-            raise exc
-        summary.skipped.append((str(f), str(exc)))
-        if on_segment:
-            on_segment(str(f), f"skipped: {exc}")
-
-    if not manifest["shards"] and not todo:
-        write_json_atomic(manifest_path, manifest)
-    if workers <= 1 or len(todo) <= 1:
-        for f in todo:
-            try:
-                entry = prepare_segment(f, split_dir, cfg, split, frame_stride)
-            except DataError as exc:
-                failed(f, exc)
-                continue
-            done_frames += entry["frames"]
-            if on_progress:
-                on_progress(done_frames, total)
-            record(f, entry)
-    else:
-        ctx = mp.get_context("spawn")
-        q = ctx.Queue()
-        pool = ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx, initializer=_init_worker, initargs=(q,))
-        futures: dict[Future, Path] = {pool.submit(prepare_segment, f, split_dir, cfg, split, frame_stride): f for f in todo}
+    for f in todo:
         try:
-            pending = set(futures)
-            while pending:
-                finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
-                while True:
-                    try:
-                        done_frames += q.get_nowait()
-                    except queue_mod.Empty:
-                        break
-                if on_progress:
-                    on_progress(done_frames, total)
-                for fut in finished:
-                    exc = fut.exception()
-                    if exc is None:
-                        record(futures[fut], fut.result())
-                    elif isinstance(exc, DataError):
-                        failed(futures[fut], exc)
-                    else:
-                        raise exc
-        except BaseException:
-            pool.shutdown(wait=True, cancel_futures=True)
-            # Segments that finished while we were stopping are kept, not lost.
-            for fut, f in futures.items():
-                if fut.done() and not fut.cancelled() and fut.exception() is None:
-                    entry = fut.result()
-                    if entry["segment"] not in manifest["shards"]:
-                        record(f, entry)
-            raise
-        pool.shutdown(wait=True)
-    if not manifest["shards"] and not summary.resumed:
-        raise ConquerError(f"no segment of {src} could be prepared (all {len(summary.skipped)} skipped as corrupt)")
-    summary.seconds = time.perf_counter() - t0
-    return summary
+            entry = prepare_segment(f, *job)
+        except DataError as exc:
+            book.failed(f, exc)
+            continue
+        done_frames += entry["frames"]
+        progress(done_frames)
+        book.record(f, entry)
 
 
-def frames_per_second(summary: PrepareSummary) -> float:
-    """Frames written per wall-clock second."""
-    return summary.frames / summary.seconds if summary.seconds > 0 else float("nan")
-
+def _prepare_in_pool(todo: list[Path], job: tuple, book: _Book, workers: int,
+                     progress: Callable[[int], None]) -> None:
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx, initializer=_init_worker,
+                               initargs=(q,))
+    futures: dict[Future, Path] = {pool.submit(prepare_segment, f, *job): f for f in todo}
+    done_frames = 0
+    try:
+        pending = set(futures)
+        while pending:
+            finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+            while True:
+                try:
+                    done_frames += q.get_nowait()
+                except queue_mod.Empty:
+                    break
+            progress(done_frames)
+            for fut in finished:
+                exc = fut.exception()
+                if exc is None:
+                    book.record(futures[fut], fut.result())
+                elif isinstance(exc, DataError):
+                    book.failed(futures[fut], exc)
+                else:
+                    raise exc
+    except BaseException:
+        pool.shutdown(wait=True, cancel_futures=True)
+        # Segments that finished while we were stopping are kept, not lost.
+        for fut, f in futures.items():
+            if fut.done() and not fut.cancelled() and fut.exception() is None:
+                entry = fut.result()
+                if entry["segment"] not in book.manifest["shards"]:
+                    book.record(f, entry)
+        raise
+    pool.shutdown(wait=True)

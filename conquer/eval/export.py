@@ -15,16 +15,23 @@ for the last object's field order where that avoids a trailing 0x0A byte, see
 
 from __future__ import annotations
 
-import os
-import uuid
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from conquer.box_table import (
+    PRED_COLUMNS,
+    box_array,
+    check_columns,
+    check_finite,
+    check_labels,
+    column_array,
+    read_parquet,
+)
 from conquer.errors import ConquerError, DataError
-from conquer.eval.evaluate import BOX_COLUMNS, PRED_COLUMNS, _check_columns, _finite, _read_parquet, check_labels
+from conquer.files import AtomicFile
 from conquer.frame_id import split_frame_id
 from conquer.wod.submission_protos import Object, Objects
 
@@ -60,20 +67,18 @@ def export_wod_bin(predictions: str | Path, out: str | Path) -> int:
     """Write the predictions of a parquet as a WOD ``Objects`` file; returns the number of objects.
 
     The input is validated (columns, finite values, scores in [0, 1], labels 1/2/4, frame ids) before anything
-    is written; the output appears atomically (temp file + rename), never half-written.
+    is written; the output appears atomically (temp file + fsync + rename), never half-written.
     """
     predictions, out = Path(predictions), Path(out)
-    table = _read_parquet(predictions, "predictions")
-    _check_columns(table, PRED_COLUMNS, predictions, "predictions")
+    table = read_parquet(predictions, "predictions")
+    check_columns(table, PRED_COLUMNS, predictions, "predictions")
     fids, segments, stamps, inverse = _frames(table, predictions)
-    box = np.stack(
-        [table.column(c).to_numpy(zero_copy_only=False).astype(np.float64) for c in BOX_COLUMNS], 1
-    ).reshape(len(fids), len(BOX_COLUMNS))
-    score = table.column("score").to_numpy(zero_copy_only=False).astype(np.float64)
-    label = table.column("label").to_numpy(zero_copy_only=False)
-    if len(fids):  # _finite cannot reshape an empty array
-        _finite(box, "box values", predictions, fids)
-        _finite(score, "scores", predictions, fids)
+    box = box_array(table)
+    score = column_array(table, "score").astype(np.float64)
+    label = column_array(table, "label")
+    if len(fids):  # check_finite cannot reshape an empty array
+        check_finite(box, "box values", predictions, fids)
+        check_finite(score, "scores", predictions, fids)
     out_of_range = (score < 0) | (score > 1)
     if out_of_range.any():
         first = int(np.flatnonzero(out_of_range)[0])
@@ -86,23 +91,13 @@ def export_wod_bin(predictions: str | Path, out: str | Path) -> int:
 
     if out.is_dir():
         raise ConquerError(f"--out is a directory, expected a file path: {out}")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # umask applies, unlike mkstemp's 0600
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            for start in range(0, len(fids), _CHUNK):
-                msg = _chunk(box, score, label, segments, stamps, inverse, start, start + _CHUNK)
-                data = msg.SerializeToString()
-                if start + _CHUNK >= len(fids):
-                    data = _no_trailing_newline(data, msg.objects[-1])
-                fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, out)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with AtomicFile(out, fsync=True) as fh:
+        for start in range(0, len(fids), _CHUNK):
+            msg = _chunk(box, score, label, segments, stamps, inverse, start, start + _CHUNK)
+            data = msg.SerializeToString()
+            if start + _CHUNK >= len(fids):
+                data = _no_trailing_newline(data, msg.objects[-1])
+            fh.write(data)
     return len(fids)
 
 

@@ -21,7 +21,8 @@ import pyarrow.parquet as pq
 
 from conquer.classes import CLASS_NAMES
 from conquer.errors import DataError
-from conquer.eval.wod_metrics import LEVELS, SCORE_CUTOFFS, ClassCounts, average_precision, precision_recall
+from conquer.eval.average_precision import average_precision, mean_present, precision_recall
+from conquer.eval.wod_metrics import LEVELS, SCORE_CUTOFFS, ClassCounts
 from conquer.frame_id import split_frame_id
 
 FILE_NAME = "segment_counts.parquet"
@@ -112,7 +113,7 @@ def build_segment_counts(
     ``frame_segment`` [F] segment of each frame; ``pred_frame`` / ``pred_label`` /
     ``outcome`` [N] the selected predictions and their outcomes (TP / FP / duplicate_FP /
     matched_no_heading); ``class_counts_by_code`` the per-segment counts of each class
-    (``class_counts(..., groups=(.., .., S))``).
+    (``class_counts(..., groups=(.., .., S)).counts``).
     """
     S, K = len(segments), len(class_codes)
     seg = frame_segment[pred_frame]
@@ -188,8 +189,8 @@ def figures(counts: SegmentCounts, weights: np.ndarray | None = None,
             p, ph, r = precision_recall(cls, L)
             aps.append(average_precision(p, r))
             aphs.append(average_precision(ph, r))
-        out[f"mAP/L{L}"] = float(np.mean(aps)) if aps else None
-        out[f"mAPH/L{L}"] = float(np.mean(aphs)) if aphs else None
+        out[f"mAP/L{L}"] = mean_present(aps)
+        out[f"mAPH/L{L}"] = mean_present(aphs)
     frames = float(c.frames.sum())
     for name, arr in (("predictions/scene", c.predictions), ("FP/scene", c.false_positives),
                       ("duplicate FP/scene", c.duplicate_false_positives)):

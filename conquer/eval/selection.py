@@ -5,25 +5,44 @@ Light on purpose (no scipy / pyarrow): the CLI reads its option defaults from he
 ``conquer predict`` keeps per frame the union of the ``top_n`` best (query, class) pairs
 and every pair scoring at least ``score_floor`` (:class:`conquer.config.PredictConfig`),
 and records both, with the number of pairs per frame, in the file's metadata
-(:data:`PREDICT_META`). The pairs it leaves out all score below the floor and below every
-kept pair of their frame, so a selection is exact from the file when its lowest score
-threshold is at least the floor, or when it keeps at most ``top_n`` per frame.
+(:class:`conquer.box_table.PredictionSource`). The pairs it leaves out all score below the
+floor and below every kept pair of their frame, so a selection is exact from the file when
+its lowest score threshold is at least the floor, or when it keeps at most ``top_n`` per frame.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Literal, get_args
 
 import numpy as np
 
 from conquer.classes import CLASS_SHORT
 from conquer.errors import ConquerError, DataError
 
-#: Parquet metadata key of what ``conquer predict`` kept (JSON of :class:`PredictionSource`).
-PREDICT_META = b"conquer.predict"
+if TYPE_CHECKING:
+    from conquer.box_table import PredictionSource
+
+NmsMode = Literal["bev", "3d"]
+MetricsBackend = Literal["ours", "official"]
+NMS_MODES: tuple[str, ...] = get_args(NmsMode)
+METRICS_BACKENDS: tuple[str, ...] = get_args(MetricsBackend)
+
+
+class SelectionError(ConquerError):
+    """An :class:`EvalConfig` field outside its choices: ``field`` names it, ``reason`` says why."""
+
+    def __init__(self, field: str, reason: str):
+        super().__init__(f"{field}: {reason}")
+        self.field = field
+        self.reason = reason
+
+
+def _check_choice(field: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise SelectionError(field, f"must be {' or '.join(choices)}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -40,13 +59,20 @@ class EvalConfig:
     nms_classes: tuple[str, ...] = ()
     nms_iou_threshold: float = 0.7
     nms_score_threshold: float = 0.1
-    nms_mode: str = "bev"
+    nms_mode: NmsMode = "bev"
     # Top-N predictions per frame (Voxel-DETR's 300), 0 = off.
     top_n: int = 0
     # An FP is a duplicate when it overlaps (IoU >= this) a GT another prediction matched.
     duplicate_iou: float = 0.5
     # "ours" or "official" (the WOD op in the reference environment, for leaderboard-identical AP/APH).
-    metrics_backend: str = "ours"
+    metrics_backend: MetricsBackend = "ours"
+
+    def __post_init__(self) -> None:
+        _check_choice("metrics_backend", self.metrics_backend, METRICS_BACKENDS)
+        _check_choice("nms_mode", self.nms_mode, NMS_MODES)
+        unknown = [c for c in self.nms_classes if c not in CLASS_SHORT]
+        if unknown:
+            raise SelectionError("nms_classes", f"unknown class {unknown[0]!r} (use {', '.join(CLASS_SHORT)})")
 
     def variant_name(self) -> str:
         """Folder name of this selection, e.g. ``score0.1``, ``score0.1+nms-ped-cyc``, ``top300``."""
@@ -84,47 +110,18 @@ def floor_covers(threshold: float, score_floor: float) -> bool:
     return bool(np.float32(threshold) >= np.float32(score_floor))
 
 
-@dataclass(frozen=True)
-class PredictionSource:
-    """What a prediction file holds per frame: the ``top_n`` best of ``pairs_per_frame``
-    (query, class) pairs and every pair scoring >= ``score_floor``."""
-
-    top_n: int
-    score_floor: float
-    pairs_per_frame: int
-
-    def to_json(self) -> bytes:
-        return json.dumps({"top_n": self.top_n, "score_floor": self.score_floor,
-                           "pairs_per_frame": self.pairs_per_frame}).encode()
-
-    @classmethod
-    def from_metadata(cls, metadata: dict[bytes, bytes] | None, path: str | Path) -> "PredictionSource | None":
-        """The recorded selection of a file's schema metadata; None for files without one (other detectors)."""
-        raw = (metadata or {}).get(PREDICT_META)
-        if raw is None:
-            return None
-        try:
-            d = json.loads(raw)
-            src = cls(int(d["top_n"]), float(d["score_floor"]), int(d["pairs_per_frame"]))
-        except (ValueError, TypeError, KeyError):
-            raise DataError(f"malformed {PREDICT_META.decode()} metadata {raw[:80]!r}", path) from None
-        return src
-
-    def holds_all_pairs(self) -> bool:
-        return self.top_n >= self.pairs_per_frame
-
-    def covers(self, cfg: EvalConfig) -> tuple[bool, bool]:
-        """(every pair above the selection's lowest threshold is in the file, its top-N is within the file's)."""
-        by_floor = self.holds_all_pairs() or floor_covers(cfg.lowest_threshold(), self.score_floor)
-        by_top = 0 < cfg.top_n <= self.top_n
-        return by_floor, by_top
+def source_covers(source: PredictionSource, cfg: EvalConfig) -> tuple[bool, bool]:
+    """(every pair above the selection's lowest threshold is in the file, its top-N is within the file's)."""
+    by_floor = source.holds_all_pairs() or floor_covers(cfg.lowest_threshold(), source.score_floor)
+    by_top = 0 < cfg.top_n <= source.top_n
+    return by_floor, by_top
 
 
 def check_servable(cfg: EvalConfig, source: PredictionSource | None, path: str | Path) -> None:
     """Refuse a selection that would need pairs the file does not hold (it would be silently incomplete)."""
     if source is None:
         return
-    by_floor, by_top = source.covers(cfg)
+    by_floor, by_top = source_covers(source, cfg)
     if by_floor or by_top:
         return
     held = (f"the file holds per frame the top {source.top_n} (query, class) pairs and every pair scoring "
@@ -149,3 +146,13 @@ def covering_source(cfg: EvalConfig, top_n: int, score_floor: float) -> tuple[in
     if cfg.top_n:
         return cfg.top_n, score_floor
     return top_n, cfg.lowest_threshold()
+
+
+def __getattr__(name: str):
+    # The file format moved to conquer.box_table (pyarrow, which this module does not load);
+    # its old names still resolve here, loaded on first use.
+    if name in ("PREDICT_META", "PredictionSource"):
+        from conquer import box_table
+
+        return getattr(box_table, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

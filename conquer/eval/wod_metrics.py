@@ -29,42 +29,32 @@ set of active predictions.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
+from typing import NamedTuple
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from conquer.eval.average_precision import (
+    RECALL_DELTA,
+    ClassCounts,
+    average_precision,
+    mean_present,
+    precision_recall,
+)
 from conquer.ops.iou3d import iou_3d_pairs, iou_upper_bound
+
+# The counts and their AP live in conquer.eval.average_precision; importable from here as well.
+__all__ = ["LEVELS", "SCORE_CUTOFFS", "MAX_IOU_QUANT", "RECALL_DELTA", "ClassCounts", "Matching", "Pairs",
+           "average_precision", "class_counts", "effective_level", "heading_accuracy", "mean_present",
+           "precision_recall", "subset_pairs"]
 
 #: The standard WOD score cutoffs: 0.00 .. 0.99 and 1.0, as float32.
 SCORE_CUTOFFS = np.array([x * 0.01 for x in range(100)] + [1.0], dtype=np.float32)
 MAX_IOU_QUANT = 1_000_000
-RECALL_DELTA = 0.05
 LEVELS = (1, 2)
-
-
-@dataclass
-class ClassCounts:
-    """Per-cutoff counts of one class summed over frames (arrays of length n_cutoffs).
-
-    Counted by group (``class_counts(..., groups=...)``, e.g. one group per segment), every
-    array gains a leading group axis: ``tp`` [G, n_cutoffs], ``num_gt[L]`` [G]. Matching
-    is per frame, so the counts of any union of groups are the sums of theirs.
-    """
-
-    tp: np.ndarray
-    fp: np.ndarray
-    fn: dict[int, np.ndarray]  # by evaluated level
-    sum_ha: np.ndarray
-    num_gt: dict[int, int | np.ndarray]  # GTs counted at each evaluated level
-
-    def total(self) -> "ClassCounts":
-        """The counts summed over groups (itself when not grouped)."""
-        if self.tp.ndim == 1:
-            return self
-        return ClassCounts(tp=self.tp.sum(0), fp=self.fp.sum(0), fn={L: v.sum(0) for L, v in self.fn.items()},
-                           sum_ha=self.sum_ha.sum(0), num_gt={L: int(v.sum()) for L, v in self.num_gt.items()})
 
 
 def effective_level(difficulty: np.ndarray, num_points: np.ndarray) -> np.ndarray:
@@ -103,6 +93,105 @@ def _frame_pairs(pd_frame: np.ndarray, gt_frame: np.ndarray) -> tuple[np.ndarray
     return pd_idx, gt_idx
 
 
+class Pairs(NamedTuple):
+    """(prediction, GT) index pairs [P] of one class, and their float32 3D IoU [P]."""
+
+    pd: np.ndarray
+    gt: np.ndarray
+    iou: np.ndarray
+
+
+@dataclass
+class Matching:
+    """One class's matching over all frames: the counts, the pairs it scored, and each
+    prediction's match at the lowest cutoff."""
+
+    counts: ClassCounts
+    pairs: Pairs  # every pair with IoU > 0 among those whose IoU upper bound reached the IoU of interest
+    pd_match: np.ndarray  # [N] int64 GT index matched at the lowest cutoff, -1 if none
+
+    @cached_property
+    def _best(self) -> tuple[np.ndarray, np.ndarray]:
+        return _best_gt(self.pairs, len(self.pd_match))
+
+    @property
+    def pd_iou(self) -> np.ndarray:
+        """[N] float32 best IoU of each prediction to any GT of the class in its frame (0 if none)."""
+        return self._best[0]
+
+    @property
+    def pd_best_gt(self) -> np.ndarray:
+        """[N] int64 index of that best-overlapping GT, -1 if none."""
+        return self._best[1]
+
+
+@dataclass
+class _Edges:
+    """The matchable pairs [E] (IoU >= the class threshold): indices, quantized IoU, heading accuracy."""
+
+    pd: np.ndarray
+    gt: np.ndarray
+    weight: np.ndarray  # round(IoU * 1e6), what the matching maximises
+    ha: np.ndarray  # float32 heading accuracy of the pair
+
+    def take(self, index: np.ndarray | slice) -> _Edges:
+        return _Edges(self.pd[index], self.gt[index], self.weight[index], self.ha[index])
+
+
+def _diff_add(target: np.ndarray, group: np.ndarray, start: np.ndarray, stop: np.ndarray, value: np.ndarray) -> None:
+    """target[group, start:stop] += value for many ranges (a difference array [G, n_cut + 1])."""
+    np.add.at(target, (group, start), value)
+    np.add.at(target, (group, stop), -np.asarray(value))
+
+
+@dataclass
+class _Tally:
+    """The matches' counts as difference arrays over the cutoffs ([G, n_cut + 1], or one
+    group's rows [n_cut + 1]): their cumulative sums are the counts at each cutoff."""
+
+    tp: np.ndarray
+    ghost: np.ndarray  # matches with heading accuracy 0: their GT is matched, yet no TP and no FP
+    ha: np.ndarray  # heading-accuracy sums of the TPs
+    matched: dict[int, np.ndarray]  # matched GTs of each evaluated level
+
+    @classmethod
+    def zeros(cls, n_groups: int, n_cut: int) -> _Tally:
+        shape = (n_groups, n_cut + 1)
+        return cls(np.zeros(shape), np.zeros(shape), np.zeros(shape), {lvl: np.zeros(shape) for lvl in LEVELS})
+
+    def row(self, group: int) -> _Tally:
+        """One group's difference arrays, as views: adding to them adds to the group."""
+        return _Tally(self.tp[group], self.ghost[group], self.ha[group], {L: v[group] for L, v in self.matched.items()})
+
+    def add_ranges(self, group: np.ndarray, start: np.ndarray, stop: np.ndarray, ha: np.ndarray,
+                   level: np.ndarray) -> None:
+        """Matches [M] of ``group``, each held for the cutoffs [start, stop), with their
+        heading accuracy and their GT's effective level."""
+        real_tp = ha > 0
+        _diff_add(self.tp, group, start, stop, real_tp.astype(np.float64))
+        _diff_add(self.ghost, group, start, stop, (~real_tp).astype(np.float64))
+        _diff_add(self.ha, group, start, stop, np.where(real_tp, ha, 0.0).astype(np.float64))
+        for L in LEVELS:
+            _diff_add(self.matched[L], group, start, stop, (level <= L).astype(np.float64))
+
+    def counts(self, pd_group: np.ndarray, active_until: np.ndarray, gt_group: np.ndarray,
+               gt_level: np.ndarray) -> ClassCounts:
+        """The per-group counts at every cutoff, given each prediction's group and number of cutoffs passed."""
+        n_groups, n_cut = self.tp.shape[0], self.tp.shape[1] - 1
+        # Predictions active at cutoff j: those passing more than j cutoffs, per group.
+        passing = np.zeros((n_groups, n_cut + 1))
+        np.add.at(passing, (pd_group, active_until), 1.0)
+        active = passing[:, ::-1].cumsum(axis=1)[:, ::-1][:, 1:]
+        tp = np.cumsum(self.tp, axis=1)[:, :n_cut]
+        ghost = np.cumsum(self.ghost, axis=1)[:, :n_cut]
+        sum_ha = np.cumsum(self.ha, axis=1)[:, :n_cut]
+        fp = active - tp - ghost
+        num_gt = {L: np.bincount(gt_group[gt_level <= L], minlength=n_groups) for L in LEVELS}
+        fn = {L: num_gt[L][:, None] - np.cumsum(self.matched[L], axis=1)[:, :n_cut] for L in LEVELS}
+        return ClassCounts(tp=np.rint(tp), fp=np.rint(fp), fn={L: np.rint(v) for L, v in fn.items()},
+                           sum_ha=sum_ha, num_gt={L: v.astype(np.int64) for L, v in num_gt.items()})
+
+
 def class_counts(
     pd_box: np.ndarray,
     pd_score: np.ndarray,
@@ -112,31 +201,25 @@ def class_counts(
     gt_level: np.ndarray,
     iou_threshold: float,
     cutoffs: np.ndarray = SCORE_CUTOFFS,
-    match_out: dict | None = None,
-    pairs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    pairs: Pairs | None = None,
     min_iou_of_interest: float | None = None,
     groups: tuple[np.ndarray, np.ndarray, int] | None = None,
-) -> ClassCounts:
-    """Per-cutoff TP / FP / FN / heading-accuracy sums of one class over all frames.
+) -> Matching:
+    """Per-cutoff TP / FP / FN / heading-accuracy sums of one class over all frames, and the matching.
 
     Boxes are [N, 7] (x, y, z, length, width, height, heading), frames integer codes,
     ``gt_level`` effective levels (1 or 2; GTs without points already removed).
     Exact IoU is only computed for pairs whose cheap upper bound (axis-aligned overlap of
     the rotated footprints x z overlap) reaches ``min_iou_of_interest`` (default: the
     matching threshold; lower IoUs cannot change the matching).
-    ``pairs`` = ``(pd index, gt index, float32 IoU)`` of every such pair skips the
-    IoU computation (a subset's pairs are a filter of the full set's, see
-    :func:`subset_pairs`); ``match_out["pairs"]`` returns them.
-    With ``match_out`` (a dict), the matching at the lowest cutoff is returned in it
-    as ``pd_match`` (GT index or -1 per prediction), ``pd_iou`` and ``pd_best_gt`` (the
-    best IoU to any GT of the class in the frame, and that GT's index, -1 if none).
+    ``pairs`` (those of the returned :attr:`Matching.pairs` of a superset) skips the IoU
+    computation: a subset's pairs are a filter of the full set's, see :func:`subset_pairs`.
     ``groups = (pd group, gt group, n_groups)`` (integer codes; every frame's boxes in
-    one group) returns the counts per group, see :class:`ClassCounts`.
+    one group) counts per group, see :class:`ClassCounts`.
     """
     pd_box = np.asarray(pd_box, np.float32).astype(np.float64)
     gt_box = np.asarray(gt_box, np.float32).astype(np.float64)
     score = np.asarray(pd_score, np.float32)
-    n_cut = len(cutoffs)
     n_pd, n_gt = len(pd_box), len(gt_box)
     # Number of cutoffs each prediction passes: it is active at cutoff j iff j < active_until.
     active_until = np.searchsorted(cutoffs, score, side="right")
@@ -144,140 +227,131 @@ def class_counts(
         pd_group, gt_group, n_groups = np.zeros(n_pd, np.int64), np.zeros(n_gt, np.int64), 1
     else:
         pd_group, gt_group, n_groups = np.asarray(groups[0], np.int64), np.asarray(groups[1], np.int64), int(groups[2])
-
-    def diff_add(target: np.ndarray, group: np.ndarray, start: np.ndarray, stop: np.ndarray, value) -> None:
-        """target[group, start:stop] += value for many ranges (difference arrays [G, n_cut + 1])."""
-        np.add.at(target, (group, start), value)
-        np.add.at(target, (group, stop), -np.asarray(value))
-
-    tp_d = np.zeros((n_groups, n_cut + 1))
-    ghost_d = np.zeros((n_groups, n_cut + 1))
-    ha_d = np.zeros((n_groups, n_cut + 1))
-    matched_d = {lvl: np.zeros((n_groups, n_cut + 1)) for lvl in LEVELS}  # matched GTs of each level
-
     if pairs is None:
-        # Candidate pairs in the same frame whose BEV circles touch, then exact IoU.
-        pi, gi = _frame_pairs(np.asarray(pd_frame), np.asarray(gt_frame))
-        if len(pi):
-            rp = np.hypot(pd_box[pi, 3], pd_box[pi, 4]) / 2
-            rg = np.hypot(gt_box[gi, 3], gt_box[gi, 4]) / 2
-            d2 = (pd_box[pi, 0] - gt_box[gi, 0]) ** 2 + (pd_box[pi, 1] - gt_box[gi, 1]) ** 2
-            near = d2 <= (rp + rg) ** 2
-            pi, gi = pi[near], gi[near]
         floor = iou_threshold if min_iou_of_interest is None else min(iou_threshold, min_iou_of_interest)
-        reach = iou_upper_bound(pd_box[pi], gt_box[gi]) >= floor - 1e-4
-        pi, gi = pi[reach], gi[reach]
-        iou = iou_3d_pairs(pd_box[pi], gt_box[gi]).astype(np.float32)
-        overlap = iou > 0
-        pi, gi, iou = pi[overlap], gi[overlap], iou[overlap]
-    else:
-        pi, gi, iou = pairs
-    if match_out is not None:
-        match_out["pairs"] = (pi, gi, iou)
-        # Each prediction's best-overlapping GT (any IoU > 0), for outcome labels.
-        best = np.zeros(n_pd, np.float32)
-        best_gt = np.full(n_pd, -1, dtype=np.int64)
-        pos = iou > 0
-        o = np.lexsort((-iou[pos].astype(np.float64), pi[pos]))
-        bp, bg, bi = pi[pos][o], gi[pos][o], iou[pos][o]
-        first = np.r_[True, bp[1:] != bp[:-1]] if len(bp) else np.zeros(0, bool)
-        best[bp[first]], best_gt[bp[first]] = bi[first], bg[first]
-        match_out["pd_iou"], match_out["pd_best_gt"] = best, best_gt
-    edge = iou >= np.float32(iou_threshold)
-    pi, gi, iou = pi[edge], gi[edge], iou[edge]
-    weight = _quantize(iou)
-    ha_pair = heading_accuracy(pd_box[pi, 6], gt_box[gi, 6])
-    pd_match_low = np.full(n_pd, -1, dtype=np.int64)
+        pairs = _candidate_pairs(pd_box, np.asarray(pd_frame), gt_box, np.asarray(gt_frame), floor)
+    pairs = Pairs(*pairs)
+    edges = _edges(pairs, pd_box, gt_box, iou_threshold)
+    tally = _Tally.zeros(n_groups, len(cutoffs))
+    pd_match = np.full(n_pd, -1, dtype=np.int64)
+    if len(edges.pd):
+        comp, single = _components(edges, n_pd, n_gt)
+        common = (score, active_until, gt_group, gt_level, tally, pd_match)
+        _single_gt_components(edges.take(single), comp[single], *common)
+        _multi_gt_components(edges.take(~single), comp[~single], *common)
+    counts = tally.counts(pd_group, active_until, gt_group, gt_level)
+    return Matching(counts.total() if groups is None else counts, pairs, pd_match)
 
+
+def _candidate_pairs(pd_box: np.ndarray, pd_frame: np.ndarray, gt_box: np.ndarray, gt_frame: np.ndarray,
+                     floor: float) -> Pairs:
+    """Pairs in the same frame whose BEV circles touch and whose IoU upper bound reaches
+    ``floor``, with their exact IoU; those with IoU > 0 (boxes [N, 7] float64)."""
+    pi, gi = _frame_pairs(pd_frame, gt_frame)
     if len(pi):
-        # Connected components of the bipartite graph (predictions, then GTs).
-        graph = coo_matrix((np.ones(len(pi)), (pi, n_pd + gi)), shape=(n_pd + n_gt, n_pd + n_gt))
-        _, comp = connected_components(graph, directed=False)
-        gt_comp = comp[n_pd:]
-        gts_per_comp = np.bincount(gt_comp[np.unique(gi)], minlength=comp.max() + 1)
-        pair_comp = gt_comp[gi]
-        single = gts_per_comp[pair_comp] == 1
-
-        # --- Components with one GT: all cutoffs at once. ---
-        sp, sg, sw, sha = pi[single], gi[single], weight[single], ha_pair[single]
-        if len(sp):
-            c = pair_comp[single]
-            # Sort each component's edges by score (desc); ties keep prediction order.
-            order = np.lexsort((sp, -score[sp].astype(np.float64), c))
-            sp, sg, sw, sha, c = sp[order], sg[order], sw[order], sha[order], c[order]
-            starts = np.flatnonzero(np.r_[True, c[1:] != c[:-1]])
-            group = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(c)]))
-            # Running argmax of the weight within each component (first best wins ties).
-            key = group.astype(np.float64) * (MAX_IOU_QUANT + 1) + sw
-            run = np.maximum.accumulate(key)
-            is_new_best = key > np.r_[-1.0, run[:-1]]
-            best_pos = np.maximum.accumulate(np.where(is_new_best, np.arange(len(c)), 0))
-            # Prefix k (positions start..k) is the active set for cutoffs in
-            # [active_until(next), active_until(this)).
-            hi = active_until[sp]
-            nxt = np.r_[hi[1:], 0]
-            last_in_group = np.r_[c[1:] != c[:-1], True]
-            lo = np.where(last_in_group, 0, nxt)
-            keep = hi > lo
-            bp = best_pos[keep]
-            lo_k, hi_k = lo[keep], hi[keep]
-            real_tp = sha[bp] > 0
-            grp = gt_group[sg[bp]]
-            diff_add(tp_d, grp, lo_k, hi_k, real_tp.astype(np.float64))
-            diff_add(ghost_d, grp, lo_k, hi_k, (~real_tp).astype(np.float64))
-            diff_add(ha_d, grp, lo_k, hi_k, np.where(real_tp, sha[bp], 0.0).astype(np.float64))
-            lvl = gt_level[sg[bp]]
-            for L in LEVELS:
-                diff_add(matched_d[L], grp, lo_k, hi_k, (lvl <= L).astype(np.float64))
-            if match_out is not None:
-                at0 = lo_k == 0
-                pd_match_low[sp[bp[at0]]] = sg[bp[at0]]
-
-        # --- Components with several GTs: Hungarian per distinct active set. ---
-        multi_comps = np.unique(pair_comp[~single])
-        if len(multi_comps):
-            mp, mg, mw, mha, mc = pi[~single], gi[~single], weight[~single], ha_pair[~single], pair_comp[~single]
-            order = np.argsort(mc, kind="stable")
-            mp, mg, mw, mha, mc = mp[order], mg[order], mw[order], mha[order], mc[order]
-            bounds = np.flatnonzero(np.r_[True, mc[1:] != mc[:-1], True])
-            for a, b in zip(bounds[:-1], bounds[1:]):
-                g = int(gt_group[mg[a]])  # a component lies in one frame, hence one group
-                _solve_component(
-                    mp[a:b], mg[a:b], mw[a:b], mha[a:b], score, active_until, gt_level,
-                    tp_d[g], ghost_d[g], ha_d[g], {L: v[g] for L, v in matched_d.items()},
-                    pd_match_low if match_out is not None else None,
-                )
-
-    # Predictions active at cutoff j: those passing more than j cutoffs, per group.
-    passing = np.zeros((n_groups, n_cut + 1))
-    np.add.at(passing, (pd_group, active_until), 1.0)
-    active = passing[:, ::-1].cumsum(axis=1)[:, ::-1][:, 1:]
-    tp = np.cumsum(tp_d, axis=1)[:, :n_cut]
-    ghost = np.cumsum(ghost_d, axis=1)[:, :n_cut]
-    sum_ha = np.cumsum(ha_d, axis=1)[:, :n_cut]
-    fp = active - tp - ghost
-    num_gt = {L: np.bincount(gt_group[gt_level <= L], minlength=n_groups) for L in LEVELS}
-    fn = {L: num_gt[L][:, None] - np.cumsum(matched_d[L], axis=1)[:, :n_cut] for L in LEVELS}
-    if match_out is not None:
-        match_out["pd_match"] = pd_match_low
-    counts = ClassCounts(tp=np.rint(tp), fp=np.rint(fp), fn={L: np.rint(v) for L, v in fn.items()},
-                         sum_ha=sum_ha, num_gt={L: v.astype(np.int64) for L, v in num_gt.items()})
-    return counts.total() if groups is None else counts
+        rp = np.hypot(pd_box[pi, 3], pd_box[pi, 4]) / 2
+        rg = np.hypot(gt_box[gi, 3], gt_box[gi, 4]) / 2
+        d2 = (pd_box[pi, 0] - gt_box[gi, 0]) ** 2 + (pd_box[pi, 1] - gt_box[gi, 1]) ** 2
+        near = d2 <= (rp + rg) ** 2
+        pi, gi = pi[near], gi[near]
+    reach = iou_upper_bound(pd_box[pi], gt_box[gi]) >= floor - 1e-4
+    pi, gi = pi[reach], gi[reach]
+    iou = iou_3d_pairs(pd_box[pi], gt_box[gi]).astype(np.float32)
+    overlap = iou > 0
+    return Pairs(pi[overlap], gi[overlap], iou[overlap])
 
 
-def subset_pairs(
-    pairs: tuple[np.ndarray, np.ndarray, np.ndarray], pd_keep: np.ndarray, gt_keep: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _best_gt(pairs: Pairs, n_pd: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each prediction's best-overlapping GT (any IoU > 0): (IoU [N] float32, GT index [N] int64, -1 if none)."""
+    pi, gi, iou = pairs
+    best = np.zeros(n_pd, np.float32)
+    best_gt = np.full(n_pd, -1, dtype=np.int64)
+    pos = iou > 0
+    o = np.lexsort((-iou[pos].astype(np.float64), pi[pos]))
+    bp, bg, bi = pi[pos][o], gi[pos][o], iou[pos][o]
+    first = np.r_[True, bp[1:] != bp[:-1]] if len(bp) else np.zeros(0, bool)
+    best[bp[first]], best_gt[bp[first]] = bi[first], bg[first]
+    return best, best_gt
+
+
+def _edges(pairs: Pairs, pd_box: np.ndarray, gt_box: np.ndarray, iou_threshold: float) -> _Edges:
+    """The pairs that can match (IoU >= the class threshold), weighted as the official matcher."""
+    edge = pairs.iou >= np.float32(iou_threshold)
+    pi, gi, iou = pairs.pd[edge], pairs.gt[edge], pairs.iou[edge]
+    return _Edges(pi, gi, _quantize(iou), heading_accuracy(pd_box[pi, 6], gt_box[gi, 6]))
+
+
+def _components(edges: _Edges, n_pd: int, n_gt: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each edge's connected component of the bipartite graph (predictions, then GTs) [E],
+    and whether that component has a single GT [E]."""
+    graph = coo_matrix((np.ones(len(edges.pd)), (edges.pd, n_pd + edges.gt)), shape=(n_pd + n_gt, n_pd + n_gt))
+    _, comp = connected_components(graph, directed=False)
+    gt_comp = comp[n_pd:]
+    gts_per_comp = np.bincount(gt_comp[np.unique(edges.gt)], minlength=comp.max() + 1)
+    edge_comp = gt_comp[edges.gt]
+    return edge_comp, gts_per_comp[edge_comp] == 1
+
+
+def _single_gt_components(edges: _Edges, comp: np.ndarray, score: np.ndarray, active_until: np.ndarray,
+                          gt_group: np.ndarray, gt_level: np.ndarray, tally: _Tally, pd_match: np.ndarray) -> None:
+    """Components with one GT, all cutoffs at once: at a cutoff the GT's match is the
+    best-IoU prediction among those above it, a running argmax over the component's
+    predictions sorted by score. Adds to ``tally``; fills ``pd_match`` at the lowest cutoff."""
+    if not len(edges.pd):
+        return
+    # Sort each component's edges by score (desc); ties keep prediction order.
+    order = np.lexsort((edges.pd, -score[edges.pd].astype(np.float64), comp))
+    e, c = edges.take(order), comp[order]
+    starts = np.flatnonzero(np.r_[True, c[1:] != c[:-1]])
+    group = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(c)]))
+    # Running argmax of the weight within each component (first best wins ties).
+    key = group.astype(np.float64) * (MAX_IOU_QUANT + 1) + e.weight
+    run = np.maximum.accumulate(key)
+    is_new_best = key > np.r_[-1.0, run[:-1]]
+    best_pos = np.maximum.accumulate(np.where(is_new_best, np.arange(len(c)), 0))
+    # Prefix k (positions start..k) is the active set for cutoffs in
+    # [active_until(next), active_until(this)).
+    hi = active_until[e.pd]
+    nxt = np.r_[hi[1:], 0]
+    last_in_group = np.r_[c[1:] != c[:-1], True]
+    lo = np.where(last_in_group, 0, nxt)
+    keep = hi > lo
+    bp = best_pos[keep]
+    lo_k, hi_k = lo[keep], hi[keep]
+    gt = e.gt[bp]
+    tally.add_ranges(gt_group[gt], lo_k, hi_k, e.ha[bp], gt_level[gt])
+    at0 = lo_k == 0
+    pd_match[e.pd[bp[at0]]] = gt[at0]
+
+
+def _multi_gt_components(edges: _Edges, comp: np.ndarray, score: np.ndarray, active_until: np.ndarray,
+                         gt_group: np.ndarray, gt_level: np.ndarray, tally: _Tally, pd_match: np.ndarray) -> None:
+    """Components with several GTs (crowds): a Hungarian per distinct set of active predictions,
+    one component at a time. Adds to ``tally``; fills ``pd_match`` at the lowest cutoff."""
+    if not len(edges.pd):
+        return
+    order = np.argsort(comp, kind="stable")
+    e, c = edges.take(order), comp[order]
+    bounds = np.flatnonzero(np.r_[True, c[1:] != c[:-1], True])
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        g = int(gt_group[e.gt[a]])  # a component lies in one frame, hence one group
+        _solve_component(e.take(slice(a, b)), score, active_until, gt_level, tally.row(g), pd_match)
+
+
+def subset_pairs(pairs: Pairs, pd_keep: np.ndarray, gt_keep: np.ndarray) -> Pairs:
     """The pairs among kept predictions / GTs (boolean masks), re-indexed into the subsets."""
     pi, gi, iou = pairs
     new_p = np.cumsum(pd_keep) - 1
     new_g = np.cumsum(gt_keep) - 1
     ok = pd_keep[pi] & gt_keep[gi]
-    return new_p[pi[ok]], new_g[gi[ok]], iou[ok]
+    return Pairs(new_p[pi[ok]], new_g[gi[ok]], iou[ok])
 
 
-def _solve_component(p, g, w, ha, score, active_until, gt_level, tp_d, ghost_d, ha_d, matched_d, match_low):
-    """One multi-GT component: Hungarian for each distinct set of active predictions."""
+def _solve_component(edges: _Edges, score: np.ndarray, active_until: np.ndarray, gt_level: np.ndarray,
+                     tally: _Tally, match_low: np.ndarray) -> None:
+    """One multi-GT component: Hungarian for each distinct set of active predictions
+    (``tally`` holds the component's group's rows)."""
+    p, g = edges.pd, edges.gt
     preds = np.unique(p)
     gts = np.unique(g)
     # Predictions by score, descending; the active set at a cutoff is a prefix.
@@ -289,7 +363,7 @@ def _solve_component(p, g, w, ha, score, active_until, gt_level, tp_d, ghost_d, 
     E = np.zeros((len(preds), len(gts)), dtype=bool)
     ri = np.fromiter((row[q] for q in p), np.int64, len(p))
     ci = np.fromiter((col[q] for q in g), np.int64, len(g))
-    W[ri, ci], H[ri, ci], E[ri, ci] = w, ha, True
+    W[ri, ci], H[ri, ci], E[ri, ci] = edges.weight, edges.ha, True
     hi_all = active_until[preds]
     for k in range(1, len(preds) + 1):
         hi = hi_all[k - 1]
@@ -301,66 +375,17 @@ def _solve_component(p, g, w, ha, score, active_until, gt_level, tp_d, ghost_d, 
         r, c = r[ok], c[ok]
         h = H[r, c]
         real = h > 0
-        tp_d[lo] += real.sum()
-        tp_d[hi] -= real.sum()
-        ghost_d[lo] += (~real).sum()
-        ghost_d[hi] -= (~real).sum()
+        tally.tp[lo] += real.sum()
+        tally.tp[hi] -= real.sum()
+        tally.ghost[lo] += (~real).sum()
+        tally.ghost[hi] -= (~real).sum()
         s = float(h[real].astype(np.float64).sum())
-        ha_d[lo] += s
-        ha_d[hi] -= s
+        tally.ha[lo] += s
+        tally.ha[hi] -= s
         lv = gt_level[gts[c]]
-        for L in matched_d:
+        for L in tally.matched:
             m = float((lv <= L).sum())
-            matched_d[L][lo] += m
-            matched_d[L][hi] -= m
-        if match_low is not None and lo == 0:
+            tally.matched[L][lo] += m
+            tally.matched[L][hi] -= m
+        if lo == 0:
             match_low[preds[r]] = gts[c]
-
-
-def precision_recall(counts: ClassCounts, level: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(precision, heading-weighted precision, recall) per cutoff, float32, as the official code."""
-    tp, fp = counts.tp, counts.fp
-    fn = counts.fn[level]
-    denom = tp + fp
-    with np.errstate(divide="ignore", invalid="ignore"):
-        p = np.where(denom > 0, (tp / np.where(denom > 0, denom, 1)).astype(np.float32), np.float32(0))
-        ph = np.where(
-            denom > 0, (counts.sum_ha.astype(np.float32) / np.where(denom > 0, denom, 1)).astype(np.float32), 0
-        ).astype(np.float32)
-        rden = tp + fn
-        r = np.where(rden > 0, (tp / np.where(rden > 0, rden, 1)).astype(np.float32), np.float32(0))
-    p = np.where(r == 0, np.float32(1), p).astype(np.float32)
-    ph = np.where(r == 0, np.float32(1), ph).astype(np.float32)
-    return p, ph, r.astype(np.float32)
-
-
-def average_precision(precisions: np.ndarray, recalls: np.ndarray, max_recall_delta: float = RECALL_DELTA) -> float:
-    """Area under the monotone P/R envelope, extra points every ``max_recall_delta``, in float32.
-
-    A line-by-line port of ``ComputeMeanAveragePrecision`` (metrics_utils.cc): it loops
-    over at most ~120 P/R points, so plain Python is fine here.
-    """
-    f = np.float32
-    if len(precisions) == 0:
-        return 0.0
-    rp: dict[float, np.float32] = {f(0.0): f(1.0)}
-    for p, r in zip(np.asarray(precisions, f), np.asarray(recalls, f)):
-        rp[r] = max(rp.get(r, f(0.0)), p)
-    keys = sorted(rp)
-    pr: list[list[np.float32]] = []  # [p, r], recall descending
-    last_recall = keys[0]
-    max_precision = f(0.0)
-    delta = f(max_recall_delta)
-    for r in reversed(keys):
-        while float(last_recall) - float(r) > float(delta) + 1e-6:
-            last_recall = f(last_recall - delta)
-            pr.append([max_precision, last_recall])
-        max_precision = max(rp[r], max_precision)
-        pr.append([max_precision, r])
-        last_recall = r
-    if len(pr) >= 2:
-        pr[-1][0] = pr[-2][0]
-    total = f(0.0)
-    for i in range(1, len(pr)):
-        total = f(total + f(0.5) * f(pr[i - 1][1] - pr[i][1]) * f(pr[i - 1][0] + pr[i][0]))
-    return float(total)

@@ -167,7 +167,8 @@ class QueryContrastCriterion(DetectionCriterion):
         return total, parts
 
 
-def build_criterion(num_classes: int, loss: LossConfig, coder: BoxCoder, contrast: ContrastConfig) -> DetectionCriterion:
+def build_criterion(num_classes: int, loss: LossConfig, coder: BoxCoder,
+                    contrast: ContrastConfig) -> DetectionCriterion:
     """Voxel-DETR's criterion, or ConQueR's when ``contrast.enabled``."""
     if contrast.enabled:
         return QueryContrastCriterion(num_classes, loss, coder, contrast)

@@ -108,7 +108,8 @@ class HungarianMatcher:
         return cost - c.giou_weight * giou.to(cost)
 
     @torch.no_grad()
-    def __call__(self, logits: torch.Tensor, codes: torch.Tensor, targets: list[dict]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    def __call__(self, logits: torch.Tensor, codes: torch.Tensor,
+                 targets: list[dict]) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Per sample ``(query indices, target indices)``, both int64 [min(Q, M)].
 
         Args:
@@ -145,5 +146,6 @@ class HungarianMatcher:
             order = torch.argsort(vals.flatten(), stable=True)
             rows, cols = rows.flatten()[order].numpy(), cols.flatten()[order].numpy()
             _, first = np.unique(rows, return_index=True)  # each query's cheapest GT
-            out.append((torch.as_tensor(rows[first], dtype=torch.int64), torch.as_tensor(cols[first], dtype=torch.int64)))
+            out.append((torch.as_tensor(rows[first], dtype=torch.int64),
+                        torch.as_tensor(cols[first], dtype=torch.int64)))
         return out

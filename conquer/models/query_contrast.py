@@ -205,7 +205,8 @@ def embed_dim_in(cfg: ContrastConfig, d_model: int, num_classes: int) -> int:
     """Width of the features the contrast embeds, for its layer choice."""
     from conquer.ops.box_coder import CODE_SIZE
 
-    return {"last_ffn": num_classes + CODE_SIZE, "last_decoder": d_model, "second_last_ffn": 2 * d_model}[cfg.contrast_layer]
+    return {"last_ffn": num_classes + CODE_SIZE, "last_decoder": d_model,
+            "second_last_ffn": 2 * d_model}[cfg.contrast_layer]
 
 
 class QueryContrast(nn.Module):

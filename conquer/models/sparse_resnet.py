@@ -24,11 +24,11 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import spconv.pytorch as spconv
 import torch
 from torch import Tensor, nn
 
 import conquer.ops.spconv_compat  # noqa: F401  (CPU fixes for spconv; must precede its use)
-import spconv.pytorch as spconv
 
 
 def _norm(channels: int) -> nn.BatchNorm1d:
@@ -131,7 +131,8 @@ class SparseResNet3d(nn.Module):
         super().__init__()
         if len(stage_channels) != len(blocks_per_stage):
             raise ValueError(
-                f"stage_channels ({len(stage_channels)}) and blocks_per_stage ({len(blocks_per_stage)}) differ in length"
+                f"stage_channels ({len(stage_channels)}) and blocks_per_stage ({len(blocks_per_stage)}) "
+                "differ in length"
             )
         if not stage_channels or not stem_channels:
             raise ValueError("need at least one stem layer and one stage")

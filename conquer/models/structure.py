@@ -63,7 +63,8 @@ def main(argv: list[str]) -> int:
             print(f"{path}: {exc}")
             return 2
         s = describe(VoxelDETR(cfg))
-        stages = ", ".join(f"{c} ch @ 1/{st} {sh}" for st, c, sh in zip(s.stage_strides, s.stage_channels, s.stage_shapes))
+        stages = ", ".join(f"{c} ch @ 1/{st} {sh}"
+                           for st, c, sh in zip(s.stage_strides, s.stage_channels, s.stage_shapes))
         print(f"{path}: stages {stages}; neck fuses 1/{', 1/'.join(map(str, s.neck_inputs))} into 1/{s.output_stride}; "
               f"{s.parameters / 1e6:.2f} M parameters")
         for problem in s.problems():

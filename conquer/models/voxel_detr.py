@@ -163,13 +163,15 @@ class VoxelDETR(nn.Module):
     # -- stages ---------------------------------------------------------------------------
     def bev(self, batch: dict) -> Tensor:
         """Sparse voxels -> the BEV map the transformer reads, [B, C, H, W]."""
-        feats = batch["voxel_features"].to(self.enc_proj[0].weight.dtype)  # the model's dtype (float64 in exactness tests)
+        # the model's dtype (float64 in exactness tests)
+        feats = batch["voxel_features"].to(self.enc_proj[0].weight.dtype)
         coords = batch["voxel_coords"].int()
         if self.cfg.model.backbone.voxel_xy == "offset":
             v = self.cfg.voxel
             centre_x = (coords[:, 3].to(feats) + 0.5) * v.voxel_size[0] + v.point_cloud_range[0]
             centre_y = (coords[:, 2].to(feats) + 0.5) * v.voxel_size[1] + v.point_cloud_range[1]
-            feats = torch.cat([feats[:, :1] - centre_x[:, None], feats[:, 1:2] - centre_y[:, None], feats[:, 2:]], dim=1)
+            feats = torch.cat([feats[:, :1] - centre_x[:, None], feats[:, 1:2] - centre_y[:, None], feats[:, 2:]],
+                              dim=1)
         maps = self.backbone(feats, coords, batch["batch_size"])
         return self.input_proj(self.fpn(maps))
 

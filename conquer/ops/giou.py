@@ -85,7 +85,8 @@ def _giou_3d(a: torch.Tensor, b: torch.Tensor, mode: str,
         ix = (torch.minimum(ax1, bx1) - torch.maximum(ax0, bx0)).clamp(min=0)
         iy = (torch.minimum(ay1, by1) - torch.maximum(ay0, by0)).clamp(min=0)
         inter_bev = ix * iy
-        encl_bev = (torch.maximum(ax1, bx1) - torch.minimum(ax0, bx0)) * (torch.maximum(ay1, by1) - torch.minimum(ay0, by0))
+        encl_bev = ((torch.maximum(ax1, bx1) - torch.minimum(ax0, bx0))
+                    * (torch.maximum(ay1, by1) - torch.minimum(ay0, by0)))
     else:
         raise ValueError(f"GIoU mode must be 'rotated' or 'axis_aligned', got {mode!r}")
     inter = inter_bev * z_inter

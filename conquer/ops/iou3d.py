@@ -127,7 +127,8 @@ def iou_upper_bound(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     oy = np.clip(np.minimum(a[:, 1] + ay, b[:, 1] + by) - np.maximum(a[:, 1] - ay, b[:, 1] - by), 0, None)
     area = np.minimum(ox * oy, np.minimum(a[:, 3] * a[:, 4], b[:, 3] * b[:, 4]))
     oz = np.clip(
-        np.minimum(a[:, 2] + a[:, 5] / 2, b[:, 2] + b[:, 5] / 2) - np.maximum(a[:, 2] - a[:, 5] / 2, b[:, 2] - b[:, 5] / 2),
+        np.minimum(a[:, 2] + a[:, 5] / 2, b[:, 2] + b[:, 5] / 2)
+        - np.maximum(a[:, 2] - a[:, 5] / 2, b[:, 2] - b[:, 5] / 2),
         0, None,
     )
     inter = area * oz

@@ -16,6 +16,7 @@ from conquer.errors import ConquerError, DataError
 from conquer.eval.bootstrap import DEFAULT_RESAMPLES, DEFAULT_SEED, paired_bootstrap
 from conquer.eval.segment_counts import FILE_NAME, SegmentCounts, figures, read_segment_counts
 from conquer.report.collect import EvalRecord, seed_groups
+from conquer.report.paper import PAPER_L2, PAPER_PREDS_PER_SCENE
 from conquer.report.tables import Table, seeds_cell
 
 
@@ -35,14 +36,27 @@ class Claim:
 #: The selections: mAPH compared at top-300 without NMS for both (the same selection for
 #: both models); duplicates and sparsity at score >= 0.1 (the paper's ConQueR setting);
 #: NMS as the paper's best model applies it (ped, cyc at score >= 0.1).
+def _paper_change(a: tuple[str, bool, bool], b: tuple[str, bool, bool], sep: str) -> str:
+    """The paper's L2 mAPH from row ``a`` to row ``b`` of :data:`PAPER_L2`, e.g. ``+1.6 (67.7 vs 66.1)``."""
+    va, vb = PAPER_L2[a]["mAPH"], PAPER_L2[b]["mAPH"]
+    return f"{vb - va:+.1f} ({vb} vs {va})" if sep == "vs" else f"{vb - va:+.1f} (wide: {va} -> {vb})"
+
+
+_PREDS = PAPER_PREDS_PER_SCENE
 CLAIMS: tuple[Claim, ...] = (
-    Claim("ConQueR >= Voxel-DETR in mAPH/L2", "+1.6 (67.7 vs 66.1)", "mAPH/L2", True,
+    Claim("ConQueR >= Voxel-DETR in mAPH/L2",
+          _paper_change(("Voxel-DETR", False, False), ("ConQueR", False, False), "vs"),
+          "mAPH/L2", True,
           ("Voxel-DETR", "top-300"), ("ConQueR", "top-300")),
     Claim("ConQueR has fewer duplicate FP/scene", "fewer (Fig. 1; ~60 % fewer FPs)", "duplicate FP/scene", False,
           ("Voxel-DETR", "score >= 0.1"), ("ConQueR", "score >= 0.1"), percent=False),
-    Claim("ConQueR keeps fewer predictions/scene at score >= 0.1", "131 (vs top-300)", "predictions/scene", False,
+    Claim("ConQueR keeps fewer predictions/scene at score >= 0.1",
+          f"{_PREDS['ConQueR']} (vs top-{_PREDS['Voxel-DETR']})",
+          "predictions/scene", False,
           ("Voxel-DETR", "score >= 0.1"), ("ConQueR", "score >= 0.1"), percent=False),
-    Claim("NMS on ped,cyc raises ConQueR's mAPH/L2", "+1.0 (wide: 70.6 -> 71.6)", "mAPH/L2", True,
+    Claim("NMS on ped,cyc raises ConQueR's mAPH/L2",
+          _paper_change(("ConQueR", True, False), ("ConQueR", True, True), "->"),
+          "mAPH/L2", True,
           ("ConQueR", "score >= 0.1"), ("ConQueR", "score >= 0.1 + NMS ped,cyc")),
 )
 

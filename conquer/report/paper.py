@@ -1,5 +1,6 @@
 """The paper's published numbers (Waymo Open Dataset val, single frame), for the report's
-optional "paper, WOD val" column. Source: ``../shared/SEED_NOTES.md`` (the paper's tables).
+optional "paper, WOD val" column and its claims table. Source: the paper's result tables and its
+sparsity figures (predictions per scene).
 """
 
 from __future__ import annotations

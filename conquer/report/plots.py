@@ -9,6 +9,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from conquer.classes import CLASS_NAMES
+from conquer.files import atomic_path
 from conquer.report.collect import EvalRecord
 
 
@@ -23,11 +24,9 @@ def _plt():
 
 def save_figure(fig, path: Path) -> Path:
     """Save a figure as PNG atomically (temp file + rename) and close it."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
     _plt().close(fig)
-    tmp.replace(path)
     return path
 
 

@@ -12,11 +12,11 @@ Outputs (all written atomically)::
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from conquer.eval.bootstrap import DEFAULT_RESAMPLES, DEFAULT_SEED
+from conquer.files import write_text_atomic
 from conquer.report import plots
 from conquer.report.claims import claims_table
 from conquer.report.collect import EvalRecord, collect
@@ -32,10 +32,7 @@ class ReportResult:
 
 
 def _write(path: Path, text: str) -> Path:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-    return path
+    return write_text_atomic(path, text)
 
 
 def _picture_records(records: list[EvalRecord]) -> list[EvalRecord]:
@@ -79,7 +76,8 @@ def make_report(inputs: list[Path], out: Path, paper: bool = True, picture: bool
         if (cache / "manifest.json").exists():
             frame = crowded_frame(CacheSplit(cache))
             shown = show(cache, frame, out / "crowded_frame.png",
-                         [(f"{r.model_label}: {r.label}, {r.selection_label}", r.path / "predictions.parquet") for r in pics])
+                         [(f"{r.model_label}: {r.label}, {r.selection_label}", r.path / "predictions.parquet")
+                          for r in pics])
             files.append(out / "crowded_frame.png")
             dup = {k: v.get("duplicate_FP", 0) for k, v in shown["counts"].items()}
             extra.append(f"\n## The most crowded evaluated frame\n\n![crowded frame](crowded_frame.png)\n\n"

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import pickle
 import zipfile
 from pathlib import Path
@@ -11,6 +10,7 @@ from typing import Any
 import torch
 
 from conquer.errors import ConquerError
+from conquer.files import atomic_path
 
 FORMAT = "conquer-checkpoint-1"
 
@@ -18,10 +18,8 @@ FORMAT = "conquer-checkpoint-1"
 def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
     """Write ``state`` (plus the format tag) to ``path`` atomically."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save({"format": FORMAT, **state}, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save({"format": FORMAT, **state}, tmp)
     return path
 
 
@@ -35,7 +33,8 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     try:
         state = torch.load(path, map_location=map_location, weights_only=False)
     except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, OSError) as exc:
-        raise ConquerError(f"checkpoint {path} is unreadable (truncated or not a torch file): {exc.__class__.__name__}") from None
+        raise ConquerError(f"checkpoint {path} is unreadable (truncated or not a torch file): "
+                           f"{exc.__class__.__name__}") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise ConquerError(f"{path} is not a conquer checkpoint")
     return state

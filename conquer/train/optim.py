@@ -48,7 +48,8 @@ def build_optimizer(model: nn.Module, cfg: OptimConfig) -> torch.optim.AdamW:
                              weight_decay=cfg.weight_decay, eps=cfg.eps)
 
 
-def build_scheduler(optimizer: torch.optim.Optimizer, cfg: OptimConfig, total_steps: int) -> torch.optim.lr_scheduler.OneCycleLR:
+def build_scheduler(optimizer: torch.optim.Optimizer, cfg: OptimConfig,
+                    total_steps: int) -> torch.optim.lr_scheduler.OneCycleLR:
     """OneCycle over ``total_steps`` optimiser steps; each group peaks at its :func:`peak_lr`."""
     lo, hi = cfg.momentum_range
     return torch.optim.lr_scheduler.OneCycleLR(

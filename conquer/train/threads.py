@@ -160,7 +160,8 @@ class ThreadTuner:
                  recheck_every: int = RECHECK_EVERY, margin: float = SWITCH_MARGIN):
         if not candidates or probe_steps < 1 or recheck_every < 1:
             raise ValueError("a thread tuner needs candidates, probe_steps >= 1 and recheck_every >= 1")
-        self.candidates, self.probe_steps, self.recheck_every, self.margin = candidates, probe_steps, recheck_every, margin
+        self.candidates, self.probe_steps, self.recheck_every, self.margin = (
+            candidates, probe_steps, recheck_every, margin)
         self.current = candidates[0]
         self._queue = [c for c in candidates for _ in range(probe_steps)] if len(candidates) > 1 else []
         self._probe: dict[int, list[float]] = {}
@@ -208,6 +209,7 @@ class ThreadTuner:
     def load_state(self, state: dict) -> None:
         if int(state["current"]) not in self.candidates:
             return  # another machine: start over from its own candidates
-        self.current, self._queue, self._since = int(state["current"]), [int(c) for c in state["queue"]], int(state["since"])
+        self.current, self._queue, self._since = (int(state["current"]), [int(c) for c in state["queue"]],
+                                                  int(state["since"]))
         self._probe = {int(k): list(v) for k, v in state["probe"].items()}
         self._recent = list(state["recent"])

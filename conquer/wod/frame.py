@@ -30,9 +30,6 @@ try:  # ISA-L's inflate is ~2x faster than zlib's on range images, with the same
 except ImportError:  # pragma: no cover - isal is a dependency; plain zlib still works
     _inflate, _InflateError = zlib.decompress, zlib.error
 
-#: Channels of the points returned by :func:`frame_points`.
-POINT_CHANNELS = ("x", "y", "z", "intensity", "elongation")
-
 
 @dataclass
 class FrameData:

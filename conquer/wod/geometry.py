@@ -1,4 +1,4 @@
-"""Small rigid-transform helpers shared by the WOD reader and the synthetic writer."""
+"""Small rigid-transform helpers shared by the WOD reader and the synthetic writer (:mod:`conquer.synth`)."""
 
 from __future__ import annotations
 
@@ -41,8 +41,3 @@ def transform_matrix(rotation: np.ndarray, translation: np.ndarray) -> np.ndarra
     out[:3, :3] = rotation
     out[:3, 3] = translation
     return out
-
-
-def yaw_matrix(yaw: float, translation=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """4x4 transform rotating by ``yaw`` about z, then translating."""
-    return transform_matrix(rotation_rpy(np.float64(0), np.float64(0), np.float64(yaw)), np.asarray(translation))

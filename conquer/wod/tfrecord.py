@@ -19,6 +19,7 @@ from typing import BinaryIO
 import crc32c as _crc32c
 
 from conquer.errors import DataError
+from conquer.files import AtomicFile
 
 _MASK_DELTA = 0xA282EAD8
 _U64 = struct.Struct("<Q")
@@ -100,41 +101,15 @@ def encode_record(data: bytes) -> bytes:
     return length + _U32.pack(masked_crc32c(length)) + data + _U32.pack(masked_crc32c(data))
 
 
-class RecordWriter:
-    """Write a TFRecord file atomically: records go to ``<path>.tmp``, renamed on close.
+class RecordWriter(AtomicFile):
+    """Write a TFRecord file atomically (a temp file beside it, renamed on close).
 
     Use as a context manager; if the block raises, the temporary file is removed and
     no partial file is left at ``path``.
     """
 
-    def __init__(self, path: str | Path):
-        self.path = Path(path)
-        self._tmp = self.path.with_name(self.path.name + ".tmp")
-        self._f: BinaryIO | None = open(self._tmp, "wb")
-
     def write(self, data: bytes) -> None:
-        assert self._f is not None, "writer is closed"
-        self._f.write(encode_record(data))
+        super().write(encode_record(data))
 
     def close(self) -> None:
-        if self._f is not None:
-            self._f.flush()
-            os.fsync(self._f.fileno())
-            self._f.close()
-            self._f = None
-            os.replace(self._tmp, self.path)
-
-    def abort(self) -> None:
-        if self._f is not None:
-            self._f.close()
-            self._f = None
-            self._tmp.unlink(missing_ok=True)
-
-    def __enter__(self) -> "RecordWriter":
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
+        self.commit()

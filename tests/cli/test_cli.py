@@ -44,6 +44,14 @@ def test_usage_errors_exit_2():
     assert proc.returncode == 2 and "frobnicate" in _one_line_error(proc)
 
 
+
+@pytest.mark.parametrize("command", [["train", "--name", "x"], ["predict", "--checkpoint", "a", "--cache", "b",
+                                     "--out", "c"], ["eval", "--predictions", "a", "--cache", "b"]])
+def test_a_bad_device_is_a_usage_error_everywhere(command):
+    """One check of the device name (the library's names), the same usage error in every command."""
+    proc = conquer(*command, "--device", "gpu")
+    assert proc.returncode == 2 and "must be auto, cpu or cuda, got 'gpu'" in _one_line_error(proc)
+
 def test_runtime_errors_exit_1(tmp_path):
     proc = conquer("prepare", str(tmp_path / "missing"), str(tmp_path / "out"), "--split", "train", "--config", TINY)
     assert proc.returncode == 1 and "input not found" in _one_line_error(proc)
@@ -103,12 +111,13 @@ def test_eval_command(tmp_path):
     import pyarrow.parquet as pq
 
     from conquer.eval.evaluate import BOX_COLUMNS, write_ground_truth
-    from conquer.eval.stress_frames import random_frames
+    from tests.support.stress_frames import random_frames
 
     d = random_frames(30, seed=2)
     fids = [f"s/{i}" for i in range(30)]
     write_ground_truth(
-        pa.table({"frame_id": [fids[i] for i in d["gt_frame"]], **{c: d["gt_box"][:, k] for k, c in enumerate(BOX_COLUMNS)},
+        pa.table({"frame_id": [fids[i] for i in d["gt_frame"]],
+                  **{c: d["gt_box"][:, k] for k, c in enumerate(BOX_COLUMNS)},
                   "label": d["gt_type"], "num_points": d["gt_num_points"], "difficulty": d["gt_difficulty"]}),
         fids, tmp_path / "gt.parquet",
     )
@@ -125,5 +134,6 @@ def test_eval_command(tmp_path):
     assert proc.returncode == 2 and "--nms" in _one_line_error(proc)
     proc = conquer(*base, "--cache", str(tmp_path))
     assert proc.returncode == 2 and "exactly one" in _one_line_error(proc)
-    proc = conquer("eval", "--predictions", str(tmp_path / "missing.parquet"), "--ground-truth", str(tmp_path / "gt.parquet"))
+    proc = conquer("eval", "--predictions", str(tmp_path / "missing.parquet"),
+                   "--ground-truth", str(tmp_path / "gt.parquet"))
     assert proc.returncode == 1 and "not found" in _one_line_error(proc)

@@ -10,10 +10,28 @@ import os
 from pathlib import Path
 
 import pytest
+import typer
 
-from conquer_cli.pipeline import PipelineError, load_pipeline, run_pipeline
+from conquer import pipeline
+from conquer.pipeline import PipelineError
+from conquer_cli.app import app
+from conquer_cli.pipeline_cmd import command_tree, executor
+
+ROOT_COMMAND = typer.main.get_command(app)
+COMMANDS = command_tree(ROOT_COMMAND)
+EXECUTE = executor(ROOT_COMMAND)
 
 REPO = Path(__file__).resolve().parents[2]
+
+
+def load_pipeline(path):
+    """The library's loader with the CLI's commands, as `conquer run` calls it."""
+    return pipeline.load_pipeline(path, COMMANDS)
+
+
+def run_pipeline(path, execute=EXECUTE, **kwargs):
+    """The library's runner with the CLI's commands (and by default its in-process executor)."""
+    return pipeline.run_pipeline(path, COMMANDS, execute, **kwargs)
 
 
 def _mini(root: Path) -> str:
@@ -114,7 +132,8 @@ def test_miniature_pipeline_runs_skips_and_reports(tmp_path):
     assert any("tau=0.2" in label for label in labels) and any("kd_mse" in label for label in labels)
     for run in ("vd", "qc"):
         for variant, selection in (("top300", "top-300"), ("nms-ped-cyc+top300", "top-300 + NMS ped,cyc"),
-                                   ("score0.1", "score >= 0.1"), ("score0.1+nms-ped-cyc", "score >= 0.1 + NMS ped,cyc")):
+                                   ("score0.1", "score >= 0.1"),
+                                   ("score0.1+nms-ped-cyc", "score >= 0.1 + NMS ped,cyc")):
             sel = "eval_top300" if "top300" in variant else "eval_score"
             m = json.loads((tmp_path / "runs" / run / sel / variant / "metrics.json").read_text())
             want = f"{100 * m['LEVEL_2']['mAP']:.1f}/{100 * m['LEVEL_2']['mAPH']:.1f}"
@@ -127,8 +146,8 @@ def test_miniature_pipeline_runs_skips_and_reports(tmp_path):
 
     preds = [tmp_path / "runs" / r / "eval_score" / "score0.1" / "predictions.parquet" for r in ("vd", "qc")]
     with pytest.raises(SystemExit) as exit_ok:
-        main(["show", "--cache", str(tmp_path / "cache" / "val"), "--frame", "crowded", "--out", str(tmp_path / "f.png"),
-              "--predictions", str(preds[0]), "--predictions", str(preds[1])])
+        main(["show", "--cache", str(tmp_path / "cache" / "val"), "--frame", "crowded",
+              "--out", str(tmp_path / "f.png"), "--predictions", str(preds[0]), "--predictions", str(preds[1])])
     assert exit_ok.value.code == 0 and (tmp_path / "f.png").stat().st_size > 10_000
     with pytest.raises(SystemExit) as exit_bad:
         main(["show", "--cache", str(tmp_path / "cache" / "val"), "--frame", "nope", "--out", str(tmp_path / "g.png")])
@@ -157,14 +176,12 @@ def test_interrupted_training_stage_resumes(tmp_path):
     calls = []
 
     def execute(argv):
-        from conquer_cli.pipeline import _execute
-
         calls.append(argv)
         if argv[0] == "train" and "vd" in argv and "--resume" not in argv:
-            _execute(argv)
+            EXECUTE(argv)
             raise KeyboardInterrupt  # killed after its checkpoint was written, before the stamp
 
-        _execute(argv)
+        EXECUTE(argv)
 
     with pytest.raises(KeyboardInterrupt):
         run_pipeline(path, execute=execute, log=lambda m: None)
@@ -180,7 +197,8 @@ def test_interrupted_training_stage_resumes(tmp_path):
      "cycle"),
     ('[stage.a]\nkind = "bake"\n', "unknown kind 'bake'"),
     ('[stage.a]\nkind = "synth"\nout_dir = "o"\nsegmentz = 2\n', "has no option 'segmentz'"),
-    ('[stage.a]\nkind = "prepare"\nsrc = "/no/such/raw"\nout = "o"\nsplit = "train"\n', "src /no/such/raw does not exist"),
+    ('[stage.a]\nkind = "prepare"\nsrc = "/no/such/raw"\nout = "o"\nsplit = "train"\n',
+     "src /no/such/raw does not exist"),
     ('[stage.a]\nkind = "report"\ninputs = ["x"]\n', "needs 'out'"),
     ('[stages.a]\nkind = "synth"\n', "unknown table 'stages'"),
     ('[stage.a]\nkind = "synth"\nout_dir = "."\n', "the working folder or above it"),
@@ -204,7 +222,8 @@ def _fails_before_running(tmp_path, text: str, message: str, monkeypatch) -> Non
 
 def test_a_failing_stage_stops_with_its_message(tmp_path):
     path = tmp_path / "f.toml"
-    path.write_text(f'[stage.a]\nkind = "synth"\nout_dir = "{tmp_path}/raw"\nsegments = 1\nframes = 1\npreset = "tiny"\n'
+    path.write_text(f'[stage.a]\nkind = "synth"\nout_dir = "{tmp_path}/raw"\nsegments = 1\nframes = 1\n'
+                    'preset = "tiny"\n'
                     f'[stage.b]\nkind = "prepare"\nsrc = "@a"\nout = "{tmp_path}/cache"\nsplit = "train"\n'
                     f'config = "{REPO}/configs/voxel_detr_tiny.toml"\nshard = "5/2"\n'
                     f'[stage.c]\nkind = "report"\ninputs = ["@b"]\nout = "{tmp_path}/rep"\n')
@@ -257,7 +276,8 @@ def test_references_resolve_in_outputs_too(tmp_path, monkeypatch):
     path = tmp_path / "p.toml"
     path.write_text('[stage.t]\nkind = "train"\nname = "x"\nruns = "r"\nconfig = "c.toml"\ncache = "@s"\n'
                     '[stage.s]\nkind = "synth"\nout_dir = "raw"\n'
-                    '[stage.e]\nkind = "eval"\nout = "@t/eval_a"\ncheckpoint = "@t/checkpoints/last.pt"\ncache = "@s"\n')
+                    '[stage.e]\nkind = "eval"\nout = "@t/eval_a"\ncheckpoint = "@t/checkpoints/last.pt"\n'
+                    'cache = "@s"\n')
     (tmp_path / "c.toml").write_text("")
     _, stages = load_pipeline(path)
     by_name = {s.name: s for s in stages}

@@ -21,8 +21,10 @@ REPO = Path(__file__).resolve().parents[2]
 def _scene(seed=0, n_boxes=6):
     rng = np.random.default_rng(seed)
     boxes = np.concatenate([rng.uniform(-25, 25, (n_boxes, 2)), rng.uniform(0, 1.5, (n_boxes, 1)),
-                            rng.uniform(0.6, 5, (n_boxes, 3)), rng.uniform(-np.pi, np.pi, (n_boxes, 1))], 1).astype(np.float32)
-    points = np.concatenate([rng.uniform(-30, 30, (20000, 2)), rng.uniform(-1, 3, (20000, 1)), rng.random((20000, 2))], 1)
+                            rng.uniform(0.6, 5, (n_boxes, 3)), rng.uniform(-np.pi, np.pi, (n_boxes, 1))],
+                           1).astype(np.float32)
+    points = np.concatenate([rng.uniform(-30, 30, (20000, 2)), rng.uniform(-1, 3, (20000, 1)),
+                             rng.random((20000, 2))], 1)
     return points.astype(np.float32), boxes
 
 
@@ -71,8 +73,8 @@ def test_gt_aug_pastes_objects_without_collisions(train_split):
     lab = frame.labels
     aug = AugmentConfig(gt_aug_samples=(6, 6, 3), gt_aug_min_points=1)
     sampler = GTSampler(split, aug)
-    points, boxes, types, pasted_n = sampler.sample(frame.frame_id, frame.points, lab["boxes"], lab["label"].astype(np.int64),
-                                                    np.random.default_rng(0))
+    points, boxes, types, pasted_n = sampler.sample(frame.frame_id, frame.points, lab["boxes"],
+                                                    lab["label"].astype(np.int64), np.random.default_rng(0))
     m = len(lab["boxes"])
     new = boxes[m:]
     assert len(new) > 0 and len(pasted_n) == len(new) and set(types[m:].tolist()) <= {1, 2, 4}

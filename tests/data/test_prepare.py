@@ -106,7 +106,8 @@ def test_refuses_other_voxel_config(tmp_path, tiny_segments, small_cfg):
     raw = _raw(tmp_path, tiny_segments)
     out = tmp_path / "cache"
     prepare(raw, out, "train", small_cfg)
-    other = config_from_dict({"voxel": {"point_cloud_range": [-32, -32, -2, 32, 32, 4], "voxel_size": [0.25, 0.25, 0.5]}})
+    other = config_from_dict({"voxel": {"point_cloud_range": [-32, -32, -2, 32, 32, 4],
+                                        "voxel_size": [0.25, 0.25, 0.5]}})
     with pytest.raises(CacheMismatchError, match="--overwrite"):
         prepare(raw, out, "train", other)
     with pytest.raises(CacheMismatchError, match="rebuild"):
@@ -246,8 +247,12 @@ def test_killed_run_resumes(tmp_path, tiny_segments):
     proc.wait()
     done = json.loads(manifest.read_text())["shards"]
     assert 1 <= len(done) <= 3
-    # Every listed shard is complete; no half-written file carries a final name.
-    assert {p.name for p in (out / "train").glob("*.parquet")} == {s["file"] for s in done.values()}
+    # Every listed shard is there, and no half-written file carries a final name: a shard the
+    # kill caught between its rename and the manifest's update is whole (and redone on resume).
+    shards = {p.name: p for p in (out / "train").glob("*.parquet")}
+    assert {s["file"] for s in done.values()} <= set(shards)
+    for name, path in shards.items():
+        assert pq.read_metadata(path).num_rows > 0, name
     rerun = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
     assert rerun.returncode == 0, rerun.stderr
     cache = CacheSplit(out / "train")

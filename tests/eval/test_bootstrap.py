@@ -12,9 +12,9 @@ import pytest
 
 from conquer.errors import ConquerError
 from conquer.eval.bootstrap import Interval, paired_bootstrap, resample_weights
-from conquer.eval.evaluate import BOX_COLUMNS, EvalConfig, run_eval, write_ground_truth
+from conquer.eval.evaluate import EvalConfig, run_eval, write_ground_truth
 from conquer.eval.segment_counts import FIGURES, figures, read_segment_counts
-from conquer.eval.stress_frames import random_frames
+from tests.support.stress_frames import ground_truth_table, prediction_table, random_frames
 
 SEGMENTS, PER_SEGMENT = 6, 8
 
@@ -22,14 +22,7 @@ SEGMENTS, PER_SEGMENT = 6, 8
 def _tables(seed: int) -> tuple[pa.Table, pa.Table, list[str]]:
     d = random_frames(SEGMENTS * PER_SEGMENT, seed=seed)
     fids = [f"seg{i // PER_SEGMENT:02d}/{1000 + i}" for i in range(SEGMENTS * PER_SEGMENT)]
-    gt = pa.table({"frame_id": [fids[i] for i in d["gt_frame"]],
-                   **{c: d["gt_box"][:, k] for k, c in enumerate(BOX_COLUMNS)},
-                   "label": d["gt_type"], "num_points": d["gt_num_points"], "difficulty": d["gt_difficulty"],
-                   "id": [f"obj{i}" for i in range(len(d["gt_frame"]))]})
-    pred = pa.table({"frame_id": [fids[i] for i in d["pd_frame"]],
-                     **{c: d["pd_box"][:, k] for k, c in enumerate(BOX_COLUMNS)},
-                     "score": d["pd_score"], "label": d["pd_type"]})
-    return gt, pred, fids
+    return ground_truth_table(d, fids), prediction_table(d, fids), fids
 
 
 def _resampled(table: pa.Table, weights: np.ndarray) -> pa.Table:
@@ -94,7 +87,8 @@ def test_segment_counts_file_is_written_and_sums_to_the_totals(tmp_path):
     assert int(c.predictions.sum()) == metrics["sparsity"]["predictions"]
     dup = metrics["sparsity"]["duplicate_false_positives"]
     assert c.duplicate_false_positives.sum(0).tolist() == [dup[k] for k in ("Vehicle", "Pedestrian", "Cyclist")]
-    assert c.num_gt[2].sum(0).tolist() == [metrics["LEVEL_2"][k]["num_gt"] for k in ("Vehicle", "Pedestrian", "Cyclist")]
+    want = [metrics["LEVEL_2"][k]["num_gt"] for k in ("Vehicle", "Pedestrian", "Cyclist")]
+    assert c.num_gt[2].sum(0).tolist() == want
     json.loads((tmp_path / "e" / "top30" / "metrics.json").read_text())
 
 

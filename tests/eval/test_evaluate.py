@@ -10,10 +10,11 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 
+from conquer.box_table import BOX_COLUMNS, write_ground_truth
 from conquer.errors import ConquerError, DataError
-from conquer.eval.evaluate import BOX_COLUMNS, EvalConfig, run_eval, write_ground_truth
+from conquer.eval.evaluate import EvalConfig, run_eval
 from conquer.eval.selection import parse_nms_classes
-from conquer.eval.stress_frames import random_frames
+from tests.support.stress_frames import ground_truth_table, prediction_table, random_frames
 
 FIDS = [f"seg{i // 10:02d}/{1000 + i}" for i in range(60)]
 
@@ -21,19 +22,17 @@ FIDS = [f"seg{i // 10:02d}/{1000 + i}" for i in range(60)]
 @pytest.fixture
 def files(tmp_path):
     d = random_frames(60, seed=5)
-    gt = pa.table({"frame_id": [FIDS[i] for i in d["gt_frame"]], **{c: d["gt_box"][:, k] for k, c in enumerate(BOX_COLUMNS)},
-                   "label": d["gt_type"], "num_points": d["gt_num_points"], "difficulty": d["gt_difficulty"],
-                   "id": [f"obj{i}" for i in range(len(d["gt_frame"]))]})
+    gt = ground_truth_table(d, FIDS)
     write_ground_truth(gt, FIDS, tmp_path / "gt.parquet")
-    pred = pa.table({"frame_id": [FIDS[i] for i in d["pd_frame"]], **{c: d["pd_box"][:, k] for k, c in enumerate(BOX_COLUMNS)},
-                     "score": d["pd_score"], "label": d["pd_type"]})
+    pred = prediction_table(d, FIDS)
     pq.write_table(pred, tmp_path / "pred.parquet")
     return tmp_path, pred, gt
 
 
 def test_variants_layout_and_meta(files):
     tmp, pred, _ = files
-    res = run_eval(tmp / "pred.parquet", tmp / "out", EvalConfig(nms_classes=("ped", "cyc")), ground_truth=tmp / "gt.parquet")
+    res = run_eval(tmp / "pred.parquet", tmp / "out", EvalConfig(nms_classes=("ped", "cyc")),
+                   ground_truth=tmp / "gt.parquet")
     assert list(res.variants) == ["score0.1", "score0.1+nms-ped-cyc"]
     for name in res.variants:
         folder = tmp / "out" / name
@@ -57,13 +56,15 @@ def test_variants_layout_and_meta(files):
     # NMS removes pedestrian / cyclist predictions only, duplicates first of all.
     assert b["sparsity"]["predictions"] < a["sparsity"]["predictions"]
     assert b["LEVEL_2"]["Vehicle"] == a["LEVEL_2"]["Vehicle"]
-    assert b["sparsity"]["duplicate_false_positives"]["Pedestrian"] < a["sparsity"]["duplicate_false_positives"]["Pedestrian"]
+    dup_a, dup_b = (v["sparsity"]["duplicate_false_positives"]["Pedestrian"] for v in (a, b))
+    assert dup_b < dup_a
     assert b["sparsity"]["false_positives"]["Vehicle"] == a["sparsity"]["false_positives"]["Vehicle"]
 
 
 def test_top_n_and_names(files):
     tmp, _, _ = files
-    res = run_eval(tmp / "pred.parquet", tmp / "out", EvalConfig(score_threshold=0.0, top_n=5), ground_truth=tmp / "gt.parquet")
+    res = run_eval(tmp / "pred.parquet", tmp / "out", EvalConfig(score_threshold=0.0, top_n=5),
+                   ground_truth=tmp / "gt.parquet")
     m = res.variants["top5"]
     sel = pq.read_table(tmp / "out" / "top5" / "predictions.parquet")
     counts = np.unique(sel.column("frame_id").to_pylist(), return_counts=True)[1]
@@ -135,6 +136,7 @@ def test_eval_on_a_prepared_cache(tmp_path, tiny_segments, small_cfg):
     pred = pa.table({"frame_id": labels.column("frame_id"), **{c: labels.column(c) for c in BOX_COLUMNS},
                      "score": pa.array(np.full(labels.num_rows, 0.9, np.float32)), "label": labels.column("label")})
     pq.write_table(pred, tmp_path / "p.parquet")
-    m = run_eval(tmp_path / "p.parquet", tmp_path / "o", EvalConfig(), cache=tmp_path / "cache" / "val").variants["score0.1"]
+    res = run_eval(tmp_path / "p.parquet", tmp_path / "o", EvalConfig(), cache=tmp_path / "cache" / "val")
+    m = res.variants["score0.1"]
     assert m["LEVEL_2"]["mAP"] == pytest.approx(1.0)
     assert m["sparsity"]["false_positives_per_scene"] == 0

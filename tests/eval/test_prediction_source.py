@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import json
 
-import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from conquer.box_table import write_ground_truth
 from conquer.errors import DataError
-from conquer.eval.evaluate import BOX_COLUMNS, EvalConfig, run_eval, write_ground_truth
-from conquer.eval.stress_frames import random_frames
+from conquer.eval.evaluate import EvalConfig, run_eval
 from conquer_cli.app import main
+from tests.support.stress_frames import ground_truth_table, prediction_table, random_frames
 
 FIDS = [f"seg{i // 10:02d}/{1000 + i}" for i in range(20)]
 # The file's record of what `conquer predict` kept (the format itself is under test).
@@ -28,11 +28,8 @@ SOURCE = _record(5, 0.3, 50)
 @pytest.fixture
 def files(tmp_path):
     d = random_frames(20, seed=3)
-    gt = pa.table({"frame_id": [FIDS[i] for i in d["gt_frame"]], **{c: d["gt_box"][:, k] for k, c in enumerate(BOX_COLUMNS)},
-                   "label": d["gt_type"], "num_points": d["gt_num_points"], "difficulty": d["gt_difficulty"]})
-    write_ground_truth(gt, FIDS, tmp_path / "gt.parquet")
-    pred = pa.table({"frame_id": [FIDS[i] for i in d["pd_frame"]], **{c: d["pd_box"][:, k] for k, c in enumerate(BOX_COLUMNS)},
-                     "score": d["pd_score"], "label": d["pd_type"]})
+    write_ground_truth(ground_truth_table(d, FIDS, with_ids=False), FIDS, tmp_path / "gt.parquet")
+    pred = prediction_table(d, FIDS)
     pq.write_table(pred, tmp_path / "plain.parquet")
     pq.write_table(pred.replace_schema_metadata({PREDICT_META: SOURCE}), tmp_path / "pred.parquet")
     return tmp_path
@@ -42,7 +39,8 @@ def files(tmp_path):
     (EvalConfig(score_threshold=0.2), "score threshold 0.2 below the file's floor 0.3"),
     (EvalConfig(score_threshold=0.0, top_n=6), "--top-n 6 above the file's 5"),
     # The no-NMS twin (always written) needs every pair above 0.0, though NMS's score covers all classes.
-    (EvalConfig(score_threshold=0.0, nms_classes=("veh", "ped", "cyc"), nms_score_threshold=0.3), "below the file's floor"),
+    (EvalConfig(score_threshold=0.0, nms_classes=("veh", "ped", "cyc"), nms_score_threshold=0.3),
+     "below the file's floor"),
     # NMS's score covers only the NMS classes: vehicles would need every pair above 0.1.
     (EvalConfig(score_threshold=0.1, nms_classes=("ped", "cyc"), nms_score_threshold=0.5), "below the file's floor"),
 ])
@@ -70,7 +68,8 @@ def test_serves_what_it_holds_and_records_it(files, cfg):
 def test_file_holding_every_pair_serves_any_selection(files):
     table = pq.read_table(files / "plain.parquet")
     pq.write_table(table.replace_schema_metadata({PREDICT_META: _record(50, 0.3, 50)}), files / "all.parquet")
-    res = run_eval(files / "all.parquet", files / "out", EvalConfig(score_threshold=0.0), ground_truth=files / "gt.parquet")
+    res = run_eval(files / "all.parquet", files / "out", EvalConfig(score_threshold=0.0),
+                   ground_truth=files / "gt.parquet")
     assert res.variants["all"]["meta"]["prediction_source"]["pairs_per_frame"] == 50
 
 

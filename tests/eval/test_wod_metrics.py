@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 from scipy.optimize import linear_sum_assignment
 
-from conquer.eval.stress_frames import random_frames
 from conquer.eval.wod_metrics import (
     SCORE_CUTOFFS,
     average_precision,
@@ -16,13 +15,14 @@ from conquer.eval.wod_metrics import (
     precision_recall,
 )
 from conquer.ops.iou3d import iou_3d_pairs
+from tests.support.stress_frames import random_frames
 
 BOX = np.array([10.0, 5.0, 1.0, 4.0, 2.0, 1.5, 0.3], dtype=np.float32)
 
 
 def _ap(pd_box, pd_score, pd_frame, gt_box, gt_frame, gt_level, level=2, thr=0.7):
     c = class_counts(np.asarray(pd_box).reshape(-1, 7), np.asarray(pd_score, np.float32), np.asarray(pd_frame),
-                     np.asarray(gt_box).reshape(-1, 7), np.asarray(gt_frame), np.asarray(gt_level), thr)
+                     np.asarray(gt_box).reshape(-1, 7), np.asarray(gt_frame), np.asarray(gt_level), thr).counts
     p, ph, r = precision_recall(c, level)
     return average_precision(p, r), average_precision(ph, r), c
 
@@ -50,7 +50,8 @@ def test_heading_weighting():
     turned[6] += np.pi / 2  # IoU of a 4 x 2 box turned 90 deg about its centre is 1/3 < 0.7
     ap, aph, _ = _ap([turned], [0.9], [0], [BOX], [0], [1], thr=0.3)
     assert ap == pytest.approx(1.0) and aph == pytest.approx(0.5, abs=1e-6)
-    assert heading_accuracy(np.array([3.1]), np.array([-3.1]))[0] == pytest.approx(1 - (2 * np.pi - 6.2) / np.pi, abs=1e-6)
+    wrapped = 1 - (2 * np.pi - 6.2) / np.pi  # 3.1 and -3.1 are 2 pi - 6.2 apart across +/-pi
+    assert heading_accuracy(np.array([3.1]), np.array([-3.1]))[0] == pytest.approx(wrapped, abs=1e-6)
 
 
 def test_heading_flip_counts_as_tp_with_near_zero_heading_weight():
@@ -68,6 +69,19 @@ def test_zero_heading_accuracy_match_is_neither_tp_nor_fp(monkeypatch):
     monkeypatch.setattr(wm, "heading_accuracy", lambda a, b: np.zeros(len(np.atleast_1d(a)), np.float32))
     _, _, c = _ap([BOX], [0.9], [0], [BOX], [0], [1])
     assert c.tp[0] == 0 and c.fp[0] == 0 and c.fn[2][0] == 0
+
+
+def test_matching_at_the_lowest_cutoff():
+    """The matching behind the counts: each prediction's match, best-overlapping GT and IoU, and the pairs."""
+    near, far = BOX.copy(), BOX.copy()
+    near[0] += 0.2  # IoU about 0.86 with the GT: a duplicate of the better-scored exact copy
+    far[0] += 30
+    m = class_counts(np.stack([BOX, near, far]), np.float32([0.9, 0.8, 0.7]), np.zeros(3, np.int64), BOX[None],
+                     np.zeros(1, np.int64), np.ones(1, np.int64), 0.7)
+    assert m.pd_match.tolist() == [0, -1, -1] and m.pd_best_gt.tolist() == [0, 0, -1]
+    assert m.pd_iou[0] == pytest.approx(1.0) and 0.7 < m.pd_iou[1] < 1.0 and m.pd_iou[2] == 0
+    assert sorted(zip(m.pairs.pd.tolist(), m.pairs.gt.tolist())) == [(0, 0), (1, 0)]
+    assert m.counts.tp[0] == 1 and m.counts.fp[0] == 2
 
 
 def test_levels():
@@ -133,7 +147,7 @@ def test_fast_matching_equals_brute_force(seed):
     for t, thr in ((1, 0.7), (2, 0.5)):
         pm, gm = d["pd_type"] == t, keep & (d["gt_type"] == t)
         args = (d["pd_box"][pm], d["pd_score"][pm], d["pd_frame"][pm], d["gt_box"][gm], d["gt_frame"][gm], lvl[gm])
-        c = class_counts(*args, thr)
+        c = class_counts(*args, thr).counts
         tp, fp, fn, ha = _brute_force(*args, thr)
         np.testing.assert_array_equal(c.tp, tp)
         np.testing.assert_array_equal(c.fp, fp)

@@ -94,13 +94,15 @@ def test_file_holds_top_n_and_every_pair_above_the_floor(setup, tmp_path):
     _cli([*base, "--out", str(tmp_path / "e1")])
     _assert_same(_scores_by_frame(tmp_path / "e1" / "score0.1" / "predictions.parquet"), above)
     _cli([*base, "--score-threshold", "0", "--top-n", "300", "--out", str(tmp_path / "e2")])
-    _assert_same(_scores_by_frame(tmp_path / "e2" / "top300" / "predictions.parquet"), {f: s[:300] for f, s in direct.items()})
+    top300 = {f: s[:300] for f, s in direct.items()}
+    _assert_same(_scores_by_frame(tmp_path / "e2" / "top300" / "predictions.parquet"), top300)
 
 
 def test_eval_checkpoint_predicts_what_its_selection_needs(setup, tmp_path):
     val, ckpt, direct = setup
     # Below the default floor: eval --checkpoint lowers it for its own prediction.
-    _cli(["eval", "--checkpoint", str(ckpt), "--cache", str(val), "--score-threshold", "0.05", "--out", str(tmp_path / "e")])
+    _cli(["eval", "--checkpoint", str(ckpt), "--cache", str(val), "--score-threshold", "0.05",
+          "--out", str(tmp_path / "e")])
     record = json.loads(pq.read_schema(tmp_path / "e" / "predictions.parquet").metadata[b"conquer.predict"])
     assert record["score_floor"] == 0.05 and record["top_n"] == 300
     want = {f: s[s >= np.float32(0.05)] for f, s in direct.items()}

@@ -119,8 +119,10 @@ def _dn_setup(**contrast):
     coder = BoxCoder((-40.0, -40.0, -2.0, 40.0, 40.0, 4.0))
     g = torch.Generator().manual_seed(0)
     boxes = torch.tensor([[1.0, 2.0, 0.5, 4, 2, 1.5, 0.3], [-8.0, 5.0, 0.8, 0.8, 0.7, 1.8, -1.0],
-                          [6.0, -6.0, 0.7, 1.8, 0.6, 1.7, 2.0], [3.0, 2.0, 0.5, 0.9, 0.8, 1.7, 0.3]], dtype=torch.float64)
-    targets = [{"labels": torch.tensor([0, 1, 2]), "boxes": boxes[:3]}, {"labels": torch.tensor([1]), "boxes": boxes[3:]}]
+                          [6.0, -6.0, 0.7, 1.8, 0.6, 1.7, 2.0], [3.0, 2.0, 0.5, 0.9, 0.8, 1.7, 0.3]],
+                         dtype=torch.float64)
+    targets = [{"labels": torch.tensor([0, 1, 2]), "boxes": boxes[:3]},
+               {"labels": torch.tensor([1]), "boxes": boxes[3:]}]
     for t in targets:
         t["codes"] = coder.encode(t["boxes"])
     cfg = ContrastConfig(enabled=True, contrast=False, **contrast)

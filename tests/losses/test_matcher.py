@@ -22,8 +22,8 @@ CODER = BoxCoder((-40, -40, -2, 40, 40, 4))
 
 def _targets(m, seed):
     g = torch.Generator().manual_seed(seed)
-    boxes = torch.cat([torch.rand(m, 2, generator=g) * 60 - 30, torch.rand(m, 1, generator=g), 1 + 3 * torch.rand(m, 3, generator=g),
-                       torch.rand(m, 1, generator=g) * 6 - 3], 1).double()
+    boxes = torch.cat([torch.rand(m, 2, generator=g) * 60 - 30, torch.rand(m, 1, generator=g),
+                       1 + 3 * torch.rand(m, 3, generator=g), torch.rand(m, 1, generator=g) * 6 - 3], 1).double()
     return {"labels": torch.randint(0, 3, (m,), generator=g), "boxes": boxes, "codes": CODER.encode(boxes)}
 
 
@@ -33,7 +33,8 @@ def test_matcher_equals_brute_force():
         g = torch.Generator().manual_seed(100 + seed)
         logits = torch.randn(1, q, 3, generator=g).double()
         t = _targets(m, seed)
-        codes = (t["codes"][torch.randint(0, m, (q,), generator=g)] + 0.02 * torch.randn(q, 8, generator=g).double())[None]
+        codes = (t["codes"][torch.randint(0, m, (q,), generator=g)]
+                 + 0.02 * torch.randn(q, 8, generator=g).double())[None]
         codes[..., :6] = codes[..., :6].clamp(0.01, 0.99)
         matcher = HungarianMatcher(LossConfig(), CODER)
         (rows, cols), = matcher(logits, codes, [t])

@@ -16,9 +16,8 @@ import pytest
 
 from conquer.config import load_config
 from conquer.data.prepare import prepare
+from conquer.synth import PRESETS, synthesize
 from conquer.train.overfit import overfit_one_frame
-from conquer.wod.synth_presets import PRESETS
-from conquer.wod.synthetic import synthesize
 
 REPO = Path(__file__).resolve().parents[2]
 STEPS = 300

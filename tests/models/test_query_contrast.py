@@ -116,7 +116,8 @@ def _local(shift_xy, heading):
 @pytest.mark.parametrize("mode", ["dn_detr", "corners"])
 def test_box_noise_stays_in_its_bounds(mode):
     g = torch.Generator().manual_seed(0)
-    boxes = torch.tensor([[10.0, -5.0, 1.0, 4.5, 2.0, 1.6, 0.7], [0.0, 3.0, 0.9, 0.8, 0.7, 1.8, -2.5]], dtype=torch.float64)
+    boxes = torch.tensor([[10.0, -5.0, 1.0, 4.5, 2.0, 1.6, 0.7], [0.0, 3.0, 0.9, 0.8, 0.7, 1.8, -2.5]],
+                         dtype=torch.float64)
     boxes = boxes.repeat(500, 1)
     cfg = ContrastConfig(box_noise=mode, box_noise_scale=0.4, heading_noise_turns=0.04)
     noised = noise_boxes(boxes, cfg, g)

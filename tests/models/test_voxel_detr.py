@@ -9,9 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from conquer.config import load_config
+from conquer.config import LossConfig, load_config
 from conquer.data.dataset import Sample, collate
-from conquer.config import LossConfig
 from conquer.losses.detection import DetectionCriterion
 from conquer.models.voxel_detr import VoxelDETR, count_parameters, select_queries
 
@@ -21,7 +20,8 @@ REPO = Path(__file__).resolve().parents[2]
 def _sample(cfg, n_vox=3000, n_gt=4, seed=0) -> Sample:
     rng = np.random.default_rng(seed)
     nx, ny, nz = cfg.voxel.grid_size
-    coords = np.unique(np.stack([rng.integers(0, nz, n_vox), rng.integers(0, ny, n_vox), rng.integers(0, nx, n_vox)], 1), axis=0)
+    coords = np.unique(np.stack([rng.integers(0, nz, n_vox), rng.integers(0, ny, n_vox), rng.integers(0, nx, n_vox)],
+                                1), axis=0)
     feats = rng.normal(size=(len(coords), 5)).astype(np.float32)
     boxes = np.concatenate([rng.uniform(-20, 20, (n_gt, 2)), np.full((n_gt, 1), 0.9), rng.uniform(0.8, 4.5, (n_gt, 3)),
                             rng.uniform(-3, 3, (n_gt, 1))], 1).astype(np.float32)
@@ -59,7 +59,8 @@ def test_every_parameter_gets_a_gradient(tiny_cfg):
 
 def test_empty_scenes(tiny_cfg):
     model = VoxelDETR(tiny_cfg)
-    no_gt = dataclasses.replace(_sample(tiny_cfg, seed=3), boxes=np.zeros((0, 7), np.float32), labels=np.zeros(0, np.int64))
+    no_gt = dataclasses.replace(_sample(tiny_cfg, seed=3), boxes=np.zeros((0, 7), np.float32),
+                                labels=np.zeros(0, np.int64))
     no_vox = dataclasses.replace(_sample(tiny_cfg, seed=4), voxel_coords=np.zeros((0, 3), np.int32),
                                  voxel_features=np.zeros((0, 5), np.float32))
     loss, _, _ = _loss(model, collate([no_gt, no_vox], model.coder))
@@ -82,7 +83,8 @@ def test_predictions_are_valid_boxes(tiny_cfg):
 def test_paper_config_forward_on_a_cropped_range():
     """The paper-size network (channels, layers, 1000 queries, 0.1 m voxels) on a 30 m crop of the range."""
     cfg = load_config(REPO / "configs" / "voxel_detr_wod.toml")
-    cropped = dataclasses.replace(cfg, voxel=dataclasses.replace(cfg.voxel, point_cloud_range=(-15.2, -15.2, -2.0, 15.2, 15.2, 4.0)))
+    cropped = dataclasses.replace(
+        cfg, voxel=dataclasses.replace(cfg.voxel, point_cloud_range=(-15.2, -15.2, -2.0, 15.2, 15.2, 4.0)))
     torch.manual_seed(0)
     model = VoxelDETR(cropped).eval()
     parts = count_parameters(model)

@@ -30,7 +30,8 @@ def test_rotated_iou_part_against_shapely_and_enclosure_contains_hull():
     np.testing.assert_allclose(iou.numpy(), vol / union, atol=1e-9)
     # GIoU <= IoU, and the enclosing region is at least the convex hull of both footprints.
     hull = shapely.area(shapely.convex_hull(shapely.union(pa, pb)))
-    z_enc = np.maximum(an[:, 2] + an[:, 5] / 2, bn[:, 2] + bn[:, 5] / 2) - np.minimum(an[:, 2] - an[:, 5] / 2, bn[:, 2] - bn[:, 5] / 2)
+    z_enc = (np.maximum(an[:, 2] + an[:, 5] / 2, bn[:, 2] + bn[:, 5] / 2)
+             - np.minimum(an[:, 2] - an[:, 5] / 2, bn[:, 2] - bn[:, 5] / 2))
     giou_hull = vol / union - (hull * z_enc - union) / (hull * z_enc)
     assert np.all(giou.numpy() <= giou_hull + 1e-9) and np.all(giou.numpy() >= -1 - 1e-9)
     assert np.all(giou.numpy() <= iou.numpy() + 1e-12)

@@ -22,7 +22,8 @@ def _random_pairs(n=3000, seed=0):
 
 
 def _shapely_area(a, b):
-    return shapely.area(shapely.intersection(shapely.polygons(box_corners_bev(a)), shapely.polygons(box_corners_bev(b))))
+    return shapely.area(shapely.intersection(shapely.polygons(box_corners_bev(a)),
+                                             shapely.polygons(box_corners_bev(b))))
 
 
 def test_bev_intersection_against_shapely():
@@ -37,7 +38,8 @@ def test_iou_bev_and_3d_against_shapely():
     bev = inter / (a[:, 3] * a[:, 4] + b[:, 3] * b[:, 4] - inter)
     np.testing.assert_allclose(iou_bev_pairs(a, b), bev, atol=1e-9)
     z = np.clip(
-        np.minimum(a[:, 2] + a[:, 5] / 2, b[:, 2] + b[:, 5] / 2) - np.maximum(a[:, 2] - a[:, 5] / 2, b[:, 2] - b[:, 5] / 2),
+        np.minimum(a[:, 2] + a[:, 5] / 2, b[:, 2] + b[:, 5] / 2)
+        - np.maximum(a[:, 2] - a[:, 5] / 2, b[:, 2] - b[:, 5] / 2),
         0, None,
     )
     vol = inter * z

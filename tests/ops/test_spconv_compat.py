@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import pytest
+import spconv.pytorch as spconv
 import torch
 import torch.nn.functional as F
 
 import conquer.ops.spconv_compat  # noqa: F401  (applies the patch)
-import spconv.pytorch as spconv
 
 
 def _sparse_input(seed=0, shape=(6, 7, 8), channels=3, density=0.3):
@@ -50,7 +50,8 @@ def test_sparse_conv_matches_dense_conv3d(kind):
     if kind == "subm":  # submanifold: outputs only at input sites
         assert torch.equal(out.indices, indices)
     else:  # the regular conv's active outputs are exactly the non-zero-receptive-field sites
-        mask = F.conv3d(_dense(torch.ones_like(feats[:, :1]), indices, shape), torch.ones(1, 1, 3, 3, 3, dtype=feats.dtype), stride=2, padding=1)
+        mask = F.conv3d(_dense(torch.ones_like(feats[:, :1]), indices, shape),
+                        torch.ones(1, 1, 3, 3, 3, dtype=feats.dtype), stride=2, padding=1)
         assert len(idx) == int((mask > 0).sum())
     torch.testing.assert_close(out.features, ref_at, atol=1e-10, rtol=1e-10)
     # Backward: same upstream gradient on the active outputs.
@@ -103,8 +104,8 @@ def test_many_random_grids_with_threads(threads):
 
 
 def test_scatter_add_is_thread_safe():
-    from spconv.pytorch.cppcore import torch_tensor_to_tv
     import spconv.pytorch.ops as ops
+    from spconv.pytorch.cppcore import torch_tensor_to_tv
 
     old = torch.get_num_threads()
     torch.set_num_threads(2)

@@ -5,9 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from conquer.synth import PRESETS, synthesize
 from conquer.wod import decode_frame, read_records
-from conquer.wod.synth_presets import PRESETS
-from conquer.wod.synthetic import synthesize
 from tests.reference.conftest import run_reference
 
 pytestmark = pytest.mark.reference

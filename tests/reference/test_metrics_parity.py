@@ -8,8 +8,8 @@ import pytest
 from conquer.classes import CLASS_NAMES
 from conquer.eval.evaluate import Boxes, EvalConfig, _ap_block, _range_of
 from conquer.eval.official_backend import official_metrics
-from conquer.eval.stress_frames import random_frames
 from conquer.eval.wod_metrics import effective_level
+from tests.support.stress_frames import random_frames
 
 pytestmark = pytest.mark.reference
 TOL = 1e-3

@@ -11,9 +11,9 @@ import pytest
 
 from conquer.config import load_config
 from conquer.eval.evaluate import BOX_COLUMNS, EvalConfig, run_eval, write_ground_truth
-from conquer.eval.stress_frames import random_frames
 from conquer.report.collect import collect, seed_groups
 from conquer.report.report import make_report
+from tests.support.stress_frames import random_frames
 
 REPO = Path(__file__).resolve().parents[2]
 N_FRAMES, PER_SEGMENT = 48, 6
@@ -51,7 +51,8 @@ def _run(tmp: Path, name: str, config: str, seed: int, pred: pa.Table) -> None:
     pq.write_table(pred, tmp / f"{name}.parquet")
     meta = {"checkpoint": f"runs/{name}/checkpoints/last.pt", "checkpoint_step": 10, "config_sha256": name,
             "config_name": cfg.name, "config": cfg.to_dict()}
-    for sel in (EvalConfig(score_threshold=0.0, top_n=300), EvalConfig(score_threshold=0.1, nms_classes=("ped", "cyc"))):
+    for sel in (EvalConfig(score_threshold=0.0, top_n=300),
+                EvalConfig(score_threshold=0.1, nms_classes=("ped", "cyc"))):
         run_eval(tmp / f"{name}.parquet", tmp / "evals" / name / sel.variant_name(), sel,
                  ground_truth=tmp / "gt.parquet", meta=meta)
 

@@ -41,7 +41,8 @@ def test_two_runs_of_one_config_stay_apart(tmp_path):
     assert {r.label for r in records} == {"conquer_tiny (a/last.pt)", "conquer_tiny (b/last.pt)"}
     pairs = nms_pairs(records)
     assert len(pairs) == 2 and all(off.run_key == on.run_key for off, on in pairs)
-    assert {(off.metrics["LEVEL_2"]["mAPH"], on.metrics["LEVEL_2"]["mAPH"]) for off, on in pairs} == {(0.2, 0.3), (0.4, 0.1)}
+    assert ({(off.metrics["LEVEL_2"]["mAPH"], on.metrics["LEVEL_2"]["mAPH"]) for off, on in pairs}
+            == {(0.2, 0.3), (0.4, 0.1)})
     table = main_table(records, paper=True)
     assert all(row[-1] in ("70.3/67.7", "-") for row in table.rows)  # R18 ConQueR, score >= 0.1 without NMS only
     assert sum(row[-1] == "70.3/67.7" for row in table.rows) == 2

@@ -76,7 +76,8 @@ def test_wait_policy_setdefault_keeps_a_users_value():
 def test_the_cli_sets_the_wait_policy_before_torch_loads():
     code = "import sys, os; import conquer_cli.__main__; print('torch' in sys.modules, os.environ['OMP_WAIT_POLICY'])"
     env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
-    code_default = "import sys, os; import conquer_cli.__main__; print('torch' in sys.modules, os.environ.get('OMP_WAIT_POLICY', '-'))"
+    code_default = ("import sys, os; import conquer_cli.__main__; "
+                    "print('torch' in sys.modules, os.environ.get('OMP_WAIT_POLICY', '-'))")
     out = subprocess.run([sys.executable, "-c", code_default], capture_output=True, text=True, cwd=REPO, env=env)
     assert out.stdout.split() == ["False", DEFAULT_WAIT_POLICY or "-"], out.stderr
     assert _python(code, {"OMP_WAIT_POLICY": "ACTIVE"}).split() == ["False", "ACTIVE"]
@@ -105,7 +106,8 @@ def test_trainer_applies_the_policy(tiny_cache, tmp_path, monkeypatch, keep_torc
     assert trainer.thread_policy.source == "cores" and trainer.tuner is None
     assert trainer._loader(0, 0).worker_init_fn is worker_init
     monkeypatch.setenv("OMP_NUM_THREADS", "1")  # torchrun's, or a user's
-    assert Trainer(cfg, TrainOptions(cache=split, run_dir=tmp_path / "u", max_steps=1)).thread_policy.source == "OMP_NUM_THREADS"
+    assert (Trainer(cfg, TrainOptions(cache=split, run_dir=tmp_path / "u", max_steps=1)).thread_policy.source
+            == "OMP_NUM_THREADS")
     assert torch.get_num_threads() == 1
     trainer = Trainer(cfg, TrainOptions(cache=split, run_dir=tmp_path / "v", max_steps=1, threads=2))
     assert (trainer.thread_policy.intra_op, trainer.thread_policy.source) == (2, "--threads")

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import tomllib
 from pathlib import Path
 
 import pytest
-import tomllib
 import torch
 
 from conquer.config import config_from_dict, load_config
@@ -81,7 +81,8 @@ def test_resume_reaches_the_same_weights(config, tiny_cfg, caches, tmp_path):
         if info.step == k + 1:  # after step k+1 was logged, but its checkpoint was not written
             raise Interrupt
 
-    first = Trainer(tiny_cfg, TrainOptions(cache=caches[0], run_dir=tmp_path / "b", max_steps=2 * k), on_step=stop_after_k)
+    first = Trainer(tiny_cfg, TrainOptions(cache=caches[0], run_dir=tmp_path / "b", max_steps=2 * k),
+                    on_step=stop_after_k)
     with pytest.raises(Interrupt):
         first.run()
     assert load_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt")["step"] == k
@@ -102,7 +103,8 @@ def test_resume_reaches_the_same_weights(config, tiny_cfg, caches, tmp_path):
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tiny_cfg, caches, tmp_path, monkeypatch):
-    trainer = Trainer(replace_train(tiny_cfg, checkpoint_every=1), TrainOptions(cache=caches[0], run_dir=tmp_path / "n", max_steps=6))
+    trainer = Trainer(replace_train(tiny_cfg, checkpoint_every=1),
+                      TrainOptions(cache=caches[0], run_dir=tmp_path / "n", max_steps=6))
     real = trainer.criterion.__call__
     calls = {"n": 0}
 
@@ -121,16 +123,21 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tiny_cfg, cach
 
 
 def test_bad_inputs_fail_before_any_work(tiny_cfg, caches, tmp_path, capsys):
-    other = dataclasses.replace(tiny_cfg, voxel=dataclasses.replace(tiny_cfg.voxel, voxel_size=(0.4, 0.4, 0.3)))
+    # A valid voxel config (the range a whole number of voxels), but not the cache's.
+    other = dataclasses.replace(tiny_cfg, voxel=dataclasses.replace(tiny_cfg.voxel, voxel_size=(0.32, 0.32, 0.2)))
     with pytest.raises(ConquerError, match="voxel config"):
         Trainer(other, TrainOptions(cache=caches[0], run_dir=tmp_path / "x", max_steps=1))
     assert not (tmp_path / "x").exists()
     bad = tmp_path / "bad.toml"
-    bad.write_text((REPO / "configs" / "voxel_detr_tiny.toml").read_text().replace("[train.optim]\n", "[train.optim]\nlearning_rate = 1\n"))
+    bad.write_text((REPO / "configs" / "voxel_detr_tiny.toml").read_text()
+                   .replace("[train.optim]\n", "[train.optim]\nlearning_rate = 1\n"))
     for argv, message in [
-        (["train", "--config", str(bad), "--cache", str(caches[0]), "--name", "x", "--runs", str(tmp_path)], "unknown config key"),
-        (["train", "--name", "nope", "--runs", str(tmp_path), "--resume", "--cache", str(caches[0])], "not a run folder"),
-        (["predict", "--checkpoint", str(tmp_path / "missing.pt"), "--cache", str(caches[1]), "--out", str(tmp_path / "p.parquet")],
+        (["train", "--config", str(bad), "--cache", str(caches[0]), "--name", "x", "--runs", str(tmp_path)],
+         "unknown config key"),
+        (["train", "--name", "nope", "--runs", str(tmp_path), "--resume", "--cache", str(caches[0])],
+         "not a run folder"),
+        (["predict", "--checkpoint", str(tmp_path / "missing.pt"), "--cache", str(caches[1]),
+          "--out", str(tmp_path / "p.parquet")],
          "checkpoint not found"),
     ]:
         with pytest.raises(SystemExit) as exc:
@@ -139,7 +146,8 @@ def test_bad_inputs_fail_before_any_work(tiny_cfg, caches, tmp_path, capsys):
         err = capsys.readouterr().err
         assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
     wrong_type = tmp_path / "wrong.toml"
-    wrong_type.write_text((REPO / "configs" / "voxel_detr_tiny.toml").read_text().replace("batch_size = 2", 'batch_size = "two"'))
+    wrong_type.write_text((REPO / "configs" / "voxel_detr_tiny.toml").read_text()
+                          .replace("batch_size = 2", 'batch_size = "two"'))
     with pytest.raises(SystemExit):
         main(["train", "--config", str(wrong_type), "--cache", str(caches[0]), "--name", "y", "--runs", str(tmp_path)])
     assert "train.batch_size" in capsys.readouterr().err
@@ -164,7 +172,8 @@ def test_cli_train_predict_and_eval_checkpoint(caches, tmp_path, capsys):
     assert [r["plan"]["total_steps"] for r in records if "plan" in r] == [2]
     assert [(r["threads"]["intra_op"], r["threads"]["source"]) for r in records if "threads" in r] == [(2, "--threads")]
     assert load_checkpoint(ckpt)["plan"]["budget_s"] == 300.0
-    _cli(["--quiet", "predict", "--checkpoint", str(ckpt), "--cache", str(caches[1]), "--out", str(tmp_path / "p.parquet")])
+    _cli(["--quiet", "predict", "--checkpoint", str(ckpt), "--cache", str(caches[1]),
+          "--out", str(tmp_path / "p.parquet")])
     import pyarrow.parquet as pq
 
     table = pq.read_table(tmp_path / "p.parquet")

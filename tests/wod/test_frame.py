@@ -8,9 +8,8 @@ import pytest
 from conquer.classes import TYPE_SIGN
 from conquer.errors import DataError
 from conquer.ops.boxes import count_points_in_boxes
+from conquer.synth import PRESETS, make_lidars, make_scene, render_frame, segment_name
 from conquer.wod import decode_frame, frame_labels, frame_points, protos, read_records
-from conquer.wod.synth_presets import PRESETS
-from conquer.wod.synthetic import make_lidars, make_scene, render_frame, segment_name
 
 
 def _frame(preset="tiny", seed=0, index=2):

@@ -8,8 +8,8 @@ import pytest
 from conquer.classes import TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_SIGN, TYPE_VEHICLE
 from conquer.errors import ConquerError
 from conquer.ops.boxes import points_in_boxes_mask
-from conquer.wod.synth_presets import PRESETS
-from conquer.wod.synthetic import (
+from conquer.synth import (
+    PRESETS,
     lane_heading,
     make_lidars,
     make_scene,

@@ -11,9 +11,8 @@ import numpy as np
 import pytest
 
 from conquer.classes import TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_VEHICLE
+from conquer.synth import PRESETS, make_lidars, make_scene, render_frame, segment_name
 from conquer.wod.frame import frame_labels, frame_points
-from conquer.wod.synth_presets import PRESETS
-from conquer.wod.synthetic import make_lidars, make_scene, render_frame, segment_name
 
 PINNED = {
     "tiny": dict(
@@ -126,7 +125,7 @@ def test_demo_heading_is_known_only_up_to_pi():
     (road axis +/- pi, uniform otherwise). So no detector can tell a heading from its
     reverse: on average half its true positives are flipped (APH weight 0), which caps
     mAPH at about mAP / 2 on the box presets (as the demo's training runs measured);
-    ``oriented`` has objects with a front (see tests/wod/test_synthetic.py)."""
+    ``oriented`` has objects with a front (see tests/synth/test_synthetic.py)."""
     preset = PRESETS["demo"]
     rng = np.random.default_rng(3)
     name = segment_name(rng)

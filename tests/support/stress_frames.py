@@ -1,4 +1,4 @@
-"""Random detection frames that stress the metric (used by the parity test and benchmarks).
+"""Random detection frames that stress the metric (used by the eval tests and benchmarks), and their box tables.
 
 Crowded pedestrians, overlapping boxes, heading flips near +/-pi, empty frames, frames
 with predictions but no GT, scores tied at the cutoffs, tiny and huge boxes.
@@ -7,6 +7,9 @@ with predictions but no GT, scores tied at the cutoffs, tiny and huge boxes.
 from __future__ import annotations
 
 import numpy as np
+import pyarrow as pa
+
+from conquer.box_table import BOX_COLUMNS
 
 _SIZES = {1: (4.5, 1.9, 1.6), 2: (0.8, 0.8, 1.75), 4: (1.8, 0.7, 1.7)}
 
@@ -64,7 +67,8 @@ def random_frames(num_frames: int, seed: int = 0, gt_per_frame: float = 18.0, pr
     f_type = rng.choice(types, len(f_frame))
     f_dims = np.array([_SIZES[t] for t in f_type]) * rng.uniform(0.8, 1.2, (len(f_frame), 3))
     f_box = np.concatenate(
-        [rng.uniform(-75, 75, (len(f_frame), 2)), f_dims[:, 2:3] / 2, f_dims, rng.uniform(-np.pi, np.pi, (len(f_frame), 1))], 1
+        [rng.uniform(-75, 75, (len(f_frame), 2)), f_dims[:, 2:3] / 2, f_dims,
+         rng.uniform(-np.pi, np.pi, (len(f_frame), 1))], 1
     )
     huge = rng.random(len(f_frame)) < 0.005
     f_box[huge, 3:6] = 2e6
@@ -81,3 +85,20 @@ def random_frames(num_frames: int, seed: int = 0, gt_per_frame: float = 18.0, pr
         "gt_difficulty": difficulty,
         "pd_frame": pd_frame, "pd_box": pd_box, "pd_type": pd_type, "pd_score": score.astype(np.float32),
     }
+
+
+def ground_truth_table(d: dict, frame_ids: list[str], with_ids: bool = True) -> pa.Table:
+    """The ground truth of :func:`random_frames` as a GT box table; ``with_ids``: ids ``obj<row>``."""
+    columns = {"frame_id": [frame_ids[i] for i in d["gt_frame"]],
+               **{c: d["gt_box"][:, k] for k, c in enumerate(BOX_COLUMNS)},
+               "label": d["gt_type"], "num_points": d["gt_num_points"], "difficulty": d["gt_difficulty"]}
+    if with_ids:
+        columns["id"] = [f"obj{i}" for i in range(len(d["gt_frame"]))]
+    return pa.table(columns)
+
+
+def prediction_table(d: dict, frame_ids: list[str]) -> pa.Table:
+    """The predictions of :func:`random_frames` as a prediction box table."""
+    return pa.table({"frame_id": [frame_ids[i] for i in d["pd_frame"]],
+                     **{c: d["pd_box"][:, k] for k, c in enumerate(BOX_COLUMNS)},
+                     "score": d["pd_score"], "label": d["pd_type"]})

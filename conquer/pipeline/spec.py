@@ -1,59 +1,26 @@
-"""Declarative pipelines: ``pipelines/*.toml`` stages, each one `conquer` command.
+"""Pipeline files: parse, expand ``for_each`` stages, bind ``@stage`` references, check, order.
 
-A stage is a table ``[stage.NAME]`` with ``kind`` (synth / prepare / train / eval /
-report) and the command's own options under their CLI names (``max_steps = 600`` is
-``--max-steps 600``; positionals by their names: synth ``out_dir``, prepare ``src`` and
-``out``, report ``inputs``). A value ``"@other"`` is the output of stage ``other``
-(``"@other/checkpoints/last.pt"`` a path inside it) and makes ``other`` a dependency.
-
-Pipeline values write one stage for several values. ``[pipeline.values]`` names them:
-a list (``seed = [0, 1, 2]``) or a single constant (``max_steps = 300``). A stage with
-``for_each = "seed"`` (or a list of names: every combination) becomes one stage per
-value, named ``NAME[seed=0]`` (``NAME[seed=0,lr=0.1]``). In any string of a stage,
-``{seed}`` is replaced by the value; a whole string ``"{seed}"`` becomes the value itself
-(an int stays an int). A list value may be used only in a stage expanded over it; a
-constant anywhere. ``"@other"`` from an expanded stage means the expansion(s) of
-``other`` with the same values on the names both are expanded over: one stage when the
-referring stage is expanded over all of other's names, otherwise every matching
-expansion (a list; only for options that take several values, e.g. report ``inputs``).
-``"@other[seed=1]"`` names one expansion. ``--from NAME`` re-runs every expansion of
-NAME; ``--from 'NAME[seed=1]'`` that one (not its siblings), each with every later stage.
-
-Outputs: synth ``out_dir``; prepare ``out/<split>``; train ``<runs>/<name>``; eval and
-report ``out``. After a stage succeeds its output gets ``.conquer-stage.json`` with the
-stage's key: a hash of its kind, its resolved command, the contents of the files it
-reads from outside the pipeline (configs) and the keys of the stages it depends on. A
-stage whose stamp holds the current key is skipped; a stale output is removed and
-rebuilt; an interrupted train resumes (``--resume``) when its key is unchanged. The
-stage's and pipeline's names are not in the key: two pipelines that declare the same
-command on the same output share it (the second finds it up to date).
-
-Written here rather than on a workflow tool (doit, Snakemake): those hash input files,
-and our inputs are multi-GB caches whose identity is the upstream stage's key; the
-runner is ~500 lines with no dependency beyond the CLI it drives.
+The format is described in :mod:`conquer.pipeline`. Every error of a pipeline file is
+raised by :func:`load_pipeline`, before anything runs.
 """
 
 from __future__ import annotations
 
-import functools
-import hashlib
 import itertools
-import json
 import re
-import shlex
-import shutil
-import time
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from graphlib import CycleError, TopologicalSorter
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from conquer.config import config_files
-from conquer.data.cache import write_json_atomic
 from conquer.errors import ConquerError
+from conquer.files import sha256_file, sha256_json
+from conquer.pipeline.commands import CommandTree, Param
+from conquer.pipeline.stamp import read_stamp
 
-STAMP = ".conquer-stage.json"
 KINDS = ("synth", "prepare", "train", "eval", "report")
 #: Options naming files the stage reads: outside the pipeline they must exist before anything runs.
 INPUT_OPTIONS = ("src", "config", "cache", "val", "checkpoint", "predictions", "ground_truth", "inputs")
@@ -77,15 +44,6 @@ class Stage:
     values: dict[str, Any] = field(default_factory=dict)
 
 
-@functools.cache
-def _command_params(kind: str) -> dict[str, Any]:
-    """The click parameters of ``conquer KIND`` by pipeline key (``set_`` -> ``set``)."""
-    import typer
-
-    from conquer_cli.app import app
-
-    command = typer.main.get_command(app).commands[kind]
-    return {p.name.rstrip("_"): p for p in command.params}
 
 
 def _as_list(value: Any) -> list:
@@ -102,10 +60,11 @@ def _external_inputs(st: Stage) -> list[tuple[str, str]]:
             if isinstance(v, str) and not v.startswith("@")]
 
 
-def load_pipeline(path: str | Path) -> tuple[dict, list[Stage]]:
+def load_pipeline(path: str | Path, commands: CommandTree) -> tuple[dict, list[Stage]]:
     """Parse and check a pipeline file; stages in run order (``for_each`` stages expanded).
     Every error is raised here, before anything runs: unknown kind or option, a reference to
-    a missing stage, a cycle, an input file that does not exist, a bad pipeline value."""
+    a missing stage, a cycle, an input file that does not exist, a bad pipeline value.
+    ``commands``: the options of each command a stage may run (its ``kind``)."""
     path = Path(path)
     try:
         data = tomllib.loads(path.read_text())
@@ -129,10 +88,10 @@ def load_pipeline(path: str | Path) -> tuple[dict, list[Stage]]:
             raise PipelineError(f"{path}: stage name {name!r}: no spaces or any of [ ] / @ in a stage name")
         args = dict(table)
         kind = args.pop("kind", None)
-        if kind not in KINDS:
+        if kind not in KINDS or kind not in commands:
             raise PipelineError(f"{path}: stage {name!r}: unknown kind {kind!r} (known: {', '.join(KINDS)})")
         over = _for_each(path, name, args.pop("for_each", None), values)
-        params = _command_params(kind)
+        params = commands[kind]
         for key in args:
             if key not in params:
                 raise PipelineError(f"{path}: stage {name!r}: `conquer {kind}` has no option {key!r} "
@@ -149,14 +108,14 @@ def load_pipeline(path: str | Path) -> tuple[dict, list[Stage]]:
     stages: dict[str, Stage] = {}
     for group in expansions.values():
         for st in group:
-            params = _command_params(st.kind)
+            params = commands[st.kind]
             st.args = {k: _bind_refs(path, st, k, v, params[k], expansions) for k, v in st.args.items()}
             st.deps = list(dict.fromkeys(d for v in st.args.values() for d in _refs(v)))
             stages[st.name] = st
     order = _order(path, stages)
     for st in order:
         st.output = _output(path, st, stages)
-        st.argv = _argv(st, stages)
+        st.argv = _argv(st, stages, commands[st.kind])
         for key, v in _external_inputs(st):
             if not Path(v).exists():
                 raise PipelineError(f"{path}: stage {st.name!r}: {key} {v} does not exist")
@@ -241,11 +200,7 @@ def _substitute(path: Path, stage: str, option: str, value: Any, values: dict[st
     return _PLACEHOLDER.sub(lambda m: _show(lookup(m.group(1))), value)
 
 
-def _takes_several(param: Any) -> bool:
-    return bool(getattr(param, "multiple", False)) or param.nargs == -1
-
-
-def _bind_refs(path: Path, st: Stage, option: str, value: Any, param: Any,
+def _bind_refs(path: Path, st: Stage, option: str, value: Any, param: Param,
                expansions: dict[str, list[Stage]]) -> Any:
     """Rewrite ``"@base/sub"`` into the concrete ``"@base[v=..]/sub"`` it means for stage ``st``."""
     items = _as_list(value)
@@ -269,7 +224,7 @@ def _bind_refs(path: Path, st: Stage, option: str, value: Any, param: Any,
                                     f"({base!r} expands to {', '.join(e.name for e in group)})")
         else:
             match = [e for e in group if all(st.values.get(k, x) == x for k, x in e.values.items())]
-        if len(match) > 1 and not _takes_several(param):
+        if len(match) > 1 and not param.several:
             over = sorted(set(group[0].values) - set(st.values))
             raise PipelineError(f"{path}: stage {st.name!r}: {option} = {v!r} means {len(match)} stages "
                                 f"({', '.join(e.name for e in match)}) but --{option.replace('_', '-')} takes one: "
@@ -363,33 +318,32 @@ def _resolve(value: Any, stages: dict[str, Stage]) -> Any:
     return value
 
 
-def _argv(st: Stage, stages: dict[str, Stage]) -> list[str]:
+def _argv(st: Stage, stages: dict[str, Stage], params: Mapping[str, Param]) -> list[str]:
     """``[kind, positionals in the command's order..., --option value...]``."""
-    params = _command_params(st.kind)
-    positional = [str(v) for k, p in params.items() if p.param_type_name == "argument" and k in st.args
+    positional = [str(v) for k, p in params.items() if p.positional and k in st.args
                   for v in _as_list(_resolve(st.args[k], stages))]
     options: list[str] = []
     for key, value in st.args.items():
         p = params[key]
-        if p.param_type_name == "argument":
+        if p.positional:
             continue
         value = _resolve(value, stages)
-        if getattr(p, "is_flag", False):
+        if p.flag:
             if value:
-                options.append(p.opts[0])
-            elif p.secondary_opts:
-                options.append(p.secondary_opts[0])
+                options.append(p.opt)
+            elif p.off_opt:
+                options.append(p.off_opt)
             continue
         for v in _as_list(value):
-            options += [p.opts[0], str(v)]
+            options += [p.opt, str(v)]
     return [st.kind, *positional, *options]
 
 
 def _file_digest(path: Path) -> str:
     if path.is_file():
-        return hashlib.sha256(path.read_bytes()).hexdigest()
+        return sha256_file(path)
     manifest = path / "manifest.json"
-    return hashlib.sha256(manifest.read_bytes()).hexdigest() if manifest.is_file() else str(path.resolve())
+    return sha256_file(manifest) if manifest.is_file() else str(path.resolve())
 
 
 def _key(st: Stage, stages: dict[str, Stage]) -> str:
@@ -399,102 +353,5 @@ def _key(st: Stage, stages: dict[str, Stage]) -> str:
         if key == "config":  # a config counts with its base files
             external.update({str(f): _file_digest(f) for f in config_files(v)[1:]})
     blob = {"kind": st.kind, "argv": st.argv, "external": external, "deps": {d: stages[d].key for d in st.deps}}
-    return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()[:16]
+    return sha256_json(blob)[:16]
 
-
-def read_stamp(output: Path) -> dict | None:
-    try:
-        return json.loads((output / STAMP).read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
-
-
-def _write_stamp(output: Path, record: dict) -> None:
-    output.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(output / STAMP, record)
-
-
-def run_pipeline(path: str | Path, force: bool = False, from_stage: str | None = None, dry_run: bool = False,
-                 execute: Callable[[list[str]], None] | None = None,
-                 log: Callable[[str], None] = print) -> list[tuple[str, str]]:
-    """Run the stages in order; returns ``(stage, "ran" | "skipped" | "would run")`` per stage.
-
-    ``execute`` runs one command's argv (default: the `conquer` app in this process).
-    """
-    _, stages = load_pipeline(path)
-    names = [s.name for s in stages]
-    rerun: set[str] = set()
-    if from_stage is not None:
-        # A base name means all its expansions; one expansion leaves its siblings alone
-        # (unless they depend on it: then they re-run as its downstream).
-        picked = [s for s in stages if from_stage in (s.name, s.base)]
-        if not picked:
-            bases = list(dict.fromkeys(s.base for s in stages))
-            expanded = [s.name for s in stages if s.values]
-            raise PipelineError(f"--from {from_stage}: no such stage (stages: {', '.join(bases)}"
-                                + (f"; expansions: {', '.join(expanded)})" if expanded else ")"))
-        start = names.index(picked[0].name)
-        siblings = {s.name for s in stages if s.base == picked[0].base} - {s.name for s in picked}
-        rerun = set(names[start:]) - siblings
-    execute = execute or _execute
-    done = []
-    ran: set[str] = set()
-    for st in stages:
-        stamp = read_stamp(st.output)
-        fresh = stamp is not None and stamp.get("key") == st.key and stamp.get("status") == "done"
-        # A stage whose upstream ran in this call is stale even with the same key (e.g. a
-        # deleted run folder retrained: its results are new).
-        upstream_ran = bool(ran & set(st.deps))
-        if fresh and not force and st.name not in rerun and not upstream_ran:
-            log(f"[skip] {st.name} ({st.kind}): up to date -> {st.output}")
-            done.append((st.name, "skipped"))
-            continue
-        argv = list(st.argv)
-        resumable = (st.kind == "train" and stamp is not None and stamp.get("key") == st.key
-                     and stamp.get("status") == "running" and (st.output / "checkpoints" / "last.pt").exists()
-                     and not force and st.name not in rerun and not upstream_ran)
-        if dry_run:
-            log(f"[plan] {st.name} ({st.kind}): conquer {shlex.join(argv)}{' --resume' if resumable else ''}")
-            done.append((st.name, "would run"))
-            ran.add(st.name)  # its downstream would re-run too
-            continue
-        if resumable:
-            argv.append("--resume")
-        elif stamp is not None and st.output.exists():
-            # Our own stale or partial output (it has a stamp: _check_outputs refused any other).
-            # prepare resumes by itself when its command is unchanged.
-            if not (st.kind == "prepare" and stamp.get("key") == st.key):
-                shutil.rmtree(st.output)
-        log(f"[run ] {st.name} ({st.kind}): conquer {shlex.join(argv)}")
-        _write_stamp(st.output, {"stage": st.name, "key": st.key, "status": "running", "argv": argv})
-        t0 = time.perf_counter()
-        try:
-            execute(argv)
-        except PipelineError:
-            raise
-        except ConquerError as exc:
-            raise PipelineError(f"stage {st.name!r} ({st.kind}) failed: {exc}; fix it and re-run "
-                                f"(finished stages are kept)") from None
-        _write_stamp(st.output, {"stage": st.name, "key": st.key, "status": "done", "argv": argv,
-                                 "seconds": round(time.perf_counter() - t0, 1)})
-        done.append((st.name, "ran"))
-        ran.add(st.name)
-    return done
-
-
-def _execute(argv: list[str]) -> None:
-    """Run one `conquer` command in this process; any failure as a ConquerError."""
-    from conquer_cli.app import app
-
-    try:
-        rc = app(args=argv, prog_name="conquer", standalone_mode=False)
-    except ConquerError:
-        raise
-    except SystemExit as exc:
-        if exc.code not in (0, None):
-            raise ConquerError(f"`conquer {argv[0]}` exited with {exc.code}") from None
-    except Exception as exc:  # noqa: BLE001 - click usage errors and bugs alike become one line
-        message = exc.format_message() if hasattr(exc, "format_message") else f"{type(exc).__name__}: {exc}"
-        raise ConquerError(message) from None
-    if isinstance(rc, int) and rc != 0:
-        raise ConquerError(f"`conquer {argv[0]}` exited with {rc}")

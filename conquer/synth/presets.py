@@ -1,7 +1,7 @@
 """Fixed, documented presets for the synthetic WOD segments.
 
 A preset fixes everything that makes the data easy or hard: object counts per class,
-crowding, clutter, sensor resolution, scene radius. ``tests/wod/test_synth_presets.py``
+crowding, clutter, sensor resolution, scene radius. ``tests/synth/test_synth_presets.py``
 pins every value and the measured statistics of each preset, so later work cannot make
 the data easier to reach a training target. Add a new preset rather than editing one.
 

@@ -1,0 +1,153 @@
+"""Box tables: the parquet format of predictions and ground truth, read, checked and written.
+
+A prediction table (``conquer predict``, any detector; the input of ``conquer eval`` and
+``conquer export``) has the columns :data:`PRED_COLUMNS`: ``frame_id``
+(``<segment>/<timestamp>``), the box :data:`BOX_COLUMNS` ``x, y, z, length, width,
+height, heading`` (vehicle frame, m / rad), ``score`` and ``label`` (WOD type code 1
+Vehicle, 2 Pedestrian, 4 Cyclist). ``conquer predict`` records in the file's metadata
+(key :data:`PREDICT_META`) what it kept per frame, a :class:`PredictionSource`.
+
+A ground-truth table has :data:`GT_COLUMNS`: the same box columns plus ``label``,
+``num_points`` and the raw ``difficulty`` (optionally ``id``); the frames without objects
+are listed in its metadata key :data:`FRAME_IDS_META` (JSON), as
+:func:`write_ground_truth` writes it.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from conquer.classes import CLASS_TYPES
+from conquer.errors import ConquerError, DataError
+from conquer.files import atomic_path
+
+BOX_COLUMNS = ("x", "y", "z", "length", "width", "height", "heading")
+PRED_COLUMNS = ("frame_id", *BOX_COLUMNS, "score", "label")
+GT_COLUMNS = ("frame_id", *BOX_COLUMNS, "label", "num_points", "difficulty")
+#: Ground-truth metadata key: every frame id of the split (JSON list), frames without objects included.
+FRAME_IDS_META = b"conquer.frame_ids"
+#: Prediction metadata key of what ``conquer predict`` kept (JSON of :class:`PredictionSource`).
+PREDICT_META = b"conquer.predict"
+
+
+@dataclass(frozen=True)
+class PredictionSource:
+    """What a prediction file holds per frame: the ``top_n`` best of ``pairs_per_frame``
+    (query, class) pairs and every pair scoring >= ``score_floor``."""
+
+    top_n: int
+    score_floor: float
+    pairs_per_frame: int
+
+    def to_json(self) -> bytes:
+        return json.dumps({"top_n": self.top_n, "score_floor": self.score_floor,
+                           "pairs_per_frame": self.pairs_per_frame}).encode()
+
+    @classmethod
+    def from_metadata(cls, metadata: dict[bytes, bytes] | None, path: str | Path) -> PredictionSource | None:
+        """The recorded selection of a file's schema metadata; None for files without one (other detectors)."""
+        raw = (metadata or {}).get(PREDICT_META)
+        if raw is None:
+            return None
+        try:
+            d = json.loads(raw)
+            src = cls(int(d["top_n"]), float(d["score_floor"]), int(d["pairs_per_frame"]))
+        except (ValueError, TypeError, KeyError):
+            raise DataError(f"malformed {PREDICT_META.decode()} metadata {raw[:80]!r}", path) from None
+        return src
+
+    def holds_all_pairs(self) -> bool:
+        return self.top_n >= self.pairs_per_frame
+
+
+def read_parquet(path: Path, what: str) -> pa.Table:
+    """Read a parquet table; a missing, empty or unreadable file is a user error naming ``what`` it should be."""
+    if not path.exists():
+        raise ConquerError(f"{what} file not found: {path}")
+    if path.is_file() and path.stat().st_size == 0:
+        raise DataError(f"empty file (0 bytes), expected a parquet {what} table", path)
+    try:
+        return pq.read_table(path)
+    except (pa.ArrowInvalid, OSError) as exc:
+        raise DataError(f"not a readable parquet file ({str(exc).splitlines()[0]})", path) from None
+
+
+def read_schema_metadata(path: Path) -> dict[bytes, bytes] | None:
+    """The schema metadata of a parquet file without reading its rows; None for a missing, empty
+    or unreadable file (:func:`read_parquet` says what is wrong with it)."""
+    if not path.is_file() or path.stat().st_size == 0:
+        return None
+    try:
+        return pq.read_schema(path).metadata
+    except (pa.ArrowInvalid, OSError):
+        return None
+
+
+def check_columns(table: pa.Table, needed: tuple[str, ...], path: Path, what: str) -> None:
+    """Every column of ``needed`` must be in the table."""
+    missing = [c for c in needed if c not in table.column_names]
+    if missing:
+        raise DataError(f"{what} table lacks column(s) {', '.join(missing)} (needs {', '.join(needed)})", path)
+
+
+def check_finite(values: np.ndarray, name: str, path: Path, frame_ids: Sequence[str]) -> None:
+    """Rows of ``values`` [N] or [N, D] must be finite; the error names the first bad row's frame."""
+    if len(values) == 0:
+        return
+    bad = ~np.isfinite(values).reshape(len(values), -1).all(axis=1)
+    if bad.any():
+        first = int(np.flatnonzero(bad)[0])
+        raise DataError(f"{int(bad.sum())} row(s) with NaN/inf {name} (first: row {first}, "
+                        f"frame {frame_ids[first]})", path)
+
+
+def check_labels(label: np.ndarray, path: Path) -> None:
+    """Prediction labels must be WOD type codes of the detected classes."""
+    bad = ~np.isin(label, CLASS_TYPES)
+    if bad.any():
+        raise DataError(
+            f"unknown label {label[bad][0].item()!r} in {int(bad.sum())} row(s) "
+            f"(labels are WOD type codes: 1 Vehicle, 2 Pedestrian, 4 Cyclist)",
+            path,
+        )
+
+
+def column_array(table: pa.Table, name: str) -> np.ndarray:
+    """One column as a numpy array [N] (copied where Arrow cannot share it)."""
+    return table.column(name).to_numpy(zero_copy_only=False)
+
+
+def box_array(table: pa.Table) -> np.ndarray:
+    """The box columns as one float64 array [N, 7]."""
+    return np.stack([column_array(table, c).astype(np.float64) for c in BOX_COLUMNS], 1)
+
+
+def box_columns(box: np.ndarray) -> dict[str, pa.Array]:
+    """Boxes [N, 7] -> the box columns, by name, in the boxes' dtype."""
+    return {c: pa.array(box[:, i]) for i, c in enumerate(BOX_COLUMNS)}
+
+
+def write_parquet_atomic(table: pa.Table, path: Path) -> None:
+    """Write a parquet table (zstd) whole or not at all, creating the folder."""
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
+
+
+def write_ground_truth(table: pa.Table, frame_ids: list[str], path: str | Path) -> None:
+    """Write a GT table with the frame list in its metadata (frames without objects included)."""
+    meta = dict(table.schema.metadata or {})
+    meta[FRAME_IDS_META] = json.dumps(list(frame_ids)).encode()
+    write_parquet_atomic(table.replace_schema_metadata(meta), Path(path))
+
+
+def listed_frame_ids(table: pa.Table) -> list[str]:
+    """The frame ids a GT table lists in its metadata (empty without the key)."""
+    meta = (table.schema.metadata or {}).get(FRAME_IDS_META)
+    return json.loads(meta) if meta else []

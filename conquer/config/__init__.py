@@ -1,0 +1,34 @@
+"""Typed configs, loaded from TOML files in ``configs/`` and validated before any work.
+
+Every hyper-parameter lives in a dataclass field here, with its default and the source
+of that default (paper or released code) in the comment; the TOML files override them.
+Each section checks itself when built (``__post_init__``: its ``Literal`` choices and its
+ranges), so a config made in code is held to the same rules as one read from a file.
+Unknown keys and values of the wrong type are a :class:`~conquer.errors.ConfigError`
+naming the file and the key.
+
+Modules: :mod:`~conquer.config.data` (voxel grid, prepare), :mod:`~conquer.config.model`
+(backbone, transformer, loss, contrast), :mod:`~conquer.config.train` (optimiser,
+augmentation, loop, predict), :mod:`~conquer.config.experiment` (:class:`Config`),
+:mod:`~conquer.config.loading` (TOML, ``base`` files, overrides).
+"""
+
+from conquer.config.data import PrepareConfig, VoxelConfig
+from conquer.config.experiment import Config
+from conquer.config.loading import (
+    apply_overrides,
+    config_files,
+    config_from_dict,
+    config_to_toml,
+    load_config,
+    merge_dicts,
+    parse_override,
+)
+from conquer.config.model import BackboneConfig, ContrastConfig, LossConfig, ModelConfig, TransformerConfig
+from conquer.config.train import AugmentConfig, OptimConfig, PredictConfig, TrainConfig
+
+__all__ = [
+    "AugmentConfig", "BackboneConfig", "Config", "ContrastConfig", "LossConfig", "ModelConfig", "OptimConfig",
+    "PredictConfig", "PrepareConfig", "TrainConfig", "TransformerConfig", "VoxelConfig", "apply_overrides",
+    "config_files", "config_from_dict", "config_to_toml", "load_config", "merge_dicts", "parse_override",
+]

@@ -1,0 +1,274 @@
+"""Config sections of the detector: sparse backbone + BEV FPN, transformer, losses, Query Contrast."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import ClassVar, Literal
+
+from conquer.config.checks import check_choices
+from conquer.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class BackboneConfig:
+    """Sparse 3D ResNet-18 + BEV FPN (released code: stride-2 stem 16 -> 32, res2 / res3 / res4
+    at 64 / 128 / 256 channels and xy strides 4 / 8 / 16, z-reducing convs, FPN 256 with BN,
+    1x1 conv + GroupNorm input projection; EFG ``efg/modeling/backbones/sparse_net.py``,
+    ``fpn.py``, ``conquer/.../voxel_detr.py:43-54``)."""
+
+    SECTION: ClassVar[str] = "model.backbone"
+
+    # Code: a strided 5 -> 16 conv, then 16 -> 16 and 16 -> 32 submanifold convs
+    # (sparse_net.py:79-99, stem width 16 for depth 18, stem_out_channels 32).
+    stem_channels: tuple[int, ...] = (16, 16, 32)
+    # Code: the stem's first conv has stride 2 in x, y and z (sparse_net.py:87); 1 = all
+    # stem convs submanifold.
+    stem_stride: Literal[1, 2] = 2
+    # Code: res2 / res3 / res4 (res1_out_channels 64, doubled per stage; the paper's
+    # "dagger" wide model doubles them). Stage i runs at xy stride stem_stride * 2 ** (i + 1).
+    stage_channels: tuple[int, ...] = (64, 128, 256)
+    blocks_per_stage: tuple[int, ...] = (2, 2, 2)  # paper / code: ResNet-18, two BasicBlocks per stage
+    # Code: the sparse grid is one voxel taller than the voxel grid (sparse_net.py:298).
+    z_pad: int = 1
+    # Code: a (3, 1, 1) stride-(2, 1, 1) conv + BN + ReLU on each map before its height is
+    # folded into channels (sparse_net.py:286-294).
+    z_reduce: bool = True
+    fpn_channels: int = 256  # code
+    # Code: BN after the FPN's lateral and output convs (config.yaml fpn.norm: BN); "none" =
+    # RetinaNet's biased convs.
+    fpn_norm: Literal["bn", "none"] = "bn"
+    # Code: only P3 (stride 8) enters the transformer (config.yaml backbone.out_features
+    # [p3]); the paper's wide variant decodes P2 (stride 4) from the same pyramid.
+    bev_stride: int = 8
+    # Voxel features' x, y: "absolute" (code: MeanVFE, the points' mean in the vehicle
+    # frame) or "offset" (ours: relative to the voxel centre, so the sparse convolutions see
+    # the same input for the same shape anywhere: no position to memorise).
+    voxel_xy: Literal["absolute", "offset"] = "absolute"
+
+    @property
+    def stage_strides(self) -> tuple[int, ...]:
+        """xy stride of each stage: ``stem_stride * 2 ** (i + 1)`` (code: 4, 8, 16)."""
+        return tuple(self.stem_stride * 2 ** (i + 1) for i in range(len(self.stage_channels)))
+
+    def __post_init__(self) -> None:
+        check_choices(self, self.SECTION)
+        if len(self.blocks_per_stage) != len(self.stage_channels):
+            raise ConfigError("model.backbone: blocks_per_stage and stage_channels must have the same length")
+        if not self.stem_channels or not self.stage_channels or any(n < 1 for n in self.blocks_per_stage):
+            raise ConfigError("model.backbone: needs a stem layer and stages of at least one block each")
+        if self.z_pad < 0:
+            raise ConfigError(f"model.backbone.z_pad: must be >= 0, got {self.z_pad}")
+        if self.bev_stride not in self.stage_strides:
+            raise ConfigError("model.backbone.bev_stride must be a stage stride "
+                              f"({', '.join(map(str, self.stage_strides))}), "
+                              f"got {self.bev_stride}")
+
+
+@dataclass(frozen=True)
+class TransformerConfig:
+    """BoxAttention encoder / decoder (code: d 256, 8 heads, FFN 1024, dropout 0, 5 x 5 points)."""
+
+    SECTION: ClassVar[str] = "model.transformer"
+
+    d_model: int = 256
+    num_heads: int = 8
+    ffn_dim: int = 1024
+    dropout: float = 0.0
+    encoder_layers: int = 3  # paper
+    decoder_layers: int = 3  # paper
+    box_points: int = 5  # code: 5 x 5 sampling points per head
+    num_queries: int = 1000  # paper: top-k = 1000 proposals
+    # Encoder reference windows and the proposals' anchor size, in BEV cells (paper silent).
+    # Code: both 0.025 of the range (EFG transformer.py:51, the proposal head refines those
+    # windows, transformer.py:63), 4.7 cells of P3's 188 (the wide model's P2: 9.4).
+    encoder_window_cells: float = 4.7
+    proposal_size_cells: float = 4.7
+    # Which encoder proposals become queries. "topk" (paper, code): the k best-scoring BEV
+    # cells, so an object's neighbouring cells all become queries and the decoder must
+    # learn to suppress the duplicates. "local_max" (ours): cells that are the maximum of
+    # their 3 x 3 neighbourhood first (CenterPoint's peak pick), then the rest by score.
+    # "nms" (ours, as a two-stage detector's RPN): rotated BEV NMS at
+    # ``proposal_nms_iou`` over the best ``proposal_nms_candidates`` x k proposal boxes,
+    # survivors first; unlike a fixed 3 x 3 window it keeps adjacent small objects.
+    proposal_selection: Literal["topk", "local_max", "nms"] = "topk"
+    proposal_nms_iou: float = 0.3
+    proposal_nms_candidates: int = 4
+    # Where each decoder layer's box embedding (the previous class part + box through a
+    # 3-layer MLP) enters the layer. The paper: the boxes are "transformed by a 3-layer MLP
+    # and added with the updated query features (initialized as zero)" -- added, but not
+    # to which of the layer's inputs, so the code decides. "positional" (code): from the
+    # second layer on, DETR's query_pos: added to the self-attention queries / keys and the
+    # cross-attention query, never to the values or the residual stream (at the first
+    # layer the content is empty and the embedding is the content). "residual" (ours):
+    # added into the content before every layer, so it accumulates.
+    box_embedding: Literal["positional", "residual"] = "positional"
+
+    def __post_init__(self) -> None:
+        check_choices(self, self.SECTION)
+        if self.d_model % self.num_heads:
+            raise ConfigError(f"model.transformer: d_model {self.d_model} is not divisible by "
+                              f"num_heads {self.num_heads}")
+        if self.d_model % 32:
+            raise ConfigError(f"model.transformer.d_model ({self.d_model}) must be a multiple of 32 "
+                              "(GroupNorm(32) input projection)")
+        if not 0.0 < self.proposal_nms_iou <= 1.0:
+            raise ConfigError(f"model.transformer.proposal_nms_iou: must be in (0, 1], got {self.proposal_nms_iou}")
+        if self.proposal_nms_candidates < 1:
+            raise ConfigError("model.transformer.proposal_nms_candidates: must be >= 1, "
+                              f"got {self.proposal_nms_candidates}")
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Hungarian cost and loss weights (paper: focal 1, box 4, GIoU 2)."""
+
+    SECTION: ClassVar[str] = "model.loss"
+
+    cls_weight: float = 1.0
+    bbox_weight: float = 4.0
+    giou_weight: float = 2.0
+    # Paper: rotated "3D GIoU"; code: axis-aligned GIoU plus a heading L1 (weight 4).
+    giou_mode: Literal["rotated", "axis_aligned"] = "rotated"
+    heading_weight: float = 0.0
+    # Code: L1 (EFG losses.py:91-92). The paper names smooth L1 but gives neither its beta
+    # nor the box coding; on range-normalised codes with beta 1/9 a 1 m centre error (0.0066)
+    # sits deep in the quadratic zone, where the pull is ~0.06 of L1's: "smooth_l1" is a switch.
+    box_loss: Literal["smooth_l1", "l1"] = "l1"
+    smooth_l1_beta: float = 1.0 / 9.0
+    # Sizes in the box regression: "code" (fractions of the range, as the released code)
+    # or "log" (log sizes: scale-free, so small objects' size errors count; ours).
+    size_regression: Literal["code", "log"] = "code"
+    # Centres in the box regression: "code" (fractions of the range, as the released code)
+    # or "metric" (metres; ours).
+    centre_regression: Literal["code", "metric"] = "code"
+    # Positives per GT in the encoder's class-agnostic proposal head: 1 = Hungarian (code,
+    # Deformable DETR two-stage); k > 1 = the k lowest-cost candidate cells (ours: one-to-many,
+    # denser supervision for proposals; the decoder layers stay one-to-one). The candidates
+    # are ``encoder_matching``'s: the cells that became queries, or every BEV cell.
+    encoder_positives: int = 1
+    # Where the encoder head's GTs are matched (paper silent). "topk" (code: the matcher and
+    # the box loss see the proposals at the selected top-k cells only; the focal loss still
+    # covers every cell, the unselected ones as background): among the cells that became
+    # queries (the forward's ``query_index``, whatever ``proposal_selection`` picked them).
+    # "all_cells" (ours): among every BEV cell.
+    encoder_matching: Literal["topk", "all_cells"] = "topk"
+    # Heading in the box regression and matching cost (paper silent). "code" (code): one
+    # number, (heading + pi) / 2 pi, under the box L1 / its matching cost (EFG
+    # box_coder.py:65-69; its "rad" L1 of weight 4, losses.py:91-92, matcher cost_rad 4 --
+    # the same weight as the box codes', so one L1 over both is the code's sum). The network
+    # still refines the heading as a rotation of the reference angle (stable across pi
+    # flips) and the code is computed from it. "sincos" (ours): the (sin, cos) of the
+    # heading. "axis" (ours, SECOND / OpenPCDet style): (sin 2h, cos 2h),
+    # blind to a pi turn, plus a binary direction classifier per query (BCE, weight
+    # ``direction_weight``, no matching cost) that says whether to turn the box by pi.
+    # Where front and back look alike (the synthetic boxes), "sincos" targets for one look
+    # alternate between two opposite vectors and blur the axis itself.
+    heading_regression: Literal["code", "sincos", "axis"] = "code"
+    direction_weight: float = 0.2  # OpenPCDet's dir_weight
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+
+    def __post_init__(self) -> None:
+        check_choices(self, self.SECTION)
+        for name in ("cls_weight", "bbox_weight", "giou_weight", "heading_weight", "direction_weight"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"model.loss.{name}: must be >= 0, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class ContrastConfig:
+    """Query Contrast (ConQueR): noised GT groups through an EMA decoder, InfoNCE on query
+    embeddings, auxiliary denoising. Off = Voxel-DETR. Paper-vs-code choices are named
+    in the comments; the default follows the paper where it is explicit."""
+
+    SECTION: ClassVar[str] = "model.contrast"
+
+    enabled: bool = False
+    groups: int = 3  # paper: T = 3 noised copies of every GT
+    include_original_gts: bool = False  # paper: adding the original GTs to the contrast hurts
+    # Box noise. "dn_detr" (paper, DN-DETR): centre shifted by up to scale/2 x size, size
+    # scaled by 1 +/- scale; "corners" (code): the box corners moved by +/- scale x size/2.
+    box_noise: Literal["dn_detr", "corners"] = "dn_detr"
+    box_noise_scale: float = 0.4  # paper and code
+    heading_noise_turns: float = 0.04  # code: heading +/- 0.04 turn (paper silent)
+    label_flip_prob: float = 0.5  # paper "label noise ratio 0.5" (DN-DETR); code: 0.25
+    ema_momentum: float = 0.999  # paper; 0 = the online decoder itself
+    tau: float = 0.7  # paper
+    # Code (paper silent): 0.2 per decoder layer (EFG conquer/.../voxel_detr.py:243, config.yaml
+    # contrastive.loss_coeff). The code takes the mean over the T copies (voxel_detr.py:242),
+    # the paper's equation the sum: with the default "sum" and T = 3 the effective weight is
+    # 3x the code's (0.6 per layer in the code's terms); "mean" gives the code's.
+    weight: float = 0.2
+    positives: Literal["each_layer", "last_layer"] = "each_layer"  # paper | code
+    negatives: Literal["all", "unmatched"] = "all"  # paper | code
+    group_reduction: Literal["sum", "mean"] = "sum"  # paper (equation) | code
+    similarity: Literal["cos", "giou", "kd_mse"] = "cos"  # paper default; the others its ablation
+    projection: Literal["none", "query", "both"] = "query"  # paper: projector g on queries only
+    contrast_layer: Literal["last_ffn", "last_decoder", "second_last_ffn"] = "last_ffn"  # paper
+    # What "last_ffn" embeds besides the class logits. "box" (code: the refined box,
+    # cat(outputs_class, outputs_coord), EFG conquer/.../voxel_detr.py:222 with heads.py:78,
+    # in code space, not metres: there 3 + 7 sigmoid-space codes, the projector's input width
+    # 10 at voxel_detr.py:102; here K + 8 codes, heading as (sin, cos)); the paper's Fig. 2
+    # also feeds the head's predictions. "delta" (ours, the ablation): the box MLP's raw
+    # output (refinement deltas and the direction logit), blind to where the query sits, so
+    # well-placed queries of one class look alike.
+    embed_input: Literal["box", "delta"] = "box"
+    # Head that turns the EMA decoder's hidden states into the GT side's features. "online"
+    # (code; paper silent): the online prediction heads, without gradient (EFG applies
+    # transformer.decoder.detection_head to the EMA rows, voxel_detr.py:170-175, and detaches
+    # them, voxel_detr.py:223); the EMA heads still refine the EMA decoder's boxes between
+    # layers (transformer.py:84 copies the decoder with its head, transformer.py:308).
+    # "ema" (ours): the EMA copy of the heads.
+    gt_head: Literal["online", "ema"] = "online"
+    embed_dim: int = 0  # width of h and g; 0 = d_model (ours: paper and code silent on our reading)
+    # Components (the paper's ablation): the contrast itself, its multiple noised positives
+    # (off = the original GTs are the only positives), the auxiliary denoising loss.
+    contrast: bool = True
+    multi_positive: bool = True
+    denoising: bool = True
+    # Denoising negatives (code: DINO's contrastive denoising, EFG cdn.py:32-68; the paper
+    # says only "as DN-DETR"): every noised group gets a negative twin, noised by [1, 2) x the
+    # positive noise bound (cdn.py:64-65), trained to background (all-zero class target, no box
+    # loss: losses.py:174-179 trains only the positive slots' boxes), attending to its positive
+    # twin and itself only (cdn.py:93-107). Off (ours): DN-DETR's positive groups only.
+    dn_negatives: bool = True
+    # Weights of the denoising terms. "ones" (code): class, box, GIoU (and the separate
+    # heading L1 where on) all 1 -- EFG's "_dn" keys are absent from the weight dict
+    # (heads.py:40-45, 58-61, 84-87), so they enter the sum unweighted (efg/engine/trainer.py:293).
+    # "detection" (ours, DN-DETR): the detection loss weights (1 / 4 / 2).
+    dn_weights: Literal["ones", "detection"] = "ones"
+    denoising_weight: float = 1.0  # ours: a factor on the whole denoising loss (code: 1)
+
+    def __post_init__(self) -> None:
+        check_choices(self, self.SECTION)
+        if not 1 <= self.groups <= 16:
+            raise ConfigError(f"model.contrast.groups: must be in 1..16, got {self.groups}")
+        if not 0.0 <= self.ema_momentum < 1.0:
+            raise ConfigError(f"model.contrast.ema_momentum: must be in [0, 1), got {self.ema_momentum}")
+        if self.tau <= 0:
+            raise ConfigError(f"model.contrast.tau: must be positive, got {self.tau}")
+        if not 0.0 <= self.label_flip_prob <= 1.0:
+            raise ConfigError(f"model.contrast.label_flip_prob: must be in [0, 1], got {self.label_flip_prob}")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Voxel-DETR: backbone, transformer, losses, voxel caps."""
+
+    SECTION: ClassVar[str] = "model"
+
+    num_classes: int = 3
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    transformer: TransformerConfig = field(default_factory=TransformerConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    contrast: ContrastConfig = field(default_factory=ContrastConfig)
+    # Code: at most 120k voxels per training frame, 150k at evaluation.
+    max_voxels_train: int = 120_000
+    max_voxels_eval: int = 150_000
+
+    def __post_init__(self) -> None:
+        check_choices(self, self.SECTION)
+        b, t = self.backbone, self.transformer
+        if b.fpn_channels != t.d_model:
+            raise ConfigError(f"model.backbone.fpn_channels ({b.fpn_channels}) must equal "
+                              f"model.transformer.d_model ({t.d_model})")

@@ -1,0 +1,116 @@
+"""A variant folder of ``conquer eval``: one selection's ``metrics.json``, ``pr.parquet``,
+``predictions.parquet`` and ``segment_counts.parquet``, built and written."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from conquer import __version__
+from conquer.box_table import box_columns, write_parquet_atomic
+from conquer.classes import CLASS_NAMES
+from conquer.eval.loading import Boxes
+from conquer.eval.segment_counts import FILE_NAME as SEGMENT_COUNTS_FILE
+from conquer.eval.segment_counts import SegmentCounts
+from conquer.eval.selection import EvalConfig
+from conquer.eval.wod_metrics import SCORE_CUTOFFS
+from conquer.files import write_json_atomic
+
+
+@dataclass
+class PRCurve:
+    """One class's precision / heading-weighted precision / recall at one level, float32 [n_cutoffs] each."""
+
+    name: str
+    level: int
+    precision: np.ndarray
+    precision_heading: np.ndarray
+    recall: np.ndarray
+
+
+@dataclass
+class Outcomes:
+    """Per selected prediction [N]: outcome (TP: matched / FP / duplicate_FP), matched GT id
+    (None if unmatched) and best IoU to a GT of its class (float32)."""
+
+    outcome: np.ndarray
+    matched_gt_id: np.ndarray
+    iou: np.ndarray
+
+    def columns(self) -> dict[str, pa.Array]:
+        return {"outcome": pa.array(list(self.outcome)), "matched_gt_id": pa.array(list(self.matched_gt_id)),
+                "iou": pa.array(self.iou)}
+
+
+@dataclass
+class VariantResult:
+    """One selection's outputs: the metrics dict and the tables of its variant folder."""
+
+    metrics: dict
+    pr: pa.Table
+    predictions: pa.Table  # the selected predictions with their outcomes
+    segment_counts: SegmentCounts
+
+
+def selection_meta(cfg: EvalConfig, meta: dict) -> dict:
+    """metrics.json's ``meta``: the run's ``meta`` and the selection's settings."""
+    return {
+        **meta,
+        "variant": cfg.variant_name(),
+        "selection": {
+            "score_threshold": cfg.score_threshold,
+            "nms_classes": list(cfg.nms_classes),
+            "nms_iou_threshold": cfg.nms_iou_threshold if cfg.nms_classes else None,
+            "nms_score_threshold": cfg.nms_score_threshold if cfg.nms_classes else None,
+            "nms_mode": cfg.nms_mode if cfg.nms_classes else None,
+            "top_n": cfg.top_n or None,
+            "order": "score threshold -> NMS -> top-N",
+        },
+        "iou_thresholds": dict(zip(CLASS_NAMES, cfg.iou_thresholds)),
+        "metrics_backend": cfg.metrics_backend,
+        "conquer_version": __version__,
+    }
+
+
+def pr_table(curves: list[PRCurve]) -> pa.Table:
+    """One row per (class, level, score cutoff) with its precision, heading precision and recall."""
+
+    def values(name: str) -> pa.Array:
+        return pa.array(np.concatenate([getattr(c, name) for c in curves]) if curves else [], pa.float32())
+
+    return pa.table(
+        {
+            "class": pa.array([c.name for c in curves for _ in SCORE_CUTOFFS], pa.string()),
+            "level": pa.array([c.level for c in curves for _ in SCORE_CUTOFFS], pa.int8()),
+            "score_cutoff": pa.array(np.tile(SCORE_CUTOFFS, len(curves)), pa.float32()),
+            "precision": values("precision"),
+            "precision_heading": values("precision_heading"),
+            "recall": values("recall"),
+        }
+    )
+
+
+def selected_table(pred: Boxes, outcomes: Outcomes, frame_ids: list[str]) -> pa.Table:
+    """The selected predictions as a prediction table, with their outcome columns."""
+    fids = np.asarray(frame_ids, dtype=object)
+    return pa.table(
+        {
+            "frame_id": pa.array(fids[pred.frame].tolist(), pa.string()),
+            **box_columns(pred.box),
+            "score": pa.array(pred.score),
+            "label": pa.array(pred.label.astype(np.int8)),
+            **outcomes.columns(),
+        }
+    )
+
+
+def write_variant(folder: Path, variant: VariantResult) -> None:
+    """Write the variant folder's four files, each whole or not at all."""
+    # metrics.json as it always was: insertion order, not sorted.
+    write_json_atomic(folder / "metrics.json", variant.metrics, sort_keys=False)
+    write_parquet_atomic(variant.pr, folder / "pr.parquet")
+    write_parquet_atomic(variant.predictions, folder / "predictions.parquet")
+    write_parquet_atomic(variant.segment_counts.to_table(), folder / SEGMENT_COUNTS_FILE)

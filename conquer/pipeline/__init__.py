@@ -1,0 +1,46 @@
+"""Declarative pipelines: ``pipelines/*.toml`` stages, each one `conquer` command.
+
+A stage is a table ``[stage.NAME]`` with ``kind`` (synth / prepare / train / eval /
+report) and the command's own options under their CLI names (``max_steps = 600`` is
+``--max-steps 600``; positionals by their names: synth ``out_dir``, prepare ``src`` and
+``out``, report ``inputs``). A value ``"@other"`` is the output of stage ``other``
+(``"@other/checkpoints/last.pt"`` a path inside it) and makes ``other`` a dependency.
+
+Pipeline values write one stage for several values. ``[pipeline.values]`` names them:
+a list (``seed = [0, 1, 2]``) or a single constant (``max_steps = 300``). A stage with
+``for_each = "seed"`` (or a list of names: every combination) becomes one stage per
+value, named ``NAME[seed=0]`` (``NAME[seed=0,lr=0.1]``). In any string of a stage,
+``{seed}`` is replaced by the value; a whole string ``"{seed}"`` becomes the value itself
+(an int stays an int). A list value may be used only in a stage expanded over it; a
+constant anywhere. ``"@other"`` from an expanded stage means the expansion(s) of
+``other`` with the same values on the names both are expanded over: one stage when the
+referring stage is expanded over all of other's names, otherwise every matching
+expansion (a list; only for options that take several values, e.g. report ``inputs``).
+``"@other[seed=1]"`` names one expansion. ``--from NAME`` re-runs every expansion of
+NAME; ``--from 'NAME[seed=1]'`` that one (not its siblings), each with every later stage.
+
+Outputs: synth ``out_dir``; prepare ``out/<split>``; train ``<runs>/<name>``; eval and
+report ``out``. After a stage succeeds its output gets ``.conquer-stage.json`` with the
+stage's key: a hash of its kind, its resolved command, the contents of the files it
+reads from outside the pipeline (configs) and the keys of the stages it depends on. A
+stage whose stamp holds the current key is skipped; a stale output is removed and
+rebuilt; an interrupted train resumes (``--resume``) when its key is unchanged. The
+stage's and pipeline's names are not in the key: two pipelines that declare the same
+command on the same output share it (the second finds it up to date).
+
+Written here rather than on a workflow tool (doit, Snakemake): those hash input files,
+and our inputs are multi-GB caches whose identity is the upstream stage's key; the
+runner is ~500 lines with no dependency beyond the commands it is handed
+(:mod:`conquer.pipeline.commands`: the CLI passes its own).
+
+Modules: :mod:`~conquer.pipeline.spec` (parse, expand, check, order),
+:mod:`~conquer.pipeline.runner` (run, skip, resume), :mod:`~conquer.pipeline.stamp`.
+"""
+
+from conquer.pipeline.commands import CommandTree, Execute, Param
+from conquer.pipeline.runner import run_pipeline
+from conquer.pipeline.spec import INPUT_OPTIONS, KINDS, PipelineError, Stage, load_pipeline
+from conquer.pipeline.stamp import STAMP, read_stamp
+
+__all__ = ["CommandTree", "Execute", "INPUT_OPTIONS", "KINDS", "Param", "PipelineError", "STAMP", "Stage",
+           "load_pipeline", "read_stamp", "run_pipeline"]

@@ -1,0 +1,29 @@
+"""What the pipeline needs to know of the commands it chains: their options, and how to run one.
+
+The runner does not import the CLI (the CLI imports the runner): whoever runs a pipeline
+hands it a :data:`CommandTree` (the CLI builds one from its click commands) and an
+:data:`Execute` callable that runs one command line.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Param:
+    """One option or positional argument of a command, as a pipeline stage writes it."""
+
+    key: str  #: the stage's key for it: the parameter's name (``set`` for a ``set_`` parameter)
+    positional: bool = False
+    flag: bool = False  #: a boolean switch: ``opt`` when true, ``off_opt`` (if any) when false
+    opt: str = ""  #: the option's first spelling, e.g. ``--max-steps`` (empty for a positional)
+    off_opt: str | None = None  #: a flag's negative spelling, e.g. ``--no-tensorboard``
+    several: bool = False  #: takes several values (a repeatable option, or a variadic positional)
+
+
+#: command name (a stage's ``kind``) -> stage key -> parameter
+CommandTree = Mapping[str, Mapping[str, Param]]
+#: runs one command line (``[kind, args...]``); raises :class:`conquer.errors.ConquerError` on failure
+Execute = Callable[[list[str]], None]

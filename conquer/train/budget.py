@@ -1,0 +1,122 @@
+"""The time budget of a training run: time the first steps, then plan the step count that fits.
+
+The run starts on the step cap's schedule (``max_steps`` or ``epochs``), times
+``plan_timed_steps`` steps after ``plan_warmup_steps`` warm-up steps (wall time per step,
+data loading and checkpoints included, validation excluded), then fixes ``total_steps`` to
+what fits the rest of the budget (at most the cap), rebuilds the OneCycle schedule for it
+and moves the GT-Aug fade with it. The plan is kept in the checkpoint, so a resumed run
+follows it instead of timing again.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+from conquer.train.distributed import rank0_values
+from conquer.train.optim import rebuild_scheduler
+from conquer.train.run_log import append_jsonl
+
+
+class TimeBudget:
+    """The budget half of :class:`~conquer.train.trainer.Trainer` (a mixin: it reads and sets the
+    trainer's ``step``, ``step_cap``, ``total_steps``, ``spe``, ``scheduler``, ``dataset``, ``plan``,
+    ``budget_s``, ``clock``, ``opts`` and ``cfg``)."""
+
+    budget_s: float | None
+    plan: dict | None
+    clock: Callable[[], float]
+    _train_time_before: float
+    _t_run: float | None
+    _val_s: float
+
+    def train_time(self) -> float:
+        """Training seconds so far (resumed parts included, validation excluded)."""
+        if self._t_run is None:
+            return self._train_time_before
+        return self._train_time_before + (self.clock() - self._t_run) - self._val_s
+
+    def _set_fade(self) -> None:
+        # GT-Aug fade: the last gt_aug_fade_epochs epochs before the run's last step (a
+        # fraction when the step count is not a whole number of epochs, so that a planned
+        # or --max-steps run fades where it ends, not at the end of an epoch it never reaches).
+        self.dataset.total_epochs = self.total_steps / self.spe
+        self.dataset.steps_per_epoch = self.spe
+
+    def _fade_flags(self, total_epochs: float, epoch: int, start: int) -> list[bool]:
+        """Whether GT-Aug is on for steps ``start..`` of ``epoch`` if the run lasted ``total_epochs``."""
+        saved = self.dataset.total_epochs
+        self.dataset.total_epochs = total_epochs
+        try:
+            return [self.dataset.gt_aug_active(epoch, s) for s in range(start, self.spe)]
+        finally:
+            self.dataset.total_epochs = saved
+
+    def fix_plan(self, step_time_s: float | None, timed_steps: int) -> dict:
+        """Fix ``total_steps`` for the budget from the measured step time (None: not timed,
+        the cap is kept); rebuilds the schedule and the fade. Returns the plan."""
+        elapsed = self.train_time()
+        if step_time_s is None:
+            total = self.step_cap
+        else:
+            step_time_s, elapsed = rank0_values([step_time_s, elapsed], self.device)
+            remaining = max(self.budget_s - elapsed, 0.0)
+            fits = math.floor(remaining / step_time_s) if step_time_s > 0 else self.step_cap
+            total = max(min(self.step_cap, self.step + fits), self.step + 1)
+        self.plan = {"budget_s": self.budget_s, "step_time_s": step_time_s, "timed_steps": timed_steps,
+                     "total_steps": int(total), "planned_at_step": self.step, "step_cap": self.step_cap,
+                     "elapsed_s": elapsed}
+        if total != self.total_steps:
+            self.total_steps = int(total)
+            self.scheduler = rebuild_scheduler(self.optimizer, self.cfg.train.optim, self.total_steps, self.step)
+            self._set_fade()
+        return self.plan
+
+    def _plan_message(self) -> str:
+        p = self.plan
+        budget = f"{p['budget_s'] / 60:.1f}-minute budget"
+        if p["step_time_s"] is None:
+            return (f"planned {p['total_steps']} of {p['step_cap']} steps: too few steps to time "
+                    f"({self.opts.plan_warmup_steps} warm-up + {self.opts.plan_timed_steps}) against the {budget}")
+        head = f"planned {p['total_steps']} of {p['step_cap']} steps: {p['step_time_s']:.2f} s/step"
+        if p["total_steps"] < p["step_cap"]:
+            return f"{head} fits a {budget}"
+        need = p["elapsed_s"] + (p["step_cap"] - p["planned_at_step"]) * p["step_time_s"]
+        return f"{head}, the step cap needs ~{need / 60:.1f} minutes of the {budget}"
+
+    def _start_budget_timing(self, metrics_file: Path) -> None:
+        """Set up the budget's timing for this process (a resume warms up again); a run too
+        short to time keeps the cap."""
+        self._plan_warmup = self.opts.plan_warmup_steps
+        if self.tuner is not None:  # time the steps after the tuner's first choice
+            self._plan_warmup = max(self._plan_warmup, self.tuner.settle_steps)
+        self._plan_first_step, self._timing_t0 = self.step, None
+        if self.budget_s is None or self.plan is not None:
+            return
+        if self.step_cap - self.step <= self._plan_warmup + self.opts.plan_timed_steps:
+            self._record_plan(metrics_file, self.fix_plan(None, 0))
+        elif self._plan_warmup == 0:
+            self._timing_t0 = self.train_time()
+
+    def _budget_after_step(self, metrics_file: Path, epoch: int) -> bool:
+        """Time the budget's steps and fix the plan after the last one; True when the loader
+        must restart (its workers hold the fade of the old plan for the rest of ``epoch``)."""
+        timed = self.opts.plan_timed_steps
+        n = self.step - self._plan_first_step
+        if n == self._plan_warmup:
+            self._timing_t0 = self.train_time()
+            return False
+        if n != self._plan_warmup + timed or self._timing_t0 is None:
+            return False
+        old_epochs = self.dataset.total_epochs
+        self._record_plan(metrics_file, self.fix_plan((self.train_time() - self._timing_t0) / timed, timed))
+        next_epoch, next_start = divmod(self.step, self.spe)
+        return next_epoch == epoch and self.cfg.train.workers > 0 and (
+            self._fade_flags(old_epochs, epoch, next_start)
+            != self._fade_flags(self.dataset.total_epochs, epoch, next_start))
+
+    def _record_plan(self, metrics_file: Path, plan: dict) -> None:
+        if self.rank == 0:
+            append_jsonl(metrics_file, {"step": self.step, "plan": plan})
+        self.on_event(self._plan_message())

@@ -1,0 +1,70 @@
+"""torch.distributed for training: join the group torchrun set up, agree across ranks, leave.
+
+Launched by ``torchrun`` (``WORLD_SIZE`` > 1), each rank trains on its shard of every global
+batch under ``DistributedDataParallel``; outside it every helper here is the one-process case.
+"""
+
+from __future__ import annotations
+
+import os
+
+import torch
+import torch.distributed as dist
+
+
+def world() -> tuple[int, int]:
+    """(rank, world size) of this process (``(0, 1)`` outside torch.distributed)."""
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def init_distributed(device: torch.device) -> bool:
+    """Join the process group when launched by torchrun (``WORLD_SIZE`` > 1); True when this
+    call created it (and so should destroy it, :func:`shutdown_distributed`)."""
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+        return True
+    return False
+
+
+def shutdown_distributed() -> None:
+    """Leave the process group (a no-op outside one)."""
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def local_processes() -> int:
+    """Processes torchrun started on this machine (1 outside torchrun)."""
+    return int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
+
+
+def global_num_boxes(local: int, device: torch.device) -> float:
+    """GT count normalising the losses: the mean over ranks of the per-rank counts, at least 1.
+
+    DDP averages gradients over ranks, so dividing each rank's summed loss by the mean
+    count gives the gradient of the whole batch's loss divided by its total count.
+    """
+    n = torch.tensor([float(local)], device=device)
+    if dist.is_available() and dist.is_initialized():
+        dist.all_reduce(n)
+        n = n / dist.get_world_size()
+    return max(float(n.item()), 1.0)
+
+
+def rank0_values(values: list[float], device: torch.device) -> list[float]:
+    """Rank 0's ``values`` on every rank (e.g. so that every rank plans the same step count)."""
+    if world()[1] == 1:
+        return values
+    x = torch.tensor(values, dtype=torch.float64, device=device)
+    dist.broadcast(x, src=0)
+    return x.tolist()
+
+
+def wrap_ddp(model: torch.nn.Module, device: torch.device) -> torch.nn.Module:
+    """``model`` under DistributedDataParallel in a multi-process run, else ``model`` itself."""
+    if world()[1] == 1:
+        return model
+    from torch.nn.parallel import DistributedDataParallel as DDP
+
+    return DDP(model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=False)

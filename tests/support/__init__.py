@@ -1,0 +1,1 @@
+"""Fixtures shared by tests and benchmarks (importable as ``tests.support``)."""
