@@ -5,7 +5,8 @@ A prediction table (``conquer predict``, any detector; the input of ``conquer ev
 (``<segment>/<timestamp>``), the box :data:`BOX_COLUMNS` ``x, y, z, length, width,
 height, heading`` (vehicle frame, m / rad), ``score`` and ``label`` (WOD type code 1
 Vehicle, 2 Pedestrian, 4 Cyclist). ``conquer predict`` records in the file's metadata
-(key :data:`PREDICT_META`) what it kept per frame, a :class:`PredictionSource`.
+(key :data:`PREDICT_META`) what it kept per frame, a :class:`PredictionSource`, and
+(key :data:`ORIGIN_META`) the checkpoint it came from, a :class:`PredictionOrigin`.
 
 A ground-truth table has :data:`GT_COLUMNS`: the same box columns plus ``label``,
 ``num_points`` and the raw ``difficulty`` (optionally ``id``); the frames without objects
@@ -35,6 +36,8 @@ GT_COLUMNS = ("frame_id", *BOX_COLUMNS, "label", "num_points", "difficulty")
 FRAME_IDS_META = b"conquer.frame_ids"
 #: Prediction metadata key of what ``conquer predict`` kept (JSON of :class:`PredictionSource`).
 PREDICT_META = b"conquer.predict"
+#: Prediction metadata key of the checkpoint ``conquer predict`` used (JSON of :class:`PredictionOrigin`).
+ORIGIN_META = b"conquer.checkpoint"
 
 
 @dataclass(frozen=True)
@@ -65,6 +68,37 @@ class PredictionSource:
 
     def holds_all_pairs(self) -> bool:
         return self.top_n >= self.pairs_per_frame
+
+
+@dataclass(frozen=True)
+class PredictionOrigin:
+    """The checkpoint a prediction file came from: its path, training step and config hash
+    (``Config.digest()``), under the names eval's ``metrics.json`` meta gives them."""
+
+    checkpoint: str
+    checkpoint_step: int | None
+    config_sha256: str
+
+    def to_json(self) -> bytes:
+        return json.dumps(self.as_meta()).encode()
+
+    def as_meta(self) -> dict:
+        return {"checkpoint": self.checkpoint, "checkpoint_step": self.checkpoint_step,
+                "config_sha256": self.config_sha256}
+
+    @classmethod
+    def from_metadata(cls, metadata: dict[bytes, bytes] | None, path: str | Path) -> PredictionOrigin | None:
+        """The recorded checkpoint of a file's schema metadata; None for files without one
+        (other detectors, files of older versions)."""
+        raw = (metadata or {}).get(ORIGIN_META)
+        if raw is None:
+            return None
+        try:
+            d = json.loads(raw)
+            step = d["checkpoint_step"]
+            return cls(str(d["checkpoint"]), None if step is None else int(step), str(d["config_sha256"]))
+        except (ValueError, TypeError, KeyError):
+            raise DataError(f"malformed {ORIGIN_META.decode()} metadata {raw[:80]!r}", path) from None
 
 
 def read_parquet(path: Path, what: str) -> pa.Table:

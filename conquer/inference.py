@@ -3,7 +3,8 @@
 ``conquer predict`` keeps per frame the union of the ``predict.top_n`` best (query, class)
 pairs and every pair scoring at least ``predict.score_floor``, and records both in the
 file's metadata, so that eval's top-N and score-threshold selections come from one file
-(:mod:`conquer.eval.selection` says which selections it serves exactly).
+(:mod:`conquer.eval.selection` says which selections it serves exactly). A checkpoint's
+file also records the checkpoint, its step and config hash, which eval carries into its metrics.
 """
 
 from __future__ import annotations
@@ -17,7 +18,14 @@ import numpy as np
 import pyarrow as pa
 import torch
 
-from conquer.box_table import PREDICT_META, PredictionSource, box_columns, write_parquet_atomic
+from conquer.box_table import (
+    ORIGIN_META,
+    PREDICT_META,
+    PredictionOrigin,
+    PredictionSource,
+    box_columns,
+    write_parquet_atomic,
+)
 from conquer.device import resolve_device
 
 if TYPE_CHECKING:
@@ -33,9 +41,9 @@ def keep_mask(scores: torch.Tensor, top_n: int, score_floor: float) -> torch.Ten
 
 
 def predictions_table(frame_ids: list[str], preds: list[dict[str, torch.Tensor]],
-                      source: PredictionSource | None = None) -> pa.Table:
+                      source: PredictionSource | None = None, origin: PredictionOrigin | None = None) -> pa.Table:
     """Per-frame ``model.predict`` outputs -> one prediction table (WOD type codes as labels);
-    ``source`` (what was kept per frame) goes into the file's metadata."""
+    ``source`` (what was kept per frame) and ``origin`` (the checkpoint) go into the file's metadata."""
     counts = [len(p["scores"]) for p in preds]
     boxes = np.concatenate([p["boxes"].detach().cpu().numpy() for p in preds]) if preds else np.zeros((0, 7))
     scores = np.concatenate([p["scores"].detach().cpu().numpy() for p in preds]) if preds else np.zeros(0)
@@ -48,9 +56,12 @@ def predictions_table(frame_ids: list[str], preds: list[dict[str, torch.Tensor]]
             "label": pa.array(labels.astype(np.int8)),
         }
     )
+    meta = dict(table.schema.metadata or {})
     if source is not None:
-        table = table.replace_schema_metadata({**(table.schema.metadata or {}), PREDICT_META: source.to_json()})
-    return table
+        meta[PREDICT_META] = source.to_json()
+    if origin is not None:
+        meta[ORIGIN_META] = origin.to_json()
+    return table.replace_schema_metadata(meta)
 
 
 def write_predictions(table: pa.Table, path: str | Path) -> Path:
@@ -63,12 +74,13 @@ def write_predictions(table: pa.Table, path: str | Path) -> Path:
 @torch.no_grad()
 def predict_split(model, cfg, split_dir: str | Path, out: str | Path, device: torch.device | str = "cpu",
                   batch_size: int | None = None, top_n: int | None = None, score_floor: float | None = None,
-                  workers: int = 0, on_progress=None) -> Path:
+                  workers: int = 0, on_progress=None, origin: PredictionOrigin | None = None) -> Path:
     """Predict every frame of a prepared split (labels not needed) into a prediction parquet.
 
     Per frame the union of the ``top_n`` best (query, class) pairs by score (Voxel-DETR's
     top 300) and every pair scoring >= ``score_floor`` (ConQueR's 0.1) is kept; the
     defaults are ``cfg.predict``'s. ``conquer eval`` then applies its selection.
+    ``origin`` (the checkpoint, if any) is recorded in the file's metadata.
     """
     from torch.utils.data import DataLoader
 
@@ -102,16 +114,23 @@ def predict_split(model, cfg, split_dir: str | Path, out: str | Path, device: to
             on_progress(done, len(dataset))
     model.train(was_training)
     source = PredictionSource(top_n=top_n, score_floor=float(score_floor), pairs_per_frame=pairs or all_pairs)
-    return write_predictions(predictions_table(frame_ids, preds, source), out)
+    return write_predictions(predictions_table(frame_ids, preds, source, origin), out)
 
 
 class LoadedModel(NamedTuple):
-    """A checkpoint's model (in eval mode, on ``device``), its config and the checkpoint's state dict."""
+    """A checkpoint's model (in eval mode, on ``device``), its config, the checkpoint's state dict and path."""
 
     model: VoxelDETR
     config: Config
     state: dict
     device: torch.device
+    checkpoint: Path | None = None
+
+    def origin(self) -> PredictionOrigin | None:
+        """What a prediction file records of the checkpoint (None without its path)."""
+        if self.checkpoint is None:
+            return None
+        return PredictionOrigin(str(self.checkpoint), self.state.get("step"), self.config.digest())
 
 
 def load_model(checkpoint: str | Path, device: str) -> LoadedModel:
@@ -126,7 +145,7 @@ def load_model(checkpoint: str | Path, device: str) -> LoadedModel:
     model = VoxelDETR(cfg).to(dev)
     model.load_state_dict(state["model"])
     model.eval()
-    return LoadedModel(model, cfg, state, dev)
+    return LoadedModel(model, cfg, state, dev, Path(checkpoint))
 
 
 def predict_checkpoint(loaded: LoadedModel, split_dir: str | Path, out: str | Path, batch_size: int | None = None,
@@ -145,4 +164,4 @@ def predict_checkpoint(loaded: LoadedModel, split_dir: str | Path, out: str | Pa
         top_n, score_floor = widen(top_n, score_floor)
     # predict_split opens the split first (refusing another voxel config before any work).
     return predict_split(loaded.model, cfg, split_dir, out, loaded.device, batch_size=batch_size, top_n=top_n,
-                         score_floor=score_floor, on_progress=on_progress)
+                         score_floor=score_floor, on_progress=on_progress, origin=loaded.origin())

@@ -15,11 +15,11 @@ import typer  # noqa: E402
 from rich.markup import escape  # noqa: E402
 
 from conquer.errors import ConquerError  # noqa: E402
+from conquer_cli import configs_cmd, pipeline_cmd, predict, prepare, report, synth  # noqa: E402
 from conquer_cli import eval as eval_cmd  # noqa: E402
 from conquer_cli import export as export_cmd  # noqa: E402
-from conquer_cli import pipeline_cmd, predict, prepare, report, synth  # noqa: E402
 from conquer_cli import train as train_cmd  # noqa: E402
-from conquer_cli.console import err_console, options  # noqa: E402
+from conquer_cli.console import console, err_console, options  # noqa: E402
 
 app = typer.Typer(
     name="conquer",
@@ -32,10 +32,25 @@ app = typer.Typer(
 )
 
 
+#: The flags of the app itself that may also follow the command name (see hoist_global_flags).
+GLOBAL_FLAGS = ("--quiet", "-q", "--debug")
+
+
+def _show_version(value: bool) -> None:
+    if value:
+        from conquer import __version__
+
+        console.print(f"conquer {__version__}")
+        raise typer.Exit(0)
+
+
 @app.callback()
 def _global(
-    debug: bool = typer.Option(False, "--debug", help="Show full tracebacks on errors."),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars or status lines (for scripts)."),
+    debug: bool = typer.Option(False, "--debug", help="Show full tracebacks on errors (also after the command)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q",
+                               help="No progress bars or status lines, for scripts (also after the command)."),
+    version: bool = typer.Option(False, "--version", is_eager=True, callback=_show_version,
+                                 help="Print the version and exit."),
 ) -> None:
     options.debug = debug
     options.quiet = quiet
@@ -70,6 +85,7 @@ app.command(
 app.command(
     "export", help=export_cmd.HELP, short_help="Predictions parquet -> WOD submission file (metrics_pb2.Objects .bin)."
 )(export_cmd.export_command)
+app.command("configs", help=configs_cmd.HELP, short_help=configs_cmd.SHORT_HELP)(configs_cmd.configs_command)
 
 
 def _fail(message: str, code: int) -> None:
@@ -83,10 +99,41 @@ def _is_cli_error(exc: BaseException) -> bool:
     return hasattr(exc, "format_message") and isinstance(getattr(exc, "exit_code", None), int)
 
 
+def hoist_global_flags(args: list[str], root) -> list[str]:
+    """``args`` with the global flags given after the command name moved before it (click reads a group's
+    options only there). Only exact tokens move: never an option's value (``--title -q``), nothing after
+    ``--``, nor a flag the command defines itself."""
+    i = next((k for k, a in enumerate(args) if not a.startswith("-") or a == "--"), len(args))
+    command = root.commands.get(args[i]) if i < len(args) else None
+    if command is None:
+        return list(args)
+    own = {o for p in command.params if p.param_type_name == "option" for o in (*p.opts, *p.secondary_opts)}
+    takes_value = {o for p in command.params if p.param_type_name == "option" and not p.is_flag and not p.count
+                   for o in p.opts}
+    moved, rest = [], []
+    k = i + 1
+    while k < len(args):
+        token = args[k]
+        if token == "--":
+            rest.extend(args[k:])
+            break
+        if token in GLOBAL_FLAGS and token not in own:
+            moved.append(token)
+        else:
+            rest.append(token)
+            if token in takes_value:  # its value is the next token, whatever it looks like
+                rest.extend(args[k + 1:k + 2])
+                k += 1
+        k += 1
+    return [*args[:i], *moved, args[i], *rest]
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console-script entry point: exit 0 ok, 1 runtime failure, 2 bad usage."""
     try:
-        rc = app(args=argv, prog_name="conquer", standalone_mode=False)
+        root = typer.main.get_command(app)
+        args = hoist_global_flags(sys.argv[1:] if argv is None else list(argv), root)
+        rc = root.main(args=args, prog_name="conquer", standalone_mode=False)
     except typer.Exit as exc:
         sys.exit(exc.exit_code)
     except (KeyboardInterrupt, typer.Abort):

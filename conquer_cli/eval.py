@@ -82,16 +82,31 @@ def _predict_first(checkpoint: Path, cache: Path, out: Path, device: str, cfg: E
     from conquer_cli.predict import run_predict
 
     # The checkpoint config's predict section, widened where this selection needs more.
-    predictions, model_cfg, state = run_predict(checkpoint, cache, out / "predictions.parquet", device,
-                                                widen=lambda n, floor: covering_source(cfg, n, floor))
+    predicted = run_predict(checkpoint, cache, out / "predictions.parquet", device,
+                            widen=lambda n, floor: covering_source(cfg, n, floor))
+    predictions, model_cfg, state = predicted.path, predicted.config, predicted.state
     # The whole config travels with the metrics: `conquer report` names runs by how they differ.
     meta = {"checkpoint": str(checkpoint), "checkpoint_step": state.get("step"),
             "config_sha256": model_cfg.digest(), "config_name": model_cfg.name, "config": model_cfg.to_dict()}
     return predictions, meta
 
 
+def _label(label: str | None, predictions: Path | None) -> str | None:
+    """``--label``, else the prediction file's stem (given ``predictions``): a blank one is a usage error."""
+    if label is not None and not label.strip():
+        raise typer.BadParameter("give a non-empty name", param_hint="--label")
+    if label is not None:
+        return label.strip()
+    return None if predictions is None else predictions.stem
+
+
 def _print_result(result: EvalResult, out: Path) -> None:
-    """Notes, then per variant its folder, AP / APH per class and level, and the sparsity figures."""
+    """The ground truth's box counts, notes, then per variant its folder, AP / APH per class and
+    level, and the sparsity figures."""
+    from conquer.eval.input_notes import ground_truth_line
+
+    if result.ground_truth:
+        info(ground_truth_line(result.ground_truth))
     if result.dropped_extra:
         info(f"dropped {result.dropped_extra} predictions of frames not in the ground truth")
     for note in result.notes:
@@ -143,6 +158,8 @@ def eval_command(
     metrics: str = typer.Option(
         _DEFAULT.metrics_backend, "--metrics",
         help="AP/APH backend: ours, or official (the WOD op in .venv-wod, leaderboard-identical)."),
+    label: str = typer.Option(None, "--label", help="The model's name in conquer report for predictions without a "
+                                                    "checkpoint's config (default: the prediction file's name)."),
 ) -> None:
     from conquer.eval.evaluate import run_eval  # scipy: load on use only
 
@@ -150,9 +167,12 @@ def eval_command(
     cfg = _selection(score_threshold, nms, nms_iou, nms_score, nms_mode, top_n, metrics)
     if out is None:
         out = default_out_dir(checkpoint)
+    label = _label(label, predictions)  # before a checkpoint's prediction: a bad one fails fast
     meta = {}
     if checkpoint is not None:
         predictions, meta = _predict_first(checkpoint, cache, out, device, cfg)
+    if label:
+        meta["label"] = label
     result = run_eval(predictions, out, cfg, cache=cache, ground_truth=ground_truth,
                       allow_extra_frames=allow_extra_frames, meta=meta)
     _print_result(result, out)

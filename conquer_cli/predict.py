@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
+from typing import NamedTuple
 
 import typer
 
@@ -18,7 +19,8 @@ Writes a parquet of frame_id, x, y, z, length, width, height, heading, score, la
 conquer eval and conquer export. Per frame it keeps the union of the --top-n best (query, class) pairs and every pair
 scoring at least --score-floor (defaults: the checkpoint config's predict section, by default top_n = {_DEFAULT.top_n}
 and score_floor = {_DEFAULT.score_floor:g}), and records both in the file's metadata: conquer eval serves its top-N and
-its score-threshold selections from the one file and refuses a selection that would need pairs the file left out.
+its score-threshold selections from the one file and refuses a selection that would need pairs the file left out. The
+metadata also names the checkpoint, its step and config hash, which conquer eval copies into its metrics.json.
 
 Examples:
 
@@ -28,10 +30,26 @@ conquer predict --checkpoint runs/paper/checkpoints/last.pt --cache cache/test -
 """)
 
 
+class Predicted(NamedTuple):
+    """What :func:`run_predict` wrote: the file, the checkpoint's config and state, and the frame count."""
+
+    path: Path
+    config: Config
+    state: dict
+    frames: int
+
+    def summary(self) -> str:
+        """``out.parquet (12,345 rows, 40 frames)``: the row count from the file's footer."""
+        import pyarrow.parquet as pq
+
+        rows = pq.read_metadata(self.path).num_rows
+        return f"{self.path} ({rows:,} rows, {self.frames:,} frames)"
+
+
 def run_predict(checkpoint: Path, cache: Path, out: Path, device: str, batch_size: int | None = None,
                 top_n: int | None = None, score_floor: float | None = None, label: str = "predict",
-                widen: Callable[[int, float], tuple[int, float]] | None = None) -> tuple[Path, Config, dict]:
-    """Predict ``cache`` with ``checkpoint`` into ``out``, with a progress bar: (path, config, checkpoint state).
+                widen: Callable[[int, float], tuple[int, float]] | None = None) -> Predicted:
+    """Predict ``cache`` with ``checkpoint`` into ``out``, with a progress bar.
 
     See :func:`conquer.inference.predict_checkpoint` for the defaults and ``widen``.
     """
@@ -39,11 +57,18 @@ def run_predict(checkpoint: Path, cache: Path, out: Path, device: str, batch_siz
 
     loaded = load_model(checkpoint, device)
     bar = progress("frames")
+    # The split's frame count, frames without predictions included (the table only lists the others).
+    frames = [0]
+
+    def on_progress(done: int, total: int) -> None:
+        frames[0] = total
+        bar.update(task, completed=done, total=total)
+
     with bar:
         task = bar.add_task(label, total=None)
         path = predict_checkpoint(loaded, cache, out, batch_size=batch_size, top_n=top_n, score_floor=score_floor,
-                                  widen=widen, on_progress=lambda d, t: bar.update(task, completed=d, total=t))
-    return path, loaded.config, loaded.state
+                                  widen=widen, on_progress=on_progress)
+    return Predicted(path, loaded.config, loaded.state, frames[0])
 
 
 def predict_command(
@@ -61,5 +86,4 @@ def predict_command(
                                       help=f"Also keep every pair scoring at least this (default: the config's "
                                            f"predict.score_floor, {_DEFAULT.score_floor:g}: ConQueR's threshold)."),
 ) -> None:
-    path, _, _ = run_predict(checkpoint, cache, out, device, batch_size, top_n, score_floor)
-    info(f"predictions -> {path}")
+    info(f"predictions -> {run_predict(checkpoint, cache, out, device, batch_size, top_n, score_floor).summary()}")

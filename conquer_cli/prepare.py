@@ -10,7 +10,8 @@ import typer
 from conquer.config import load_config
 from conquer.data.cache import CacheSplit
 from conquer.data.gt_database import gt_database_summary
-from conquer.data.prepare import SPLITS, prepare
+from conquer.data.prepare import SPLIT_ALIASES, SPLITS, prepare
+from conquer.errors import ConquerError
 from conquer_cli.console import console, help_text, info, progress
 
 HELP = help_text("""Convert WOD v1 .tfrecord segments into a parquet voxel cache (one file per segment).
@@ -23,13 +24,22 @@ Examples:
 
 conquer prepare data/demo/raw/train data/demo/cache --split train --config configs/voxel_detr_tiny.toml --workers 2
 
-conquer prepare /wod/validation cache --split val --config configs/voxel_detr_wod.toml --workers 16 --shard 0/4
+conquer prepare /wod/validation cache --split validation --config configs/voxel_detr_wod.toml --workers 16 --shard 0/4
 """)
 
 INFO_HELP = help_text("""Describe a prepared cache split: frames, shards, voxel config, GT database.
 
 Example:  conquer info data/demo/cache/train
 """)
+
+
+def _check_split(value: str) -> str:
+    """--split as the cache's name: WOD's folder names map to train / val / test."""
+    split = SPLIT_ALIASES.get(value, value)
+    if split not in SPLITS:
+        raise typer.BadParameter(f"must be one of {', '.join(SPLITS)} (or WOD's {', '.join(SPLIT_ALIASES)}), "
+                                 f"got {value!r}")
+    return split
 
 
 def _parse_shard(value: str | None) -> tuple[int, int] | None:
@@ -47,7 +57,9 @@ def _parse_shard(value: str | None) -> tuple[int, int] | None:
 def prepare_command(
     src: Path = typer.Argument(..., help="A .tfrecord file or a folder of them (searched recursively)."),
     out: Path = typer.Argument(..., help="Cache root; the split goes to OUT/SPLIT/."),
-    split: str = typer.Option(..., "--split", help=f"One of: {', '.join(SPLITS)} (test has no labels)."),
+    split: str = typer.Option(..., "--split", callback=_check_split,
+                              help=f"One of: {', '.join(SPLITS)} (test has no labels), or WOD's "
+                                   f"{', '.join(SPLIT_ALIASES)}."),
     config: Path = typer.Option(..., "--config", help="Config TOML (its voxel section decides the cache)."),
     workers: int = typer.Option(os.cpu_count() or 1, "--workers", min=1, help="Parallel processes (one segment each)."),
     frame_stride: int = typer.Option(1, "--frame-stride", min=1, help="Keep every K-th frame."),
@@ -55,8 +67,6 @@ def prepare_command(
     skip_corrupt: bool = typer.Option(False, "--skip-corrupt", help="Skip damaged segments instead of stopping."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Delete an existing cache of this split first."),
 ) -> None:
-    if split not in SPLITS:
-        raise typer.BadParameter(f"must be one of {', '.join(SPLITS)}, got {split!r}", param_hint="--split")
     shard_t = _parse_shard(shard)
     cfg = load_config(config)
     # The bar starts on the first progress report, i.e. after prepare() has validated
@@ -104,7 +114,17 @@ def prepare_command(
             console.print(f"  {reason}", soft_wrap=True)
 
 
+def _refuse_cache_root(path: Path) -> None:
+    """A cache root (OUT of prepare) given for a split: name the split folders it holds."""
+    if not path.is_dir() or any(path.glob("manifest*.json")):
+        return
+    splits = sorted(p for p in path.iterdir() if p.is_dir() and any(p.glob("manifest*.json")))
+    if splits:
+        raise ConquerError(f"{path} is a cache root: give a split folder: {', '.join(str(p) for p in splits)}")
+
+
 def info_command(split_dir: Path = typer.Argument(..., help="A prepared split folder, e.g. cache/train.")) -> None:
+    _refuse_cache_root(split_dir)
     cache = CacheSplit(split_dir)
     v = cache.voxel_config
     console.print(f"split        {cache.split}  ({len(cache.shards)} segments, {len(cache)} frames)")

@@ -21,11 +21,18 @@ Example:  conquer synth data/demo/raw/train --segments 8 --frames 20 --preset de
 """)
 
 
+def _check_preset(value: str) -> str:
+    if value not in PRESETS:
+        raise typer.BadParameter(f"must be one of {', '.join(PRESETS)}, got {value!r}")
+    return value
+
+
 def synth(
     out_dir: Path = typer.Argument(..., help="Folder to write segment-*.tfrecord files into."),
     segments: int = typer.Option(..., "--segments", min=1, help="Number of segments."),
     frames: int = typer.Option(..., "--frames", min=1, help="Frames per segment (10 Hz)."),
-    preset: str = typer.Option("demo", "--preset", help=f"Scene preset: {', '.join(PRESETS)}."),
+    preset: str = typer.Option("demo", "--preset", callback=_check_preset,
+                               help=f"Scene preset: {', '.join(PRESETS)}."),
     seed: int = typer.Option(0, "--seed", help="Random seed; segment i uses a seed derived from (seed, i)."),
     workers: int = typer.Option(min(4, os.cpu_count() or 1), "--workers", min=1, help="Parallel processes."),
 ) -> None:

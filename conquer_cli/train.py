@@ -2,21 +2,29 @@
 
 from __future__ import annotations
 
+import logging
 import os
+import sys
 from pathlib import Path
 
 import typer
 
 from conquer.config import Config, load_config, parse_override
 from conquer.errors import ConquerError
-from conquer_cli.console import device_option, err_console, help_text, info, options
+from conquer_cli.console import console, device_option, err_console, help_text, info, options
 
 HELP = help_text("""Train a detector on a prepared cache split.
 
-Writes runs/NAME/: config.toml (the resolved config), checkpoints/ (last.pt, step_<N>.pt, best.pt by val mAPH/L2 when
---val is given), metrics.jsonl (loss parts, lr, frames/s, val metrics, the thread policy, a --time-budget plan), eval/
-(the last validation). --resume continues an interrupted run exactly (model, optimiser, schedule, RNG, data order).
+Writes runs/NAME/: config.toml (the resolved config), run.json (the options), checkpoints/ (last.pt, step_<N>.pt,
+best.pt by val mAPH/L2 when --val is given), metrics.jsonl (loss parts, lr, frames/s, val metrics, the thread policy, a
+--time-budget plan), train.log (the log lines, timestamped, appended on resume), eval/ (the last validation). --resume
+continues an interrupted run exactly (model, optimiser, schedule, RNG, data order) with the options of its run.json:
+--cache, --val, --max-steps and --time-budget given again must be the same; --time-limit and --threads may change.
 Multi-GPU: the same command under torchrun.
+
+Every train.log_every steps a line (step, epoch, loss, lr, frames/s, ETA) goes to train.log and, with the events (plan,
+threads, validation), to stderr; on a terminal a progress bar shows the steps instead. --quiet keeps the console
+silent (train.log is still written).
 
 Examples:
 
@@ -48,7 +56,8 @@ def train_command(
     cache: Path = typer.Option(None, "--cache", help="Prepared training split, e.g. data/demo/cache/train."),
     val: Path = typer.Option(None, "--val", help="Prepared validation split: evaluated every epoch, best.pt kept."),
     runs: Path = typer.Option(Path("runs"), "--runs", help="Folder holding the run folders."),
-    resume: bool = typer.Option(False, "--resume", help="Continue RUNS/NAME from checkpoints/last.pt."),
+    resume: bool = typer.Option(False, "--resume",
+                                help="Continue RUNS/NAME from checkpoints/last.pt, with the options of its run.json."),
     max_steps: int = typer.Option(None, "--max-steps", min=1,
                                   help="Train this many steps instead of the config's epochs."),
     epochs: int = typer.Option(None, "--epochs", min=1, help="Override train.epochs."),
@@ -58,13 +67,14 @@ def train_command(
     device: str = device_option(),
     time_limit: float = typer.Option(
         None, "--time-limit", min=0.0,
-        help="Stop cleanly after this many minutes (resumable; a hard stop, the schedule is not shortened)."),
+        help="Stop cleanly after this many minutes (resumable; a hard stop, the schedule is not shortened). "
+             "--resume keeps the run's unless given."),
     time_budget: float = typer.Option(
         None, "--time-budget", min=0.0,
         help="Plan the step count to this many minutes of training: the first steps are timed, then the schedule "
              "is fitted to the rest (at most --max-steps / the epochs). Validation time is not counted."),
     threads: str = typer.Option(
-        "auto", "--threads",
+        None, "--threads", show_default="auto (with --resume: the run's)",
         help="torch threads: N, or auto (start with the cores this process may use, keep whichever of all / half / "
              "one cores' worth of threads trains fastest, re-tried every few dozen steps; OMP_NUM_THREADS, when set, "
              "fixes the count). A fixed N makes runs and resumes bitwise reproducible."),
@@ -73,22 +83,35 @@ def train_command(
     set_: list[str] = typer.Option(
         [], "--set", help="Override any config value, e.g. --set model.contrast.tau=0.5 (repeatable)."),
 ) -> None:
+    from conquer.train.run_log import close_train_log, enable_info
     from conquer.train.trainer import Trainer
 
     run_dir = runs / name
     cfg = _run_config(run_dir, config, cache, resume, set_,
                       {"epochs": epochs, "batch_size": batch_size, "workers": workers, "seed": seed})
-    opts = _train_options(run_dir, cache, val, resume, max_steps, device, time_limit, time_budget, threads,
-                          tensorboard)
+    if time_budget is not None and time_budget <= 0:
+        raise typer.BadParameter("must be more than 0 minutes", param_hint="--time-budget")
+    kept = {"cache": cache, "val": val, "max_steps": max_steps, "tensorboard": tensorboard,
+            "time_limit_s": None if time_limit is None else time_limit * 60,
+            "time_budget_s": None if time_budget is None else time_budget * 60}
+    if resume:
+        kept = _resumed_options(run_dir, kept)
+        threads = threads or _recorded_threads(run_dir)
+    opts = _train_options(run_dir, resume, device, threads or "auto", kept)
     rank = int(os.environ.get("RANK", "0"))
-    display = _Display(show=rank == 0 and not options.quiet and err_console.is_terminal, rank=rank)
-    trainer = Trainer(cfg, opts, on_step=display.on_step, on_event=display.on_event)
+    display = _Display(show=rank == 0 and not options.quiet and err_console.is_terminal)
+    trainer = Trainer(cfg, opts, on_step=display.on_step)
+    console_log = _ConsoleLog(display) if rank == 0 and not options.quiet else None
     if rank == 0:
-        info(_start_line(cfg, trainer, time_budget, resume, run_dir))
+        info(_start_line(cfg, trainer, opts.time_budget_s, resume, run_dir))
+    if console_log is not None:
+        enable_info(console_log)
     try:
         result = trainer.run()
     finally:
         display.stop()
+        if console_log is not None:
+            close_train_log(console_log)
     if rank == 0:
         info(f"done: {result.steps} steps; last checkpoint {result.last_checkpoint}"
              + (f"; best {result.best_checkpoint}" if result.best_checkpoint else ""))
@@ -106,9 +129,13 @@ def _run_config(run_dir: Path, config: Path | None, cache: Path | None, resume: 
         cfg_file = run_dir / "config.toml"
         if not cfg_file.exists():
             raise ConquerError(f"--resume: {run_dir} is not a run folder (no config.toml)")
-        if cache is None:
-            raise typer.BadParameter("give the training split again when resuming", param_hint="--cache")
-        return load_config(cfg_file)
+        cfg = load_config(cfg_file)
+        for key, value in train_overrides.items():
+            if value is not None and value != getattr(cfg.train, key):
+                raise typer.BadParameter(f"a resumed run keeps its config.toml (train.{key} = "
+                                         f"{getattr(cfg.train, key)}): leave it out or give the same value",
+                                         param_hint="--" + key.replace("_", "-"))
+        return cfg
     if config is None:
         raise typer.BadParameter("required (or --resume)", param_hint="--config")
     if cache is None:
@@ -117,37 +144,72 @@ def _run_config(run_dir: Path, config: Path | None, cache: Path | None, resume: 
     return replace_train(cfg, **{k: v for k, v in train_overrides.items() if v is not None})
 
 
-def _train_options(run_dir: Path, cache: Path, val: Path | None, resume: bool, max_steps: int | None, device: str,
-                   time_limit: float | None, time_budget: float | None, threads: str, tensorboard: bool):
-    """The trainer's options from the command line (minutes -> seconds, ``--threads``)."""
+#: What --resume reads from the run's run.json when left out; given, it must be the run's value (the data
+#: and the schedule depend on it). --time-limit may change (left out: the run's); --tensorboard stays on.
+_KEPT = {"cache": "--cache", "val": "--val", "max_steps": "--max-steps", "time_budget_s": "--time-budget"}
+
+
+def _resumed_options(run_dir: Path, given: dict) -> dict:
+    """The options of a resumed run: the ones recorded in its run.json, checked against those given."""
+    from conquer.train.run_log import RUN_RECORD, read_run_record
+
+    record = read_run_record(run_dir)
+    if record is None:  # started by an older conquer: what it was given is not known
+        if given["cache"] is None:
+            raise typer.BadParameter(f"give the training split again ({run_dir} has no {RUN_RECORD})",
+                                     param_hint="--cache")
+        return given
+    kept = dict(given)
+    for key, opt in _KEPT.items():
+        was, now = record.get(key), given[key]
+        if key in ("cache", "val"):
+            was = None if was is None else Path(was)
+            now = None if now is None else now.resolve()
+        if now is not None and now != was:
+            shown = "" if was is None else f" {was / 60:g}" if key == "time_budget_s" else f" {was}"
+            raise typer.BadParameter(f"{run_dir} was started {'without' if was is None else 'with'} {opt}{shown}: "
+                                     "leave it out when resuming, or give the same value", param_hint=opt)
+        kept[key] = was
+    if given["time_limit_s"] is None:
+        kept["time_limit_s"] = record.get("time_limit_s")
+    kept["tensorboard"] = given["tensorboard"] or bool(record.get("tensorboard"))
+    return kept
+
+
+def _recorded_threads(run_dir: Path) -> str:
+    """The --threads a run was started with: a fixed count keeps a resume bitwise reproducible."""
+    from conquer.train.run_log import read_run_record
+
+    record = read_run_record(run_dir) or {}
+    return "auto" if record.get("tune_threads", True) or record.get("threads") is None else str(record["threads"])
+
+
+def _train_options(run_dir: Path, resume: bool, device: str, threads: str, kept: dict):
+    """The trainer's options from the command line (``--threads``) and the run's ``kept`` ones."""
     from conquer.train.trainer import TrainOptions
 
-    if time_budget is not None and time_budget <= 0:
-        raise typer.BadParameter("must be more than 0 minutes", param_hint="--time-budget")
     if threads != "auto" and not (threads.isdigit() and int(threads) >= 1):
         raise typer.BadParameter(f"must be a positive integer or auto, got {threads!r}", param_hint="--threads")
-    return TrainOptions(cache=cache, val=val, run_dir=run_dir, max_steps=max_steps, resume=resume, device=device,
-                        time_limit_s=None if time_limit is None else time_limit * 60, tensorboard=tensorboard,
-                        time_budget_s=None if time_budget is None else time_budget * 60,
-                        threads=None if threads == "auto" else int(threads), tune_threads=threads == "auto")
+    return TrainOptions(run_dir=run_dir, resume=resume, device=device, tune_threads=threads == "auto",
+                        threads=None if threads == "auto" else int(threads), **kept)
 
 
-def _start_line(cfg: Config, trainer, time_budget: float | None, resume: bool, run_dir: Path) -> str:
-    if time_budget is None:
+def _start_line(cfg: Config, trainer, time_budget_s: float | None, resume: bool, run_dir: Path) -> str:
+    if time_budget_s is None:
         steps = f"{trainer.total_steps} steps"
     elif resume:  # the run's recorded plan (if fixed) is read with the checkpoint
         steps = f"up to {trainer.step_cap} steps, as the run's time-budget plan says"
     else:
-        steps = (f"up to {trainer.step_cap} steps, planned to a {time_budget:.1f}-minute budget"
+        steps = (f"up to {trainer.step_cap} steps, planned to a {time_budget_s / 60:.1f}-minute budget"
                  " after timing the first ones")
     return (f"training {cfg.name}: {steps} ({trainer.spe} per epoch, batch {cfg.train.batch_size}"
             f" x {trainer.world_size} process(es)) on {trainer.device} -> {run_dir}")
 
 
 class _Display:
-    """The training progress bar (on a terminal, rank 0 only) and the trainer's event lines."""
+    """The training progress bar (on a terminal, rank 0 only) and the event lines printed above it."""
 
-    def __init__(self, show: bool, rank: int):
+    def __init__(self, show: bool):
         from rich.progress import (
             BarColumn,
             MofNCompleteColumn,
@@ -157,7 +219,7 @@ class _Display:
             TimeRemainingColumn,
         )
 
-        self.rank = rank
+        self.show = show
         self.bar = Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
                             TextColumn("{task.fields[status]}"), TimeElapsedColumn(), TextColumn("ETA"),
                             TimeRemainingColumn(), console=err_console, disable=not show)
@@ -171,8 +233,29 @@ class _Display:
                         status=f"epoch {s.epoch}  loss {s.loss:.3f}  lr {s.lr:.2e}  {s.frames_per_s:.1f} frames/s")
 
     def on_event(self, msg: str) -> None:
-        if self.rank == 0:
-            (self.bar.console.print if self.task is not None else info)(msg)
+        # Above the bar once it runs; the message is text, not markup.
+        (self.bar.console if self.task is not None else console).print(msg, markup=False)
 
     def stop(self) -> None:
         self.bar.stop()
+
+
+class _ConsoleLog(logging.Handler):
+    """The training log on the console (rank 0, not --quiet): on a terminal the events, above the progress bar
+    (which shows the steps); elsewhere (a batch job's stderr) every line, plain, as it comes."""
+
+    def __init__(self, display: _Display):
+        super().__init__()
+        self.display = display
+
+    def emit(self, record: logging.LogRecord) -> None:
+        from conquer.train.run_log import STEP_LINE
+
+        try:
+            if not self.display.show:
+                sys.stderr.write(record.getMessage() + "\n")
+                sys.stderr.flush()
+            elif not getattr(record, STEP_LINE, False):
+                self.display.on_event(record.getMessage())
+        except Exception:  # noqa: BLE001 - logging's rule: a broken console never stops training
+            self.handleError(record)

@@ -114,3 +114,39 @@ def test_a_retired_key_of_an_old_run_config_still_loads():
     assert old.prepare.gt_database_min_points == 7
     with pytest.raises(ConfigError, match="unknown config key prepare.frames_per_rowgroup"):
         config_from_dict({"prepare": {"frames_per_rowgroup": 1}})
+
+
+
+def test_a_shipped_config_loads_by_name_from_any_folder(tmp_path, monkeypatch):
+    from conquer.config import config_files
+
+    monkeypatch.chdir(tmp_path)  # no configs/ here: the names mean the shipped files
+    by_file = load_config(REPO / "configs" / "conquer_tiny.toml")
+    for spelling in ("conquer_tiny", "conquer_tiny.toml", "configs/conquer_tiny.toml"):
+        assert load_config(spelling) == by_file
+    assert config_files("conquer_tiny") == [(REPO / "configs" / f).resolve()
+                                            for f in ("conquer_tiny.toml", "voxel_detr_tiny.toml")]
+
+
+def test_a_file_in_the_working_folder_wins_and_may_build_on_a_shipped_config(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "conquer_tiny.toml").write_text('base = "conquer_tiny"\nname = "mine"\n')
+    cfg = load_config("conquer_tiny.toml")
+    assert cfg.name == "mine" and cfg.model.contrast.enabled
+    (tmp_path / "voxel_detr_tiny.toml").write_text('name = "local"\n')  # a file beside it beats the shipped base
+    (tmp_path / "b.toml").write_text('base = "voxel_detr_tiny.toml"\n')
+    assert load_config("b.toml").name == "local"
+    (tmp_path / "c.toml").write_text('base = "nope.toml"\n')
+    with pytest.raises(ConfigError, match=r"c.toml: base: config file not found: .*nope.toml \(shipped configs: "):
+        load_config("c.toml")
+
+
+def test_an_unknown_config_name_lists_the_shipped_ones(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ConfigError) as err:
+        load_config("voxel_detr_tinyy")
+    message = str(err.value)
+    assert message.startswith("config file not found: voxel_detr_tinyy (shipped configs: conquer_tiny, ")
+    assert "voxel_detr_tiny, voxel_detr_wide_wod, voxel_detr_wod;" in message and "\n" not in message
+    with pytest.raises(ConfigError, match="config file not found: other/conquer_tiny.toml"):
+        load_config("other/conquer_tiny.toml")  # a path elsewhere is not a name

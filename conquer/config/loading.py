@@ -5,7 +5,7 @@ and the resolved config back to TOML."""
 from __future__ import annotations
 
 import dataclasses
-import tomllib
+import sys
 import types
 import typing
 from pathlib import Path
@@ -13,6 +13,13 @@ from typing import Any, Literal
 
 from conquer.config.experiment import Config
 from conquer.errors import ConfigError
+from conquer.resources import not_found, resolve_shipped, shipped_file
+
+# tomllib is in the standard library from Python 3.11; tomli is the same parser for 3.10.
+if sys.version_info >= (3, 11):
+    import tomllib
+else:
+    import tomli as tomllib
 
 
 def _type_name(tp: Any) -> str:
@@ -104,8 +111,20 @@ def config_from_dict(data: dict[str, Any]) -> Config:
     return _build(Config, _drop_retired(data), "")
 
 
+def _base_file(path: Path, base: str) -> Path:
+    """A ``base`` file: relative to the file naming it, else a shipped config of that name
+    (so a config of one's own can build on ``base = "voxel_detr_tiny.toml"`` anywhere)."""
+    here = path.parent / base
+    if here.exists():
+        return here.resolve()
+    shipped = shipped_file(base, "config")
+    if shipped is None:
+        raise ConfigError(f"{path}: base: {not_found(here, 'config')}")
+    return shipped.resolve()
+
+
 def _read_toml(path: Path, chain: tuple[Path, ...] = (), visited: list[Path] | None = None) -> dict[str, Any]:
-    """A config file as a dict, with its ``base = "other.toml"`` (relative to it) merged
+    """A config file as a dict, with its ``base = "other.toml"`` (:func:`_base_file`) merged
     underneath; ``visited`` collects the files read, the file itself first."""
     if visited is not None:
         visited.append(path.resolve())
@@ -124,16 +143,23 @@ def _read_toml(path: Path, chain: tuple[Path, ...] = (), visited: list[Path] | N
         return data
     if not isinstance(base, str):
         raise ConfigError(f"{path}: base: expected a file name, got {base!r}")
-    base_path = (path.parent / base).resolve()
+    base_path = _base_file(path, base)
     if base_path in chain or base_path == path.resolve():
         raise ConfigError(f"{path}: base files form a cycle through {base_path.name}")
     return merge_dicts(_read_toml(base_path, chain + (path.resolve(),), visited), data)
 
 
+def find_config(path: str | Path) -> Path:
+    """The config file ``path`` means: the file itself when it exists, else the shipped config
+    it names (``voxel_detr_tiny``, ``voxel_detr_tiny.toml`` or ``configs/voxel_detr_tiny.toml``)."""
+    return resolve_shipped(path, "config", ConfigError)
+
+
 def config_files(path: str | Path) -> list[Path]:
-    """A config file and the base files under it (what its contents depend on)."""
+    """A config file (or a shipped config's name) and the base files under it (what its
+    contents depend on), the file itself first."""
     visited: list[Path] = []
-    _read_toml(Path(path), visited=visited)
+    _read_toml(find_config(path), visited=visited)
     return visited
 
 
@@ -172,9 +198,10 @@ def parse_override(text: str) -> tuple[str, Any]:
 
 
 def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> Config:
-    """Load a TOML config file (its ``base`` file underneath, ``overrides`` on top), with
-    one clear error for a missing, malformed or invalid file."""
-    path = Path(path)
+    """Load a TOML config file or a shipped config by name (:func:`find_config`), its ``base``
+    file underneath, ``overrides`` on top, with one clear error for a missing, malformed or
+    invalid file."""
+    path = find_config(path)
     data = _read_toml(path)
     try:
         return config_from_dict(apply_overrides(data, overrides or {}))

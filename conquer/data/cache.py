@@ -37,6 +37,7 @@ expects, with a message saying how to rebuild.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -88,9 +89,15 @@ def frame_schema(with_labels: bool) -> pa.Schema:
     return pa.schema(fields)
 
 
+@functools.cache
+def _numpy_dtype(dtype: pa.DataType) -> np.dtype:
+    # Not dtype.to_pandas_dtype(): newer pyarrow needs pandas for it.
+    return pa.array([], type=dtype).to_numpy(zero_copy_only=False).dtype
+
+
 def _fixed_rows(array: np.ndarray, dtype: pa.DataType, width: int) -> pa.Array:
     """[K, width] numpy -> one list<fixed_size_list> value (zero-copy where possible)."""
-    flat = pa.array(np.ascontiguousarray(array, dtype=dtype.to_pandas_dtype()).reshape(-1), type=dtype)
+    flat = pa.array(np.ascontiguousarray(array, dtype=_numpy_dtype(dtype)).reshape(-1), type=dtype)
     return pa.FixedSizeListArray.from_arrays(flat, width)
 
 

@@ -39,6 +39,20 @@ from conquer.wod.frame import FrameData, decode_frame
 from conquer.wod.tfrecord import count_records, read_records
 
 SPLITS = ("train", "val", "test")
+#: WOD's folder names of the splits, accepted for the cache's own (which stay train / val / test).
+SPLIT_ALIASES = {"training": "train", "validation": "val", "testing": "test"}
+#: Component folders of the WOD v2 (parquet) layout, recognised to say what a v2 folder is.
+_V2_COMPONENTS = {"lidar", "lidar_box", "lidar_calibration", "lidar_pose", "vehicle_pose", "stats", "camera_image",
+                  "camera_box", "camera_calibration", "lidar_segmentation", "projected_lidar_box"}
+
+
+def split_name(name: str) -> str:
+    """The cache split of ``name``: train / val / test, or WOD's training / validation / testing."""
+    split = SPLIT_ALIASES.get(name, name)
+    if split not in SPLITS:
+        raise ConquerError(f"--split must be one of {', '.join(SPLITS)} (or WOD's {', '.join(SPLIT_ALIASES)}), "
+                           f"got {name!r}")
+    return split
 
 
 @dataclass
@@ -65,6 +79,10 @@ def find_segments(src: str | Path) -> list[Path]:
         return [src]
     files = sorted(p for p in src.rglob("*.tfrecord") if p.is_file())
     if not files:
+        components = sorted({p.parent.name for p in src.rglob("*.parquet") if p.parent.name in _V2_COMPONENTS})
+        if components:
+            raise ConquerError(f"{src} is the WOD v2 parquet layout ({', '.join(c + '/' for c in components)}): "
+                               "conquer prepare needs the WOD v1 .tfrecord segments (reading v2 is planned)")
         raise ConquerError(f"no .tfrecord files in {src}")
     return files
 
@@ -225,7 +243,8 @@ def prepare(
     ``on_segment(file, status)`` once per segment ("done", "resumed", "skipped: ...").
     """
     t0 = time.perf_counter()
-    _check_arguments(split, frame_stride, shard)
+    split = split_name(split)
+    _check_arguments(frame_stride, shard)
     files = select_shard(find_segments(src), shard)
     split_dir = Path(out) / split
     _check_writable(split_dir)
@@ -255,9 +274,7 @@ def prepare(
     return book.summary
 
 
-def _check_arguments(split: str, frame_stride: int, shard: tuple[int, int] | None) -> None:
-    if split not in SPLITS:
-        raise ConquerError(f"--split must be one of {', '.join(SPLITS)}, got {split!r}")
+def _check_arguments(frame_stride: int, shard: tuple[int, int] | None) -> None:
     if frame_stride < 1:
         raise ConquerError("--frame-stride must be >= 1")
     if shard is not None and not (0 <= shard[0] < shard[1]):

@@ -12,6 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 
 RECALL_DELTA = 0.05
+#: The standard WOD score cutoffs: 0.00 .. 0.99 and 1.0, as float32.
+SCORE_CUTOFFS = np.array([x * 0.01 for x in range(100)] + [1.0], dtype=np.float32)
+LEVELS = (1, 2)
 
 
 @dataclass
@@ -41,7 +44,13 @@ def mean_present(values: Iterable[float | None]) -> float | None:
     """The mean of the values that are not None (None if none is): mAP over the classes
     with GTs, a class without GTs at a level being left out."""
     present = [v for v in values if v is not None]
-    return float(np.mean(present)) if present else None
+    return unit_clip(float(np.mean(present))) if present else None
+
+
+def unit_clip(value: float) -> float:
+    """``value`` clipped to [0, 1]: float32 sums of areas that add up to exactly 1 can round
+    to 1.0000001, which no AP can be."""
+    return min(max(value, 0.0), 1.0)
 
 
 def precision_recall(counts: ClassCounts, level: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -90,4 +99,5 @@ def average_precision(precisions: np.ndarray, recalls: np.ndarray, max_recall_de
     total = f(0.0)
     for i in range(1, len(pr)):
         total = f(total + f(0.5) * f(pr[i - 1][1] - pr[i][1]) * f(pr[i - 1][0] + pr[i][0]))
-    return float(total)
+    # The float32 sum of the trapezoids can round past 1 (a perfect score gives 1.0000001).
+    return unit_clip(float(total))

@@ -34,6 +34,7 @@ from conquer.box_table import (
 )
 from conquer.classes import CLASS_NAMES, CLASS_SHORT, CLASS_TYPES
 from conquer.errors import ConquerError
+from conquer.eval.input_notes import ground_truth_counts, nothing_selected_note
 from conquer.eval.loading import (
     Boxes,
     frame_codes,
@@ -41,6 +42,7 @@ from conquer.eval.loading import (
     load_ground_truth,
     load_ground_truth_table,
     load_predictions,
+    prediction_origin,
     prediction_source,
 )
 from conquer.eval.segment_counts import build_segment_counts, segment_groups
@@ -332,6 +334,7 @@ class EvalResult:
     variants: dict[str, dict] = field(default_factory=dict)  # variant name -> metrics
     dropped_extra: int = 0
     notes: list[str] = field(default_factory=list)  # caveats for the user, one line each
+    ground_truth: dict = field(default_factory=dict)  # GT boxes and those excluded for zero points
 
 
 def run_eval(
@@ -343,7 +346,11 @@ def run_eval(
     allow_extra_frames: bool = False,
     meta: dict | None = None,
 ) -> EvalResult:
-    """Evaluate a prediction file; writes ``out_dir/<variant>/`` for the selection and its no-NMS twin."""
+    """Evaluate a prediction file; writes ``out_dir/<variant>/`` for the selection and its no-NMS twin.
+
+    ``meta`` goes into every metrics.json's ``meta``; the checkpoint a ``conquer predict``
+    file records is copied there too, unless ``meta`` names one.
+    """
     if (cache is None) == (ground_truth is None):
         raise ConquerError("give exactly one of --cache or --ground-truth")
     variants = [cfg]
@@ -351,6 +358,7 @@ def run_eval(
         variants.insert(0, dataclasses.replace(cfg, nms_classes=()))
     # Refuse a selection the file cannot serve before reading anything else.
     source = prediction_source(predictions)
+    origin = prediction_origin(predictions)
     for v in variants:
         check_servable(v, source, predictions)
     gt_table, frame_ids, gt_source = load_ground_truth(cache, ground_truth)
@@ -364,9 +372,14 @@ def run_eval(
         "frames": len(frame_ids),
         "dropped_extra_frame_predictions": dropped,
         "prediction_source": None if source is None else dataclasses.asdict(source),
+        "ground_truth_boxes": ground_truth_counts(gt),
+        **({} if origin is None else origin.as_meta()),
         **(meta or {}),
     }
-    result = EvalResult(dropped_extra=dropped)
+    result = EvalResult(dropped_extra=dropped, ground_truth=base_meta["ground_truth_boxes"])
+    empty = nothing_selected_note(pred.score, cfg.score_threshold)
+    if empty:
+        result.notes.append(empty)
     for v in variants:
         variant = evaluate_variant(pred, gt, frame_ids, v, base_meta)
         short = frames_maybe_short(pred, variant.predictions, frame_index, v, source)

@@ -17,6 +17,7 @@ import pyarrow.compute as pc
 from conquer.box_table import (
     GT_COLUMNS,
     PRED_COLUMNS,
+    PredictionOrigin,
     PredictionSource,
     box_array,
     check_columns,
@@ -154,3 +155,9 @@ def prediction_source(path: str | Path) -> PredictionSource | None:
     """What ``conquer predict`` recorded it kept (from the schema only); None without a record."""
     path = Path(path)
     return PredictionSource.from_metadata(read_schema_metadata(path), path)
+
+
+def prediction_origin(path: str | Path) -> PredictionOrigin | None:
+    """The checkpoint ``conquer predict`` recorded it used (from the schema only); None without a record."""
+    path = Path(path)
+    return PredictionOrigin.from_metadata(read_schema_metadata(path), path)

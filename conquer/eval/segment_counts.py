@@ -21,8 +21,14 @@ import pyarrow.parquet as pq
 
 from conquer.classes import CLASS_NAMES
 from conquer.errors import DataError
-from conquer.eval.average_precision import average_precision, mean_present, precision_recall
-from conquer.eval.wod_metrics import LEVELS, SCORE_CUTOFFS, ClassCounts
+from conquer.eval.average_precision import (  # not wod_metrics: scipy, and the CLI loads this at start
+    LEVELS,
+    SCORE_CUTOFFS,
+    ClassCounts,
+    average_precision,
+    mean_present,
+    precision_recall,
+)
 from conquer.frame_id import split_frame_id
 
 FILE_NAME = "segment_counts.parquet"

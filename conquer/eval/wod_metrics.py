@@ -38,7 +38,9 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from conquer.eval.average_precision import (
+    LEVELS,
     RECALL_DELTA,
+    SCORE_CUTOFFS,
     ClassCounts,
     average_precision,
     mean_present,
@@ -51,10 +53,7 @@ __all__ = ["LEVELS", "SCORE_CUTOFFS", "MAX_IOU_QUANT", "RECALL_DELTA", "ClassCou
            "average_precision", "class_counts", "effective_level", "heading_accuracy", "mean_present",
            "precision_recall", "subset_pairs"]
 
-#: The standard WOD score cutoffs: 0.00 .. 0.99 and 1.0, as float32.
-SCORE_CUTOFFS = np.array([x * 0.01 for x in range(100)] + [1.0], dtype=np.float32)
 MAX_IOU_QUANT = 1_000_000
-LEVELS = (1, 2)
 
 
 def effective_level(difficulty: np.ndarray, num_points: np.ndarray) -> np.ndarray:

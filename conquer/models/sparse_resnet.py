@@ -24,11 +24,10 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-import spconv.pytorch as spconv
 import torch
 from torch import Tensor, nn
 
-import conquer.ops.spconv_compat  # noqa: F401  (CPU fixes for spconv; must precede its use)
+from conquer.ops.spconv_compat import spconv  # patched for CPU; one clear error without the extra
 
 
 def _norm(channels: int) -> nn.BatchNorm1d:

@@ -8,18 +8,25 @@ from __future__ import annotations
 
 import itertools
 import re
-import tomllib
+import sys
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from graphlib import CycleError, TopologicalSorter
 from pathlib import Path
 from typing import Any
 
-from conquer.config import config_files
+from conquer.config.loading import config_files, find_config
 from conquer.errors import ConquerError
 from conquer.files import sha256_file, sha256_json
 from conquer.pipeline.commands import CommandTree, Param
 from conquer.pipeline.stamp import read_stamp
+from conquer.resources import resolve_shipped
+
+# tomllib is in the standard library from Python 3.11; tomli is the same parser for 3.10.
+if sys.version_info >= (3, 11):
+    import tomllib
+else:
+    import tomli as tomllib
 
 KINDS = ("synth", "prepare", "train", "eval", "report")
 #: Options naming files the stage reads: outside the pipeline they must exist before anything runs.
@@ -64,8 +71,9 @@ def load_pipeline(path: str | Path, commands: CommandTree) -> tuple[dict, list[S
     """Parse and check a pipeline file; stages in run order (``for_each`` stages expanded).
     Every error is raised here, before anything runs: unknown kind or option, a reference to
     a missing stage, a cycle, an input file that does not exist, a bad pipeline value.
-    ``commands``: the options of each command a stage may run (its ``kind``)."""
-    path = Path(path)
+    ``commands``: the options of each command a stage may run (its ``kind``). ``path`` may
+    name a shipped pipeline (``demo``, ``pipelines/demo.toml`` from any folder)."""
+    path = resolve_shipped(path, "pipeline", PipelineError)
     try:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError:
@@ -117,8 +125,7 @@ def load_pipeline(path: str | Path, commands: CommandTree) -> tuple[dict, list[S
         st.output = _output(path, st, stages)
         st.argv = _argv(st, stages, commands[st.kind])
         for key, v in _external_inputs(st):
-            if not Path(v).exists():
-                raise PipelineError(f"{path}: stage {st.name!r}: {key} {v} does not exist")
+            _check_input(path, st, key, v)
     _check_outputs(path, order, stages)
     for st in order:
         st.key = _key(st, stages)
@@ -339,6 +346,17 @@ def _argv(st: Stage, stages: dict[str, Stage], params: Mapping[str, Param]) -> l
     return [st.kind, *positional, *options]
 
 
+def _check_input(path: Path, st: Stage, key: str, value: str) -> None:
+    """An input from outside the pipeline exists; a config may also name a shipped one."""
+    if key == "config":
+        try:
+            find_config(value)
+        except ConquerError as exc:
+            raise PipelineError(f"{path}: stage {st.name!r}: {exc}") from None
+    elif not Path(value).exists():
+        raise PipelineError(f"{path}: stage {st.name!r}: {key} {value} does not exist")
+
+
 def _file_digest(path: Path) -> str:
     if path.is_file():
         return sha256_file(path)
@@ -349,9 +367,12 @@ def _file_digest(path: Path) -> str:
 def _key(st: Stage, stages: dict[str, Stage]) -> str:
     external = {}
     for key, v in _external_inputs(st):
-        external[v] = _file_digest(Path(v))
-        if key == "config":  # a config counts with its base files
-            external.update({str(f): _file_digest(f) for f in config_files(v)[1:]})
+        if key == "config":  # a config (a file or a shipped name) counts with its base files
+            files = config_files(v)
+            external[v] = _file_digest(files[0])
+            external.update({str(f): _file_digest(f) for f in files[1:]})
+        else:
+            external[v] = _file_digest(Path(v))
     blob = {"kind": st.kind, "argv": st.argv, "external": external, "deps": {d: stages[d].key for d in st.deps}}
     return sha256_json(blob)[:16]
 

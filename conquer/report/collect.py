@@ -5,6 +5,9 @@ compared with (e.g. ``conquer_tiny [model.contrast.tau=0.5]``), read from the co
 ``conquer eval --checkpoint`` stores in ``metrics.json``'s ``meta``. The training seed is
 not part of the label: runs that differ only in ``train.seed`` share it and form a seed
 group (:func:`seed_groups`), which the tables show as mean +- std over the seeds.
+
+Predictions evaluated without a config (``conquer eval --predictions``, any detector) are
+named by ``meta.label`` (``--label``, by default the prediction file's name), model and run.
 """
 
 from __future__ import annotations
@@ -33,7 +36,17 @@ class EvalRecord:
 
     @property
     def config_name(self) -> str:
-        return self.meta.get("config_name") or (self.config or {}).get("name") or self.path.parent.parent.name
+        named = self.meta.get("config_name") or (self.config or {}).get("name") or self.given_label
+        return named or self.path.parent.parent.name
+
+    @property
+    def given_label(self) -> str | None:
+        """The name eval recorded for predictions without a config: ``meta.label``, else the
+        prediction file's stem (metrics of older versions); None with a config."""
+        if self.config is not None:
+            return None
+        m = self.meta
+        return m.get("label") or (Path(m["predictions"]).stem if m.get("predictions") else None)
 
     @property
     def selection(self) -> dict:
@@ -64,6 +77,10 @@ class EvalRecord:
 
     @property
     def model_label(self) -> str:
+        """ConQueR / Voxel-DETR from the config; without one, the name eval recorded (a file
+        of any detector is no Voxel-DETR)."""
+        if self.config is None:
+            return self.given_label or "unknown model"
         return "ConQueR" if self.contrast else "Voxel-DETR"
 
     @property
@@ -75,11 +92,12 @@ class EvalRecord:
     def run_key(self) -> str:
         """What identifies the evaluated model: checkpoint file, its step and config digest
         (two runs of one config, or best.pt / last.pt of one run, stay apart), else the
-        predictions' hash."""
+        predictions' hash and the label they were given (one file under two names is two rows)."""
         m = self.meta
         if m.get("checkpoint"):
             return f"{m['checkpoint']}@{m.get('checkpoint_step')}:{m.get('config_sha256')}"
-        return m.get("predictions_sha256") or str(self.path.parent)
+        key = m.get("predictions_sha256") or str(self.path.parent)
+        return f"{key}:{m['label']}" if m.get("label") else key
 
 
 def flatten(d: dict, prefix: str = "") -> dict[str, Any]:

@@ -3,7 +3,7 @@ after every step (:class:`StepInfo`) and what it returns (:class:`TrainResult`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 #: Steps a time budget skips before timing (the first ones pay for allocations, loader
@@ -11,7 +11,6 @@ from pathlib import Path
 PLAN_WARMUP_STEPS = 2
 #: Steps a time budget times, after the warm-up, to plan the rest of the run.
 PLAN_TIMED_STEPS = 6
-
 
 
 @dataclass
@@ -38,6 +37,19 @@ class TrainOptions:
     tune_threads: bool = False
     #: Also write TensorBoard event files to ``run_dir/tensorboard/`` (needs the tensorboard package).
     tensorboard: bool = False
+
+
+def options_record(opts: TrainOptions) -> dict:
+    """What a run records of its options (``run.json``) for ``--resume``: every option but the run folder and
+    ``resume``, the split folders as absolute paths (a resume may start in another folder)."""
+    record = {}
+    for f in fields(opts):
+        value = getattr(opts, f.name)
+        if f.name in ("cache", "val") and value is not None:
+            value = str(Path(value).resolve())
+        if f.name not in ("run_dir", "resume"):
+            record[f.name] = value
+    return record
 
 
 @dataclass

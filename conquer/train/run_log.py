@@ -1,12 +1,85 @@
-"""A run's logs: ``metrics.jsonl`` (one JSON object per line) and, optionally, TensorBoard."""
+"""A run's logs: ``metrics.jsonl`` (one JSON object per line), ``train.log`` (the lines of logger
+``conquer.train``), ``run.json`` (its options) and, optionally, TensorBoard."""
 
 from __future__ import annotations
 
 import json
+import logging
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from conquer.errors import ConquerError
-from conquer.files import write_text_atomic
+from conquer.files import write_json_atomic, write_text_atomic
+from conquer.train.options import StepInfo, TrainOptions, options_record
+
+#: The logger of training: the step lines and the trainer's events.
+LOGGER = "conquer.train"
+TRAIN_LOG = "train.log"
+RUN_RECORD = "run.json"
+#: Set (true) on the records of the step lines: a console with a progress bar leaves them out.
+STEP_LINE = "conquer_step_line"
+
+
+def log_line(message: str, step: bool = False) -> None:
+    """One line of the training log; ``step``: a step's line (a progress bar shows those instead)."""
+    logging.getLogger(LOGGER).info(message, extra={STEP_LINE: step})
+
+
+@contextmanager
+def train_log(run_dir: Path) -> Iterator[logging.Handler]:
+    """Within the block, logger ``conquer.train``'s lines are appended, timestamped, to ``run_dir/train.log``."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(run_dir / TRAIN_LOG, mode="a", encoding="utf-8")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(message)s", "%Y-%m-%d %H:%M:%S"))
+    enable_info(handler)
+    try:
+        yield handler
+    finally:
+        close_train_log(handler)
+
+
+def enable_info(handler: logging.Handler) -> None:
+    """Attach ``handler`` to logger ``conquer.train``, which logs from INFO up (the default, WARNING, would drop
+    every line)."""
+    logger = logging.getLogger(LOGGER)
+    if logger.getEffectiveLevel() > logging.INFO:
+        logger.setLevel(logging.INFO)
+    logger.addHandler(handler)
+
+
+def close_train_log(handler: logging.Handler) -> None:
+    logging.getLogger(LOGGER).removeHandler(handler)
+    handler.close()
+
+
+def _clock(seconds: float) -> str:
+    m, s = divmod(int(round(seconds)), 60)
+    h, m = divmod(m, 60)
+    return f"{h}:{m:02d}:{s:02d}"
+
+
+def step_line(info: StepInfo, eta_s: float | None) -> str:
+    """The log line of one step, e.g. ``step 20/540  epoch 0  loss 3.1416  lr 1.00e-04  12.3 frames/s  ETA 0:41:07``."""
+    eta = "--" if eta_s is None else _clock(eta_s)
+    return (f"step {info.step}/{info.total_steps}  epoch {info.epoch}  loss {info.loss:.4f}  lr {info.lr:.2e}  "
+            f"{info.frames_per_s:.1f} frames/s  ETA {eta}")
+
+
+def write_run_record(run_dir: Path, opts: TrainOptions) -> None:
+    """Record the run's options in ``run_dir/run.json`` (what ``--resume`` reads)."""
+    write_json_atomic(run_dir / RUN_RECORD, options_record(opts))
+
+
+def read_run_record(run_dir: Path) -> dict | None:
+    """The options a run recorded (``run.json``), None for a run without one (started by an older conquer)."""
+    path = run_dir / RUN_RECORD
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ConquerError(f"{path} is unreadable ({exc.__class__.__name__})") from None
 
 
 def append_jsonl(path: Path, record: dict) -> None:

@@ -5,6 +5,10 @@
     config.toml          the resolved config (every value, defaults included)
     checkpoints/         last.pt (every ``checkpoint_every`` steps and at the end),
                          step_<N>.pt (every ``keep_every``), best.pt (best val mAPH/L2)
+    run.json             the options of the run (cache, val, max_steps, time budget / limit, ...):
+                         what ``conquer train --resume`` reads instead of asking for them again
+    train.log            the log lines of logger ``conquer.train`` (timestamped; appended on resume):
+                         every ``log_every`` steps (step, epoch, loss, lr, frames/s, ETA) and the events
     metrics.jsonl        one JSON object per logged step (loss parts, the lr that step used,
                          frames/s), per validation (``"val"``: L1/L2 mAP/mAPH), per start
                          (``"threads"``: the thread policy) and per time-budget plan (``"plan"``)
@@ -35,6 +39,7 @@ import dataclasses
 import itertools
 import time
 from collections.abc import Callable
+from contextlib import nullcontext
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -63,7 +68,15 @@ from conquer.train.distributed import (
 from conquer.train.optim import build_optimizer, build_scheduler
 from conquer.train.options import StepInfo, TrainOptions, TrainResult
 from conquer.train.rng import rng_state, seed_everything, set_rng_state
-from conquer.train.run_log import TensorBoardLog, append_jsonl, truncate_jsonl
+from conquer.train.run_log import (
+    TensorBoardLog,
+    append_jsonl,
+    log_line,
+    step_line,
+    train_log,
+    truncate_jsonl,
+    write_run_record,
+)
 from conquer.train.sampler import EpochBatchSampler, steps_per_epoch
 from conquer.train.threads import (
     ThreadPolicy,
@@ -97,7 +110,7 @@ class Trainer(TimeBudget):
                  on_event: Callable[[str], None] | None = None):
         self.cfg, self.opts = cfg, opts
         self.on_step = on_step or (lambda info: None)
-        self.on_event = on_event or (lambda msg: None)
+        self._on_event = on_event or (lambda msg: None)
         self.device = resolve_device(opts.device)
         self._owns_process_group = init_distributed(self.device)
         self.rank, self.world_size = world()
@@ -128,6 +141,7 @@ class Trainer(TimeBudget):
         self._train_time_before = 0.0  # training seconds of the runs this one resumes
         self._t_run: float | None = None  # clock() when this process started training
         self._val_s = 0.0  # seconds of validation since then (not training time)
+        self._step0 = 0  # the step this process started training at (the ETA's pace is this process's)
         self._set_fade()
         threads = opts.threads if opts.threads is not None else explicit_threads()
         source = "--threads" if opts.threads is not None else "OMP_NUM_THREADS"
@@ -148,6 +162,12 @@ class Trainer(TimeBudget):
         self.val_history: list[dict] = []
         self.tb = TensorBoardLog(self.run_dir / "tensorboard") if opts.tensorboard and self.rank == 0 else None
         self.ddp_model = wrap_ddp(self.model, self.device)
+
+    def on_event(self, msg: str) -> None:
+        """An event of the run (plan, threads, validation, ...): to the log (rank 0) and the ``on_event`` callback."""
+        if self.rank == 0:
+            log_line(msg)
+        self._on_event(msg)
 
     # -- checkpoints ----------------------------------------------------------------------
     def state(self) -> dict[str, Any]:
@@ -223,6 +243,7 @@ class Trainer(TimeBudget):
             return
         if self.rank == 0:
             write_text_atomic(config_file, config_to_toml(self.cfg))
+            write_run_record(self.run_dir, self.opts)
 
     def _loader(self, epoch: int, start: int) -> DataLoader:
         t = self.cfg.train
@@ -271,7 +292,8 @@ class Trainer(TimeBudget):
     def run(self) -> TrainResult:
         """Train to the planned step count (or the time limit); leaves a process group it joined."""
         try:
-            return self._run()
+            with train_log(self.run_dir) if self.rank == 0 else nullcontext():
+                return self._run()
         finally:
             if self.tb is not None:
                 self.tb.close()
@@ -290,7 +312,7 @@ class Trainer(TimeBudget):
         if self.rank == 0:
             append_jsonl(metrics_file, {"step": self.step, "threads": self.thread_policy.to_dict()})
         self.on_event(f"threads: {self.thread_policy.describe()}")
-        self._t_run, self._val_s = self.clock(), 0.0
+        self._t_run, self._val_s, self._step0 = self.clock(), 0.0, self.step
         t_start = self._t_run
         stopped = None
         last_ckpt: Path | None = self.ckpt_dir / "last.pt" if self.opts.resume else None
@@ -310,13 +332,7 @@ class Trainer(TimeBudget):
                 fps = window_frames / max(now - window_t, 1e-9)
                 lr = self.last_lr
                 info = StepInfo(self.step, self.total_steps, epoch, float(loss), lr, fps)
-                if self.step % t.log_every == 0 or self.step == self.total_steps:
-                    info.parts = {k: float(v) for k, v in parts.items()}
-                    if self.rank == 0:
-                        append_jsonl(metrics_file, {"step": self.step, "epoch": epoch, "loss": float(loss), "lr": lr,
-                                                     "frames_per_s": fps, **info.parts})
-                        self._tb_scalars({"loss": float(loss), "lr": lr, "frames_per_s": fps,
-                                          **{f"loss/{k}": v for k, v in info.parts.items()}})
+                if self._log_step(info, parts, metrics_file):
                     window_t, window_frames = now, 0
                 if t.keep_every and self.step % t.keep_every == 0:
                     self.save(f"step_{self.step}.pt")
@@ -368,6 +384,27 @@ class Trainer(TimeBudget):
             self.on_event(f"threads: {chosen} (fastest of {', '.join(map(str, self.tuner.candidates))} "
                           f"at step {self.step})")
         return out
+
+    def _log_step(self, info: StepInfo, parts: dict[str, torch.Tensor], metrics_file: Path) -> bool:
+        """Every ``log_every`` steps and at the last: the step to metrics.jsonl, TensorBoard and the log
+        (rank 0); whether it was logged."""
+        if self.step % self.cfg.train.log_every and self.step != self.total_steps:
+            return False
+        info.parts = {k: float(v) for k, v in parts.items()}
+        if self.rank == 0:
+            append_jsonl(metrics_file, {"step": self.step, "epoch": info.epoch, "loss": info.loss, "lr": info.lr,
+                                        "frames_per_s": info.frames_per_s, **info.parts})
+            self._tb_scalars({"loss": info.loss, "lr": info.lr, "frames_per_s": info.frames_per_s,
+                              **{f"loss/{k}": v for k, v in info.parts.items()}})
+            log_line(step_line(info, self._eta_s()), step=True)
+        return True
+
+    def _eta_s(self) -> float | None:
+        """Seconds to the planned end at this process's training pace so far (validation excluded)."""
+        done = self.step - self._step0
+        if done <= 0 or self._t_run is None:
+            return None
+        return (self.clock() - self._t_run - self._val_s) / done * (self.total_steps - self.step)
 
     def _tb_scalars(self, values: dict[str, float]) -> None:
         if self.tb is not None:

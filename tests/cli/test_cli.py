@@ -7,6 +7,10 @@ import sys
 from pathlib import Path
 
 import pytest
+import typer
+
+from conquer import __version__
+from conquer_cli.app import app, hoist_global_flags
 
 REPO = Path(__file__).resolve().parents[2]
 TINY = str(REPO / "configs" / "voxel_detr_tiny.toml")
@@ -42,6 +46,30 @@ def test_usage_errors_exit_2():
     assert proc.returncode == 2 and "--shard" in _one_line_error(proc)
     proc = conquer("frobnicate")
     assert proc.returncode == 2 and "frobnicate" in _one_line_error(proc)
+    proc = conquer("synth", "s", "--segments", "1", "--frames", "1", "--preset", "huge")
+    assert proc.returncode == 2 and "must be one of tiny, demo" in _one_line_error(proc)
+
+
+def test_global_flags_after_the_command(tmp_path):
+    proc = conquer("eval", "-q")  # parsed: the command's own usage error, not "no such option"
+    assert proc.returncode == 2 and "exactly one" in _one_line_error(proc)
+    proc = conquer("info", str(tmp_path), "--debug")
+    assert proc.returncode == 1 and "Traceback" in proc.stderr
+    proc = conquer("--version")
+    assert proc.returncode == 0 and proc.stdout.strip() == f"conquer {__version__}"
+
+
+@pytest.mark.parametrize("argv, hoisted", [
+    (["eval", "-q", "--cache", "c"], ["-q", "eval", "--cache", "c"]),
+    (["--debug", "train", "--name", "x", "--quiet"], ["--debug", "--quiet", "train", "--name", "x"]),
+    (["report", "r", "--title", "-q", "--out", "o"], ["report", "r", "--title", "-q", "--out", "o"]),
+    (["report", "r", "--title=-q", "--", "--debug"], ["report", "r", "--title=-q", "--", "--debug"]),
+    (["-q", "--help"], ["-q", "--help"]),
+    (["frobnicate", "-q"], ["frobnicate", "-q"]),
+])
+def test_hoist_global_flags(argv, hoisted):
+    root = typer.main.get_command(app)
+    assert hoist_global_flags(argv, root) == hoisted
 
 
 
@@ -62,8 +90,14 @@ def test_runtime_errors_exit_1(tmp_path):
     assert proc.returncode == 1 and "voxel.voxel_size: expected a list" in _one_line_error(proc)
     proc = conquer("info", str(tmp_path / "raw"))
     assert proc.returncode == 1 and "not a prepared cache split" in _one_line_error(proc)
-    proc = conquer("synth", str(tmp_path / "s"), "--segments", "1", "--frames", "1", "--preset", "huge")
-    assert proc.returncode == 1 and "unknown synth preset" in _one_line_error(proc)
+    v2 = tmp_path / "wod_v2" / "training"
+    for component in ("lidar", "lidar_box", "vehicle_pose"):
+        (v2 / component).mkdir(parents=True)
+        (v2 / component / "10017090168044687777_6380_000_6400_000.parquet").write_bytes(b"")
+    proc = conquer("prepare", str(v2), str(tmp_path / "out"), "--split", "training", "--config", TINY)
+    line = _one_line_error(proc)
+    assert proc.returncode == 1 and "WOD v2 parquet layout (lidar/, lidar_box/, vehicle_pose/)" in line
+    assert "v1 .tfrecord" in line
 
 
 def test_debug_shows_traceback(tmp_path):
@@ -76,10 +110,15 @@ def test_synth_prepare_info_chain(tmp_path):
     proc = conquer("--quiet", "synth", str(raw), "--segments", "2", "--frames", "2", "--preset", "tiny", "--seed", "1")
     assert proc.returncode == 0, proc.stderr
     assert len(list(raw.glob("segment-*_with_camera_labels.tfrecord"))) == 2
-    args = ["prepare", str(raw), str(cache), "--split", "train", "--config", TINY, "--workers", "2"]
+    # WOD's split name, the cache's folder name.
+    args = ["prepare", str(raw), str(cache), "--split", "training", "--config", TINY, "--workers", "2"]
     proc = conquer(*args)
     assert proc.returncode == 0, proc.stderr
     assert "prepared 2 segments, 4 frames" in proc.stdout and "GT database" in proc.stdout
+    assert [p.name for p in cache.iterdir()] == ["train"]
+    proc = conquer("info", str(cache))
+    assert proc.returncode == 1 and f"{cache} is a cache root: give a split folder: {cache / 'train'}" in (
+        _one_line_error(proc))
     proc = conquer(*args)
     assert proc.returncode == 0 and "nothing to do" in proc.stdout
     proc = conquer("info", str(cache / "train"))

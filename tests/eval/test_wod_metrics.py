@@ -12,6 +12,7 @@ from conquer.eval.wod_metrics import (
     class_counts,
     effective_level,
     heading_accuracy,
+    mean_present,
     precision_recall,
 )
 from conquer.ops.iou3d import iou_3d_pairs
@@ -160,3 +161,17 @@ def test_ap_envelope_and_interpolation():
     # P/R points (1.0, 0.2), (0.5, 0.6), (0.8, 0.4): envelope 1 on [0, .2], .8 on (.2, .4], .5 on (.4, .6].
     ap = average_precision(np.array([1.0, 0.5, 0.8]), np.array([0.2, 0.6, 0.4]))
     assert ap == pytest.approx(0.2 * 1.0 + 0.05 * 0.9 + 0.15 * 0.8 + 0.05 * 0.65 + 0.15 * 0.5, abs=1e-6)
+
+
+@pytest.mark.parametrize("n", [1, 18])
+def test_perfect_score_is_exactly_one(n):
+    # Precision 1 up to recall 1 in n steps: the float32 sum of the trapezoids rounds to
+    # 1.0000001 (n=1) or 1.0000002 (n=18) before the clip.
+    recall = (np.arange(1, n + 1) / n).astype(np.float32)
+    assert average_precision(np.ones(n, np.float32), recall) == 1.0
+    # And through the counts: n GTs found one per cutoff, no false positive.
+    boxes = np.tile(BOX, (n, 1))
+    boxes[:, 0] += 10 * np.arange(n)
+    ap, aph, _ = _ap(boxes, np.linspace(0.9, 0.2, n), np.zeros(n, int), boxes, np.zeros(n, int), np.ones(n, int))
+    assert ap == 1.0 and aph == 1.0
+    assert mean_present([ap, aph, None]) == 1.0

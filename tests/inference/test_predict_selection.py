@@ -12,11 +12,11 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from conquer.config import load_config
+from conquer.config import config_from_dict, load_config
 from conquer.data.dataset import CacheDataset, collate
 from conquer.data.prepare import prepare
 from conquer.models.voxel_detr import VoxelDETR
-from conquer.train.checkpoint import save_checkpoint
+from conquer.train.checkpoint import load_checkpoint, save_checkpoint
 from conquer_cli.app import main
 
 REPO = Path(__file__).resolve().parents[2]
@@ -108,3 +108,22 @@ def test_eval_checkpoint_predicts_what_its_selection_needs(setup, tmp_path):
     want = {f: s[s >= np.float32(0.05)] for f, s in direct.items()}
     assert max(len(s) for s in want.values()) > 300
     _assert_same(_scores_by_frame(tmp_path / "e" / "score0.05" / "predictions.parquet"), want)
+
+
+def test_predict_prints_its_rows_and_records_its_checkpoint(setup, tmp_path, capsys):
+    val, ckpt, direct = setup
+    out = tmp_path / "p.parquet"
+    with pytest.raises(SystemExit) as exc:
+        main(["predict", "--checkpoint", str(ckpt), "--cache", str(val), "--out", str(out)])
+    assert exc.value.code == 0
+    rows = pq.read_metadata(out).num_rows
+    assert f"predictions -> {out} ({rows:,} rows, {len(direct)} frames)" in capsys.readouterr().out
+    digest = config_from_dict(load_checkpoint(ckpt)["config"]).digest()
+    origin = {"checkpoint": str(ckpt), "checkpoint_step": 0, "config_sha256": digest}
+    metadata = pq.read_schema(out).metadata
+    assert json.loads(metadata[b"conquer.checkpoint"]) == origin
+    assert json.loads(metadata[b"conquer.predict"])["top_n"] == 300  # the selection record is unchanged
+    # eval --predictions of the file carries the checkpoint into its metrics, named by the file.
+    _cli(["eval", "--predictions", str(out), "--cache", str(val), "--out", str(tmp_path / "e")])
+    meta = json.loads((tmp_path / "e" / "score0.1" / "metrics.json").read_text())["meta"]
+    assert {k: meta[k] for k in origin} == origin and meta["label"] == "p" and "config" not in meta

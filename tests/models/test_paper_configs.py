@@ -4,7 +4,12 @@ a neck that fuses pyramid levels, and every README paper-vs-code row true of the
 from __future__ import annotations
 
 import re
-import tomllib
+import sys
+
+if sys.version_info >= (3, 11):  # tomli is the same parser for Python 3.10
+    import tomllib
+else:
+    import tomli as tomllib
 from pathlib import Path
 
 import pytest

@@ -5,10 +5,16 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pyarrow.parquet as pq
+import pytest
+
+from conquer.box_table import write_ground_truth
 from conquer.config import load_config
 from conquer.report.collect import collect
 from conquer.report.paper import paper_row
 from conquer.report.tables import main_table, nms_pairs
+from conquer_cli.app import main
+from tests.support.stress_frames import ground_truth_table, prediction_table, random_frames
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -66,3 +72,29 @@ def test_paper_rows():
     assert paper_row("ConQueR", wide, ("veh",), "score >= 0.1") is None
     assert paper_row("Voxel-DETR", {"name": "voxel_detr_wod"}, (), "top-300")["mAP"] == 68.8
     assert paper_row("Voxel-DETR", {"name": "voxel_detr_wod"}, (), "score >= 0.1") is None
+
+
+def test_predictions_without_a_checkpoint_are_named_by_their_label(tmp_path):
+    """Evaluated without a checkpoint (no config): named by --label, else the file's name."""
+    fids = [f"seg{i // 10:02d}/{1000 + i}" for i in range(20)]
+    d = random_frames(20, seed=4)
+    write_ground_truth(ground_truth_table(d, fids), fids, tmp_path / "gt.parquet")
+    pq.write_table(prediction_table(d, fids), tmp_path / "centerpoint_val.parquet")
+    base = ["--quiet", "eval", "--predictions", str(tmp_path / "centerpoint_val.parquet"),
+            "--ground-truth", str(tmp_path / "gt.parquet")]
+    for extra in (["--out", str(tmp_path / "ev" / "a")],
+                  ["--label", "CenterPoint", "--out", str(tmp_path / "ev" / "b")]):
+        with pytest.raises(SystemExit) as exc:
+            main([*base, *extra])
+        assert exc.value.code == 0
+    metas = {p.parent.parent.name: json.loads(p.read_text())["meta"] for p in tmp_path.glob("ev/*/*/metrics.json")}
+    assert metas["a"]["label"] == "centerpoint_val" and metas["b"]["label"] == "CenterPoint"
+    records = collect([tmp_path / "ev"])
+    assert {r.model_label for r in records} == {"centerpoint_val", "CenterPoint"}
+    assert {r.label for r in records} == {"centerpoint_val", "CenterPoint"}
+    assert all(row[0] != "Voxel-DETR" for row in main_table(records, paper=True).rows)
+    # Metrics of older versions without a label: the prediction file's name, still no Voxel-DETR.
+    old = json.loads((tmp_path / "ev" / "a" / "score0.1" / "metrics.json").read_text())
+    del old["meta"]["label"]
+    _write(tmp_path / "old", "x/score0.1", old)
+    assert [r.model_label for r in collect([tmp_path / "old"])] == ["centerpoint_val"]
