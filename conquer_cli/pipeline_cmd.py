@@ -6,14 +6,18 @@ The runner lives in the library and is handed this CLI's own commands: their opt
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import typer
 from rich.markup import escape
 from typer.core import TyperGroup
 
 from conquer.errors import ConquerError
-from conquer.pipeline import CommandTree, Execute, Param, run_pipeline
+from conquer.pipeline import CommandTree, Execute, Launch, Param, run_pipeline, torchrun_args
 from conquer_cli.console import help_text, info
 
 HELP = help_text("""Run a pipeline: its stages (synth / prepare / train / eval / report) in dependency order.
@@ -73,6 +77,20 @@ def executor(root: TyperGroup) -> Execute:
     return execute
 
 
+def launcher() -> Launch:
+    """Run one `conquer` command line under ``python -m torch.distributed.run`` (this Python's
+    torchrun), its output passed through; a failing rank becomes a ConquerError."""
+
+    def launch(argv: list[str], options: Mapping[str, Any]) -> None:
+        command = [sys.executable, "-m", "torch.distributed.run", *torchrun_args(options), "-m", "conquer_cli", *argv]
+        rc = subprocess.run(command).returncode
+        if rc != 0:
+            raise ConquerError(f"`torchrun {' '.join(torchrun_args(options))} -m conquer_cli {argv[0]}` exited "
+                               f"with {rc} (the ranks' messages are above)")
+
+    return launch
+
+
 def run_command(
     ctx: typer.Context,
     pipeline: Path = typer.Argument(..., help="Pipeline TOML, e.g. pipelines/demo.toml."),
@@ -82,7 +100,7 @@ def run_command(
 ) -> None:
     root = ctx.find_root().command
     result = run_pipeline(pipeline, command_tree(root), executor(root), force=force, from_stage=from_stage,
-                          dry_run=dry_run, log=lambda m: info(escape(m)))
+                          dry_run=dry_run, log=lambda m: info(escape(m)), launch=launcher())
     ran = sum(1 for _, s in result if s == "ran")
     skipped = sum(1 for _, s in result if s == "skipped")
     info(f"{pipeline}: {ran} stage(s) ran, {skipped} up to date" + (" (dry run)" if dry_run else ""))

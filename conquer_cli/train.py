@@ -35,6 +35,9 @@ conquer train --config configs/conquer_tiny.toml --cache data/demo/cache/train -
 
 conquer train --name tiny --resume
 
+conquer train --config configs/conquer_tiny.toml --cache data/demo/cache/train --name qc-ft
+--init runs/tiny/checkpoints/last.pt
+
 conquer train --config configs/voxel_detr_tiny.toml --cache data/demo/cache/train --name smoke --max-steps 20
 
 conquer train --config configs/voxel_detr_tiny.toml --cache data/demo/cache/train --name ten --max-steps 540
@@ -82,6 +85,9 @@ def train_command(
                                      help="Also write TensorBoard events to RUNS/NAME/tensorboard/."),
     set_: list[str] = typer.Option(
         [], "--set", help="Override any config value, e.g. --set model.contrast.tau=0.5 (repeatable)."),
+    init: Path = typer.Option(
+        None, "--init", help="Start from this checkpoint's weights (fine-tuning: a fresh optimiser and schedule; "
+                             "parameters missing from it, or of another shape, are listed and keep their init)."),
 ) -> None:
     from conquer.train.run_log import close_train_log, enable_info
     from conquer.train.trainer import Trainer
@@ -91,7 +97,10 @@ def train_command(
                       {"epochs": epochs, "batch_size": batch_size, "workers": workers, "seed": seed})
     if time_budget is not None and time_budget <= 0:
         raise typer.BadParameter("must be more than 0 minutes", param_hint="--time-budget")
-    kept = {"cache": cache, "val": val, "max_steps": max_steps, "tensorboard": tensorboard,
+    if resume and init is not None:
+        raise typer.BadParameter("a resumed run continues from its own checkpoint; --init starts a new run",
+                                 param_hint="--init")
+    kept = {"cache": cache, "val": val, "max_steps": max_steps, "tensorboard": tensorboard, "init": init,
             "time_limit_s": None if time_limit is None else time_limit * 60,
             "time_budget_s": None if time_budget is None else time_budget * 60}
     if resume:

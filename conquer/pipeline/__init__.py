@@ -19,6 +19,10 @@ expansion (a list; only for options that take several values, e.g. report ``inpu
 ``"@other[seed=1]"`` names one expansion. ``--from NAME`` re-runs every expansion of
 NAME; ``--from 'NAME[seed=1]'`` that one (not its siblings), each with every later stage.
 
+A train stage may also take launch options, ``nproc_per_node`` (and ``nnodes``,
+``rdzv_endpoint`` for several machines): it then runs under ``python -m torch.distributed.run``,
+one process per GPU (gloo on CPU), each a rank of the same `conquer train`.
+
 Outputs: synth ``out_dir``; prepare ``out/<split>``; train ``<runs>/<name>``; eval and
 report ``out``. After a stage succeeds its output gets ``.conquer-stage.json`` with the
 stage's key: a hash of its kind, its resolved command, the contents of the files it
@@ -37,10 +41,10 @@ Modules: :mod:`~conquer.pipeline.spec` (parse, expand, check, order),
 :mod:`~conquer.pipeline.runner` (run, skip, resume), :mod:`~conquer.pipeline.stamp`.
 """
 
-from conquer.pipeline.commands import CommandTree, Execute, Param
+from conquer.pipeline.commands import LAUNCH_OPTIONS, CommandTree, Execute, Launch, Param, torchrun_args
 from conquer.pipeline.runner import run_pipeline
 from conquer.pipeline.spec import INPUT_OPTIONS, KINDS, PipelineError, Stage, load_pipeline
 from conquer.pipeline.stamp import STAMP, read_stamp
 
-__all__ = ["CommandTree", "Execute", "INPUT_OPTIONS", "KINDS", "Param", "PipelineError", "STAMP", "Stage",
-           "load_pipeline", "read_stamp", "run_pipeline"]
+__all__ = ["CommandTree", "Execute", "INPUT_OPTIONS", "KINDS", "LAUNCH_OPTIONS", "Launch", "Param", "PipelineError",
+           "STAMP", "Stage", "load_pipeline", "read_stamp", "run_pipeline", "torchrun_args"]

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 
 @dataclass(frozen=True)
@@ -27,3 +28,19 @@ class Param:
 CommandTree = Mapping[str, Mapping[str, Param]]
 #: runs one command line (``[kind, args...]``); raises :class:`conquer.errors.ConquerError` on failure
 Execute = Callable[[list[str]], None]
+#: runs one command line in several processes under torch.distributed.run, with a stage's launch options
+Launch = Callable[[list[str], Mapping[str, Any]], None]
+
+#: A train stage's launch options (not options of `conquer train`): with any of them the stage runs
+#: under ``python -m torch.distributed.run`` (torchrun), one process per GPU / CPU share.
+LAUNCH_OPTIONS = ("nproc_per_node", "nnodes", "rdzv_endpoint")
+
+
+def torchrun_args(launch: Mapping[str, Any]) -> list[str]:
+    """torchrun's own arguments for a stage's launch options (several machines: c10d rendezvous)."""
+    args = ["--nproc-per-node", str(launch.get("nproc_per_node", 1))]
+    if "nnodes" in launch:
+        args += ["--nnodes", str(launch["nnodes"])]
+    if "rdzv_endpoint" in launch:
+        args += ["--rdzv-backend", "c10d", "--rdzv-endpoint", str(launch["rdzv_endpoint"])]
+    return args

@@ -9,19 +9,23 @@ from collections.abc import Callable
 from pathlib import Path
 
 from conquer.errors import ConquerError
-from conquer.pipeline.commands import CommandTree, Execute
+from conquer.pipeline.commands import LAUNCH_OPTIONS, CommandTree, Execute, Launch, torchrun_args
 from conquer.pipeline.spec import PipelineError, Stage, load_pipeline
 from conquer.pipeline.stamp import read_stamp, write_stamp
 
 
 def run_pipeline(path: str | Path, commands: CommandTree, execute: Execute, force: bool = False,
                  from_stage: str | None = None, dry_run: bool = False,
-                 log: Callable[[str], None] = print) -> list[tuple[str, str]]:
+                 log: Callable[[str], None] = print, launch: Launch | None = None) -> list[tuple[str, str]]:
     """Run the stages in order; returns ``(stage, "ran" | "skipped" | "would run")`` per stage.
 
-    ``commands`` are the options of the commands the stages run, ``execute`` runs one command line.
+    ``commands`` are the options of the commands the stages run, ``execute`` runs one command line,
+    ``launch`` one under torch.distributed.run (stages with launch options).
     """
     _, stages = load_pipeline(path, commands)
+    if launch is None and any(st.launch for st in stages):
+        raise PipelineError(f"{path}: a stage has launch options ({', '.join(LAUNCH_OPTIONS)}) but this runner "
+                            "was given no way to launch torch.distributed.run")
     rerun = _rerun_from(stages, from_stage)
     done = []
     ran: set[str] = set()
@@ -40,7 +44,7 @@ def run_pipeline(path: str | Path, commands: CommandTree, execute: Execute, forc
                      and stamp.get("status") == "running" and (st.output / "checkpoints" / "last.pt").exists()
                      and not force and st.name not in rerun and not upstream_ran)
         if dry_run:
-            log(f"[plan] {st.name} ({st.kind}): conquer {shlex.join(argv)}{' --resume' if resumable else ''}")
+            log(f"[plan] {st.name} ({st.kind}): {_shown(st, argv)}{' --resume' if resumable else ''}")
             done.append((st.name, "would run"))
             ran.add(st.name)  # its downstream would re-run too
             continue
@@ -51,11 +55,14 @@ def run_pipeline(path: str | Path, commands: CommandTree, execute: Execute, forc
             # prepare resumes by itself when its command is unchanged.
             if not (st.kind == "prepare" and stamp.get("key") == st.key):
                 shutil.rmtree(st.output)
-        log(f"[run ] {st.name} ({st.kind}): conquer {shlex.join(argv)}")
+        log(f"[run ] {st.name} ({st.kind}): {_shown(st, argv)}")
         write_stamp(st.output, {"stage": st.name, "key": st.key, "status": "running", "argv": argv})
         t0 = time.perf_counter()
         try:
-            execute(argv)
+            if st.launch:
+                launch(argv, st.launch)
+            else:
+                execute(argv)
         except PipelineError:
             raise
         except ConquerError as exc:
@@ -84,3 +91,11 @@ def _rerun_from(stages: list[Stage], from_stage: str | None) -> set[str]:
     start = names.index(picked[0].name)
     siblings = {s.name for s in stages if s.base == picked[0].base} - {s.name for s in picked}
     return set(names[start:]) - siblings
+
+
+def _shown(st: Stage, argv: list[str]) -> str:
+    """The command line as a user would type it (under torchrun for a stage with launch options)."""
+    command = f"conquer {shlex.join(argv)}"
+    if not st.launch:
+        return command
+    return f"torchrun {shlex.join(torchrun_args(st.launch))} -m conquer_cli {shlex.join(argv)}"

@@ -18,7 +18,7 @@ from typing import Any
 from conquer.config.loading import config_files, find_config
 from conquer.errors import ConquerError
 from conquer.files import sha256_file, sha256_json
-from conquer.pipeline.commands import CommandTree, Param
+from conquer.pipeline.commands import LAUNCH_OPTIONS, CommandTree, Param
 from conquer.pipeline.stamp import read_stamp
 from conquer.resources import resolve_shipped
 
@@ -49,6 +49,8 @@ class Stage:
     #: The ``[stage.NAME]`` it comes from, and its pipeline values (empty unless ``for_each``).
     base: str = ""
     values: dict[str, Any] = field(default_factory=dict)
+    #: Launch options (train only): run under torch.distributed.run (:data:`LAUNCH_OPTIONS`).
+    launch: dict[str, Any] = field(default_factory=dict)
 
 
 
@@ -101,9 +103,13 @@ def load_pipeline(path: str | Path, commands: CommandTree) -> tuple[dict, list[S
         over = _for_each(path, name, args.pop("for_each", None), values)
         params = commands[kind]
         for key in args:
-            if key not in params:
+            if key in LAUNCH_OPTIONS and kind == "train":
+                _check_launch_option(path, name, key, args[key])
+            elif key not in params:
                 raise PipelineError(f"{path}: stage {name!r}: `conquer {kind}` has no option {key!r} "
-                                    f"(known: {', '.join(sorted(params))})")
+                                    f"(known: {', '.join(sorted(params))}"
+                                    + (f"; launch options: {', '.join(LAUNCH_OPTIONS)}" if kind == "train" else "")
+                                    + ")")
         bases[name] = (kind, args, over)
     expansions: dict[str, list[Stage]] = {}
     for name, (kind, args, over) in bases.items():
@@ -112,7 +118,8 @@ def load_pipeline(path: str | Path, commands: CommandTree) -> tuple[dict, list[S
             bound = dict(zip(over, combo))
             label = name + ("[" + ",".join(f"{k}={_show(v)}" for k, v in bound.items()) + "]" if over else "")
             sub = {k: _substitute(path, label, k, v, values, bound) for k, v in args.items()}
-            expansions[name].append(Stage(label, kind, sub, base=name, values=bound))
+            launch = {k: sub.pop(k) for k in LAUNCH_OPTIONS if k in sub}
+            expansions[name].append(Stage(label, kind, sub, base=name, values=bound, launch=launch))
     stages: dict[str, Stage] = {}
     for group in expansions.values():
         for st in group:
@@ -130,6 +137,20 @@ def load_pipeline(path: str | Path, commands: CommandTree) -> tuple[dict, list[S
     for st in order:
         st.key = _key(st, stages)
     return meta, order
+
+
+def _check_launch_option(path: Path, stage: str, key: str, value: Any) -> None:
+    """nproc_per_node: a positive integer; nnodes: one, or ``"MIN:MAX"``; rdzv_endpoint: ``"host:port"``."""
+    if isinstance(value, str) and _PLACEHOLDER.search(value):
+        return  # a pipeline value: checked by torchrun once substituted
+    ok = {"nproc_per_node": isinstance(value, int) and not isinstance(value, bool) and value >= 1,
+          "nnodes": (isinstance(value, int) and not isinstance(value, bool) and value >= 1)
+          or (isinstance(value, str) and re.fullmatch(r"\d+:\d+", value) is not None),
+          "rdzv_endpoint": isinstance(value, str) and re.fullmatch(r"[^\s:]+:\d+", value) is not None}[key]
+    if not ok:
+        want = {"nproc_per_node": "a positive integer", "nnodes": 'a positive integer or "MIN:MAX"',
+                "rdzv_endpoint": '"host:port"'}[key]
+        raise PipelineError(f"{path}: stage {stage!r}: {key} must be {want}, got {value!r}")
 
 
 _SCALARS = (bool, int, float, str)
@@ -374,5 +395,7 @@ def _key(st: Stage, stages: dict[str, Stage]) -> str:
         else:
             external[v] = _file_digest(Path(v))
     blob = {"kind": st.kind, "argv": st.argv, "external": external, "deps": {d: stages[d].key for d in st.deps}}
+    if st.launch:  # the world size changes the result (the global batch); keys without it stay as they were
+        blob["launch"] = st.launch
     return sha256_json(blob)[:16]
 

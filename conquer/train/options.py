@@ -37,6 +37,8 @@ class TrainOptions:
     tune_threads: bool = False
     #: Also write TensorBoard event files to ``run_dir/tensorboard/`` (needs the tensorboard package).
     tensorboard: bool = False
+    #: Start a new run from this checkpoint's weights (fine-tuning; a fresh optimiser and schedule).
+    init: Path | None = None
 
 
 def options_record(opts: TrainOptions) -> dict:
@@ -45,7 +47,7 @@ def options_record(opts: TrainOptions) -> dict:
     record = {}
     for f in fields(opts):
         value = getattr(opts, f.name)
-        if f.name in ("cache", "val") and value is not None:
+        if f.name in ("cache", "val", "init") and value is not None:
             value = str(Path(value).resolve())
         if f.name not in ("run_dir", "resume"):
             record[f.name] = value

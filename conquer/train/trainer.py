@@ -65,6 +65,7 @@ from conquer.train.distributed import (
     world,
     wrap_ddp,
 )
+from conquer.train.init_weights import load_initial_weights
 from conquer.train.optim import build_optimizer, build_scheduler
 from conquer.train.options import StepInfo, TrainOptions, TrainResult
 from conquer.train.rng import rng_state, seed_everything, set_rng_state
@@ -151,6 +152,9 @@ class Trainer(TimeBudget):
         self.tuner = ThreadTuner(tuner_candidates(self.thread_policy.intra_op)) if tune else None
         seed_everything(t.seed)
         self.model = VoxelDETR(cfg).to(self.device)
+        # --init: the weights only (a resumed run's weights are its checkpoint's); said when the run starts.
+        self.init_report = (load_initial_weights(self.model, opts.init, self.device)
+                            if opts.init is not None and not opts.resume else None)
         self.criterion = build_criterion(self.model.num_classes, cfg.model.loss, self.model.coder, cfg.model.contrast)
         self.optimizer = build_optimizer(self.model, t.optim)
         self.scheduler = build_scheduler(self.optimizer, t.optim, self.total_steps)
@@ -312,6 +316,10 @@ class Trainer(TimeBudget):
         if self.rank == 0:
             append_jsonl(metrics_file, {"step": self.step, "threads": self.thread_policy.to_dict()})
         self.on_event(f"threads: {self.thread_policy.describe()}")
+        if self.init_report is not None:
+            if self.rank == 0:
+                append_jsonl(metrics_file, {"step": self.step, "init": self.init_report.to_dict()})
+            self.on_event(self.init_report.describe())
         self._t_run, self._val_s, self._step0 = self.clock(), 0.0, self.step
         t_start = self._t_run
         stopped = None
