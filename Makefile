@@ -75,7 +75,7 @@ test-pythons:
 	    echo '*' > $$env/.gitignore; \
 	    $$env/bin/pip install -qq --no-deps -e .; \
 	    $$env/bin/python -c "$$TORCHLESS_DEPS" > $$env/requirements.txt; \
-	    $$env/bin/pip install -qq -r $$env/requirements.txt; \
+	    $$env/bin/pip install -qq --no-warn-conflicts -r $$env/requirements.txt; \
 	    $$env/bin/python -c "import conquer, conquer_cli"; \
 	    $$env/bin/conquer --help > /dev/null; \
 	    for c in $$($$env/bin/python -c "import typer; from conquer_cli.app import app; \

@@ -21,7 +21,7 @@ def resolve_device(name: str) -> torch.device:
     if name not in DEVICES:
         raise ConquerError(f"--device must be auto, cpu or cuda, got {name!r}")
     if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        name = "cuda" if torch.cuda.is_available() else "cpu"
     if name == "cuda" and not torch.cuda.is_available():
         raise ConquerError("--device cuda: no CUDA device available "
                            "(install a CUDA build of torch; see README, GPU install)")

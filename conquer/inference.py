@@ -9,7 +9,7 @@ file also records the checkpoint, its step and config hash, which eval carries i
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
@@ -74,15 +74,17 @@ def write_predictions(table: pa.Table, path: str | Path) -> Path:
 @torch.no_grad()
 def predict_split(model, cfg, split_dir: str | Path, out: str | Path, device: torch.device | str = "cpu",
                   batch_size: int | None = None, top_n: int | None = None, score_floor: float | None = None,
-                  workers: int = 0, on_progress=None, origin: PredictionOrigin | None = None) -> Path:
+                  workers: int = 0, on_progress=None, origin: PredictionOrigin | None = None,
+                  frames: Sequence[int] | None = None) -> Path:
     """Predict every frame of a prepared split (labels not needed) into a prediction parquet.
 
     Per frame the union of the ``top_n`` best (query, class) pairs by score (Voxel-DETR's
     top 300) and every pair scoring >= ``score_floor`` (ConQueR's 0.1) is kept; the
     defaults are ``cfg.predict``'s. ``conquer eval`` then applies its selection.
-    ``origin`` (the checkpoint, if any) is recorded in the file's metadata.
+    ``origin`` (the checkpoint, if any) is recorded in the file's metadata. ``frames``
+    (indices into the split, in the order to predict them) limits it to those frames.
     """
-    from torch.utils.data import DataLoader
+    from torch.utils.data import DataLoader, Subset
 
     from conquer.data.dataset import CacheDataset, collate
 
@@ -93,6 +95,8 @@ def predict_split(model, cfg, split_dir: str | Path, out: str | Path, device: to
     # Every (query, class) pair: the floor must see them all, not a top-N first.
     all_pairs = cfg.model.transformer.num_queries * cfg.model.num_classes
     dataset = CacheDataset(split_dir, cfg.voxel, cfg.model.max_voxels_eval)
+    if frames is not None:
+        dataset = Subset(dataset, list(frames))
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=workers,
                         collate_fn=partial(collate, coder=model.coder))
     was_training = model.training

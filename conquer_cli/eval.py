@@ -29,7 +29,9 @@ the top N pairs and every pair above a score floor (its metadata says which): a 
 without a --top-n of at most N, or a --top-n above N with a threshold below the floor, is refused, since it would need
 pairs the file left out. With --checkpoint, the prediction keeps enough for the selection asked. Each variant goes to
 OUT/<variant>/ (e.g. score0.1/, score0.1+nms-ped-cyc/, top300/) with metrics.json, pr.parquet and predictions.parquet
-(selected predictions with outcome TP / FP / duplicate_FP).
+(selected predictions with outcome TP / FP / duplicate_FP). OUT defaults to runs/NAME/eval/<checkpoint>/ for
+runs/NAME/checkpoints/<checkpoint>.pt (best.pt -> eval/best/, last.pt -> eval/last/). Variant folders of an earlier
+eval in OUT that this call does not write are removed (with a note), so OUT holds only this call's selection.
 
 Examples:
 
@@ -42,10 +44,13 @@ conquer eval --checkpoint runs/tiny/checkpoints/best.pt --cache data/demo/cache/
 
 
 def default_out_dir(checkpoint: Path | None) -> Path:
-    """``runs/NAME/eval/`` for ``runs/NAME/checkpoints/X.pt``, else ``./eval/``."""
-    if checkpoint is not None and checkpoint.parent.name == "checkpoints":
-        return checkpoint.parent.parent / "eval"
-    return Path("eval")
+    """``runs/NAME/eval/X/`` for ``runs/NAME/checkpoints/X.pt``, ``./eval/X/`` for another
+    checkpoint, else ``./eval/``: one folder per checkpoint, so best.pt and last.pt never mix."""
+    if checkpoint is None:
+        return Path("eval")
+    if checkpoint.parent.name == "checkpoints":
+        return checkpoint.parent.parent / "eval" / checkpoint.stem
+    return Path("eval") / checkpoint.stem
 
 
 def _selection(score_threshold: float, nms: str, nms_iou: float, nms_score: float, nms_mode: str, top_n: int,
@@ -137,8 +142,9 @@ def eval_command(
     cache: Path = typer.Option(None, "--cache", help="Ground truth from a prepared split, e.g. cache/val."),
     ground_truth: Path = typer.Option(None, "--ground-truth",
                                       help="Ground-truth parquet (box columns, label, num_points, difficulty)."),
-    out: Path = typer.Option(None, "--out", help="Output folder for the variant folders (default: runs/NAME/eval/ "
-                                                 "beside a checkpoint, else ./eval/)."),
+    out: Path = typer.Option(None, "--out", help="Output folder for the variant folders (default: runs/NAME/eval/"
+                                                 "<checkpoint>/ for runs/NAME/checkpoints/<checkpoint>.pt, "
+                                                 "./eval/<checkpoint>/ for another one, else ./eval/)."),
     score_threshold: float = typer.Option(_DEFAULT.score_threshold, "--score-threshold", min=0.0, max=1.0,
                                           help=f"Keep predictions with score >= this "
                                                f"(paper: {_DEFAULT.score_threshold:g})."),

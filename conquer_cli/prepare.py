@@ -10,14 +10,16 @@ import typer
 from conquer.config import load_config
 from conquer.data.cache import CacheSplit
 from conquer.data.gt_database import gt_database_summary
+from conquer.data.layout import is_legacy_split_dir, is_split_dir
 from conquer.data.prepare import SPLIT_ALIASES, SPLITS, prepare
 from conquer.errors import ConquerError
 from conquer_cli.console import console, help_text, info, progress
 
 HELP = help_text("""Convert WOD v1 .tfrecord segments into a parquet voxel cache (one file per segment).
 
-Writes OUT/SPLIT/<segment>.parquet (points, voxels at the config's voxel size, labels), OUT/SPLIT/manifest.json and, for
-train, OUT/train/gt_database/ (object points for GT-Aug). Parallel over segments; a re-run skips finished segments, so
+Writes OUT/SPLIT/<segment>.parquet (points, voxels at the config's voxel size, labels), OUT/SPLIT/_manifest.json
+and, for train, OUT/train/_gt_database/ (object points for GT-Aug): the split folder reads as a parquet dataset of
+its frames (pyarrow.parquet.read_table(OUT/SPLIT)). Parallel over segments; a re-run skips finished segments, so
 an interrupted run resumes. A cache built with another voxel config is refused (--overwrite rebuilds).
 
 Examples:
@@ -116,9 +118,9 @@ def prepare_command(
 
 def _refuse_cache_root(path: Path) -> None:
     """A cache root (OUT of prepare) given for a split: name the split folders it holds."""
-    if not path.is_dir() or any(path.glob("manifest*.json")):
+    if not path.is_dir() or is_split_dir(path) or is_legacy_split_dir(path):
         return
-    splits = sorted(p for p in path.iterdir() if p.is_dir() and any(p.glob("manifest*.json")))
+    splits = sorted(p for p in path.iterdir() if is_split_dir(p) or is_legacy_split_dir(p))
     if splits:
         raise ConquerError(f"{path} is a cache root: give a split folder: {', '.join(str(p) for p in splits)}")
 

@@ -16,11 +16,11 @@ from conquer_cli.console import console, device_option, err_console, help_text, 
 HELP = help_text("""Train a detector on a prepared cache split.
 
 Writes runs/NAME/: config.toml (the resolved config), run.json (the options), checkpoints/ (last.pt, step_<N>.pt,
-best.pt by val mAPH/L2 when --val is given), metrics.jsonl (loss parts, lr, frames/s, val metrics, the thread policy, a
---time-budget plan), train.log (the log lines, timestamped, appended on resume), eval/ (the last validation). --resume
-continues an interrupted run exactly (model, optimiser, schedule, RNG, data order) with the options of its run.json:
---cache, --val, --max-steps and --time-budget given again must be the same; --time-limit and --threads may change.
-Multi-GPU: the same command under torchrun.
+best.pt by val mAPH/L2 when --val is given), metrics.jsonl (loss parts, lr, frames/s, val metrics, the thread policy,
+a --time-budget plan), train.log (the log lines, timestamped, appended on resume), val/ (the last validation; eval
+--checkpoint writes eval/<checkpoint>/). --resume continues an interrupted run exactly (model, optimiser, schedule,
+RNG, data order) with the options of its run.json: --cache, --val, --max-steps and --time-budget given again must be
+the same; --time-limit and --threads may change. Multi-GPU: the same command under torchrun.
 
 Every train.log_every steps a line (step, epoch, loss, lr, frames/s, ETA) goes to train.log and, with the events (plan,
 threads, validation), to stderr; on a terminal a progress bar shows the steps instead. --quiet keeps the console

@@ -3,8 +3,10 @@
 Layout of a prepared split ``OUT/<split>/``::
 
     <segment>.parquet       one row per frame (schema below), zstd, a row group per frame
-    manifest.json           shards, frame counts, sha256 checksums, voxel config, stride
-    gt_database/            (train only) object points for GT-Aug, see gt_database.py
+    _manifest.json          shards, frame counts, sha256 checksums, voxel config, stride
+    _gt_database/           (train only) object points for GT-Aug, see gt_database.py
+
+The ``_`` prefixes keep the folder a parquet dataset of the shards alone (conquer.data.layout).
 
 Columns (``list<...>`` holds one entry per point / voxel / object of the frame):
 
@@ -50,11 +52,12 @@ import pyarrow.parquet as pq
 
 from conquer.box_table import BOX_COLUMNS
 from conquer.config import VoxelConfig
+from conquer.data.layout import MANIFEST, MANIFEST_GLOB, is_legacy_split_dir
 from conquer.errors import CacheMismatchError, ConquerError, DataError
 from conquer.files import commit, temp_path
 
-SCHEMA_VERSION = 1
-MANIFEST = "manifest.json"
+#: 2: the side files are ``_``-prefixed, so the split folder is a parquet dataset of its shards.
+SCHEMA_VERSION = 2
 META_PREFIX = b"conquer."
 
 _F32, _F64, _I32 = pa.float32(), pa.float64(), pa.int32()
@@ -187,9 +190,9 @@ class AtomicParquetWriter:
 
 
 def read_manifests(split_dir: Path) -> list[dict]:
-    """All manifests of a split folder (``manifest.json`` and ``manifest-shard*.json``)."""
+    """All manifests of a split folder (``_manifest.json`` and ``_manifest-shard*.json``)."""
     out = []
-    for path in sorted(split_dir.glob("manifest*.json")):
+    for path in sorted(split_dir.glob(MANIFEST_GLOB)):
         try:
             out.append(json.loads(path.read_text()))
         except (OSError, json.JSONDecodeError) as exc:
@@ -265,6 +268,9 @@ class CacheSplit:
         self.path = Path(path)
         if not self.path.is_dir():
             raise ConquerError(f"cache split not found: {self.path} (run `conquer prepare` first)")
+        if is_legacy_split_dir(self.path):
+            raise CacheMismatchError(f"{self.path} was prepared by an older conquer (cache schema 1: manifest.json "
+                                     "beside the shards); rebuild it: conquer prepare ... --overwrite")
         manifests = read_manifests(self.path)
         if not manifests:
             raise ConquerError(f"{self.path} is not a prepared cache split (no {MANIFEST}; run `conquer prepare`)")

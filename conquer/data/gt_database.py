@@ -1,6 +1,6 @@
 """GT database for GT-Aug: the points of every labelled object of the train split.
 
-One parquet file per segment under ``<train split>/gt_database/``, one row per object:
+One parquet file per segment under ``<train split>/_gt_database/``, one row per object:
 ``frame_id``, ``object_id``, ``label`` (WOD type code), ``box`` (7 floats, vehicle
 frame), ``num_points``, ``difficulty``, and ``points`` (x, y, z, intensity, elongation,
 with x, y, z relative to the box centre, as OpenPCDet stores them). Objects of the
@@ -19,9 +19,8 @@ import pyarrow.parquet as pq
 
 from conquer.classes import CLASS_NAMES, CLASS_TYPES
 from conquer.config import PrepareConfig
+from conquer.data.layout import GT_DATABASE_DIR
 from conquer.ops.boxes import points_in_boxes_pairs
-
-GT_DATABASE_DIR = "gt_database"
 
 _SCHEMA = pa.schema(
     [

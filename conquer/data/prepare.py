@@ -23,7 +23,6 @@ from pathlib import Path
 
 from conquer.config import Config
 from conquer.data.cache import (
-    MANIFEST,
     SCHEMA_VERSION,
     AtomicParquetWriter,
     file_metadata,
@@ -31,7 +30,15 @@ from conquer.data.cache import (
     frame_table,
     read_manifests,
 )
-from conquer.data.gt_database import GT_DATABASE_DIR, gt_schema, object_rows
+from conquer.data.gt_database import gt_schema, object_rows
+from conquer.data.layout import (
+    GT_DATABASE_DIR,
+    LEGACY_GT_DATABASE_DIR,
+    LEGACY_MANIFEST_GLOB,
+    MANIFEST_GLOB,
+    is_legacy_split_dir,
+    manifest_name,
+)
 from conquer.data.voxelize import voxelize
 from conquer.errors import CacheMismatchError, ConquerError, DataError
 from conquer.files import TEMP_GLOB, sha256_file, write_json_atomic
@@ -196,10 +203,6 @@ def prepare_segment(src: Path, split_dir: Path, cfg: Config, split: str, frame_s
     }
 
 
-def _manifest_name(shard: tuple[int, int] | None) -> str:
-    return MANIFEST if shard is None else f"manifest-shard{shard[0]}of{shard[1]}.json"
-
-
 def _check_writable(split_dir: Path) -> None:
     try:
         split_dir.mkdir(parents=True, exist_ok=True)
@@ -213,9 +216,11 @@ def _check_writable(split_dir: Path) -> None:
 def _clear_split(split_dir: Path) -> None:
     for p in split_dir.glob("*.parquet"):
         p.unlink()
-    for p in split_dir.glob("manifest*.json"):
-        p.unlink()
-    shutil.rmtree(split_dir / GT_DATABASE_DIR, ignore_errors=True)
+    for pattern in (MANIFEST_GLOB, LEGACY_MANIFEST_GLOB):
+        for p in split_dir.glob(pattern):
+            p.unlink()
+    for folder in (GT_DATABASE_DIR, LEGACY_GT_DATABASE_DIR):
+        shutil.rmtree(split_dir / folder, ignore_errors=True)
 
 
 def _remove_stale_temps(split_dir: Path) -> None:
@@ -249,7 +254,7 @@ def prepare(
     split_dir = Path(out) / split
     _check_writable(split_dir)
     _remove_stale_temps(split_dir)
-    manifest_path = split_dir / _manifest_name(shard)
+    manifest_path = split_dir / manifest_name(shard)
     manifest, done = _open_manifest(split_dir, manifest_path, cfg, split, frame_stride, overwrite)
     book = _Book(manifest, manifest_path, PrepareSummary(split=split, out_dir=split_dir), skip_corrupt, on_segment)
     todo = _still_to_do(files, done, split_dir, book)
@@ -286,8 +291,11 @@ def _open_manifest(split_dir: Path, manifest_path: Path, cfg: Config, split: str
     """This shard's manifest (read, or new) and every segment entry the split's manifests hold.
     A split prepared with another voxel config, stride or schema is refused (or cleared with ``overwrite``)."""
     fingerprint = cfg.voxel.fingerprint()
+    if is_legacy_split_dir(split_dir) and not overwrite:
+        raise CacheMismatchError(f"{split_dir} was prepared by an older conquer (cache schema 1: manifest.json "
+                                 "beside the shards); add --overwrite to rebuild it, or use another output folder")
     existing = read_manifests(split_dir)
-    if existing and overwrite:
+    if overwrite and (existing or is_legacy_split_dir(split_dir)):
         _clear_split(split_dir)
         existing = []
     for m in existing:

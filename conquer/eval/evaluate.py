@@ -52,8 +52,10 @@ from conquer.eval.variant_folder import (
     PRCurve,
     VariantResult,
     pr_table,
+    remove_stale_variants,
     selected_table,
     selection_meta,
+    stale_note,
     write_variant,
 )
 from conquer.eval.wod_metrics import (
@@ -335,6 +337,7 @@ class EvalResult:
     dropped_extra: int = 0
     notes: list[str] = field(default_factory=list)  # caveats for the user, one line each
     ground_truth: dict = field(default_factory=dict)  # GT boxes and those excluded for zero points
+    removed: list[str] = field(default_factory=list)  # stale variant folders of an earlier call, removed
 
 
 def run_eval(
@@ -346,7 +349,8 @@ def run_eval(
     allow_extra_frames: bool = False,
     meta: dict | None = None,
 ) -> EvalResult:
-    """Evaluate a prediction file; writes ``out_dir/<variant>/`` for the selection and its no-NMS twin.
+    """Evaluate a prediction file; writes ``out_dir/<variant>/`` for the selection and its no-NMS twin,
+    and removes the variant folders of an earlier call there that this one does not write.
 
     ``meta`` goes into every metrics.json's ``meta``; the checkpoint a ``conquer predict``
     file records is copied there too, unless ``meta`` names one.
@@ -390,4 +394,8 @@ def run_eval(
                 f"below the file's floor {source.score_floor:g} that the file left out could have filled them")
         write_variant(Path(out_dir) / v.variant_name(), variant)
         result.variants[v.variant_name()] = variant.metrics
+    # Only once every variant is written: a failed call leaves the earlier one whole.
+    result.removed, kept = remove_stale_variants(Path(out_dir), result.variants)
+    if result.removed:
+        result.notes.append(stale_note(result.removed, kept))
     return result

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import json
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +20,9 @@ from conquer.eval.segment_counts import SegmentCounts
 from conquer.eval.selection import EvalConfig
 from conquer.eval.wod_metrics import SCORE_CUTOFFS
 from conquer.files import write_json_atomic
+
+# What write_variant writes; metrics.json first, so a removal cut short leaves nothing that report reads.
+VARIANT_FILES = ("metrics.json", "pr.parquet", "predictions.parquet", SEGMENT_COUNTS_FILE)
 
 
 @dataclass
@@ -114,3 +119,42 @@ def write_variant(folder: Path, variant: VariantResult) -> None:
     write_parquet_atomic(variant.pr, folder / "pr.parquet")
     write_parquet_atomic(variant.predictions, folder / "predictions.parquet")
     write_parquet_atomic(variant.segment_counts.to_table(), folder / SEGMENT_COUNTS_FILE)
+
+
+def is_variant_folder(folder: Path) -> bool:
+    """Whether ``folder`` holds a metrics.json that ``conquer eval`` wrote for it (its variant is the folder's name)."""
+    try:
+        metrics = json.loads((folder / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return False
+    meta = metrics.get("meta") if isinstance(metrics, dict) else None
+    return (isinstance(meta, dict) and meta.get("variant") == folder.name
+            and "LEVEL_2" in metrics and "sparsity" in metrics)
+
+
+def remove_stale_variants(out_dir: Path, written: Collection[str]) -> tuple[list[str], list[str]]:
+    """Remove the variant folders in ``out_dir`` that an earlier eval wrote and this one (``written``) did not,
+    so ``conquer report`` does not mix in a selection this call left out: (removed, kept with other files).
+
+    Only eval's own files go; a folder that also holds other files keeps them (and stays)."""
+    removed: list[str] = []
+    kept: list[str] = []
+    if not out_dir.is_dir():
+        return removed, kept
+    for folder in sorted(p for p in out_dir.iterdir() if p.is_dir() and p.name not in written):
+        if not is_variant_folder(folder):
+            continue
+        for name in VARIANT_FILES:
+            (folder / name).unlink(missing_ok=True)
+        if any(folder.iterdir()):
+            kept.append(folder.name)
+        else:
+            folder.rmdir()
+        removed.append(folder.name)
+    return removed, kept
+
+
+def stale_note(removed: list[str], kept: list[str]) -> str:
+    """The one note line naming the removed variant folders."""
+    names = ", ".join(f"{n}/ (other files kept)" if n in kept else f"{n}/" for n in removed)
+    return f"removed variant folders of an earlier eval that this one did not write: {names}"

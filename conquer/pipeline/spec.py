@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from conquer.config.loading import config_files, find_config
+from conquer.data.layout import MANIFEST_GLOB
 from conquer.errors import ConquerError
 from conquer.files import sha256_file, sha256_json
 from conquer.pipeline.commands import LAUNCH_OPTIONS, CommandTree, Param
@@ -381,8 +382,9 @@ def _check_input(path: Path, st: Stage, key: str, value: str) -> None:
 def _file_digest(path: Path) -> str:
     if path.is_file():
         return sha256_file(path)
-    manifest = path / "manifest.json"
-    return sha256_file(manifest) if manifest.is_file() else str(path.resolve())
+    # A prepared split (an input from outside the pipeline) is known by its manifests.
+    manifests = sorted(path.glob(MANIFEST_GLOB)) if path.is_dir() else []
+    return sha256_json([sha256_file(m) for m in manifests]) if manifests else str(path.resolve())
 
 
 def _key(st: Stage, stages: dict[str, Stage]) -> str:

@@ -37,7 +37,7 @@ class EvalRecord:
     @property
     def config_name(self) -> str:
         named = self.meta.get("config_name") or (self.config or {}).get("name") or self.given_label
-        return named or self.path.parent.parent.name
+        return named or run_folder(self.path).name
 
     @property
     def given_label(self) -> str | None:
@@ -100,6 +100,15 @@ class EvalRecord:
         return f"{key}:{m['label']}" if m.get("label") else key
 
 
+def run_folder(variant: Path) -> Path:
+    """The run folder of a variant folder: ``runs/X`` for ``runs/X/eval/<checkpoint>/<variant>`` (eval's layout),
+    ``runs/X/eval/<variant>`` (that of earlier versions) and ``runs/X/val/<variant>`` (training's validation)."""
+    up = variant.parent
+    if up.name not in ("eval", "val") and up.parent.name == "eval":
+        up = up.parent
+    return up.parent
+
+
 def flatten(d: dict, prefix: str = "") -> dict[str, Any]:
     out: dict[str, Any] = {}
     for k, v in d.items():
@@ -124,7 +133,8 @@ def config_diff(config: dict, reference: dict) -> dict[str, Any]:
 
 
 def collect(inputs: list[Path]) -> list[EvalRecord]:
-    """Every variant folder under ``inputs`` (variant folders, eval folders or any folder above)."""
+    """Every variant folder under ``inputs`` (variant folders, eval folders or any folder above), at any depth:
+    ``runs/X/eval/best/<variant>``, the older ``runs/X/eval/<variant>`` and training's ``runs/X/val/<variant>``."""
     found: list[Path] = []
     for p in inputs:
         p = Path(p)

@@ -70,10 +70,11 @@ def make_report(inputs: list[Path], out: Path, paper: bool = True, picture: bool
     pics = _picture_records(records) if picture else []
     if pics:
         from conquer.data.cache import CacheSplit
+        from conquer.data.layout import is_split_dir
         from conquer.report.bev import crowded_frame, show
 
         cache = Path(pics[0].meta.get("ground_truth", ""))
-        if (cache / "manifest.json").exists():
+        if is_split_dir(cache):
             frame = crowded_frame(CacheSplit(cache))
             shown = show(cache, frame, out / "crowded_frame.png",
                          [(f"{r.model_label}: {r.label}, {r.selection_label}", r.path / "predictions.parquet")

@@ -2,11 +2,14 @@
 
 Launched by ``torchrun`` (``WORLD_SIZE`` > 1), each rank trains on its shard of every global
 batch under ``DistributedDataParallel``; outside it every helper here is the one-process case.
+Decisions that must not differ between ranks (a time limit, a validation's result) are
+rank 0's, broadcast.
 """
 
 from __future__ import annotations
 
 import os
+from typing import Any
 
 import torch
 import torch.distributed as dist
@@ -68,3 +71,34 @@ def wrap_ddp(model: torch.nn.Module, device: torch.device) -> torch.nn.Module:
     from torch.nn.parallel import DistributedDataParallel as DDP
 
     return DDP(model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=False)
+
+
+def barrier() -> None:
+    """Wait for every rank (a no-op in one process)."""
+    if world()[1] > 1:
+        dist.barrier()
+
+
+def rank0_flag(flag: bool, device: torch.device) -> bool:
+    """Rank 0's ``flag`` on every rank: a decision taken on one clock, so that every rank
+    stops (and validates) at the same step."""
+    if world()[1] == 1:
+        return flag
+    return rank0_values([float(flag)], device)[0] > 0.5
+
+
+def rank0_object(obj: Any, device: torch.device) -> Any:
+    """Rank 0's picklable ``obj`` on every rank (``obj`` of the other ranks is ignored)."""
+    if world()[1] == 1:
+        return obj
+    box = [obj]
+    dist.broadcast_object_list(box, src=0, device=device)
+    return box[0]
+
+
+def broadcast_buffers(module: torch.nn.Module) -> None:
+    """Overwrite every buffer of ``module`` (BatchNorm statistics, ...) with rank 0's, in place."""
+    if world()[1] == 1:
+        return
+    for buf in module.buffers():
+        dist.broadcast(buf, src=0)

@@ -12,7 +12,8 @@
     metrics.jsonl        one JSON object per logged step (loss parts, the lr that step used,
                          frames/s), per validation (``"val"``: L1/L2 mAP/mAPH), per start
                          (``"threads"``: the thread policy) and per time-budget plan (``"plan"``)
-    eval/                the last validation's ``conquer eval`` output
+    val/                 the last validation's predictions and ``conquer eval`` output (``conquer
+                         eval --checkpoint`` writes eval/, so the two never mix)
     tensorboard/         with ``--tensorboard``: the same scalars as TensorBoard events
 
 Resume restores model, optimiser, scheduler, AMP scaler, RNG states and the position in
@@ -29,8 +30,10 @@ choice goes to ``metrics.jsonl`` and ``on_event``.
 Distributed: started by ``torchrun`` (``WORLD_SIZE`` > 1), each rank trains on its shard
 of every global batch under ``DistributedDataParallel``; the GT count that normalises the
 losses is all-reduced, so the gradients equal those of one process on the whole batch;
-only rank 0 writes (:mod:`conquer.train.distributed`). The trainer leaves a process group
-it joined when its run ends.
+only rank 0 writes the run folder (:mod:`conquer.train.distributed`). Validation is shared:
+every rank predicts its share of the frames, rank 0 joins and evaluates them
+(:mod:`conquer.train.validation`); the time limit is rank 0's clock, so all ranks stop and
+validate at the same step. The trainer leaves a process group it joined when its run ends.
 """
 
 from __future__ import annotations
@@ -61,6 +64,7 @@ from conquer.train.distributed import (
     global_num_boxes,
     init_distributed,
     local_processes,
+    rank0_flag,
     shutdown_distributed,
     world,
     wrap_ddp,
@@ -88,7 +92,7 @@ from conquer.train.threads import (
     tuner_candidates,
     worker_init,
 )
-from conquer.train.validation import precise_bn_copy, validate_split
+from conquer.train.validation import shared_precise_bn_copy, validate_split, validation_line
 
 
 class TrainingError(ConquerError):
@@ -249,9 +253,11 @@ class Trainer(TimeBudget):
             write_text_atomic(config_file, config_to_toml(self.cfg))
             write_run_record(self.run_dir, self.opts)
 
-    def _loader(self, epoch: int, start: int) -> DataLoader:
-        t = self.cfg.train
-        sampler = EpochBatchSampler(len(self.dataset), t.batch_size, t.seed, epoch, start, self.rank, self.world_size)
+    def _loader(self, epoch: int, start: int, whole: bool = False) -> DataLoader:
+        """This rank's shard of every global batch (``whole``: the global batches themselves)."""
+        t, w = self.cfg.train, self.world_size
+        shard = (t.batch_size * w, 0, 1) if whole else (t.batch_size, self.rank, w)
+        sampler = EpochBatchSampler(len(self.dataset), shard[0], t.seed, epoch, start, *shard[1:])
         return DataLoader(self.dataset, batch_sampler=sampler, num_workers=t.workers, worker_init_fn=worker_init,
                           collate_fn=partial(collate, coder=self.model.coder), pin_memory=self.device.type == "cuda")
 
@@ -278,20 +284,21 @@ class Trainer(TimeBudget):
         return loss.detach(), parts
 
     def validate(self, model: VoxelDETR) -> dict:
-        """Predict on --val with ``model`` and evaluate; returns L1/L2 mAP/mAPH."""
-        record = validate_split(model, self.cfg, self.opts.val, self.run_dir / "eval", self.device, self.step)
+        """Predict on --val with ``model`` (every rank its share) and evaluate; returns L1/L2 mAP/mAPH."""
+        record = validate_split(model, self.cfg, self.opts.val, self.run_dir / "val", self.device, self.step)
         self.val_history.append(record)
         return record
 
     def eval_model(self) -> VoxelDETR:
         """The model to validate / keep as best.pt: with ``train.precise_bn_batches`` a copy
-        whose BatchNorm statistics are re-estimated on that many training batches."""
+        whose BatchNorm statistics are re-estimated on that many training batches (the same on every rank)."""
         n = self.cfg.train.precise_bn_batches
         if n <= 0:
             return self.model
-        # A fixed, far-away epoch index: the same batches whenever this step is validated.
-        loader = self._loader(epoch=10**6 + self.step, start=0)
-        return precise_bn_copy(self.model, itertools.islice(iter(loader), n), self.device)
+        # A fixed, far-away epoch index: the same batches whenever this step is validated;
+        # whole global batches, so that the statistics do not depend on the number of ranks.
+        loader = partial(self._loader, epoch=10**6 + self.step, start=0, whole=True)
+        return shared_precise_bn_copy(self.model, lambda: itertools.islice(iter(loader()), n), self.device)
 
     def run(self) -> TrainResult:
         """Train to the planned step count (or the time limit); leaves a process group it joined."""
@@ -345,7 +352,8 @@ class Trainer(TimeBudget):
                 if t.keep_every and self.step % t.keep_every == 0:
                     self.save(f"step_{self.step}.pt")
                 done = self.step >= self.total_steps
-                over_time = self.opts.time_limit_s is not None and now - t_start >= self.opts.time_limit_s
+                over_time = self.opts.time_limit_s is not None and rank0_flag(
+                    now - t_start >= self.opts.time_limit_s, self.device)
                 end_of_epoch = self.step % self.spe == 0
                 if end_of_epoch or done or over_time:
                     epoch_done = self.step // self.spe
@@ -419,20 +427,20 @@ class Trainer(TimeBudget):
             self.tb.scalars(values, self.step)
 
     def _validate_and_keep_best(self, metrics_file: Path) -> None:
-        if self.opts.val is None or self.rank != 0:
+        """Validate (every rank, see :meth:`validate`); rank 0 records it and keeps best.pt."""
+        if self.opts.val is None:
             return
         model = self.eval_model()
         record = self.validate(model)
-        append_jsonl(metrics_file, {"step": self.step, "val": record})
-        self._tb_scalars({f"val/{k}": v for k, v in record.items() if k != "step" and v is not None})
-        self.on_event(f"val step {self.step}: L2 mAP {record['LEVEL_2/mAP'] or 0:.4f} "
-                      f"mAPH {record['LEVEL_2/mAPH'] or 0:.4f}")
+        if self.rank == 0:
+            append_jsonl(metrics_file, {"step": self.step, "val": record})
+            self._tb_scalars({f"val/{k}": v for k, v in record.items() if k != "step" and v is not None})
+        self.on_event(validation_line(record))
         score = record["LEVEL_2/mAPH"]
         if score is not None and (self.best is None or score > self.best):
-            self.best = score
-            state = self.state()
-            state["model"] = model.state_dict()
-            save_checkpoint(self.ckpt_dir / "best.pt", state)
+            self.best = score  # on every rank, so that every rank's state says the same
+            if self.rank == 0:
+                save_checkpoint(self.ckpt_dir / "best.pt", {**self.state(), "model": model.state_dict()})
         self.model.train()
 
 

@@ -16,7 +16,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from conquer.config import config_from_dict
-from conquer.data.cache import CacheSplit, read_file_metadata
+from conquer.data.cache import SCHEMA_VERSION, CacheSplit, read_file_metadata
 from conquer.data.gt_database import read_gt_database
 from conquer.data.prepare import prepare
 from conquer.data.voxelize import voxelize
@@ -67,10 +67,10 @@ def test_cache_contents_match_reader(tmp_path, tiny_segments, small_cfg):
     # File metadata and manifest.
     shard = next((tmp_path / "cache" / "train").glob("*.parquet"))
     meta = read_file_metadata(shard)
-    assert meta["voxel_fingerprint"] == small_cfg.voxel.fingerprint() and meta["schema_version"] == "1"
+    assert meta["voxel_fingerprint"] == small_cfg.voxel.fingerprint() and meta["schema_version"] == str(SCHEMA_VERSION)
     assert meta["frame_stride"] == "1" and meta["split"] == "train"
     assert pq.ParquetFile(shard).metadata.row_group(0).column(0).compression == "ZSTD"
-    manifest = json.loads((tmp_path / "cache" / "train" / "manifest.json").read_text())
+    manifest = json.loads((tmp_path / "cache" / "train" / "_manifest.json").read_text())
     assert sum(s["frames"] for s in manifest["shards"].values()) == 9
     assert all(len(s["sha256"]) == 64 for s in manifest["shards"].values())
 
@@ -133,7 +133,7 @@ def test_frame_stride_shards_and_test_split(tmp_path, tiny_segments, small_cfg):
     assert "gt_boxes" not in pq.read_schema(next((tmp_path / "t" / "test").glob("*.parquet"))).names
     with pytest.raises(ConquerError, match="no labels"):
         cache.labels_table()
-    assert not (tmp_path / "t" / "test" / "gt_database").exists()
+    assert not (tmp_path / "t" / "test" / "_gt_database").exists()
 
 
 def test_gt_database(tmp_path, tiny_segments, small_cfg):
@@ -237,7 +237,7 @@ def test_killed_run_resumes(tmp_path, tiny_segments):
     cmd = [sys.executable, "-m", "conquer_cli", "--quiet", "prepare", str(raw), str(out), "--split", "train",
            "--config", str(REPO / "configs" / "voxel_detr_tiny.toml"), "--workers", "1"]
     proc = subprocess.Popen(cmd, cwd=REPO, start_new_session=True)
-    manifest = out / "train" / "manifest.json"
+    manifest = out / "train" / "_manifest.json"
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None:
         if manifest.exists() and json.loads(manifest.read_text())["shards"]:

@@ -65,7 +65,7 @@ def test_every_score_below_the_threshold_is_a_note(files, capsys):
                 "--out", str(tmp / "ev")], capsys)
     assert "note: every prediction scores below --score-threshold 0.1 (max 0.07): nothing selected" in out
     # A threshold some prediction reaches: no note.
-    assert not run_eval(tmp / "low.parquet", tmp / "o", EvalConfig(score_threshold=0.05),
+    assert not run_eval(tmp / "low.parquet", tmp / "o2", EvalConfig(score_threshold=0.05),
                         ground_truth=tmp / "gt.parquet").notes
 
 

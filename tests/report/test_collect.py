@@ -10,7 +10,7 @@ import pytest
 
 from conquer.box_table import write_ground_truth
 from conquer.config import load_config
-from conquer.report.collect import collect
+from conquer.report.collect import collect, run_folder
 from conquer.report.paper import paper_row
 from conquer.report.tables import main_table, nms_pairs
 from conquer_cli.app import main
@@ -98,3 +98,27 @@ def test_predictions_without_a_checkpoint_are_named_by_their_label(tmp_path):
     del old["meta"]["label"]
     _write(tmp_path / "old", "x/score0.1", old)
     assert [r.model_label for r in collect([tmp_path / "old"])] == ["centerpoint_val"]
+
+
+def test_eval_layouts_new_old_and_training_validation(tmp_path):
+    """runs/X/eval/<checkpoint>/<variant> (eval's layout), runs/X/eval/<variant> (earlier versions') and
+    runs/X/val/<variant> (training's validation, no config) are all read."""
+    cfg = load_config(REPO / "configs" / "conquer_tiny.toml")
+    runs = tmp_path / "runs"
+    _write(runs, "x/eval/best/score0.1", _metrics(0.3, "runs/x/checkpoints/best.pt", cfg))
+    _write(runs, "x/eval/last/score0.1", _metrics(0.2, "runs/x/checkpoints/last.pt", cfg))
+    _write(runs, "y/eval/score0.1", _metrics(0.4, "runs/y/checkpoints/last.pt", cfg, sha="y"))
+    val = _metrics(0.1, "", cfg)
+    val["meta"] = {"checkpoint_step": 5, "selection": val["meta"]["selection"]}
+    _write(runs, "z/val/score0.1", val)
+    _write(runs, "w/eval/best/score0.1", val)
+    records = {str(r.path.relative_to(runs)): r for r in collect([runs])}
+    assert set(records) == {"x/eval/best/score0.1", "x/eval/last/score0.1", "y/eval/score0.1", "z/val/score0.1",
+                            "w/eval/best/score0.1"}
+    assert records["x/eval/best/score0.1"].label == "conquer_tiny (x/best.pt)"
+    assert records["x/eval/last/score0.1"].label == "conquer_tiny (x/last.pt)"
+    assert records["y/eval/score0.1"].label == "conquer_tiny (y/last.pt)"
+    # Without a config or label, a record is named by its run folder, whichever the layout.
+    assert records["z/val/score0.1"].label == "z" and records["w/eval/best/score0.1"].label == "w"
+    assert [run_folder(Path(p)).name for p in ("r/x/eval/best/score0.1", "r/x/eval/score0.1", "r/x/val/top300")] == [
+        "x", "x", "x"]

@@ -61,7 +61,9 @@ def test_run_folder_contents(tiny_cfg, caches, tmp_path):
     assert [r["step"] for r in steps] == [1, 2, 3]
     assert all(r["frames_per_s"] > 0 and r["lr"] > 0 and "dec2/giou" in r for r in steps)
     assert any("val" in r for r in records)
-    assert (run / "eval" / "score0.1" / "metrics.json").exists()
+    # Validation writes val/ (eval --checkpoint writes eval/, so neither overwrites the other).
+    assert (run / "val" / "score0.1" / "metrics.json").exists() and (run / "val" / "predictions.parquet").exists()
+    assert not (run / "eval").exists() and not (run / "val" / "parts").exists()
     state = load_checkpoint(result.last_checkpoint)
     assert state["step"] == 3 and result.best_checkpoint is not None
     assert not list(run.rglob(".*.tmp"))
@@ -185,7 +187,7 @@ def test_cli_train_predict_and_eval_checkpoint(caches, tmp_path, capsys):
     assert table.column_names == ["frame_id", "x", "y", "z", "length", "width", "height", "heading", "score", "label"]
     assert table.num_rows == 9 * 300
     _cli(["--quiet", "eval", "--checkpoint", str(ckpt), "--cache", str(caches[1]), "--nms", "ped,cyc"])
-    out = runs / "smoke" / "eval"
+    out = runs / "smoke" / "eval" / "last"  # eval --checkpoint X.pt writes runs/NAME/eval/X/
     meta = json.loads((out / "score0.1+nms-ped-cyc" / "metrics.json").read_text())["meta"]
     assert meta["checkpoint"] == str(ckpt) and meta["checkpoint_step"] == 2 and meta["config_sha256"]
     assert (out / "score0.1" / "metrics.json").exists()

@@ -1,0 +1,35 @@
+"""The names of a prepared split folder's files, in one place.
+
+The shards are the only files whose name starts with neither ``_`` nor ``.``, so a split
+folder is a plain parquet dataset: ``pyarrow.parquet.read_table(split_dir)`` and
+``pandas.read_parquet(split_dir)`` read the frames (Arrow skips ``_``- and ``.``-prefixed
+files and folders, where the manifests and the GT database live).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+#: The manifest of an unsharded prepare; ``--shard i/n`` writes :func:`manifest_name` ones.
+MANIFEST = "_manifest.json"
+MANIFEST_GLOB = "_manifest*.json"
+#: The GT database folder (train splits), one parquet per segment.
+GT_DATABASE_DIR = "_gt_database"
+#: What caches of schema version 1 named them (before the split folder was a dataset).
+LEGACY_MANIFEST_GLOB = "manifest*.json"
+LEGACY_GT_DATABASE_DIR = "gt_database"
+
+
+def manifest_name(shard: tuple[int, int] | None) -> str:
+    """The manifest file of a prepare run over all segments, or over shard ``i`` of ``n``."""
+    return MANIFEST if shard is None else f"_manifest-shard{shard[0]}of{shard[1]}.json"
+
+
+def is_split_dir(path: Path) -> bool:
+    """Whether ``path`` holds a prepared split (its manifests)."""
+    return path.is_dir() and any(path.glob(MANIFEST_GLOB))
+
+
+def is_legacy_split_dir(path: Path) -> bool:
+    """A split prepared by an older conquer (schema 1: ``manifest.json`` beside the shards)."""
+    return path.is_dir() and not is_split_dir(path) and any(path.glob(LEGACY_MANIFEST_GLOB))
