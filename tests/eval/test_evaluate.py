@@ -14,18 +14,14 @@ from conquer.box_table import BOX_COLUMNS, write_ground_truth
 from conquer.errors import ConquerError, DataError
 from conquer.eval.evaluate import EvalConfig, run_eval
 from conquer.eval.selection import parse_nms_classes
-from tests.support.stress_frames import ground_truth_table, prediction_table, random_frames
+from tests.support.stress_frames import write_eval_files
 
 FIDS = [f"seg{i // 10:02d}/{1000 + i}" for i in range(60)]
 
 
 @pytest.fixture
 def files(tmp_path):
-    d = random_frames(60, seed=5)
-    gt = ground_truth_table(d, FIDS)
-    write_ground_truth(gt, FIDS, tmp_path / "gt.parquet")
-    pred = prediction_table(d, FIDS)
-    pq.write_table(pred, tmp_path / "pred.parquet")
+    pred, gt = write_eval_files(tmp_path, FIDS, seed=5)
     return tmp_path, pred, gt
 
 

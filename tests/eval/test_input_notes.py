@@ -10,11 +10,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from conquer.box_table import write_ground_truth
 from conquer.errors import DataError
 from conquer.eval.evaluate import EvalConfig, run_eval
 from conquer_cli.app import main
-from tests.support.stress_frames import ground_truth_table, prediction_table, random_frames
+from tests.support.stress_frames import write_eval_files
 
 FIDS = [f"seg{i // 10:02d}/{1000 + i}" for i in range(30)]
 ORIGIN = {"checkpoint": "runs/a/checkpoints/best.pt", "checkpoint_step": 1200, "config_sha256": "0123456789abcdef"}
@@ -22,11 +21,7 @@ ORIGIN = {"checkpoint": "runs/a/checkpoints/best.pt", "checkpoint_step": 1200, "
 
 @pytest.fixture
 def files(tmp_path):
-    d = random_frames(30, seed=7)
-    gt = ground_truth_table(d, FIDS)
-    write_ground_truth(gt, FIDS, tmp_path / "gt.parquet")
-    pred = prediction_table(d, FIDS)
-    pq.write_table(pred, tmp_path / "pred.parquet")
+    pred, gt = write_eval_files(tmp_path, FIDS, seed=7)
     return tmp_path, pred, gt
 
 

@@ -6,8 +6,11 @@ with predictions but no GT, scores tied at the cutoffs, tiny and huge boxes.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 from conquer.box_table import BOX_COLUMNS
 
@@ -102,3 +105,16 @@ def prediction_table(d: dict, frame_ids: list[str]) -> pa.Table:
     return pa.table({"frame_id": [frame_ids[i] for i in d["pd_frame"]],
                      **{c: d["pd_box"][:, k] for k, c in enumerate(BOX_COLUMNS)},
                      "score": d["pd_score"], "label": d["pd_type"]})
+
+
+def write_eval_files(folder: Path, frame_ids: list[str], seed: int) -> tuple[pa.Table, pa.Table]:
+    """:func:`random_frames` over ``frame_ids`` written as ``folder/gt.parquet`` (with the frame
+    list) and ``folder/pred.parquet``; returns (predictions, ground truth)."""
+    from conquer.box_table import write_ground_truth
+
+    d = random_frames(len(frame_ids), seed=seed)
+    gt = ground_truth_table(d, frame_ids)
+    write_ground_truth(gt, frame_ids, folder / "gt.parquet")
+    pred = prediction_table(d, frame_ids)
+    pq.write_table(pred, folder / "pred.parquet")
+    return pred, gt
