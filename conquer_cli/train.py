@@ -104,8 +104,11 @@ def train_command(
             "time_limit_s": None if time_limit is None else time_limit * 60,
             "time_budget_s": None if time_budget is None else time_budget * 60}
     if resume:
-        kept = _resumed_options(run_dir, kept)
-        threads = threads or _recorded_threads(run_dir)
+        from conquer.train.run_log import read_run_record
+
+        record = read_run_record(run_dir)
+        kept = _resumed_options(run_dir, record, kept)
+        threads = threads or _recorded_threads(record or {})
     opts = _train_options(run_dir, resume, device, threads or "auto", kept)
     rank = int(os.environ.get("RANK", "0"))
     display = _Display(show=rank == 0 and not options.quiet and err_console.is_terminal)
@@ -158,11 +161,10 @@ def _run_config(run_dir: Path, config: Path | None, cache: Path | None, resume: 
 _KEPT = {"cache": "--cache", "val": "--val", "max_steps": "--max-steps", "time_budget_s": "--time-budget"}
 
 
-def _resumed_options(run_dir: Path, given: dict) -> dict:
-    """The options of a resumed run: the ones recorded in its run.json, checked against those given."""
-    from conquer.train.run_log import RUN_RECORD, read_run_record
+def _resumed_options(run_dir: Path, record: dict | None, given: dict) -> dict:
+    """The options of a resumed run: the ones recorded in its run.json (``record``), checked against those given."""
+    from conquer.train.run_log import RUN_RECORD
 
-    record = read_run_record(run_dir)
     if record is None:  # started by an older conquer: what it was given is not known
         if given["cache"] is None:
             raise typer.BadParameter(f"give the training split again ({run_dir} has no {RUN_RECORD})",
@@ -185,11 +187,9 @@ def _resumed_options(run_dir: Path, given: dict) -> dict:
     return kept
 
 
-def _recorded_threads(run_dir: Path) -> str:
-    """The --threads a run was started with: a fixed count keeps a resume bitwise reproducible."""
-    from conquer.train.run_log import read_run_record
-
-    record = read_run_record(run_dir) or {}
+def _recorded_threads(record: dict) -> str:
+    """The --threads a run was started with (its run.json ``record``): a fixed count keeps a resume
+    bitwise reproducible."""
     return "auto" if record.get("tune_threads", True) or record.get("threads") is None else str(record["threads"])
 
 

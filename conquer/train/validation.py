@@ -109,10 +109,8 @@ def shared_precise_bn_copy(model: VoxelDETR, batches: Callable[[], Iterable[dict
                            device: torch.device) -> VoxelDETR:
     """:func:`precise_bn_copy` on rank 0, its statistics given to every rank (the weights
     already agree under DDP), so that every rank validates the same model."""
-    if world()[1] == 1:
-        return precise_bn_copy(model, batches(), device)
     out = precise_bn_copy(model, batches(), device) if world()[0] == 0 else copy.deepcopy(model)
-    broadcast_buffers(out)
+    broadcast_buffers(out)  # a no-op in one process
     return out
 
 
