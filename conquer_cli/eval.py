@@ -28,7 +28,8 @@ without NMS is written too, so one call gives the with / without comparison. A f
 the top N pairs and every pair above a score floor (its metadata says which): a --score-threshold below the floor
 without a --top-n of at most N, or a --top-n above N with a threshold below the floor, is refused, since it would need
 pairs the file left out. With --checkpoint, the prediction keeps enough for the selection asked. Each variant goes to
-OUT/<variant>/ (e.g. score0.1/, score0.1+nms-ped-cyc/, top300/) with metrics.json, pr.parquet and predictions.parquet
+OUT/<variant>/ (e.g. score0.1/, score0.1+nms-ped-cyc-score0.1/, top300/) with metrics.json, pr.parquet and
+predictions.parquet
 (selected predictions with outcome TP / FP / duplicate_FP). OUT defaults to runs/NAME/eval/<checkpoint>/ for
 runs/NAME/checkpoints/<checkpoint>.pt (best.pt -> eval/best/, last.pt -> eval/last/). Variant folders of an earlier
 eval in OUT that this call does not write are removed (with a note), so OUT holds only this call's selection.

@@ -75,15 +75,34 @@ class EvalConfig:
             raise SelectionError("nms_classes", f"unknown class {unknown[0]!r} (use {', '.join(CLASS_SHORT)})")
 
     def variant_name(self) -> str:
-        """Folder name of this selection, e.g. ``score0.1``, ``score0.1+nms-ped-cyc``, ``top300``."""
+        """Folder name of this selection, e.g. ``score0.1``, ``score0.1+nms-ped-cyc-score0.1``,
+        ``nms-ped-cyc-score0.1+top300``, ``top300``: every setting that changes what is kept."""
         parts = []
         if self.score_threshold > 0:
             parts.append(f"score{self.score_threshold:g}")
         if self.nms_classes:
-            parts.append("nms-" + "-".join(self.nms_classes))
+            parts.append("-".join(("nms", *self.nms_classes, *self._nms_settings("score{:g}", "iou{:g}", "3d"))))
         if self.top_n:
             parts.append(f"top{self.top_n}")
         return "+".join(parts) or "all"
+
+    def nms_label(self) -> str:
+        """``NMS ped,cyc at score >= 0.1`` (the IoU and ``3D`` named where they are not the defaults);
+        "" without NMS."""
+        if not self.nms_classes:
+            return ""
+        return f"NMS {','.join(self.nms_classes)} at " + ", ".join(
+            self._nms_settings("score >= {:g}", "IoU {:g}", "3D IoU"))
+
+    def _nms_settings(self, score: str, iou: str, mode_3d: str) -> list[str]:
+        # The pre-NMS score always: it is what turns top-300 into ~100 per scene. The IoU and the
+        # mode only where they differ from the paper's, so the usual names stay short.
+        out = [score.format(self.nms_score_threshold)]
+        if self.nms_iou_threshold != EvalConfig.nms_iou_threshold:
+            out.append(iou.format(self.nms_iou_threshold))
+        if self.nms_mode != EvalConfig.nms_mode:
+            out.append(mode_3d)
+        return out
 
     def lowest_threshold(self) -> float:
         """The lowest score any class can be selected with (NMS classes also need the NMS score)."""

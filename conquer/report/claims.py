@@ -57,7 +57,7 @@ CLAIMS: tuple[Claim, ...] = (
     Claim("NMS on ped,cyc raises ConQueR's mAPH/L2",
           _paper_change(("ConQueR", True, False), ("ConQueR", True, True), "->"),
           "mAPH/L2", True,
-          ("ConQueR", "score >= 0.1"), ("ConQueR", "score >= 0.1 + NMS ped,cyc")),
+          ("ConQueR", "score >= 0.1"), ("ConQueR", "score >= 0.1 + NMS ped,cyc at score >= 0.1")),
 )
 
 

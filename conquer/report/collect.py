@@ -13,11 +13,12 @@ named by ``meta.label`` (``--label``, by default the prediction file's name), mo
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from conquer.errors import ConquerError
+from conquer.eval.selection import EvalConfig
 
 
 @dataclass
@@ -67,9 +68,22 @@ class EvalRecord:
         return "all"
 
     @property
+    def nms_label(self) -> str:
+        """``NMS ped,cyc at score >= 0.1`` (with the IoU / mode where not the defaults), "" without NMS;
+        metrics of older versions without the NMS settings read as the defaults they ran with."""
+        if not self.nms:
+            return ""
+        s = self.selection
+        defaults = EvalConfig()
+        return replace(defaults, nms_classes=self.nms,
+                       nms_score_threshold=s.get("nms_score_threshold", defaults.nms_score_threshold),
+                       nms_iou_threshold=s.get("nms_iou_threshold", defaults.nms_iou_threshold),
+                       nms_mode=s.get("nms_mode", defaults.nms_mode)).nms_label()
+
+    @property
     def variant_label(self) -> str:
-        """``score >= 0.1 + NMS ped,cyc`` etc.: the selection with its NMS classes."""
-        return self.selection_label + (f" + NMS {','.join(self.nms)}" if self.nms else "")
+        """``score >= 0.1 + NMS ped,cyc at score >= 0.1`` etc.: the selection with its NMS settings."""
+        return self.selection_label + (f" + {self.nms_label}" if self.nms else "")
 
     @property
     def contrast(self) -> bool:

@@ -120,17 +120,18 @@ def nms_pairs(records: list[EvalRecord]) -> list[tuple[EvalRecord, EvalRecord]]:
 def nms_table(records: list[EvalRecord]) -> Table | None:
     """Per class APH/L2 without and with NMS, for every run + selection evaluated both ways
     (a seed group: mean±std of each side and of the per-seed deltas)."""
-    header = ["model", "run", "selection", "NMS classes", "seeds"]
+    header = ["model", "run", "selection", "NMS", "seeds"]
     for c in CLASS_NAMES:
         header += [f"{c} w/o", f"{c} with", f"{c} delta"]
     header += ["mAPH w/o", "mAPH with", "mAPH delta"]
     t = Table("NMS effects (APH/L2, %)", header,
-              note="Per-class NMS (score 0.1, IoU 0.7, paper appendix) on the classes named; delta = with - without.")
+              note="Per-class BEV NMS (IoU 0.7 unless named, paper appendix) on the classes named, after dropping "
+                   "their predictions below the NMS score; delta = with - without.")
     twin = {on.path: off for off, on in nms_pairs(records)}
     for g in _ordered_groups([r for r in records if r.path in twin]):
         on = g[0]
         offs = [twin[r.path] for r in g]
-        row = [on.model_label, on.label, on.selection_label, ",".join(on.nms), seeds_cell(g)]
+        row = [on.model_label, on.label, on.selection_label, on.nms_label, seeds_cell(g)]
 
         def triple(get) -> list[str]:
             a, b = [get(x) for x in offs], [get(x) for x in g]

@@ -168,7 +168,7 @@ def test_eval_command(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "LEVEL_2 AP/APH" in proc.stdout and "duplicate FP/scene" in proc.stdout
     assert (tmp_path / "ev" / "score0.1" / "metrics.json").exists()
-    assert (tmp_path / "ev" / "score0.1+nms-ped-cyc" / "predictions.parquet").exists()
+    assert (tmp_path / "ev" / "score0.1+nms-ped-cyc-score0.1" / "predictions.parquet").exists()
     proc = conquer(*base, "--nms", "ped,bus")
     assert proc.returncode == 2 and "--nms" in _one_line_error(proc)
     proc = conquer(*base, "--cache", str(tmp_path))

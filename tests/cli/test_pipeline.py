@@ -113,9 +113,10 @@ def test_miniature_pipeline_runs_skips_and_reports(tmp_path):
     labels = {r[2] for r in rows}
     assert any("tau=0.2" in label for label in labels) and any("kd_mse" in label for label in labels)
     for run in ("vd", "qc"):
-        for variant, selection in (("top300", "top-300"), ("nms-ped-cyc+top300", "top-300 + NMS ped,cyc"),
+        for variant, selection in (("top300", "top-300"),
+                                   ("nms-ped-cyc-score0.1+top300", "top-300 + NMS ped,cyc at score >= 0.1"),
                                    ("score0.1", "score >= 0.1"),
-                                   ("score0.1+nms-ped-cyc", "score >= 0.1 + NMS ped,cyc")):
+                                   ("score0.1+nms-ped-cyc-score0.1", "score >= 0.1 + NMS ped,cyc at score >= 0.1")):
             sel = "eval_top300" if "top300" in variant else "eval_score"
             m = json.loads((tmp_path / "runs" / run / sel / variant / "metrics.json").read_text())
             want = f"{100 * m['LEVEL_2']['mAP']:.1f}/{100 * m['LEVEL_2']['mAPH']:.1f}"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pyarrow as pa
@@ -29,7 +30,7 @@ def test_variants_layout_and_meta(files):
     tmp, pred, _ = files
     res = run_eval(tmp / "pred.parquet", tmp / "out", EvalConfig(nms_classes=("ped", "cyc")),
                    ground_truth=tmp / "gt.parquet")
-    assert list(res.variants) == ["score0.1", "score0.1+nms-ped-cyc"]
+    assert list(res.variants) == ["score0.1", "score0.1+nms-ped-cyc-score0.1"]
     for name in res.variants:
         folder = tmp / "out" / name
         m = json.loads((folder / "metrics.json").read_text())
@@ -65,7 +66,8 @@ def test_top_n_and_names(files):
     sel = pq.read_table(tmp / "out" / "top5" / "predictions.parquet")
     counts = np.unique(sel.column("frame_id").to_pylist(), return_counts=True)[1]
     assert counts.max() <= 5 and m["sparsity"]["predictions"] == len(sel)
-    assert EvalConfig(score_threshold=0.1, nms_classes=("ped",), top_n=300).variant_name() == "score0.1+nms-ped+top300"
+    name = EvalConfig(score_threshold=0.1, nms_classes=("ped",), top_n=300).variant_name()
+    assert name == "score0.1+nms-ped-score0.1+top300"
     assert parse_nms_classes("ped,cyc") == ("ped", "cyc") and parse_nms_classes("all") == ("veh", "ped", "cyc")
     assert parse_nms_classes("none") == ()
     with pytest.raises(ConquerError):
@@ -136,3 +138,14 @@ def test_eval_on_a_prepared_cache(tmp_path, tiny_segments, small_cfg):
     m = res.variants["score0.1"]
     assert m["LEVEL_2"]["mAP"] == pytest.approx(1.0)
     assert m["sparsity"]["false_positives_per_scene"] == 0
+
+
+def test_variant_names_and_labels_carry_every_nms_setting():
+    # Two selections that keep different boxes never share a folder, and the report's row says why.
+    top = EvalConfig(score_threshold=0.0, nms_classes=("ped", "cyc"), top_n=300)
+    assert top.variant_name() == "nms-ped-cyc-score0.1+top300"
+    assert top.nms_label() == "NMS ped,cyc at score >= 0.1"
+    other = replace(top, nms_score_threshold=0.2, nms_iou_threshold=0.5, nms_mode="3d")
+    assert other.variant_name() == "nms-ped-cyc-score0.2-iou0.5-3d+top300"
+    assert other.nms_label() == "NMS ped,cyc at score >= 0.2, IoU 0.5, 3D IoU"
+    assert EvalConfig().nms_label() == "" and EvalConfig().variant_name() == "score0.1"

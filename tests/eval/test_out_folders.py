@@ -47,7 +47,7 @@ def test_a_rerun_removes_the_variants_it_does_not_write(files):
     out = files / "out"
     nms = EvalConfig(nms_classes=("ped", "cyc"))
     assert list(run_eval(files / "pred.parquet", out, nms, ground_truth=files / "gt.parquet").variants) == [
-        "score0.1", "score0.1+nms-ped-cyc"]
+        "score0.1", "score0.1+nms-ped-cyc-score0.1"]
     # Beside them: a variant folder of an older call holding a file of the user's, a folder eval
     # did not write, and a metrics.json of another variant's name (copied, not eval's for that folder).
     top = EvalConfig(score_threshold=0.0, top_n=5)
@@ -59,12 +59,12 @@ def test_a_rerun_removes_the_variants_it_does_not_write(files):
     (out / "copy").mkdir()
     (out / "copy" / "metrics.json").write_text((out / "score0.1" / "metrics.json").read_text())
     before = {p.name for p in out.iterdir()}
-    assert before == {"score0.1", "score0.1+nms-ped-cyc", "top5", "notes", "copy"}
+    assert before == {"score0.1", "score0.1+nms-ped-cyc-score0.1", "top5", "notes", "copy"}
 
     res = run_eval(files / "pred.parquet", out, EvalConfig(), ground_truth=files / "gt.parquet")
-    assert res.removed == ["score0.1+nms-ped-cyc", "top5"]
+    assert res.removed == ["score0.1+nms-ped-cyc-score0.1", "top5"]
     assert res.notes[-1] == ("removed variant folders of an earlier eval that this one did not write: "
-                             "score0.1+nms-ped-cyc/, top5/ (other files kept)")
+                             "score0.1+nms-ped-cyc-score0.1/, top5/ (other files kept)")
     assert {p.name for p in out.iterdir()} == {"score0.1", "top5", "notes", "copy"}
     assert [p.name for p in (out / "top5").iterdir()] == ["mine.txt"]
     assert (out / "notes" / "metrics.json").read_text() == "{}"
@@ -80,7 +80,7 @@ def test_the_cli_names_the_removed_folders(files, capsys):
     _cli(base)
     lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("note: removed")]
     assert lines == ["note: removed variant folders of an earlier eval that this one did not write: "
-                     "score0.1+nms-ped-cyc/"]
+                     "score0.1+nms-ped-cyc-score0.1/"]
     assert sorted(p.parent.name for p in (files / "e").glob("*/metrics.json")) == ["score0.1"]
 
 
@@ -97,12 +97,13 @@ def test_best_and_last_get_their_own_folders(tiny_cache, tmp_path):
     _cli(["--quiet", "eval", "--checkpoint", str(ckpts / "last.pt"), "--cache", str(val), "--device", "cpu"])
     ev = tmp_path / "runs" / "x" / "eval"
     assert sorted(str(p.relative_to(ev)) for p in ev.rglob("*") if p.is_dir()) == [
-        "best", "best/score0.1", "best/score0.1+nms-ped-cyc", "last", "last/score0.1"]
+        "best", "best/score0.1", "best/score0.1+nms-ped-cyc-score0.1", "last", "last/score0.1"]
     for name, step in (("best", 1), ("last", 2)):
         assert (ev / name / "predictions.parquet").is_file()
         meta = json.loads((ev / name / "score0.1" / "metrics.json").read_text())["meta"]
         assert meta["checkpoint"] == str(ckpts / f"{name}.pt") and meta["checkpoint_step"] == step
     records = collect([tmp_path / "runs"])
     assert sorted((r.label, r.variant_label) for r in records) == [
-        ("voxel_detr_tiny (x/best.pt)", "score >= 0.1"), ("voxel_detr_tiny (x/best.pt)", "score >= 0.1 + NMS ped,cyc"),
+        ("voxel_detr_tiny (x/best.pt)", "score >= 0.1"),
+        ("voxel_detr_tiny (x/best.pt)", "score >= 0.1 + NMS ped,cyc at score >= 0.1"),
         ("voxel_detr_tiny (x/last.pt)", "score >= 0.1")]

@@ -83,7 +83,7 @@ def test_nms_top_n_below_the_floor_notes_short_frames(files):
     assert not res.notes  # the floor 0 covers it
     pq.write_table(table.replace_schema_metadata({PREDICT_META: _record(40, 0.3, 10_000)}), files / "p.parquet")
     res = run_eval(files / "p.parquet", files / "out", cfg, ground_truth=files / "gt.parquet")
-    short = res.variants["nms-veh-ped-cyc+top40"]["meta"]["selection"]["frames_maybe_short_of_top_n"]
+    short = res.variants["nms-veh-ped-cyc-score0+top40"]["meta"]["selection"]["frames_maybe_short_of_top_n"]
     assert short > 0 and len(res.notes) == 1 and f"in {short} frame(s)" in res.notes[0]
     assert res.variants["top40"]["meta"]["selection"]["frames_maybe_short_of_top_n"] == 0
 

@@ -39,9 +39,11 @@ def _write(root: Path, name: str, metrics: dict) -> None:
 def test_two_runs_of_one_config_stay_apart(tmp_path):
     cfg = load_config(REPO / "configs" / "conquer_tiny.toml")
     _write(tmp_path, "a/score0.1", _metrics(0.2, "runs/a/checkpoints/last.pt", cfg))
-    _write(tmp_path, "a/score0.1+nms-ped-cyc", _metrics(0.3, "runs/a/checkpoints/last.pt", cfg, nms=("ped", "cyc")))
+    _write(tmp_path, "a/score0.1+nms-ped-cyc-score0.1", _metrics(0.3, "runs/a/checkpoints/last.pt", cfg,
+                                                                 nms=("ped", "cyc")))
     _write(tmp_path, "b/score0.1", _metrics(0.4, "runs/b/checkpoints/last.pt", cfg))
-    _write(tmp_path, "b/score0.1+nms-ped-cyc", _metrics(0.1, "runs/b/checkpoints/last.pt", cfg, nms=("ped", "cyc")))
+    _write(tmp_path, "b/score0.1+nms-ped-cyc-score0.1", _metrics(0.1, "runs/b/checkpoints/last.pt", cfg,
+                                                                 nms=("ped", "cyc")))
     records = collect([tmp_path])
     assert len({r.run_key for r in records}) == 2
     assert {r.label for r in records} == {"conquer_tiny (a/last.pt)", "conquer_tiny (b/last.pt)"}
@@ -122,3 +124,16 @@ def test_eval_layouts_new_old_and_training_validation(tmp_path):
     assert records["z/val/score0.1"].label == "z" and records["w/eval/best/score0.1"].label == "w"
     assert [run_folder(Path(p)).name for p in ("r/x/eval/best/score0.1", "r/x/eval/score0.1", "r/x/val/top300")] == [
         "x", "x", "x"]
+
+
+def test_rows_name_the_nms_settings(tmp_path):
+    # metrics.json of older versions lack the NMS settings: they ran with the defaults.
+    cfg = load_config(REPO / "configs" / "conquer_tiny.toml")
+    old = _metrics(0.2, "runs/a/checkpoints/last.pt", cfg, nms=("ped", "cyc"), top_n=300, score=0.0)
+    new = _metrics(0.2, "runs/a/checkpoints/last.pt", cfg, nms=("ped",), top_n=300, score=0.0)
+    new["meta"]["selection"].update(nms_score_threshold=0.3, nms_iou_threshold=0.5, nms_mode="bev")
+    _write(tmp_path, "old/nms-ped-cyc+top300", old)
+    _write(tmp_path, "new/nms-ped-score0.3-iou0.5+top300", new)
+    labels = {r.path.parent.name: r.variant_label for r in collect([tmp_path])}
+    assert labels == {"old": "top-300 + NMS ped,cyc at score >= 0.1",
+                      "new": "top-300 + NMS ped at score >= 0.3, IoU 0.5"}
