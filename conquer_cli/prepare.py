@@ -15,7 +15,9 @@ from conquer.data.prepare import SPLIT_ALIASES, SPLITS, prepare
 from conquer.errors import ConquerError
 from conquer_cli.console import console, help_text, info, progress
 
-HELP = help_text("""Convert WOD v1 .tfrecord segments into a parquet voxel cache (one file per segment).
+HELP = help_text("""Convert WOD segments into a parquet voxel cache (one file per segment): v1 .tfrecord files, or a v2
+root (the parquet component folders lidar/, lidar_pose/, lidar_calibration/, vehicle_pose/, lidar_box/), read with
+pyarrow alone; both give the same cache.
 
 Writes OUT/SPLIT/<segment>.parquet (points, voxels at the config's voxel size, labels), OUT/SPLIT/_manifest.json
 and, for train, OUT/train/_gt_database/ (object points for GT-Aug): the split folder reads as a parquet dataset of
@@ -27,6 +29,8 @@ Examples:
 conquer prepare data/demo/raw/train data/demo/cache --split train --config configs/voxel_detr_tiny.toml --workers 2
 
 conquer prepare /wod/validation cache --split validation --config configs/voxel_detr_wod.toml --workers 16 --shard 0/4
+
+conquer prepare /wod_v2/training cache --split training --config configs/voxel_detr_wod.toml --format v2
 """)
 
 INFO_HELP = help_text("""Describe a prepared cache split: frames, shards, voxel config, GT database.
@@ -44,6 +48,12 @@ def _check_split(value: str) -> str:
     return split
 
 
+def _check_format(value: str) -> str:
+    if value not in ("auto", "v1", "v2"):
+        raise typer.BadParameter(f"must be auto, v1 or v2, got {value!r}")
+    return value
+
+
 def _parse_shard(value: str | None) -> tuple[int, int] | None:
     if value is None:
         return None
@@ -57,7 +67,8 @@ def _parse_shard(value: str | None) -> tuple[int, int] | None:
 
 
 def prepare_command(
-    src: Path = typer.Argument(..., help="A .tfrecord file or a folder of them (searched recursively)."),
+    src: Path = typer.Argument(..., help="A .tfrecord file, a folder of them (searched recursively), or a WOD v2 "
+                                         "root (the folder holding lidar/, lidar_pose/, ...)."),
     out: Path = typer.Argument(..., help="Cache root; the split goes to OUT/SPLIT/."),
     split: str = typer.Option(..., "--split", callback=_check_split,
                               help=f"One of: {', '.join(SPLITS)} (test has no labels), or WOD's "
@@ -68,6 +79,9 @@ def prepare_command(
     shard: str = typer.Option(None, "--shard", help="Only segment shard i of n (i/n), to split work across machines."),
     skip_corrupt: bool = typer.Option(False, "--skip-corrupt", help="Skip damaged segments instead of stopping."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Delete an existing cache of this split first."),
+    source_format: str = typer.Option("auto", "--format", callback=_check_format,
+                                      help="Input format: v1 (.tfrecord), v2 (parquet components) or auto (by what "
+                                           "SRC holds)."),
 ) -> None:
     shard_t = _parse_shard(shard)
     cfg = load_config(config)
@@ -96,6 +110,7 @@ def prepare_command(
             shard=shard_t,
             skip_corrupt=skip_corrupt,
             overwrite=overwrite,
+            source_format=source_format,
             on_progress=on_progress,
         )
     finally:

@@ -39,19 +39,15 @@ from conquer.data.layout import (
     is_legacy_split_dir,
     manifest_name,
 )
+from conquer.data.sources import Source, find_sources
 from conquer.data.voxelize import voxelize
 from conquer.errors import CacheMismatchError, ConquerError, DataError
 from conquer.files import TEMP_GLOB, sha256_file, write_json_atomic
-from conquer.wod.frame import FrameData, decode_frame
-from conquer.wod.tfrecord import count_records, read_records
+from conquer.wod.frame import FrameData
 
 SPLITS = ("train", "val", "test")
 #: WOD's folder names of the splits, accepted for the cache's own (which stay train / val / test).
 SPLIT_ALIASES = {"training": "train", "validation": "val", "testing": "test"}
-#: Component folders of the WOD v2 (parquet) layout, recognised to say what a v2 folder is.
-_V2_COMPONENTS = {"lidar", "lidar_box", "lidar_calibration", "lidar_pose", "vehicle_pose", "stats", "camera_image",
-                  "camera_box", "camera_calibration", "lidar_segmentation", "projected_lidar_box"}
-
 
 def split_name(name: str) -> str:
     """The cache split of ``name``: train / val / test, or WOD's training / validation / testing."""
@@ -77,25 +73,8 @@ class PrepareSummary:
     peak_rss_mib: float = 0.0  # largest peak RSS of one worker process
 
 
-def find_segments(src: str | Path) -> list[Path]:
-    """The ``.tfrecord`` files of ``src`` (a file, or a folder searched recursively), sorted."""
-    src = Path(src)
-    if not src.exists():
-        raise ConquerError(f"input not found: {src}")
-    if src.is_file():
-        return [src]
-    files = sorted(p for p in src.rglob("*.tfrecord") if p.is_file())
-    if not files:
-        components = sorted({p.parent.name for p in src.rglob("*.parquet") if p.parent.name in _V2_COMPONENTS})
-        if components:
-            raise ConquerError(f"{src} is the WOD v2 parquet layout ({', '.join(c + '/' for c in components)}): "
-                               "conquer prepare needs the WOD v1 .tfrecord segments (reading v2 is planned)")
-        raise ConquerError(f"no .tfrecord files in {src}")
-    return files
-
-
-def select_shard(files: list[Path], shard: tuple[int, int] | None) -> list[Path]:
-    """Files of shard ``i`` of ``n`` (round robin over the sorted list)."""
+def select_shard(files: list[Source], shard: tuple[int, int] | None) -> list[Source]:
+    """Segments of shard ``i`` of ``n`` (round robin over the sorted list)."""
     if shard is None:
         return files
     i, n = shard
@@ -142,25 +121,19 @@ def _report(n: int) -> None:
         _progress_queue.put(n)
 
 
-def prepare_segment(src: Path, split_dir: Path, cfg: Config, split: str, frame_stride: int) -> dict:
-    """Convert one segment; returns its manifest entry. Raises DataError for a damaged file."""
+def prepare_segment(src: Source | Path, split_dir: Path, cfg: Config, split: str, frame_stride: int) -> dict:
+    """Convert one segment; returns its manifest entry. Raises DataError for a damaged input."""
+    src = src if isinstance(src, Source) else Source("v1", Path(src), Path(src).name)
     with_labels = split != "test"
     meta = file_metadata(cfg.voxel, split, frame_stride, src.name)
     writer = gt_writer = None
     segment = None
     frame_ids: list[str] = []
     gt_objects = 0
-    offset = 0
     try:
-        for index, (offset, record) in enumerate(read_records(src)):
-            if index % frame_stride:
-                continue
-            try:
-                fd = decode_frame(record, returns=cfg.voxel.returns)
-            except DataError as exc:
-                raise DataError(f"frame {index}: {exc.reason}", src, offset) from None
+        for index, fd in src.frames(cfg.voxel.returns, with_labels, frame_stride):
             if segment is None:
-                segment = fd.segment or src.stem
+                segment = fd.segment or Path(src.name).stem
                 writer = AtomicParquetWriter(
                     split_dir / f"{segment}.parquet", frame_schema(with_labels), meta, cfg.prepare.compression_level
                 )
@@ -169,7 +142,7 @@ def prepare_segment(src: Path, split_dir: Path, cfg: Config, split: str, frame_s
                         split_dir / GT_DATABASE_DIR / f"{segment}.parquet", gt_schema(), meta
                     )
             elif fd.segment and fd.segment != segment:
-                raise DataError(f"frame {index} belongs to segment {fd.segment!r}, not {segment!r}", src, offset)
+                raise DataError(f"frame {index} belongs to segment {fd.segment!r}, not {segment!r}", src.path)
             frame = build_frame(fd, cfg, with_labels)
             writer.write(frame_table(frame, with_labels))
             if gt_writer is not None:
@@ -180,7 +153,9 @@ def prepare_segment(src: Path, split_dir: Path, cfg: Config, split: str, frame_s
             frame_ids.append(fd.frame_id)
             _report(1)
         if writer is None:
-            raise DataError("no frames (empty file)", src)
+            raise DataError("no frames (empty file)", src.path)
+        # The v2 record checksums every component file: the resume keys on them.
+        source = src.record(with_labels, checksums=src.format == "v2")
         writer.close()
         if gt_writer is not None:
             gt_writer.close()
@@ -197,7 +172,7 @@ def prepare_segment(src: Path, split_dir: Path, cfg: Config, split: str, frame_s
         "frame_ids": frame_ids,
         "sha256": sha256_file(out),
         "source": src.name,
-        "source_size": src.stat().st_size,
+        **source,
         "gt_objects": gt_objects,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
     }
@@ -239,6 +214,7 @@ def prepare(
     shard: tuple[int, int] | None = None,
     skip_corrupt: bool = False,
     overwrite: bool = False,
+    source_format: str = "auto",
     on_progress: Callable[[int, int], None] | None = None,
     on_segment: Callable[[str, str], None] | None = None,
 ) -> PrepareSummary:
@@ -250,15 +226,15 @@ def prepare(
     t0 = time.perf_counter()
     split = split_name(split)
     _check_arguments(frame_stride, shard)
-    files = select_shard(find_segments(src), shard)
+    files = select_shard(find_sources(src, source_format, with_labels=split != "test"), shard)
     split_dir = Path(out) / split
     _check_writable(split_dir)
     _remove_stale_temps(split_dir)
     manifest_path = split_dir / manifest_name(shard)
     manifest, done = _open_manifest(split_dir, manifest_path, cfg, split, frame_stride, overwrite)
     book = _Book(manifest, manifest_path, PrepareSummary(split=split, out_dir=split_dir), skip_corrupt, on_segment)
-    todo = _still_to_do(files, done, split_dir, book)
-    total = sum(-(-count_records(f) // frame_stride) for f in todo)
+    todo = _still_to_do(files, done, split_dir, book, with_labels=split != "test")
+    todo, total = _count_frames(todo, frame_stride, book)
 
     def progress(frames_done: int) -> None:
         if on_progress:
@@ -334,7 +310,7 @@ class _Book:
     skip_corrupt: bool
     on_segment: Callable[[str, str], None] | None
 
-    def record(self, f: Path, entry: dict) -> None:
+    def record(self, f: Source, entry: dict) -> None:
         self.manifest["shards"][entry["segment"]] = {k: v for k, v in entry.items() if k != "peak_rss_mib"}
         write_json_atomic(self.path, self.manifest)
         s = self.summary
@@ -344,26 +320,26 @@ class _Book:
         s.peak_rss_mib = max(s.peak_rss_mib, entry["peak_rss_mib"])
         self.tell(f, "done")
 
-    def failed(self, f: Path, exc: DataError) -> None:
+    def failed(self, f: Source, exc: DataError) -> None:
         if not self.skip_corrupt:
             raise exc
-        self.summary.skipped.append((str(f), str(exc)))
+        self.summary.skipped.append((f.where, str(exc)))
         self.tell(f, f"skipped: {exc}")
 
-    def tell(self, f: Path, status: str) -> None:
+    def tell(self, f: Source, status: str) -> None:
         if self.on_segment:
-            self.on_segment(str(f), status)
+            self.on_segment(f.where, status)
 
 
-def _still_to_do(files: list[Path], done: dict, split_dir: Path, book: _Book) -> list[Path]:
-    """The files without a finished, intact shard (same source size, same checksum)."""
-    todo: list[Path] = []
+def _still_to_do(files: list[Source], done: dict, split_dir: Path, book: _Book, with_labels: bool) -> list[Source]:
+    """The segments without a finished, intact shard made from the same input files."""
+    todo: list[Source] = []
     for f in files:
         entry = next((e for e in done.values() if e.get("source") == f.name), None)
         if (
             entry is not None
-            and entry.get("source_size") == f.stat().st_size
             and (split_dir / entry["file"]).exists()
+            and f.unchanged(entry, with_labels)
             and sha256_file(split_dir / entry["file"]) == entry.get("sha256")
         ):
             book.summary.resumed.append(entry["segment"])
@@ -373,7 +349,21 @@ def _still_to_do(files: list[Path], done: dict, split_dir: Path, book: _Book) ->
     return todo
 
 
-def _prepare_serially(todo: list[Path], job: tuple, book: _Book, progress: Callable[[int], None]) -> None:
+def _count_frames(todo: list[Source], frame_stride: int, book: _Book) -> tuple[list[Source], int]:
+    """(the segments whose frames could be counted, how many frames they will write); a segment that
+    cannot be read is skipped (``--skip-corrupt``) or stops the run."""
+    kept, total = [], 0
+    for f in todo:
+        try:
+            total += -(-f.count_frames() // frame_stride)
+        except DataError as exc:
+            book.failed(f, exc)
+            continue
+        kept.append(f)
+    return kept, total
+
+
+def _prepare_serially(todo: list[Source], job: tuple, book: _Book, progress: Callable[[int], None]) -> None:
     done_frames = 0
     for f in todo:
         try:
@@ -386,13 +376,13 @@ def _prepare_serially(todo: list[Path], job: tuple, book: _Book, progress: Calla
         book.record(f, entry)
 
 
-def _prepare_in_pool(todo: list[Path], job: tuple, book: _Book, workers: int,
+def _prepare_in_pool(todo: list[Source], job: tuple, book: _Book, workers: int,
                      progress: Callable[[int], None]) -> None:
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     pool = ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx, initializer=_init_worker,
                                initargs=(q,))
-    futures: dict[Future, Path] = {pool.submit(prepare_segment, f, *job): f for f in todo}
+    futures: dict[Future, Source] = {pool.submit(prepare_segment, f, *job): f for f in todo}
     done_frames = 0
     try:
         pending = set(futures)

@@ -22,7 +22,7 @@ Modules, in the order a segment is made:
 from conquer.synth.frame import LABEL_MARGIN, render_frame
 from conquer.synth.lidar import LidarSpec, make_lidars
 from conquer.synth.motion import FRAME_INTERVAL_S, ego_pose
-from conquer.synth.presets import PRESETS, SHAPES, TRAFFIC, SynthPreset, get_preset
+from conquer.synth.presets import CALIBRATIONS, PRESETS, SHAPES, TRAFFIC, SynthPreset, get_preset
 from conquer.synth.range_images import RenderedLidar, render_lidar
 from conquer.synth.raycast import raycast
 from conquer.synth.scene import Scene, lane_heading, make_scene
@@ -30,6 +30,7 @@ from conquer.synth.segment import segment_name, segment_path, segment_seed, synt
 from conquer.synth.surfaces import Surfaces, object_surfaces, place_surfaces
 
 __all__ = [
+    "CALIBRATIONS",
     "FRAME_INTERVAL_S",
     "LABEL_MARGIN",
     "PRESETS",

@@ -67,11 +67,11 @@ def _add_laser(frame: protos.Frame, lidar: LidarSpec, rendered: RenderedLidar) -
         laser.ri_return1.range_image_pose_compressed = _matrix_float_bytes(rendered.pixel_pose)
 
 
-def _add_nlz(frame: protos.Frame, scene: Scene, segment: str) -> None:
-    """The scene's no-label zone polygon (world coordinates)."""
+def _add_nlz(frame: protos.Frame, scene: Scene, segment: str, origin: tuple[float, float, float]) -> None:
+    """The scene's no-label zone polygon (world coordinates, the scene's origin at ``origin``)."""
     zone = frame.no_label_zones.add()
-    zone.x.extend(scene.nlz[:, 0].tolist())
-    zone.y.extend(scene.nlz[:, 1].tolist())
+    zone.x.extend((scene.nlz[:, 0] + origin[0]).tolist())
+    zone.y.extend((scene.nlz[:, 1] + origin[1]).tolist())
     zone.id = f"{segment[:8]}_nlz"
 
 
@@ -148,14 +148,20 @@ def render_frame(
 
     Returns ``(serialized Frame, truth)`` where truth holds the exact hit points, the
     label arrays the frame encodes and the labelled object each point hit (used by the
-    round-trip tests).
+    round-trip tests). Truth does not depend on ``preset.world_origin``; far from the
+    origin the TOP points read back differ from it by the float32 pixel pose rounding
+    (up to ~2.8 mm at 5e4 m, see :mod:`conquer.synth.range_images`).
     """
     t = frame_index * FRAME_INTERVAL_S
     state = frame_state(scene, t)
     frame = protos.Frame()
     frame.context.name = segment
     frame.timestamp_micros = start_micros + int(round(t * 1e6))
-    frame.pose.transform.extend(state.pose.reshape(-1).tolist())
+    # Only what is written in world coordinates moves with the preset's world origin (the
+    # pose, the TOP pixel pose, the NLZ); labels and points are in the vehicle frame.
+    world_pose = state.pose.copy()
+    world_pose[:3, 3] += preset.world_origin
+    frame.pose.transform.extend(world_pose.reshape(-1).tolist())
     if stats is not None:
         frame.context.stats.CopyFrom(stats)
     # Truth in the reader's order: by return, then lidar name.
@@ -169,7 +175,7 @@ def render_frame(
             hits_by_return[ret].append(rendered.hit_points[ret])
             owner_by_return[ret].append(rendered.hit_owner[ret])
     if scene.nlz is not None:
-        _add_nlz(frame, scene, segment)
+        _add_nlz(frame, scene, segment, preset.world_origin)
     hits = np.concatenate(hits_by_return[0] + hits_by_return[1])
     hit_owner = np.concatenate(owner_by_return[0] + owner_by_return[1])
     labels = _labels(scene, state, hits, rng)

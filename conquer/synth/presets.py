@@ -9,17 +9,21 @@ the data easier to reach a training target. Add a new preset rather than editing
 the front and the back, so their headings are only known up to pi. ``oriented`` is
 ``demo`` with objects that have a front (Vehicles and Cyclists made of parts) and moving
 traffic that follows its side of the road, so a detector can learn the heading direction.
+``wod`` is ``full`` placed ~5e4 m from the world origin with irregular, tilted ("real")
+calibrations, as real WOD frames are: a float32 shortcut in a point conversion shows there.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, replace
 
 from conquer.errors import ConquerError
 
-#: Values of :attr:`SynthPreset.shapes` and :attr:`SynthPreset.traffic`.
+#: Values of :attr:`SynthPreset.shapes`, :attr:`SynthPreset.traffic` and :attr:`SynthPreset.calibrations`.
 SHAPES = ("boxes", "parts")
 TRAFFIC = ("random", "lanes")
+CALIBRATIONS = ("simple", "real")
 
 
 @dataclass(frozen=True)
@@ -64,11 +68,32 @@ class SynthPreset:
     #: any heading), moving or not. "lanes": moving ones drive their side's lane direction
     #: (right-hand traffic); parked ones as "random".
     traffic: str = "random"
+    #: Where the scene's origin (the ego start) lies in the WOD world frame, m. Scenes are built
+    #: and ray cast in their own frame; only what a frame stores in world coordinates (the
+    #: vehicle pose, the TOP pixel pose, the no-label zone) is shifted. Real WOD poses lie ~5e4 m out.
+    world_origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: Lidar calibrations. "simple": TOP inclinations on a smooth curve, side lidars mounted
+    #: level. "real": TOP inclinations irregular beam by beam and every extrinsic slightly
+    #: tilted, as real calibrations are (see :func:`conquer.synth.lidar.make_lidars`).
+    calibrations: str = "simple"
 
     def __post_init__(self) -> None:
-        for field, value, known in (("shapes", self.shapes, SHAPES), ("traffic", self.traffic, TRAFFIC)):
+        for field, value, known in (
+            ("shapes", self.shapes, SHAPES),
+            ("traffic", self.traffic, TRAFFIC),
+            ("calibrations", self.calibrations, CALIBRATIONS),
+        ):
             if value not in known:
                 raise ConquerError(f"synth preset {self.name!r}: unknown {field} {value!r} (known: {', '.join(known)})")
+        try:
+            origin = () if isinstance(self.world_origin, str) else tuple(float(v) for v in self.world_origin)
+        except (TypeError, ValueError):
+            origin = ()
+        if len(origin) != 3 or not all(math.isfinite(v) for v in origin):
+            raise ConquerError(
+                f"synth preset {self.name!r}: world_origin must be 3 finite numbers x, y, z, got {self.world_origin!r}"
+            )
+        object.__setattr__(self, "world_origin", origin)  # frozen: store plain floats however it was given
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -158,6 +183,19 @@ PRESETS["oriented"] = replace(
     ),
     shapes="parts",
     traffic="lanes",
+)
+
+# full's values exactly (its scenes, sensors and noise), placed far from the world origin with
+# real-looking calibrations. The origin is an arbitrary fixed, non-round point at WOD's distance.
+PRESETS["wod"] = replace(
+    PRESETS["full"],
+    name="wod",
+    description=(
+        "benchmarks / conformance at real WOD poses: full's scenes ~5e4 m from the world origin, "
+        "irregular TOP beam inclinations and tilted lidar extrinsics"
+    ),
+    world_origin=(-48213.7, 31877.2, 121.4),
+    calibrations="real",
 )
 
 

@@ -35,33 +35,47 @@ class RenderedLidar:
     hit_owner: list[np.ndarray]  # per return, [N] index of the object hit, -1 for the ground
 
 
+def _pixel_pose(poses: np.ndarray, h: int, origin: tuple[float, float, float]) -> np.ndarray:
+    """Per-column ego poses (x, y, yaw) [W, 3] in the scene -> pixel pose [H, W, 6] float32
+    (roll, pitch, yaw, x, y, z of the ego in the world; the scene's origin lies at ``origin``)."""
+    pixel_pose = np.zeros((h, len(poses), 6), dtype=np.float32)
+    pixel_pose[..., 2] = poses[None, :, 2]
+    pixel_pose[..., 3] = poses[None, :, 0] + origin[0]
+    pixel_pose[..., 4] = poses[None, :, 1] + origin[1]
+    pixel_pose[..., 5] = origin[2]  # the ego drives on the scene's ground plane z = 0
+    return pixel_pose
+
+
 def _rolling_shutter(
-    scene: Scene, frame_time: float, o_vehicle: np.ndarray, d_vehicle: np.ndarray
+    scene: Scene, frame_time: float, o_vehicle: np.ndarray, d_vehicle: np.ndarray, origin: tuple[float, float, float]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """TOP rays at their column's capture time, in the frame's vehicle coordinates.
 
     ``o_vehicle``, ``d_vehicle`` [H, W, 3] are the rays in the vehicle frame at capture
     time -> (origins [H, W, 3], directions [H, W, 3], pixel pose [H, W, 6] float32 as
-    roll, pitch, yaw, x, y, z of the ego in the world).
+    roll, pitch, yaw, x, y, z of the ego in the world, the scene's origin at ``origin``).
     """
     h, w = o_vehicle.shape[:2]
     # The sweep is centred on the frame time; each column is captured at its own time.
     col_t = frame_time + (np.arange(w) / w - 0.5) * FRAME_INTERVAL_S
     poses = ego_pose(scene, col_t)  # [W, 3]
-    pixel_pose = np.zeros((h, w, 6), dtype=np.float32)
-    pixel_pose[..., 2] = poses[None, :, 2]
-    pixel_pose[..., 3] = poses[None, :, 0]
-    pixel_pose[..., 4] = poses[None, :, 1]
     world_to_frame = np.linalg.inv(pose_matrix(ego_pose(scene, np.array([frame_time]))[0]))
-    # Rays at pixel time, expressed in the frame's vehicle coordinates; the float32 pose
-    # (what the reader gets) moves them, so reading them back gives the same points.
+    # Rays at pixel time, expressed in the frame's vehicle coordinates; the float32 pose in
+    # the scene's frame (what the reader gets at world origin 0) moves them, so reading them
+    # back gives the same points there. Far from the origin the pose written is float32 of
+    # the world pose, as real WOD stores it: between 32768 and 65536 m float32 steps are
+    # 3.9 mm, so x and y each round by up to 2 mm and the TOP points read back move by up to
+    # 2.8 mm off the ray-cast ones (2.2 mm at the wod preset's origin, y < 32768 m) -- real WOD
+    # points carry that same rounding. The ray cast itself does not depend on where the scene
+    # lies, so a seed gives the same points and labels at any origin.
+    pixel_pose = _pixel_pose(poses, h, (0.0, 0.0, 0.0))
     pp = pixel_pose.astype(np.float64)
     rot = rotation_rpy(pp[..., 0], pp[..., 1], pp[..., 2])  # [H, W, 3, 3]
     o_world = np.einsum("hwij,hwj->hwi", rot, o_vehicle) + pp[..., 3:6]
     d_world = np.einsum("hwij,hwj->hwi", rot, d_vehicle)
     o_frame = o_world @ world_to_frame[:3, :3].T + world_to_frame[:3, 3]
     d_frame = d_world @ world_to_frame[:3, :3].T
-    return o_frame, d_frame, pixel_pose
+    return o_frame, d_frame, _pixel_pose(poses, h, origin)
 
 
 def _valid_returns(
@@ -150,7 +164,9 @@ def render_lidar(
     o_vehicle = np.broadcast_to(lidar.extrinsic[:3, 3], (h, w, 3))
     pixel_pose = None
     if lidar.name == protos.TOP:
-        o_vehicle, d_vehicle, pixel_pose = _rolling_shutter(scene, frame_time, o_vehicle, d_vehicle)
+        o_vehicle, d_vehicle, pixel_pose = _rolling_shutter(
+            scene, frame_time, o_vehicle, d_vehicle, preset.world_origin
+        )
     rays = (o_vehicle.reshape(-1, 3), d_vehicle.reshape(-1, 3))
     hits = first_two_hits(lidar, *rays, (center, half, heading), scene.surfaces.owner)
     first_idx, ok1, ok2 = _valid_returns(lidar, scene, hits, in_field_of_view(lidar, d_local), preset, rng)

@@ -1,13 +1,9 @@
 """Frame proto -> lidar points (from range images) and laser labels, without TensorFlow.
 
-The conversion reproduces the official ``frame_utils.convert_range_image_to_point_cloud``
-(conformance-tested against it): per row an inclination (TOP: the calibration's
-non-uniform ``beam_inclinations``; side lidars: uniform between min and max), per column
-the azimuth ``((W - j - 0.5) / W * 2 - 1) * pi - atan2(E[1,0], E[0,0])``, the lidar
-extrinsic ``E``, and for TOP the per-pixel vehicle pose (``range_image_pose``) that
-undoes the ego motion during the sweep. Points are in the vehicle frame of the frame's
-``pose``, ordered by return, then lidar name (TOP, FRONT, SIDE_LEFT, SIDE_RIGHT, REAR),
-then range-image row-major order (as OpenPCDet concatenates them).
+The range image conversion is :mod:`conquer.wod.range_image`'s (conformance-tested against the
+official ``frame_utils``). Points are in the vehicle frame of the frame's ``pose``, ordered by
+return, then lidar name (TOP, FRONT, SIDE_LEFT, SIDE_RIGHT, REAR), then range-image row-major
+order (as OpenPCDet concatenates them).
 """
 
 from __future__ import annotations
@@ -22,7 +18,17 @@ from conquer.classes import KEPT_TYPES
 from conquer.errors import DataError
 from conquer.frame_id import make_frame_id
 from conquer.wod import protos
-from conquer.wod.geometry import rotate_rpy
+from conquer.wod.range_image import (
+    LaserCalibration,
+    check_returns,
+    column_azimuths,
+    concatenate,
+    laser_points,
+    range_image_to_points,
+)
+
+__all__ = ["FrameData", "calibration", "column_azimuths", "decode_frame", "decode_matrix_float", "frame_labels",
+           "frame_points", "inclinations", "range_image_to_points"]
 
 try:  # ISA-L's inflate is ~2x faster than zlib's on range images, with the same output.
     from isal.isal_zlib import decompress as _inflate
@@ -92,62 +98,24 @@ def _decode_matrix_slow(buf: bytes) -> np.ndarray:
     return np.asarray(m.data, dtype=np.float32).reshape(list(m.shape.dims))
 
 
+def calibration(calib, need_extrinsic: bool = True) -> LaserCalibration:
+    """A ``LaserCalibration`` proto as the readers' :class:`LaserCalibration`; ValueError
+    for an extrinsic that is not 16 values (unless ``need_extrinsic`` is False)."""
+    transform = calib.extrinsic.transform
+    if len(transform) != 16 and need_extrinsic:
+        raise ValueError(f"extrinsic of {len(transform)} values, not 16")
+    return LaserCalibration(
+        name=int(calib.name),
+        extrinsic=np.asarray(transform, dtype=np.float64).reshape(4, 4) if len(transform) == 16 else np.eye(4),
+        beam_inclinations=np.asarray(calib.beam_inclinations, dtype=np.float64) if calib.beam_inclinations else None,
+        inclination_min=float(calib.beam_inclination_min),
+        inclination_max=float(calib.beam_inclination_max),
+    )
+
+
 def inclinations(calib, height: int) -> np.ndarray:
-    """Per-row inclination [H] (row 0 = highest beam), as the official code computes it."""
-    if len(calib.beam_inclinations) > 0:
-        incl = np.asarray(calib.beam_inclinations, dtype=np.float64)
-        if incl.shape[0] != height:
-            raise ValueError(f"{incl.shape[0]} beam inclinations for a range image of {height} rows")
-    else:
-        lo, hi = calib.beam_inclination_min, calib.beam_inclination_max
-        incl = lo + (0.5 + np.arange(height, dtype=np.float64)) / height * (hi - lo)
-    return incl[::-1]
-
-
-def column_azimuths(extrinsic: np.ndarray, width: int) -> np.ndarray:
-    """Per-column azimuth [W] in the lidar frame, the official convention."""
-    az_correction = np.arctan2(extrinsic[1, 0], extrinsic[0, 0])
-    ratios = (np.arange(width, 0, -1, dtype=np.float64) - 0.5) / width
-    return (ratios * 2.0 - 1.0) * np.pi - az_correction
-
-
-def range_image_to_points(
-    rng: np.ndarray,
-    extrinsic: np.ndarray,
-    inclination: np.ndarray,
-    pixel_pose: np.ndarray | None = None,
-    frame_pose: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Points of the valid (range > 0) pixels of one range image.
-
-    Args:
-        rng: [H, W] ranges in metres.
-        extrinsic: [4, 4] lidar -> vehicle.
-        inclination: [H] per-row inclination (row 0 first).
-        pixel_pose: optional [H, W, 6] roll, pitch, yaw, x, y, z of the vehicle in the
-            world at each pixel's capture time (TOP lidar only).
-        frame_pose: [4, 4] vehicle -> world at the frame timestamp; needed with pixel_pose.
-
-    Returns:
-        ``(xyz [N, 3] float64 in the vehicle frame, flat pixel indices [N])``.
-    """
-    height, width = rng.shape
-    flat = np.flatnonzero(rng.reshape(-1) > 0)
-    rows, cols = np.divmod(flat, width)
-    r = rng.reshape(-1)[flat].astype(np.float64)
-    # Trig once per column / row, then gather: 3 gathers instead of 4 trig calls per point.
-    az = column_azimuths(extrinsic, width)
-    cos_az, sin_az = np.cos(az)[cols], np.sin(az)[cols]
-    r_cos_inc = r * np.cos(inclination)[rows]
-    local = np.stack([cos_az * r_cos_inc, sin_az * r_cos_inc, np.sin(inclination)[rows] * r], axis=1)
-    xyz = local @ extrinsic[:3, :3].T + extrinsic[:3, 3]
-    if pixel_pose is not None:
-        if frame_pose is None:
-            raise ValueError("frame_pose must be given with pixel_pose")
-        pp = pixel_pose.reshape(-1, 6)[flat].astype(np.float64)
-        world = rotate_rpy(xyz, pp[:, 0], pp[:, 1], pp[:, 2]) + pp[:, 3:6]
-        xyz = (world - frame_pose[:3, 3]) @ frame_pose[:3, :3]  # inverse of a rigid transform
-    return xyz, flat
+    """Per-row inclination [H] (row 0 = highest beam) of a ``LaserCalibration`` proto."""
+    return calibration(calib, need_extrinsic=False).row_inclinations(height)
 
 
 def _parse_frame(record: bytes):
@@ -160,14 +128,12 @@ def _parse_frame(record: bytes):
 def _points_from_frame(frame, returns: Sequence[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     if not frame.lasers or not frame.context.laser_calibrations:
         raise DataError("frame has no lidar data (no lasers or no laser calibrations)")
-    for ret in returns:
-        if ret not in (1, 2):
-            raise ValueError(f"returns must be 1 and/or 2, got {ret}")
+    check_returns(returns)
     lasers = {laser.name: laser for laser in frame.lasers}
     calibs = sorted(frame.context.laser_calibrations, key=lambda c: c.name)
     frame_pose = np.asarray(frame.pose.transform, dtype=np.float64).reshape(4, 4)
     top_pose = None
-    pts, nlz, lidar_ids, ret_ids = [], [], [], []
+    parts = []
     for ret in returns:
         for calib in calibs:
             laser = lasers.get(calib.name)
@@ -178,33 +144,17 @@ def _points_from_frame(frame, returns: Sequence[int]) -> tuple[np.ndarray, np.nd
                 continue
             try:
                 image = decode_matrix_float(ri.range_image_compressed)  # [H, W, 4]
-                if image.ndim != 3 or image.shape[2] < 4:
-                    raise ValueError(f"range image shape {image.shape}")
                 pixel_pose = None
                 if calib.name == protos.TOP:
                     if top_pose is None:
                         # The official code reads the pose of return 1 and uses it for both.
                         top_pose = decode_matrix_float(laser.ri_return1.range_image_pose_compressed)
                     pixel_pose = top_pose
-                extrinsic = np.asarray(calib.extrinsic.transform, dtype=np.float64).reshape(4, 4)
-                incl = inclinations(calib, image.shape[0])
-                xyz, flat = range_image_to_points(image[..., 0], extrinsic, incl, pixel_pose, frame_pose)
+                parts.append(laser_points(image, calibration(calib), ret, pixel_pose, frame_pose))
             except (zlib.error, _InflateError, ValueError) as exc:
                 name = protos.LASER_NAMES.get(calib.name, str(calib.name))
                 raise DataError(f"bad range image of lidar {name}, return {ret}: {exc}") from None
-            feats = image.reshape(-1, image.shape[2])[flat]
-            pts.append(np.concatenate([xyz.astype(np.float32), feats[:, 1:3]], axis=1))
-            nlz.append(feats[:, 3] > 0)
-            lidar_ids.append(np.full(len(flat), calib.name, dtype=np.uint8))
-            ret_ids.append(np.full(len(flat), ret, dtype=np.uint8))
-    if not pts:
-        return (
-            np.zeros((0, 5), np.float32),
-            np.zeros(0, bool),
-            np.zeros(0, np.uint8),
-            np.zeros(0, np.uint8),
-        )
-    return np.concatenate(pts), np.concatenate(nlz), np.concatenate(lidar_ids), np.concatenate(ret_ids)
+    return concatenate(parts)
 
 
 def _labels_from_frame(frame) -> dict[str, np.ndarray]:

@@ -96,8 +96,8 @@ def test_runtime_errors_exit_1(tmp_path):
         (v2 / component / "10017090168044687777_6380_000_6400_000.parquet").write_bytes(b"")
     proc = conquer("prepare", str(v2), str(tmp_path / "out"), "--split", "training", "--config", TINY)
     line = _one_line_error(proc)
-    assert proc.returncode == 1 and "WOD v2 parquet layout (lidar/, lidar_box/, vehicle_pose/)" in line
-    assert "v1 .tfrecord" in line
+    assert proc.returncode == 1
+    assert "WOD v2 root without the component folder(s) lidar_pose/, lidar_calibration/" in line
 
 
 def test_debug_shows_traceback(tmp_path):

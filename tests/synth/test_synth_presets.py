@@ -19,25 +19,31 @@ PINNED = {
         top_rows=16, top_cols=256, side_rows=8, side_cols=64, scene_radius=30.0, min_distance=4.0,
         vehicles=(3, 5), pedestrians=(3, 5), cyclists=(1, 2), max_group_size=3, poles=3, signs=1, walls=1,
         moving_fraction=0.5, ego_speed=5.0, range_noise=0.01, second_return_prob=0.3, nlz_size=6.0,
-        shapes="boxes", traffic="random",
+        shapes="boxes", traffic="random", world_origin=(0.0, 0.0, 0.0), calibrations="simple",
     ),
     "demo": dict(
         top_rows=64, top_cols=1024, side_rows=32, side_cols=128, scene_radius=40.0, min_distance=4.0,
         vehicles=(6, 10), pedestrians=(6, 12), cyclists=(2, 4), max_group_size=4, poles=8, signs=2, walls=2,
         moving_fraction=0.5, ego_speed=5.0, range_noise=0.01, second_return_prob=0.2, nlz_size=8.0,
-        shapes="boxes", traffic="random",
+        shapes="boxes", traffic="random", world_origin=(0.0, 0.0, 0.0), calibrations="simple",
     ),
     "full": dict(
         top_rows=64, top_cols=2650, side_rows=200, side_cols=600, scene_radius=75.0, min_distance=4.0,
         vehicles=(30, 45), pedestrians=(15, 30), cyclists=(2, 5), max_group_size=6, poles=25, signs=6, walls=6,
         moving_fraction=0.5, ego_speed=8.0, range_noise=0.01, second_return_prob=0.2, nlz_size=10.0,
-        shapes="boxes", traffic="random",
+        shapes="boxes", traffic="random", world_origin=(0.0, 0.0, 0.0), calibrations="simple",
     ),
     "oriented": dict(
         top_rows=64, top_cols=1024, side_rows=32, side_cols=128, scene_radius=40.0, min_distance=4.0,
         vehicles=(6, 10), pedestrians=(6, 12), cyclists=(2, 4), max_group_size=4, poles=8, signs=2, walls=2,
         moving_fraction=0.5, ego_speed=5.0, range_noise=0.01, second_return_prob=0.2, nlz_size=8.0,
-        shapes="parts", traffic="lanes",
+        shapes="parts", traffic="lanes", world_origin=(0.0, 0.0, 0.0), calibrations="simple",
+    ),
+    "wod": dict(
+        top_rows=64, top_cols=2650, side_rows=200, side_cols=600, scene_radius=75.0, min_distance=4.0,
+        vehicles=(30, 45), pedestrians=(15, 30), cyclists=(2, 5), max_group_size=6, poles=25, signs=6, walls=6,
+        moving_fraction=0.5, ego_speed=8.0, range_noise=0.01, second_return_prob=0.2, nlz_size=10.0,
+        shapes="boxes", traffic="random", world_origin=(-48213.7, 31877.2, 121.4), calibrations="real",
     ),
 }
 
@@ -52,6 +58,8 @@ MEASURED = {
     # boot and beside the bike is empty now (same layouts drawn as boxes: mean 416 / 165
     # points per Vehicle / Cyclist, as parts 338 / 129; demo 503 / 156).
     "oriented": {"counts": (8.2, 9.25, 3.15), "median_points": (179.0, 43.0, 66.0), "level2": 0.045},
+    # full's scenes exactly (the world origin and calibrations draw nothing from a segment's rng).
+    "wod": {"counts": (38.2, 20.9, 3.8)},
 }
 
 
@@ -97,6 +105,20 @@ def test_oriented_is_demo_with_parts_and_lanes():
         demo.pop(key), oriented.pop(key)
     assert oriented == demo
     assert PRESETS["oriented"].shapes == "parts" and PRESETS["oriented"].traffic == "lanes"
+
+
+def test_wod_is_full_far_away_with_real_calibrations():
+    full, wod = PRESETS["full"].to_dict(), PRESETS["wod"].to_dict()
+    for key in ("name", "description", "world_origin", "calibrations"):
+        full.pop(key), wod.pop(key)
+    assert wod == full
+    assert PRESETS["wod"].calibrations == "real"
+    assert 4e4 < np.hypot(*PRESETS["wod"].world_origin[:2]) < 7e4  # WOD's poses lie ~5e4 m out
+    for seed in range(3):  # same seed, same scene
+        a, b = (np.random.default_rng(seed) for _ in range(2))
+        sa, sb = make_scene(PRESETS["full"], a, segment_name(a)), make_scene(PRESETS["wod"], b, segment_name(b))
+        np.testing.assert_array_equal(sa.center, sb.center)
+        np.testing.assert_array_equal(sa.nlz, sb.nlz)
 
 
 @pytest.mark.parametrize("preset_name", ["demo", "oriented"])
