@@ -1,12 +1,16 @@
 """Prepare throughput, single core: our decode / full prepare vs the official WOD conversion.
 
-Usage: .venv/bin/python benchmarks/prepare.py [--preset full] [--frames 3] [--skip-official]
+Usage: .venv/bin/python benchmarks/prepare.py [--preset full] [--frames 3] [--skip-official] [--format v2]
 
 Generates a synthetic segment, times ``frame_points`` (both returns) and the full
 ``prepare_segment`` (decode + voxelize + parquet + GT database, paper config) against
 ``tests/reference/official_convert.py`` (official ``frame_utils``, in ``.venv-wod``) on
 the same frames, checks that both give the same points, and prints frames/s, ratios and
 the prepare worker's peak RSS on a segment and on one twice as long (streaming check).
+With ``--format v2`` the same segments are also written as WOD v2 (parquet components, our
+writer, one row group per frame; ``--v2-row-group-frames K`` regroups the lidar components K
+frames per row group, 0 = one row group per file) and prepared from there: v2 vs v1 decode and
+full-prepare frames/s on the same frames, and the v2 worker's peak RSS.
 """
 
 from __future__ import annotations
@@ -37,33 +41,63 @@ CPU = min(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 0
 TASKSET = ["taskset", "-c", str(CPU)] if shutil.which("taskset") else []
 
 
-def prepare_worker(src: str, out: str) -> None:
+def prepare_worker(fmt: str, src: str, out: str) -> None:
     """Child process: one ``prepare_segment`` call; prints its wall time and manifest entry."""
     from conquer.config import load_config
     from conquer.data.prepare import prepare_segment
+    from conquer.data.sources import Source
 
     cfg = load_config(CONFIG)
+    source = Source("v1", Path(src), Path(src).name) if fmt == "v1" else Source("v2", Path(src).parents[1],
+                                                                                  Path(src).stem)
     t0 = time.perf_counter()
-    entry = prepare_segment(Path(src), Path(out), cfg, "train", 1)  # train: GT database too
+    entry = prepare_segment(source, Path(out), cfg, "train", 1)  # train: GT database too
     print(json.dumps({"seconds": time.perf_counter() - t0, "frames": entry["frames"], "rss": entry["peak_rss_mib"]}))
 
 
-def run_prepare(src: Path, out: Path) -> dict:
-    """``prepare_segment`` in a fresh pinned process, so its peak RSS is its own."""
-    cmd = [*TASKSET, sys.executable, str(Path(__file__).resolve()), "--prepare-worker", str(src), str(out)]
+def run_prepare(src: Path, out: Path, fmt: str = "v1") -> dict:
+    """``prepare_segment`` in a fresh pinned process, so its peak RSS is its own (v2: ``src`` is the
+    segment's lidar component file)."""
+    cmd = [*TASKSET, sys.executable, str(Path(__file__).resolve()), "--prepare-worker", fmt, str(src), str(out)]
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
         sys.exit(f"prepare worker failed (rc {res.returncode}):\n{res.stderr[-3000:]}")
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
-def synth(workdir: Path, preset: str, frames: int, seed: int) -> tuple[Path, float]:
-    """Write one segment; returns its path and the generation seconds per frame."""
+def synth(workdir: Path, preset: str, frames: int, seed: int, fmt: str = "v1") -> tuple[Path, float]:
+    """Write one segment; returns its path (v2: its lidar component file) and the generation seconds per frame."""
     from conquer.synth import get_preset, write_segment
 
     t0 = time.perf_counter()
-    path, _ = write_segment(workdir / f"{preset}-{frames}f", get_preset(preset), frames, seed)
+    path, _ = write_segment(workdir / f"{preset}-{frames}f-{fmt}", get_preset(preset), frames, seed, fmt)
     return path, (time.perf_counter() - t0) / frames
+
+
+def regroup(lidar_file: Path, frames_per_group: int) -> None:
+    """Rewrite a v2 segment's lidar and lidar_pose files with ``frames_per_group`` frames per row group
+    (0: one row group per file), as other writers may group them."""
+    import pyarrow.parquet as pq
+
+    for component, rows_per_frame in (("lidar", 5), ("lidar_pose", 1)):
+        path = lidar_file.parents[1] / component / lidar_file.name
+        table = pq.read_table(path)
+        rows = len(table) if frames_per_group == 0 else frames_per_group * rows_per_frame
+        pq.write_table(table, path, row_group_size=max(rows, 1))
+        del table
+
+
+def time_decode_v2(lidar_file: Path, passes: int = 3) -> float:
+    """Median seconds per frame of the v2 reader over a segment (files in the page cache after pass 1)."""
+    from conquer.wod.v2_reader import V2Segment, iter_frames
+
+    seg = V2Segment(lidar_file.parents[1], lidar_file.stem)
+    times = []
+    for _ in range(passes):
+        t0 = time.perf_counter()
+        n = sum(1 for _ in iter_frames(seg, returns=(1, 2)))
+        times.append((time.perf_counter() - t0) / n)
+    return statistics.median(times)
 
 
 def time_decode(records: list[bytes], passes: int = 3) -> tuple[float, list[np.ndarray]]:
@@ -118,7 +152,9 @@ def main() -> int:
     ap.add_argument("--workdir", type=Path, default=None, help="kept if given; default a temp dir")
     ap.add_argument("--reference-python", type=Path, default=ROOT / ".venv-wod/bin/python")
     ap.add_argument("--skip-official", action="store_true")
-    ap.add_argument("--prepare-worker", nargs=2, help=argparse.SUPPRESS)
+    ap.add_argument("--format", choices=("v1", "v2"), default="v1", help="v2: also prepare the frames from WOD v2")
+    ap.add_argument("--v2-row-group-frames", type=int, default=1)
+    ap.add_argument("--prepare-worker", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.prepare_worker:
         prepare_worker(*args.prepare_worker)
@@ -176,12 +212,44 @@ def bench(args: argparse.Namespace, work: Path) -> int:
         ]
     rows += [(f"peak RSS prepare worker, {n} frames (MiB)", f"{prep['rss']:.0f}"),
              (f"peak RSS prepare worker, {2 * n} frames (MiB)", f"{prep2['rss']:.0f}")]
+    if args.format == "v2":
+        rows += bench_v2(args, work, dec_s, prep_s, ours)
     width = max(len(k) for k, _ in rows)
     print("\n" + "-" * (width + 16))
     for key, val in rows:
         print(f"{key:<{width}}  {val:>12}")
     print("-" * (width + 16))
     return 1 if diff is not None and not diff < 1e-3 else 0
+
+
+def bench_v2(args: argparse.Namespace, work: Path, dec_s: float, prep_s: float, ours: list[np.ndarray]
+             ) -> list[tuple[str, str]]:
+    """The same frames from WOD v2: decode and full prepare against v1's, and the v2 worker's peak RSS."""
+    from conquer.wod.v2_reader import V2Segment, iter_frames
+
+    n, group = args.frames, args.v2_row_group_frames
+    seg, _ = synth(work, args.preset, n, args.seed, "v2")
+    seg2, _ = synth(work, args.preset, 2 * n, args.seed, "v2")
+    if group != 1:
+        regroup(seg, group)
+        regroup(seg2, group)
+    sizes = {c: (seg.parents[1] / c / seg.name).stat().st_size / n / 2**20 for c in ("lidar", "lidar_pose")}
+    print(f"v2 files: lidar {sizes['lidar']:.1f} MiB/frame, lidar_pose {sizes['lidar_pose']:.1f} MiB/frame, "
+          f"{'one row group per file' if group == 0 else f'{group} frame(s) per row group'}")
+    first = next(iter_frames(V2Segment(seg.parents[1], seg.stem), returns=(1, 2)))[1].points
+    same = first.shape == ours[0].shape and bool((first == ours[0]).all())
+    v2_dec = time_decode_v2(seg)
+    prep = run_prepare(seg, work / "cache_v2_1", "v2")
+    prep2 = run_prepare(seg2, work / "cache_v2_2", "v2")
+    v2_prep = prep["seconds"] / prep["frames"]
+    print(f"v2 decode: median {v2_dec * 1e3:.1f} ms/frame; prepare {v2_prep * 1e3:.1f} ms/frame ({n} frames), "
+          f"{prep2['seconds'] / prep2['frames'] * 1e3:.1f} ms/frame ({2 * n} frames); "
+          f"points of frame 0 {'equal' if same else 'DIFFER'} to v1's")
+    return [("v2 frames/s (decode)", f"{1 / v2_dec:.2f}"), ("v2 frames/s (full prepare)", f"{1 / v2_prep:.2f}"),
+            ("ratio v2 / v1 frames/s (decode)", f"{dec_s / v2_dec:.2f}x"),
+            ("ratio v2 / v1 frames/s (full prepare)", f"{prep_s / v2_prep:.2f}x"),
+            (f"peak RSS v2 prepare worker, {n} frames (MiB)", f"{prep['rss']:.0f}"),
+            (f"peak RSS v2 prepare worker, {2 * n} frames (MiB)", f"{prep2['rss']:.0f}")]
 
 
 if __name__ == "__main__":

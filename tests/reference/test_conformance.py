@@ -38,7 +38,7 @@ def test_points_match_official_conversion(name, segments, official):
         ours = decode_frame(record, returns=(1, 2)).points
         theirs = ref[f"points_{i}"]
         assert ours.shape == theirs.shape
-        assert np.abs(ours[:, :3] - theirs[:, :3]).max() < 1e-3  # metres
+        assert np.abs(ours[:, :3] - theirs[:, :3]).max() < 1e-4  # metres (near the origin: float32 is exact enough)
         np.testing.assert_array_equal(ours[:, 3:], theirs[:, 3:])  # intensity, elongation
         n += 1
     assert n == int(ref["frames"]) > 0

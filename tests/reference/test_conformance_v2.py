@@ -82,7 +82,8 @@ def test_v2_reader_on_official_files_matches_official_float64(name, official):
         np.testing.assert_array_equal(fd.labels["label"], ref[f"types_{i}"][keep])
         np.testing.assert_array_equal(fd.labels["num_points"], ref[f"num_points_{i}"][keep])
         np.testing.assert_array_equal(fd.labels["difficulty"], ref[f"difficulty_{i}"][keep])
-        assert list(fd.labels["id"]) == list(ref[f"ids_{i}"][keep]) and fd.timestamp_micros == int(ref[f"timestamp_{i}"])
+        assert list(fd.labels["id"]) == list(ref[f"ids_{i}"][keep])
+        assert fd.timestamp_micros == int(ref[f"timestamp_{i}"])
 
 
 @pytest.mark.parametrize("name", ["tiny_far", "wod"])

@@ -86,6 +86,19 @@ def test_frames_spanning_row_groups(v2_root, tmp_path):
         _assert_same(fd, want)
 
 
+def test_rows_in_any_order(v2_root, tmp_path):
+    # Official v2 files need not order lidar and lidar_pose alike: lidar grouped by laser here, poses reversed.
+    root, seg = _copy(v2_root, tmp_path)
+    ref = [fd for _, fd in iter_frames(seg)]
+    lidar = pq.read_table(seg.file(v2.LIDAR))
+    pq.write_table(lidar.sort_by([(v2.LASER, "descending"), (v2.TIMESTAMP, "descending")]), seg.file(v2.LIDAR))
+    poses = pq.read_table(seg.file(v2.LIDAR_POSE))
+    pq.write_table(poses.take(pa.array(range(len(poses) - 1, -1, -1))), seg.file(v2.LIDAR_POSE))
+    for (_, fd), want in zip(iter_frames(seg), ref, strict=True):
+        _assert_same(fd, want)
+    assert [i for i, _ in iter_frames(seg, stride=2)] == [0, 2]
+
+
 def _error(seg: V2Segment) -> str:
     with pytest.raises(DataError) as info:
         list(iter_frames(seg))
