@@ -48,7 +48,8 @@ test: $(VENV)/.installed $(REF)/.installed
 OTHER_PYTHONS ?= 3.10 3.12 3.13
 # Whole files that import no torch, at import time or in any test (the rest of tests/eval runs
 # NMS or the model, which are torch's).
-TORCHLESS_TESTS ?= tests/test_config.py tests/wod tests/synth tests/data/test_prepare.py tests/report/test_collect.py \
+TORCHLESS_TESTS ?= tests/test_config.py tests/wod tests/synth tests/data/test_prepare.py tests/data/test_prepare_v2.py \
+	tests/report/test_collect.py \
 	tests/eval/test_export.py tests/eval/test_selection.py tests/eval/test_wod_metrics.py \
 	tests/cli/test_pipeline_values.py tests/test_shared_definitions.py
 # The dependencies of the installed conquer to install by hand: every one but torch, and of the

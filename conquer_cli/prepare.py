@@ -79,7 +79,7 @@ def prepare_command(
     shard: str = typer.Option(None, "--shard", help="Only segment shard i of n (i/n), to split work across machines."),
     skip_corrupt: bool = typer.Option(False, "--skip-corrupt", help="Skip damaged segments instead of stopping."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Delete an existing cache of this split first."),
-    source_format: str = typer.Option("auto", "--format", callback=_check_format,
+    format_: str = typer.Option("auto", "--format", callback=_check_format,
                                       help="Input format: v1 (.tfrecord), v2 (parquet components) or auto (by what "
                                            "SRC holds)."),
 ) -> None:
@@ -110,7 +110,7 @@ def prepare_command(
             shard=shard_t,
             skip_corrupt=skip_corrupt,
             overwrite=overwrite,
-            source_format=source_format,
+            source_format=format_,
             on_progress=on_progress,
         )
     finally:

@@ -92,7 +92,7 @@ def synth(
                                           "Default: the preset's."),
     calibrations: str = typer.Option(None, "--calibrations", callback=_check_calibrations,
                                      help=f"Lidar calibrations: {' or '.join(CALIBRATIONS)}. Default: the preset's."),
-    segment_format: str = typer.Option("v1", "--format", callback=_check_format,
+    format_: str = typer.Option("v1", "--format", callback=_check_format,
                                        help="v1 (.tfrecord files) or v2 (parquet component folders)."),
 ) -> None:
     overrides = _overrides(world_origin, calibrations)
@@ -114,6 +114,6 @@ def synth(
             bar.advance(task)
 
         paths = synthesize(out_dir, segments, frames, spec, seed=seed, workers=workers, on_segment=done,
-                           fmt=segment_format)
+                           fmt=format_)
     note = f" ({kept} already there)" if kept else ""
-    info(f"wrote {len(paths)} segments x {frames} frames ({label}, WOD {segment_format}) to {out_dir}{note}")
+    info(f"wrote {len(paths)} segments x {frames} frames ({label}, WOD {format_}) to {out_dir}{note}")

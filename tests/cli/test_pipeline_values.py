@@ -168,3 +168,31 @@ def test_two_pipelines_share_an_output_with_the_same_command(tmp_path, monkeypat
 ])
 def test_bad_pipeline_values_fail_before_anything_runs(tmp_path, text, message, monkeypatch):
     fails_before_running(tmp_path, text, message, monkeypatch)
+
+
+def test_the_demo_runs_from_wod_v2_by_one_value(tmp_path, monkeypatch):
+    # The demo's data stages with format = "v2": synth writes the v2 layout, prepare reads it, and
+    # the cache is the one format = "v1" gives.
+    demo = (REPO / "pipelines" / "demo.toml").read_text()
+    assert 'format = "v1"' in demo
+    _, stages = load_pipeline(_written(tmp_path / "v2.toml", demo.replace('format = "v1"', 'format = "v2"')))
+    data = [s for s in stages if s.kind in ("synth", "prepare")]
+    assert len(data) == 6 and all(s.argv[s.argv.index("--format") + 1] == "v2" for s in data)
+    monkeypatch.chdir(tmp_path)
+    tiny = REPO / "configs" / "voxel_detr_tiny.toml"
+    for fmt in ("v1", "v2"):
+        text = (f'[pipeline.values]\nformat = "{fmt}"\n'
+                f'[stage.synth]\nkind = "synth"\nout_dir = "raw_{fmt}"\nsegments = 1\nframes = 2\npreset = "tiny"\n'
+                'format = "{format}"\n'
+                f'[stage.prepare]\nkind = "prepare"\nsrc = "@synth"\nout = "cache_{fmt}"\nsplit = "train"\n'
+                f'config = "{tiny}"\nworkers = 1\nformat = "{{format}}"\n')
+        assert all(s == "ran" for _, s in run_pipeline(_written(tmp_path / f"{fmt}.toml", text), log=lambda m: None))
+    assert (tmp_path / "raw_v2" / "lidar").is_dir() and not list((tmp_path / "raw_v2").glob("*.tfrecord"))
+    from tests.data.test_prepare_v2 import assert_same_cache
+
+    assert_same_cache(tmp_path / "cache_v1" / "train", tmp_path / "cache_v2" / "train")
+
+
+def _written(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
