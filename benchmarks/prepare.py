@@ -1,8 +1,11 @@
 """Prepare throughput, single core: our decode / full prepare vs the official WOD conversion.
 
-Usage: .venv/bin/python benchmarks/prepare.py [--preset full] [--frames 3] [--skip-official] [--format v2]
+Usage: .venv/bin/python benchmarks/prepare.py [--preset wod] [--frames 3] [--skip-official] [--format v2]
 
-Generates a synthetic segment, times ``frame_points`` (both returns) and the full
+Generates a synthetic segment (by default the ``wod`` preset: real sensor resolution, a vehicle
+~5e4 m from the world origin, tilted and irregular calibrations), times the decode floor
+(protobuf parse + inflating the range images of the returns read and the TOP pixel pose, which
+no converter can skip) and ``frame_points`` for first returns and for both, and the full
 ``prepare_segment`` (decode + voxelize + parquet + GT database, paper config) against
 ``tests/reference/official_convert.py`` (official ``frame_utils``, in ``.venv-wod``) on
 the same frames, checks that both give the same points, and prints frames/s, ratios and
@@ -52,7 +55,9 @@ def prepare_worker(fmt: str, src: str, out: str) -> None:
                                                                                   Path(src).stem)
     t0 = time.perf_counter()
     entry = prepare_segment(source, Path(out), cfg, "train", 1)  # train: GT database too
-    print(json.dumps({"seconds": time.perf_counter() - t0, "frames": entry["frames"], "rss": entry["peak_rss_mib"]}))
+    seconds = time.perf_counter() - t0
+    cache = sum(p.stat().st_size for p in Path(out).rglob("*.parquet")) / entry["frames"] / 2**20
+    print(json.dumps({"seconds": seconds, "frames": entry["frames"], "rss": entry["peak_rss_mib"], "cache_mib": cache}))
 
 
 def run_prepare(src: Path, out: Path, fmt: str = "v1") -> dict:
@@ -100,7 +105,8 @@ def time_decode_v2(lidar_file: Path, passes: int = 3) -> float:
     return statistics.median(times)
 
 
-def time_decode(records: list[bytes], passes: int = 3) -> tuple[float, list[np.ndarray]]:
+def time_decode(records: list[bytes], passes: int = 3, returns: tuple[int, ...] = (1, 2)
+                ) -> tuple[float, list[np.ndarray]]:
     """Median seconds per ``frame_points`` call over ``passes`` passes (records in memory)."""
     from conquer.wod.frame import frame_points
 
@@ -109,11 +115,33 @@ def time_decode(records: list[bytes], passes: int = 3) -> tuple[float, list[np.n
     for p in range(passes):
         for rec in records:
             t0 = time.perf_counter()
-            pts = frame_points(rec, returns=(1, 2))
+            pts = frame_points(rec, returns=returns)
             times.append(time.perf_counter() - t0)
             if p == 0:
                 points.append(pts)
     return statistics.median(times), points
+
+
+def time_floor(records: list[bytes], returns: tuple[int, ...], passes: int = 3) -> float:
+    """Median seconds per frame of what any converter must do: parse the Frame and inflate the range
+    images of ``returns`` and the TOP pixel pose (with the reader's inflate, isal)."""
+    from conquer.wod import protos
+    from conquer.wod.frame import _inflate
+
+    times = []
+    for _ in range(passes):
+        for rec in records:
+            t0 = time.perf_counter()
+            frame = protos.Frame.FromString(rec)
+            for laser in frame.lasers:
+                for ret in returns:
+                    ri = laser.ri_return1 if ret == 1 else laser.ri_return2
+                    if ri.range_image_compressed:
+                        _inflate(ri.range_image_compressed)
+                if laser.ri_return1.range_image_pose_compressed:
+                    _inflate(laser.ri_return1.range_image_pose_compressed)
+            times.append(time.perf_counter() - t0)
+    return statistics.median(times)
 
 
 def run_official(ref_python: Path, segment: Path, out: Path) -> np.lib.npyio.NpzFile:
@@ -140,13 +168,19 @@ def max_xyz_diff(ours: list[np.ndarray], official: np.lib.npyio.NpzFile) -> floa
     return worst
 
 
+def marginal(short: dict, long: dict) -> float:
+    """Seconds per frame of a long segment: the segment of 2n frames minus the one of n, per frame (a
+    segment's fixed costs, the process's first frame and the output checksum, drop out; WOD's hold ~200)."""
+    return (long["seconds"] - short["seconds"]) / (long["frames"] - short["frames"])
+
+
 def verdict(ratio: float) -> str:
     return "PASS" if ratio >= TARGET else "BELOW"
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--preset", default="full")
+    ap.add_argument("--preset", default="wod")
     ap.add_argument("--frames", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workdir", type=Path, default=None, help="kept if given; default a temp dir")
@@ -172,6 +206,7 @@ def main() -> int:
 
 def bench(args: argparse.Namespace, work: Path) -> int:
     """The whole benchmark in ``work``; returns the exit status."""
+    from conquer.synth import get_preset
     from conquer.wod.tfrecord import read_records
 
     n = args.frames
@@ -182,27 +217,41 @@ def bench(args: argparse.Namespace, work: Path) -> int:
 
     records = [rec for _, rec in read_records(seg)]  # read first: file I/O is not timed
     dec_s, ours = time_decode(records)
-    print(f"ours decode: median {dec_s * 1e3:.1f} ms/frame, {np.mean([len(p) for p in ours]):.0f} points/frame")
+    dec1_s, _ = time_decode(records, returns=(1,))
+    floor1, floor2 = time_floor(records, (1,)), time_floor(records, (1, 2))
+    print(f"ours decode: median {dec_s * 1e3:.1f} ms/frame, {np.mean([len(p) for p in ours]):.0f} points/frame; "
+          f"first returns {dec1_s * 1e3:.1f} ms; floor {floor1 * 1e3:.1f} / {floor2 * 1e3:.1f} ms (first / both)")
     prep = run_prepare(seg, work / "cache1")
     prep2 = run_prepare(seg2, work / "cache2")
-    prep_s = prep["seconds"] / prep["frames"]
-    print(f"ours prepare: {prep_s * 1e3:.1f} ms/frame ({n} frames), "
-          f"{prep2['seconds'] / prep2['frames'] * 1e3:.1f} ms/frame ({2 * n} frames)")
+    prep_s = marginal(prep, prep2)
+    print(f"ours prepare: {prep['seconds'] / n * 1e3:.1f} ms/frame ({n} frames), "
+          f"{prep2['seconds'] / (2 * n) * 1e3:.1f} ms/frame ({2 * n} frames): {prep_s * 1e3:.1f} ms per further frame")
 
     off_s = diff = None
+    bound = 1e-3
     if args.skip_official:
         print("official: skipped (--skip-official)")
     elif not args.reference_python.exists():
         print(f"official: reference env not found at {args.reference_python}; official numbers skipped")
     else:
         official = run_official(args.reference_python, seg, work / "official.npz")
+        # At WOD's poses the official float32 path is itself ~1e-2 m off (tests/reference hold ours to 1e-4 m
+        # against it run in float64); near the origin it agrees to ~2e-5 m.
+        far = float(np.abs(get_preset(args.preset).world_origin).max()) > 1e3
+        bound, far_note = (3e-2, ", the official float32 error at ~5e4 m from the origin") if far else (1e-3, "")
         secs = official["seconds"]
         off_s = float(np.median(secs[1:] if len(secs) > 1 else secs))  # frame 0 pays TF warm-up
         diff = max_xyz_diff(ours, official)
         print(f"official: median {off_s * 1e3:.1f} ms/frame (frames: {', '.join(f'{s:.3f}' for s in secs)} s)")
-        print(f"points ours vs official: max |xyz diff| {diff:.2e} m ({'OK' if diff < 1e-3 else 'MISMATCH'})")
+        print(f"points ours vs official: max |xyz diff| {diff:.2e} m ({'OK' if diff < bound else 'MISMATCH'}: "
+              f"below {bound:g} m{far_note})")
 
-    rows = [("ours frames/s (decode)", f"{1 / dec_s:.2f}"), ("ours frames/s (full prepare)", f"{1 / prep_s:.2f}")]
+    rows = [("ours frames/s (decode)", f"{1 / dec_s:.2f}"),
+            ("ours frames/s (full prepare, per further frame)", f"{1 / prep_s:.2f}"),
+            ("decode / floor, first returns (target <= 1.3x)", f"{dec1_s / floor1:.2f}x"),
+            ("decode / floor, both returns (target <= 1.3x)", f"{dec_s / floor2:.2f}x"),
+            ("cache bytes per frame (MiB)", f"{prep['cache_mib']:.2f}"),
+            ("source tfrecord bytes per frame (MiB)", f"{seg.stat().st_size / n / 2**20:.2f}")]
     if off_s is not None:
         rows += [
             ("official frames/s", f"{1 / off_s:.3f}"),
@@ -219,7 +268,7 @@ def bench(args: argparse.Namespace, work: Path) -> int:
     for key, val in rows:
         print(f"{key:<{width}}  {val:>12}")
     print("-" * (width + 16))
-    return 1 if diff is not None and not diff < 1e-3 else 0
+    return 1 if diff is not None and not diff < bound else 0
 
 
 def bench_v2(args: argparse.Namespace, work: Path, dec_s: float, prep_s: float, ours: list[np.ndarray]
@@ -241,11 +290,13 @@ def bench_v2(args: argparse.Namespace, work: Path, dec_s: float, prep_s: float, 
     v2_dec = time_decode_v2(seg)
     prep = run_prepare(seg, work / "cache_v2_1", "v2")
     prep2 = run_prepare(seg2, work / "cache_v2_2", "v2")
-    v2_prep = prep["seconds"] / prep["frames"]
-    print(f"v2 decode: median {v2_dec * 1e3:.1f} ms/frame; prepare {v2_prep * 1e3:.1f} ms/frame ({n} frames), "
-          f"{prep2['seconds'] / prep2['frames'] * 1e3:.1f} ms/frame ({2 * n} frames); "
+    v2_prep = marginal(prep, prep2)
+    print(f"v2 decode: median {v2_dec * 1e3:.1f} ms/frame; prepare {prep['seconds'] / n * 1e3:.1f} ms/frame ({n} "
+          f"frames), {prep2['seconds'] / (2 * n) * 1e3:.1f} ms/frame ({2 * n}): {v2_prep * 1e3:.1f} ms per further "
+          "frame; "
           f"points of frame 0 {'equal' if same else 'DIFFER'} to v1's")
-    return [("v2 frames/s (decode)", f"{1 / v2_dec:.2f}"), ("v2 frames/s (full prepare)", f"{1 / v2_prep:.2f}"),
+    return [("v2 frames/s (decode)", f"{1 / v2_dec:.2f}"),
+            ("v2 frames/s (full prepare, per further frame)", f"{1 / v2_prep:.2f}"),
             ("ratio v2 / v1 frames/s (decode)", f"{dec_s / v2_dec:.2f}x"),
             ("ratio v2 / v1 frames/s (full prepare)", f"{prep_s / v2_prep:.2f}x"),
             (f"peak RSS v2 prepare worker, {n} frames (MiB)", f"{prep['rss']:.0f}"),

@@ -155,6 +155,18 @@ def read_file_metadata(path: str | Path) -> dict[str, str]:
     return {k[len(META_PREFIX) :].decode(): v.decode() for k, v in raw.items() if k.startswith(META_PREFIX)}
 
 
+def _float_leaves(schema: pa.Schema) -> list[str]:
+    """Parquet leaf paths (``points.list.element.list.element``) of the float32 columns of ``schema``."""
+    out = []
+    for f in schema:
+        t, path = f.type, f.name
+        while pa.types.is_list(t) or pa.types.is_fixed_size_list(t):
+            path, t = f"{path}.list.element", t.value_type  # pyarrow writes list items as "element"
+        if pa.types.is_float32(t):
+            out.append(path)
+    return out
+
+
 class AtomicParquetWriter:
     """Stream row groups into a hidden temp file beside ``path``; renamed to ``path`` on success only."""
 
@@ -171,6 +183,10 @@ class AtomicParquetWriter:
             # statistics cost most of the write time and buy nothing for them.
             use_dictionary=["frame_id", "segment"],
             write_statistics=["frame_id", "segment", "timestamp_micros"],
+            # BYTE_STREAM_SPLIT groups the floats' bytes by significance, which zstd then finds
+            # (measured on a full-resolution frame: points 5.53 -> 4.79 MiB, read 25 % faster). An
+            # encoding, not a column change: every parquet reader decodes it.
+            use_byte_stream_split=_float_leaves(schema),
         )
         self.rows = 0
 

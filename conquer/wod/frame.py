@@ -20,10 +20,10 @@ from conquer.frame_id import make_frame_id
 from conquer.wod import protos
 from conquer.wod.range_image import (
     LaserCalibration,
+    LaserImage,
     check_returns,
     column_azimuths,
-    concatenate,
-    laser_points,
+    point_cloud,
     range_image_to_points,
 )
 
@@ -133,7 +133,7 @@ def _points_from_frame(frame, returns: Sequence[int]) -> tuple[np.ndarray, np.nd
     calibs = sorted(frame.context.laser_calibrations, key=lambda c: c.name)
     frame_pose = np.asarray(frame.pose.transform, dtype=np.float64).reshape(4, 4)
     top_pose = None
-    parts = []
+    images = []
     for ret in returns:
         for calib in calibs:
             laser = lasers.get(calib.name)
@@ -150,11 +150,13 @@ def _points_from_frame(frame, returns: Sequence[int]) -> tuple[np.ndarray, np.nd
                         # The official code reads the pose of return 1 and uses it for both.
                         top_pose = decode_matrix_float(laser.ri_return1.range_image_pose_compressed)
                     pixel_pose = top_pose
-                parts.append(laser_points(image, calibration(calib), ret, pixel_pose, frame_pose))
+                li = LaserImage(image, calibration(calib), ret, pixel_pose)
+                li.check()
             except (zlib.error, _InflateError, ValueError) as exc:
                 name = protos.LASER_NAMES.get(calib.name, str(calib.name))
                 raise DataError(f"bad range image of lidar {name}, return {ret}: {exc}") from None
-    return concatenate(parts)
+            images.append(li)
+    return point_cloud(images, frame_pose)
 
 
 def _labels_from_frame(frame) -> dict[str, np.ndarray]:

@@ -5,8 +5,14 @@ and ``v2.perception.utils.lidar_utils`` (v2), conformance-tested against both: p
 inclination (TOP: the calibration's non-uniform ``beam_inclinations``; side lidars: uniform
 between min and max), per column the azimuth ``((W - j - 0.5) / W * 2 - 1) * pi -
 atan2(E[1,0], E[0,0])``, the lidar extrinsic ``E``, and for TOP the per-pixel vehicle pose
-that undoes the ego motion during the sweep. Computed in float64 (the official code runs in
-float32, which at WOD's poses, ~5e4 m from the world origin, rounds TOP points by ~1e-2 m).
+that undoes the ego motion during the sweep.
+
+:func:`point_cloud` is the fast path both readers use: cached per-pixel rays and, for TOP, the
+sweep's motion relative to the frame pose, in float32 (:mod:`conquer.wod.rays` says why that
+is exact enough: ~1e-5 m). :func:`range_image_to_points` is the same conversion in float64 per
+pixel, for pixel poses that vary down a column. The official code runs in float32 on world
+coordinates, which at WOD's poses (~5e4 m from the world origin) rounds TOP points by ~1e-2 m;
+the conformance tests hold ours to 1e-4 m against the official functions run in float64.
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from conquer.wod.geometry import rotate_rpy
+from conquer.wod.rays import column_azimuths, column_poses, pixel_rays, sweep_transforms
 
 #: Points of one frame: x, y, z, intensity, elongation.
 POINT_FEATURES = 5
@@ -41,13 +48,6 @@ class LaserCalibration:
             lo, hi = self.inclination_min, self.inclination_max
             incl = lo + (0.5 + np.arange(height, dtype=np.float64)) / height * (hi - lo)
         return incl[::-1]
-
-
-def column_azimuths(extrinsic: np.ndarray, width: int) -> np.ndarray:
-    """Per-column azimuth [W] in the lidar frame, the official convention."""
-    az_correction = np.arctan2(extrinsic[1, 0], extrinsic[0, 0])
-    ratios = (np.arange(width, 0, -1, dtype=np.float64) - 0.5) / width
-    return (ratios * 2.0 - 1.0) * np.pi - az_correction
 
 
 def range_image_to_points(
@@ -90,41 +90,85 @@ def range_image_to_points(
 
 
 @dataclass
-class LaserPoints:
-    """The points of one range image (one lidar, one return)."""
+class LaserImage:
+    """One range image to convert: one lidar, one return."""
 
-    points: np.ndarray  # [N, 5] float32 x, y, z, intensity, elongation (vehicle frame)
-    nlz: np.ndarray  # [N] bool
-    lidar: int
+    image: np.ndarray  # [H, W, >=4] range, intensity, elongation, NLZ
+    calib: LaserCalibration
     return_index: int
+    pixel_pose: np.ndarray | None = None  # [H, W, 6] for TOP (return 1's pose serves both returns)
+
+    def check(self) -> None:
+        """ValueError for an image of the wrong shape, or inclinations / pixel pose that do not fit it."""
+        if self.image.ndim != 3 or self.image.shape[2] < 4:
+            raise ValueError(f"range image shape {self.image.shape}")
+        if self.pixel_pose is not None and (self.pixel_pose.ndim != 3 or self.pixel_pose.shape[2] != 6
+                                            or self.pixel_pose.shape[:2] != self.image.shape[:2]):
+            raise ValueError(f"pixel pose shape {self.pixel_pose.shape} for a range image of shape {self.image.shape}")
+        self.calib.row_inclinations(self.image.shape[0])
 
 
-def laser_points(image: np.ndarray, calib: LaserCalibration, ret: int, pixel_pose: np.ndarray | None,
-                 frame_pose: np.ndarray) -> LaserPoints:
-    """One range image [H, W, >=4] (range, intensity, elongation, NLZ) -> its points.
+def point_cloud(images: list[LaserImage], frame_pose: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The points of a frame's range images, in the order given: ``(points [N, 5] float32 x, y, z,
+    intensity, elongation; nlz [N] bool; lidar [N] uint8; return index [N] uint8)``.
 
-    ``pixel_pose`` [H, W, 6] is given for TOP (the pose of return 1 serves both returns, as
-    in the official code). Raises ValueError for an image of the wrong shape.
+    Points of the valid (range > 0) pixels, each ``origin + range * ray`` with the lidar's cached
+    rays (:mod:`conquer.wod.rays`) in float32, the TOP sweep's motion applied per column; written
+    straight into the output arrays (no per-lidar arrays to concatenate). Call
+    :meth:`LaserImage.check` on each first.
     """
-    if image.ndim != 3 or image.shape[2] < 4:
-        raise ValueError(f"range image shape {image.shape}")
-    if pixel_pose is not None and pixel_pose.shape[:2] != image.shape[:2]:
-        raise ValueError(f"pixel pose shape {pixel_pose.shape} for a range image of shape {image.shape}")
-    incl = calib.row_inclinations(image.shape[0])
-    xyz, flat = range_image_to_points(image[..., 0], calib.extrinsic, incl, pixel_pose, frame_pose)
-    feats = image.reshape(-1, image.shape[2])[flat]
-    return LaserPoints(np.concatenate([xyz.astype(np.float32), feats[:, 1:3]], axis=1), feats[:, 3] > 0,
-                       calib.name, ret)
+    flats = [np.flatnonzero(li.image.reshape(-1, li.image.shape[2])[:, 0] > 0) for li in images]
+    total = sum(len(f) for f in flats)
+    points = np.empty((total, POINT_FEATURES), np.float32)
+    nlz = np.empty(total, bool)
+    lidar = np.empty(total, np.uint8)
+    ret = np.empty(total, np.uint8)
+    sweeps: dict[int, tuple] = {}  # one TOP pixel pose serves both returns: its transforms once
+    start = 0
+    for li, flat in zip(images, flats):
+        end = start + len(flat)
+        feats = np.take(li.image.reshape(-1, li.image.shape[2]), flat, axis=0)  # take: 3x faster than [flat]
+        _xyz(li, flat, feats[:, :1], frame_pose, sweeps, points[start:end, :3])
+        points[start:end, 3:5] = feats[:, 1:3]
+        np.greater(feats[:, 3], 0, out=nlz[start:end])
+        lidar[start:end] = li.calib.name
+        ret[start:end] = li.return_index
+        start = end
+    return points, nlz, lidar, ret
 
 
-def concatenate(parts: list[LaserPoints]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(points [N, 5] float32, nlz [N] bool, lidar [N] uint8, return index [N] uint8) of the parts, in order."""
-    if not parts:
-        return (np.zeros((0, POINT_FEATURES), np.float32), np.zeros(0, bool), np.zeros(0, np.uint8),
-                np.zeros(0, np.uint8))
-    return (np.concatenate([p.points for p in parts]), np.concatenate([p.nlz for p in parts]),
-            np.concatenate([np.full(len(p.points), p.lidar, np.uint8) for p in parts]),
-            np.concatenate([np.full(len(p.points), p.return_index, np.uint8) for p in parts]))
+def _xyz(li: LaserImage, flat: np.ndarray, rng: np.ndarray, frame_pose: np.ndarray, sweeps: dict,
+         out: np.ndarray) -> None:
+    """Vehicle-frame xyz of the pixels ``flat`` with ranges ``rng`` [N, 1], written into ``out`` [N, 3]."""
+    h, w = li.image.shape[:2]
+    rays = pixel_rays(li.calib.extrinsic, li.calib.row_inclinations(h), w)
+    rng = rng[:, 0]
+    # Per coordinate on 1-D arrays: numpy's row-wise [N, 3] loops cost ~3x more.
+    if li.pixel_pose is None:
+        for k in range(3):
+            np.multiply(np.take(rays.directions[k], flat), rng, out=out[:, k])
+            out[:, k] += np.float32(rays.origin[k])
+        return
+    key = id(li.pixel_pose)
+    if key not in sweeps:
+        col_pose = column_poses(li.pixel_pose)
+        if col_pose is None:
+            sweeps[key] = None
+        else:
+            m, o = sweep_transforms(col_pose, frame_pose, rays.origin)
+            # Each column's rays turned by its transform, column-major [W * H, 3] (no transposed copy).
+            sweeps[key] = (np.matmul(rays.by_column, m.transpose(0, 2, 1)).reshape(-1, 3), o)
+    if sweeps[key] is None:  # a pose that varies down a column: the exact per-pixel path
+        incl = li.calib.row_inclinations(h)
+        out[:] = range_image_to_points(li.image[..., 0], li.calib.extrinsic, incl, li.pixel_pose, frame_pose)[0]
+        return
+    directions, offsets = sweeps[key]
+    row, col = np.divmod(flat, w)
+    index = col * h + row
+    for k in range(3):
+        np.multiply(np.take(directions[:, k], index), rng, out=out[:, k])
+        out[:, k] += np.take(offsets[:, k], col)
 
 
 def check_returns(returns) -> None:

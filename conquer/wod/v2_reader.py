@@ -23,7 +23,7 @@ import pyarrow as pa
 from conquer.errors import DataError
 from conquer.wod import v2_schema as v2
 from conquer.wod.frame import FrameData
-from conquer.wod.range_image import LaserCalibration, check_returns, concatenate, laser_points
+from conquer.wod.range_image import LaserCalibration, LaserImage, check_returns, point_cloud
 from conquer.wod.v2_tables import (
     V2Segment,
     empty_labels,
@@ -165,11 +165,13 @@ def _frame(seg: V2Segment, ts: int, images_of: dict[tuple[int, int], np.ndarray 
                                 "components do not join", seg.file(v2.CALIBRATION))
             if laser == TOP and top_pose is None:
                 top_pose = pixel_poses.get(ts)
+            li = LaserImage(image, calibs[laser], ret, top_pose if laser == TOP else None)
             try:
-                parts.append(laser_points(image, calibs[laser], ret, top_pose if laser == TOP else None, pose))
+                li.check()
             except ValueError as exc:
                 raise DataError(f"lidar component: frame {ts}, laser {laser}, return {ret}: {exc}",
                                 seg.file(v2.LIDAR)) from None
-    points, nlz, lidar, ret_index = concatenate(parts)
+            parts.append(li)
+    points, nlz, lidar, ret_index = point_cloud(parts, pose)
     return FrameData(segment=seg.name, timestamp_micros=ts, pose=pose, points=points, nlz=nlz, lidar=lidar,
                      return_index=ret_index, labels=labels)
