@@ -174,8 +174,20 @@ def prepare_segment(src: Source | Path, split_dir: Path, cfg: Config, split: str
         "source": src.name,
         **source,
         "gt_objects": gt_objects,
-        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "peak_rss_mib": peak_rss_mib(),
     }
+
+
+def peak_rss_mib() -> float:
+    """This process's peak resident memory (MiB). Linux's ``VmHWM`` where there is one: ``ru_maxrss``
+    survives ``exec``, so a worker started by a big parent would report the parent's peak."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def _check_writable(split_dir: Path) -> None:
