@@ -60,7 +60,12 @@ def find_v2_segments(root: str | Path, with_labels: bool = True) -> list[V2Segme
 
 
 def _same_type(a: pa.DataType, b: pa.DataType) -> bool:
-    """Equal types, list item names aside (writers name them item / element)."""
+    """Equal types, up to what other writers vary and pyarrow reads alike: list item names (item /
+    element), large vs plain strings and lists, dictionary-encoded strings."""
+    if pa.types.is_dictionary(a):
+        return _same_type(a.value_type, b)
+    if pa.types.is_large_string(a) or pa.types.is_string(a):
+        return pa.types.is_string(b) or pa.types.is_large_string(b)
     if pa.types.is_fixed_size_list(a) or pa.types.is_fixed_size_list(b):
         return (pa.types.is_fixed_size_list(a) and pa.types.is_fixed_size_list(b) and a.list_size == b.list_size
                 and _same_type(a.value_type, b.value_type))

@@ -150,6 +150,12 @@ def test_wrong_schema(v2_root, tmp_path):
     pq.write_table(table.rename_columns([c.replace("[LiDARComponent]", "[Lidar]") for c in table.column_names]),
                    path)
     assert f"lidar component: no column {values!r} (not the WOD v2 schema)" in _error(seg)
+    # What other writers vary and pyarrow reads alike passes: large strings, dictionary-encoded names.
+    j = table.schema.get_field_index(v2.SEGMENT)
+    names = table.column(v2.SEGMENT)
+    for other in (names.cast(pa.large_string()), names.dictionary_encode()):
+        pq.write_table(table.set_column(j, v2.SEGMENT, other), path)
+        assert len(list(iter_frames(seg))) == 3
     i = table.schema.get_field_index(v2.LASER)
     pq.write_table(table.set_column(i, v2.LASER, table.column(v2.LASER).cast(pa.string())), path)
     assert "column 'key.laser_name' is string, the WOD v2 schema has int8" in _error(seg)
