@@ -57,16 +57,8 @@ def prepare_worker(fmt: str, src: str, out: str) -> None:
     entry = prepare_segment(source, Path(out), cfg, "train", 1)  # train: GT database too
     seconds = time.perf_counter() - t0
     cache = sum(p.stat().st_size for p in Path(out).rglob("*.parquet")) / entry["frames"] / 2**20
-    print(json.dumps({"seconds": seconds, "frames": entry["frames"], "rss": vm_hwm_mib(), "cache_mib": cache}))
-
-
-def vm_hwm_mib() -> float:
-    """This process's peak RSS (MiB) from Linux's VmHWM: ``ru_maxrss`` keeps the peak from before
-    ``exec``, i.e. of this benchmark's big parent process."""
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024.0
-    raise SystemExit("no VmHWM in /proc/self/status (Linux only)")
+    print(json.dumps({"seconds": seconds, "frames": entry["frames"], "rss": entry["peak_rss_mib"],
+                      "cache_mib": cache}))
 
 
 def run_prepare(src: Path, out: Path, fmt: str = "v1") -> dict:

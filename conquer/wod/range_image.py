@@ -129,7 +129,7 @@ def point_cloud(images: list[LaserImage], frame_pose: np.ndarray
     for li, flat in zip(images, flats):
         end = start + len(flat)
         feats = np.take(li.image.reshape(-1, li.image.shape[2]), flat, axis=0)  # take: 3x faster than [flat]
-        _xyz(li, flat, feats[:, :1], frame_pose, sweeps, points[start:end, :3])
+        _xyz(li, flat, feats[:, 0], frame_pose, sweeps, points[start:end, :3])
         points[start:end, 3:5] = feats[:, 1:3]
         np.greater(feats[:, 3], 0, out=nlz[start:end])
         lidar[start:end] = li.calib.name
@@ -140,10 +140,10 @@ def point_cloud(images: list[LaserImage], frame_pose: np.ndarray
 
 def _xyz(li: LaserImage, flat: np.ndarray, rng: np.ndarray, frame_pose: np.ndarray, sweeps: dict,
          out: np.ndarray) -> None:
-    """Vehicle-frame xyz of the pixels ``flat`` with ranges ``rng`` [N, 1], written into ``out`` [N, 3]."""
+    """Vehicle-frame xyz of the pixels ``flat`` with ranges ``rng`` [N], written into ``out`` [N, 3]."""
     h, w = li.image.shape[:2]
-    rays = pixel_rays(li.calib.extrinsic, li.calib.row_inclinations(h), w)
-    rng = rng[:, 0]
+    incl = li.calib.row_inclinations(h)
+    rays = pixel_rays(li.calib.extrinsic, incl, w)
     # Per coordinate on 1-D arrays: numpy's row-wise [N, 3] loops cost ~3x more.
     if li.pixel_pose is None:
         for k in range(3):
@@ -160,7 +160,6 @@ def _xyz(li: LaserImage, flat: np.ndarray, rng: np.ndarray, frame_pose: np.ndarr
             # Each column's rays turned by its transform, column-major [W * H, 3] (no transposed copy).
             sweeps[key] = (np.matmul(rays.by_column, m.transpose(0, 2, 1)).reshape(-1, 3), o)
     if sweeps[key] is None:  # a pose that varies down a column: the exact per-pixel path
-        incl = li.calib.row_inclinations(h)
         out[:] = range_image_to_points(li.image[..., 0], li.calib.extrinsic, incl, li.pixel_pose, frame_pose)[0]
         return
     directions, offsets = sweeps[key]

@@ -18,28 +18,28 @@ from __future__ import annotations
 from collections.abc import Iterator, Sequence
 
 import numpy as np
-import pyarrow as pa
 
 from conquer.errors import DataError
+from conquer.wod import protos
 from conquer.wod import v2_schema as v2
 from conquer.wod.frame import FrameData
 from conquer.wod.range_image import LaserCalibration, LaserImage, check_returns, point_cloud
 from conquer.wod.v2_tables import (
     V2Segment,
+    damaged_as_data_error,
     empty_labels,
     find_v2_segments,
     images,
     is_v2_root,
     open_component,
-    read,
     read_calibrations,
+    read_component,
     read_labels,
     read_vehicle_poses,
 )
 
 __all__ = ["V2Segment", "count_frames", "find_v2_segments", "is_v2_root", "iter_frames"]
 
-TOP = 1
 #: Rows decoded at a time: a lidar row is one lidar's range images (TOP: ~5 MB at full resolution);
 #: one at a time measured fastest and smallest (peak RSS 224 MiB reading a full-resolution segment,
 #: against 455 MiB at 10 rows).
@@ -48,26 +48,23 @@ BATCH_ROWS = 1
 Row = tuple[int, int, dict[int, np.ndarray | None]]  # timestamp, laser, image by return
 
 
-def _rows(seg: V2Segment, component: str, label: str, returns: Sequence[int]) -> Iterator[Row]:
+def _rows(seg: V2Segment, component: str, returns: Sequence[int]) -> Iterator[Row]:
     """``(timestamp, laser, {return: [H, W, C] or None})`` of every row of a lidar / lidar_pose file, streamed."""
     path = seg.file(component)
-    cols = [v2.range_image_column(label, r, p) for r in returns for p in ("values", "shape")]
+    cols = [v2.range_image_column(component, r, p) for r in returns for p in ("values", "shape")]
     f = open_component(seg, component, [v2.SEGMENT, v2.TIMESTAMP, v2.LASER, *cols], streaming=True)
-    try:
+    with damaged_as_data_error(component, path):
         for batch in f.iter_batches(batch_size=BATCH_ROWS, columns=[v2.TIMESTAMP, v2.LASER, *cols],
                                     use_threads=False):
-            per_return = {r: images(batch, label, r, path) for r in returns}
+            per_return = {r: images(batch, component, r, path) for r in returns}
             for j, (ts, laser) in enumerate(zip(batch.column(0).to_pylist(), batch.column(1).to_pylist())):
                 yield int(ts), int(laser), {r: per_return[r][j] for r in returns}
-    except (pa.ArrowException, OSError) as exc:  # truncated or damaged pages
-        raise DataError(f"{component} component: unreadable ({str(exc).splitlines()[0]})", path) from None
 
 
 def _frame_keys(seg: V2Segment) -> tuple[np.ndarray, np.ndarray]:
     """(the frame timestamps of the lidar component, sorted; the lidar rows of each)."""
     path = seg.file(v2.LIDAR)
-    f = open_component(seg, v2.LIDAR, [v2.SEGMENT, v2.TIMESTAMP, v2.LASER])
-    t = read(f, v2.LIDAR, path, [v2.SEGMENT, v2.TIMESTAMP])
+    t = read_component(seg, v2.LIDAR, [v2.SEGMENT, v2.TIMESTAMP, v2.LASER])
     names = t.column(v2.SEGMENT).unique().to_pylist()
     if len(names) > 1 or (names and names[0] != seg.name):
         raise DataError(f"lidar component: the file holds segment(s) {', '.join(map(repr, names))}, not only "
@@ -86,14 +83,14 @@ class _PixelPoses:
 
     def __init__(self, seg: V2Segment, wanted: set[int]):
         self.path = seg.file(v2.LIDAR_POSE)
-        self.rows = _rows(seg, v2.LIDAR_POSE, "LiDARPoseComponent", (1,))
+        self.rows = _rows(seg, v2.LIDAR_POSE, (1,))
         self.wanted = wanted
         self.ahead: dict[int, np.ndarray | None] = {}
 
     def get(self, ts: int) -> np.ndarray:
         if ts not in self.ahead:
             for row_ts, laser, image in self.rows:
-                if laser == TOP and row_ts in self.wanted:
+                if laser == protos.TOP and row_ts in self.wanted:
                     self.ahead[row_ts] = image[1]
                     if row_ts == ts:
                         break
@@ -137,7 +134,7 @@ def iter_frames(seg: V2Segment, returns: Sequence[int] = (1, 2), with_labels: bo
     pixel_poses = _PixelPoses(seg, wanted)
     pending: dict[int, dict[tuple[int, int], np.ndarray | None]] = {ts: {} for ts in order}
     nxt = 0
-    for ts, laser, image in _rows(seg, v2.LIDAR, "LiDARComponent", returns):
+    for ts, laser, image in _rows(seg, v2.LIDAR, returns):
         if ts in wanted:
             pending[ts].update({(r, laser): image[r] for r in returns})
         left[ts] -= 1
@@ -163,9 +160,9 @@ def _frame(seg: V2Segment, ts: int, images_of: dict[tuple[int, int], np.ndarray 
             if laser not in calibs:
                 raise DataError(f"frame {ts}: laser {laser} has no row in the lidar_calibration component: the "
                                 "components do not join", seg.file(v2.CALIBRATION))
-            if laser == TOP and top_pose is None:
+            if laser == protos.TOP and top_pose is None:
                 top_pose = pixel_poses.get(ts)
-            li = LaserImage(image, calibs[laser], ret, top_pose if laser == TOP else None)
+            li = LaserImage(image, calibs[laser], ret, top_pose if laser == protos.TOP else None)
             try:
                 li.check()
             except ValueError as exc:

@@ -32,9 +32,13 @@ ALL_TAGS = frozenset({
 })
 
 
+#: The dataclass names that prefix the range image columns of the two range image components.
+_RANGE_IMAGE_CLASS = {LIDAR: "LiDARComponent", LIDAR_POSE: "LiDARPoseComponent"}
+
+
 def range_image_column(component: str, ret: int, part: str) -> str:
-    """``[LiDARComponent].range_image_return1.values`` etc."""
-    return f"[{component}].range_image_return{ret}.{part}"
+    """``[LiDARComponent].range_image_return1.values`` for (``lidar``, 1, ``values``) etc."""
+    return f"[{_RANGE_IMAGE_CLASS[component]}].range_image_return{ret}.{part}"
 
 
 def _range_image(component: str, ret: int) -> list[tuple[str, pa.DataType]]:
@@ -68,9 +72,8 @@ _BOX_FIELDS = [("box.center.x", pa.float64()), ("box.center.y", pa.float64()), (
 _FRAME_KEY = [(SEGMENT, pa.string()), (TIMESTAMP, pa.int64())]
 
 SCHEMAS: dict[str, pa.Schema] = {
-    LIDAR: pa.schema([*_FRAME_KEY, (LASER, pa.int8()), *_range_image("LiDARComponent", 1),
-                      *_range_image("LiDARComponent", 2)]),
-    LIDAR_POSE: pa.schema([*_FRAME_KEY, (LASER, pa.int8()), *_range_image("LiDARPoseComponent", 1)]),
+    LIDAR: pa.schema([*_FRAME_KEY, (LASER, pa.int8()), *_range_image(LIDAR, 1), *_range_image(LIDAR, 2)]),
+    LIDAR_POSE: pa.schema([*_FRAME_KEY, (LASER, pa.int8()), *_range_image(LIDAR_POSE, 1)]),
     CALIBRATION: pa.schema([(SEGMENT, pa.string()), (LASER, pa.int8()), (EXTRINSIC, pa.list_(pa.float64(), 16)),
                             (INCLINATION_MIN, pa.float64()), (INCLINATION_MAX, pa.float64()),
                             (INCLINATION_VALUES, pa.list_(pa.float64()))]),

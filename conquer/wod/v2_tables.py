@@ -6,7 +6,8 @@ Every failure is a :class:`DataError` naming the file and the component.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -103,32 +104,37 @@ def open_component(seg: V2Segment, component: str, columns: Sequence[str], strea
     return f
 
 
-def read(f: pq.ParquetFile, component: str, path: Path, columns: Sequence[str], row_group: int | None = None
-          ) -> pa.Table:
+@contextmanager
+def damaged_as_data_error(component: str, path: Path) -> Iterator[None]:
+    """Turn pyarrow's errors on truncated or damaged pages into one DataError naming file and component."""
     try:
-        if row_group is None:
-            return f.read(columns=list(columns))
-        return f.read_row_group(row_group, columns=list(columns))
-    except (pa.ArrowException, OSError) as exc:  # truncated or damaged pages
+        yield
+    except (pa.ArrowException, OSError) as exc:
         raise DataError(f"{component} component: unreadable ({str(exc).splitlines()[0]})", path) from None
+
+
+def read_component(seg: V2Segment, component: str, columns: Sequence[str]) -> pa.Table:
+    """``columns`` of a (small) component file of ``seg``, whole, checked as :func:`open_component` does."""
+    f = open_component(seg, component, columns)
+    with damaged_as_data_error(component, seg.file(component)):
+        return f.read(columns=list(columns))
 
 
 def list_rows(column: pa.ChunkedArray | pa.Array, dtype) -> list[np.ndarray | None]:
     """A list column -> one numpy array per row (views into the column's buffer; None for nulls)."""
     arr = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
     valid = arr.is_valid().to_numpy(zero_copy_only=False)
+    flat = arr.values.to_numpy(zero_copy_only=False).astype(dtype, copy=False)
     if pa.types.is_fixed_size_list(arr.type):  # its values hold a slot for every row, null ones too
-        n = arr.type.list_size
-        flat = arr.values.to_numpy(zero_copy_only=False).astype(dtype, copy=False)
-        off = (arr.offset + np.arange(len(arr) + 1)) * n
+        off = (arr.offset + np.arange(len(arr) + 1)) * arr.type.list_size
     else:  # offsets index the un-sliced child values
-        flat = arr.values.to_numpy(zero_copy_only=False).astype(dtype, copy=False)
         off = arr.offsets.to_numpy()
     return [flat[off[i]:off[i + 1]] if valid[i] else None for i in range(len(arr))]
 
 
 def images(table: pa.Table | pa.RecordBatch, component: str, ret: int, path: Path) -> list[np.ndarray | None]:
-    """The range images (or pixel poses) of a lidar / lidar_pose table, one [H, W, C] array per row."""
+    """The range images (or pixel poses) of return ``ret`` of a ``lidar`` / ``lidar_pose`` table, one
+    [H, W, C] array per row."""
     values = list_rows(table.column(v2.range_image_column(component, ret, "values")), np.float32)
     shapes = table.column(v2.range_image_column(component, ret, "shape")).to_pylist()
     out: list[np.ndarray | None] = []
@@ -137,17 +143,16 @@ def images(table: pa.Table | pa.RecordBatch, component: str, ret: int, path: Pat
             out.append(None)
             continue
         if int(np.prod(shape)) != len(v):
-            raise DataError(f"{v2.LIDAR if component == 'LiDARComponent' else v2.LIDAR_POSE} component: a range "
-                            f"image of {len(v)} values for the shape {tuple(shape)}", path)
+            raise DataError(f"{component} component: a range image of {len(v)} values for the shape "
+                            f"{tuple(shape)}", path)
         out.append(v.reshape(shape))
     return out
 
 
 def read_calibrations(seg: V2Segment) -> dict[int, LaserCalibration]:
     """The segment's lidar calibrations by laser name."""
-    cols = [v2.LASER, v2.EXTRINSIC, v2.INCLINATION_MIN, v2.INCLINATION_MAX, v2.INCLINATION_VALUES]
-    f = open_component(seg, v2.CALIBRATION, cols)
-    t = read(f, v2.CALIBRATION, seg.file(v2.CALIBRATION), cols)
+    t = read_component(seg, v2.CALIBRATION, [v2.LASER, v2.EXTRINSIC, v2.INCLINATION_MIN, v2.INCLINATION_MAX,
+                                             v2.INCLINATION_VALUES])
     extrinsics = list_rows(t.column(v2.EXTRINSIC), np.float64)
     values = list_rows(t.column(v2.INCLINATION_VALUES), np.float64)
     out = {}
@@ -162,9 +167,7 @@ def read_calibrations(seg: V2Segment) -> dict[int, LaserCalibration]:
 
 def read_vehicle_poses(seg: V2Segment) -> dict[int, np.ndarray]:
     """World-from-vehicle [4, 4] of every frame, by timestamp."""
-    cols = [v2.TIMESTAMP, v2.WORLD_FROM_VEHICLE]
-    f = open_component(seg, v2.VEHICLE_POSE, cols)
-    t = read(f, v2.VEHICLE_POSE, seg.file(v2.VEHICLE_POSE), cols)
+    t = read_component(seg, v2.VEHICLE_POSE, [v2.TIMESTAMP, v2.WORLD_FROM_VEHICLE])
     poses = list_rows(t.column(v2.WORLD_FROM_VEHICLE), np.float64)
     out = {}
     for ts, pose in zip(t.column(v2.TIMESTAMP).to_numpy(), poses):
@@ -186,9 +189,7 @@ def _filled(t: pa.Table, name: str, dtype) -> np.ndarray:
 def read_labels(seg: V2Segment) -> dict[int, dict[str, np.ndarray]]:
     """The kept laser labels (Vehicle, Pedestrian, Cyclist) of every frame, by timestamp, in row order;
     the arrays of :func:`conquer.wod.frame_labels`."""
-    cols = [v2.TIMESTAMP, v2.OBJECT_ID, *[v2.box_column(c) for c in _BOX_COLS]]
-    f = open_component(seg, v2.BOX, cols)
-    t = read(f, v2.BOX, seg.file(v2.BOX), cols)
+    t = read_component(seg, v2.BOX, [v2.TIMESTAMP, v2.OBJECT_ID, *[v2.box_column(c) for c in _BOX_COLS]])
     col = {c: v2.box_column(c) for c in _BOX_COLS}
     types = _filled(t, col["type"], np.int64)
     keep = np.isin(types, sorted(KEPT_TYPES))

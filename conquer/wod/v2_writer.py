@@ -39,6 +39,12 @@ def _shape_column(arrays: list[np.ndarray | None]) -> pa.Array:
     return pa.FixedSizeListArray.from_arrays(pa.array(shapes), 3, mask=mask)
 
 
+def _range_image_columns(component: str, ret: int, images: list[np.ndarray | None]) -> dict[str, pa.Array]:
+    """The ``values`` and ``shape`` columns of return ``ret`` of a lidar / lidar_pose table."""
+    return {v2.range_image_column(component, ret, "values"): _list_column(images, pa.float32()),
+            v2.range_image_column(component, ret, "shape"): _shape_column(images)}
+
+
 def _image(ri, field: str) -> np.ndarray | None:
     data = getattr(ri, field)
     return decode_matrix_float(data) if data else None
@@ -96,17 +102,14 @@ class V2SegmentWriter:
         cols = dict(keys)
         for ret, field in ((1, "ri_return1"), (2, "ri_return2")):
             images = [_image(getattr(laser, field), "range_image_compressed") for laser in lasers]
-            cols[v2.range_image_column("LiDARComponent", ret, "values")] = _list_column(images, pa.float32())
-            cols[v2.range_image_column("LiDARComponent", ret, "shape")] = _shape_column(images)
+            cols.update(_range_image_columns(v2.LIDAR, ret, images))
         self._writer(v2.LIDAR).write_table(pa.table(cols, schema=v2.SCHEMAS[v2.LIDAR]))
         posed = [(i, _image(laser.ri_return1, "range_image_pose_compressed")) for i, laser in enumerate(lasers)]
         posed = [(i, p) for i, p in posed if p is not None]
         if posed:
             rows = pa.array([i for i, _ in posed])
             pose_cols = {k: v.take(rows) for k, v in keys.items()}
-            pose_cols[v2.range_image_column("LiDARPoseComponent", 1, "values")] = _list_column(
-                [p for _, p in posed], pa.float32())
-            pose_cols[v2.range_image_column("LiDARPoseComponent", 1, "shape")] = _shape_column([p for _, p in posed])
+            pose_cols.update(_range_image_columns(v2.LIDAR_POSE, 1, [p for _, p in posed]))
             self._writer(v2.LIDAR_POSE).write_table(pa.table(pose_cols, schema=v2.SCHEMAS[v2.LIDAR_POSE]))
 
     def close(self) -> list[Path]:

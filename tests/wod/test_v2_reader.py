@@ -146,7 +146,7 @@ def test_wrong_schema(v2_root, tmp_path):
     _, seg = _copy(v2_root, tmp_path)
     path = seg.file(v2.LIDAR)
     table = pq.read_table(path)
-    values = v2.range_image_column("LiDARComponent", 1, "values")
+    values = v2.range_image_column(v2.LIDAR, 1, "values")
     pq.write_table(table.rename_columns([c.replace("[LiDARComponent]", "[Lidar]") for c in table.column_names]),
                    path)
     assert f"lidar component: no column {values!r} (not the WOD v2 schema)" in _error(seg)
