@@ -15,7 +15,7 @@ TEST_WORKERS ?= 2
 
 .PHONY: demo test test-pythons reference-env venv bench-prepare bench-eval clean-demo
 
-$(VENV)/.installed: pyproject.toml
+$(VENV)/.installed: pyproject.toml conquer/wod/_point_kernel.c
 	test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/python -c "import torch" 2>/dev/null || $(VENV)/bin/pip install -q "$(TORCH_SPEC)"
 	$(VENV)/bin/pip install -q -e ".[$(SPCONV_EXTRA),dev]"

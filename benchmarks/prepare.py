@@ -106,43 +106,80 @@ def time_decode_v2(lidar_file: Path, passes: int = 3) -> float:
     return statistics.median(times)
 
 
-def time_decode(records: list[bytes], passes: int = 3, returns: tuple[int, ...] = (1, 2)
-                ) -> tuple[float, list[np.ndarray]]:
-    """Median seconds per ``frame_points`` call over ``passes`` passes (records in memory)."""
+def time_decode(records: list[bytes], passes: int = 5, returns: tuple[int, ...] = (1, 2)
+                ) -> tuple[float, float, list[np.ndarray]]:
+    """Median seconds per frame of ``frame_points`` and of the decode floor on the same frames, timed in
+    turns (floor, then ours, frame by frame) so that the machine's load drifts alike for both; and the
+    points of the first pass."""
     from conquer.wod.frame import frame_points
 
     frame_points(records[0])  # warm-up: first-call imports and allocator growth
-    times, points = [], []
+    ours, floor, points = [], [], []
     for p in range(passes):
         for rec in records:
+            floor.append(floor_seconds(rec, returns))
             t0 = time.perf_counter()
             pts = frame_points(rec, returns=returns)
-            times.append(time.perf_counter() - t0)
+            ours.append(time.perf_counter() - t0)
             if p == 0:
                 points.append(pts)
-    return statistics.median(times), points
+    return statistics.median(ours), statistics.median(floor), points
 
 
-def time_floor(records: list[bytes], returns: tuple[int, ...], passes: int = 3) -> float:
-    """Median seconds per frame of what any converter must do: parse the Frame and inflate the range
-    images of ``returns`` and the TOP pixel pose (with the reader's inflate, isal)."""
+def floor_seconds(record: bytes, returns: tuple[int, ...]) -> float:
+    """Seconds of what any converter must do with one frame: parse the Frame and inflate the range images
+    of ``returns`` and the TOP pixel pose (with the reader's inflate, isal)."""
     from conquer.wod import protos
     from conquer.wod.frame import _inflate
 
-    times = []
+    t0 = time.perf_counter()
+    frame = protos.Frame.FromString(record)
+    for laser in frame.lasers:
+        for ret in returns:
+            compressed = (laser.ri_return1 if ret == 1 else laser.ri_return2).range_image_compressed
+            if compressed:  # read once: each read of a bytes field copies it
+                _inflate(compressed)
+        pose = laser.ri_return1.range_image_pose_compressed
+        if pose:
+            _inflate(pose)
+    return time.perf_counter() - t0
+
+
+def cache_against_npy(work: Path, cache: Path, records: list[bytes], passes: int = 3) -> list[tuple[str, str]]:
+    """Bytes and read time per frame of our cache against OpenPCDet's npy per frame ([N, 6] float32: x, y, z,
+    intensity, elongation, NLZ flag) for the same frames; both read from the page cache."""
+    import pyarrow.parquet as pq
+
+    from conquer.data.cache import _row_to_frame
+    from conquer.wod.frame import decode_frame
+
+    npy_dir = work / "npy"
+    npy_dir.mkdir(exist_ok=True)
+    paths = []
+    for i, rec in enumerate(records):
+        fd = decode_frame(rec)
+        paths.append(npy_dir / f"{i:04d}.npy")
+        np.save(paths[-1], np.concatenate([fd.points, fd.nlz[:, None].astype(np.float32)], axis=1))
+    pf = pq.ParquetFile(next(cache.rglob("*.parquet")))
+    meta, n = pf.metadata, pf.metadata.num_row_groups
+    points_bytes = sum(meta.row_group(g).column(c).total_compressed_size for g in range(n)
+                       for c in range(meta.num_columns)
+                       if meta.row_group(g).column(c).path_in_schema.split(".")[0] in ("points", "point_nlz"))
+    read, load = [], []
     for _ in range(passes):
-        for rec in records:
+        for g in range(n):
             t0 = time.perf_counter()
-            frame = protos.Frame.FromString(rec)
-            for laser in frame.lasers:
-                for ret in returns:
-                    ri = laser.ri_return1 if ret == 1 else laser.ri_return2
-                    if ri.range_image_compressed:
-                        _inflate(ri.range_image_compressed)
-                if laser.ri_return1.range_image_pose_compressed:
-                    _inflate(laser.ri_return1.range_image_pose_compressed)
-            times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+            _row_to_frame(pf.read_row_group(g))
+            read.append(time.perf_counter() - t0)
+        for path in paths:
+            t0 = time.perf_counter()
+            np.load(path)
+            load.append(time.perf_counter() - t0)
+    npy = sum(p.stat().st_size for p in paths) / len(paths) / 2**20
+    return [("npy per frame, OpenPCDet's points + NLZ (MiB)", f"{npy:.2f}"),
+            ("cache points + NLZ columns per frame (MiB)", f"{points_bytes / n / 2**20:.2f}"),
+            ("read one frame (ms): cache row group / npy", f"{statistics.median(read) * 1e3:.1f} / "
+                                                           f"{statistics.median(load) * 1e3:.1f}")]
 
 
 def run_official(ref_python: Path, segment: Path, out: Path) -> np.lib.npyio.NpzFile:
@@ -217,11 +254,13 @@ def bench(args: argparse.Namespace, work: Path) -> int:
     print(f"synth: {synth_s:.2f} s/frame ({seg.stat().st_size / n / 2**20:.1f} MiB/frame)")
 
     records = [rec for _, rec in read_records(seg)]  # read first: file I/O is not timed
-    dec_s, ours = time_decode(records)
-    dec1_s, _ = time_decode(records, returns=(1,))
-    floor1, floor2 = time_floor(records, (1,)), time_floor(records, (1, 2))
-    print(f"ours decode: median {dec_s * 1e3:.1f} ms/frame, {np.mean([len(p) for p in ours]):.0f} points/frame; "
-          f"first returns {dec1_s * 1e3:.1f} ms; floor {floor1 * 1e3:.1f} / {floor2 * 1e3:.1f} ms (first / both)")
+    from conquer.wod.range_image import kernel_built
+
+    dec_s, floor2, ours = time_decode(records)
+    dec1_s, floor1, _ = time_decode(records, returns=(1,))
+    print(f"ours decode ({'compiled kernel' if kernel_built() else 'numpy path: the kernel is not built'}): median "
+          f"{dec_s * 1e3:.1f} ms/frame, {np.mean([len(p) for p in ours]):.0f} points/frame; first returns "
+          f"{dec1_s * 1e3:.1f} ms; floor {floor1 * 1e3:.1f} / {floor2 * 1e3:.1f} ms (first / both)")
     prep = run_prepare(seg, work / "cache1")
     prep2 = run_prepare(seg2, work / "cache2")
     prep_s = marginal(prep, prep2)
@@ -252,7 +291,8 @@ def bench(args: argparse.Namespace, work: Path) -> int:
             ("decode / floor, first returns (target <= 1.3x)", f"{dec1_s / floor1:.2f}x"),
             ("decode / floor, both returns (target <= 1.3x)", f"{dec_s / floor2:.2f}x"),
             ("cache bytes per frame (MiB)", f"{prep['cache_mib']:.2f}"),
-            ("source tfrecord bytes per frame (MiB)", f"{seg.stat().st_size / n / 2**20:.2f}")]
+            ("source tfrecord bytes per frame (MiB)", f"{seg.stat().st_size / n / 2**20:.2f}"),
+            *cache_against_npy(work, work / "cache1", records)]
     if off_s is not None:
         rows += [
             ("official frames/s", f"{1 / off_s:.3f}"),

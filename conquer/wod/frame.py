@@ -9,7 +9,7 @@ order (as OpenPCDet concatenates them).
 from __future__ import annotations
 
 import zlib
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -86,11 +86,25 @@ def decode_matrix_float(compressed: bytes) -> np.ndarray:
         if number == 1:
             data = np.frombuffer(buf, dtype="<f4", count=size // 4, offset=pos)
         elif number == 2:
-            dims = list(protos.MatrixShape.FromString(buf[pos : pos + size]).dims)
+            dims = _shape_dims(buf, pos, pos + size)
         pos += size
     if data is None:
         data = np.zeros(0, dtype=np.float32)
     return data.reshape(dims).astype(np.float32, copy=False)
+
+
+def _shape_dims(buf: bytes, start: int, end: int) -> list[int]:
+    """``MatrixShape.dims`` of the message in ``buf[start:end]``: a few varints, read here (a protobuf
+    parse per image costs more than the rest of its header); packed dims or other fields go to protobuf."""
+    dims: list[int] = []
+    pos = start
+    while pos < end:
+        key, pos = _varint(buf, pos)
+        if key != 8:  # field 1 (dims), varint
+            return list(protos.MatrixShape.FromString(buf[start:end]).dims)
+        dim, pos = _varint(buf, pos)
+        dims.append(dim)
+    return dims
 
 
 def _decode_matrix_slow(buf: bytes) -> np.ndarray:
@@ -98,9 +112,23 @@ def _decode_matrix_slow(buf: bytes) -> np.ndarray:
     return np.asarray(m.data, dtype=np.float32).reshape(list(m.shape.dims))
 
 
+_CALIBRATIONS: dict[bytes, LaserCalibration] = {}  # by proto bytes: a segment's frames repeat them
+
+
 def calibration(calib, need_extrinsic: bool = True) -> LaserCalibration:
     """A ``LaserCalibration`` proto as the readers' :class:`LaserCalibration`; ValueError
-    for an extrinsic that is not 16 values (unless ``need_extrinsic`` is False)."""
+    for an extrinsic that is not 16 values (unless ``need_extrinsic`` is False). The same object
+    for the same proto, so what the conversion derives from it is computed once per segment."""
+    key = calib.SerializeToString() + (b"" if need_extrinsic else b"-")
+    known = _CALIBRATIONS.get(key)
+    if known is None:
+        if len(_CALIBRATIONS) >= 64:  # a few segments' lidars
+            _CALIBRATIONS.clear()
+        known = _CALIBRATIONS[key] = _calibration(calib, need_extrinsic)
+    return known
+
+
+def _calibration(calib, need_extrinsic: bool) -> LaserCalibration:
     transform = calib.extrinsic.transform
     if len(transform) != 16 and need_extrinsic:
         raise ValueError(f"extrinsic of {len(transform)} values, not 16")
@@ -129,34 +157,42 @@ def _points_from_frame(frame, returns: Sequence[int]) -> tuple[np.ndarray, np.nd
     if not frame.lasers or not frame.context.laser_calibrations:
         raise DataError("frame has no lidar data (no lasers or no laser calibrations)")
     check_returns(returns)
+    frame_pose = np.asarray(frame.pose.transform, dtype=np.float64).reshape(4, 4)
+    # A generator: each image is converted as soon as it is inflated, while it is in the CPU's cache.
+    return point_cloud(_laser_images(frame, returns), frame_pose)
+
+
+def _laser_images(frame, returns: Sequence[int]) -> Iterator[LaserImage]:
+    """The frame's range images of ``returns`` (by return, then lidar name), decoded one at a time."""
     lasers = {laser.name: laser for laser in frame.lasers}
     calibs = sorted(frame.context.laser_calibrations, key=lambda c: c.name)
-    frame_pose = np.asarray(frame.pose.transform, dtype=np.float64).reshape(4, 4)
     top_pose = None
-    images = []
+    readers: dict[int, LaserCalibration] = {}  # once per lidar, not per return
     for ret in returns:
         for calib in calibs:
             laser = lasers.get(calib.name)
             if laser is None:
                 continue
-            ri = laser.ri_return1 if ret == 1 else laser.ri_return2
-            if not ri.range_image_compressed:
+            # Read once: each read of a bytes field copies it.
+            compressed = (laser.ri_return1 if ret == 1 else laser.ri_return2).range_image_compressed
+            if not compressed:
                 continue
             try:
-                image = decode_matrix_float(ri.range_image_compressed)  # [H, W, 4]
+                image = decode_matrix_float(compressed)  # [H, W, 4]
                 pixel_pose = None
                 if calib.name == protos.TOP:
                     if top_pose is None:
                         # The official code reads the pose of return 1 and uses it for both.
                         top_pose = decode_matrix_float(laser.ri_return1.range_image_pose_compressed)
                     pixel_pose = top_pose
-                li = LaserImage(image, calibration(calib), ret, pixel_pose)
+                if calib.name not in readers:
+                    readers[calib.name] = calibration(calib)
+                li = LaserImage(image, readers[calib.name], ret, pixel_pose)
                 li.check()
             except (zlib.error, _InflateError, ValueError) as exc:
                 name = protos.LASER_NAMES.get(calib.name, str(calib.name))
                 raise DataError(f"bad range image of lidar {name}, return {ret}: {exc}") from None
-            images.append(li)
-    return point_cloud(images, frame_pose)
+            yield li
 
 
 def _labels_from_frame(frame) -> dict[str, np.ndarray]:

@@ -9,23 +9,41 @@ that undoes the ego motion during the sweep.
 
 :func:`point_cloud` is the fast path both readers use: cached per-pixel rays and, for TOP, the
 sweep's motion relative to the frame pose, in float32 (:mod:`conquer.wod.rays` says why that
-is exact enough: ~1e-5 m). :func:`range_image_to_points` is the same conversion in float64 per
-pixel, for pixel poses that vary down a column. The official code runs in float32 on world
+is exact enough: ~1e-5 m), run by the compiled kernel ``_point_kernel.c`` where it is built and by
+numpy otherwise, to the same bits. :func:`range_image_to_points` is the same conversion in float64
+per pixel, for pixel poses that vary down a column. The official code runs in float32 on world
 coordinates, which at WOD's poses (~5e4 m from the world origin) rounds TOP points by ~1e-2 m;
 the conformance tests hold ours to 1e-4 m against the official functions run in float64.
 """
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
 
 from conquer.wod.geometry import rotate_rpy
-from conquer.wod.rays import column_azimuths, column_poses, pixel_rays, sweep_transforms
+from conquer.wod.rays import Rays, column_azimuths, pixel_rays, sweep_transforms
 
 #: Points of one frame: x, y, z, intensity, elongation.
 POINT_FEATURES = 5
+
+#: The version of ``_point_kernel.c`` this module calls; a build of another version (an edited
+#: source not rebuilt) is not used.
+KERNEL_VERSION = 7
+try:
+    import conquer.wod._point_kernel as _KERNEL
+except ImportError:  # not built (no C compiler at install): the numpy path, same bits, ~2x slower
+    _KERNEL = None
+if getattr(_KERNEL, "VERSION", None) != KERNEL_VERSION:
+    _KERNEL = None
+
+
+def kernel_built() -> bool:
+    """Whether the compiled range image kernel is built and of this version."""
+    return _KERNEL is not None
 
 
 @dataclass(frozen=True)
@@ -37,9 +55,25 @@ class LaserCalibration:
     beam_inclinations: np.ndarray | None  # [H] float64 ascending (TOP), None: uniform in [min, max]
     inclination_min: float
     inclination_max: float
+    # Per image size, what the conversion derives from the calibration (read-only arrays).
+    _memo: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
     def row_inclinations(self, height: int) -> np.ndarray:
         """Per-row inclination [H] (row 0 = highest beam), as the official code computes it."""
+        incl = self._memo.get(height)
+        if incl is None:
+            incl = self._memo[height] = self._row_inclinations(height)
+            incl.flags.writeable = False
+        return incl
+
+    def rays(self, height: int, width: int) -> Rays:
+        """The lidar's pixel rays for a range image of this size (:func:`conquer.wod.rays.pixel_rays`)."""
+        rays = self._memo.get((height, width))
+        if rays is None:
+            rays = self._memo[(height, width)] = pixel_rays(self.extrinsic, self.row_inclinations(height), width)
+        return rays
+
+    def _row_inclinations(self, height: int) -> np.ndarray:
         if self.beam_inclinations is not None and len(self.beam_inclinations):
             incl = np.asarray(self.beam_inclinations, dtype=np.float64)
             if incl.shape[0] != height:
@@ -108,66 +142,151 @@ class LaserImage:
         self.calib.row_inclinations(self.image.shape[0])
 
 
-def point_cloud(images: list[LaserImage], frame_pose: np.ndarray
+def point_cloud(images: Iterable[LaserImage], frame_pose: np.ndarray, kernel: bool | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The points of a frame's range images, in the order given: ``(points [N, 5] float32 x, y, z,
     intensity, elongation; nlz [N] bool; lidar [N] uint8; return index [N] uint8)``.
 
     Points of the valid (range > 0) pixels, each ``origin + range * ray`` with the lidar's cached
     rays (:mod:`conquer.wod.rays`) in float32, the TOP sweep's motion applied per column; written
-    straight into the output arrays (no per-lidar arrays to concatenate). Call
+    straight into the output arrays (no per-lidar arrays to concatenate). ``images`` may be a
+    generator that decodes each image as it is asked for: it is converted while it is still in the
+    CPU's cache, and dropped before the next (measured: the kernel's pass 1.5x faster than over a
+    frame's images decoded first). ``kernel``: convert with the compiled kernel (True), with numpy
+    (False), or with the kernel where it is built (None); both give the same bits. Call
     :meth:`LaserImage.check` on each first.
     """
-    flats = [np.flatnonzero(li.image.reshape(-1, li.image.shape[2])[:, 0] > 0) for li in images]
-    total = sum(len(f) for f in flats)
-    points = np.empty((total, POINT_FEATURES), np.float32)
-    nlz = np.empty(total, bool)
-    lidar = np.empty(total, np.uint8)
-    ret = np.empty(total, np.uint8)
-    sweeps: dict[int, tuple] = {}  # one TOP pixel pose serves both returns: its transforms once
-    start = 0
-    for li, flat in zip(images, flats):
-        end = start + len(flat)
-        feats = np.take(li.image.reshape(-1, li.image.shape[2]), flat, axis=0)  # take: 3x faster than [flat]
-        _xyz(li, flat, feats[:, 0], frame_pose, sweeps, points[start:end, :3])
-        points[start:end, 3:5] = feats[:, 1:3]
-        np.greater(feats[:, 3], 0, out=nlz[start:end])
-        lidar[start:end] = li.calib.name
-        ret[start:end] = li.return_index
-        start = end
-    return points, nlz, lidar, ret
+    if kernel and _KERNEL is None:
+        raise RuntimeError("the compiled point kernel conquer.wod._point_kernel is not built")
+    k = _KERNEL if kernel is None or kernel else None
+    out = _Points()
+    sweeps: dict[int, _Geometry | None] = {}  # one TOP pixel pose serves both returns: its transforms once
+    for li in images:
+        li = dataclasses.replace(li, image=np.ascontiguousarray(li.image, np.float32))
+        h, w, channels = li.image.shape
+        geometry, start = _geometry(li, frame_pose, sweeps, k), out.size
+        if k is not None and geometry is not None:
+            out.reserve(start + h * w)  # the kernel needs room for every pixel; untouched pages cost nothing
+            end = k.fill(li.image, h, w, channels, geometry.rays.directions, geometry.rotations_buffer(),
+                         geometry.offsets, out.points, out.nlz, start)
+        else:  # the numpy path, or (None) a pixel pose that varies down a column: the exact float64 path
+            flat = np.flatnonzero(li.image.reshape(-1, channels)[:, 0] > 0)
+            end = start + len(flat)
+            out.reserve(end)
+            _fill_numpy(li, flat, geometry, frame_pose, out.points[start:end], out.nlz[start:end])
+        out.add(end, li.calib.name, li.return_index)
+    return out.arrays()
 
 
-def _xyz(li: LaserImage, flat: np.ndarray, rng: np.ndarray, frame_pose: np.ndarray, sweeps: dict,
-         out: np.ndarray) -> None:
-    """Vehicle-frame xyz of the pixels ``flat`` with ranges ``rng`` [N], written into ``out`` [N, 3]."""
-    h, w = li.image.shape[:2]
-    incl = li.calib.row_inclinations(h)
-    rays = pixel_rays(li.calib.extrinsic, incl, w)
-    # Per coordinate on 1-D arrays: numpy's row-wise [N, 3] loops cost ~3x more.
+class _Points:
+    """A frame's output arrays, grown as images come."""
+
+    #: Room for a WOD frame's pixels, both returns (1.3M): untouched pages cost no memory.
+    INITIAL = 1 << 21
+
+    def __init__(self) -> None:
+        self.points = np.empty((0, POINT_FEATURES), np.float32)
+        self.nlz = np.empty(0, bool)
+        self.size = 0
+        self.parts: list[tuple[int, int, int]] = []  # (count, lidar, return) per image
+
+    def reserve(self, n: int) -> None:
+        if n > len(self.nlz):  # not ndarray.resize to grow: it zero-fills, touching every page
+            n = max(n, 2 * len(self.nlz), self.INITIAL)
+            points, nlz = np.empty((n, POINT_FEATURES), np.float32), np.empty(n, bool)
+            points[: self.size], nlz[: self.size] = self.points[: self.size], self.nlz[: self.size]
+            self.points, self.nlz = points, nlz
+
+    def add(self, end: int, lidar: int, ret: int) -> None:
+        self.parts.append((end - self.size, lidar, ret))
+        self.size = end
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        # Shrinks in place (realloc); these arrays own their data and no view of them is alive.
+        self.points.resize((self.size, POINT_FEATURES), refcheck=False)
+        self.nlz.resize(self.size, refcheck=False)
+        counts, lidar, ret = (np.array(c, dtype=np.int64) for c in zip(*self.parts)) if self.parts else ([],) * 3
+        return (self.points, self.nlz, np.repeat(np.asarray(lidar, np.uint8), counts),
+                np.repeat(np.asarray(ret, np.uint8), counts))
+
+
+@dataclass
+class _Geometry:
+    """A range image's float32 rays (:class:`conquer.wod.rays.Rays`) from one origin [3]; for the TOP
+    sweep, turned by per-column ``rotations`` [W, 3, 3] and offset per column [W, 3], made from the
+    column's pose (WOD fires a column at once: one pose per column)."""
+
+    rays: Rays
+    offsets: np.ndarray
+    rotations: np.ndarray | None = None
+    _turned: np.ndarray | None = None  # the numpy path's turned rays, once for both returns
+
+    @property
+    def sweep(self) -> bool:
+        return self.rotations is not None
+
+    def rotations_buffer(self) -> np.ndarray:
+        return _EMPTY if self.rotations is None else self.rotations
+
+    def turned(self, shape: tuple[int, int]) -> np.ndarray:
+        """The sweep's rays [3, H * W], each column turned by its rotation, rounded as the kernel does:
+        ``(R[c, 0] * d0 + R[c, 1] * d1) + R[c, 2] * d2`` in float32."""
+        if self._turned is None:
+            d, m = self.rays.directions.reshape(3, *shape), self.rotations
+            self._turned = np.stack([(m[:, c, 0] * d[0] + m[:, c, 1] * d[1]) + m[:, c, 2] * d[2]
+                                     for c in range(3)]).reshape(3, -1)
+        return self._turned
+
+
+_EMPTY = np.empty(0, np.float32)
+
+
+def _geometry(li: LaserImage, frame_pose: np.ndarray, sweeps: dict[int, _Geometry | None], kernel
+              ) -> _Geometry | None:
+    """The rays of ``li``, with the sweep's transforms for a TOP image with a pixel pose; None for a
+    pixel pose that varies down a column (the exact per-pixel path)."""
+    rays = li.calib.rays(*li.image.shape[:2])
     if li.pixel_pose is None:
-        for k in range(3):
-            np.multiply(np.take(rays.directions[k], flat), rng, out=out[:, k])
-            out[:, k] += np.float32(rays.origin[k])
-        return
+        return _Geometry(rays, rays.origin.astype(np.float32))
     key = id(li.pixel_pose)
     if key not in sweeps:
-        col_pose = column_poses(li.pixel_pose)
-        if col_pose is None:
-            sweeps[key] = None
-        else:
-            m, o = sweep_transforms(col_pose, frame_pose, rays.origin)
-            # Each column's rays turned by its transform, column-major [W * H, 3] (no transposed copy).
-            sweeps[key] = (np.matmul(rays.by_column, m.transpose(0, 2, 1)).reshape(-1, 3), o)
-    if sweeps[key] is None:  # a pose that varies down a column: the exact per-pixel path
+        pose = np.ascontiguousarray(li.pixel_pose, np.float32)
+        sweeps[key] = None
+        if _one_pose_per_column(pose, kernel):
+            m, o = sweep_transforms(pose[0].astype(np.float64), frame_pose, rays.origin)
+            sweeps[key] = _Geometry(rays, o, np.ascontiguousarray(m))
+    return sweeps[key]
+
+
+def _one_pose_per_column(pose: np.ndarray, kernel) -> bool:
+    """Whether every row of the pixel pose [H, W, 6] has the bytes of row 0."""
+    if kernel is not None:
+        return kernel.rows_equal(pose, pose.shape[0])
+    bits = pose.view(np.uint32)
+    return bool((bits == bits[:1]).all())
+
+
+def _fill_numpy(li: LaserImage, flat: np.ndarray, geometry: _Geometry | None, frame_pose: np.ndarray,
+                points: np.ndarray, nlz: np.ndarray) -> None:
+    """The numpy path: the points of the pixels ``flat`` written into ``points`` [N, 5] and ``nlz`` [N]."""
+    feats = np.take(li.image.reshape(-1, li.image.shape[2]), flat, axis=0)  # take: 3x faster than [flat]
+    rng, out = feats[:, 0], points[:, :3]
+    h, w = li.image.shape[:2]
+    if geometry is None:  # a pose that varies down a column: the exact per-pixel float64 path
+        incl = li.calib.row_inclinations(h)
         out[:] = range_image_to_points(li.image[..., 0], li.calib.extrinsic, incl, li.pixel_pose, frame_pose)[0]
-        return
-    directions, offsets = sweeps[key]
-    row, col = np.divmod(flat, w)
-    index = col * h + row
-    for k in range(3):
-        np.multiply(np.take(directions[:, k], index), rng, out=out[:, k])
-        out[:, k] += np.take(offsets[:, k], col)
+    elif not geometry.sweep:
+        # Per coordinate on 1-D arrays: numpy's row-wise [N, 3] loops cost ~3x more.
+        for k in range(3):
+            np.multiply(np.take(geometry.rays.directions[k], flat), rng, out=out[:, k])
+            out[:, k] += geometry.offsets[k]
+    else:
+        directions, col = geometry.turned((h, w)), flat % w
+        for k in range(3):
+            np.multiply(np.take(directions[k], flat), rng, out=out[:, k])
+            out[:, k] += np.take(geometry.offsets[:, k], col)
+    points[:, 3:5] = feats[:, 1:3]
+    np.greater(feats[:, 3], 0, out=nlz)
 
 
 def check_returns(returns) -> None:

@@ -3,14 +3,16 @@ sweep's motion per column relative to the frame pose.
 
 A lidar's calibration is fixed for a segment, so the unit ray of every pixel (row
 inclination, column azimuth, extrinsic rotation) is computed once, in float64, and kept as
-float32: a point is then ``origin + range * ray``, with no trigonometry per point.
+float32: a point is then ``origin + range * ray``, with no trigonometry per point. (Forming each
+ray from per-row and per-column terms instead, to read less memory, was measured: no faster, and
+twice the rounding, ~1e-5 m at 75 m.)
 
 The TOP pixel pose (the vehicle pose at each pixel's capture time) holds world coordinates,
 ~5e4 m from the origin at WOD's poses, which float32 cannot carry to a millimetre. Its
 transform *relative to the frame pose* is small (the ego moves metres during a sweep), so it
 is formed in float64 per column and applied in float32 (~1e-5 m at 75 m range). WOD's TOP
-fires all beams of a column at once, so a column shares one pose; a pixel pose that varies
-down a column goes through the exact per-pixel float64 path instead.
+fires all beams of a column at once, so a column shares one pose (row 0's is used); an image whose
+valid pixels' poses vary down a column goes through the exact per-pixel float64 path instead.
 """
 
 from __future__ import annotations
@@ -27,7 +29,6 @@ class Rays:
     """The rays of one lidar's pixels in the vehicle frame."""
 
     directions: np.ndarray  # [3, H * W] float32 unit rays (x, y, z rows: 1-D gathers are ~3x faster), row-major
-    by_column: np.ndarray  # [W, H, 3] float32, the same rays column-major (for a per-column rotation)
     origin: np.ndarray  # [3] float64, the lidar's position (extrinsic translation)
 
 
@@ -54,19 +55,11 @@ def pixel_rays(extrinsic: np.ndarray, inclination: np.ndarray, width: int) -> Ra
         local = np.stack([np.cos(az)[None, :] * cos_inc, np.sin(az)[None, :] * cos_inc,
                           np.broadcast_to(np.sin(inclination)[:, None], (len(inclination), width))], axis=-1)
         grid = local @ extrinsic[:3, :3].T  # [H, W, 3] float64
-        rays = Rays(np.ascontiguousarray(grid.reshape(-1, 3).T, dtype=np.float32),
-                    np.ascontiguousarray(grid.transpose(1, 0, 2), dtype=np.float32), extrinsic[:3, 3].copy())
+        rays = Rays(np.ascontiguousarray(grid.reshape(-1, 3).T, dtype=np.float32), extrinsic[:3, 3].copy())
         if len(_CACHE) >= _CACHE_SIZE:
             _CACHE.clear()
         _CACHE[key] = rays
     return rays
-
-
-def column_poses(pixel_pose: np.ndarray) -> np.ndarray | None:
-    """The per-column pose [W, 6] (float64) when every column of ``pixel_pose`` [H, W, 6] holds one
-    pose, else None."""
-    first = pixel_pose[:1]
-    return first[0].astype(np.float64) if bool((pixel_pose == first).all()) else None
 
 
 def sweep_transforms(col_pose: np.ndarray, frame_pose: np.ndarray, origin: np.ndarray
@@ -79,6 +72,6 @@ def sweep_transforms(col_pose: np.ndarray, frame_pose: np.ndarray, origin: np.nd
     """
     rot = rotation_rpy(col_pose[:, 0], col_pose[:, 1], col_pose[:, 2])  # [W, 3, 3]
     rf, tf = frame_pose[:3, :3], frame_pose[:3, 3]
-    m = np.einsum("ji,wjk->wik", rf, rot)
+    m = np.matmul(rf.T, rot)  # not einsum: ~10x slower here
     o = m @ origin + (col_pose[:, 3:6] - tf) @ rf
     return m.astype(np.float32), o.astype(np.float32)
