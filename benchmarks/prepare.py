@@ -128,9 +128,10 @@ def time_decode(records: list[bytes], passes: int = 5, returns: tuple[int, ...] 
 
 def floor_seconds(record: bytes, returns: tuple[int, ...]) -> float:
     """Seconds of what any converter must do with one frame: parse the Frame and inflate the range images
-    of ``returns`` and the TOP pixel pose (with the reader's inflate, isal)."""
+    of ``returns`` and the TOP pixel pose, with the reader's inflate (isal, into buffers sized by the
+    frame before)."""
     from conquer.wod import protos
-    from conquer.wod.frame import _inflate
+    from conquer.wod.frame import inflate
 
     t0 = time.perf_counter()
     frame = protos.Frame.FromString(record)
@@ -138,10 +139,10 @@ def floor_seconds(record: bytes, returns: tuple[int, ...]) -> float:
         for ret in returns:
             compressed = (laser.ri_return1 if ret == 1 else laser.ri_return2).range_image_compressed
             if compressed:  # read once: each read of a bytes field copies it
-                _inflate(compressed)
+                inflate(compressed, ("floor", laser.name, ret))
         pose = laser.ri_return1.range_image_pose_compressed
         if pose:
-            _inflate(pose)
+            inflate(pose, ("floor", laser.name, 0))
     return time.perf_counter() - t0
 
 

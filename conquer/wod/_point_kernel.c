@@ -27,13 +27,15 @@
 
 static Py_ssize_t fill_plain(const float *restrict px, const float *restrict ray, const float *restrict origin,
                              Py_ssize_t h, Py_ssize_t w, Py_ssize_t ch, float *restrict out, uint8_t *restrict flag,
-                             Py_ssize_t k) {
+                             Py_ssize_t k, Py_ssize_t cap, Py_ssize_t *pixel) {
     const float ox = origin[0], oy = origin[1], oz = origin[2];
     const Py_ssize_t hw = h * w;
-    for (Py_ssize_t p = 0; p < hw; p++) {
+    Py_ssize_t p = *pixel;
+    for (; p < hw; p++) {
         const float *v = px + p * ch;
         const float r = v[0];
         if (!(r > 0.0f)) continue;
+        if (k == cap) break;
         float *q = out + k * POINT_FEATURES;
         const float tx = RAY(0) * r, ty = RAY(1) * r, tz = RAY(2) * r; /* float32 products, then the adds */
         q[0] = tx + ox;
@@ -43,53 +45,56 @@ static Py_ssize_t fill_plain(const float *restrict px, const float *restrict ray
         q[4] = v[2];
         flag[k++] = v[3] > 0.0f;
     }
+    *pixel = p;
     return k;
 }
 
 /* As fill_plain, each column's rays turned and offset. */
 static Py_ssize_t fill_turned(const float *restrict px, const float *restrict ray, const float *restrict rot,
                               const float *restrict off, Py_ssize_t h, Py_ssize_t w, Py_ssize_t ch,
-                              float *restrict out, uint8_t *restrict flag, Py_ssize_t k) {
+                              float *restrict out, uint8_t *restrict flag, Py_ssize_t k, Py_ssize_t cap,
+                              Py_ssize_t *pixel) {
     const Py_ssize_t hw = h * w;
-    for (Py_ssize_t row = 0; row < h; row++) {
-        for (Py_ssize_t col = 0; col < w; col++) {
-            const Py_ssize_t p = row * w + col;
-            const float *v = px + p * ch;
-            const float r = v[0];
-            if (!(r > 0.0f)) continue;
-            const float *m = rot + col * 9, *o = off + col * 3;
-            const float d0 = RAY(0), d1 = RAY(1), d2 = RAY(2);
-            float *q = out + k * POINT_FEATURES;
-            for (int c = 0; c < 3; c++) {
-                /* each product and sum rounded to float32, in numpy's order */
-                const float a = m[3 * c] * d0, b = m[3 * c + 1] * d1, e = m[3 * c + 2] * d2;
-                const float dc = (a + b) + e;
-                const float t = dc * r;
-                q[c] = t + o[c];
-            }
-            q[3] = v[1];
-            q[4] = v[2];
-            flag[k++] = v[3] > 0.0f;
+    Py_ssize_t p = *pixel, col = p % w;
+    for (; p < hw; p++, col = col + 1 == w ? 0 : col + 1) {
+        const float *v = px + p * ch;
+        const float r = v[0];
+        if (!(r > 0.0f)) continue;
+        if (k == cap) break;
+        const float *m = rot + col * 9, *o = off + col * 3;
+        const float d0 = RAY(0), d1 = RAY(1), d2 = RAY(2);
+        float *q = out + k * POINT_FEATURES;
+        for (int c = 0; c < 3; c++) {
+            /* each product and sum rounded to float32, in numpy's order */
+            const float a = m[3 * c] * d0, b = m[3 * c + 1] * d1, e = m[3 * c + 2] * d2;
+            const float dc = (a + b) + e;
+            const float t = dc * r;
+            q[c] = t + o[c];
         }
+        q[3] = v[1];
+        q[4] = v[2];
+        flag[k++] = v[3] > 0.0f;
     }
+    *pixel = p;
     return k;
 }
 
-/* fill(image, height, width, channels, rays, rotations, offsets, points, nlz, start) -> end
+/* fill(image, height, width, channels, rays, rotations, offsets, points, nlz, start, pixel) -> (end, pixel)
 
-   For each pixel (row, col) with range r = image[row, col, 0] > 0, in row-major order, writes point k
-   (from ``start``): x_c = d_c * r + o_c for c in 0..2, then intensity and elongation (channels 1, 2),
-   and nlz[k] = image[row, col, 3] > 0; returns the index after the last point written. ``rays``
-   [3, H * W] are the unit rays of the pixels (row-major). With ``rotations`` empty, d = the ray and
-   o = ``offsets`` [3] (the lidar's origin); else (the TOP sweep) ``rotations`` [W, 3, 3] turn each
-   column's rays, d_c = (R[c, 0] * ray_0 + R[c, 1] * ray_1) + R[c, 2] * ray_2, and o = ``offsets``
-   [W, 3] of the column. ``points`` / ``nlz`` must hold start + H * W entries (the caller reserves room for every pixel and
-   trims). */
+   For each pixel (row, col) from flat index ``pixel`` on, in row-major order, with range
+   r = image[row, col, 0] > 0, writes point k (from ``start``): x_c = d_c * r + o_c for c in 0..2, then
+   intensity and elongation (channels 1, 2), and nlz[k] = image[row, col, 3] > 0. ``rays`` [3, H * W] are
+   the unit rays of the pixels (row-major). With ``rotations`` empty, d = the ray and o = ``offsets`` [3]
+   (the lidar's origin); else (the TOP sweep) ``rotations`` [W, 3, 3] turn each column's rays,
+   d_c = (R[c, 0] * ray_0 + R[c, 1] * ray_1) + R[c, 2] * ray_2, and o = ``offsets`` [W, 3] of the column.
+   Stops when ``points`` (and ``nlz``, as long) are full: returns the index after the last point written
+   and the pixel to go on from (H * W when the image is done), so the caller can grow them and call
+   again. */
 static PyObject *fill(PyObject *self, PyObject *args) {
     Py_buffer image, rays, rotations, offsets, points, nlz;
-    Py_ssize_t h, w, ch, start;
-    if (!PyArg_ParseTuple(args, "y*nnny*y*y*w*w*n", &image, &h, &w, &ch, &rays, &rotations, &offsets, &points, &nlz,
-                          &start))
+    Py_ssize_t h, w, ch, start, pixel;
+    if (!PyArg_ParseTuple(args, "y*nnny*y*y*w*w*nn", &image, &h, &w, &ch, &rays, &rotations, &offsets, &points,
+                          &nlz, &start, &pixel))
         return NULL;
     PyObject *result = NULL;
     const Py_ssize_t fsize = (Py_ssize_t)sizeof(float);
@@ -103,8 +108,9 @@ static PyObject *fill(PyObject *self, PyObject *args) {
     } else if (turn ? rotations.len / fsize < 9 * w || offsets.len / fsize < 3 * w : offsets.len / fsize < 3) {
         PyErr_SetString(PyExc_ValueError, "rotations / offsets must be [W, 3, 3] / [W, 3] float32 (offsets [3] "
                                           "without rotations)");
-    } else if (start < 0 || capacity - start < hw || nlz.len < capacity) {
-        PyErr_SetString(PyExc_ValueError, "points / nlz buffers must hold start + height * width entries");
+    } else if (start < 0 || start > capacity || nlz.len < capacity || pixel < 0 || pixel > hw) {
+        PyErr_SetString(PyExc_ValueError, "start past the points buffer, an nlz buffer shorter than it, or a "
+                                          "pixel outside the image");
     } else {
         const float *px = (const float *)image.buf, *ray = (const float *)rays.buf;
         const float *rot = (const float *)rotations.buf, *off = (const float *)offsets.buf;
@@ -113,11 +119,11 @@ static PyObject *fill(PyObject *self, PyObject *args) {
         Py_ssize_t k = start;
         Py_BEGIN_ALLOW_THREADS
         if (turn)
-            k = fill_turned(px, ray, rot, off, h, w, ch, out, flag, k);
+            k = fill_turned(px, ray, rot, off, h, w, ch, out, flag, k, capacity, &pixel);
         else
-            k = fill_plain(px, ray, off, h, w, ch, out, flag, k);
+            k = fill_plain(px, ray, off, h, w, ch, out, flag, k, capacity, &pixel);
         Py_END_ALLOW_THREADS
-        result = PyLong_FromSsize_t(k);
+        result = Py_BuildValue("(nn)", k, pixel);
     }
     PyBuffer_Release(&image);
     PyBuffer_Release(&rays);
@@ -160,7 +166,7 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_point_kernel", NULL
 PyMODINIT_FUNC PyInit__point_kernel(void) {
     PyObject *m = PyModule_Create(&module);
     /* The Python side checks this, so a stale build (an edited .c, not rebuilt) falls back to numpy. */
-    if (m != NULL && PyModule_AddIntConstant(m, "VERSION", 7) < 0) {
+    if (m != NULL && PyModule_AddIntConstant(m, "VERSION", 8) < 0) {
         Py_DECREF(m);
         return NULL;
     }

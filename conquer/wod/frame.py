@@ -28,7 +28,7 @@ from conquer.wod.range_image import (
 )
 
 __all__ = ["FrameData", "calibration", "column_azimuths", "decode_frame", "decode_matrix_float", "frame_labels",
-           "frame_points", "inclinations", "range_image_to_points"]
+           "frame_points", "inclinations", "inflate", "range_image_to_points"]
 
 try:  # ISA-L's inflate is ~2x faster than zlib's on range images, with the same output.
     from isal.isal_zlib import decompress as _inflate
@@ -66,14 +66,29 @@ def _varint(buf: bytes, pos: int) -> tuple[int, int]:
         shift += 7
 
 
-def decode_matrix_float(compressed: bytes) -> np.ndarray:
-    """zlib-compressed serialized ``MatrixFloat`` -> float32 array of its ``shape.dims``.
+_INFLATED: dict[object, int] = {}  # a field's last inflated size: a segment's frames repeat them
+
+
+def inflate(compressed: bytes, field: object = None) -> bytes:
+    """zlib ``compressed`` inflated (with isal), sized by the last inflated size of ``field`` (e.g. a
+    lidar and return): an output buffer of the right size spares the block joining copy, ~10 % of
+    the inflate time of a range image."""
+    hint = _INFLATED.get(field) if field is not None else None
+    buf = _inflate(compressed, bufsize=hint + 64) if hint else _inflate(compressed)
+    if field is not None:
+        _INFLATED[field] = len(buf)
+    return buf
+
+
+def decode_matrix_float(compressed: bytes, field: object = None) -> np.ndarray:
+    """zlib-compressed serialized ``MatrixFloat`` -> float32 array of its ``shape.dims``
+    (``field``: see :func:`inflate`).
 
     The packed ``data`` field is read straight from the wire with ``np.frombuffer``:
     going through the protobuf repeated-field container costs ~10x more for a
     range image of a few hundred thousand floats, and this is prepare's hot path.
     """
-    buf = _inflate(compressed)
+    buf = inflate(compressed, field)
     data: np.ndarray | None = None
     dims: list[int] = []
     pos, n = 0, len(buf)
@@ -178,12 +193,12 @@ def _laser_images(frame, returns: Sequence[int]) -> Iterator[LaserImage]:
             if not compressed:
                 continue
             try:
-                image = decode_matrix_float(compressed)  # [H, W, 4]
+                image = decode_matrix_float(compressed, (calib.name, ret))  # [H, W, 4]
                 pixel_pose = None
                 if calib.name == protos.TOP:
                     if top_pose is None:
                         # The official code reads the pose of return 1 and uses it for both.
-                        top_pose = decode_matrix_float(laser.ri_return1.range_image_pose_compressed)
+                        top_pose = decode_matrix_float(laser.ri_return1.range_image_pose_compressed, (calib.name, 0))
                     pixel_pose = top_pose
                 if calib.name not in readers:
                     readers[calib.name] = calibration(calib)

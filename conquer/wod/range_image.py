@@ -32,7 +32,7 @@ POINT_FEATURES = 5
 
 #: The version of ``_point_kernel.c`` this module calls; a build of another version (an edited
 #: source not rebuilt) is not used.
-KERNEL_VERSION = 7
+KERNEL_VERSION = 8
 try:
     import conquer.wod._point_kernel as _KERNEL
 except ImportError:  # not built (no C compiler at install): the numpy path, same bits, ~2x slower
@@ -166,35 +166,41 @@ def point_cloud(images: Iterable[LaserImage], frame_pose: np.ndarray, kernel: bo
         h, w, channels = li.image.shape
         geometry, start = _geometry(li, frame_pose, sweeps, k), out.size
         if k is not None and geometry is not None:
-            out.reserve(start + h * w)  # the kernel needs room for every pixel; untouched pages cost nothing
-            end = k.fill(li.image, h, w, channels, geometry.rays.directions, geometry.rotations_buffer(),
-                         geometry.offsets, out.points, out.nlz, start)
+            end, pixel = start, 0
+            while pixel < h * w:  # the kernel stops when the arrays are full: grow them and go on
+                if pixel:
+                    out.reserve(end + 1, end)
+                end, pixel = k.fill(li.image, h, w, channels, geometry.rays.directions, geometry.rotations_buffer(),
+                                    geometry.offsets, out.points, out.nlz, end, pixel)
         else:  # the numpy path, or (None) a pixel pose that varies down a column: the exact float64 path
             flat = np.flatnonzero(li.image.reshape(-1, channels)[:, 0] > 0)
             end = start + len(flat)
-            out.reserve(end)
+            out.reserve(end, start)
             _fill_numpy(li, flat, geometry, frame_pose, out.points[start:end], out.nlz[start:end])
         out.add(end, li.calib.name, li.return_index)
     return out.arrays()
 
 
 class _Points:
-    """A frame's output arrays, grown as images come."""
+    """A frame's output arrays, grown as images come; sized by the frame before (a segment's frames
+    hold about as many points), since allocating much more than is filled measured slower."""
 
-    #: Room for a WOD frame's pixels, both returns (1.3M): untouched pages cost no memory.
-    INITIAL = 1 << 21
+    expected = 1 << 18  # the last frame's point count
+    margin = 4096
 
     def __init__(self) -> None:
-        self.points = np.empty((0, POINT_FEATURES), np.float32)
-        self.nlz = np.empty(0, bool)
+        n = int(_Points.expected * 1.1) + _Points.margin
+        self.points = np.empty((n, POINT_FEATURES), np.float32)
+        self.nlz = np.empty(n, bool)
         self.size = 0
         self.parts: list[tuple[int, int, int]] = []  # (count, lidar, return) per image
 
-    def reserve(self, n: int) -> None:
-        if n > len(self.nlz):  # not ndarray.resize to grow: it zero-fills, touching every page
-            n = max(n, 2 * len(self.nlz), self.INITIAL)
+    def reserve(self, n: int, written: int) -> None:
+        """Room for ``n`` points, the first ``written`` kept (not ndarray.resize: it zero-fills)."""
+        if n > len(self.nlz):
+            n = max(n, 2 * len(self.nlz))
             points, nlz = np.empty((n, POINT_FEATURES), np.float32), np.empty(n, bool)
-            points[: self.size], nlz[: self.size] = self.points[: self.size], self.nlz[: self.size]
+            points[:written], nlz[:written] = self.points[:written], self.nlz[:written]
             self.points, self.nlz = points, nlz
 
     def add(self, end: int, lidar: int, ret: int) -> None:
@@ -202,6 +208,7 @@ class _Points:
         self.size = end
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        _Points.expected = self.size
         # Shrinks in place (realloc); these arrays own their data and no view of them is alive.
         self.points.resize((self.size, POINT_FEATURES), refcheck=False)
         self.nlz.resize(self.size, refcheck=False)

@@ -11,6 +11,7 @@ from conquer.wod.frame import _laser_images, decode_frame
 from conquer.wod.range_image import (
     LaserCalibration,
     LaserImage,
+    _geometry,
     kernel_built,
     point_cloud,
     range_image_to_points,
@@ -159,33 +160,70 @@ def test_an_empty_frame_and_an_empty_image():
 
 def test_the_kernel_checks_its_buffers():
     """Buffers too small for the image, or not of the sizes it says, are ValueErrors, never reads or writes
-    past their ends."""
+    past their ends; a full output stops the kernel where it can go on."""
     import conquer.wod._point_kernel as k
 
     h, w = 4, 6
     image = np.ones((h, w, 4), np.float32)
-    rays, origin = np.ones((3, h * w), np.float32), np.zeros(3, np.float32)
+    rays, origin, none = np.ones((3, h * w), np.float32), np.zeros(3, np.float32), np.empty(0, np.float32)
     points, nlz = np.empty((h * w, 5), np.float32), np.empty(h * w, bool)
-    assert k.fill(image, h, w, 4, rays, np.empty(0, np.float32), origin, points, nlz, 0) == h * w
+    assert k.fill(image, h, w, 4, rays, none, origin, points, nlz, 0, 0) == (h * w, h * w)
     bad = [
-        (image, h + 1, w, 4, rays, np.empty(0, np.float32), origin, points, nlz, 0),  # image smaller than h x w
-        (image, h, w, 3, rays, np.empty(0, np.float32), origin, points, nlz, 0),  # < 4 channels
-        (image, h, w, 4, rays[:, :-1].copy(), np.empty(0, np.float32), origin, points, nlz, 0),  # short rays
-        (image, h, w, 4, rays, np.empty(0, np.float32), origin[:2].copy(), points, nlz, 0),  # short origin
-        (image, h, w, 4, rays, np.ones((w - 1, 3, 3), np.float32), np.zeros((w, 3), np.float32), points, nlz, 0),
-        (image, h, w, 4, rays, np.ones((w, 3, 3), np.float32), np.zeros((w - 1, 3), np.float32), points, nlz, 0),
-        (image, h, w, 4, rays, np.empty(0, np.float32), origin, points, nlz, 1),  # no room past start
-        (image, h, w, 4, rays, np.empty(0, np.float32), origin, points, nlz[:-1].copy(), 0),
-        (image, h, w, 4, rays, np.empty(0, np.float32), origin, points, nlz, -1),
+        (image, h + 1, w, 4, rays, none, origin, points, nlz, 0, 0),  # image smaller than h x w
+        (image, h, w, 3, rays, none, origin, points, nlz, 0, 0),  # < 4 channels
+        (image, h, w, 4, rays[:, :-1].copy(), none, origin, points, nlz, 0, 0),  # short rays
+        (image, h, w, 4, rays, none, origin[:2].copy(), points, nlz, 0, 0),  # short origin
+        (image, h, w, 4, rays, np.ones((w - 1, 3, 3), np.float32), np.zeros((w, 3), np.float32), points, nlz, 0, 0),
+        (image, h, w, 4, rays, np.ones((w, 3, 3), np.float32), np.zeros((w - 1, 3), np.float32), points, nlz, 0, 0),
+        (image, h, w, 4, rays, none, origin, points, nlz, h * w + 1, 0),  # start past the buffer
+        (image, h, w, 4, rays, none, origin, points, nlz[:-1].copy(), 0, 0),  # nlz shorter than points
+        (image, h, w, 4, rays, none, origin, points, nlz, -1, 0),
+        (image, h, w, 4, rays, none, origin, points, nlz, 0, -1),
+        (image, h, w, 4, rays, none, origin, points, nlz, 0, h * w + 1),  # pixel past the image
     ]
     for args in bad:
         with pytest.raises(ValueError):
             k.fill(*args)
     with pytest.raises(TypeError):  # a read-only output
-        k.fill(image, h, w, 4, rays, np.empty(0, np.float32), origin, np.frombuffer(bytes(points.nbytes), np.float32),
-               nlz, 0)
+        k.fill(image, h, w, 4, rays, none, origin, np.frombuffer(bytes(points.nbytes), np.float32), nlz, 0, 0)
     for rows in (0, 7):  # 60 bytes are not 7 rows
         with pytest.raises(ValueError):
             k.rows_equal(np.zeros((3, 5), np.float32), rows)
     assert k.rows_equal(np.zeros((3, 5), np.float32), 3)
     assert not k.rows_equal(np.eye(3, dtype=np.float32), 3)
+
+
+def test_a_full_output_stops_the_kernel_and_it_goes_on():
+    import conquer.wod._point_kernel as k
+
+    frame = _frame("tiny")
+    li = next(iter(_laser_images(frame, (1,))))
+    h, w, ch = li.image.shape
+    geometry = _geometry(li, _pose(frame), {}, k)
+    args = (li.image, h, w, ch, geometry.rays.directions, geometry.rotations_buffer(), geometry.offsets)
+    whole, whole_nlz = np.empty((h * w, 5), np.float32), np.empty(h * w, bool)
+    n, pixel = k.fill(*args, whole, whole_nlz, 0, 0)
+    assert pixel == h * w and n > 10
+    small, small_nlz = np.empty((7, 5), np.float32), np.empty(7, bool)  # room for 7 points
+    first, pixel = k.fill(*args, small, small_nlz, 0, 0)
+    assert first == 7 and 7 <= pixel < h * w and li.image.reshape(-1, ch)[pixel, 0] > 0  # stopped at the 8th
+    np.testing.assert_array_equal(small, whole[:7])
+    part, part_nlz = np.empty((n, 5), np.float32), np.empty(n, bool)
+    part[:7], part_nlz[:7] = small, small_nlz
+    end, done = k.fill(*args, part, part_nlz, 7, pixel)
+    assert (end, done) == (n, h * w)
+    np.testing.assert_array_equal(part, whole[:n])
+    np.testing.assert_array_equal(part_nlz, whole_nlz[:n])
+
+
+def test_arrays_grown_mid_image_keep_the_points(monkeypatch):
+    """Output arrays sized for far fewer points than the frame holds: grown many times, same result."""
+    import conquer.wod.range_image as ri
+
+    frame = _frame("tiny")
+    images = list(_laser_images(frame, (1, 2)))
+    want = point_cloud(images, _pose(frame), kernel=False)
+    monkeypatch.setattr(ri._Points, "margin", 1)
+    for kernel in (True, False):
+        monkeypatch.setattr(ri._Points, "expected", 0)  # room for one point at first
+        _assert_same(point_cloud(images, _pose(frame), kernel=kernel), want)
