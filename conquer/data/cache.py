@@ -10,25 +10,31 @@ The ``_`` prefixes keep the folder a parquet dataset of the shards alone (conque
 
 Columns (``list<...>`` holds one entry per point / voxel / object of the frame):
 
-=================  ===================================  =====================================
-column             type                                 meaning
-=================  ===================================  =====================================
-frame_id           string                               ``<segment>/<timestamp_micros>``
-segment            string                               WOD context name
+=================  =====================================  ===================================
+column             type                                   meaning
+=================  =====================================  ===================================
+frame_id           string                                 ``<segment>/<timestamp_micros>``
+segment            string                                 WOD context name
 timestamp_micros   int64
-pose               fixed_size_list<float64>[16]         vehicle -> world, row major
-points             list<fixed_size_list<float32>[5]>    x, y, z, intensity (raw), elongation
-point_nlz          list<bool>                           point in a no-label zone
-voxel_coords       list<fixed_size_list<int32>[3]>      z, y, x voxel index
-voxel_features     list<fixed_size_list<float32>[5]>    mean of the voxel's kept points
-voxel_num_points   list<int32>                          points averaged per voxel
-gt_boxes           list<fixed_size_list<float32>[7]>    x, y, z, length, width, height, heading
-gt_label           list<int8>                           WOD type code (1, 2, 4)
-gt_num_points      list<int32>                          num_lidar_points_in_box
-gt_difficulty      list<int8>                           raw detection_difficulty_level
-gt_id              list<string>                         object id
-gt_speed           list<fixed_size_list<float32>[2]>    speed_x, speed_y
-=================  ===================================  =====================================
+pose               fixed_size_list<float64>[16]           vehicle -> world, row major
+points             list<struct<x, y, z, intensity,        intensity raw
+                   elongation: float32>>
+point_nlz          list<bool>                             point in a no-label zone
+voxel_coords       list<struct<z, y, x: int32>>           voxel index
+voxel_features     list<struct<x, y, z, intensity,        mean of the voxel's kept points
+                   elongation: float32>>
+voxel_num_points   list<int32>                            points averaged per voxel
+gt_boxes           list<fixed_size_list<float32>[7]>      x, y, z, length, width, height, heading
+gt_label           list<int8>                             WOD type code (1, 2, 4)
+gt_num_points      list<int32>                            num_lidar_points_in_box
+gt_difficulty      list<int8>                             raw detection_difficulty_level
+gt_id              list<string>                           object id
+gt_speed           list<fixed_size_list<float32>[2]>      speed_x, speed_y
+=================  =====================================  ===================================
+
+Points and voxels are structs of named fields: parquet stores each field as a column of its
+own, which compresses and reads better than the interleaved rows of a fixed-size list (measured
+on a full-resolution frame: 6.10 -> 5.38 MiB, the points read 30 % faster).
 
 The ``gt_*`` columns are absent in a ``test`` split. File metadata holds the schema
 version, the voxel config (and its fingerprint), the frame stride and the split; a
@@ -52,12 +58,10 @@ import pyarrow.parquet as pq
 
 from conquer.box_table import BOX_COLUMNS
 from conquer.config import VoxelConfig
-from conquer.data.layout import MANIFEST, MANIFEST_GLOB, is_legacy_split_dir
+from conquer.data.layout import MANIFEST, MANIFEST_GLOB, SCHEMA_VERSION, is_legacy_split_dir
 from conquer.errors import CacheMismatchError, ConquerError, DataError
 from conquer.files import commit, temp_path
 
-#: 2: the side files are ``_``-prefixed, so the split folder is a parquet dataset of its shards.
-SCHEMA_VERSION = 2
 META_PREFIX = b"conquer."
 
 _F32, _F64, _I32 = pa.float32(), pa.float64(), pa.int32()
@@ -67,6 +71,15 @@ def _lst(inner: pa.DataType, n: int | None = None) -> pa.DataType:
     return pa.list_(pa.list_(inner, n)) if n else pa.list_(inner)
 
 
+#: The fields of a point (and of a voxel's mean features), and of a voxel's coordinates.
+POINT_FIELDS = ("x", "y", "z", "intensity", "elongation")
+VOXEL_INDEX_FIELDS = ("z", "y", "x")
+
+
+def _structs(names: tuple[str, ...], dtype: pa.DataType) -> pa.DataType:
+    return pa.list_(pa.struct([(n, dtype) for n in names]))
+
+
 def frame_schema(with_labels: bool) -> pa.Schema:
     """Arrow schema of one cache row (a frame)."""
     fields = [
@@ -74,10 +87,10 @@ def frame_schema(with_labels: bool) -> pa.Schema:
         ("segment", pa.string()),
         ("timestamp_micros", pa.int64()),
         ("pose", pa.list_(_F64, 16)),
-        ("points", _lst(_F32, 5)),
+        ("points", _structs(POINT_FIELDS, _F32)),
         ("point_nlz", pa.list_(pa.bool_())),
-        ("voxel_coords", _lst(_I32, 3)),
-        ("voxel_features", _lst(_F32, 5)),
+        ("voxel_coords", _structs(VOXEL_INDEX_FIELDS, _I32)),
+        ("voxel_features", _structs(POINT_FIELDS, _F32)),
         ("voxel_num_points", pa.list_(_I32)),
     ]
     if with_labels:
@@ -104,6 +117,13 @@ def _fixed_rows(array: np.ndarray, dtype: pa.DataType, width: int) -> pa.Array:
     return pa.FixedSizeListArray.from_arrays(flat, width)
 
 
+def _struct_rows(array: np.ndarray, names: tuple[str, ...], dtype: pa.DataType) -> pa.Array:
+    """[K, len(names)] numpy -> a struct array, a field per column."""
+    np_dtype = _numpy_dtype(dtype)
+    return pa.StructArray.from_arrays([pa.array(np.ascontiguousarray(array[:, i], dtype=np_dtype), type=dtype)
+                                       for i in range(len(names))], names=list(names))
+
+
 def _one(values: pa.Array) -> pa.Array:
     """Wrap ``values`` as a single list value (one row)."""
     return pa.ListArray.from_arrays(pa.array([0, len(values)], pa.int32()), values)
@@ -116,10 +136,10 @@ def frame_table(frame: dict, with_labels: bool) -> pa.Table:
         "segment": pa.array([frame["segment"]]),
         "timestamp_micros": pa.array([frame["timestamp_micros"]], pa.int64()),
         "pose": pa.FixedSizeListArray.from_arrays(pa.array(frame["pose"].reshape(-1), _F64), 16),
-        "points": _one(_fixed_rows(frame["points"], _F32, 5)),
+        "points": _one(_struct_rows(frame["points"], POINT_FIELDS, _F32)),
         "point_nlz": _one(pa.array(frame["point_nlz"], pa.bool_())),
-        "voxel_coords": _one(_fixed_rows(frame["voxel_coords"], _I32, 3)),
-        "voxel_features": _one(_fixed_rows(frame["voxel_features"], _F32, 5)),
+        "voxel_coords": _one(_struct_rows(frame["voxel_coords"], VOXEL_INDEX_FIELDS, _I32)),
+        "voxel_features": _one(_struct_rows(frame["voxel_features"], POINT_FIELDS, _F32)),
         "voxel_num_points": _one(pa.array(frame["voxel_num_points"], _I32)),
     }
     if with_labels:
@@ -156,14 +176,15 @@ def read_file_metadata(path: str | Path) -> dict[str, str]:
 
 
 def _float_leaves(schema: pa.Schema) -> list[str]:
-    """Parquet leaf paths (``points.list.element.list.element``) of the float32 columns of ``schema``."""
+    """Parquet leaf paths (``points.list.element.x``, ``gt_boxes.list.element.list.element``) of the
+    float32 columns of ``schema``."""
     out = []
     for f in schema:
         t, path = f.type, f.name
         while pa.types.is_list(t) or pa.types.is_fixed_size_list(t):
             path, t = f"{path}.list.element", t.value_type  # pyarrow writes list items as "element"
-        if pa.types.is_float32(t):
-            out.append(path)
+        leaves = [(f"{path}.{c.name}", c.type) for c in t] if pa.types.is_struct(t) else [(path, t)]
+        out += [p for p, leaf in leaves if pa.types.is_float32(leaf)]
     return out
 
 
@@ -218,16 +239,24 @@ def read_manifests(split_dir: Path) -> list[dict]:
 
 @dataclass
 class CachedFrame:
-    """One frame read back from the cache (numpy arrays; ``labels`` is None for test splits)."""
+    """One frame read back from the cache (numpy arrays; ``labels`` is None for test splits; the
+    points or the voxels are None where the read left them out, see :meth:`CacheSplit.read_frame`)."""
 
     frame_id: str
     pose: np.ndarray  # [4, 4]
-    points: np.ndarray  # [N, 5] float32
-    point_nlz: np.ndarray  # [N] bool
-    voxel_coords: np.ndarray  # [V, 3] int32 (z, y, x)
-    voxel_features: np.ndarray  # [V, 5] float32
-    voxel_num_points: np.ndarray  # [V] int32
+    points: np.ndarray | None  # [N, 5] float32
+    point_nlz: np.ndarray | None  # [N] bool
+    voxel_coords: np.ndarray | None  # [V, 3] int32 (z, y, x)
+    voxel_features: np.ndarray | None  # [V, 5] float32
+    voxel_num_points: np.ndarray | None  # [V] int32
     labels: dict[str, np.ndarray] | None  # boxes [M, 7], label, num_points, difficulty, id, speed
+
+
+#: The columns of the points, and of the voxels: each consumer reads one of the two (augmented
+#: training and ``show`` the points, inference and training without augmentation the voxels), and
+#: skipping the other measured 1.4x (voxels skipped) to 3.6x (points skipped) faster reads.
+POINT_COLUMNS = ("points", "point_nlz")
+VOXEL_COLUMNS = ("voxel_coords", "voxel_features", "voxel_num_points")
 
 
 def _fixed_to_numpy(col: pa.ListArray | pa.ChunkedArray, width: int, dtype) -> np.ndarray:
@@ -241,12 +270,26 @@ def _fixed_to_numpy(col: pa.ListArray | pa.ChunkedArray, width: int, dtype) -> n
     return arr.reshape(-1, width) if width > 1 else arr
 
 
+def _structs_to_numpy(col: pa.ListArray | pa.ChunkedArray, dtype) -> np.ndarray:
+    """A list<struct> column (one row) -> numpy [K, fields]."""
+    if isinstance(col, pa.ChunkedArray):
+        col = col.combine_chunks()
+    values = col.flatten()
+    out = np.empty((len(values), values.type.num_fields), dtype)
+    for i in range(values.type.num_fields):
+        out[:, i] = values.field(i).to_numpy(zero_copy_only=False)
+    return out
+
+
 def _row_to_frame(table: pa.Table) -> CachedFrame:
     """A one-row table -> :class:`CachedFrame`."""
     names = set(table.column_names)
 
-    def fixed(name: str, width: int, dtype) -> np.ndarray:
-        return _fixed_to_numpy(table.column(name), width, dtype)
+    def fixed(name: str, width: int, dtype) -> np.ndarray | None:
+        return _fixed_to_numpy(table.column(name), width, dtype) if name in names else None
+
+    def structs(name: str, dtype) -> np.ndarray | None:
+        return _structs_to_numpy(table.column(name), dtype) if name in names else None
 
     labels = None
     if "gt_boxes" in names:
@@ -261,10 +304,10 @@ def _row_to_frame(table: pa.Table) -> CachedFrame:
     return CachedFrame(
         frame_id=table.column("frame_id")[0].as_py(),
         pose=np.asarray(table.column("pose")[0].as_py(), dtype=np.float64).reshape(4, 4),
-        points=fixed("points", 5, np.float32),
+        points=structs("points", np.float32),
         point_nlz=fixed("point_nlz", 1, bool),
-        voxel_coords=fixed("voxel_coords", 3, np.int32),
-        voxel_features=fixed("voxel_features", 5, np.float32),
+        voxel_coords=structs("voxel_coords", np.int32),
+        voxel_features=structs("voxel_features", np.float32),
         voxel_num_points=fixed("voxel_num_points", 1, np.int32),
         labels=labels,
     )
@@ -337,11 +380,14 @@ class CacheSplit:
             f = self._files[path] = pq.ParquetFile(path)
         return f
 
-    def read_frame(self, key: int | str, columns: list[str] | None = None) -> CachedFrame:
-        """Read one frame by index or frame id."""
+    def read_frame(self, key: int | str, points: bool = True, voxels: bool = True) -> CachedFrame:
+        """Read one frame by index or frame id; ``points`` / ``voxels`` False leave those columns unread
+        (None in the frame)."""
         index = self._by_id[key] if isinstance(key, str) else key
         path, row = self._index[index]
         pf = self._file(path)
+        skip = (() if points else POINT_COLUMNS) + (() if voxels else VOXEL_COLUMNS)
+        columns = [n for n in pf.schema_arrow.names if n not in skip] if skip else None
         # Row groups hold one frame each by default; handle several by offset.
         start = 0
         for g in range(pf.num_row_groups):

@@ -86,8 +86,11 @@ class CacheDataset(Dataset):
         # Training samplers pass (frame index, epoch, step in the epoch): augmentation is
         # seeded by frame and epoch; the step places the GT-Aug fade.
         index, epoch, step = (tuple(key) + (0,))[:3] if isinstance(key, tuple) else (key, 0, 0)
-        frame = self._split().read_frame(index)
-        if self.augment is not None and frame.labels is not None:
+        split = self._split()
+        augmented = self.augment is not None and split.has_labels
+        # Augmentation re-voxelizes the points; otherwise the cached voxels are used: read one of the two.
+        frame = split.read_frame(index, points=augmented, voxels=not augmented)
+        if augmented:
             return self._augmented(frame, index, epoch, step)
         # Above the cap a random subset, in training and at eval alike: the released code
         # shuffles the points before voxelising in both (EFG config.yaml:41-58), where the

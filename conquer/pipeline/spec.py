@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from conquer.config.loading import config_files, find_config
-from conquer.data.layout import MANIFEST_GLOB
+from conquer.data.layout import MANIFEST_GLOB, SCHEMA_VERSION
 from conquer.errors import ConquerError
 from conquer.files import sha256_file, sha256_json
 from conquer.pipeline.commands import LAUNCH_OPTIONS, CommandTree, Param
@@ -399,5 +399,7 @@ def _key(st: Stage, stages: dict[str, Stage]) -> str:
     blob = {"kind": st.kind, "argv": st.argv, "external": external, "deps": {d: stages[d].key for d in st.deps}}
     if st.launch:  # the world size changes the result (the global batch); keys without it stay as they were
         blob["launch"] = st.launch
+    if st.kind == "prepare":  # a cache of another schema is rebuilt, not skipped into a refusal downstream
+        blob["cache_schema"] = SCHEMA_VERSION
     return sha256_json(blob)[:16]
 

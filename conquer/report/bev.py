@@ -69,7 +69,7 @@ def _draw_boxes(ax, boxes: np.ndarray, colours: list[str], width: float, style: 
 def draw_frame(ax, split: CacheSplit, index: int, predictions: str | Path | None = None, title: str | None = None,
                extent: float | None = None) -> dict[str, int]:
     """Draw frame ``index`` of ``split`` on a matplotlib axis; returns outcome counts."""
-    frame = split.read_frame(index)
+    frame = split.read_frame(index, voxels=False)
     pts = frame.points
     if extent is None:  # frame the objects (ground rings reach far beyond them)
         if frame.labels is not None and len(frame.labels["boxes"]):

@@ -270,3 +270,16 @@ def test_conquer_run_hands_the_runner_its_own_commands(tmp_path, capsys):
             main(argv)
         assert done.value.code == 0 and expect in capsys.readouterr().out
     assert len(list((tmp_path / "raw").glob("*.tfrecord"))) == 1
+
+
+def test_a_new_cache_schema_reruns_prepare_and_what_follows(tmp_path, monkeypatch):
+    """A cache of an older schema is rebuilt by the pipeline, not skipped (its reader would refuse it)."""
+    import conquer.pipeline.spec as spec
+
+    monkeypatch.chdir(REPO)
+    _, stages = load_pipeline(REPO / "pipelines" / "demo.toml")
+    monkeypatch.setattr(spec, "SCHEMA_VERSION", spec.SCHEMA_VERSION + 1)
+    _, newer = load_pipeline(REPO / "pipelines" / "demo.toml")
+    for old, new in zip(stages, newer):
+        changed = old.key != new.key
+        assert changed == (old.kind not in ("synth",)), old.name  # prepare, and all that reads a cache

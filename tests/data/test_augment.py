@@ -141,3 +141,22 @@ def test_gt_aug_fill_samples_n_minus_the_frames_objects(train_split):
         counts[mode] = int((out_types[len(types):] == CLASS_TYPES[0]).sum())
     assert 1 <= counts["fill"] <= n - existing == 2
     assert counts["fixed"] > 2
+
+
+def test_the_dataset_reads_the_points_or_the_voxels_it_uses(train_split, monkeypatch):
+    """Augmented training reads the points (it re-voxelizes them), the plain path the voxels; the one
+    left out is never read."""
+    cfg, split = train_split
+    reads = []
+    real = CacheSplit.read_frame
+
+    def spy(self, key, points=True, voxels=True):
+        frame = real(self, key, points=points, voxels=voxels)
+        reads.append((frame.points is not None, frame.voxel_coords is not None))
+        return frame
+
+    monkeypatch.setattr(CacheSplit, "read_frame", spy)
+    aug = dataclasses.replace(cfg.train.augment, gt_aug=False)
+    assert len(CacheDataset(split, cfg.voxel, cfg.model.max_voxels_train, augment=aug)[0].voxel_coords) > 0
+    assert len(CacheDataset(split, cfg.voxel, cfg.model.max_voxels_train)[0].voxel_coords) > 0
+    assert reads == [(True, False), (False, True)]

@@ -257,3 +257,21 @@ def test_killed_run_resumes(tmp_path, tiny_segments):
     assert rerun.returncode == 0, rerun.stderr
     cache = CacheSplit(out / "train")
     assert len(cache) == 9 and _no_temps(out)
+
+
+def test_a_read_leaves_out_the_points_or_the_voxels(tmp_path, tiny_segments, small_cfg):
+    """Each consumer reads the points or the voxels; the frame has the other as None, the rest equal."""
+    prepare(_raw(tmp_path, tiny_segments), tmp_path / "cache", "train", small_cfg, workers=1)
+    cache = CacheSplit(tmp_path / "cache" / "train")
+    whole = cache.read_frame(1)
+    no_voxels, no_points = cache.read_frame(1, voxels=False), cache.read_frame(1, points=False)
+    assert no_voxels.voxel_coords is None and no_voxels.voxel_features is None and no_voxels.voxel_num_points is None
+    assert no_points.points is None and no_points.point_nlz is None
+    np.testing.assert_array_equal(no_voxels.points, whole.points)
+    np.testing.assert_array_equal(no_voxels.point_nlz, whole.point_nlz)
+    np.testing.assert_array_equal(no_points.voxel_features, whole.voxel_features)
+    np.testing.assert_array_equal(no_points.voxel_coords, whole.voxel_coords)
+    for part in (no_voxels, no_points):
+        assert part.frame_id == whole.frame_id and part.labels.keys() == whole.labels.keys()
+        np.testing.assert_array_equal(part.labels["boxes"], whole.labels["boxes"])
+        np.testing.assert_array_equal(part.pose, whole.pose)
