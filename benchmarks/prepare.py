@@ -151,7 +151,7 @@ def cache_against_npy(work: Path, cache: Path, records: list[bytes], passes: int
     intensity, elongation, NLZ flag) for the same frames; both read from the page cache."""
     import pyarrow.parquet as pq
 
-    from conquer.data.cache import _row_to_frame
+    from conquer.data.cache import POINT_COLUMNS, VOXEL_COLUMNS, _row_to_frame
     from conquer.wod.frame import decode_frame
 
     npy_dir = work / "npy"
@@ -166,21 +166,26 @@ def cache_against_npy(work: Path, cache: Path, records: list[bytes], passes: int
     points_bytes = sum(meta.row_group(g).column(c).total_compressed_size for g in range(n)
                        for c in range(meta.num_columns)
                        if meta.row_group(g).column(c).path_in_schema.split(".")[0] in ("points", "point_nlz"))
-    read, load = [], []
+    # What each consumer reads: augmented training the points, inference the voxels (CacheSplit.read_frame).
+    names = pf.schema_arrow.names
+    reads = {"points": [c for c in names if c not in VOXEL_COLUMNS], "voxels": [c for c in names if c not in
+                                                                              POINT_COLUMNS]}
+    times: dict[str, list[float]] = {"points": [], "voxels": [], "npy": []}
     for _ in range(passes):
         for g in range(n):
-            t0 = time.perf_counter()
-            _row_to_frame(pf.read_row_group(g))
-            read.append(time.perf_counter() - t0)
+            for what, columns in reads.items():
+                t0 = time.perf_counter()
+                _row_to_frame(pf.read_row_group(g, columns=columns))
+                times[what].append(time.perf_counter() - t0)
         for path in paths:
             t0 = time.perf_counter()
             np.load(path)
-            load.append(time.perf_counter() - t0)
+            times["npy"].append(time.perf_counter() - t0)
+    ms = {k: statistics.median(v) * 1e3 for k, v in times.items()}
     npy = sum(p.stat().st_size for p in paths) / len(paths) / 2**20
     return [("npy per frame, OpenPCDet's points + NLZ (MiB)", f"{npy:.2f}"),
             ("cache points + NLZ columns per frame (MiB)", f"{points_bytes / n / 2**20:.2f}"),
-            ("read one frame (ms): cache row group / npy", f"{statistics.median(read) * 1e3:.1f} / "
-                                                           f"{statistics.median(load) * 1e3:.1f}")]
+            ("read a frame's points / voxels / npy (ms)", f"{ms['points']:.1f} / {ms['voxels']:.1f} / {ms['npy']:.1f}")]
 
 
 def run_official(ref_python: Path, segment: Path, out: Path) -> np.lib.npyio.NpzFile:
