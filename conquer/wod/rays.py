@@ -72,6 +72,6 @@ def sweep_transforms(col_pose: np.ndarray, frame_pose: np.ndarray, origin: np.nd
     """
     rot = rotation_rpy(col_pose[:, 0], col_pose[:, 1], col_pose[:, 2])  # [W, 3, 3]
     rf, tf = frame_pose[:3, :3], frame_pose[:3, 3]
-    m = np.matmul(rf.T, rot)  # not einsum: ~10x slower here
+    m = np.matmul(rf.T, rot)  # not einsum: ~3x slower here
     o = m @ origin + (col_pose[:, 3:6] - tf) @ rf
     return m.astype(np.float32), o.astype(np.float32)
