@@ -109,18 +109,21 @@ def time_decode_v2(lidar_file: Path, passes: int = 3) -> float:
 def time_decode(records: list[bytes], passes: int = 5, returns: tuple[int, ...] = (1, 2)
                 ) -> tuple[float, float, list[np.ndarray]]:
     """Median seconds per frame of ``frame_points`` and of the decode floor on the same frames, timed in
-    turns (floor, then ours, frame by frame) so that the machine's load drifts alike for both; and the
+    turns (frame by frame, each first in turn) so that the machine's load drifts alike for both; and the
     points of the first pass."""
     from conquer.wod.frame import frame_points
 
     frame_points(records[0])  # warm-up: first-call imports and allocator growth
     ours, floor, points = [], [], []
     for p in range(passes):
-        for rec in records:
-            floor.append(floor_seconds(rec, returns))
+        for i, rec in enumerate(records):
+            if (p + i) % 2:  # which goes first alternates: the second finds the record in the CPU's cache
+                floor.append(floor_seconds(rec, returns))
             t0 = time.perf_counter()
             pts = frame_points(rec, returns=returns)
             ours.append(time.perf_counter() - t0)
+            if not (p + i) % 2:
+                floor.append(floor_seconds(rec, returns))
             if p == 0:
                 points.append(pts)
     return statistics.median(ours), statistics.median(floor), points
@@ -161,7 +164,7 @@ def cache_against_npy(work: Path, cache: Path, records: list[bytes], passes: int
         fd = decode_frame(rec)
         paths.append(npy_dir / f"{i:04d}.npy")
         np.save(paths[-1], np.concatenate([fd.points, fd.nlz[:, None].astype(np.float32)], axis=1))
-    pf = pq.ParquetFile(next(cache.rglob("*.parquet")))
+    pf = pq.ParquetFile(next(cache.glob("*.parquet")))  # the shard, not the GT database beside it
     meta, n = pf.metadata, pf.metadata.num_row_groups
     points_bytes = sum(meta.row_group(g).column(c).total_compressed_size for g in range(n)
                        for c in range(meta.num_columns)

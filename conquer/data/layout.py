@@ -10,8 +10,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-#: The cache schema version (its history in :mod:`conquer.data.cache`); here, with the names, so that
-#: the pipeline can key prepare stages on it without importing pyarrow.
+#: The cache schema version, kept here with the names so that the pipeline can key prepare stages on
+#: it without importing pyarrow (the columns are described in :mod:`conquer.data.cache`).
 #: 2: the side files are ``_``-prefixed, so the split folder is a parquet dataset of its shards.
 #: 3: points, voxel features and voxel coordinates are lists of structs (a column per field).
 SCHEMA_VERSION = 3

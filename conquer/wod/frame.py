@@ -140,6 +140,9 @@ def calibration(calib, need_extrinsic: bool = True) -> LaserCalibration:
         if len(_CALIBRATIONS) >= 64:  # a few segments' lidars
             _CALIBRATIONS.clear()
         known = _CALIBRATIONS[key] = _calibration(calib, need_extrinsic)
+        for array in (known.extrinsic, known.beam_inclinations):  # shared by every frame: not to be changed
+            if array is not None:
+                array.flags.writeable = False
     return known
 
 

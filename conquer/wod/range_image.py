@@ -32,10 +32,10 @@ POINT_FEATURES = 5
 
 #: The version of ``_point_kernel.c`` this module calls; a build of another version (an edited
 #: source not rebuilt) is not used.
-KERNEL_VERSION = 8
+KERNEL_VERSION = 9
 try:
     import conquer.wod._point_kernel as _KERNEL
-except ImportError:  # not built (no C compiler at install): the numpy path, same bits, ~2x slower
+except ImportError:  # not built (no C compiler at install): the numpy path, same bits, ~1.5x slower
     _KERNEL = None
 if getattr(_KERNEL, "VERSION", None) != KERNEL_VERSION:
     _KERNEL = None
@@ -55,8 +55,9 @@ class LaserCalibration:
     beam_inclinations: np.ndarray | None  # [H] float64 ascending (TOP), None: uniform in [min, max]
     inclination_min: float
     inclination_max: float
-    # Per image size, what the conversion derives from the calibration (read-only arrays).
-    _memo: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
+    # Per image size, what the conversion derives from the calibration (read-only arrays). Not an
+    # __init__ field: a replace() or copy with other values starts with an empty one.
+    _memo: dict = dataclasses.field(default_factory=dict, init=False, compare=False, repr=False)
 
     def row_inclinations(self, height: int) -> np.ndarray:
         """Per-row inclination [H] (row 0 = highest beam), as the official code computes it."""
@@ -134,7 +135,7 @@ class LaserImage:
 
     def check(self) -> None:
         """ValueError for an image of the wrong shape, or inclinations / pixel pose that do not fit it."""
-        if self.image.ndim != 3 or self.image.shape[2] < 4:
+        if self.image.ndim != 3 or self.image.shape[2] < 4 or 0 in self.image.shape:
             raise ValueError(f"range image shape {self.image.shape}")
         if self.pixel_pose is not None and (self.pixel_pose.ndim != 3 or self.pixel_pose.shape[2] != 6
                                             or self.pixel_pose.shape[:2] != self.image.shape[:2]):
@@ -160,7 +161,7 @@ def point_cloud(images: Iterable[LaserImage], frame_pose: np.ndarray, kernel: bo
         raise RuntimeError("the compiled point kernel conquer.wod._point_kernel is not built")
     k = _KERNEL if kernel is None or kernel else None
     out = _Points()
-    sweeps: dict[int, _Geometry | None] = {}  # one TOP pixel pose serves both returns: its transforms once
+    sweeps: dict[int, tuple] = {}  # one TOP pixel pose serves both returns: its transforms once
     for li in images:
         li = dataclasses.replace(li, image=np.ascontiguousarray(li.image, np.float32))
         h, w, channels = li.image.shape
@@ -168,7 +169,7 @@ def point_cloud(images: Iterable[LaserImage], frame_pose: np.ndarray, kernel: bo
         if k is not None and geometry is not None:
             end, pixel = start, 0
             while pixel < h * w:  # the kernel stops when the arrays are full: grow them and go on
-                if pixel:
+                if end == len(out.nlz):
                     out.reserve(end + 1, end)
                 end, pixel = k.fill(li.image, h, w, channels, geometry.rays.directions, geometry.rotations_buffer(),
                                     geometry.offsets, out.points, out.nlz, end, pixel)
@@ -248,29 +249,28 @@ class _Geometry:
 _EMPTY = np.empty(0, np.float32)
 
 
-def _geometry(li: LaserImage, frame_pose: np.ndarray, sweeps: dict[int, _Geometry | None], kernel
-              ) -> _Geometry | None:
+def _geometry(li: LaserImage, frame_pose: np.ndarray, sweeps: dict[int, tuple], kernel) -> _Geometry | None:
     """The rays of ``li``, with the sweep's transforms for a TOP image with a pixel pose; None for a
     pixel pose that varies down a column (the exact per-pixel path)."""
     rays = li.calib.rays(*li.image.shape[:2])
     if li.pixel_pose is None:
         return _Geometry(rays, rays.origin.astype(np.float32))
-    key = id(li.pixel_pose)
-    if key not in sweeps:
-        pose = np.ascontiguousarray(li.pixel_pose, np.float32)
-        sweeps[key] = None
+    known = sweeps.get(id(li.pixel_pose))
+    if known is None or known[0] is not li.pixel_pose:  # the pose is kept too: an id can be reused
+        pose, geometry = np.ascontiguousarray(li.pixel_pose), None
         if _one_pose_per_column(pose, kernel):
             m, o = sweep_transforms(pose[0].astype(np.float64), frame_pose, rays.origin)
-            sweeps[key] = _Geometry(rays, o, np.ascontiguousarray(m))
-    return sweeps[key]
+            geometry = _Geometry(rays, o, np.ascontiguousarray(m))
+        known = sweeps[id(li.pixel_pose)] = (li.pixel_pose, geometry)
+    return known[1]
 
 
 def _one_pose_per_column(pose: np.ndarray, kernel) -> bool:
-    """Whether every row of the pixel pose [H, W, 6] has the bytes of row 0."""
+    """Whether every row of the C-contiguous pixel pose [H, W, 6] has the bytes of row 0."""
     if kernel is not None:
         return kernel.rows_equal(pose, pose.shape[0])
-    bits = pose.view(np.uint32)
-    return bool((bits == bits[:1]).all())
+    rows = pose.reshape(pose.shape[0], -1).view(np.uint8)
+    return bool((rows == rows[:1]).all())
 
 
 def _fill_numpy(li: LaserImage, flat: np.ndarray, geometry: _Geometry | None, frame_pose: np.ndarray,

@@ -11,8 +11,9 @@ The TOP pixel pose (the vehicle pose at each pixel's capture time) holds world c
 ~5e4 m from the origin at WOD's poses, which float32 cannot carry to a millimetre. Its
 transform *relative to the frame pose* is small (the ego moves metres during a sweep), so it
 is formed in float64 per column and applied in float32 (~1e-5 m at 75 m range). WOD's TOP
-fires all beams of a column at once, so a column shares one pose (row 0's is used); an image whose
-valid pixels' poses vary down a column goes through the exact per-pixel float64 path instead.
+fires all beams of a column at once, so a column shares one pose (row 0's is used); a pixel pose
+whose rows are not all equal (checked over every pixel, valid or not) sends its images through the
+exact per-pixel float64 path instead.
 """
 
 from __future__ import annotations

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -42,7 +44,7 @@ def _assert_same(a: tuple, b: tuple) -> None:
 
 
 def test_the_kernel_is_built():
-    """`pip install -e .` builds conquer/wod/_point_kernel.c; without it prepare runs ~2x slower per frame."""
+    """`pip install -e .` builds conquer/wod/_point_kernel.c; without it the conversion is ~1.5x slower per frame."""
     assert kernel_built(), ("conquer.wod._point_kernel is not built, or is of another version than range_image.py "
                             "expects: install a C compiler and rerun `pip install -e .`")
 
@@ -151,6 +153,9 @@ def test_any_memory_layout_of_the_inputs():
 
 def test_an_empty_frame_and_an_empty_image():
     calib = LaserCalibration(protos.FRONT, np.eye(4), None, -0.3, 0.3)
+    for shape in ((0, 6, 4), (4, 0, 4)):  # no pixels at all: a damaged image, refused before converting
+        with pytest.raises(ValueError, match="range image shape"):
+            LaserImage(np.zeros(shape, np.float32), calib, 1).check()
     empty = LaserImage(np.zeros((4, 6, 4), np.float32), calib, 1)
     for kernel in (True, False):
         points, nlz, lidar, ret = point_cloud([], np.eye(4), kernel=kernel)
@@ -184,8 +189,22 @@ def test_the_kernel_checks_its_buffers():
     for args in bad:
         with pytest.raises(ValueError):
             k.fill(*args)
-    with pytest.raises(TypeError):  # a read-only output
+    others = [
+        (image.astype(np.float64), h, w, 4, rays, none, origin, points, nlz, 0, 0),  # not float32
+        (image, h, w, 4, rays, none, origin, points, nlz.view(np.int8), 0, 0),  # nlz not bool
+        (image, h, w, 4, rays, none, origin, points, points.view(bool)[: h * w], 0, 0),  # outputs overlap
+        (image, h, w, 4, rays, none, origin, image, nlz, 0, 0),  # points written over the image
+        (np.ones(4, np.float32), 1, 3, (2**64 + 2) // 3, np.ones(9, np.float32), none, origin, points, nlz, 0, 0),
+        (image, h, w, 4, rays[:, ::2], none, origin, points, nlz, 0, 0),  # not C-contiguous
+    ]
+    for args in others:  # the overflow one: h * w * ch wraps to 2 floats, which fit, unless checked by division
+        with pytest.raises(ValueError):
+            k.fill(*args)
+    with pytest.raises(ValueError):  # a read-only output
         k.fill(image, h, w, 4, rays, none, origin, np.frombuffer(bytes(points.nbytes), np.float32), nlz, 0, 0)
+    # An unaligned image (as read in place from an inflated MatrixFloat) is read as it is.
+    raw = np.frombuffer(b"x" + image.tobytes(), np.float32, offset=1).reshape(h, w, 4)
+    assert k.fill(raw, h, w, 4, rays, none, origin, points, nlz, 0, 0) == (h * w, h * w)
     for rows in (0, 7):  # 60 bytes are not 7 rows
         with pytest.raises(ValueError):
             k.rows_equal(np.zeros((3, 5), np.float32), rows)
@@ -227,3 +246,53 @@ def test_arrays_grown_mid_image_keep_the_points(monkeypatch):
     for kernel in (True, False):
         monkeypatch.setattr(ri._Points, "expected", 0)  # room for one point at first
         _assert_same(point_cloud(images, _pose(frame), kernel=kernel), want)
+
+
+def test_arrays_exactly_full_at_an_image_start(monkeypatch):
+    """An image whose first pixel is valid, arriving when the arrays are exactly full, grows them
+    (it once made the kernel return at once with nothing done, forever)."""
+    import signal
+
+    import conquer.wod.range_image as ri
+
+    calib = LaserCalibration(protos.FRONT, np.eye(4), None, -0.3, 0.3)
+    full = np.ones((64, 64, 4), np.float32)
+    first = np.zeros((8, 8, 4), np.float32)
+    first[0, 0, 0] = 5.0
+    images = [LaserImage(full, calib, 1), LaserImage(first, calib, 1)]
+    want = point_cloud(images, np.eye(4), kernel=False)
+    monkeypatch.setattr(ri._Points, "expected", 0)
+    monkeypatch.setattr(ri._Points, "margin", 64 * 64)  # room for the first image's points exactly
+    signal.signal(signal.SIGALRM, lambda *a: pytest.fail("point_cloud did not return"))
+    signal.alarm(20)
+    try:
+        got = point_cloud(images, np.eye(4), kernel=True)
+    finally:
+        signal.alarm(0)
+    _assert_same(got, want)
+    assert len(got[0]) == 64 * 64 + 1
+
+
+def test_a_replaced_calibration_does_not_keep_the_old_rays():
+    calib = LaserCalibration(protos.FRONT, np.eye(4), None, -0.3, 0.3)
+    moved = np.eye(4)
+    moved[:3, 3] = (1.0, 2.0, 3.0)
+    calib.rays(4, 6)
+    other = dataclasses.replace(calib, extrinsic=moved)
+    np.testing.assert_array_equal(other.rays(4, 6).origin, (1.0, 2.0, 3.0))
+    np.testing.assert_array_equal(calib.rays(4, 6).origin, (0.0, 0.0, 0.0))
+
+
+def test_a_float64_pixel_pose_is_used_as_it_is():
+    """The sweep's transforms come from the pose in its own precision (a float64 pose is not rounded to
+    float32 first: at 5e4 m that would move the points by millimetres)."""
+    frame = _frame("wod")
+    li = _turning(_top_image(frame), _pose(frame))
+    exact64 = LaserImage(li.image, li.calib, 1, li.pixel_pose.astype(np.float64))  # the same values
+    _assert_same(point_cloud([exact64], _pose(frame)), point_cloud([li], _pose(frame)))
+    nudged = li.pixel_pose.astype(np.float64)
+    nudged[..., 3] += 1e-3  # not float32-representable at 5e4 m
+    moved = point_cloud([LaserImage(li.image, li.calib, 1, nudged)], _pose(frame))
+    _assert_same(moved, point_cloud([LaserImage(li.image, li.calib, 1, nudged)], _pose(frame), kernel=False))
+    shift = moved[0][:, :3] - point_cloud([li], _pose(frame))[0][:, :3]
+    assert np.abs(np.linalg.norm(shift, axis=1) - 1e-3).max() < 2e-5
