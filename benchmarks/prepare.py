@@ -9,7 +9,10 @@ no converter can skip) and ``frame_points`` for first returns and for both, and 
 ``prepare_segment`` (decode + voxelize + parquet + GT database, paper config) against
 ``tests/reference/official_convert.py`` (official ``frame_utils``, in ``.venv-wod``) on
 the same frames, checks that both give the same points, and prints frames/s, ratios and
-the prepare worker's peak RSS on a segment and on one twice as long (streaming check).
+the prepare worker's peak RSS on a segment and on one twice as long (streaming check). The
+floor and ``frame_points`` are timed in turns on each frame. It also prints the cache's bytes
+per frame and the time of the reads its consumers make (points, voxels) against OpenPCDet's npy
+per frame, and what the points would take stored as the source keeps them (range + pixel index).
 With ``--format v2`` the same segments are also written as WOD v2 (parquet components, our
 writer, one row group per frame; ``--v2-row-group-frames K`` regroups the lidar components K
 frames per row group, 0 = one row group per file) and prepared from there: v2 vs v1 decode and
@@ -191,6 +194,48 @@ def cache_against_npy(work: Path, cache: Path, records: list[bytes], passes: int
             ("read a frame's points / voxels / npy (ms)", f"{ms['points']:.1f} / {ms['voxels']:.1f} / {ms['npy']:.1f}")]
 
 
+def range_form_bytes(records: list[bytes]) -> float:
+    """MiB per frame the points would take stored as the source keeps them (range, intensity, elongation,
+    NLZ per valid pixel, with its lidar, return and pixel index) plus the TOP sweep's per-column
+    transforms that rebuilding xyz would need: the cache layout that would match the source's size, not
+    the one conquer keeps (xyz, as augmentation and users read it)."""
+    import io
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from conquer.wod import protos
+    from conquer.wod.frame import _laser_images
+    from conquer.wod.rays import sweep_transforms
+
+    total = 0
+    for rec in records:
+        frame = protos.Frame.FromString(rec)
+        frame_pose = np.asarray(frame.pose.transform, dtype=np.float64).reshape(4, 4)
+        cols: dict[str, list[np.ndarray]] = {k: [] for k in ("lidar", "ret", "pixel", "range", "intensity",
+                                                              "elongation", "nlz")}
+        sweep = None
+        for li in _laser_images(frame, (1, 2)):
+            flat = np.flatnonzero(li.image[..., 0].reshape(-1) > 0)
+            feats = li.image.reshape(-1, li.image.shape[2])[flat]
+            for key, values in (("lidar", np.full(len(flat), li.calib.name, np.uint8)),
+                                ("ret", np.full(len(flat), li.return_index, np.uint8)),
+                                ("pixel", flat.astype(np.int32)), ("range", feats[:, 0]),
+                                ("intensity", feats[:, 1]), ("elongation", feats[:, 2]), ("nlz", feats[:, 3] > 0)):
+                cols[key].append(values)
+            if li.pixel_pose is not None and sweep is None:
+                m, o = sweep_transforms(li.pixel_pose[0].astype(np.float64), frame_pose, li.calib.extrinsic[:3, 3])
+                sweep = np.concatenate([m.reshape(-1, 9), o], axis=1)
+        table = pa.table({k: [np.concatenate(v)] for k, v in cols.items()}
+                         | {"sweep": [(sweep if sweep is not None else np.zeros((0, 12), np.float32)).reshape(-1)]})
+        buf = io.BytesIO()
+        floats = [f"{k}.list.element" for k in ("range", "intensity", "elongation", "sweep")]
+        pq.write_table(table, buf, compression="zstd", use_dictionary=False, write_statistics=False,
+                       use_byte_stream_split=floats, column_encoding={"pixel.list.element": "DELTA_BINARY_PACKED"})
+        total += len(buf.getvalue())
+    return total / len(records) / 2**20
+
+
 def run_official(ref_python: Path, segment: Path, out: Path) -> np.lib.npyio.NpzFile:
     """The official conversion, pinned to one core with single-threaded TF pools."""
     # TF 2.12 honours these env vars (thread count matches the taskset one), so
@@ -301,7 +346,8 @@ def bench(args: argparse.Namespace, work: Path) -> int:
             ("decode / floor, both returns (target <= 1.3x)", f"{dec_s / floor2:.2f}x"),
             ("cache bytes per frame (MiB)", f"{prep['cache_mib']:.2f}"),
             ("source tfrecord bytes per frame (MiB)", f"{seg.stat().st_size / n / 2**20:.2f}"),
-            *cache_against_npy(work, work / "cache1", records)]
+            *cache_against_npy(work, work / "cache1", records),
+            ("points stored as range + pixel index instead (MiB)", f"{range_form_bytes(records):.2f}")]
     if off_s is not None:
         rows += [
             ("official frames/s", f"{1 / off_s:.3f}"),
