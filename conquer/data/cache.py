@@ -254,7 +254,7 @@ class CachedFrame:
 
 #: The columns of the points, and of the voxels: each consumer reads one of the two (augmented
 #: training and ``show`` the points, inference and training without augmentation the voxels), and
-#: skipping the other measured 1.4x (voxels skipped) to 3.6x (points skipped) faster reads.
+#: skipping the other measured 1.3x (voxels skipped) to 3.4x (points skipped) faster reads.
 POINT_COLUMNS = ("points", "point_nlz")
 VOXEL_COLUMNS = ("voxel_coords", "voxel_features", "voxel_num_points")
 

@@ -185,7 +185,6 @@ def _laser_images(frame, returns: Sequence[int]) -> Iterator[LaserImage]:
     lasers = {laser.name: laser for laser in frame.lasers}
     calibs = sorted(frame.context.laser_calibrations, key=lambda c: c.name)
     top_pose = None
-    readers: dict[int, LaserCalibration] = {}  # once per lidar, not per return
     for ret in returns:
         for calib in calibs:
             laser = lasers.get(calib.name)
@@ -203,9 +202,7 @@ def _laser_images(frame, returns: Sequence[int]) -> Iterator[LaserImage]:
                         # The official code reads the pose of return 1 and uses it for both.
                         top_pose = decode_matrix_float(laser.ri_return1.range_image_pose_compressed, (calib.name, 0))
                     pixel_pose = top_pose
-                if calib.name not in readers:
-                    readers[calib.name] = calibration(calib)
-                li = LaserImage(image, readers[calib.name], ret, pixel_pose)
+                li = LaserImage(image, calibration(calib), ret, pixel_pose)  # memoised: one object per segment
                 li.check()
             except (zlib.error, _InflateError, ValueError) as exc:
                 name = protos.LASER_NAMES.get(calib.name, str(calib.name))
