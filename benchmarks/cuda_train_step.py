@@ -1,12 +1,13 @@
-"""Training step time and peak GPU memory of the paper configs on full-resolution frames (AMP).
+"""Training step time and peak GPU memory of the paper configs on full-resolution frames.
 
 Usage: .venv/bin/python benchmarks/cuda_train_step.py [--configs voxel_detr_wod conquer_wod]
-       [--frames 4] [--steps 6] [--batch-size 2] [--device cuda] [--work DIR]
+       [--frames 4] [--steps 6] [--batch-size 2] [--device cuda] [--amp config|on|off|both] [--work DIR]
 
 Synthesizes one segment of the ``full`` preset (real WOD resolution), prepares it with the
-first config's voxel grid, and trains each config in this process (``amp`` as the config
-says: on, on CUDA) for ``--steps`` steps; prints the median step time after the first two
-(warm-up) and the peak memory torch allocated. ``--device cpu`` checks the script itself
+first config's voxel grid, and trains each config in this process for ``--steps`` steps,
+in the config's precision (the paper configs: fp32, as the released code) or with AMP on /
+off, or both one after the other (the ratio is AMP's speed-up); prints the median step time
+after the first two (warm-up) and the peak memory torch allocated. ``--device cpu`` checks the script itself
 where no GPU is present (tiny configs advised). CUDA unverified until it has run on one.
 """
 
@@ -32,11 +33,15 @@ from conquer.train.trainer import Trainer, TrainOptions, replace_train  # noqa: 
 WARMUP_STEPS = 2
 
 
-def train_steps(config: str, cache: Path, runs: Path, steps: int, batch_size: int, device: str) -> tuple[float, float]:
-    """(median seconds per step after the warm-up, peak allocated GiB; nan on CPU)."""
-    cfg = replace_train(load_config(ROOT / "configs" / f"{config}.toml"), batch_size=batch_size, workers=2)
+def train_steps(config: str, cache: Path, runs: Path, steps: int, batch_size: int, device: str,
+                amp: bool | None = None) -> tuple[float, float]:
+    """(median seconds per step after the warm-up, peak allocated GiB; nan on CPU); ``amp``
+    None keeps the config's precision."""
+    cfg = load_config(ROOT / "configs" / f"{config}.toml")
+    cfg = replace_train(cfg, batch_size=batch_size, workers=2, amp=cfg.train.amp if amp is None else amp)
     stamps: list[float] = []
-    trainer = Trainer(cfg, TrainOptions(cache=cache, run_dir=runs / config, max_steps=steps, device=device),
+    run_dir = runs / f"{config}-amp{int(cfg.train.amp)}"
+    trainer = Trainer(cfg, TrainOptions(cache=cache, run_dir=run_dir, max_steps=steps, device=device),
                       on_step=lambda info: stamps.append(time.perf_counter()))
     if device == "cuda":
         torch.cuda.reset_peak_memory_stats()
@@ -54,6 +59,7 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=2)
     ap.add_argument("--device", default="cuda", choices=["cuda", "cpu"])
     ap.add_argument("--preset", default="full", choices=sorted(PRESETS))
+    ap.add_argument("--amp", default="config", choices=["config", "on", "off", "both"])
     ap.add_argument("--work", type=Path, default=None, help="working folder (default: a temporary one)")
     args = ap.parse_args()
     if args.steps <= WARMUP_STEPS:
@@ -64,10 +70,13 @@ def main() -> None:
     name = torch.cuda.get_device_name() if args.device == "cuda" else "CPU"
     print(f"{name}: {args.frames} {args.preset} frames, batch {args.batch_size}, {args.steps} steps "
           f"(median after {WARMUP_STEPS} warm-up)")
+    modes = {"config": [None], "on": [True], "off": [False], "both": [False, True]}[args.amp]
     for config in args.configs:
-        step_s, peak = train_steps(config, work / "cache" / "train", work / "runs", args.steps, args.batch_size,
-                                   args.device)
-        print(f"  {config:22s} {step_s:7.3f} s/step   peak memory {peak:6.2f} GiB")
+        for amp in modes:
+            step_s, peak = train_steps(config, work / "cache" / "train", work / "runs", args.steps, args.batch_size,
+                                       args.device, amp)
+            label = "config's precision" if amp is None else ("AMP" if amp else "fp32")
+            print(f"  {config:22s} {label:18s} {step_s:7.3f} s/step   peak memory {peak:6.2f} GiB")
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@
 #   1. the environment: torch CUDA build, spconv CUDA build, the GPU's name
 #   2. tests/cuda: spconv, BoxAttention and a detector forward, CUDA against CPU; AMP training steps
 #   3. paper-size inference ms/frame by stage (benchmarks/model.py; the paper: 70 ms on an A100)
-#   4. paper-config AMP training steps on full-resolution frames: s/step and peak memory
+#   4. paper-config training steps on full-resolution frames, fp32 (the paper's) and AMP: s/step and peak memory
 #   5. NCCL with DDP: the trainer under torchrun on 2 GPUs when there are 2, else a one-rank
 #      NCCL process group around a DDP-wrapped layer (the trainer wraps in DDP only with >1 rank)
 # Run from the repository root after the GPU install (README, "GPU install"):
@@ -34,7 +34,7 @@ step cuda_tests "$PY" -m pytest -q -p no:cacheprovider tests/cuda -m cuda -rs
 step inference_wod "$PY" benchmarks/model.py --config configs/voxel_detr_wod.toml --device cuda --repeat 10
 step inference_wide "$PY" benchmarks/model.py --config configs/conquer_wide_wod.toml --device cuda --repeat 10
 step train_step "$PY" benchmarks/cuda_train_step.py --configs voxel_detr_wod conquer_wod --frames 4 --steps 6 \
-  --batch-size 2 --work "$OUT/train_step"
+  --batch-size 2 --amp both --work "$OUT/train_step"
 
 GPUS=$("$PY" -c "import torch; print(torch.cuda.device_count())")
 if [ "$GPUS" -ge 2 ]; then

@@ -34,6 +34,7 @@ sys.path.insert(0, str(ROOT))
 from conquer.config import load_config  # noqa: E402
 from conquer.data.dataset import Sample, collate  # noqa: E402
 from conquer.data.voxelize import voxelize  # noqa: E402
+from conquer.frame_id import frame_rng  # noqa: E402
 from conquer.models.voxel_detr import VoxelDETR, count_parameters  # noqa: E402
 from conquer.synth import PRESETS, make_lidars, make_scene, render_frame, segment_name  # noqa: E402
 from conquer.wod.frame import decode_frame  # noqa: E402
@@ -145,7 +146,7 @@ def main() -> None:
     name = segment_name(rng)
     record, _ = render_frame(make_scene(preset, rng, name), make_lidars(preset), name, 0, 10**15, preset, rng)
     fd = decode_frame(record, cfg.voxel.returns)
-    vox = voxelize(fd.points, cfg.voxel)
+    vox = voxelize(fd.points, cfg.voxel, frame_rng(fd.frame_id))
     sample = Sample("bench/0", vox.coords, vox.features, np.zeros((0, 7), np.float32), np.zeros(0, np.int64))
     model = VoxelDETR(cfg).to(args.device).eval()
     batch = collate([sample], model.coder)

@@ -5,10 +5,11 @@ Usage: .venv/bin/python benchmarks/paper_train.py [--configs voxel_detr_wod conq
 
 Synthesizes one segment of the ``full`` preset (real WOD resolution, 75 m scenes), prepares
 it with the first config's voxel grid (all paper configs share it), then for each config
-runs ``conquer train --max-steps STEPS --batch-size 1`` and ``conquer predict`` on the same
-frames through the CLI, printing each stage's wall time. It checks that the paper-size
-network trains (finite losses, a checkpoint) and predicts on a real-size input on CPU: the
-timings are a CPU smoke figure, not the GPU speed (CUDA unverified here).
+runs ``conquer train --max-steps STEPS --batch-size 1``, ``conquer predict`` and ``conquer
+eval --nms ped,cyc`` on the same frames through the CLI, printing each stage's wall time. It
+checks that the paper-size network trains (finite losses, a checkpoint), predicts and
+evaluates on a real-size input on CPU: the timings are a CPU smoke figure, not the GPU speed
+(CUDA unverified here).
 """
 
 from __future__ import annotations
@@ -59,12 +60,16 @@ def main() -> None:
         out = work / f"{name}.parquet"
         t_pred = _run("predict", "--checkpoint", str(runs / name / "checkpoints" / "last.pt"), "--cache",
                       str(cache / "train"), "--out", str(out), "--device", "cpu")
+        t_eval = _run("eval", "--predictions", str(out), "--cache", str(cache / "train"), "--out",
+                      str(work / "eval" / name), "--nms", "ped,cyc")
         import pyarrow.parquet as pq
 
         n = pq.read_metadata(out).num_rows
+        metrics = sorted((work / "eval" / name).rglob("metrics.json"))
         print(f"{name:22s} train {args.steps} steps (batch 1): {t_train:6.1f} s "
               f"(loss {losses[-1] if losses else 'n/a'}); "
-              f"predict {args.frames} frames: {t_pred:6.1f} s, {n} boxes")
+              f"predict {args.frames} frames: {t_pred:6.1f} s, {n} boxes; eval: {t_eval:.1f} s, "
+              f"{len(metrics)} metrics.json")
 
 
 if __name__ == "__main__":

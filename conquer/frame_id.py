@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
+
+import numpy as np
+
 
 def make_frame_id(segment: str, timestamp_micros: int) -> str:
     """Build the frame id of one frame of a segment."""
@@ -16,3 +20,8 @@ def split_frame_id(frame_id: str) -> tuple[str, int]:
     if not sep or not segment or not ts.lstrip("-").isdigit():
         raise ValueError(f"not a frame id (expected '<segment>/<timestamp_micros>'): {frame_id!r}")
     return segment, int(ts)
+
+
+def frame_rng(frame_id: str) -> np.random.Generator:
+    """A generator seeded by the frame id alone: the same draws for a frame in any run, order or worker."""
+    return np.random.default_rng(int.from_bytes(hashlib.sha256(frame_id.encode()).digest()[:8], "little"))

@@ -24,6 +24,12 @@ class VoxelConfig:
     voxel_size: tuple[float, float, float] = (0.1, 0.1, 0.15)
     # Released code (paper silent): at most 5 points averaged per voxel (MeanVFE).
     max_points_per_voxel: int = 5
+    # Released code (paper silent): the points are shuffled before voxelising, in training
+    # and evaluation alike (EFG config.yaml:41-42, 52-53, PointShuffle p 1.0), so a voxel with
+    # more than ``max_points_per_voxel`` points keeps a uniform sample of them, not the first
+    # in sensor order (one lidar, one return, the top rows). Seeded: by the frame id in
+    # ``conquer prepare`` (the cached voxels), by (seed, epoch, frame) in training.
+    shuffle_points: bool = True
     # Released code: both returns, all five lidars (paper silent).
     returns: tuple[int, ...] = (1, 2)
     # Released code: tanh(intensity) (paper silent); "none" keeps the raw value.

@@ -44,6 +44,11 @@ class BackboneConfig:
     # frame) or "offset" (ours: relative to the voxel centre, so the sparse convolutions see
     # the same input for the same shape anywhere: no position to memorise).
     voxel_xy: Literal["absolute", "offset"] = "absolute"
+    # BatchNorm of the sparse backbone. Code: torch's BatchNorm1d defaults, eps 1e-5 and
+    # momentum 0.1 (EFG efg/modeling/common/blocks.py:365-366 via sparse_net.py's get_norm);
+    # OpenPCDet's sparse backbones use 1e-3 / 0.01 (a slower running average).
+    bn_eps: float = 1e-5
+    bn_momentum: float = 0.1
 
     @property
     def stage_strides(self) -> tuple[int, ...]:
@@ -56,6 +61,9 @@ class BackboneConfig:
             raise ConfigError("model.backbone: blocks_per_stage and stage_channels must have the same length")
         if not self.stem_channels or not self.stage_channels or any(n < 1 for n in self.blocks_per_stage):
             raise ConfigError("model.backbone: needs a stem layer and stages of at least one block each")
+        if self.bn_eps <= 0 or not 0.0 <= self.bn_momentum <= 1.0:
+            raise ConfigError(f"model.backbone: bn_eps must be > 0 and bn_momentum in [0, 1], "
+                              f"got {self.bn_eps} / {self.bn_momentum}")
         if self.z_pad < 0:
             raise ConfigError(f"model.backbone.z_pad: must be >= 0, got {self.z_pad}")
         if self.bev_stride not in self.stage_strides:
@@ -102,6 +110,28 @@ class TransformerConfig:
     # layer the content is empty and the embedding is the content). "residual" (ours):
     # added into the content before every layer, so it accumulates.
     box_embedding: Literal["positional", "residual"] = "positional"
+    # Look forward twice (DINO; paper silent, code): each decoder layer's box is its delta
+    # applied to the previous layer's box *with* its gradient, so a layer's box loss also
+    # trains the layer before (EFG voxel_detr.py:170-177 recomputes every head on the
+    # un-detached inter_references of transformer.py:315). The boxes that steer the next
+    # layer's attention and box MLP stay detached (transformer.py:310-313). False: each
+    # layer refines a detached box (Deformable DETR).
+    look_forward_twice: bool = True
+    # BoxAttention's box offsets. "code" (EFG modules/box_attention.py:52-60, 80): the
+    # offset layer's bias drawn from U(0, 1) (its weight zero), so each head starts from its
+    # own shifted, enlarged and (in the decoder) turned window, and angle offsets in 1/16
+    # of a turn. "zero" (ours): zero bias (every head starts on the reference box) and
+    # angle offsets in radians.
+    box_attention_init: Literal["code", "zero"] = "code"
+    # What the proposal head reads. "none" (code: Det3DHead straight on the encoder memory,
+    # EFG transformer.py:63, voxel_detr.py:69-75); "linear_norm" (ours, Deformable DETR's
+    # two-stage: a Linear + LayerNorm of the memory first).
+    proposal_projection: Literal["none", "linear_norm"] = "none"
+    # The proposals' anchor height and z (their x, y: the cell; size: proposal_size_cells).
+    # "code": z and height codes 0.5, the sigmoid's centre (EFG transformer.py:53-54): with
+    # the code's z coding over [-10, 10] m, z = 0 m and a 10 m height. "object" (ours): a
+    # 1.7 m tall object standing on z = 0.
+    proposal_anchor: Literal["code", "object"] = "code"
 
     def __post_init__(self) -> None:
         check_choices(self, self.SECTION)
@@ -194,14 +224,15 @@ class ContrastConfig:
     label_flip_prob: float = 0.5  # paper "label noise ratio 0.5" (DN-DETR); code: 0.25
     ema_momentum: float = 0.999  # paper; 0 = the online decoder itself
     tau: float = 0.7  # paper
-    # Code (paper silent): 0.2 per decoder layer (EFG conquer/.../voxel_detr.py:243, config.yaml
-    # contrastive.loss_coeff). The code takes the mean over the T copies (voxel_detr.py:242),
-    # the paper's equation the sum: with the default "sum" and T = 3 the effective weight is
-    # 3x the code's (0.6 per layer in the code's terms); "mean" gives the code's.
+    # The weight is the one number the paper does not give, so its scale is the code's: 0.2
+    # per decoder layer on the *mean* over the T copies (EFG conquer/.../voxel_detr.py:242-243,
+    # config.yaml contrastive.loss_coeff), i.e. 0.2 / T per copy. The paper's equation sums
+    # over the copies ("sum"): with the same weight that is T times the code's scale, so "sum"
+    # needs weight 0.2 / T to train as the code did.
     weight: float = 0.2
     positives: Literal["each_layer", "last_layer"] = "each_layer"  # paper | code
     negatives: Literal["all", "unmatched"] = "all"  # paper | code
-    group_reduction: Literal["sum", "mean"] = "sum"  # paper (equation) | code
+    group_reduction: Literal["sum", "mean"] = "mean"  # code (with its weight) | paper's equation
     similarity: Literal["cos", "giou", "kd_mse"] = "cos"  # paper default; the others its ablation
     projection: Literal["none", "query", "both"] = "query"  # paper: projector g on queries only
     contrast_layer: Literal["last_ffn", "last_decoder", "second_last_ffn"] = "last_ffn"  # paper
@@ -265,6 +296,16 @@ class ModelConfig:
     # Code: at most 120k voxels per training frame, 150k at evaluation.
     max_voxels_train: int = 120_000
     max_voxels_eval: int = 150_000
+    # The z range the box codes span (centre z and height as fractions of it; paper
+    # silent). "code": [-10, 10] m whatever the point range (EFG modules/box_coder.py:42,
+    # 59-63: z_normalizer 10); "range" (ours): the point range's z extent (6 m for WOD), so a
+    # z error weighs 20/6 = 3.3x more in code space.
+    z_coding: Literal["code", "range"] = "code"
+
+    @property
+    def z_code_range(self) -> tuple[float, float] | None:
+        """The box coder's z range: (-10, 10) m with ``z_coding = "code"``, None = the point range."""
+        return (-10.0, 10.0) if self.z_coding == "code" else None
 
     def __post_init__(self) -> None:
         check_choices(self, self.SECTION)

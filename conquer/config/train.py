@@ -55,9 +55,16 @@ class AugmentConfig:
     # already in the frame) or "fixed" (N pasted objects whatever the frame holds; ours).
     gt_aug_count: Literal["fill", "fixed"] = "fill"
     gt_aug_min_points: int = 5
-    # Code (the "fade strategy"): no GT-Aug in the last N epochs, a fraction allowed (code:
-    # ConQueR 1, Voxel-DETR 1/6: EFG trainer.fade in each experiment's config.yaml:173).
+    # Code (the "fade strategy"): no GT-Aug in the last N epochs (a fraction allowed). Both
+    # of the code's models fade for the last of their 6 epochs: ConQueR's env.py:14-15 counts
+    # fade = 1 in epochs; Voxel-DETR's env.py:13 counts its fade = 0.166666 as a fraction of
+    # all the iterations (vd/config.yaml:159), 1/6 of 6 epochs = the last epoch again.
     gt_aug_fade_epochs: float = 1.0
+    # Scene points inside a pasted box. Code: kept (EFG efg/data/augmentations3d.py:105,
+    # 139-142: rm_points_after_sample defaults to False and the config leaves it); True
+    # (OpenPCDet's remove_points_in_boxes): removed, so a pasted object is not mixed with
+    # what stood there.
+    gt_aug_remove_points: bool = False
     # Code: flip across each axis with probability 0.5, rotation +/- pi/4, scaling 0.8-1.2.
     flip_axes: tuple[Literal["x", "y"], ...] = ("x", "y")
     flip_prob: float = 0.5
@@ -80,8 +87,9 @@ class TrainConfig:
     batch_size: int = 6  # code: 6 frames per GPU (x 8 GPUs)
     epochs: int = 6  # paper
     seed: int = 0
-    # Mixed precision on CUDA (ignored on CPU).
-    amp: bool = True
+    # Mixed precision (fp16 autocast + grad scaler) on CUDA; ignored on CPU. Code: off, the
+    # paper's numbers were trained in fp32 (EFG efg/config/default.yaml:49-50).
+    amp: bool = False
     # Loader worker processes per rank.
     workers: int = 2
     # Log every N steps; save checkpoints/last.pt every N steps (and at the end);

@@ -9,8 +9,9 @@ runs draw the same augmentation.
 
 GT-Aug pastes objects of other frames from the GT database at their original positions
 (the released code's ``gt_sampling``): per class a fixed number of candidates, dropped if
-their BEV footprint touches an existing box or an earlier candidate; scene points inside
-a pasted box are removed before its points are added.
+their BEV footprint touches an existing box or an earlier candidate. The scene's points
+inside a pasted box are kept (the released code) or removed before its points are added
+(``gt_aug_remove_points``, OpenPCDet).
 """
 
 from __future__ import annotations
@@ -156,7 +157,6 @@ class GTSampler:
         keep = rotated_nms(torch.from_numpy(cb.astype(np.float64)), torch.from_numpy(rng.random(len(cb))),
                            torch.zeros(len(cb), dtype=torch.int64), iou_threshold=0.0).numpy()
         cb, ct, ci = cb[keep], ct[keep], ci[keep]
-        inside = points_in_boxes_mask(points[:, :3], cb).any(axis=1) if len(points) else np.zeros(0, bool)
         pasted, diffs = [], []
         for code in np.unique(ci[:, 0]):
             bank = banks[int(code)]
@@ -170,6 +170,8 @@ class GTSampler:
             diffs.append(lens)
         # Candidates were grouped by class code in CLASS_TYPES order, so ``cb`` / ``ct`` are
         # already in the order of the per-class loop above.
-        new_points = np.concatenate([points[~inside], *pasted]).astype(points.dtype)
+        if self.cfg.gt_aug_remove_points and len(points):
+            points = points[~points_in_boxes_mask(points[:, :3], cb).any(axis=1)]
+        new_points = np.concatenate([points, *pasted]).astype(points.dtype)
         return (new_points, np.concatenate([boxes, cb]).astype(boxes.dtype), np.concatenate([types, ct]),
                 np.concatenate(diffs).astype(np.int64))

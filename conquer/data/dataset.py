@@ -8,7 +8,6 @@ box codes). Augmentation re-voxelizes points; without it the cached voxels are u
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,6 +18,7 @@ from torch.utils.data import Dataset
 from conquer.classes import type_to_index
 from conquer.config import AugmentConfig, VoxelConfig
 from conquer.data.cache import CacheSplit
+from conquer.frame_id import frame_rng
 from conquer.ops.box_coder import BoxCoder
 
 
@@ -38,9 +38,11 @@ def select_targets(boxes: np.ndarray, types: np.ndarray, num_points: np.ndarray,
     return (type_to_index(types) >= 0) & inside & (num_points > 0)
 
 
-def frame_rng(frame_id: str) -> np.random.Generator:
-    """A generator seeded by the frame id alone: the same draws for a frame in any run, order or worker."""
-    return np.random.default_rng(int.from_bytes(hashlib.sha256(frame_id.encode()).digest()[:8], "little"))
+def gt_aug_on(epoch: int, step: int, steps_per_epoch: int, total_epochs: float, fade_epochs: float) -> bool:
+    """Whether GT-Aug pastes at ``step`` of ``epoch`` in a run of ``total_epochs`` (0: no end
+    known, always on) that fades for its last ``fade_epochs``."""
+    progress = epoch + (step / steps_per_epoch if steps_per_epoch else 0.0)
+    return not (total_epochs and progress >= total_epochs - fade_epochs)
 
 
 class CacheDataset(Dataset):
@@ -66,12 +68,11 @@ class CacheDataset(Dataset):
 
     def gt_aug_active(self, epoch: int, step: int = 0) -> bool:
         """GT-Aug is on except in the last ``gt_aug_fade_epochs`` epochs of the run (the fade
-        strategy; a fraction of an epoch, e.g. the code's 1/6 for Voxel-DETR, starts the
-        fade at that step of the last epoch, given ``steps_per_epoch``)."""
+        strategy; a fraction of an epoch starts the fade at that step of the last epoch,
+        given ``steps_per_epoch``)."""
         if self._sampler is None:
             return False
-        progress = epoch + (step / self.steps_per_epoch if self.steps_per_epoch else 0.0)
-        return not (self.total_epochs and progress >= self.total_epochs - self.augment.gt_aug_fade_epochs)
+        return gt_aug_on(epoch, step, self.steps_per_epoch, self.total_epochs, self.augment.gt_aug_fade_epochs)
 
     def __len__(self) -> int:
         return len(self._ids)
@@ -126,7 +127,7 @@ class CacheDataset(Dataset):
             points, boxes, types, pasted_points = self._sampler.sample(frame.frame_id, points, boxes, types, rng)
             num_points = np.concatenate([num_points, pasted_points])
         points, boxes = global_augment(points, boxes, self.augment, rng)
-        vox = voxelize(points, self.voxel)
+        vox = voxelize(points, self.voxel, rng)
         coords, feats = self._cap_voxels(vox.coords, vox.features, rng)
         keep = select_targets(boxes, types, num_points, self.voxel)
         return Sample(frame.frame_id, coords, feats, boxes[keep].astype(np.float32), type_to_index(types[keep]))

@@ -41,6 +41,7 @@ from conquer.data.layout import (
 )
 from conquer.data.sources import Source, find_sources
 from conquer.data.voxelize import voxelize
+from conquer.frame_id import frame_rng
 from conquer.errors import CacheMismatchError, ConquerError, DataError
 from conquer.files import TEMP_GLOB, sha256_file, write_json_atomic
 from conquer.wod.frame import FrameData
@@ -83,7 +84,7 @@ def select_shard(files: list[Source], shard: tuple[int, int] | None) -> list[Sou
 
 def build_frame(fd: FrameData, cfg: Config, with_labels: bool) -> dict:
     """A decoded frame -> the dict of arrays one cache row is made of."""
-    vox = voxelize(fd.points, cfg.voxel)
+    vox = voxelize(fd.points, cfg.voxel, frame_rng(fd.frame_id))
     frame = {
         "frame_id": fd.frame_id,
         "segment": fd.segment,

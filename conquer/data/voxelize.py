@@ -2,7 +2,8 @@
 
 Semantics follow spconv's ``PointToVoxel`` as the released code uses it: points outside
 the range are dropped, the first ``max_points_per_voxel`` points (in input order) of
-each voxel are kept and averaged. Written in numpy rather than calling spconv so the
+each voxel are kept and averaged; with ``voxel.shuffle_points`` (the code's PointShuffle)
+the input order is a random permutation drawn from the generator passed in. Written in numpy rather than calling spconv so the
 prepare workers need no torch, and so the choice of kept points is explicit;
 ``tests/data/test_voxelize.py`` checks it against spconv's implementation.
 """
@@ -38,8 +39,14 @@ def point_features(points: np.ndarray, cfg: VoxelConfig) -> np.ndarray:
     return feats
 
 
-def voxelize(points: np.ndarray, cfg: VoxelConfig) -> Voxels:
-    """Voxelize ``points`` [N, C] (x, y, z first) on ``cfg``'s grid; voxels sorted by (z, y, x)."""
+def voxelize(points: np.ndarray, cfg: VoxelConfig, rng: np.random.Generator | None = None) -> Voxels:
+    """Voxelize ``points`` [N, C] (x, y, z first) on ``cfg``'s grid; voxels sorted by (z, y, x).
+
+    With ``cfg.shuffle_points`` a voxel keeps a uniform sample of its points, drawn with
+    ``rng`` (required then, so that every caller says how its draws are seeded).
+    """
+    if cfg.shuffle_points and rng is None:
+        raise ValueError("voxel.shuffle_points needs a random generator (seeded by the caller)")
     feats = point_features(points, cfg)
     lo = np.asarray(cfg.point_cloud_range[:3], dtype=np.float64)
     size = np.asarray(cfg.voxel_size, dtype=np.float64)
@@ -51,7 +58,12 @@ def voxelize(points: np.ndarray, cfg: VoxelConfig) -> Voxels:
         c = feats.shape[1]
         return Voxels(np.zeros((0, 3), np.int32), np.zeros((0, c), np.float32), np.zeros(0, np.int32))
     key = (idx[:, 2] * grid[1] + idx[:, 1]) * grid[0] + idx[:, 0]
-    order = np.argsort(key, kind="stable")  # stable: input order within a voxel decides who is kept
+    if cfg.shuffle_points:
+        # A random input order without moving the points: sort a permutation of the keys.
+        perm = rng.permutation(len(key))
+        order = perm[np.argsort(key[perm], kind="stable")]
+    else:
+        order = np.argsort(key, kind="stable")  # stable: input order within a voxel decides who is kept
     key_sorted = key[order]
     starts = np.flatnonzero(np.r_[True, key_sorted[1:] != key_sorted[:-1]])
     group = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(key_sorted)]))

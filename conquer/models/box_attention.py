@@ -18,7 +18,10 @@ Box refinement (per query, per head; ``o`` = the predicted offsets)::
 
     centre = ref_centre + o_xy / 8 * ref_wh                     # BoxeR's 1/8 scaling
     size   = ref_wh * exp(clamp(o_wh / 8, -log 16, log 16))
-    angle  = ref_angle + o_angle                                 # rotated variant only
+    angle  = ref_angle + o_angle * unit                          # rotated variant only
+
+``unit`` is 2 pi / 16 (1/16 of a turn, the released code's ``offset_angles / 16`` in turns)
+with ``init = "code"``, 1 radian with ``init = "zero"``.
 
 BoxeR refines the size additively (``ref_wh * (1 + o_wh / 8)``, then ``relu``); the
 exponential agrees with it to first order around ``o = 0`` (same initial gradients)
@@ -68,9 +71,11 @@ class BoxAttention(nn.Module):
     that key a 0.1x learning rate (as Deformable DETR / BoxeR do), because large steps
     on the offsets move the sampling points erratically.
 
-    Initialisation: ``sampling_offsets`` is zero (the initial boxes are the reference
-    boxes), ``linear_attn`` is zero (uniform weights over the points), the projections
-    are Xavier-uniform with zero bias.
+    Initialisation: ``sampling_offsets``' weight is zero and its bias U(0, 1) with ``init =
+    "code"`` (EFG ``modules/box_attention.py:52-60``: each head starts from its own shifted,
+    enlarged and turned copy of the reference box) or zero with ``init = "zero"`` (every
+    head starts on the reference box); ``linear_attn`` is zero (uniform weights over the
+    points), the projections are Xavier-uniform with zero bias.
 
     Memory: the samples are materialised as ``[B * num_heads, d_model / num_heads, Q,
     num_points**2]``; for encoder use with ``Q = H * W`` this is the dominant cost
@@ -82,18 +87,24 @@ class BoxAttention(nn.Module):
         num_points: side of the sampling grid (``num_points**2`` points per head).
         with_rotation: boxes carry an angle and each head predicts an angle offset
             (decoder); without it boxes are axis-aligned (encoder).
+        init: ``"code"`` or ``"zero"``: the offsets' initial bias and angle unit (above).
     """
 
     offset_lr_key: ClassVar[str] = "sampling_offsets"
 
     def __init__(
-        self, d_model: int = 256, num_heads: int = 8, num_points: int = 5, with_rotation: bool = False
+        self, d_model: int = 256, num_heads: int = 8, num_points: int = 5, with_rotation: bool = False,
+        init: str = "code",
     ) -> None:
         super().__init__()
         if d_model % num_heads != 0:
             raise ValueError(f"d_model ({d_model}) must be divisible by num_heads ({num_heads})")
         if num_points < 1:
             raise ValueError(f"num_points must be >= 1, got {num_points}")
+        if init not in ("code", "zero"):
+            raise ValueError(f"init must be 'code' or 'zero', got {init!r}")
+        self.init = init
+        self.angle_unit = 2 * math.pi / 16 if init == "code" else 1.0
         self.d_model = d_model
         self.num_heads = num_heads
         self.num_points = num_points
@@ -107,9 +118,12 @@ class BoxAttention(nn.Module):
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
-        """Zero offsets and attention logits, Xavier projections (see class docstring)."""
+        """Offsets with zero weight (bias by ``init``), zero attention logits, Xavier projections."""
         nn.init.zeros_(self.sampling_offsets.weight)
-        nn.init.zeros_(self.sampling_offsets.bias)
+        if self.init == "code":
+            nn.init.uniform_(self.sampling_offsets.bias)
+        else:
+            nn.init.zeros_(self.sampling_offsets.bias)
         nn.init.zeros_(self.linear_attn.weight)
         nn.init.zeros_(self.linear_attn.bias)
         for proj in (self.value_proj, self.out_proj):
@@ -136,7 +150,7 @@ class BoxAttention(nn.Module):
         size = ref_wh * torch.exp(log_scale)
         parts = [centre, size]
         if self.with_rotation:
-            parts.append(ref[..., 4:5] + offsets[..., 4:5])
+            parts.append(ref[..., 4:5] + offsets[..., 4:5] * self.angle_unit)
         return torch.cat(parts, dim=-1)
 
     def sampling_locations(self, query: Tensor, ref_boxes: Tensor) -> Tensor:

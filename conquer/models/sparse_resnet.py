@@ -22,26 +22,23 @@ code's folded channels 6 x 64, 3 x 128, 2 x 256 at the paper's 40 voxels of heig
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from functools import partial
 
 import torch
 from torch import Tensor, nn
 
 from conquer.ops.spconv_compat import spconv  # patched for CPU; one clear error without the extra
 
-
-def _norm(channels: int) -> nn.BatchNorm1d:
-    # OpenPCDet's sparse backbones: BN on the [V, C] feature matrix, eps 1e-3, momentum 0.01
-    # (EFG's BatchNorm1d keeps torch's 1e-5 / 0.1; at batch 6 per GPU the slower running
-    # average is the steadier one, and precise BN re-estimates it for short runs anyway).
-    return nn.BatchNorm1d(channels, eps=1e-3, momentum=0.01)
+#: Makes the BN of ``channels`` features: BN on the [V, C] feature matrix of a sparse tensor.
+Norm = Callable[[int], nn.Module]
 
 
-def _conv_bn_relu(cin: int, cout: int, stride: int, indice_key: str) -> spconv.SparseSequential:
+def _conv_bn_relu(cin: int, cout: int, stride: int, indice_key: str, norm: Norm) -> spconv.SparseSequential:
     # No conv bias: the following BN has its own shift.
     conv = (spconv.SparseConv3d(cin, cout, 3, stride=2, padding=1, bias=False) if stride == 2 else
             spconv.SubMConv3d(cin, cout, 3, padding=1, bias=False, indice_key=indice_key))
-    return spconv.SparseSequential(conv, _norm(cout), nn.ReLU(inplace=True))
+    return spconv.SparseSequential(conv, norm(cout), nn.ReLU(inplace=True))
 
 
 def conv_out_size(size: int, kernel: int = 3, stride: int = 2, padding: int = 1) -> int:
@@ -60,7 +57,8 @@ class SparseBasicBlock(spconv.SparseModule):
     (the same parameters, one index build instead of two) whose outputs are split.
     """
 
-    def __init__(self, cin: int, cout: int, stride: int, indice_key: str) -> None:
+    def __init__(self, cin: int, cout: int, stride: int, indice_key: str,
+                 norm: Norm = nn.BatchNorm1d) -> None:
         super().__init__()
         if stride not in (1, 2):
             raise ValueError(f"stride must be 1 or 2, got {stride}")
@@ -70,12 +68,12 @@ class SparseBasicBlock(spconv.SparseModule):
         self.cout = cout
         if stride == 2:
             self.conv1 = spconv.SparseConv3d(cin, 2 * cout, 3, stride=2, padding=1, bias=False)
-            self.bn_short = _norm(cout)
+            self.bn_short = norm(cout)
         else:
             self.conv1 = spconv.SubMConv3d(cin, cout, 3, padding=1, bias=False, indice_key=indice_key)
-        self.bn1 = _norm(cout)
+        self.bn1 = norm(cout)
         self.conv2 = spconv.SubMConv3d(cout, cout, 3, padding=1, bias=False, indice_key=indice_key)
-        self.bn2 = _norm(cout)
+        self.bn2 = norm(cout)
         self.relu = nn.ReLU(inplace=True)
 
     def forward(self, x: spconv.SparseConvTensor) -> spconv.SparseConvTensor:
@@ -107,6 +105,7 @@ class SparseResNet3d(nn.Module):
             submanifold, so the first stage is at stride 2).
         z_pad: extra voxel rows on top of the sparse grid (code: 1).
         z_reduce: the code's z-halving conv before the height is folded into channels.
+        bn_eps, bn_momentum: of every BatchNorm (code: torch's 1e-5 / 0.1).
 
     Attributes:
         strides: xy stride of each stage, ``(4, 8, 16)`` in the code's layout.
@@ -126,6 +125,8 @@ class SparseResNet3d(nn.Module):
         stem_stride: int = 2,
         z_pad: int = 1,
         z_reduce: bool = True,
+        bn_eps: float = 1e-5,
+        bn_momentum: float = 0.1,
     ) -> None:
         super().__init__()
         if len(stage_channels) != len(blocks_per_stage):
@@ -149,10 +150,11 @@ class SparseResNet3d(nn.Module):
         if bad:
             raise ValueError(f"out_strides {bad} not among the stage strides {self.strides}")
 
+        norm: Norm = partial(nn.BatchNorm1d, eps=bn_eps, momentum=bn_momentum)
         layers: list[nn.Module] = []
         cin = in_channels
         for i, c in enumerate(stem_channels):
-            layers.append(_conv_bn_relu(cin, c, stem_stride if i == 0 else 1, "stem"))
+            layers.append(_conv_bn_relu(cin, c, stem_stride if i == 0 else 1, "stem", norm))
             cin = c
         self.stem = spconv.SparseSequential(*layers)
 
@@ -161,7 +163,8 @@ class SparseResNet3d(nn.Module):
         stages: list[spconv.SparseSequential] = []
         for i, (c, n_blocks) in enumerate(zip(stage_channels, blocks_per_stage)):
             key = f"res{i + 2}"
-            blocks = [SparseBasicBlock(cin, c, 2, key)] + [SparseBasicBlock(c, c, 1, key) for _ in range(n_blocks - 1)]
+            blocks = ([SparseBasicBlock(cin, c, 2, key, norm)]
+                      + [SparseBasicBlock(c, c, 1, key, norm) for _ in range(n_blocks - 1)])
             stages.append(spconv.SparseSequential(*blocks))
             shape = tuple(conv_out_size(s) for s in shape)
             shapes.append(shape)  # type: ignore[arg-type]
@@ -173,7 +176,7 @@ class SparseResNet3d(nn.Module):
         self.z_reduce = nn.ModuleDict({
             str(s): spconv.SparseSequential(
                 spconv.SparseConv3d(c, c, (3, 1, 1), stride=(2, 1, 1), padding=(1, 0, 0), bias=False),
-                _norm(c), nn.ReLU(inplace=True))
+                norm(c), nn.ReLU(inplace=True))
             for s, c in zip(self.strides, self.stage_channels) if z_reduce and s in self.out_strides
         })
         heights = {s: conv_out_size(d) if str(s) in self.z_reduce else d

@@ -8,7 +8,10 @@ survivors first). Query content starts at zero; before each decoder layer the pr
 class part (the agnostic score copied to every class for the first layer, then the
 previous layer's sigmoid probabilities) go through a 3-layer MLP: the box embedding, a
 positional term on the attention queries / keys (released code) or added into the query
-features (``box_embedding = "residual"``). References are detached between layers.
+features (``box_embedding = "residual"``). The boxes that steer the next layer (its
+attention and box MLP) are detached; with ``look_forward_twice`` (released code, DINO) each
+layer's prediction refines the previous layer's box with its gradient, so a layer's loss
+also trains the layer before.
 
 Hooks for Query Contrast: :meth:`VoxelDETR.decode` accepts extra query groups
 (content, boxes, class part) and an attention mask; every layer's head returns logits,
@@ -118,7 +121,7 @@ class VoxelDETR(nn.Module):
         b, t = m.backbone, m.transformer
         self.cfg = cfg
         self.num_classes = m.num_classes
-        self.coder = BoxCoder(v.point_cloud_range)
+        self.coder = BoxCoder(v.point_cloud_range, m.z_code_range)
         # The FPN fuses the output level with every coarser one (top-down), so those are
         # the maps the backbone returns.
         strides = [s for s in b.stage_strides if s >= b.bev_stride]
@@ -132,6 +135,8 @@ class VoxelDETR(nn.Module):
             stem_stride=b.stem_stride,
             z_pad=b.z_pad,
             z_reduce=b.z_reduce,
+            bn_eps=b.bn_eps,
+            bn_momentum=b.bn_momentum,
         )
         self.fpn = BEVFPN([self.backbone.out_channels[s] for s in strides], strides, b.fpn_channels, b.bev_stride,
                           b.fpn_norm)
@@ -141,11 +146,13 @@ class VoxelDETR(nn.Module):
         nn.init.xavier_uniform_(self.input_proj[0].weight, gain=1)
         nn.init.zeros_(self.input_proj[0].bias)
         self.encoder = Encoder(t.encoder_layers, t.d_model, t.num_heads, t.ffn_dim, t.dropout, t.box_points,
-                               t.encoder_window_cells)
-        self.enc_proj = nn.Sequential(nn.Linear(t.d_model, t.d_model), nn.LayerNorm(t.d_model))
+                               t.encoder_window_cells, t.box_attention_init)
+        self.enc_proj = (nn.Sequential(nn.Linear(t.d_model, t.d_model), nn.LayerNorm(t.d_model))
+                         if t.proposal_projection == "linear_norm" else nn.Identity())
         self.enc_head = PredictionHead(t.d_model, 1)  # class-agnostic proposals
         self.decoder_layers = nn.ModuleList(
-            DecoderLayer(t.d_model, t.num_heads, t.ffn_dim, t.dropout, t.box_points) for _ in range(t.decoder_layers)
+            DecoderLayer(t.d_model, t.num_heads, t.ffn_dim, t.dropout, t.box_points, t.box_attention_init)
+            for _ in range(t.decoder_layers)
         )
         self.query_pos = nn.ModuleList(
             MLP(m.num_classes + CODE_SIZE, t.d_model, t.d_model, 3) for _ in range(t.decoder_layers)
@@ -155,16 +162,19 @@ class VoxelDETR(nn.Module):
         self.contrast = QueryContrast(self, m.contrast, t.d_model, m.num_classes) if m.contrast.enabled else None
         self.num_queries = t.num_queries
         self.proposal_cells = t.proposal_size_cells
-        z0, z1 = v.point_cloud_range[2], v.point_cloud_range[5]
-        # Anchor height: a 1.7 m tall object standing on z = 0 (the WOD vehicle frame's ground).
-        self._anchor_z = (0.85 - z0) / (z1 - z0)
-        self._anchor_h = 1.7 / (z1 - z0)
+        if t.proposal_anchor == "code":
+            # The sigmoid's centre for both (code: transformer.py:53-54).
+            self._anchor_z, self._anchor_h = 0.5, 0.5
+        else:
+            # A 1.7 m tall object standing on z = 0 (the WOD vehicle frame's ground).
+            z0, dz = float(self.coder.lo[2]), float(self.coder.extent[2])
+            self._anchor_z, self._anchor_h = (0.85 - z0) / dz, 1.7 / dz
 
     # -- stages ---------------------------------------------------------------------------
     def bev(self, batch: dict) -> Tensor:
         """Sparse voxels -> the BEV map the transformer reads, [B, C, H, W]."""
         # the model's dtype (float64 in exactness tests)
-        feats = batch["voxel_features"].to(self.enc_proj[0].weight.dtype)
+        feats = batch["voxel_features"].to(self.input_proj[0].weight.dtype)
         coords = batch["voxel_coords"].int()
         if self.cfg.model.backbone.voxel_xy == "offset":
             v = self.cfg.voxel
@@ -234,6 +244,8 @@ class VoxelDETR(nn.Module):
             mask = extra.get("attn_mask")
         stack = self if stack is None else stack
         positional = self.cfg.model.transformer.box_embedding == "positional"
+        look_twice = self.cfg.model.transformer.look_forward_twice
+        prev = ref  # the box this layer's prediction refines (with its gradient: look forward twice)
         outs = []
         for i, (layer, box_mlp, head) in enumerate(zip(stack.decoder_layers, stack.query_pos, stack.heads)):
             # The previous boxes (class part + box) through a 3-layer MLP: the box embedding.
@@ -246,10 +258,11 @@ class VoxelDETR(nn.Module):
                 # "positional" too: the content is still empty there, and the released code
                 # makes the embedding the content (value and residual) of its first layer.
                 tgt = layer(tgt + emb, memory, self.coder.bev_reference(ref), mask)
-            out = head(tgt, ref)
+            out = head(tgt, prev if look_twice else ref)
             out["hidden"] = tgt
             outs.append(out)
-            ref = out["codes"].detach()
+            prev = out["codes"]
+            ref = prev.detach()
             cls_part = out["logits"].sigmoid().detach()
         return outs
 

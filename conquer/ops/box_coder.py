@@ -2,10 +2,11 @@
 
 A code is 8 numbers ``(cx, cy, cz, l, w, h, sin, cos)``: the centre normalised to [0, 1]
 over the point range, the size as a fraction of the range extent, and the heading as
-(sin, cos). The network predicts the first six through a sigmoid (iterative refinement
-happens in inverse-sigmoid space, as Deformable DETR) and the last two unconstrained,
-so every decoded box is valid: positive size, centre inside the range, a heading from
-``atan2`` whatever the raw values.
+(sin, cos). The z range may be other than the point range's (the released code codes z
+and height over [-10, 10] m whatever the range). The network predicts the first six
+through a sigmoid (iterative refinement happens in inverse-sigmoid space, as Deformable
+DETR) and the last two unconstrained, so every decoded box is valid: positive size, centre
+inside the range, a heading from ``atan2`` whatever the raw values.
 """
 
 from __future__ import annotations
@@ -20,10 +21,14 @@ MIN_SIZE = 1e-4
 
 
 class BoxCoder:
-    """Encode / decode boxes for one point range ``(x0, y0, z0, x1, y1, z1)``."""
+    """Encode / decode boxes for one point range ``(x0, y0, z0, x1, y1, z1)``; ``z_range``
+    ``(z0, z1)`` replaces the range's z extent in the codes."""
 
-    def __init__(self, point_cloud_range: tuple[float, ...]):
-        r = torch.tensor(point_cloud_range, dtype=torch.float64)
+    def __init__(self, point_cloud_range: tuple[float, ...], z_range: tuple[float, float] | None = None):
+        r = list(point_cloud_range)
+        if z_range is not None:
+            r[2], r[5] = z_range
+        r = torch.tensor(r, dtype=torch.float64)
         self.lo = r[:3]
         self.extent = r[3:] - r[:3]
 

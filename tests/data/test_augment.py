@@ -67,13 +67,17 @@ def train_split(tiny_cache):
     return tiny_cache("train")
 
 
-def test_gt_aug_pastes_objects_without_collisions(train_split):
+@pytest.mark.parametrize("remove", [False, True])
+def test_gt_aug_pastes_objects_without_collisions(train_split, remove):
     cfg, split = train_split
     frame = CacheSplit(split).read_frame(0)
     lab = frame.labels
-    aug = AugmentConfig(gt_aug_samples=(6, 6, 3), gt_aug_min_points=1)
+    aug = AugmentConfig(gt_aug_samples=(6, 6, 3), gt_aug_min_points=1, gt_aug_remove_points=remove)
     sampler = GTSampler(split, aug)
-    points, boxes, types, pasted_n = sampler.sample(frame.frame_id, frame.points, lab["boxes"],
+    # A cloud over the whole scene, so that the pasted boxes hold scene points too.
+    cloud = np.random.default_rng(1).uniform([-30, -30, -1, 0, 0], [30, 30, 3, 1, 1], (20000, 5)).astype(np.float32)
+    scene = np.concatenate([frame.points, cloud])
+    points, boxes, types, pasted_n = sampler.sample(frame.frame_id, scene, lab["boxes"],
                                                     lab["label"].astype(np.int64), np.random.default_rng(0))
     m = len(lab["boxes"])
     new = boxes[m:]
@@ -83,11 +87,20 @@ def test_gt_aug_pastes_objects_without_collisions(train_split):
     assert (iou == 0).all()
     among = iou_matrix(new, new, mode="bev")
     assert (among[~np.eye(len(new), dtype=bool)] == 0).all()
-    # Every pasted box holds exactly its own object's points (scene points inside it were removed).
     inside = points_in_boxes_mask(points[:, :3], new, margin=0.01).sum(0)
-    assert np.array_equal(inside, pasted_n)
+    scene_inside = points_in_boxes_mask(scene[:, :3], new, margin=0.01).any(1)
+    assert scene_inside.any()  # the test can tell the two apart
+    if remove:
+        # OpenPCDet: every pasted box holds exactly its own object's points.
+        assert np.array_equal(inside, pasted_n)
+        assert len(points) == len(scene) - scene_inside.sum() + pasted_n.sum()
+    else:
+        # The released code: the scene's points stay, the object's are added on top.
+        assert (inside >= pasted_n).all() and (inside > pasted_n).any()
+        assert len(points) == len(scene) + pasted_n.sum()
+        np.testing.assert_array_equal(points[:len(scene)], scene)
     # Existing objects keep their points.
-    old_before = points_in_boxes_mask(frame.points[:, :3], lab["boxes"]).sum(0)
+    old_before = points_in_boxes_mask(scene[:, :3], lab["boxes"]).sum(0)
     old_after = points_in_boxes_mask(points[:, :3], lab["boxes"]).sum(0)
     assert np.array_equal(old_before, old_after)
 
@@ -108,8 +121,8 @@ def test_dataset_augmentation_is_seeded_by_epoch_and_fades(train_split):
 
 
 def test_fractional_fade_starts_within_the_last_epoch(train_split):
-    """The code's Voxel-DETR fades GT-Aug for the last 1/6 epoch: steps before 5/6 of the
-    last epoch still paste objects, steps after do not."""
+    """A fade of 1/6 epoch: steps before 5/6 of the last epoch still paste objects, steps after
+    do not."""
     cfg, split = train_split
     aug = dataclasses.replace(cfg.train.augment, gt_aug_min_points=1, gt_aug_fade_epochs=1 / 6)
     ds = CacheDataset(split, cfg.voxel, cfg.model.max_voxels_train, augment=aug, total_epochs=3, seed=5)

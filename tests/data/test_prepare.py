@@ -21,6 +21,7 @@ from conquer.data.gt_database import read_gt_database
 from conquer.data.prepare import prepare
 from conquer.data.voxelize import voxelize
 from conquer.errors import CacheMismatchError, ConquerError, DataError
+from conquer.frame_id import frame_rng
 from conquer.wod import decode_frame, protos, read_records
 from conquer.wod.tfrecord import RecordWriter, encode_record
 
@@ -51,7 +52,7 @@ def test_cache_contents_match_reader(tmp_path, tiny_segments, small_cfg):
         got, want = cache.read_frame(fid), by_id[fid]
         np.testing.assert_array_equal(got.points, want.points)
         np.testing.assert_array_equal(got.point_nlz, want.nlz)
-        vox = voxelize(want.points, small_cfg.voxel)
+        vox = voxelize(want.points, small_cfg.voxel, frame_rng(fid))  # prepare shuffles seeded by the frame id
         np.testing.assert_array_equal(got.voxel_coords, vox.coords)
         np.testing.assert_array_equal(got.voxel_features, vox.features)
         np.testing.assert_array_equal(got.voxel_num_points, vox.num_points)

@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 from spconv.pytorch.utils import PointToVoxel
 
@@ -20,7 +21,7 @@ def _points(n=20000, seed=0):
 def test_matches_spconv_point_to_voxel():
     cfg = VoxelConfig(
         point_cloud_range=(-10, -10, -2, 10, 10, 4), voxel_size=(0.5, 0.5, 0.5), max_points_per_voxel=3,
-        intensity_transform="none",
+        intensity_transform="none", shuffle_points=False,
     )
     pts = _points()
     ours = voxelize(pts, cfg)
@@ -39,7 +40,8 @@ def test_matches_spconv_point_to_voxel():
 
 
 def test_range_dropping_and_tanh():
-    cfg = VoxelConfig(point_cloud_range=(0, 0, 0, 2, 2, 2), voxel_size=(1, 1, 1), intensity_transform="tanh")
+    cfg = VoxelConfig(point_cloud_range=(0, 0, 0, 2, 2, 2), voxel_size=(1, 1, 1), intensity_transform="tanh",
+                      shuffle_points=False)
     pts = np.array(
         [[0.5, 0.5, 0.5, 2.0, 0.1], [0.6, 0.5, 0.5, 0.0, 0.3], [1.5, 0.5, 1.5, 1.0, 0.0], [2.0, 0.5, 0.5, 1, 0],
          [-0.1, 0.5, 0.5, 1, 0]],
@@ -52,5 +54,31 @@ def test_range_dropping_and_tanh():
 
 
 def test_empty():
-    v = voxelize(np.zeros((0, 5), np.float32), VoxelConfig())
+    v = voxelize(np.zeros((0, 5), np.float32), VoxelConfig(), np.random.default_rng(0))
     assert len(v) == 0 and v.features.shape == (0, 5)
+
+
+def test_shuffle_is_seeded_and_changes_which_points_a_full_voxel_keeps():
+    """The released code shuffles the points before voxelising: a voxel of 20 points keeps a
+    uniform sample of 5 (not the first 5), the same one for the same seed; without a
+    generator the shuffle is refused rather than silently unseeded."""
+    cfg = VoxelConfig(point_cloud_range=(0, 0, 0, 2, 2, 2), voxel_size=(1, 1, 1), intensity_transform="none")
+    assert cfg.shuffle_points  # the code's default
+    pts = np.zeros((21, 5), np.float32)
+    pts[:20, :3] = 0.5  # one full voxel, point k marked by its intensity k
+    pts[:20, 3] = np.arange(20)
+    pts[20] = [1.5, 1.5, 1.5, 7.0, 0.0]  # a voxel of one point
+    first = voxelize(pts, VoxelConfig(**{**cfg.__dict__, "shuffle_points": False}))
+    assert first.features[0, 3] == np.mean(np.arange(5))  # the first 5 in input order
+    a = voxelize(pts, cfg, np.random.default_rng(7))
+    b = voxelize(pts, cfg, np.random.default_rng(7))
+    np.testing.assert_array_equal(a.features, b.features)
+    np.testing.assert_array_equal(a.coords, first.coords)
+    np.testing.assert_array_equal(a.num_points, [5, 1])
+    assert a.features[0, 3] != first.features[0, 3] and a.features[1, 3] == 7.0
+    # Unbiased: over many draws every point is kept about 5 / 20 of the time, so the kept
+    # intensities average the voxel's (9.5), not the first five's (2).
+    means = [voxelize(pts, cfg, np.random.default_rng(s)).features[0, 3] for s in range(400)]
+    assert abs(np.mean(means) - 9.5) < 0.5
+    with pytest.raises(ValueError, match="shuffle_points"):
+        voxelize(pts, cfg)

@@ -51,7 +51,7 @@ def _example():
 
 def test_contrast_loss_is_the_papers_equation_summed_over_copies():
     query, gts, valid, indices = _example()
-    cfg = ContrastConfig(enabled=True, tau=0.7)
+    cfg = ContrastConfig(enabled=True, tau=0.7, group_reduction="sum")
     got = contrast_loss(query, gts, valid, indices, cfg, num_boxes=2.0)
     qs = query[0].tolist()
     want = 0.0
@@ -61,9 +61,29 @@ def test_contrast_loss_is_the_papers_equation_summed_over_copies():
     assert abs(got.item() - want / 2.0) < 1e-12
 
 
+@pytest.mark.parametrize("name", ["conquer_wod", "conquer_wide_wod"])
+def test_paper_configs_weigh_the_contrast_as_the_released_code(name):
+    """The paper configs' Query Contrast equals the released code's scale on the same per-copy
+    terms: 0.2 x the mean over the T copies, summed over GTs, over the GT count
+    (EFG voxel_detr.py:239-243), not 0.2 x their sum (T times that)."""
+    from pathlib import Path
+
+    from conquer.config import load_config
+
+    cfg = load_config(Path(__file__).resolve().parents[2] / "configs" / f"{name}.toml").model.contrast
+    query, gts, valid, indices = _example()
+    qs = query[0].tolist()
+    per_copy = {(m, t): _hand_infonce(gts[0, t, m].tolist(), qs, pos, [True] * 5, cfg.tau)
+                for m, pos in ((0, 3), (1, 1)) for t in range(2)}  # the config's negatives: all queries
+    assert cfg.negatives == "all"
+    code = 0.2 * sum(sum(per_copy[m, t] for t in range(2)) / 2 for m in (0, 1)) / 2.0
+    got = cfg.weight * contrast_loss(query, gts, valid, indices, cfg, num_boxes=2.0)
+    assert abs(got.item() - code) < 1e-12
+
+
 def test_unmatched_negatives_drop_the_other_positive():
     query, gts, valid, indices = _example()
-    cfg = ContrastConfig(enabled=True, negatives="unmatched")
+    cfg = ContrastConfig(enabled=True, negatives="unmatched", group_reduction="sum")
     got = contrast_loss(query, gts, valid, indices, cfg, num_boxes=2.0)
     qs = query[0].tolist()
     want = 0.0
@@ -75,7 +95,7 @@ def test_unmatched_negatives_drop_the_other_positive():
 
 
 @pytest.mark.parametrize("change", [
-    {"negatives": "unmatched"}, {"group_reduction": "mean"}, {"similarity": "kd_mse"}, {"tau": 0.2},
+    {"negatives": "unmatched"}, {"group_reduction": "sum"}, {"similarity": "kd_mse"}, {"tau": 0.2},
 ])
 def test_each_switch_changes_the_loss(change):
     query, gts, valid, indices = _example()
@@ -87,7 +107,7 @@ def test_each_switch_changes_the_loss(change):
 
 def test_kd_mse_is_the_squared_distance_to_the_positive_only():
     query, gts, valid, indices = _example()
-    cfg = ContrastConfig(enabled=True, similarity="kd_mse")
+    cfg = ContrastConfig(enabled=True, similarity="kd_mse", group_reduction="sum")
     got = contrast_loss(query, gts, valid, indices, cfg, 2.0)
     want = sum(((query[0, q] - gts[0, t, m]) ** 2).mean() for m, q in ((0, 3), (1, 1)) for t in range(2)) / 2.0
     assert abs(got.item() - want.item()) < 1e-12

@@ -58,7 +58,8 @@ def _naive(module: BoxAttention, query: torch.Tensor, value: torch.Tensor, ref: 
                 ccx, ccy = cx + o[0] / 8 * bw, cy + o[1] / 8 * bh
                 sw = bw * math.exp(min(max(o[2] / 8, -math.log(16)), math.log(16)))
                 sh = bh * math.exp(min(max(o[3] / 8, -math.log(16)), math.log(16)))
-                ang = boxes[b, iq, 4] + o[4] if module.with_rotation else 0.0
+                unit = 2 * math.pi / 16 if module.init == "code" else 1.0  # a 16th of a turn | a radian
+                ang = boxes[b, iq, 4] + o[4] * unit if module.with_rotation else 0.0
                 lg = logits[hd * n * n : (hd + 1) * n * n]
                 wts = np.exp(lg - lg.max())
                 wts /= wts.sum()
@@ -87,11 +88,12 @@ def _inputs(rotation: bool, seed: int, b: int = 2, q: int = 4, c: int = 8, h: in
     return query, value, torch.cat(parts, -1)
 
 
+@pytest.mark.parametrize("init", ["code", "zero"])
 @pytest.mark.parametrize("rotation", [False, True])
 @pytest.mark.parametrize("num_points", [3, 5])
-def test_matches_naive_reference(rotation, num_points):
+def test_matches_naive_reference(rotation, num_points, init):
     torch.manual_seed(0)
-    module = BoxAttention(d_model=8, num_heads=2, num_points=num_points, with_rotation=rotation).double()
+    module = BoxAttention(d_model=8, num_heads=2, num_points=num_points, with_rotation=rotation, init=init).double()
     _randomise(module, seed=1)
     query, value, ref = _inputs(rotation, seed=2)
     got = module(query, value, ref).detach().numpy()
@@ -130,7 +132,7 @@ def test_gradients_reach_everything(rotation):
 
 
 def test_init_and_offset_parameter_names():
-    module = BoxAttention(d_model=16, num_heads=4, num_points=5, with_rotation=True)
+    module = BoxAttention(d_model=16, num_heads=4, num_points=5, with_rotation=True, init="zero")
     offset_names = [n for n, _ in module.named_parameters() if BoxAttention.offset_lr_key in n]
     assert offset_names == ["sampling_offsets.weight", "sampling_offsets.bias"]
     assert module.sampling_offsets.out_features == 4 * 5
@@ -145,12 +147,32 @@ def test_init_and_offset_parameter_names():
     torch.testing.assert_close(boxes, ref[:, :, None].expand(-1, -1, 4, -1))
 
 
+def test_code_init_starts_each_head_on_its_own_window():
+    """The released code's init (box_attention.py:52-60, 80): zero offset weights, a U(0, 1)
+    bias, so every head starts from the reference box shifted by bias / 8 of its size,
+    enlarged by bias / 8 (additively there, by exp here: equal to first order) and, in the
+    decoder, turned by bias / 16 of a turn; the attention logits stay zero."""
+    torch.manual_seed(3)
+    module = BoxAttention(d_model=16, num_heads=4, num_points=5, with_rotation=True).double()
+    assert module.init == "code"
+    bias = module.sampling_offsets.bias.detach().view(4, 5)
+    assert not module.sampling_offsets.weight.any() and not module.linear_attn.weight.any()
+    assert ((bias >= 0) & (bias < 1)).all() and bias.std() > 0.1
+    ref = torch.tensor([[[0.3, 0.6, 0.2, 0.1, 0.4]]], dtype=torch.float64)
+    boxes = module.sampling_boxes(torch.randn(1, 1, 16, dtype=torch.float64), ref)[0, 0]  # [heads, 5]
+    torch.testing.assert_close(boxes[:, :2], ref[0, 0, :2] + bias[:, :2] / 8 * ref[0, 0, 2:4])
+    torch.testing.assert_close(boxes[:, 2:4], ref[0, 0, 2:4] * torch.exp(bias[:, 2:4] / 8))
+    torch.testing.assert_close(boxes[:, 4], ref[0, 0, 4] + bias[:, 4] / 16 * 2 * math.pi)
+    encoder = BoxAttention(d_model=16, num_heads=4, num_points=5, with_rotation=False)
+    assert encoder.sampling_offsets.bias.min() >= 0 and encoder.sampling_offsets.bias.any()
+
+
 @pytest.mark.parametrize("rotation", [False, True])
 def test_constant_map_at_init(rotation):
     """Zero offsets, uniform weights, points inside the map: out_proj(value_proj(const))."""
     torch.manual_seed(0)
     c = 16
-    module = BoxAttention(d_model=c, num_heads=4, num_points=5, with_rotation=rotation).double()
+    module = BoxAttention(d_model=c, num_heads=4, num_points=5, with_rotation=rotation, init="zero").double()
     const = torch.randn(c, dtype=torch.float64)
     h, w = 20, 30
     value = const[None, :, None, None].expand(2, c, h, w)
@@ -174,7 +196,7 @@ def test_rotation_by_90_degrees_samples_transposed_positions():
     """
     torch.manual_seed(0)
     c, n = 8, 5
-    module = BoxAttention(d_model=c, num_heads=2, num_points=n, with_rotation=True).double()
+    module = BoxAttention(d_model=c, num_heads=2, num_points=n, with_rotation=True, init="zero").double()
     with torch.no_grad():
         module.linear_attn.weight.normal_(0.0, 0.5)
         module.linear_attn.bias.normal_(0.0, 0.5)

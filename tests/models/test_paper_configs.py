@@ -1,5 +1,5 @@
 """The paper-size configs build the paper's model: the released code's backbone layout,
-a neck that fuses pyramid levels, and every README paper-vs-code row true of the configs."""
+a neck that fuses pyramid levels, and every docs/fidelity.md row true of the configs."""
 
 from __future__ import annotations
 
@@ -66,7 +66,7 @@ def test_derived_paper_configs_state_only_their_differences():
 
 
 def test_conquer_configs_are_voxel_detr_plus_the_same_differences():
-    """ConQueR = Voxel-DETR + Query Contrast (+ the code's ConQueR recipe), at both widths."""
+    """ConQueR = Voxel-DETR + Query Contrast (+ the code's ConQueR clipping), at both widths."""
     def flat(name):
         out = {}
 
@@ -80,8 +80,7 @@ def test_conquer_configs_are_voxel_detr_plus_the_same_differences():
     for vd, qc in (("voxel_detr_wod", "conquer_wod"), ("voxel_detr_wide_wod", "conquer_wide_wod")):
         a, b = flat(vd), flat(qc)
         diff = {k: (a[k], b[k]) for k in a if a[k] != b[k]}
-        assert diff == {"name": (vd, qc), "model.contrast.enabled": (False, True), "train.optim.grad_clip": (10.0, 0.0),
-                        "train.augment.gt_aug_fade_epochs": (0.166666, 1.0)}
+        assert diff == {"name": (vd, qc), "model.contrast.enabled": (False, True), "train.optim.grad_clip": (10.0, 0.0)}
 
 
 def _flat(name: str) -> dict:
@@ -98,33 +97,55 @@ def _flat(name: str) -> dict:
     return out
 
 
-def _readme_rows() -> list[list[str]]:
-    text = (REPO / "README.md").read_text()
-    section = text.split("### Paper vs released code", 1)[1].split("\n## ", 1)[0]
-    rows = [line for line in section.splitlines() if line.startswith("|")]
-    assert rows[0].startswith("| item | paper | EFG") and rows[1].startswith("|---")
+def _fidelity_rows() -> list[list[str]]:
+    text = (REPO / "docs" / "fidelity.md").read_text()
+    rows = [line for line in text.split("\n## ", 1)[0].splitlines() if line.startswith("|")]
+    assert rows[0].startswith("| item | paper | released code") and rows[1].startswith("|---")
     return [[c.strip() for c in row.strip("|").split(" | ")] for row in rows[2:]]
 
 
-def test_every_readme_paper_vs_code_row_is_true_of_the_configs():
-    """Each row's config column (`key = value`, optionally `config: key = value`) equals the
-    resolved paper config; every row names at least one value."""
-    rows = _readme_rows()
-    assert len(rows) >= 30
-    configs: dict[str, dict] = {}
+def _expected_values(cell: str) -> dict[str, dict[str, object]]:
+    """A row's config cell -> {paper config: {key: value}}: a plain ``key = value`` holds in
+    all four configs, ``name, name: key = value`` in those named (overriding the plain one)."""
+    plain: dict[str, object] = {}
+    named: dict[str, dict[str, object]] = {}
+    for names, key, raw in re.findall(r"`(?:([a-z_, ]+): )?([a-z_.]+) = ([^`]+)`", cell):
+        value = tomllib.loads(f"v = {raw}")["v"]
+        if names:
+            for name in (n.strip() for n in names.split(",")):
+                assert name in PAPER_CONFIGS, f"{name!r} is not a paper config"
+                named.setdefault(name, {})[key] = value
+        else:
+            plain[key] = value
+    return {name: {**plain, **named.get(name, {})} for name in PAPER_CONFIGS}
+
+
+def test_every_fidelity_row_is_true_of_the_four_paper_configs():
+    """docs/fidelity.md: each row's config cell equals the four resolved paper configs; a row
+    without a config value (``-``) says why; every recipe item of the table is present."""
+    rows = _fidelity_rows()
+    configs = {name: _flat(name) for name in PAPER_CONFIGS}
     checked = 0
     for row in rows:
-        assert len(row) == 5, row
-        items = re.findall(r"`(?:([a-z_]+): )?([a-z_.]+) = ([^`]+)`", row[4])
-        assert items, f"row {row[0]!r} names no config value"
-        for name, key, raw in items:
-            name = name or "voxel_detr_wod"
-            flat = configs.setdefault(name, _flat(name))
-            assert key in flat, f"row {row[0]!r}: no config key {key}"
-            expected = tomllib.loads(f"v = {raw}")["v"]
-            assert flat[key] == expected, f"row {row[0]!r}: {name} {key} = {flat[key]!r}, README says {raw}"
-            checked += 1
-    assert checked >= 60
+        assert len(row) == 6, row
+        item, cell, why = row[0], row[4], row[5]
+        if cell == "-":
+            assert len(why) > 20, f"row {item!r}: not a config value, and no reason given"
+            continue
+        expected = _expected_values(cell)
+        assert any(expected.values()), f"row {item!r} names no config value"
+        for name, values in expected.items():
+            for key, value in values.items():
+                assert key in configs[name], f"row {item!r}: no config key {key}"
+                got = configs[name][key]
+                assert got == value, f"row {item!r}: {name} {key} = {got!r}, table: {value!r}"
+                checked += 1
+    assert checked >= 4 * 90
+    items = {row[0] for row in rows}
+    assert {"QC over T copies, weight", "fade strategy", "precision", "look forward twice", "z, height coding",
+            "points per voxel", "GT-Aug paste", "proposal head input", "sampling grid heading", "box noise",
+            "BoxAttention offsets", "sparse BatchNorm", "GT-Aug sampling order", "QC negatives", "label noise",
+            "QC positives", "3D GIoU"} <= items
 
 
 def test_neck_has_the_codes_norms_and_projection():
@@ -140,3 +161,23 @@ def test_neck_has_the_codes_norms_and_projection():
     assert isinstance(gn, nn.GroupNorm) and gn.num_groups == 32
     # The backbone's returned maps are z-reduced: 6 x 128 and 2 x 256 channels (released code: 384, 512).
     assert model.backbone.out_channels == {8: 384, 16: 512}
+
+
+@pytest.mark.parametrize("name", PAPER_CONFIGS)
+def test_gt_aug_fades_for_the_last_of_six_epochs(name):
+    """Both of the code's models paste GT-Aug for epochs 1-5 and not in the 6th (ConQueR's
+    env.py:14-15; Voxel-DETR's env.py:13 fades 1/6 of all iterations, the same last epoch)."""
+    from conquer.data.dataset import gt_aug_on
+
+    cfg = load_config(REPO / "configs" / f"{name}.toml").train
+    assert cfg.epochs == 6
+    spe = 120
+    on = [[gt_aug_on(e, s, spe, cfg.epochs, cfg.augment.gt_aug_fade_epochs) for s in range(spe)]
+          for e in range(cfg.epochs)]
+    assert all(all(epoch) for epoch in on[:5]) and not any(on[5])
+
+
+@pytest.mark.parametrize("name", PAPER_CONFIGS)
+def test_paper_configs_train_in_fp32(name):
+    """The released code trains without autocast (efg/config/default.yaml:49-50)."""
+    assert load_config(REPO / "configs" / f"{name}.toml").train.amp is False

@@ -285,3 +285,31 @@ def test_encoder_loss_matches_among_the_queries(tiny_cfg):
     _, _, indices = crit(out, batch["targets"], 8)
     for b, (cells, _) in enumerate(indices["enc"]):
         assert len(cells) == 4 and set(cells.tolist()) <= set(out["query_index"][b].tolist())
+
+
+def _layer1_box_backward(cfg, look_twice: bool) -> tuple[torch.Tensor | None, torch.Tensor, torch.Tensor]:
+    """(grad of layer 0's box head, of layer 1's, layer 1's boxes) after back-propagating layer 1's boxes."""
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(
+        cfg.model, transformer=dataclasses.replace(cfg.model.transformer, look_forward_twice=look_twice)))
+    torch.manual_seed(0)
+    model = VoxelDETR(cfg)
+    for head in model.heads:  # non-zero box heads, so that every layer's delta depends on its input
+        torch.nn.init.normal_(head.box.layers[-1].weight, std=0.01)
+    batch = collate([_sample(cfg, seed=7)], model.coder)
+    memory, enc = model.proposals(model.bev(batch))
+    _, ref, cls_part = model.queries(memory, enc)
+    heads = model.decode(memory, ref, cls_part)
+    heads[1]["codes"].sum().backward()
+    return model.heads[0].box.layers[-1].weight.grad, model.heads[1].box.layers[-1].weight.grad, heads[1]["codes"]
+
+
+def test_look_forward_twice_trains_the_previous_layers_box(tiny_cfg):
+    """With look forward twice (released code) layer 1's box loss reaches layer 0's box head
+    through the box layer 1 refines; without it layer 0's box is detached there. The boxes
+    themselves are the same either way."""
+    grad0, grad1, boxes = _layer1_box_backward(tiny_cfg, True)
+    assert grad0 is not None and grad0.abs().sum() > 0 and grad1.abs().sum() > 0
+    grad0_off, grad1_off, boxes_off = _layer1_box_backward(tiny_cfg, False)
+    assert grad0_off is None or grad0_off.abs().sum() == 0
+    torch.testing.assert_close(boxes, boxes_off, rtol=0, atol=0)
+    torch.testing.assert_close(grad1, grad1_off, rtol=0, atol=0)
