@@ -38,7 +38,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=10_000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--skip-official", action="store_true")
-    ap.add_argument("--repeat", type=int, default=2, help="best of N runs, for both")
+    ap.add_argument("--repeat", type=int, default=3, help="best of N runs, for both, in turns")
     args = ap.parse_args()
 
     d = random_frames(args.frames, seed=args.seed)
@@ -57,29 +57,35 @@ def main() -> None:
 
         cmd = [sys.executable, "-m", "conquer_cli", "--quiet", "eval", "--predictions", str(tmp / "pred.parquet"),
                "--ground-truth", str(tmp / "gt.parquet"), "--score-threshold", "0", "--out", str(tmp / "out")]
-        ours_s = float("inf")
-        for _ in range(args.repeat):  # best of N: this machine's other load only adds time
+        keep = d["gt_num_points"] > 0
+        arrays = {"pd_box": d["pd_box"], "pd_type": d["pd_type"], "pd_score": d["pd_score"],
+                  "pd_frame": d["pd_frame"], "gt_box": d["gt_box"][keep], "gt_type": d["gt_type"][keep],
+                  "gt_frame": d["gt_frame"][keep],
+                  "gt_level": effective_level(d["gt_difficulty"], d["gt_num_points"])[keep]}
+        # Ours and the official op in turns, best of N each: the machine's other load only
+        # adds time, and in turns both see the same spells of it.
+        ours_s, off, off_range, official_error = float("inf"), None, None, None
+        for _ in range(args.repeat):
             t0 = time.perf_counter()
             proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
             ours_s = min(ours_s, time.perf_counter() - t0)
             if proc.returncode != 0:
                 sys.exit(f"conquer eval failed: {proc.stderr.strip()}")
+            if args.skip_official or official_error:
+                continue
+            try:
+                from conquer.eval.official_backend import official_metrics
+
+                off = _best(off, official_metrics(arrays, with_range=False, repeat=1))
+                off_range = _best(off_range, official_metrics(arrays, with_range=True, repeat=1))
+            except Exception as exc:  # noqa: BLE001 - report and keep our figure
+                official_error = exc
         ours = json.loads((tmp / "out" / "all" / "metrics.json").read_text())
         print(f"ours (whole process, incl. range breakdown and outputs, best of {args.repeat}): {ours_s:.2f} s")
         if args.skip_official:
             return
-        try:
-            from conquer.eval.official_backend import official_metrics
-
-            keep = d["gt_num_points"] > 0
-            arrays = {"pd_box": d["pd_box"], "pd_type": d["pd_type"], "pd_score": d["pd_score"],
-                      "pd_frame": d["pd_frame"], "gt_box": d["gt_box"][keep], "gt_type": d["gt_type"][keep],
-                      "gt_frame": d["gt_frame"][keep],
-                      "gt_level": effective_level(d["gt_difficulty"], d["gt_num_points"])[keep]}
-            off = official_metrics(arrays, with_range=False, repeat=args.repeat)
-            off_range = official_metrics(arrays, with_range=True, repeat=args.repeat)
-        except Exception as exc:  # noqa: BLE001 - report and keep our figure
-            print(f"official op unavailable: {exc}")
+        if official_error:
+            print(f"official op unavailable: {official_error}")
             return
     diff = max(
         abs(ours[f"LEVEL_{L}"][n][m] - off[f"OBJECT_TYPE_TYPE_{WOD[n]}_LEVEL_{L}"][m])
@@ -91,6 +97,11 @@ def main() -> None:
     print(f"ratio official (type only) / ours      {off['seconds'] / ours_s:.2f}x  (target >= 2x)")
     print(f"ratio official (type + range) / ours   {off_range['seconds'] / ours_s:.2f}x")
     print(f"largest |AP/APH difference|            {diff:.2e}")
+
+
+def _best(a: dict | None, b: dict) -> dict:
+    """The faster of two official results (same metrics, another time)."""
+    return b if a is None or b["seconds"] < a["seconds"] else a
 
 
 if __name__ == "__main__":

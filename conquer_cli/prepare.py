@@ -1,4 +1,7 @@
-"""`conquer prepare` and `conquer info`: build and inspect parquet voxel caches."""
+"""`conquer prepare` and `conquer info`: build and inspect parquet voxel caches.
+
+The library's prepare and cache modules (pyarrow compute, the WOD protos) load when one of
+these commands runs, not with the app: every other command starts without them."""
 
 from __future__ import annotations
 
@@ -8,10 +11,7 @@ from pathlib import Path
 import typer
 
 from conquer.config import load_config
-from conquer.data.cache import CacheSplit
-from conquer.data.gt_database import gt_database_summary
-from conquer.data.layout import is_legacy_split_dir, is_split_dir
-from conquer.data.prepare import SPLIT_ALIASES, SPLITS, prepare
+from conquer.data.layout import SPLIT_ALIASES, SPLITS, is_legacy_split_dir, is_split_dir
 from conquer.errors import ConquerError
 from conquer_cli.console import console, help_text, info, progress
 
@@ -83,6 +83,8 @@ def prepare_command(
                                       help="Input format: v1 (.tfrecord), v2 (parquet components) or auto (by what "
                                            "SRC holds)."),
 ) -> None:
+    from conquer.data.prepare import prepare
+
     shard_t = _parse_shard(shard)
     cfg = load_config(config)
     # The bar starts on the first progress report, i.e. after prepare() has validated
@@ -141,6 +143,9 @@ def _refuse_cache_root(path: Path) -> None:
 
 
 def info_command(split_dir: Path = typer.Argument(..., help="A prepared split folder, e.g. cache/train.")) -> None:
+    from conquer.data.cache import CacheSplit
+    from conquer.data.gt_database import gt_database_summary
+
     _refuse_cache_root(split_dir)
     cache = CacheSplit(split_dir)
     v = cache.voxel_config

@@ -1,4 +1,4 @@
-"""`conquer synth`: write synthetic WOD-format segments."""
+"""`conquer synth`: write synthetic WOD-format segments (the renderer loads when the command runs)."""
 
 from __future__ import annotations
 
@@ -10,8 +10,7 @@ from pathlib import Path
 import typer
 
 from conquer.errors import ConquerError
-from conquer.synth import CALIBRATIONS, PRESETS, get_preset, synthesize
-from conquer.synth.segment import SEGMENT_FORMATS
+from conquer.synth.presets import CALIBRATIONS, PRESETS, SEGMENT_FORMATS, get_preset
 from conquer_cli.console import help_text, info, progress
 
 HELP = help_text(f"""Write valid WOD segments of synthetic scenes: v1 (.tfrecord of Frame protos, the default) or v2
@@ -95,6 +94,8 @@ def synth(
     format_: str = typer.Option("v1", "--format", callback=_check_format,
                                        help="v1 (.tfrecord files) or v2 (parquet component folders)."),
 ) -> None:
+    from conquer.synth.segment import synthesize
+
     overrides = _overrides(world_origin, calibrations)
     spec = dataclasses.replace(get_preset(preset), **overrides)
     label = ", ".join([preset, *(f"{key.replace('_', ' ')} {value}" for key, value in overrides.items())])

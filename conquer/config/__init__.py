@@ -24,11 +24,19 @@ from conquer.config.loading import (
     merge_dicts,
     parse_override,
 )
-from conquer.config.model import BackboneConfig, ContrastConfig, LossConfig, ModelConfig, TransformerConfig
+from conquer.config.model import (
+    BackboneConfig,
+    ContrastConfig,
+    DirectionConfig,
+    LossConfig,
+    ModelConfig,
+    TransformerConfig,
+)
 from conquer.config.train import AugmentConfig, OptimConfig, PredictConfig, TrainConfig
 
 __all__ = [
-    "AugmentConfig", "BackboneConfig", "Config", "ContrastConfig", "LossConfig", "ModelConfig", "OptimConfig",
-    "PredictConfig", "PrepareConfig", "TrainConfig", "TransformerConfig", "VoxelConfig", "apply_overrides",
-    "config_files", "config_from_dict", "config_to_toml", "load_config", "merge_dicts", "parse_override",
+    "AugmentConfig", "BackboneConfig", "Config", "ContrastConfig", "DirectionConfig", "LossConfig", "ModelConfig",
+    "OptimConfig", "PredictConfig", "PrepareConfig", "TrainConfig", "TransformerConfig", "VoxelConfig",
+    "apply_overrides", "config_files", "config_from_dict", "config_to_toml", "load_config", "merge_dicts",
+    "parse_override",
 ]

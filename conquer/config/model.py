@@ -195,14 +195,55 @@ class LossConfig:
     # alternate between two opposite vectors and blur the axis itself.
     heading_regression: Literal["code", "sincos", "axis"] = "code"
     direction_weight: float = 0.2  # OpenPCDet's dir_weight
+    # With ``model.direction.head = "ends"``: the direction BCE on the GT boxes themselves
+    # (whose target is always "do not turn"; the head is antisymmetric, so that is a balanced
+    # target), normalised as the other terms by the GT count.
+    direction_gt_weight: float = 0.2
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
 
     def __post_init__(self) -> None:
         check_choices(self, self.SECTION)
-        for name in ("cls_weight", "bbox_weight", "giou_weight", "heading_weight", "direction_weight"):
+        for name in ("cls_weight", "bbox_weight", "giou_weight", "heading_weight", "direction_weight",
+                     "direction_gt_weight"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"model.loss.{name}: must be >= 0, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class DirectionConfig:
+    """Where the direction logit of ``model.loss.heading_regression = "axis"`` comes from (ours;
+    the paper and the released code regress the full heading, no direction).
+
+    "mlp": one more output of each prediction head's box MLP, read from the query's state
+    (SECOND / OpenPCDet's direction classifier). "ends": a head that compares the two ends
+    of the predicted box (:mod:`conquer.models.direction_head`): the BEV map sampled on a grid
+    in the box's front half and the mirror grid in its back half, an MLP scoring each
+    ordering, the logit their difference, so a box turned by pi gets exactly the opposite
+    logit. It also learns from every GT box directly (``model.loss.direction_gt_weight``),
+    not only from the queries matched to one.
+    """
+
+    SECTION: ClassVar[str] = "model.direction"
+
+    head: Literal["mlp", "ends"] = "mlp"
+    # The map the "ends" head samples: "backbone" (a backbone stage's BEV map at
+    # ``stride``, 0 = the finest stage: the local shape) or "memory" (the encoder memory).
+    source: Literal["backbone", "memory"] = "backbone"
+    stride: int = 0
+    channels: int = 32  # the sampled map projected (1x1 conv) to this width
+    points: tuple[int, int] = (2, 2)  # sampling grid of each half: along the box, across it
+    # Each half's grid spans at least this far from the centre (m): a pedestrian's halves
+    # are a fraction of a BEV cell, where a bilinear read barely differs.
+    min_half_length: float = 0.0
+    hidden: int = 64
+
+    def __post_init__(self) -> None:
+        check_choices(self, self.SECTION)
+        if self.stride < 0 or self.channels < 1 or self.hidden < 1 or min(self.points) < 1:
+            raise ConfigError("model.direction: stride must be >= 0, channels, hidden and points >= 1")
+        if self.min_half_length < 0:
+            raise ConfigError("model.direction.min_half_length must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -292,6 +333,7 @@ class ModelConfig:
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     transformer: TransformerConfig = field(default_factory=TransformerConfig)
     loss: LossConfig = field(default_factory=LossConfig)
+    direction: DirectionConfig = field(default_factory=DirectionConfig)
     contrast: ContrastConfig = field(default_factory=ContrastConfig)
     # Code: at most 120k voxels per training frame, 150k at evaluation.
     max_voxels_train: int = 120_000
@@ -313,3 +355,18 @@ class ModelConfig:
         if b.fpn_channels != t.d_model:
             raise ConfigError(f"model.backbone.fpn_channels ({b.fpn_channels}) must equal "
                               f"model.transformer.d_model ({t.d_model})")
+        d = self.direction
+        if d.head == "ends" and self.loss.heading_regression != "axis":
+            raise ConfigError('model.direction.head = "ends" needs model.loss.heading_regression = "axis" '
+                              f"(the heading it turns), got {self.loss.heading_regression!r}")
+        if d.head == "ends" and d.source == "backbone" and d.stride and d.stride not in b.stage_strides:
+            raise ConfigError(f"model.direction.stride must be a stage stride "
+                              f"({', '.join(map(str, b.stage_strides))}) or 0, got {d.stride}")
+
+    @property
+    def direction_stride(self) -> int | None:
+        """The backbone stride the "ends" direction head samples (None: it reads the memory, or no such head)."""
+        d = self.direction
+        if d.head != "ends" or d.source != "backbone":
+            return None
+        return d.stride or min(self.backbone.stage_strides)

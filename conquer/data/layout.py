@@ -10,6 +10,22 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from conquer.errors import ConquerError
+
+#: The cache's split folders.
+SPLITS = ("train", "val", "test")
+#: WOD's folder names of the splits, accepted for the cache's own (which stay train / val / test).
+SPLIT_ALIASES = {"training": "train", "validation": "val", "testing": "test"}
+
+
+def split_name(name: str) -> str:
+    """The cache split of ``name``: train / val / test, or WOD's training / validation / testing."""
+    split = SPLIT_ALIASES.get(name, name)
+    if split not in SPLITS:
+        raise ConquerError(f"--split must be one of {', '.join(SPLITS)} (or WOD's {', '.join(SPLIT_ALIASES)}), "
+                           f"got {name!r}")
+    return split
+
 #: The cache schema version, kept here with the names so that the pipeline can key prepare stages on
 #: it without importing pyarrow (the columns are described in :mod:`conquer.data.cache`).
 #: 2: the side files are ``_``-prefixed, so the split folder is a parquet dataset of its shards.

@@ -38,6 +38,7 @@ from conquer.data.layout import (
     MANIFEST_GLOB,
     is_legacy_split_dir,
     manifest_name,
+    split_name,
 )
 from conquer.data.sources import Source, find_sources
 from conquer.data.voxelize import voxelize
@@ -46,17 +47,6 @@ from conquer.errors import CacheMismatchError, ConquerError, DataError
 from conquer.files import TEMP_GLOB, sha256_file, write_json_atomic
 from conquer.wod.frame import FrameData
 
-SPLITS = ("train", "val", "test")
-#: WOD's folder names of the splits, accepted for the cache's own (which stay train / val / test).
-SPLIT_ALIASES = {"training": "train", "validation": "val", "testing": "test"}
-
-def split_name(name: str) -> str:
-    """The cache split of ``name``: train / val / test, or WOD's training / validation / testing."""
-    split = SPLIT_ALIASES.get(name, name)
-    if split not in SPLITS:
-        raise ConquerError(f"--split must be one of {', '.join(SPLITS)} (or WOD's {', '.join(SPLIT_ALIASES)}), "
-                           f"got {name!r}")
-    return split
 
 
 @dataclass

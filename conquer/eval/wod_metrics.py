@@ -22,8 +22,11 @@ val split), matching is solved per connected component of the "IoU >= threshold"
 graph. A component with one GT (the vast majority) is solved for all cutoffs at once:
 at a cutoff, the GT's match is the best-IoU prediction among those above it, a
 running argmax over the component's predictions sorted by score. Components with
-several GTs (crowds) run ``scipy.optimize.linear_sum_assignment`` once per distinct
-set of active predictions.
+several GTs (crowds) solve the assignment (the IoU-weighted maximum matching, as the
+official Hungarian matcher) once per distinct set of active predictions, with
+``scipy.sparse.csgraph.min_weight_full_bipartite_matching``: the same optimum as
+``scipy.optimize.linear_sum_assignment``, from the sparse graph module the components
+already need (importing ``scipy.optimize`` costs ~0.6 s, a quarter of a 10k-frame eval).
 """
 
 from __future__ import annotations
@@ -33,9 +36,8 @@ from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
+from scipy.sparse import coo_matrix, csr_matrix
+from scipy.sparse.csgraph import connected_components, min_weight_full_bipartite_matching
 
 from conquer.eval.average_precision import (
     LEVELS,
@@ -54,6 +56,14 @@ __all__ = ["LEVELS", "SCORE_CUTOFFS", "MAX_IOU_QUANT", "RECALL_DELTA", "ClassCou
            "precision_recall", "subset_pairs"]
 
 MAX_IOU_QUANT = 1_000_000
+
+
+def max_weight_matching(weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) of a maximum-weight matching of min(R, C) pairs in ``weights`` [R, C] >= 0,
+    as ``linear_sum_assignment(weights, maximize=True)``: a minimum-cost full matching of the
+    costs ``max + 1 - weights``, all positive, so every pair is an edge of the sparse graph."""
+    costs = csr_matrix(weights.max(initial=0.0) + 1.0 - weights)
+    return min_weight_full_bipartite_matching(costs)
 
 
 def effective_level(difficulty: np.ndarray, num_points: np.ndarray) -> np.ndarray:
@@ -369,7 +379,7 @@ def _solve_component(edges: _Edges, score: np.ndarray, active_until: np.ndarray,
         lo = hi_all[k] if k < len(preds) else 0
         if hi <= lo:
             continue
-        r, c = linear_sum_assignment(W[:k], maximize=True)
+        r, c = max_weight_matching(W[:k])
         ok = E[r, c]
         r, c = r[ok], c[ok]
         h = H[r, c]

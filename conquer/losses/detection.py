@@ -5,6 +5,12 @@ Per head: Hungarian matching, then ``w_cls * focal + w_bbox * box regression
 code's axis-aligned GIoU], each normalised by the number of GTs in the batch. The
 encoder head is matched among the cells that became queries (released code) or among all
 cells (``model.loss.encoder_matching``); its focal loss covers every cell either way.
+
+With a direction logit (``heading_regression = "axis"``) each head's matched queries learn
+whether to turn their box by pi; the "ends" direction head also learns on the GT boxes
+themselves (``direction_gt_weight``). The last layer's direction BCE and accuracy per class
+go into the parts as sums (``dirstat/<class>/{n,bce,correct}``), for the trainer to average
+over its logging window.
 """
 
 from __future__ import annotations
@@ -12,6 +18,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from conquer.classes import CLASS_NAMES
 from conquer.config import LossConfig
 from conquer.losses.matcher import HungarianMatcher, direction_target, heading_vector, regression_vector
 from conquer.ops.box_coder import BoxCoder
@@ -103,6 +110,28 @@ class DetectionCriterion:
         top = top.cpu()  # the matcher's indices are on the CPU
         return [(top[b][q], g) for b, (q, g) in enumerate(idx)]
 
+    def direction_stats(self, direction: torch.Tensor, codes: torch.Tensor, targets: list[dict],
+                        indices: list) -> dict[str, torch.Tensor]:
+        """Per class: matched queries, the sum of their direction BCE, how many turn right
+        (``dirstat/<class>/n``, ``/bce``, ``/correct``; classes without a match left out)."""
+        b_idx = torch.cat([torch.full_like(q, b) for b, (q, _) in enumerate(indices)])
+        q_idx = torch.cat([q for q, _ in indices])
+        if len(q_idx) == 0:
+            return {}
+        labels = torch.cat([t["labels"][g] for t, (_, g) in zip(targets, indices)]).to(direction.device)
+        tgt = torch.cat([t["codes"][g] for t, (_, g) in zip(targets, indices)]).to(codes)
+        flip = direction_target(codes[b_idx, q_idx, 6:8].detach(), tgt[:, 6:8])
+        logit = direction[b_idx, q_idx].detach()
+        bce = F.binary_cross_entropy_with_logits(logit, flip, reduction="none")
+        right = ((logit > 0).to(flip) == flip).to(flip)
+        out = {}
+        for k, name in enumerate(CLASS_NAMES[: self.num_classes]):
+            sel = labels == k
+            if sel.any():
+                out.update({f"dirstat/{name}/n": sel.sum().to(bce), f"dirstat/{name}/bce": bce[sel].sum(),
+                            f"dirstat/{name}/correct": right[sel].sum()})
+        return out
+
     def weighted(self, losses: dict[str, torch.Tensor]) -> torch.Tensor:
         w = {"cls": self.w.cls_weight, "bbox": self.w.bbox_weight, "giou": self.w.giou_weight,
              "heading": self.w.heading_weight, "direction": self.w.direction_weight}
@@ -135,4 +164,14 @@ class DetectionCriterion:
             total = total + self.weighted(losses)
             parts.update({f"{name}/{k}": v.detach() for k, v in losses.items()})
             indices[name] = idx
+        last = outputs["heads"][-1] if outputs["heads"] else {}
+        if self.w.heading_regression == "axis" and last.get("direction") is not None:
+            last_idx = indices[f"dec{len(heads) - 1}"]
+            parts.update(self.direction_stats(last["direction"], last["codes"], targets, last_idx))
+        if "direction_gt" in outputs and self.w.heading_regression == "axis":
+            logits, valid = outputs["direction_gt"]
+            # A GT box never needs turning: its target is 0 (balanced: the head is antisymmetric).
+            loss = F.softplus(logits[valid]).sum() / num_boxes
+            total = total + self.w.direction_gt_weight * loss
+            parts["gt/direction"] = loss.detach()
         return total, parts, indices

@@ -3,6 +3,15 @@
 Cost = w_class * focal class cost + w_bbox * L1 on box codes + w_giou * (-GIoU)
 [+ w_heading * L1 on (sin, cos) when the GIoU is axis-aligned, as the released code].
 Solved per sample with ``scipy.optimize.linear_sum_assignment``.
+
+Many queries, few GTs (the proposal head's thousands of BEV cells): the GIoU, the costly
+term, is computed only for the queries that can take part in an optimal assignment. A GT
+is matched to one of its M cheapest queries (M = the GT count: with a cheaper query free,
+swapping to it would lower the total), and a query's cost is at least the other terms
+minus ``w_giou`` (GIoU <= 1), or the other terms alone where its box cannot overlap the
+GT's in BEV (GIoU <= 0 there). So the queries whose lower bound reaches below a GT's M-th
+cheapest exact cost among the likely ones are the only ones that matter; the assignment
+is solved among them and is the full problem's (``tests/losses/test_matcher.py``).
 """
 
 from __future__ import annotations
@@ -93,19 +102,60 @@ class HungarianMatcher:
         self.costs = costs
         self.coder = coder
 
-    @torch.no_grad()
-    def cost_matrix(self, logits: torch.Tensor, codes: torch.Tensor, target: dict) -> torch.Tensor:
-        """[Q, K] logits, [Q, 8] codes, target dict -> [Q, M] cost."""
+    #: Fewer queries than this many per GT: the full cost matrix (pruning would not pay).
+    PRUNE_FROM_QUERIES_PER_GT = 8
+    #: Queries per GT whose exact costs set the pruning bound (a few more than the GT count).
+    PRUNE_SPARE = 8
+
+    def _partial_cost(self, logits: torch.Tensor, codes: torch.Tensor, target: dict) -> torch.Tensor:
+        """[Q, M] every cost term but the GIoU's."""
         c = self.costs
-        labels, t_codes, t_boxes = target["labels"], target["codes"], target["boxes"]
+        labels, t_codes = target["labels"], target["codes"]
         cost = c.cls_weight * focal_class_cost(logits, labels, c.focal_alpha, c.focal_gamma)
         cost = cost + c.bbox_weight * torch.cdist(regression_vector(codes, c, self.coder),
                                                   regression_vector(t_codes.to(codes), c, self.coder), p=1)
         if c.heading_weight:
             cost = cost + c.heading_weight * torch.cdist(heading_vector(codes[:, 6:8], c),
                                                          heading_vector(t_codes[:, 6:8].to(codes), c), p=1)
-        giou = pairwise_giou_3d(self.coder.decode(codes.double()), t_boxes.double(), c.giou_mode)
-        return cost - c.giou_weight * giou.to(cost)
+        return cost
+
+    def _giou_cost(self, boxes: torch.Tensor, target: dict) -> torch.Tensor:
+        """[Q, M] -w_giou * GIoU of metric ``boxes`` [Q, 7] (float64) with the target's."""
+        giou = pairwise_giou_3d(boxes, target["boxes"].double(), self.costs.giou_mode)
+        return -self.costs.giou_weight * giou
+
+    @torch.no_grad()
+    def cost_matrix(self, logits: torch.Tensor, codes: torch.Tensor, target: dict) -> torch.Tensor:
+        """[Q, K] logits, [Q, 8] codes, target dict -> [Q, M] cost."""
+        cost = self._partial_cost(logits, codes, target)
+        return cost + self._giou_cost(self.coder.decode(codes.double()), target).to(cost)
+
+    @torch.no_grad()
+    def _assign(self, logits: torch.Tensor, codes: torch.Tensor, target: dict) -> tuple[np.ndarray, np.ndarray]:
+        """The optimal (rows, cols) of one sample, the GIoU computed only where it can matter."""
+        q, m = codes.shape[0], len(target["labels"])
+        if q < self.PRUNE_FROM_QUERIES_PER_GT * m + 64:
+            return linear_sum_assignment(self.cost_matrix(logits, codes, target).cpu().numpy())
+        partial = self._partial_cost(logits, codes, target).double()  # [Q, M]
+        boxes = self.coder.decode(codes.double())
+        t_boxes = target["boxes"].double().to(boxes.device)
+        # BEV circumradii: boxes farther apart than their sum cannot overlap, so GIoU <= 0.
+        reach = torch.hypot(boxes[:, 3], boxes[:, 4])[:, None] / 2 + torch.hypot(t_boxes[:, 3], t_boxes[:, 4]) / 2
+        apart = torch.cdist(boxes[:, :2], t_boxes[:, :2]) > reach
+        lower = partial - self.costs.giou_weight * (~apart).to(partial)  # [Q, M]
+        known = torch.zeros(q, dtype=torch.bool, device=codes.device)
+        known[lower.topk(min(q, m + self.PRUNE_SPARE), dim=0, largest=False).indices.flatten()] = True
+        cost = torch.full_like(partial, float("inf"))
+        while True:  # the likely queries, then any whose bound still reaches a GT's M cheapest
+            rows = (known & torch.isinf(cost[:, 0])).nonzero()[:, 0]
+            if len(rows) == 0:
+                break
+            cost[rows] = partial[rows] + self._giou_cost(boxes[rows], target)
+            kth = cost.kthvalue(m, dim=0).values  # [M] each GT's M-th cheapest known cost
+            known |= (lower <= kth[None]).any(dim=1)
+        rows = known.nonzero()[:, 0]
+        sub_rows, cols = linear_sum_assignment(cost[rows].cpu().numpy())
+        return rows.cpu().numpy()[sub_rows], cols
 
     @torch.no_grad()
     def __call__(self, logits: torch.Tensor, codes: torch.Tensor,
@@ -123,8 +173,7 @@ class HungarianMatcher:
                 empty = torch.zeros(0, dtype=torch.int64)
                 out.append((empty, empty))
                 continue
-            cost = self.cost_matrix(logits[b], codes[b], target).cpu()
-            rows, cols = linear_sum_assignment(cost.numpy())
+            rows, cols = self._assign(logits[b], codes[b], target)
             out.append((torch.as_tensor(rows, dtype=torch.int64), torch.as_tensor(cols, dtype=torch.int64)))
         return out
 

@@ -29,6 +29,7 @@ from torch import Tensor, nn
 from conquer.classes import CLASS_TYPES
 from conquer.config import Config
 from conquer.models.bev_fpn import BEVFPN
+from conquer.models.direction_head import BoxEndsDirection
 from conquer.models.query_contrast import QueryContrast, make_groups
 from conquer.models.sparse_resnet import SparseResNet3d
 from conquer.models.transformer import MLP, DecoderLayer, Encoder
@@ -123,15 +124,16 @@ class VoxelDETR(nn.Module):
         self.num_classes = m.num_classes
         self.coder = BoxCoder(v.point_cloud_range, m.z_code_range)
         # The FPN fuses the output level with every coarser one (top-down), so those are
-        # the maps the backbone returns.
+        # the maps the backbone returns (and the direction head's, where it reads one).
         strides = [s for s in b.stage_strides if s >= b.bev_stride]
+        self.direction_stride = m.direction_stride
         self.backbone = SparseResNet3d(
             in_channels=5,
             stem_channels=b.stem_channels,
             stage_channels=b.stage_channels,
             blocks_per_stage=b.blocks_per_stage,
             grid_size=v.grid_size,
-            out_strides=strides,
+            out_strides=sorted(set(strides) | ({self.direction_stride} if self.direction_stride else set())),
             stem_stride=b.stem_stride,
             z_pad=b.z_pad,
             z_reduce=b.z_reduce,
@@ -158,6 +160,13 @@ class VoxelDETR(nn.Module):
             MLP(m.num_classes + CODE_SIZE, t.d_model, t.d_model, 3) for _ in range(t.decoder_layers)
         )
         self.heads = nn.ModuleList(PredictionHead(t.d_model, m.num_classes) for _ in range(t.decoder_layers))
+        d = m.direction
+        self.direction_head = None
+        if d.head == "ends":
+            in_ch = self.backbone.out_channels[self.direction_stride] if self.direction_stride else t.d_model
+            extent_x = v.point_cloud_range[3] - v.point_cloud_range[0]
+            self.direction_head = BoxEndsDirection(in_ch, d.channels, d.points, d.hidden,
+                                                   d.min_half_length / extent_x)
         # ConQueR = Voxel-DETR + this (built last: its EMA decoder copies the layers above).
         self.contrast = QueryContrast(self, m.contrast, t.d_model, m.num_classes) if m.contrast.enabled else None
         self.num_queries = t.num_queries
@@ -173,6 +182,14 @@ class VoxelDETR(nn.Module):
     # -- stages ---------------------------------------------------------------------------
     def bev(self, batch: dict) -> Tensor:
         """Sparse voxels -> the BEV map the transformer reads, [B, C, H, W]."""
+        return self.neck(self.backbone_maps(batch))
+
+    def neck(self, maps: dict[int, Tensor]) -> Tensor:
+        """The backbone's BEV maps -> the BEV map the transformer reads, [B, C, H, W]."""
+        return self.input_proj(self.fpn(maps))
+
+    def backbone_maps(self, batch: dict) -> dict[int, Tensor]:
+        """Sparse voxels -> the backbone's dense BEV maps ``{stride: [B, C_s, H_s, W_s]}``."""
         # the model's dtype (float64 in exactness tests)
         feats = batch["voxel_features"].to(self.input_proj[0].weight.dtype)
         coords = batch["voxel_coords"].int()
@@ -182,8 +199,7 @@ class VoxelDETR(nn.Module):
             centre_y = (coords[:, 2].to(feats) + 0.5) * v.voxel_size[1] + v.point_cloud_range[1]
             feats = torch.cat([feats[:, :1] - centre_x[:, None], feats[:, 1:2] - centre_y[:, None], feats[:, 2:]],
                               dim=1)
-        maps = self.backbone(feats, coords, batch["batch_size"])
-        return self.input_proj(self.fpn(maps))
+        return self.backbone(feats, coords, batch["batch_size"])
 
     def proposals(self, bev: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         """Encoder + class-agnostic head: (memory map [B, C, H, W], head output over all cells)."""
@@ -278,20 +294,44 @@ class VoxelDETR(nn.Module):
         return top, ref, score[..., None].expand(-1, -1, self.num_classes)
 
     def forward(self, batch: dict) -> dict:
-        """Training / inference forward: ``{"enc": proposals head, "heads": decoder layers, "query_index"}``."""
-        bev = self.bev(batch)
-        memory, enc = self.proposals(bev)
+        """Training / inference forward: ``{"enc": proposals head, "heads": decoder layers, "query_index"}``
+        (+ ``"groups"`` for ConQueR, ``"direction_gt"`` for the "ends" direction head in training)."""
+        maps = self.backbone_maps(batch)
+        memory, enc = self.proposals(self.neck(maps))
         top, ref, cls_part = self.queries(memory, enc)
         groups = None
         if self.contrast is not None and self.training and batch.get("targets") is not None:
             groups = make_groups(batch["targets"], self.contrast.cfg, self.coder, self.num_classes, memory.dtype)
+        out: dict = {"enc": enc, "query_index": top}
         if groups is None:
             heads = self.decode(memory, ref, cls_part)
             if self.contrast is not None and self.training:
                 heads[-1]["logits"] = heads[-1]["logits"] + self.contrast.unused_term()
-            return {"enc": enc, "heads": heads, "query_index": top}
-        heads, group_out = self.contrast(self, memory, ref, cls_part, groups)
-        return {"enc": enc, "heads": heads, "query_index": top, "groups": group_out}
+        else:
+            heads, out["groups"] = self.contrast(self, memory, ref, cls_part, groups)
+        out["heads"] = heads
+        if self.direction_head is not None:
+            self._read_directions(out, maps[self.direction_stride] if self.direction_stride else memory, batch)
+        return out
+
+    def _read_directions(self, out: dict, fmap: Tensor, batch: dict) -> None:
+        """The "ends" head's turn logits of every decoder layer's boxes (replacing the box MLP's
+        slot 7, which the encoder's proposals then do not train either) and, in training, of
+        the GT boxes: ``direction_gt`` = (logits [B, M], valid [B, M])."""
+        fmap = self.direction_head.project(fmap)
+        out["enc"] = {k: v for k, v in out["enc"].items() if k != "direction"}
+        for h in out["heads"]:
+            h["direction"] = self.direction_head(fmap, self.coder.bev_reference(h["codes"].detach()))
+        targets = batch.get("targets")
+        if self.training and targets is not None:
+            m = max((len(t["labels"]) for t in targets), default=0)
+            codes = fmap.new_zeros(len(targets), max(m, 1), CODE_SIZE)
+            codes[..., 3:6], codes[..., 7] = 0.01, 1.0  # padding: a small box, never in a loss
+            valid = torch.zeros(codes.shape[:2], dtype=torch.bool, device=fmap.device)
+            for i, t in enumerate(targets):  # B samples: their GTs into the padded block
+                codes[i, : len(t["labels"])] = t["codes"].to(codes)
+                valid[i, : len(t["labels"])] = True
+            out["direction_gt"] = (self.direction_head(fmap, self.coder.bev_reference(codes)), valid)
 
     def update_ema(self) -> None:
         """After each optimiser step: move the EMA decoder towards the online one (ConQueR)."""

@@ -19,41 +19,33 @@ Modules, in the order a segment is made:
 - :mod:`~conquer.synth.segment` -- segment files, seeds and :func:`synthesize`.
 """
 
-from conquer.synth.frame import LABEL_MARGIN, render_frame
-from conquer.synth.lidar import LidarSpec, make_lidars
-from conquer.synth.motion import FRAME_INTERVAL_S, ego_pose
-from conquer.synth.presets import CALIBRATIONS, PRESETS, SHAPES, TRAFFIC, SynthPreset, get_preset
-from conquer.synth.range_images import RenderedLidar, render_lidar
-from conquer.synth.raycast import raycast
-from conquer.synth.scene import Scene, lane_heading, make_scene
-from conquer.synth.segment import segment_name, segment_path, segment_seed, synthesize, write_segment
-from conquer.synth.surfaces import Surfaces, object_surfaces, place_surfaces
+import importlib
 
-__all__ = [
-    "CALIBRATIONS",
-    "FRAME_INTERVAL_S",
-    "LABEL_MARGIN",
-    "PRESETS",
-    "SHAPES",
-    "TRAFFIC",
-    "LidarSpec",
-    "RenderedLidar",
-    "Scene",
-    "Surfaces",
-    "SynthPreset",
-    "ego_pose",
-    "get_preset",
-    "lane_heading",
-    "make_lidars",
-    "make_scene",
-    "object_surfaces",
-    "place_surfaces",
-    "raycast",
-    "render_frame",
-    "render_lidar",
-    "segment_name",
-    "segment_path",
-    "segment_seed",
-    "synthesize",
-    "write_segment",
-]
+# The package's names, loaded from their modules on first use (PEP 562): ``conquer.synth.presets``
+# (what the CLI's help text reads) then costs its own import only, not the renderer's.
+_WHERE = {
+    "frame": ("LABEL_MARGIN", "render_frame"),
+    "lidar": ("LidarSpec", "make_lidars"),
+    "motion": ("FRAME_INTERVAL_S", "ego_pose"),
+    "presets": ("CALIBRATIONS", "PRESETS", "SHAPES", "TRAFFIC", "SynthPreset", "get_preset"),
+    "range_images": ("RenderedLidar", "render_lidar"),
+    "raycast": ("raycast",),
+    "scene": ("Scene", "lane_heading", "make_scene"),
+    "segment": ("segment_name", "segment_path", "segment_seed", "synthesize", "write_segment"),
+    "surfaces": ("Surfaces", "object_surfaces", "place_surfaces"),
+}
+_MODULE_OF = {name: module for module, names in _WHERE.items() for name in names}
+__all__ = sorted(_MODULE_OF)
+
+
+def __getattr__(name: str):
+    module = _MODULE_OF.get(name)
+    if module is None:
+        raise AttributeError(f"module 'conquer.synth' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"conquer.synth.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

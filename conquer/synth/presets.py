@@ -8,7 +8,8 @@ the data easier to reach a training target. Add a new preset rather than editing
 ``tiny``, ``demo`` and ``full`` draw every object as one box: a box looks the same from
 the front and the back, so their headings are only known up to pi. ``oriented`` is
 ``demo`` with objects that have a front (Vehicles and Cyclists made of parts) and moving
-traffic that follows its side of the road, so a detector can learn the heading direction.
+traffic that follows its side of the road, so a detector can learn the heading direction;
+``fronts`` is ``oriented`` with Pedestrians that have a front too (a torso and a leading leg).
 ``wod`` is ``full`` placed ~5e4 m from the world origin with irregular, tilted ("real")
 calibrations, as real WOD frames are: a float32 shortcut in a point conversion shows there.
 """
@@ -20,8 +21,10 @@ from dataclasses import asdict, dataclass, replace
 
 from conquer.errors import ConquerError
 
+#: ``conquer synth --format``: WOD v1 (.tfrecord) or v2 (parquet components).
+SEGMENT_FORMATS = ("v1", "v2")
 #: Values of :attr:`SynthPreset.shapes`, :attr:`SynthPreset.traffic` and :attr:`SynthPreset.calibrations`.
-SHAPES = ("boxes", "parts")
+SHAPES = ("boxes", "parts", "bodies")
 TRAFFIC = ("random", "lanes")
 CALIBRATIONS = ("simple", "real")
 
@@ -63,6 +66,7 @@ class SynthPreset:
     #: Object geometry. "boxes": every object is one box (front and back look alike).
     #: "parts": a Vehicle is a lower body plus a cabin set back from a longer bonnet, a
     #: Cyclist a narrow bike plus a rider over the front wheel; the rest stay boxes.
+    #: "bodies": "parts" with a Pedestrian's torso over the back and a leading leg ahead of it.
     shapes: str = "boxes"
     #: Headings of Vehicles and Cyclists. "random": along the road axis either way (20%
     #: any heading), moving or not. "lanes": moving ones drive their side's lane direction
@@ -183,6 +187,18 @@ PRESETS["oriented"] = replace(
     ),
     shapes="parts",
     traffic="lanes",
+)
+
+# oriented's values exactly, with Pedestrians that have a front as well: every class can tell
+# its front from its back.
+PRESETS["fronts"] = replace(
+    PRESETS["oriented"],
+    name="fronts",
+    description=(
+        "oriented's scenes with pedestrians that have a front too: a torso over the back of the box "
+        "and a leading leg and arm ahead of it"
+    ),
+    shapes="bodies",
 )
 
 # full's values exactly (its scenes, sensors and noise), placed far from the world origin with

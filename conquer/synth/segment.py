@@ -20,15 +20,12 @@ from conquer.classes import TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_SIGN, TYPE_VEHIC
 from conquer.errors import ConquerError
 from conquer.synth.frame import render_frame
 from conquer.synth.lidar import make_lidars
-from conquer.synth.presets import SynthPreset
+from conquer.synth.presets import SEGMENT_FORMATS, SynthPreset
 from conquer.synth.scene import Scene, make_scene
 from conquer.wod import protos
 from conquer.wod.tfrecord import RecordWriter, count_records
 from conquer.wod.v2_reader import V2Segment, count_frames
 from conquer.wod.v2_writer import V2SegmentWriter
-
-#: ``conquer synth --format``: WOD v1 (.tfrecord) or v2 (parquet components).
-SEGMENT_FORMATS = ("v1", "v2")
 
 #: Segments start at a random time after this one (WOD-era timestamps, microseconds).
 _START_MICROS = 1_550_000_000_000_000

@@ -4,8 +4,11 @@ With the preset's ``shapes = "boxes"`` each object is a single box, which looks 
 from the front and the back. With ``"parts"`` a Vehicle is a lower body (full length and
 width, bonnet and boot level) plus a narrower cabin set back so the bonnet is longer than
 the boot, and a Cyclist is a narrow bike (full length, lower part) plus a rider over the
-front wheel (front half, full height); the rest stay single boxes. The parts of an object
-fill its box's extent, so its label box holds every point that hits it.
+front wheel (front half, full height); the rest stay single boxes. ``"bodies"`` is
+``"parts"`` with Pedestrians that have a front too: a torso over the back 60 % of the box
+(full width and height) and, ahead of it, a leading leg and arm up to half the height
+(a walker in mid-stride, as a lidar sees one from the side). The parts of an object fill
+its box's extent, so its label box holds every point that hits it.
 """
 
 from __future__ import annotations
@@ -20,8 +23,9 @@ from conquer.classes import TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_SIGN, TYPE_VEHIC
 CLUTTER = 0
 
 
-def _part_table() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Parts of each type code, as fractions of the object's (length, width, height).
+def _part_table(pedestrians: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Parts of each type code, as fractions of the object's (length, width, height); with
+    ``pedestrians`` Pedestrians get their torso and leading leg.
 
     Returns (offset [T, 2, 3], dims [T, 2, 3], used [T, 2]): up to two parts per type, the
     part centre in the object frame (+x the front) and its size. Types without an entry
@@ -47,6 +51,15 @@ def _part_table() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     offset[TYPE_CYCLIST, 1] = (0.25, 0.0, 0.0)
     dims[TYPE_CYCLIST, 1] = (0.5, 1.0, 1.0)
     used[TYPE_CYCLIST, 1] = True
+    if pedestrians:
+        # Pedestrian: the torso over [-0.5, 0.1] of the length, the leading leg and arm over
+        # [0.1, 0.5], up to half the height and 60 % of the width.
+        torso, leg_h = (-0.5, 0.1), 0.5
+        offset[TYPE_PEDESTRIAN, 0] = ((torso[0] + torso[1]) / 2, 0.0, 0.0)
+        dims[TYPE_PEDESTRIAN, 0] = (torso[1] - torso[0], 1.0, 1.0)
+        offset[TYPE_PEDESTRIAN, 1] = ((torso[1] + 0.5) / 2, 0.0, -0.5 + leg_h / 2)
+        dims[TYPE_PEDESTRIAN, 1] = (0.5 - torso[1], 0.6, leg_h)
+        used[TYPE_PEDESTRIAN, 1] = True
     return offset, dims, used
 
 
@@ -67,14 +80,15 @@ def object_surfaces(kind: np.ndarray, dims: np.ndarray, shapes: str) -> Surfaces
     """Expand objects (kind [M], dims [M, 3]) into their surfaces for ``shapes``.
 
     "boxes" gives exactly the objects (offset 0, the same dims), so those presets' ray
-    casts do not change; "parts" splits Vehicles and Cyclists (see :func:`_part_table`).
+    casts do not change; "parts" splits Vehicles and Cyclists, "bodies" Pedestrians too
+    (see :func:`_part_table`).
     """
     m = len(kind)
     if shapes == "boxes":
         return Surfaces(owner=np.arange(m), offset=np.zeros((m, 3)), dims=dims)
-    if shapes != "parts":
-        raise ValueError(f"unknown shapes {shapes!r} (known: boxes, parts)")
-    frac_offset, frac_dims, used = _part_table()
+    if shapes not in ("parts", "bodies"):
+        raise ValueError(f"unknown shapes {shapes!r} (known: boxes, parts, bodies)")
+    frac_offset, frac_dims, used = _part_table(pedestrians=shapes == "bodies")
     keep = used[kind]  # [M, 2]; row-major flattening keeps each owner's parts together
     owner = np.broadcast_to(np.arange(m)[:, None], keep.shape)[keep]
     return Surfaces(

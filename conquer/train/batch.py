@@ -21,7 +21,7 @@ def float32_outputs(outputs: dict) -> dict:
             return x.float()
         if isinstance(x, dict):
             return {k: conv(v) for k, v in x.items()}
-        if isinstance(x, list):
-            return [conv(v) for v in x]
+        if isinstance(x, (list, tuple)):
+            return type(x)(conv(v) for v in x)
         return x
     return conv(outputs)

@@ -4,8 +4,15 @@ The run starts on the step cap's schedule (``max_steps`` or ``epochs``), times
 ``plan_timed_steps`` steps after ``plan_warmup_steps`` warm-up steps (wall time per step,
 data loading and checkpoints included, validation excluded), then fixes ``total_steps`` to
 what fits the rest of the budget (at most the cap), rebuilds the OneCycle schedule for it
-and moves the GT-Aug fade with it. The plan is kept in the checkpoint, so a resumed run
-follows it instead of timing again.
+and moves the GT-Aug fade with it.
+
+A machine's pace drifts (another process, thermal limits, the thread tuner's retries), so
+the plan is checked at a quarter, half and three quarters of its steps: the pace since the
+last check gives the steps that still fit, and a total that moved by more than
+``REPLAN_TOLERANCE`` is re-planned. A re-plan stretches the rest of the schedule rather
+than restarting it: the learning rate goes on from where it was along the same OneCycle
+shape, over the new number of steps. The plan (with its re-plans) is kept in the
+checkpoint, so a resumed run follows it instead of timing again.
 """
 
 from __future__ import annotations
@@ -15,8 +22,13 @@ from collections.abc import Callable
 from pathlib import Path
 
 from conquer.train.distributed import rank0_values
-from conquer.train.optim import rebuild_scheduler
+from conquer.train.optim import rebuild_scheduler, stretch_scheduler
 from conquer.train.run_log import append_jsonl
+
+#: Where the plan is checked again, as fractions of its steps after the first plan.
+REPLAN_AT = (0.25, 0.5, 0.75)
+#: A check re-plans when the steps that fit differ from the plan by more than this fraction.
+REPLAN_TOLERANCE = 0.02
 
 
 class TimeBudget:
@@ -67,11 +79,37 @@ class TimeBudget:
         self.plan = {"budget_s": self.budget_s, "step_time_s": step_time_s, "timed_steps": timed_steps,
                      "total_steps": int(total), "planned_at_step": self.step, "step_cap": self.step_cap,
                      "elapsed_s": elapsed}
+        if step_time_s is not None:
+            span = int(total) - self.step
+            self.plan["checks"] = sorted(c for c in {self.step + math.ceil(f * span) for f in REPLAN_AT}
+                                         if self.step < c < total)
+            self.plan["replans"] = []
         if total != self.total_steps:
             self.total_steps = int(total)
             self.scheduler = rebuild_scheduler(self.optimizer, self.cfg.train.optim, self.total_steps, self.step)
             self._set_fade()
         return self.plan
+
+    def check_plan(self) -> dict | None:
+        """At one of the plan's checks: the pace since the last plan or check, and a re-plan
+        when what fits moved by more than ``REPLAN_TOLERANCE``; returns the re-plan (None: kept)."""
+        p = self.plan
+        if self.step not in p.get("checks", []) or self.step >= self.total_steps:
+            return None
+        last = p["replans"][-1] if p["replans"] else {"step": p["planned_at_step"], "elapsed_s": p["elapsed_s"]}
+        elapsed = self.train_time()
+        pace = (elapsed - last["elapsed_s"]) / max(self.step - last["step"], 1)
+        pace, elapsed = rank0_values([pace, elapsed], self.device)
+        fits = math.floor(max(self.budget_s - elapsed, 0.0) / pace) if pace > 0 else self.step_cap
+        total = max(min(self.step_cap, self.step + fits), self.step + 1)
+        record = {"step": self.step, "step_time_s": pace, "elapsed_s": elapsed, "total_steps": self.total_steps}
+        if abs(total - self.total_steps) > REPLAN_TOLERANCE * self.total_steps:
+            self.scheduler = stretch_scheduler(self.optimizer, self.cfg.train.optim, self.scheduler, self.step,
+                                               self.total_steps, total)
+            record["total_steps"] = self.total_steps = p["total_steps"] = int(total)
+            self._set_fade()
+        p["replans"].append(record)
+        return record
 
     def _plan_message(self) -> str:
         p = self.plan
@@ -100,8 +138,19 @@ class TimeBudget:
             self._timing_t0 = self.train_time()
 
     def _budget_after_step(self, metrics_file: Path, epoch: int) -> bool:
-        """Time the budget's steps and fix the plan after the last one; True when the loader
-        must restart (its workers hold the fade of the old plan for the rest of ``epoch``)."""
+        """Time the budget's steps and fix the plan after the last one, or check a fixed plan;
+        True when the loader must restart (its workers hold the fade of the old plan for
+        the rest of ``epoch``)."""
+        if self.plan is not None:
+            old_epochs = self.dataset.total_epochs
+            record = self.check_plan()
+            if record is None:
+                return False
+            if self.rank == 0:
+                append_jsonl(metrics_file, {"step": self.step, "replan": record})
+            self.on_event(f"plan checked at step {self.step}: {record['step_time_s']:.2f} s/step, "
+                          f"{record['total_steps']} steps fit the budget")
+            return self._fade_changed(old_epochs, epoch)
         timed = self.opts.plan_timed_steps
         n = self.step - self._plan_first_step
         if n == self._plan_warmup:
@@ -111,6 +160,11 @@ class TimeBudget:
             return False
         old_epochs = self.dataset.total_epochs
         self._record_plan(metrics_file, self.fix_plan((self.train_time() - self._timing_t0) / timed, timed))
+        return self._fade_changed(old_epochs, epoch)
+
+    def _fade_changed(self, old_epochs: float, epoch: int) -> bool:
+        """Whether the rest of ``epoch`` fades otherwise than under a run of ``old_epochs`` (the
+        loader's workers must then restart)."""
         next_epoch, next_start = divmod(self.step, self.spe)
         return next_epoch == epoch and self.cfg.train.workers > 0 and (
             self._fade_flags(old_epochs, epoch, next_start)

@@ -66,6 +66,20 @@ def build_scheduler(optimizer: torch.optim.Optimizer, cfg: OptimConfig,
     )
 
 
+def stretch_scheduler(optimizer: torch.optim.Optimizer, cfg: OptimConfig,
+                      scheduler: torch.optim.lr_scheduler.OneCycleLR, done_steps: int, old_total: int,
+                      new_total: int) -> torch.optim.lr_scheduler.OneCycleLR:
+    """The rest of a OneCycle stretched from ``old_total`` to ``new_total`` steps at step
+    ``done_steps``: a OneCycle of ``n`` steps advanced to the same fraction of the cycle as
+    the old one had reached (so the learning rate goes on from where it was), with
+    ``new_total - done_steps`` steps left. ``scheduler``'s position is where the old cycle
+    stands (it may itself have been stretched before)."""
+    reached = scheduler.last_epoch / max(scheduler.total_steps, 1)  # fraction of the cycle done
+    left = max(new_total - done_steps, 1)
+    n = max(round(left / max(1.0 - reached, 1e-9)), left + 1)
+    return rebuild_scheduler(optimizer, cfg, n, n - left)
+
+
 def rebuild_scheduler(optimizer: torch.optim.Optimizer, cfg: OptimConfig, total_steps: int,
                       done_steps: int) -> torch.optim.lr_scheduler.OneCycleLR:
     """OneCycle over a new ``total_steps``, advanced past the ``done_steps`` already taken:

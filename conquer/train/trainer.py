@@ -9,9 +9,9 @@
                          what ``conquer train --resume`` reads instead of asking for them again
     train.log            the log lines of logger ``conquer.train`` (timestamped; appended on resume):
                          every ``log_every`` steps (step, epoch, loss, lr, frames/s, ETA) and the events
-    metrics.jsonl        one JSON object per logged step (loss parts, the lr that step used,
-                         frames/s), per validation (``"val"``: L1/L2 mAP/mAPH), per start
-                         (``"threads"``: the thread policy) and per time-budget plan (``"plan"``)
+    metrics.jsonl        one JSON object per logged step (loss parts, the lr that step used, frames/s,
+                         the direction BCE / accuracy per class over the window), per validation
+                         (``"val"``), per start (``"threads"``) and per time-budget plan (``"plan"``)
     val/                 the last validation's predictions and ``conquer eval`` output (``conquer
                          eval --checkpoint`` writes eval/, so the two never mix)
     tensorboard/         with ``--tensorboard``: the same scalars as TensorBoard events
@@ -19,13 +19,9 @@
 Resume restores model, optimiser, scheduler, AMP scaler, RNG states and the position in
 the data order (epoch, batch), so an interrupted run continues exactly where it stopped.
 
-Time budget (``time_budget_s``): the step count is a plan, not a guess
-(:mod:`conquer.train.budget`: ``plan_timed_steps`` steps are timed after
-``plan_warmup_steps`` warm-up steps); ``time_limit_s`` stays a hard stop.
-
-Threads: :mod:`conquer.train.threads` picks the torch thread counts at the start (with
-``tune_threads`` its ThreadTuner keeps adjusting them; loader workers run one thread); the
-choice goes to ``metrics.jsonl`` and ``on_event``.
+Time budget (``time_budget_s``): the step count is a plan, not a guess (:mod:`conquer.train.budget`);
+``time_limit_s`` stays a hard stop. Threads: :mod:`conquer.train.threads` picks the torch thread
+counts (with ``tune_threads`` its ThreadTuner keeps adjusting them; loader workers run one thread).
 
 Distributed: started by ``torchrun`` (``WORLD_SIZE`` > 1), each rank trains on its shard
 of every global batch under ``DistributedDataParallel``; the GT count that normalises the
@@ -60,6 +56,7 @@ from conquer.models.voxel_detr import VoxelDETR
 from conquer.train.batch import float32_outputs, to_device
 from conquer.train.budget import TimeBudget
 from conquer.train.checkpoint import load_checkpoint, save_checkpoint
+from conquer.train.direction_log import DirectionWindow
 from conquer.train.distributed import (
     global_num_boxes,
     init_distributed,
@@ -168,6 +165,7 @@ class Trainer(TimeBudget):
         self.last_lr: float = self.optimizer.param_groups[0]["lr"]  # the lr of the last step taken
         self.best: float | None = None
         self.val_history: list[dict] = []
+        self.direction_window = DirectionWindow()
         self.tb = TensorBoardLog(self.run_dir / "tensorboard") if opts.tensorboard and self.rank == 0 else None
         self.ddp_model = wrap_ddp(self.model, self.device)
 
@@ -340,7 +338,7 @@ class Trainer(TimeBudget):
             restart_loader = False
             for batch in self._loader(epoch, start):
                 loss, parts = self._tuned_train_step(batch, metrics_file)
-                if self.budget_s is not None and self.plan is None:
+                if self.budget_s is not None:
                     restart_loader = self._budget_after_step(metrics_file, epoch)
                 window_frames += len(batch["frame_ids"]) * self.world_size
                 now = self.clock()
@@ -404,15 +402,18 @@ class Trainer(TimeBudget):
     def _log_step(self, info: StepInfo, parts: dict[str, torch.Tensor], metrics_file: Path) -> bool:
         """Every ``log_every`` steps and at the last: the step to metrics.jsonl, TensorBoard and the log
         (rank 0); whether it was logged."""
+        losses = self.direction_window.add({k: float(v) for k, v in parts.items()})
         if self.step % self.cfg.train.log_every and self.step != self.total_steps:
             return False
-        info.parts = {k: float(v) for k, v in parts.items()}
+        direction = self.direction_window.take()
+        info.parts = {**losses, **direction}
         if self.rank == 0:
             append_jsonl(metrics_file, {"step": self.step, "epoch": info.epoch, "loss": info.loss, "lr": info.lr,
                                         "frames_per_s": info.frames_per_s, **info.parts})
             self._tb_scalars({"loss": info.loss, "lr": info.lr, "frames_per_s": info.frames_per_s,
-                              **{f"loss/{k}": v for k, v in info.parts.items()}})
-            log_line(step_line(info, self._eta_s()), step=True)
+                              **{f"loss/{k}": v for k, v in losses.items()}, **direction})
+            line = step_line(info, self._eta_s())
+            log_line(f"{line}  {DirectionWindow.describe(direction)}".rstrip(), step=True)
         return True
 
     def _eta_s(self) -> float | None:

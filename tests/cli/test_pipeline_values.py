@@ -193,6 +193,18 @@ def test_the_demo_runs_from_wod_v2_by_one_value(tmp_path, monkeypatch):
     assert_same_cache(tmp_path / "cache_v1" / "train", tmp_path / "cache_v2" / "train")
 
 
+@pytest.mark.parametrize("name", ["demo", "ablations"])
+def test_the_time_budget_not_the_cap_sizes_the_demo_trainings(name):
+    """Every budgeted training's step cap outlasts its budget at 0.2 s/step (3x faster than
+    the fastest tiny step measured), so the plan fills the budget on any machine we know."""
+    _, stages = load_pipeline(REPO / "pipelines" / f"{name}.toml")
+    trains = [s for s in stages if s.kind == "train"]
+    assert trains
+    for s in trains:
+        cap, budget = (float(s.argv[s.argv.index(flag) + 1]) for flag in ("--max-steps", "--time-budget"))
+        assert cap * 0.2 >= budget * 60, (s.name, cap, budget)
+
+
 def _written(path: Path, text: str) -> Path:
     path.write_text(text)
     return path

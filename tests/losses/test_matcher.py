@@ -46,6 +46,35 @@ def test_matcher_equals_brute_force():
         assert abs(got - best[0]) < 1e-9
 
 
+@pytest.mark.parametrize("loss", [LossConfig(), LossConfig(centre_regression="metric", size_regression="log",
+                                                 bbox_weight=1.0, heading_regression="axis")])
+def test_many_queries_match_as_the_full_cost_matrix(loss, monkeypatch):
+    """The proposal head's case (a 64 x 64 map of cells, 30 GTs): the pruned GIoU gives the
+    full problem's assignment, and it computes the GIoU for a small part of the cells only."""
+    g = torch.Generator().manual_seed(5)
+    t = _targets(30, 7)
+    ys, xs = torch.meshgrid((torch.arange(64) + 0.5) / 64, (torch.arange(64) + 0.5) / 64, indexing="ij")
+    codes = torch.zeros(1, 64 * 64, 8, dtype=torch.float64)
+    codes[0, :, 0], codes[0, :, 1] = xs.flatten(), ys.flatten()
+    codes[0, :, 2:6] = 0.3 + 0.05 * torch.rand(64 * 64, 4, generator=g, dtype=torch.float64)
+    angle = torch.rand(64 * 64, generator=g, dtype=torch.float64) * 6.3
+    codes[0, :, 6], codes[0, :, 7] = angle.sin(), angle.cos()
+    logits = torch.randn(1, 64 * 64, 3, generator=g, dtype=torch.float64)
+    matcher = HungarianMatcher(loss, CODER)
+    full = matcher.cost_matrix(logits[0], codes[0], t)
+    rows_giou = []
+    real = matcher._giou_cost
+    monkeypatch.setattr(matcher, "_giou_cost",
+                        lambda boxes, target: rows_giou.append(len(boxes)) or real(boxes, target))
+    (rows, cols), = matcher(logits, codes, [t])
+    import scipy.optimize
+
+    want_r, want_c = scipy.optimize.linear_sum_assignment(full.numpy())
+    assert sorted(zip(rows.tolist(), cols.tolist())) == sorted(zip(want_r.tolist(), want_c.tolist()))
+    if loss.centre_regression == "metric":  # code-space centres cost little for a far box: no pruning there
+        assert 0 < sum(rows_giou) < 64 * 64 / 2  # measured: 1406 of 4096
+
+
 def test_criterion_empty_targets_and_gradients():
     crit = DetectionCriterion(3, LossConfig(), CODER)
     logits = torch.randn(2, 6, 3, requires_grad=True)

@@ -39,6 +39,12 @@ PINNED = {
         moving_fraction=0.5, ego_speed=5.0, range_noise=0.01, second_return_prob=0.2, nlz_size=8.0,
         shapes="parts", traffic="lanes", world_origin=(0.0, 0.0, 0.0), calibrations="simple",
     ),
+    "fronts": dict(
+        top_rows=64, top_cols=1024, side_rows=32, side_cols=128, scene_radius=40.0, min_distance=4.0,
+        vehicles=(6, 10), pedestrians=(6, 12), cyclists=(2, 4), max_group_size=4, poles=8, signs=2, walls=2,
+        moving_fraction=0.5, ego_speed=5.0, range_noise=0.01, second_return_prob=0.2, nlz_size=8.0,
+        shapes="bodies", traffic="lanes", world_origin=(0.0, 0.0, 0.0), calibrations="simple",
+    ),
     "wod": dict(
         top_rows=64, top_cols=2650, side_rows=200, side_cols=600, scene_radius=75.0, min_distance=4.0,
         vehicles=(30, 45), pedestrians=(15, 30), cyclists=(2, 5), max_group_size=6, poles=25, signs=6, walls=6,
@@ -58,6 +64,8 @@ MEASURED = {
     # boot and beside the bike is empty now (same layouts drawn as boxes: mean 416 / 165
     # points per Vehicle / Cyclist, as parts 338 / 129; demo 503 / 156).
     "oriented": {"counts": (8.2, 9.25, 3.15), "median_points": (179.0, 43.0, 66.0), "level2": 0.045},
+    # oriented's scenes exactly; fewer points per Pedestrian (ahead of the torso, above the leg is empty).
+    "fronts": {"counts": (8.2, 9.25, 3.15), "median_points": (179.0, 38.0, 66.0), "level2": 0.045},
     # full's scenes exactly (the world origin and calibrations draw nothing from a segment's rng).
     "wod": {"counts": (38.2, 20.9, 3.8)},
 }
@@ -121,7 +129,15 @@ def test_wod_is_full_far_away_with_real_calibrations():
         np.testing.assert_array_equal(sa.nlz, sb.nlz)
 
 
-@pytest.mark.parametrize("preset_name", ["demo", "oriented"])
+def test_fronts_is_oriented_with_pedestrian_bodies():
+    oriented, fronts = PRESETS["oriented"].to_dict(), PRESETS["fronts"].to_dict()
+    for key in ("name", "description", "shapes"):
+        oriented.pop(key), fronts.pop(key)
+    assert fronts == oriented
+    assert PRESETS["fronts"].shapes == "bodies"
+
+
+@pytest.mark.parametrize("preset_name", ["demo", "oriented", "fronts"])
 def test_rendered_statistics(preset_name):
     preset = PRESETS[preset_name]
     points = {TYPE_VEHICLE: [], TYPE_PEDESTRIAN: [], TYPE_CYCLIST: []}

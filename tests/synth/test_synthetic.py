@@ -101,7 +101,49 @@ def test_turning_by_pi_moves_the_points_of_objects_with_a_front():
     np.testing.assert_allclose(a["hit_points"], b["hit_points"], atol=1e-6)
 
 
-@pytest.mark.parametrize("preset", ["tiny", "demo", "oriented"])
+#: Where each class's points stand taller: the back half (a Vehicle's cabin, a Pedestrian's
+#: torso) or the front half (a Cyclist's rider).
+_TALLER_HALF = {TYPE_VEHICLE: -1, TYPE_PEDESTRIAN: -1, TYPE_CYCLIST: 1}
+
+
+def _front_read_from_points(preset_name: str, turn: float = 0.0) -> dict[int, float]:
+    """Per class, the fraction of objects (3+ points in each half) whose front the points
+    alone tell: the half where they stand taller, on the class's side, with every label box
+    turned by ``turn``. Frame 0 of scenes 0..3."""
+    preset = PRESETS[preset_name]
+    right: dict[int, list[bool]] = {t: [] for t in _TALLER_HALF}
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        name = segment_name(rng)
+        scene = make_scene(preset, rng, name)
+        _, truth = render_frame(scene, make_lidars(preset), name, 0, 10**15, preset, np.random.default_rng(7))
+        for row in np.flatnonzero(np.isin(truth["type"], list(_TALLER_HALF))):  # objects (a few dozen)
+            pts, box = truth["hit_points"][truth["hit_label"] == row], truth["boxes"][row]
+            heading = box[6] + turn
+            along = (pts[:, 0] - box[0]) * np.cos(heading) + (pts[:, 1] - box[1]) * np.sin(heading)
+            if (along > 0).sum() >= 3 and (along < 0).sum() >= 3:
+                taller = np.sign(pts[along > 0, 2].mean() - pts[along < 0, 2].mean())
+                right[int(truth["type"][row])].append(taller == _TALLER_HALF[int(truth["type"][row])])
+    assert all(len(v) >= 8 for v in right.values())
+    return {t: float(np.mean(v)) for t, v in right.items()}
+
+
+def test_every_class_of_fronts_shows_its_front():
+    """On ``fronts`` every class's points tell its front from its back, and a box turned by
+    pi reads as turned; on ``oriented`` Pedestrians are plain boxes (a coin toss), on
+    ``demo`` every class is."""
+    read = _front_read_from_points("fronts")
+    turned = _front_read_from_points("fronts", turn=np.pi)
+    # Measured: Vehicle 0.94, Pedestrian 0.85, Cyclist 1.0 (a crude read: few points per half).
+    for kind in _TALLER_HALF:
+        assert read[kind] >= 0.8 and turned[kind] <= 0.2, (kind, read, turned)
+    oriented = _front_read_from_points("oriented")
+    assert oriented[TYPE_VEHICLE] >= 0.85 and oriented[TYPE_CYCLIST] >= 0.85
+    assert 0.2 < oriented[TYPE_PEDESTRIAN] < 0.8
+    assert 0.25 < _front_read_from_points("demo")[TYPE_VEHICLE] < 0.75
+
+
+@pytest.mark.parametrize("preset", ["tiny", "demo", "oriented", "fronts"])
 def test_every_hit_is_in_its_own_label_box_only(preset):
     """num_lidar_points_in_box counts exactly the points that hit the object (all its parts)."""
     truth = _render(preset, 1, index=2)
@@ -135,6 +177,16 @@ def test_parts_fill_the_object_box():
     assert dims[0, 0] / 2 - cabin_hi > 2 * (cabin_lo + dims[0, 0] / 2)
     # Cyclist: the rider is over the front half.
     assert parts.offset[4, 0] > 0 and parts.dims[4, 2] == dims[2, 2]
+    # "bodies": the Pedestrian too, a full-height torso at the back, a lower leg ahead of it.
+    bodies = object_surfaces(kind, dims, "bodies")
+    np.testing.assert_array_equal(bodies.owner, [0, 0, 1, 1, 2, 2, 3, 4])
+    lo, hi = np.full((5, 3), np.inf), np.full((5, 3), -np.inf)
+    np.minimum.at(lo, bodies.owner, bodies.offset - bodies.dims / 2)
+    np.maximum.at(hi, bodies.owner, bodies.offset + bodies.dims / 2)
+    np.testing.assert_allclose(lo, -dims / 2, atol=1e-12)
+    np.testing.assert_allclose(hi, dims / 2, atol=1e-12)
+    torso, leg = bodies.offset[2], bodies.offset[3]
+    assert torso[0] < 0 < leg[0] and bodies.dims[2, 2] == dims[1, 2] and bodies.dims[3, 2] < dims[1, 2] / 1.5
 
 
 def _lane_check(preset_name: str) -> tuple[np.ndarray, np.ndarray]:

@@ -20,7 +20,7 @@ from conquer.data.prepare import prepare
 from conquer.errors import ConquerError
 from conquer.models.voxel_detr import VoxelDETR
 from conquer.train.checkpoint import load_checkpoint
-from conquer.train.optim import build_optimizer, build_scheduler, rebuild_scheduler
+from conquer.train.optim import build_optimizer, build_scheduler, rebuild_scheduler, stretch_scheduler
 from conquer.train.sampler import EpochBatchSampler
 from conquer.train.trainer import Trainer, TrainingError, TrainOptions, replace_train
 from conquer_cli.app import main
@@ -271,8 +271,11 @@ def test_rebuilt_schedule_peaks_at_the_configs_lr(tiny_cfg):
 def test_budget_plans_fewer_steps_and_ends_the_cycle(budget_run, tiny_cfg):
     trainer, result, events = budget_run
     o = tiny_cfg.train.optim
+    # Checked at a quarter and half of the planned steps: the pace held, the plan too.
+    checks = [{"step": s, "step_time_s": 1.0, "elapsed_s": float(s), "total_steps": 6} for s in (4, 5)]
     assert result.plan == {"budget_s": 6.0, "step_time_s": 1.0, "timed_steps": 2, "total_steps": 6,
-                           "planned_at_step": 3, "step_cap": CAP, "elapsed_s": 3.0}
+                           "planned_at_step": 3, "step_cap": CAP, "elapsed_s": 3.0, "checks": [4, 5],
+                           "replans": checks}
     assert result.steps == trainer.total_steps == 6 and trainer.scheduler.last_epoch == 6
     assert result.plan_met is True and result.stopped_early is None and result.train_time_s == 6.0
     assert "planned 6 of 8 steps: 1.00 s/step fits a 0.1-minute budget" in events
@@ -292,9 +295,60 @@ def test_budget_plan_is_recorded(budget_run):
     assert state["step"] == 6 and state["total_steps"] == 6 and state["plan"] == result.plan
     assert state["train_time_s"] == 6.0 and state["time_budget_s"] == 6.0
     records = _records(trainer.run_dir)
-    assert [r for r in records if "plan" in r] == [{"step": 3, "plan": result.plan}]
+    # The plan as fixed at step 3, then each check as it was made.
+    assert [r for r in records if "plan" in r] == [{"step": 3, "plan": {**result.plan, "replans": []}}]
+    assert [r["replan"] for r in records if "replan" in r] == result.plan["replans"]
     threads = [r["threads"] for r in records if "threads" in r]
     assert threads == [result.threads] and threads[0]["intra_op"] == torch.get_num_threads()
+
+
+def test_a_slower_pace_is_replanned_to_land_within_the_budget(tiny_cfg, caches, tmp_path):
+    """The machine slows to 2 s/step after step 4 (another process, say): the plan made at
+    1 s/step (12 steps of a 12 s budget) would take 20 s; the check at a quarter of it sees
+    the new pace and re-plans to 8 steps, which end on the budget. The learning rate goes on
+    from where it was, over the fewer steps, down to the cycle's end."""
+    def clock(trainer: Trainer) -> float:
+        return min(trainer.step, 4) * 1.0 + max(trainer.step - 4, 0) * 2.0
+
+    events: list[str] = []
+    trainer = Trainer(tiny_cfg, _budget_opts(caches, tmp_path / "slow", 12.0, max_steps=20), on_event=events.append)
+    trainer.clock = lambda: clock(trainer)
+    result = trainer.run()
+    assert result.plan["checks"] == [6, 8, 10]
+    assert result.plan["replans"] == [{"step": 6, "step_time_s": pytest.approx(5 / 3), "elapsed_s": 8.0,
+                                       "total_steps": 8}]
+    assert result.steps == 8 and result.train_time_s == 12.0 and result.plan_met
+    assert "plan checked at step 6: 1.67 s/step, 8 steps fit the budget" in events
+    o = tiny_cfg.train.optim
+    lrs = {r["step"]: r["lr"] for r in _records(tmp_path / "slow") if "loss" in r}
+    planned = _one_cycle_lrs(o, 12)
+    assert [lrs[s] for s in range(4, 7)] == pytest.approx(planned[3:6], rel=1e-12)  # the first plan up to the check
+    assert lrs[8] == pytest.approx(o.lr / (o.div_factor * o.final_div_factor), rel=1e-6)  # the cycle's end
+    assert [r["replan"]["total_steps"] for r in _records(tmp_path / "slow") if "replan" in r] == [8]
+
+
+def test_a_stretched_schedule_goes_on_from_where_it_was(tiny_cfg):
+    """Re-planning 600 steps to 450 at step 150 (or to 800 at 400): the next learning rate and
+    beta1 are the old cycle's at the same step, within a percent, and the cycle ends on the
+    new last step."""
+    o = tiny_cfg.train.optim
+    for old, new, at in ((600, 450, 150), (600, 800, 400)):
+        opt = torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))], lr=o.lr)
+        sched = build_scheduler(opt, o, old)
+        for _ in range(at):
+            opt.step()
+            sched.step()
+        before = opt.param_groups[0]["lr"], opt.param_groups[0]["betas"][0]
+        sched = stretch_scheduler(opt, o, sched, at, old, new)
+        after = opt.param_groups[0]["lr"], opt.param_groups[0]["betas"][0]
+        assert after[0] == pytest.approx(before[0], rel=0.01) and after[1] == pytest.approx(before[1], rel=0.01)
+        lrs = []
+        for _ in range(new - at):
+            lrs.append(opt.param_groups[0]["lr"])
+            opt.step()
+            sched.step()
+        assert lrs[-1] == pytest.approx(o.lr / (o.div_factor * o.final_div_factor), rel=1e-3)
+        assert max(lrs) <= o.lr * (1 + 1e-9)
 
 
 def test_budget_larger_than_needed_keeps_the_cap(tiny_cfg, caches, tmp_path):
