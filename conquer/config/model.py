@@ -216,17 +216,24 @@ class DirectionConfig:
     the paper and the released code regress the full heading, no direction).
 
     "mlp": one more output of each prediction head's box MLP, read from the query's state
-    (SECOND / OpenPCDet's direction classifier). "ends": a head that compares the two ends
-    of the predicted box (:mod:`conquer.models.direction_head`): the BEV map sampled on a grid
-    in the box's front half and the mirror grid in its back half, an MLP scoring each
-    ordering, the logit their difference, so a box turned by pi gets exactly the opposite
-    logit. It also learns from every GT box directly (``model.loss.direction_gt_weight``),
-    not only from the queries matched to one.
+    (SECOND / OpenPCDet's direction classifier). "points": the full heading, from a small
+    PointNet that scores ``bins`` candidate headings of the last layer's boxes on the input
+    voxels around them (:mod:`conquer.models.direction_points`): it sets the axis as well as
+    the front, which a small, square box (a pedestrian) needs. "ends": a head that compares
+    the two ends of the predicted box (:mod:`conquer.models.direction_head`): the BEV map
+    sampled on a grid in the box's front half and the mirror grid in its back half, an MLP
+    scoring each ordering, the logit their difference, so a box turned by pi gets exactly the
+    opposite logit. Both also learn from every GT box directly
+    (``model.loss.direction_gt_weight``), not only from the queries matched to one.
     """
 
     SECTION: ClassVar[str] = "model.direction"
 
-    head: Literal["mlp", "ends"] = "mlp"
+    head: Literal["mlp", "ends", "points"] = "mlp"
+    # "points": the voxels read per box (the nearest in BEV to its centre) and the candidate
+    # headings (2 pi / bins apart).
+    neighbours: int = 48
+    bins: int = 16
     # The map the "ends" head samples: "backbone" (a backbone stage's BEV map at
     # ``stride``, 0 = the finest stage: the local shape) or "memory" (the encoder memory).
     source: Literal["backbone", "memory"] = "backbone"
@@ -240,8 +247,9 @@ class DirectionConfig:
 
     def __post_init__(self) -> None:
         check_choices(self, self.SECTION)
-        if self.stride < 0 or self.channels < 1 or self.hidden < 1 or min(self.points) < 1:
-            raise ConfigError("model.direction: stride must be >= 0, channels, hidden and points >= 1")
+        if self.stride < 0 or min(self.channels, self.hidden, self.neighbours, *self.points) < 1 or self.bins < 2:
+            raise ConfigError("model.direction: stride must be >= 0, channels, hidden, neighbours and points >= 1, "
+                              "bins >= 2")
         if self.min_half_length < 0:
             raise ConfigError("model.direction.min_half_length must be >= 0")
 
@@ -356,8 +364,8 @@ class ModelConfig:
             raise ConfigError(f"model.backbone.fpn_channels ({b.fpn_channels}) must equal "
                               f"model.transformer.d_model ({t.d_model})")
         d = self.direction
-        if d.head == "ends" and self.loss.heading_regression != "axis":
-            raise ConfigError('model.direction.head = "ends" needs model.loss.heading_regression = "axis" '
+        if d.head != "mlp" and self.loss.heading_regression != "axis":
+            raise ConfigError(f'model.direction.head = "{d.head}" needs model.loss.heading_regression = "axis" '
                               f"(the heading it turns), got {self.loss.heading_regression!r}")
         if d.head == "ends" and d.source == "backbone" and d.stride and d.stride not in b.stage_strides:
             raise ConfigError(f"model.direction.stride must be a stage stride "

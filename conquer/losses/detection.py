@@ -6,11 +6,11 @@ code's axis-aligned GIoU], each normalised by the number of GTs in the batch. Th
 encoder head is matched among the cells that became queries (released code) or among all
 cells (``model.loss.encoder_matching``); its focal loss covers every cell either way.
 
-With a direction logit (``heading_regression = "axis"``) each head's matched queries learn
-whether to turn their box by pi; the "ends" direction head also learns on the GT boxes
-themselves (``direction_gt_weight``). The last layer's direction BCE and accuracy per class
-go into the parts as sums (``dirstat/<class>/{n,bce,correct}``), for the trainer to average
-over its logging window.
+With a direction (``heading_regression = "axis"``) each head's matched queries learn which
+way their box faces, the model's direction head also on the GT boxes themselves
+(``direction_gt_weight``; :mod:`conquer.losses.direction`). The last layer's direction
+statistics per class go into the parts as sums (``dirstat/<class>/...``), for the trainer
+to average over its logging window.
 """
 
 from __future__ import annotations
@@ -20,7 +20,8 @@ import torch.nn.functional as F
 
 from conquer.classes import CLASS_NAMES
 from conquer.config import LossConfig
-from conquer.losses.matcher import HungarianMatcher, direction_target, heading_vector, regression_vector
+from conquer.losses.direction import direction_stats, gt_direction_loss, matched_direction_loss
+from conquer.losses.matcher import HungarianMatcher, heading_vector, regression_vector
 from conquer.ops.box_coder import BoxCoder
 from conquer.ops.giou import giou_3d
 
@@ -46,10 +47,11 @@ class DetectionCriterion:
 
     def head_loss(self, logits: torch.Tensor, codes: torch.Tensor, targets: list[dict], num_boxes: float,
                   indices=None, valid: torch.Tensor | None = None,
-                  direction: torch.Tensor | None = None) -> tuple[dict[str, torch.Tensor], list]:
+                  direction: dict | None = None) -> tuple[dict[str, torch.Tensor], list]:
         """Losses of one head: ``logits`` [B, Q, K], ``codes`` [B, Q, 8]; ``indices`` skips the
         matching, ``valid`` [B, Q] leaves the other rows out of the class loss (padding);
-        ``direction`` [B, Q] are the direction logits, trained when ``heading_regression = "axis"``."""
+        ``direction`` the head's dict, whose turn logits (``direction``) or heading scores
+        (``heading_scores``) are trained when ``heading_regression = "axis"``."""
         if indices is None:
             indices = self.matcher(logits, codes, targets)
         b_idx = torch.cat([torch.full_like(q, b) for b, (q, _) in enumerate(indices)])
@@ -76,9 +78,9 @@ class DetectionCriterion:
             loss_giou = codes.sum() * 0.0
         losses = {"cls": loss_cls, "bbox": box / num_boxes, "giou": loss_giou}
         if self.w.heading_regression == "axis" and direction is not None:
-            flip = direction_target(src[:, 6:8].detach(), tgt[:, 6:8])
-            losses["direction"] = F.binary_cross_entropy_with_logits(
-                direction[b_idx, q_idx], flip, reduction="sum") / num_boxes
+            loss = matched_direction_loss(direction, src, tgt, b_idx, q_idx)
+            if loss is not None:
+                losses["direction"] = loss / num_boxes
         if self.w.heading_weight:
             losses["heading"] = F.l1_loss(heading_vector(src[:, 6:8], self.w), heading_vector(tgt[:, 6:8], self.w),
                                           reduction="sum") / num_boxes
@@ -110,28 +112,6 @@ class DetectionCriterion:
         top = top.cpu()  # the matcher's indices are on the CPU
         return [(top[b][q], g) for b, (q, g) in enumerate(idx)]
 
-    def direction_stats(self, direction: torch.Tensor, codes: torch.Tensor, targets: list[dict],
-                        indices: list) -> dict[str, torch.Tensor]:
-        """Per class: matched queries, the sum of their direction BCE, how many turn right
-        (``dirstat/<class>/n``, ``/bce``, ``/correct``; classes without a match left out)."""
-        b_idx = torch.cat([torch.full_like(q, b) for b, (q, _) in enumerate(indices)])
-        q_idx = torch.cat([q for q, _ in indices])
-        if len(q_idx) == 0:
-            return {}
-        labels = torch.cat([t["labels"][g] for t, (_, g) in zip(targets, indices)]).to(direction.device)
-        tgt = torch.cat([t["codes"][g] for t, (_, g) in zip(targets, indices)]).to(codes)
-        flip = direction_target(codes[b_idx, q_idx, 6:8].detach(), tgt[:, 6:8])
-        logit = direction[b_idx, q_idx].detach()
-        bce = F.binary_cross_entropy_with_logits(logit, flip, reduction="none")
-        right = ((logit > 0).to(flip) == flip).to(flip)
-        out = {}
-        for k, name in enumerate(CLASS_NAMES[: self.num_classes]):
-            sel = labels == k
-            if sel.any():
-                out.update({f"dirstat/{name}/n": sel.sum().to(bce), f"dirstat/{name}/bce": bce[sel].sum(),
-                            f"dirstat/{name}/correct": right[sel].sum()})
-        return out
-
     def weighted(self, losses: dict[str, torch.Tensor]) -> torch.Tensor:
         w = {"cls": self.w.cls_weight, "bbox": self.w.bbox_weight, "giou": self.w.giou_weight,
              "heading": self.w.heading_weight, "direction": self.w.direction_weight}
@@ -155,23 +135,21 @@ class DetectionCriterion:
             enc = outputs["enc"]
             enc_idx = self.encoder_indices(enc, agnostic, outputs.get("query_index"))
             losses, idx = self.head_loss(enc["logits"], enc["codes"], agnostic, num_boxes, enc_idx,
-                                         direction=enc.get("direction"))
+                                         direction=enc)
             total = total + self.weighted(losses)
             parts.update({f"enc/{k}": v.detach() for k, v in losses.items()})
             indices["enc"] = idx
         for name, h in heads.items():
-            losses, idx = self.head_loss(h["logits"], h["codes"], targets, num_boxes, direction=h.get("direction"))
+            losses, idx = self.head_loss(h["logits"], h["codes"], targets, num_boxes, direction=h)
             total = total + self.weighted(losses)
             parts.update({f"{name}/{k}": v.detach() for k, v in losses.items()})
             indices[name] = idx
-        last = outputs["heads"][-1] if outputs["heads"] else {}
-        if self.w.heading_regression == "axis" and last.get("direction") is not None:
-            last_idx = indices[f"dec{len(heads) - 1}"]
-            parts.update(self.direction_stats(last["direction"], last["codes"], targets, last_idx))
-        if "direction_gt" in outputs and self.w.heading_regression == "axis":
-            logits, valid = outputs["direction_gt"]
-            # A GT box never needs turning: its target is 0 (balanced: the head is antisymmetric).
-            loss = F.softplus(logits[valid]).sum() / num_boxes
-            total = total + self.w.direction_gt_weight * loss
-            parts["gt/direction"] = loss.detach()
+        if self.w.heading_regression == "axis" and heads:
+            last = len(heads) - 1
+            parts.update(direction_stats(heads[f"dec{last}"], targets, indices[f"dec{last}"],
+                                         CLASS_NAMES[: self.num_classes]))
+            gt_loss = gt_direction_loss(outputs)
+            if gt_loss is not None:
+                total = total + self.w.direction_gt_weight * gt_loss / num_boxes
+                parts["gt/direction"] = (gt_loss / num_boxes).detach()
         return total, parts, indices

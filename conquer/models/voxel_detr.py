@@ -30,10 +30,11 @@ from conquer.classes import CLASS_TYPES
 from conquer.config import Config
 from conquer.models.bev_fpn import BEVFPN
 from conquer.models.direction_head import BoxEndsDirection
+from conquer.models.direction_points import BoxPointsHeading
 from conquer.models.query_contrast import QueryContrast, make_groups
 from conquer.models.sparse_resnet import SparseResNet3d
 from conquer.models.transformer import MLP, DecoderLayer, Encoder
-from conquer.ops.box_coder import CODE_SIZE, BoxCoder, inverse_sigmoid, wrap_angle
+from conquer.ops.box_coder import CODE_SIZE, BoxCoder, best_heading, heading_bin, inverse_sigmoid, wrap_angle
 from conquer.ops.nms import rotated_nms
 
 
@@ -167,6 +168,8 @@ class VoxelDETR(nn.Module):
             extent_x = v.point_cloud_range[3] - v.point_cloud_range[0]
             self.direction_head = BoxEndsDirection(in_ch, d.channels, d.points, d.hidden,
                                                    d.min_half_length / extent_x)
+        elif d.head == "points":
+            self.direction_head = BoxPointsHeading(m.num_classes, d.bins, d.neighbours, d.hidden)
         # ConQueR = Voxel-DETR + this (built last: its EMA decoder copies the layers above).
         self.contrast = QueryContrast(self, m.contrast, t.d_model, m.num_classes) if m.contrast.enabled else None
         self.num_queries = t.num_queries
@@ -315,23 +318,53 @@ class VoxelDETR(nn.Module):
         return out
 
     def _read_directions(self, out: dict, fmap: Tensor, batch: dict) -> None:
-        """The "ends" head's turn logits of every decoder layer's boxes (replacing the box MLP's
+        """The direction head's reading of every decoder layer's boxes (replacing the box MLP's
         slot 7, which the encoder's proposals then do not train either) and, in training, of
-        the GT boxes: ``direction_gt`` = (logits [B, M], valid [B, M])."""
-        fmap = self.direction_head.project(fmap)
+        the GT boxes. "ends": turn logits, ``direction`` [B, Q] and ``direction_gt`` = (logits
+        [B, M], valid [B, M]). "points": the last layer's ``heading_scores`` [B, Q, J] of
+        candidate headings (the earlier layers' boxes are never output), and ``heading_gt`` =
+        (scores [B, M, J], target [B, M], valid [B, M]) of the GT boxes shown at random headings."""
+        points = isinstance(self.direction_head, BoxPointsHeading)
+        if points:
+            voxels, valid_voxels = frame_voxels(batch, self.input_proj[0].weight.dtype)
+
+            def read(codes: Tensor, classes: Tensor) -> Tensor:
+                return self.direction_head(voxels, valid_voxels, self.coder.decode(codes), classes)
+        else:
+            fmap = self.direction_head.project(fmap)
+
+            def read(codes: Tensor, classes: Tensor) -> Tensor:
+                return self.direction_head(fmap, self.coder.bev_reference(codes))
         out["enc"] = {k: v for k, v in out["enc"].items() if k != "direction"}
-        for h in out["heads"]:
-            h["direction"] = self.direction_head(fmap, self.coder.bev_reference(h["codes"].detach()))
+        for i, h in enumerate(out["heads"]):
+            if not points:
+                h["direction"] = read(h["codes"].detach(), h["logits"].detach().sigmoid())
+                continue
+            h.pop("direction", None)
+            if i == len(out["heads"]) - 1:
+                h["heading_scores"] = read(h["codes"].detach(), h["logits"].detach().sigmoid())
         targets = batch.get("targets")
-        if self.training and targets is not None:
-            m = max((len(t["labels"]) for t in targets), default=0)
-            codes = fmap.new_zeros(len(targets), max(m, 1), CODE_SIZE)
-            codes[..., 3:6], codes[..., 7] = 0.01, 1.0  # padding: a small box, never in a loss
-            valid = torch.zeros(codes.shape[:2], dtype=torch.bool, device=fmap.device)
-            for i, t in enumerate(targets):  # B samples: their GTs into the padded block
-                codes[i, : len(t["labels"])] = t["codes"].to(codes)
-                valid[i, : len(t["labels"])] = True
-            out["direction_gt"] = (self.direction_head(fmap, self.coder.bev_reference(codes)), valid)
+        if not self.training or targets is None:
+            return
+        m = max((len(t["labels"]) for t in targets), default=0)
+        codes = fmap.new_zeros(len(targets), max(m, 1), CODE_SIZE)
+        codes[..., 3:6], codes[..., 7] = 0.01, 1.0  # padding: a small box, never in a loss
+        valid = torch.zeros(codes.shape[:2], dtype=torch.bool, device=fmap.device)
+        classes = codes.new_zeros(*codes.shape[:2], self.num_classes)
+        for i, t in enumerate(targets):  # B samples: their GTs into the padded block
+            n = len(t["labels"])
+            codes[i, :n] = t["codes"].to(codes)
+            valid[i, :n] = True
+            classes[i, :n] = F.one_hot(t["labels"].to(classes.device), self.num_classes).to(classes)
+        if not points:
+            out["direction_gt"] = (read(codes, classes), valid)
+            return
+        # Each GT box shown at a random heading: the head must find its own.
+        true = torch.atan2(codes[..., 6], codes[..., 7])
+        shown = true + (torch.rand(codes.shape[:2], device=codes.device, dtype=codes.dtype) * 2 - 1) * math.pi
+        codes = torch.cat([codes[..., :6], shown.sin()[..., None], shown.cos()[..., None]], dim=-1)
+        scores = read(codes, classes)
+        out["heading_gt"] = (scores, heading_bin(shown, true, scores.shape[-1]), valid)
 
     def update_ema(self) -> None:
         """After each optimiser step: move the EMA decoder towards the online one (ConQueR)."""
@@ -344,7 +377,8 @@ class VoxelDETR(nn.Module):
 
         Returns per frame ``boxes`` [N, 7] (metric, vehicle frame), ``scores`` [N],
         ``labels`` [N] (WOD type codes); selection (threshold / NMS / top-N) is eval's. With
-        ``heading_regression = "axis"`` a box whose direction logit is > 0 is turned by pi.
+        ``heading_regression = "axis"`` a box whose direction logit is > 0 is turned by pi, or
+        (the "points" direction head) turned to the heading the head reads.
         """
         out = self.forward(batch)["heads"][-1]
         probs = out["logits"].sigmoid()  # [B, Q, K]
@@ -354,11 +388,27 @@ class VoxelDETR(nn.Module):
         query, cls = flat // k, flat % k
         codes = torch.gather(out["codes"], 1, query[..., None].expand(-1, -1, CODE_SIZE))
         boxes = self.coder.decode(codes)
-        if self.cfg.model.loss.heading_regression == "axis":
+        if "heading_scores" in out:  # the "points" head: the candidate heading it scores best
+            scores_j = out["heading_scores"]
+            boxes[..., 6] = best_heading(boxes[..., 6], torch.gather(
+                scores_j, 1, query[..., None].expand(-1, -1, scores_j.shape[-1])))
+        elif self.cfg.model.loss.heading_regression == "axis":
             turn = torch.gather(out["direction"], 1, query) > 0
             boxes[..., 6] = wrap_angle(boxes[..., 6] + turn.to(boxes) * math.pi)
         types = torch.as_tensor(CLASS_TYPES, device=cls.device)[cls]
         return [{"boxes": boxes[i], "scores": scores[i], "labels": types[i]} for i in range(b)]
+
+
+def frame_voxels(batch: dict, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    """The batch's voxel features per frame, padded: ([B, V_max, C], valid [B, V_max])."""
+    feats, frame = batch["voxel_features"].to(dtype), batch["voxel_coords"][:, 0].long()
+    b = batch["batch_size"]
+    counts = torch.bincount(frame, minlength=b)
+    slot = torch.arange(len(frame), device=feats.device) - (torch.cumsum(counts, 0) - counts)[frame]
+    out = feats.new_zeros(b, int(counts.max()) if len(frame) else 0, feats.shape[1])
+    valid = torch.zeros(out.shape[:2], dtype=torch.bool, device=feats.device)
+    out[frame, slot], valid[frame, slot] = feats, True
+    return out, valid
 
 
 def count_parameters(model: nn.Module) -> dict[str, int]:

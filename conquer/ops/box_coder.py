@@ -69,3 +69,15 @@ def inverse_sigmoid(x: torch.Tensor, eps: float = 1e-5) -> torch.Tensor:
 def wrap_angle(a: torch.Tensor) -> torch.Tensor:
     """Angles to [-pi, pi)."""
     return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
+
+
+def best_heading(heading: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
+    """The best of ``J`` candidate headings ``heading + 2 pi j / J`` [...] by their ``scores``
+    [..., J] (:mod:`conquer.models.direction_points`), wrapped to [-pi, pi)."""
+    return wrap_angle(heading + scores.argmax(dim=-1).to(heading) * (2 * math.pi / scores.shape[-1]))
+
+
+def heading_bin(box_heading: torch.Tensor, gt_heading: torch.Tensor, bins: int) -> torch.Tensor:
+    """The candidate around ``box_heading`` nearest ``gt_heading`` (int64): what the scores should pick."""
+    step = 2 * math.pi / bins
+    return torch.round(torch.remainder(gt_heading - box_heading, 2 * math.pi) / step).long() % bins

@@ -1,10 +1,12 @@
-"""Whether a run learns the fronts: the last decoder layer's direction BCE and accuracy per
-class, averaged over a logging window.
+"""Whether a run learns the fronts: the last decoder layer's direction per class, averaged
+over a logging window.
 
-The criterion puts per-step sums into its parts (``dirstat/<class>/n``, ``/bce``,
-``/correct``: matched queries, their summed BCE, how many it turns right); a few objects of
-a class per batch make one step's rate noisy, so :class:`DirectionWindow` adds them up until
-the next logged step and turns them into ``direction/<class>/bce`` and ``/acc`` there.
+The criterion puts per-step sums into its parts (``dirstat/<class>/n``, ``/correct``,
+``/aph`` and, for turn logits, ``/bce``: matched queries, how many face within 90 degrees
+of their GT, their APH weights, their BCE; :func:`conquer.losses.direction.direction_stats`);
+a few objects of a class per batch make one step's rate noisy, so :class:`DirectionWindow`
+adds them up until the next logged step and turns them into ``direction/<class>/acc``,
+``/aph`` (the mean APH weight: what the heading costs that class's APH) and ``/bce`` there.
 """
 
 from __future__ import annotations
@@ -29,19 +31,22 @@ class DirectionWindow:
         return rest
 
     def take(self) -> dict[str, float]:
-        """``direction/<class>/bce`` (mean BCE), ``/acc`` and ``/n`` over the window; starts a new one."""
+        """``direction/<class>/acc``, ``/aph``, ``/bce`` (means; the last for turn logits only) and
+        ``/n`` over the window; starts a new one."""
         out = {}
         for key, n in self.sums.items():
             if key.endswith("/n") and n > 0:
                 name = key[len(PREFIX):-len("/n")]
-                out[f"direction/{name}/bce"] = self.sums[f"{PREFIX}{name}/bce"] / n
-                out[f"direction/{name}/acc"] = self.sums[f"{PREFIX}{name}/correct"] / n
+                for stat, label in (("correct", "acc"), ("aph", "aph"), ("bce", "bce")):
+                    if f"{PREFIX}{name}/{stat}" in self.sums:
+                        out[f"direction/{name}/{label}"] = self.sums[f"{PREFIX}{name}/{stat}"] / n
                 out[f"direction/{name}/n"] = n
         self.sums = {}
         return out
 
     @staticmethod
     def describe(values: dict[str, float]) -> str:
-        """``"direction acc Vehicle 0.93 Pedestrian 0.71"`` from :meth:`take`'s values ("" without any)."""
-        accs = [f"{k.split('/')[1]} {v:.2f}" for k, v in values.items() if k.endswith("/acc")]
-        return f"direction acc {' '.join(accs)}" if accs else ""
+        """``"heading APH/AP Vehicle 0.93 Pedestrian 0.71"`` (the mean APH weight per class) from
+        :meth:`take`'s values ("" without any)."""
+        aphs = [f"{k.split('/')[1]} {v:.2f}" for k, v in values.items() if k.endswith("/aph")]
+        return f"heading APH/AP {' '.join(aphs)}" if aphs else ""

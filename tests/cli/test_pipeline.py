@@ -218,7 +218,7 @@ def test_shipped_pipelines_parse(monkeypatch):
         assert all(s.args["cache"] == "@prepare_holdout" for s in stages.values() if s.kind == "eval")
         assert all(s.args["val"] == "@prepare_val" for s in stages.values() if s.kind == "train")
     for st in (demo["train_voxel_detr"], demo["train_conquer"]):
-        assert (st.args["time_budget"], st.args["max_steps"], st.args["time_limit"]) == (10.0, 540, 20.0)
+        assert (st.args["time_budget"], st.args["max_steps"], st.args["time_limit"]) == (10.0, 3000, 20.0)
     # seeds reuses the demo's data stages: same commands on the same folders, so the same keys.
     for name, st in demo.items():
         if st.kind in ("synth", "prepare"):

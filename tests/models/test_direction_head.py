@@ -130,3 +130,82 @@ def test_the_ends_head_needs_the_axis_regression():
     cfg = _ends_cfg()
     with pytest.raises(ConfigError, match="heading_regression"):
         dataclasses.replace(cfg.model, loss=dataclasses.replace(cfg.model.loss, heading_regression="code"))
+
+
+def _object(seed: int = 3) -> torch.Tensor:
+    """Voxels of an object: a tall back (u < 0) and a low front, in a box at the origin heading +x."""
+    g = torch.Generator().manual_seed(seed)
+    u = torch.rand(40, generator=g, dtype=torch.float64) * 2 - 1
+    z = torch.where(u < 0, torch.rand(40, generator=g, dtype=torch.float64) * 1.7,
+                    torch.rand(40, generator=g, dtype=torch.float64) * 0.8)
+    return torch.stack([u * 0.4, torch.rand(40, generator=g, dtype=torch.float64) * 0.6 - 0.3, z,
+                        torch.rand(40, generator=g, dtype=torch.float64), torch.zeros(40, dtype=torch.float64)], -1)
+
+
+def test_the_points_head_turns_its_scores_with_the_box():
+    """The same PointNet scores every candidate heading, so moving and turning the object and
+    its box together leaves the scores as they were, and turning the box alone by k steps
+    rolls them by k: the heading it picks is the same whatever heading the box came with."""
+    from conquer.models.direction_points import BoxPointsHeading
+    from conquer.ops.box_coder import best_heading
+
+    torch.manual_seed(0)
+    head = BoxPointsHeading(3, bins=8, neighbours=16, hidden=16).double()
+    pts, valid = _object(), torch.ones(1, 40, dtype=torch.bool)
+    box = torch.tensor([[[0.0, 0.0, 0.85, 0.8, 0.6, 1.7, 0.3]]], dtype=torch.float64)
+    cls = torch.tensor([[[0.0, 1.0, 0.0]]], dtype=torch.float64)
+    scores = head(pts[None], valid, box, cls)
+    assert scores.shape == (1, 1, 8) and scores.std() > 1e-6
+    angle, shift = 1.1, torch.tensor([5.0, -3.0], dtype=torch.float64)
+    rot = torch.tensor([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]], dtype=torch.float64)
+    moved = pts.clone()
+    moved[:, :2] = pts[:, :2] @ rot.T + shift
+    moved_box = box.clone()
+    moved_box[..., :2] += shift
+    moved_box[..., 6] += angle
+    torch.testing.assert_close(head(moved[None], valid, moved_box, cls), scores, rtol=0, atol=1e-10)
+    stepped = box.clone()
+    stepped[..., 6] += 3 * 2 * math.pi / 8
+    torch.testing.assert_close(head(pts[None], valid, stepped, cls), scores.roll(-3, -1), rtol=0, atol=1e-10)
+    torch.testing.assert_close(best_heading(stepped[..., 6], head(pts[None], valid, stepped, cls)),
+                               best_heading(box[..., 6], scores), rtol=0, atol=1e-10)
+    assert (head(pts[None], valid, box, cls.roll(1, -1)) - scores).abs().max() > 1e-6  # the class is read
+
+
+def test_voxel_detr_with_the_points_head():
+    """The last layer's boxes get heading scores; in training the GT boxes, each shown at a
+    random heading, with their own heading's candidate as the target; the head's gradient
+    stays in the head; predict() gives the best candidate heading."""
+    from conquer.ops.box_coder import best_heading, heading_bin
+
+    cfg = _ends_cfg()
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(
+        cfg.model, direction=dataclasses.replace(cfg.model.direction, head="points")))
+    torch.manual_seed(0)
+    model = VoxelDETR(cfg).train()
+    assert model.direction_stride is None
+    batch = collate([_sample(cfg, 1), _sample(cfg, 2)], model.coder)
+    out = model(batch)
+    scores, target, valid = out["heading_gt"]
+    bins = cfg.model.direction.bins
+    assert scores.shape == (2, 4, bins) and target.shape == (2, 4) and valid.all() and "direction" not in out["enc"]
+    assert ((target >= 0) & (target < bins)).all()
+    assert out["heads"][-1]["heading_scores"].shape == (*out["heads"][-1]["logits"].shape[:2], bins)
+    assert all("direction" not in h and "heading_scores" not in h for h in out["heads"][:-1])
+    torch.nn.functional.cross_entropy(scores[valid], target[valid]).backward()
+    assert all(p.grad is not None for p in model.direction_head.parameters())
+    assert all(p.grad is None for p in model.backbone.parameters())  # it reads the input voxels
+    crit = DetectionCriterion(model.num_classes, cfg.model.loss, model.coder)
+    _, parts, _ = crit(model(batch), batch["targets"], 8)
+    assert parts["gt/direction"] > 0 and "dec2/direction" in parts and "dec0/direction" not in parts
+    assert {k.rsplit("/", 1)[1] for k in parts if k.startswith("dirstat/")} == {"n", "correct", "aph"}
+    model.eval()
+    with torch.no_grad():
+        head = model(batch)["heads"][-1]
+        pred = model.predict(batch, max_detections=5)[0]
+    top = head["logits"][0].sigmoid().flatten().topk(5).indices // head["logits"].shape[-1]
+    want = best_heading(model.coder.decode(head["codes"][0, top])[:, 6], head["heading_scores"][0, top])
+    torch.testing.assert_close(pred["boxes"][:, 6], want)
+    # The target is the candidate nearest the GT: a quarter turn away at 16 bins is bin 4 (or 12 back).
+    assert heading_bin(torch.tensor([0.0]), torch.tensor([math.pi / 2]), 16).item() == 4
+    assert heading_bin(torch.tensor([0.0]), torch.tensor([-math.pi / 2]), 16).item() == 12

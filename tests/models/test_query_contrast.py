@@ -234,12 +234,13 @@ def test_embedding_mlps_exist_only_when_used_and_stay_in_the_graph_without_gts(q
 
 def test_direction_loss_on_the_queries_not_on_the_noised_copies(qc_cfg):
     # A noised copy keeps its GT's heading, so its direction target would always be "do not
-    # turn": the denoising loss leaves the direction classifier out.
-    assert qc_cfg.model.loss.heading_regression == "axis"
+    # turn": the denoising loss leaves the direction head out. (The tiny configs' "points"
+    # head reads the last layer's boxes and the GT boxes.)
+    assert qc_cfg.model.loss.heading_regression == "axis" and qc_cfg.model.direction.head == "points"
     torch.manual_seed(0)
     model = VoxelDETR(qc_cfg)
     (_, parts, _), _ = _loss(qc_cfg, model, _batch(qc_cfg, model))
-    assert {"enc/direction", "dec0/direction", "dec2/direction"} <= set(parts)
+    assert {"dec2/direction", "gt/direction"} <= set(parts) and "dec0/direction" not in parts
     assert any(k.startswith("dn") for k in parts)
     assert not any(k.startswith("dn") and k.endswith("/direction") for k in parts)
 

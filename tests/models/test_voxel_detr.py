@@ -34,7 +34,7 @@ def tiny_cfg():
 
 
 def _loss(model, batch):
-    crit = DetectionCriterion(model.num_classes, LossConfig(), model.coder)
+    crit = DetectionCriterion(model.num_classes, model.cfg.model.loss, model.coder)
     out = model(batch)
     return crit(out, batch["targets"], sum(len(t["labels"]) for t in batch["targets"]))
 
@@ -163,7 +163,8 @@ def test_select_queries_nms_keeps_adjacent_small_objects():
 
 def test_axis_heading_with_direction_classifier(tiny_cfg):
     loss_cfg = dataclasses.replace(tiny_cfg.model.loss, heading_regression="axis")
-    cfg = dataclasses.replace(tiny_cfg, model=dataclasses.replace(tiny_cfg.model, loss=loss_cfg))
+    mlp = dataclasses.replace(tiny_cfg.model.direction, head="mlp")  # the box MLP's direction slot
+    cfg = dataclasses.replace(tiny_cfg, model=dataclasses.replace(tiny_cfg.model, loss=loss_cfg, direction=mlp))
     torch.manual_seed(0)
     model = VoxelDETR(cfg)
     batch = collate([_sample(cfg, seed=1)], model.coder)

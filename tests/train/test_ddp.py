@@ -33,6 +33,12 @@ def _model(cfg) -> VoxelDETR:
     return model
 
 
+def _config():
+    """The tiny config with the "ends" direction head: the "points" head shows each GT box at a
+    random heading, a draw that depends on how the batch is split across processes."""
+    return load_config(REPO / "configs" / "voxel_detr_tiny.toml", {"model.direction.head": "ends"})
+
+
 SAMPLES = [(11, 3), (12, 6)]  # (seed, GT count): unequal counts exercise the normalisation
 
 
@@ -46,7 +52,7 @@ def _worker(rank: int, world: int, port: int, out: str) -> None:
     torch.set_num_threads(1)
     dist.init_process_group("gloo", rank=rank, world_size=world)
     try:
-        cfg = load_config(REPO / "configs" / "voxel_detr_tiny.toml")
+        cfg = _config()
         model = _model(cfg)
         ddp = torch.nn.parallel.DistributedDataParallel(model)
         batch = collate([_sample(cfg, seed=SAMPLES[rank][0], n_gt=SAMPLES[rank][1])], model.coder)
@@ -72,7 +78,7 @@ def test_two_processes_match_one_process_on_the_combined_batch(tmp_path):
     ddp_grads = torch.load(out)
 
     torch.set_num_threads(1)
-    cfg = load_config(REPO / "configs" / "voxel_detr_tiny.toml")
+    cfg = _config()
     model = _model(cfg)
     batch = collate([_sample(cfg, seed=seed, n_gt=n) for seed, n in SAMPLES], model.coder)
     loss = _loss(model, batch, sum(n for _, n in SAMPLES))

@@ -12,7 +12,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
 TINY = str(REPO / "configs" / "voxel_detr_tiny.toml")
-STEP = re.compile(r"^step (\d+)/(\d+)  epoch 0  loss [\d.]+  lr [\d.e+-]+  [\d.]+ frames/s  ETA (--|\d+:\d\d:\d\d)$")
+STEP = re.compile(r"^step (\d+)/(\d+)  epoch 0  loss [\d.]+  lr [\d.e+-]+  [\d.]+ frames/s  ETA (--|\d+:\d\d:\d\d)"
+                  r"(  heading APH/AP( \w+ [\d.]+)+)?$")
 
 
 def conquer(*args: str, cwd: Path = REPO) -> subprocess.CompletedProcess:

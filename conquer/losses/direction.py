@@ -1,0 +1,85 @@
+"""The direction's losses and statistics (``heading_regression = "axis"``): which way a box faces.
+
+A head gives either a turn logit per box (the box MLP's slot, or the "ends" head: > 0 turns
+the box by pi; BCE against whether the GT points the other way) or, the "points" head,
+scores of candidate headings (cross-entropy, the target the candidate nearest the GT's
+heading). Both learn on the queries matched to a GT; the model's own heads also on the GT
+boxes (``direction_gt`` / ``heading_gt``, weighted by ``direction_gt_weight``). The per-class statistics are sums for a
+logging window (:mod:`conquer.train.direction_log`): matched queries, their BCE (logits
+only), how many face the right way, and the APH weight (1 - |heading error| / pi) of the
+heading the head gives them.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+from conquer.losses.matcher import direction_target
+from conquer.ops.box_coder import best_heading, heading_bin, wrap_angle
+
+
+def _angle(sincos: torch.Tensor) -> torch.Tensor:
+    return torch.atan2(sincos[..., 0], sincos[..., 1])
+
+
+def matched_direction_loss(head: dict, src: torch.Tensor, tgt: torch.Tensor, b_idx: torch.Tensor,
+                           q_idx: torch.Tensor) -> torch.Tensor | None:
+    """Summed direction loss of the matched queries (``src`` / ``tgt`` their codes [N, 8]), or
+    None when the head gives no direction."""
+    if head.get("heading_scores") is not None:
+        scores = head["heading_scores"][b_idx, q_idx]
+        target = heading_bin(_angle(src[:, 6:8].detach()), _angle(tgt[:, 6:8]), scores.shape[-1])
+        return F.cross_entropy(scores, target, reduction="sum")
+    if head.get("direction") is not None:
+        flip = direction_target(src[:, 6:8].detach(), tgt[:, 6:8])
+        return F.binary_cross_entropy_with_logits(head["direction"][b_idx, q_idx], flip, reduction="sum")
+    return None
+
+
+def gt_direction_loss(outputs: dict) -> torch.Tensor | None:
+    """Summed direction loss of the GT boxes themselves, or None when the model gives none."""
+    if "heading_gt" in outputs:
+        scores, target, valid = outputs["heading_gt"]
+        return F.cross_entropy(scores[valid], target[valid], reduction="sum")
+    if "direction_gt" in outputs:
+        logits, valid = outputs["direction_gt"]
+        # A GT box never needs turning: its target is 0 (balanced: the "ends" head is antisymmetric).
+        return F.softplus(logits[valid]).sum()
+    return None
+
+
+def direction_stats(head: dict, targets: list[dict], indices: list, class_names: tuple[str, ...]) -> dict:
+    """Per class of the matched queries of one head: ``dirstat/<class>/n``, ``/correct`` (facing
+    within 90 degrees of the GT), ``/aph`` (summed APH weights) and, for turn logits, ``/bce``."""
+    b_idx = torch.cat([torch.full_like(q, b) for b, (q, _) in enumerate(indices)])
+    q_idx = torch.cat([q for q, _ in indices])
+    if len(q_idx) == 0:
+        return {}
+    codes = head["codes"].detach()
+    labels = torch.cat([t["labels"][g] for t, (_, g) in zip(targets, indices)]).to(codes.device)
+    tgt = torch.cat([t["codes"][g] for t, (_, g) in zip(targets, indices)]).to(codes)
+    src = codes[b_idx, q_idx]
+    heading = _angle(src[:, 6:8])
+    sums: dict[str, torch.Tensor] = {}
+    if head.get("heading_scores") is not None:
+        heading = best_heading(heading, head["heading_scores"][b_idx, q_idx].detach())
+    elif head.get("direction") is not None:
+        logit = head["direction"][b_idx, q_idx].detach()
+        heading = heading + (logit > 0).to(heading) * math.pi
+        sums["bce"] = F.binary_cross_entropy_with_logits(logit, direction_target(src[:, 6:8], tgt[:, 6:8]),
+                                                         reduction="none")
+    else:
+        return {}
+    error = wrap_angle(heading - _angle(tgt[:, 6:8]))
+    sums["correct"] = (error.cos() > 0).to(error)
+    sums["aph"] = 1 - error.abs() / math.pi
+    out = {}
+    for k, name in enumerate(class_names):
+        sel = labels == k
+        if sel.any():
+            out[f"dirstat/{name}/n"] = sel.sum().to(error)
+            out.update({f"dirstat/{name}/{key}": v[sel].sum() for key, v in sums.items()})
+    return out
