@@ -7,7 +7,7 @@ PYTHON ?= python3
 VENV := .venv
 REF := .venv-wod
 # The CPU wheel of torch these machines install locally; on a GPU machine install a
-# CUDA build of torch first (README, "GPU install") and `make` leaves it alone.
+# CUDA build of torch first (docs/install.md, "GPU install") and `make` leaves it alone.
 TORCH_SPEC ?= torch==2.13.0
 SPCONV_EXTRA ?= cpu
 DEMO ?= data/demo

@@ -25,8 +25,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from conquer.eval.bootstrap import paired_bootstrap, resample_weights  # noqa: E402
-from conquer.eval.evaluate import Boxes, EvalConfig, evaluate_variant  # noqa: E402
+from conquer.eval.evaluate import evaluate_variant  # noqa: E402
+from conquer.eval.loading import Boxes  # noqa: E402
 from conquer.eval.segment_counts import SegmentCounts  # noqa: E402
+from conquer.eval.selection import EvalConfig  # noqa: E402
 from tests.support.stress_frames import random_frames  # noqa: E402
 
 

@@ -26,7 +26,7 @@ import pyarrow.parquet as pq
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from conquer.eval.evaluate import BOX_COLUMNS, write_ground_truth  # noqa: E402
+from conquer.box_table import BOX_COLUMNS, write_ground_truth  # noqa: E402
 from conquer.eval.wod_metrics import effective_level  # noqa: E402
 from tests.support.stress_frames import random_frames  # noqa: E402
 

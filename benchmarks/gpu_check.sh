@@ -6,7 +6,7 @@
 #   4. paper-config training steps on full-resolution frames, fp32 (the paper's) and AMP: s/step and peak memory
 #   5. NCCL with DDP: the trainer under torchrun on 2 GPUs when there are 2, else a one-rank
 #      NCCL process group around a DDP-wrapped layer (the trainer wraps in DDP only with >1 rank)
-# Run from the repository root after the GPU install (README, "GPU install"):
+# Run from the repository root after the GPU install (docs/install.md, "GPU install"):
 #   bash benchmarks/gpu_check.sh [OUT_DIR]      (default OUT_DIR: a temporary folder)
 # Every step's output goes to OUT_DIR/<step>.log as well; a failing step stops the script.
 set -euo pipefail
@@ -25,7 +25,7 @@ step() {  # step NAME COMMAND...: run, tee to OUT/NAME.log, time it
 step env "$PY" -c "
 import sys, torch
 if not torch.cuda.is_available():
-    sys.exit('gpu check: torch sees no CUDA device (torch ' + torch.__version__ + '): install a CUDA build, README \'GPU install\'')
+    sys.exit('gpu check: torch sees no CUDA device (torch ' + torch.__version__ + '): install a CUDA build, docs/install.md \'GPU install\'')
 import spconv, spconv.pytorch
 print('torch', torch.__version__, 'CUDA', torch.version.cuda, '|', torch.cuda.get_device_name(), '| GPUs:', torch.cuda.device_count())
 print('spconv', getattr(spconv, '__version__', '?'))

@@ -24,7 +24,7 @@ def resolve_device(name: str) -> torch.device:
         name = "cuda" if torch.cuda.is_available() else "cpu"
     if name == "cuda" and not torch.cuda.is_available():
         raise ConquerError("--device cuda: no CUDA device available "
-                           "(install a CUDA build of torch; see README, GPU install)")
+                           "(install a CUDA build of torch; see docs/install.md, GPU install)")
     if name == "cuda" and int(os.environ.get("WORLD_SIZE", "1")) > 1:
         return torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
     return torch.device(name)

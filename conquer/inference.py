@@ -139,9 +139,9 @@ class LoadedModel(NamedTuple):
 
 def load_model(checkpoint: str | Path, device: str) -> LoadedModel:
     """The model of a ``conquer train`` checkpoint on the device named ``device`` (auto, cpu or cuda)."""
+    from conquer.checkpoint import load_checkpoint
     from conquer.config import config_from_dict
     from conquer.models.voxel_detr import VoxelDETR
-    from conquer.train.checkpoint import load_checkpoint
 
     dev = resolve_device(device)
     state = load_checkpoint(checkpoint, map_location=dev)

@@ -3,7 +3,7 @@
 A wheel holds them inside the package (``conquer/configs``, ``conquer/pipelines``: pyproject.toml
 maps the repository's top-level ``configs/`` and ``pipelines/`` there); a source checkout (an
 editable install) reads those top-level folders themselves. So ``--config voxel_detr_tiny``,
-``--config voxel_detr_tiny.toml`` and ``--config configs/voxel_detr_tiny.toml`` (README's
+``--config voxel_detr_tiny.toml`` and ``--config configs/voxel_detr_tiny.toml`` (the docs'
 spelling, written for a checkout) all work from any folder once the file is not there.
 """
 

@@ -127,7 +127,7 @@ def _without_spconv(code: str, cwd: Path) -> subprocess.CompletedProcess:
 
 
 HINT = ("spconv is not installed: pip install -e '.[cpu]' (CPU) or '.[cu126]' (CUDA 12.6); "
-        "see README, GPU install")
+        "see docs/install.md, GPU install")
 
 
 def test_without_spconv_the_compat_module_says_how_to_install_it(tmp_path):

@@ -24,23 +24,17 @@ import numpy as np
 import pyarrow as pa
 
 from conquer.box_table import (
-    BOX_COLUMNS,
-    FRAME_IDS_META,
-    GT_COLUMNS,
-    PRED_COLUMNS,
     PredictionSource,
-    write_ground_truth,
-    write_parquet_atomic,
 )
 from conquer.classes import CLASS_NAMES, CLASS_SHORT, CLASS_TYPES
 from conquer.errors import ConquerError
+from conquer.eval.average_precision import LEVELS, average_precision, mean_present, precision_recall
 from conquer.eval.input_notes import ground_truth_counts, nothing_selected_note
 from conquer.eval.loading import (
     Boxes,
     frame_codes,
     ground_truth_from_table,
     load_ground_truth,
-    load_ground_truth_table,
     load_predictions,
     prediction_origin,
     prediction_source,
@@ -58,25 +52,8 @@ from conquer.eval.variant_folder import (
     stale_note,
     write_variant,
 )
-from conquer.eval.wod_metrics import (
-    LEVELS,
-    Matching,
-    average_precision,
-    class_counts,
-    effective_level,
-    mean_present,
-    precision_recall,
-    subset_pairs,
-)
+from conquer.eval.wod_metrics import Matching, class_counts, effective_level, subset_pairs
 from conquer.files import sha256_file
-
-# The box-table and loading names are importable from here too, as before they had modules of their own.
-__all__ = [
-    "BOX_COLUMNS", "FRAME_IDS_META", "GT_COLUMNS", "PRED_COLUMNS", "Boxes", "EvalConfig", "EvalResult",
-    "PredictionSource", "VariantResult", "evaluate_variant", "file_digest", "frames_maybe_short",
-    "ground_truth_from_table", "load_ground_truth_table", "load_predictions", "prediction_source", "run_eval",
-    "select", "write_ground_truth", "write_parquet_atomic",
-]
 
 _OFFICIAL_NAMES = {"Vehicle": "VEHICLE", "Pedestrian": "PEDESTRIAN", "Cyclist": "CYCLIST"}
 

@@ -14,11 +14,11 @@ import pyarrow as pa
 from conquer import __version__
 from conquer.box_table import box_columns, write_parquet_atomic
 from conquer.classes import CLASS_NAMES
+from conquer.eval.average_precision import SCORE_CUTOFFS
 from conquer.eval.loading import Boxes
 from conquer.eval.segment_counts import FILE_NAME as SEGMENT_COUNTS_FILE
 from conquer.eval.segment_counts import SegmentCounts
 from conquer.eval.selection import EvalConfig
-from conquer.eval.wod_metrics import SCORE_CUTOFFS
 from conquer.files import write_json_atomic
 
 # What write_variant writes; metrics.json first, so a removal cut short leaves nothing that report reads.

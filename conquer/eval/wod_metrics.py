@@ -41,19 +41,10 @@ from scipy.sparse.csgraph import connected_components, min_weight_full_bipartite
 
 from conquer.eval.average_precision import (
     LEVELS,
-    RECALL_DELTA,
     SCORE_CUTOFFS,
     ClassCounts,
-    average_precision,
-    mean_present,
-    precision_recall,
 )
 from conquer.ops.iou3d import iou_3d_pairs, iou_upper_bound
-
-# The counts and their AP live in conquer.eval.average_precision; importable from here as well.
-__all__ = ["LEVELS", "SCORE_CUTOFFS", "MAX_IOU_QUANT", "RECALL_DELTA", "ClassCounts", "Matching", "Pairs",
-           "average_precision", "class_counts", "effective_level", "heading_accuracy", "mean_present",
-           "precision_recall", "subset_pairs"]
 
 MAX_IOU_QUANT = 1_000_000
 

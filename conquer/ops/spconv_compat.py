@@ -27,7 +27,7 @@ import torch
 from conquer.errors import ConquerError
 
 #: What to do without spconv (its wheels are named per CUDA version, hence the extras).
-INSTALL_HINT = "pip install -e '.[cpu]' (CPU) or '.[cu126]' (CUDA 12.6); see README, GPU install"
+INSTALL_HINT = "pip install -e '.[cpu]' (CPU) or '.[cu126]' (CUDA 12.6); see docs/install.md, GPU install"
 
 _patched = False
 

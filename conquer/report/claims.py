@@ -17,6 +17,7 @@ from conquer.eval.bootstrap import DEFAULT_RESAMPLES, DEFAULT_SEED, paired_boots
 from conquer.eval.segment_counts import FILE_NAME, SegmentCounts, figures, read_segment_counts
 from conquer.report.collect import EvalRecord, seed_groups
 from conquer.report.paper import PAPER_L2, PAPER_PREDS_PER_SCENE
+from conquer.report.selections import SCORE_01, SCORE_01_NMS_PED_CYC, TOP_300, Selection
 from conquer.report.tables import Table, seeds_cell
 
 
@@ -28,8 +29,8 @@ class Claim:
     paper: str
     figure: str  # a key of conquer.eval.segment_counts.FIGURES
     larger: bool
-    a: tuple[str, str]  # (model label, variant label)
-    b: tuple[str, str]
+    a: tuple[str, Selection]  # (model label, selection)
+    b: tuple[str, Selection]
     percent: bool = True  # AP-like figures print x 100
 
 
@@ -47,23 +48,23 @@ CLAIMS: tuple[Claim, ...] = (
     Claim("ConQueR >= Voxel-DETR in mAPH/L2",
           _paper_change(("Voxel-DETR", False, False), ("ConQueR", False, False), "vs"),
           "mAPH/L2", True,
-          ("Voxel-DETR", "top-300"), ("ConQueR", "top-300")),
+          ("Voxel-DETR", TOP_300), ("ConQueR", TOP_300)),
     Claim("ConQueR has fewer duplicate FP/scene", "fewer (Fig. 1; ~60 % fewer FPs)", "duplicate FP/scene", False,
-          ("Voxel-DETR", "score >= 0.1"), ("ConQueR", "score >= 0.1"), percent=False),
+          ("Voxel-DETR", SCORE_01), ("ConQueR", SCORE_01), percent=False),
     Claim("ConQueR keeps fewer predictions/scene at score >= 0.1",
           f"{_PREDS['ConQueR']} (vs top-{_PREDS['Voxel-DETR']})",
           "predictions/scene", False,
-          ("Voxel-DETR", "score >= 0.1"), ("ConQueR", "score >= 0.1"), percent=False),
+          ("Voxel-DETR", SCORE_01), ("ConQueR", SCORE_01), percent=False),
     Claim("NMS on ped,cyc raises ConQueR's mAPH/L2",
           _paper_change(("ConQueR", True, False), ("ConQueR", True, True), "->"),
           "mAPH/L2", True,
-          ("ConQueR", "score >= 0.1"), ("ConQueR", "score >= 0.1 + NMS ped,cyc at score >= 0.1")),
+          ("ConQueR", SCORE_01), ("ConQueR", SCORE_01_NMS_PED_CYC)),
 )
 
 
-def _group(records: list[EvalRecord], model: str, variant: str) -> list[EvalRecord] | None:
-    """The family-default seed group of ``model`` at ``variant`` (the one with the most seeds)."""
-    pool = [r for r in records if r.model_label == model and r.variant_label == variant and not r.diff]
+def _group(records: list[EvalRecord], model: str, selection: Selection) -> list[EvalRecord] | None:
+    """The family-default seed group of ``model`` at ``selection`` (the one with the most seeds)."""
+    pool = [r for r in records if r.model_label == model and r.selection_id == selection and not r.diff]
     groups = seed_groups(pool)
     return max(groups, key=len) if groups else None
 
@@ -109,7 +110,7 @@ def claims_table(records: list[EvalRecord], resamples: int = DEFAULT_RESAMPLES,
     return t if t.rows else None
 
 
-def _side(group: list[EvalRecord], counts: list[SegmentCounts], side: tuple[str, str], claim: Claim) -> str:
+def _side(group: list[EvalRecord], counts: list[SegmentCounts], side: tuple[str, Selection], claim: Claim) -> str:
     """``model (run), selection: value`` with the seed-mean figure."""
     value = sum(figures(x, names=(claim.figure,))[claim.figure] for x in counts) / len(counts)
-    return f"{side[0]} ({group[0].label}), {side[1]}: {_fmt(value, claim.percent, signed=False)}"
+    return f"{side[0]} ({group[0].label}), {side[1].label}: {_fmt(value, claim.percent, signed=False)}"

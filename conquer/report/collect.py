@@ -13,12 +13,12 @@ named by ``meta.label`` (``--label``, by default the prediction file's name), mo
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from conquer.errors import ConquerError
-from conquer.eval.selection import EvalConfig
+from conquer.report.selections import Selection
 
 
 @dataclass
@@ -58,32 +58,24 @@ class EvalRecord:
         return tuple(self.selection.get("nms_classes") or ())
 
     @property
+    def selection_id(self) -> Selection:
+        """What this variant kept, as a value: what the report matches selections by."""
+        return Selection.of(self.selection)
+
+    @property
     def selection_label(self) -> str:
-        """``top-300`` / ``score >= 0.1`` / ``all`` (without the NMS part)."""
-        s = self.selection
-        if s.get("top_n"):
-            return f"top-{s['top_n']}"
-        if s.get("score_threshold"):
-            return f"score >= {s['score_threshold']:g}"
-        return "all"
+        """``top-300`` / ``score >= 0.1`` / ``all`` (without the NMS part), for printing."""
+        return self.selection_id.base_label
 
     @property
     def nms_label(self) -> str:
-        """``NMS ped,cyc at score >= 0.1`` (with the IoU / mode where not the defaults), "" without NMS;
-        metrics of older versions without the NMS settings read as the defaults they ran with."""
-        if not self.nms:
-            return ""
-        s = self.selection
-        defaults = EvalConfig()
-        return replace(defaults, nms_classes=self.nms,
-                       nms_score_threshold=s.get("nms_score_threshold", defaults.nms_score_threshold),
-                       nms_iou_threshold=s.get("nms_iou_threshold", defaults.nms_iou_threshold),
-                       nms_mode=s.get("nms_mode", defaults.nms_mode)).nms_label()
+        """``NMS ped,cyc at score >= 0.1`` (with the IoU / mode where not the defaults), "" without NMS."""
+        return self.selection_id.nms_label
 
     @property
     def variant_label(self) -> str:
-        """``score >= 0.1 + NMS ped,cyc at score >= 0.1`` etc.: the selection with its NMS settings."""
-        return self.selection_label + (f" + {self.nms_label}" if self.nms else "")
+        """``score >= 0.1 + NMS ped,cyc at score >= 0.1`` etc.: the selection with its NMS settings, for printing."""
+        return self.selection_id.label
 
     @property
     def contrast(self) -> bool:

@@ -20,6 +20,7 @@ from conquer.files import write_text_atomic
 from conquer.report import plots
 from conquer.report.claims import claims_table
 from conquer.report.collect import EvalRecord, collect
+from conquer.report.selections import SCORE_01
 from conquer.report.tables import Table, all_tables, to_csv, to_markdown
 
 
@@ -40,7 +41,7 @@ def _picture_records(records: list[EvalRecord]) -> list[EvalRecord]:
     selection for both, so duplicates are compared like for like), the family's default run."""
     chosen: dict[str, EvalRecord] = {}
     for r in records:
-        if r.nms or r.selection_label != "score >= 0.1" or not (r.path / "predictions.parquet").exists():
+        if r.selection_id != SCORE_01 or not (r.path / "predictions.parquet").exists():
             continue
         best = chosen.get(r.model_label)
         if best is None or len(r.diff) < len(best.diff):

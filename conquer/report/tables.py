@@ -16,6 +16,7 @@ import numpy as np
 from conquer.classes import CLASS_NAMES
 from conquer.report.collect import EvalRecord, flatten, seed_groups
 from conquer.report.paper import paper_row
+from conquer.report.selections import SCORE_01, Selection
 
 #: The paper's ablation tables: the config keys each one varies.
 ABLATIONS: dict[str, tuple[str, ...]] = {
@@ -103,7 +104,7 @@ def main_table(records: list[EvalRecord], paper: bool) -> Table:
         row += [f"{stat([x.metrics[lv]['mAP'] for x in g])}/{stat([x.metrics[lv]['mAPH'] for x in g])}"
                 for lv in ("LEVEL_1", "LEVEL_2")]
         if paper:
-            p = paper_row(r.model_label, r.config, r.nms, r.selection_label)
+            p = paper_row(r.model_label, r.config, r.selection_id)
             row.append("-" if p is None else f"{p['mAP']:.1f}/{p['mAPH']:.1f}")
         t.rows.append(row)
     return t
@@ -111,9 +112,9 @@ def main_table(records: list[EvalRecord], paper: bool) -> Table:
 
 def nms_pairs(records: list[EvalRecord]) -> list[tuple[EvalRecord, EvalRecord]]:
     """(without NMS, with NMS) twins: the same run and selection, one per NMS class set."""
-    off = {(r.run_key, r.selection_label): r for r in records if not r.nms}
-    pairs = [(off[(r.run_key, r.selection_label)], r) for r in records
-             if r.nms and (r.run_key, r.selection_label) in off]
+    off = {(r.run_key, r.selection_id): r for r in records if not r.nms}
+    pairs = [(off[(r.run_key, r.selection_id.without_nms())], r) for r in records
+             if r.nms and (r.run_key, r.selection_id.without_nms()) in off]
     return sorted(pairs, key=lambda p: (p[1].contrast, p[1].label, p[1].selection_label, p[1].nms))
 
 
@@ -163,11 +164,11 @@ def sparsity_table(records: list[EvalRecord]) -> Table:
     return t
 
 
-def ablation_tables(records: list[EvalRecord], selection: str = "score >= 0.1") -> list[Table]:
+def ablation_tables(records: list[EvalRecord], selection: Selection = SCORE_01) -> list[Table]:
     """One table per ablation whose variants were run: the reference row (no difference)
     and every run differing from it only in that ablation's keys. Selection: ``selection``
     without NMS (the paper's ConQueR setting)."""
-    pool = [r for r in records if not r.nms and r.selection_label == selection and r.config is not None]
+    pool = [r for r in records if r.selection_id == selection and r.config is not None]
     if not any(r.diff for r in pool):
         return []
     tables = []
@@ -178,7 +179,8 @@ def ablation_tables(records: list[EvalRecord], selection: str = "score >= 0.1") 
         refs = [r for r in pool if not r.diff and r.config_name == rows[0].config_name]
         shown = sorted({k for r in rows for k in r.diff})
         header = [k.split(".")[-1] for k in shown] + ["run"] + [f"{c} APH/L2" for c in CLASS_NAMES] + ["mAPH/L2"]
-        t = Table(f"Ablation: {title}", header, note=f"Selection {selection}, no NMS; the first row is the default.")
+        t = Table(f"Ablation: {title}", header,
+                  note=f"Selection {selection.label}, no NMS; the first row is the default.")
         for r in refs + rows:
             flat = flatten(r.config)
             t.rows.append([str(flat.get(k)) for k in shown] + [r.label]

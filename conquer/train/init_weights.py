@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from conquer.train.checkpoint import load_checkpoint
+from conquer.checkpoint import load_checkpoint
 
 
 @dataclass

@@ -15,9 +15,10 @@ import torch
 
 from conquer.config import Config
 from conquer.data.dataset import CacheDataset, collate
-from conquer.eval.evaluate import EvalConfig, run_eval
+from conquer.eval.evaluate import run_eval
+from conquer.eval.selection import EvalConfig
 from conquer.inference import predictions_table, write_predictions
-from conquer.losses.detection import DetectionCriterion
+from conquer.losses.contrast import build_criterion
 from conquer.models.voxel_detr import VoxelDETR
 from conquer.train.optim import build_optimizer, build_scheduler
 from conquer.train.precise_bn import update_bn_stats
@@ -27,14 +28,15 @@ def overfit_one_frame(cfg: Config, split_dir: str | Path, out_dir: str | Path, s
                       pct_start: float = 0.1, seed: int = 0, min_gt: int = 10) -> dict:
     """Train ``steps`` steps on frame 0 of ``split_dir``, evaluate on it (every prediction,
     no score threshold: the WOD metric has none); returns the eval metrics (LEVEL_1 /
-    LEVEL_2 blocks) plus ``"num_gt"``."""
+    LEVEL_2 blocks) plus ``"num_gt"`` and ``"last_losses"`` (the last step's loss terms). The
+    criterion is the one training builds from the config (Query Contrast's terms included)."""
     optim = dataclasses.replace(cfg.train.optim, lr=lr, pct_start=pct_start)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
         torch.manual_seed(seed)
         model = VoxelDETR(cfg)
-        criterion = DetectionCriterion(model.num_classes, cfg.model.loss, model.coder)
+        criterion = build_criterion(model.num_classes, cfg.model.loss, model.coder, cfg.model.contrast)
         dataset = CacheDataset(split_dir, cfg.voxel, cfg.model.max_voxels_train)
         batch = collate([dataset[0]], model.coder)
         num_gt = len(batch["targets"][0]["labels"])
@@ -42,12 +44,14 @@ def overfit_one_frame(cfg: Config, split_dir: str | Path, out_dir: str | Path, s
             raise ValueError(f"frame 0 has {num_gt} objects: too few to mean something (need {min_gt})")
         opt = build_optimizer(model, optim)
         sched = build_scheduler(opt, optim, steps)
+        parts: dict = {}
         for _ in range(steps):
-            loss, _, _ = criterion(model(batch), batch["targets"], num_gt)
+            loss, parts, _ = criterion(model(batch), batch["targets"], num_gt)
             opt.zero_grad()
             loss.backward()
             opt.step()
             sched.step()
+            model.update_ema()  # ConQueR's EMA decoder follows each step, as in training
         # The backbone's BN statistics (momentum 0.01) trail a short run: re-estimate them.
         update_bn_stats(model, [batch])
         model.eval()
@@ -59,4 +63,5 @@ def overfit_one_frame(cfg: Config, split_dir: str | Path, out_dir: str | Path, s
     result = run_eval(path, out_dir / "eval", EvalConfig(score_threshold=0.0), cache=split_dir)
     metrics = dict(next(iter(result.variants.values())))
     metrics["num_gt"] = num_gt
+    metrics["last_losses"] = {k: float(v) for k, v in parts.items() if not k.startswith("dirstat/")}
     return metrics

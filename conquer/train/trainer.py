@@ -46,6 +46,7 @@ from typing import Any
 import torch
 from torch.utils.data import DataLoader
 
+from conquer.checkpoint import load_checkpoint, save_checkpoint
 from conquer.config import Config, config_to_toml
 from conquer.data.dataset import CacheDataset, collate
 from conquer.device import resolve_device
@@ -55,7 +56,6 @@ from conquer.losses.contrast import build_criterion
 from conquer.models.voxel_detr import VoxelDETR
 from conquer.train.batch import float32_outputs, to_device
 from conquer.train.budget import TimeBudget
-from conquer.train.checkpoint import load_checkpoint, save_checkpoint
 from conquer.train.direction_log import DirectionWindow
 from conquer.train.distributed import (
     global_num_boxes,

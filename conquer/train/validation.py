@@ -81,8 +81,8 @@ def predict_shared(model: VoxelDETR, cfg: Config, val: Path, pred_path: Path, de
 def validate_split(model: VoxelDETR, cfg: Config, val: Path, out_dir: Path, device: torch.device, step: int) -> dict:
     """Predict ``val`` with ``model`` into ``out_dir`` and evaluate; returns L1/L2 mAP/mAPH at
     ``step`` (rank 0's evaluation, on every rank)."""
-    from conquer.eval.evaluate import EvalConfig, run_eval
-    from conquer.eval.selection import covering_source
+    from conquer.eval.evaluate import run_eval
+    from conquer.eval.selection import EvalConfig, covering_source
 
     pred_path = out_dir / "predictions.parquet"
     selection = EvalConfig()

@@ -149,7 +149,7 @@ def test_eval_command(tmp_path):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from conquer.eval.evaluate import BOX_COLUMNS, write_ground_truth
+    from conquer.box_table import BOX_COLUMNS, write_ground_truth
     from tests.support.stress_frames import random_frames
 
     d = random_frames(30, seed=2)

@@ -22,7 +22,7 @@ def split(tmp_path, tiny_cache):
 
 def test_the_split_folder_reads_as_a_parquet_dataset(split):
     cfg, split_dir = split
-    table = pq.read_table(split_dir, columns=["frame_id", "voxel_coords"])  # the README's one-liner
+    table = pq.read_table(split_dir, columns=["frame_id", "voxel_coords"])  # docs/formats.md's one-liner
     assert table.num_rows == len(CacheSplit(split_dir)) == 9
     assert sorted(table.column("frame_id").to_pylist()) == sorted(CacheSplit(split_dir).frame_ids)
     assert (split_dir / "_manifest.json").exists() and (split_dir / "_gt_database").is_dir()

@@ -10,10 +10,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from conquer.box_table import write_ground_truth
 from conquer.errors import ConquerError
 from conquer.eval.bootstrap import Interval, paired_bootstrap, resample_weights
-from conquer.eval.evaluate import EvalConfig, run_eval, write_ground_truth
+from conquer.eval.evaluate import run_eval
 from conquer.eval.segment_counts import FIGURES, figures, read_segment_counts
+from conquer.eval.selection import EvalConfig
 from tests.support.stress_frames import ground_truth_table, prediction_table, random_frames
 
 SEGMENTS, PER_SEGMENT = 6, 8

@@ -60,7 +60,8 @@ def test_inference_needs_nothing_of_eval():
 
 def test_a_prediction_file_without_rows_scores_zero(tmp_path):
     """No predictions at all is a valid (if poor) submission: AP 0, never a traceback."""
-    from conquer.eval.evaluate import EvalConfig, run_eval
+    from conquer.eval.evaluate import run_eval
+    from conquer.eval.selection import EvalConfig
     from tests.support.stress_frames import ground_truth_table, prediction_table, random_frames
 
     d = random_frames(3, seed=4)

@@ -13,8 +13,8 @@ import pytest
 
 from conquer.box_table import BOX_COLUMNS, write_ground_truth
 from conquer.errors import ConquerError, DataError
-from conquer.eval.evaluate import EvalConfig, run_eval
-from conquer.eval.selection import parse_nms_classes
+from conquer.eval.evaluate import run_eval
+from conquer.eval.selection import EvalConfig, parse_nms_classes
 from tests.support.stress_frames import write_eval_files
 
 FIDS = [f"seg{i // 10:02d}/{1000 + i}" for i in range(60)]

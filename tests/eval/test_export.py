@@ -9,9 +9,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from conquer.box_table import BOX_COLUMNS
 from conquer.errors import ConquerError, DataError
 from conquer.eval import export as export_mod
-from conquer.eval.evaluate import BOX_COLUMNS
 from conquer.eval.export import export_wod_bin
 from conquer.frame_id import split_frame_id
 from conquer.wod.protos import Label

@@ -11,7 +11,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from conquer.errors import DataError
-from conquer.eval.evaluate import EvalConfig, run_eval
+from conquer.eval.evaluate import run_eval
+from conquer.eval.selection import EvalConfig
 from conquer_cli.app import main
 from tests.support.stress_frames import write_eval_files
 

@@ -11,10 +11,11 @@ import pytest
 import torch
 
 from conquer.box_table import write_ground_truth
-from conquer.eval.evaluate import EvalConfig, run_eval
+from conquer.checkpoint import save_checkpoint
+from conquer.eval.evaluate import run_eval
+from conquer.eval.selection import EvalConfig
 from conquer.models.voxel_detr import VoxelDETR
 from conquer.report.collect import collect
-from conquer.train.checkpoint import save_checkpoint
 from conquer_cli.app import main
 from conquer_cli.eval import default_out_dir
 from tests.support.stress_frames import ground_truth_table, prediction_table, random_frames

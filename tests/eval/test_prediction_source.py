@@ -9,7 +9,8 @@ import pytest
 
 from conquer.box_table import write_ground_truth
 from conquer.errors import DataError
-from conquer.eval.evaluate import EvalConfig, run_eval
+from conquer.eval.evaluate import run_eval
+from conquer.eval.selection import EvalConfig
 from conquer_cli.app import main
 from tests.support.stress_frames import ground_truth_table, prediction_table, random_frames
 

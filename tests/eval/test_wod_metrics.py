@@ -6,15 +6,8 @@ import numpy as np
 import pytest
 from scipy.optimize import linear_sum_assignment
 
-from conquer.eval.wod_metrics import (
-    SCORE_CUTOFFS,
-    average_precision,
-    class_counts,
-    effective_level,
-    heading_accuracy,
-    mean_present,
-    precision_recall,
-)
+from conquer.eval.average_precision import SCORE_CUTOFFS, average_precision, mean_present, precision_recall
+from conquer.eval.wod_metrics import class_counts, effective_level, heading_accuracy
 from conquer.ops.iou3d import iou_3d_pairs
 from tests.support.stress_frames import random_frames
 

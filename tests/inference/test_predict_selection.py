@@ -12,11 +12,11 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
+from conquer.checkpoint import load_checkpoint, save_checkpoint
 from conquer.config import config_from_dict, load_config
 from conquer.data.dataset import CacheDataset, collate
 from conquer.data.prepare import prepare
 from conquer.models.voxel_detr import VoxelDETR
-from conquer.train.checkpoint import load_checkpoint, save_checkpoint
 from conquer_cli.app import main
 
 REPO = Path(__file__).resolve().parents[2]

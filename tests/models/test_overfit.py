@@ -39,3 +39,14 @@ def test_tiny_model_overfits_one_scene(one_scene, tmp_path):
     per_class = {k: level2[k] and round(level2[k]["AP"], 3) for k in ("Vehicle", "Pedestrian", "Cyclist")}
     print(json.dumps({"L2 mAP": level2["mAP"], **per_class}))
     assert level2["mAP"] >= 0.9, per_class
+
+
+@pytest.mark.parametrize("config, has_contrast", [("voxel_detr_tiny", False), ("conquer_tiny", True)])
+def test_the_overfit_check_trains_the_configs_own_criterion(config, has_contrast, one_scene, tmp_path):
+    """ConQueR's overfit check trains with Query Contrast's terms (the criterion training builds)."""
+    _, split_dir = one_scene
+    cfg = load_config(REPO / "configs" / f"{config}.toml")
+    losses = overfit_one_frame(cfg, split_dir, tmp_path, steps=2)["last_losses"]
+    assert "dec2/cls" in losses
+    assert any(k.startswith("qc") for k in losses) == has_contrast, sorted(losses)
+    assert any(k.startswith("dn") for k in losses) == has_contrast

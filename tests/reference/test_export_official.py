@@ -8,7 +8,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from conquer.eval.evaluate import BOX_COLUMNS
+from conquer.box_table import BOX_COLUMNS
 from conquer.eval.export import export_wod_bin
 from conquer.frame_id import split_frame_id
 from tests.eval.test_export import make_predictions

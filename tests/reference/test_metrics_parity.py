@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 
 from conquer.classes import CLASS_NAMES
-from conquer.eval.evaluate import Boxes, EvalConfig, _ap_block, _range_of
+from conquer.eval.evaluate import _ap_block, _range_of
+from conquer.eval.loading import Boxes
 from conquer.eval.official_backend import official_metrics
+from conquer.eval.selection import EvalConfig
 from conquer.eval.wod_metrics import effective_level
 from tests.support.stress_frames import random_frames
 

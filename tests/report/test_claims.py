@@ -9,8 +9,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from conquer.box_table import BOX_COLUMNS, write_ground_truth
 from conquer.config import load_config
-from conquer.eval.evaluate import BOX_COLUMNS, EvalConfig, run_eval, write_ground_truth
+from conquer.eval.evaluate import run_eval
+from conquer.eval.selection import EvalConfig
 from conquer.report.collect import collect, seed_groups
 from conquer.report.report import make_report
 from tests.support.stress_frames import random_frames

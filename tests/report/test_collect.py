@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -12,6 +13,7 @@ from conquer.box_table import write_ground_truth
 from conquer.config import load_config
 from conquer.report.collect import collect, run_folder
 from conquer.report.paper import paper_row
+from conquer.report.selections import SCORE_01, SCORE_01_NMS_PED_CYC, TOP_300, Selection
 from conquer.report.tables import main_table, nms_pairs
 from conquer_cli.app import main
 from tests.support.stress_frames import ground_truth_table, prediction_table, random_frames
@@ -69,11 +71,28 @@ def test_labels_name_the_config_difference(tmp_path):
 
 def test_paper_rows():
     wide = load_config(REPO / "configs" / "conquer_wide_wod.toml").to_dict()
-    assert paper_row("ConQueR", wide, ("ped", "cyc"), "score >= 0.1")["mAPH"] == 71.6
-    assert paper_row("ConQueR", wide, (), "score >= 0.1")["mAP"] == 73.1
-    assert paper_row("ConQueR", wide, ("veh",), "score >= 0.1") is None
-    assert paper_row("Voxel-DETR", {"name": "voxel_detr_wod"}, (), "top-300")["mAP"] == 68.8
-    assert paper_row("Voxel-DETR", {"name": "voxel_detr_wod"}, (), "score >= 0.1") is None
+    assert paper_row("ConQueR", wide, SCORE_01_NMS_PED_CYC)["mAPH"] == 71.6
+    assert paper_row("ConQueR", wide, SCORE_01)["mAP"] == 73.1
+    assert paper_row("ConQueR", wide, Selection.with_nms(SCORE_01, ("veh",))) is None
+    assert paper_row("Voxel-DETR", {"name": "voxel_detr_wod"}, TOP_300)["mAP"] == 68.8
+    assert paper_row("Voxel-DETR", {"name": "voxel_detr_wod"}, SCORE_01) is None
+    # The paper's NMS at another IoU is another selection.
+    other_iou = dataclasses.replace(SCORE_01_NMS_PED_CYC, nms_iou_threshold=0.5)
+    assert paper_row("ConQueR", wide, other_iou) is None
+
+
+def test_selections_are_matched_by_value_not_by_label():
+    """A label can hide a setting (top-300 over a score threshold) or round one; the value does neither."""
+    plain = Selection.of({"top_n": 300, "score_threshold": 0.0, "nms_classes": []})
+    assert plain == TOP_300 and plain.label == "top-300"
+    over_score = Selection.of({"top_n": 300, "score_threshold": 0.3})
+    assert over_score != TOP_300 and over_score.label == "score >= 0.3, top-300"
+    near = Selection.of({"score_threshold": 0.1000001})
+    assert near.label == SCORE_01.label and near != SCORE_01
+    # metrics of older versions without the NMS settings read as the defaults they ran with
+    assert Selection.of({"score_threshold": 0.1, "nms_classes": ["ped", "cyc"]}) == SCORE_01_NMS_PED_CYC
+    assert SCORE_01_NMS_PED_CYC.without_nms() == SCORE_01
+    assert SCORE_01_NMS_PED_CYC.label == "score >= 0.1 + NMS ped,cyc at score >= 0.1"
 
 
 def test_predictions_without_a_checkpoint_are_named_by_their_label(tmp_path):

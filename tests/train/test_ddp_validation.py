@@ -16,9 +16,9 @@ import torch
 import torch.multiprocessing as mp
 
 from conquer.box_table import PREDICT_META
+from conquer.checkpoint import save_checkpoint
 from conquer.config import Config
 from conquer.models.voxel_detr import VoxelDETR
-from conquer.train.checkpoint import save_checkpoint
 from conquer.train.trainer import Trainer, TrainOptions, replace_train
 from conquer.train.validation import frame_share
 

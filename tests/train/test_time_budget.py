@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
+from conquer.checkpoint import load_checkpoint
 from conquer.models.voxel_detr import VoxelDETR
-from conquer.train.checkpoint import load_checkpoint
 from conquer.train.optim import build_optimizer, build_scheduler, rebuild_scheduler, stretch_scheduler
 from conquer.train.sampler import EpochBatchSampler
 from conquer.train.trainer import Trainer, TrainingError, TrainOptions, replace_train

@@ -15,9 +15,9 @@ from pathlib import Path
 import pytest
 import torch
 
+from conquer.checkpoint import load_checkpoint
 from conquer.config import config_from_dict, load_config
 from conquer.errors import ConquerError
-from conquer.train.checkpoint import load_checkpoint
 from conquer.train.trainer import Trainer, TrainingError, TrainOptions, replace_train
 from conquer_cli.app import main
 from tests.support.train_runs import read_records, run_trainer
