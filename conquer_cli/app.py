@@ -20,11 +20,13 @@ from conquer_cli import eval as eval_cmd  # noqa: E402
 from conquer_cli import export as export_cmd  # noqa: E402
 from conquer_cli import train as train_cmd  # noqa: E402
 from conquer_cli.console import console, err_console, options  # noqa: E402
+from conquer_cli.exit_codes import FAILED, INTERRUPTED, USAGE, exit_code_help  # noqa: E402
 
 app = typer.Typer(
     name="conquer",
     help="ConQueR / Voxel-DETR 3D object detection on the Waymo Open Dataset: stage commands that chain into a "
     "pipeline.",
+    epilog=exit_code_help(),
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -129,7 +131,8 @@ def hoist_global_flags(args: list[str], root) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Console-script entry point: exit 0 ok, 1 runtime failure, 2 bad usage."""
+    """Console-script entry point: exit 0 ok, 1 the command failed, 2 bad usage, 130 Ctrl-C, 143
+    SIGTERM (:data:`conquer_cli.exit_codes.EXIT_CODES`, the one table of them)."""
     try:
         root = typer.main.get_command(app)
         args = hoist_global_flags(sys.argv[1:] if argv is None else list(argv), root)
@@ -137,21 +140,21 @@ def main(argv: list[str] | None = None) -> None:
     except typer.Exit as exc:
         sys.exit(exc.exit_code)
     except (KeyboardInterrupt, typer.Abort):
-        _fail("interrupted; finished work is kept, re-run the same command to resume", 130)
+        _fail("interrupted; finished work is kept, re-run the same command to resume", INTERRUPTED)
     except ConquerError as exc:
         if options.debug:
             traceback.print_exc()
-        _fail(str(exc), 1)
+        _fail(str(exc), FAILED)
     except Exception as exc:  # noqa: BLE001 - the one place that turns bugs into one line
         if _is_cli_error(exc):
             ctx = getattr(exc, "ctx", None)
             name = getattr(ctx, "command_path", None) or "conquer"
             code = exc.exit_code
-            _fail(f"{exc.format_message()} (see '{name} --help')", 2 if code == 2 else code)
+            _fail(f"{exc.format_message()} (see '{name} --help')", USAGE if code == USAGE else code)
         if options.debug:
             traceback.print_exc()
-            sys.exit(1)
-        _fail(f"internal error: {type(exc).__name__}: {exc} (re-run with --debug for the traceback)", 1)
+            sys.exit(FAILED)
+        _fail(f"internal error: {type(exc).__name__}: {exc} (re-run with --debug for the traceback)", FAILED)
     sys.exit(rc if isinstance(rc, int) else 0)
 
 

@@ -124,6 +124,15 @@ def train_command(
         display.stop()
         if console_log is not None:
             close_train_log(console_log)
+    if result.stop_signal:
+        # Not a failure to report as one: the run stopped where asked, resumable.
+        from conquer.train.stop_signals import exit_code
+
+        if rank == 0:
+            err_console.print(f"{result.stopped_early}: checkpoint {result.last_checkpoint}; "
+                              f"`conquer train --resume --name {run_dir.name} --runs {run_dir.parent}` continues",
+                              highlight=False, soft_wrap=True)
+        raise typer.Exit(exit_code(result.stop_signal))
     if rank == 0:
         info(f"done: {result.steps} steps; last checkpoint {result.last_checkpoint}"
              + (f"; best {result.best_checkpoint}" if result.best_checkpoint else ""))

@@ -51,3 +51,22 @@ def test_every_quick_start_command_runs(tmp_path):
         proc = subprocess.run(argv, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
         assert proc.returncode == 0, f"{line}\n{proc.stderr[-3000:]}"
     assert (tmp_path / "reports" / "qs" / "tables.md").exists()
+
+
+def test_the_exit_code_table_is_the_clis_and_each_code_is_what_a_command_returns(tmp_path):
+    from conquer_cli.exit_codes import EXIT_CODES
+
+    rows = re.findall(r"^\| (\d+) \| (.+) \|$", README.read_text(), flags=re.M)
+    assert {int(code): what for code, what in rows} == EXIT_CODES
+    help_text = subprocess.run([sys.executable, "-m", "conquer_cli", "--help"], capture_output=True, text=True).stdout
+    words = " ".join(help_text.split())  # the help wraps to the terminal's width
+    assert all(f"{code} {what}" in words for code, what in EXIT_CODES.items())
+
+    def rc(*argv: str) -> int:
+        proc = subprocess.run([sys.executable, "-m", "conquer_cli", *argv], cwd=tmp_path, capture_output=True)
+        return proc.returncode
+
+    assert rc("configs") == 0
+    assert rc("info", str(tmp_path / "no_such_split")) == 1
+    assert rc("train", "--no-such-option") == 2
+    # 130 / 143: tests/train/test_stop_signals.py (a training interrupted, then resumed).

@@ -24,6 +24,7 @@ from pathlib import Path
 from conquer.train.distributed import rank0_values
 from conquer.train.optim import rebuild_scheduler, stretch_scheduler
 from conquer.train.run_log import append_jsonl
+from conquer.train.stop_signals import signal_name
 
 #: Where the plan is checked again, as fractions of its steps after the first plan.
 REPLAN_AT = (0.25, 0.5, 0.75)
@@ -174,3 +175,13 @@ class TimeBudget:
         if self.rank == 0:
             append_jsonl(metrics_file, {"step": self.step, "plan": plan})
         self.on_event(self._plan_message())
+
+    def _stop_reason(self, sig: int | None) -> str:
+        """Why the run stops before its planned end: a stop signal, or the time limit."""
+        where = f"at step {self.step} of {self.total_steps}"
+        if sig:
+            return f"stopped by {signal_name(sig)} {where}"
+        if self.budget_s is None:
+            return f"time limit reached {where}"
+        return f"time limit reached {where}" + (": the budget's plan was not met" if self.plan
+                                                else ", before the budget's plan was fixed")

@@ -64,6 +64,15 @@ def rank0_values(values: list[float], device: torch.device) -> list[float]:
     return x.tolist()
 
 
+def any_rank_max(value: float, device: torch.device) -> float:
+    """The largest of every rank's ``value`` (``value`` itself in one process)."""
+    if world()[1] == 1:
+        return value
+    x = torch.tensor([value], dtype=torch.float64, device=device)
+    dist.all_reduce(x, op=dist.ReduceOp.MAX)
+    return float(x.item())
+
+
 def wrap_ddp(model: torch.nn.Module, device: torch.device) -> torch.nn.Module:
     """``model`` under DistributedDataParallel in a multi-process run, else ``model`` itself."""
     if world()[1] == 1:

@@ -83,3 +83,5 @@ class TrainResult:
     train_time_s: float = 0.0
     #: The thread policy this process trained with (:meth:`ThreadPolicy.to_dict`).
     threads: dict | None = None
+    #: The signal (SIGINT / SIGTERM) that stopped the run after a step, its checkpoint saved.
+    stop_signal: int | None = None

@@ -137,10 +137,14 @@ def apply_thread_policy(policy: ThreadPolicy) -> ThreadPolicy:
 
 def worker_init(worker_id: int) -> None:
     """DataLoader ``worker_init_fn``: loader processes run numpy, so one torch thread each
-    (more would only compete with the training threads for the same cores)."""
+    (more would only compete with the training threads for the same cores); SIGINT / SIGTERM
+    are the main process's to act on (:mod:`conquer.train.stop_signals`)."""
     import torch
 
+    from conquer.train.stop_signals import ignore_stop_signals
+
     torch.set_num_threads(WORKER_THREADS)
+    ignore_stop_signals()
 
 
 def tuner_candidates(threads: int) -> tuple[int, ...]:

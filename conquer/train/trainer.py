@@ -80,6 +80,7 @@ from conquer.train.run_log import (
     write_run_record,
 )
 from conquer.train.sampler import EpochBatchSampler, steps_per_epoch
+from conquer.train.stop_signals import StopSignals
 from conquer.train.threads import (
     ThreadPolicy,
     ThreadTuner,
@@ -301,7 +302,7 @@ class Trainer(TimeBudget):
     def run(self) -> TrainResult:
         """Train to the planned step count (or the time limit); leaves a process group it joined."""
         try:
-            with train_log(self.run_dir) if self.rank == 0 else nullcontext():
+            with train_log(self.run_dir) if self.rank == 0 else nullcontext(), StopSignals() as self._signals:
                 return self._run()
         finally:
             if self.tb is not None:
@@ -327,7 +328,7 @@ class Trainer(TimeBudget):
             self.on_event(self.init_report.describe())
         self._t_run, self._val_s, self._step0 = self.clock(), 0.0, self.step
         t_start = self._t_run
-        stopped = None
+        stopped = stop_signal = None
         last_ckpt: Path | None = self.ckpt_dir / "last.pt" if self.opts.resume else None
         window_t, window_frames = self.clock(), 0
         self._start_budget_timing(metrics_file)
@@ -360,14 +361,12 @@ class Trainer(TimeBudget):
                         self._validate_and_keep_best(metrics_file)
                         self._val_s += self.clock() - t_val  # the budget counts training time only
                         window_t, window_frames = self.clock(), 0  # frames/s without validation time
-                if self.step % t.checkpoint_every == 0 or done or over_time:
+                sig = None if done else self._signals.requested(self.device)
+                if self.step % t.checkpoint_every == 0 or done or over_time or sig:
                     last_ckpt = self.save("last.pt") or last_ckpt
                 self.on_step(info)
-                if over_time and not done:
-                    stopped = f"time limit reached at step {self.step} of {self.total_steps}"
-                    if self.budget_s is not None:
-                        stopped += (": the budget's plan was not met" if self.plan
-                                    else ", before the budget's plan was fixed")
+                if (over_time or sig) and not done:
+                    stopped, stop_signal = self._stop_reason(sig), sig
                     self.on_event(stopped + " (checkpoint written; --resume continues)")
                     break
                 if done or restart_loader:
@@ -379,7 +378,7 @@ class Trainer(TimeBudget):
         best = self.ckpt_dir / "best.pt"
         return TrainResult(self.run_dir, self.step, last_ckpt, best if best.exists() else None, self.val_history,
                            stopped, plan=self.plan, plan_met=plan_met, train_time_s=self.train_time(),
-                           threads=self.thread_policy.to_dict())
+                           threads=self.thread_policy.to_dict(), stop_signal=stop_signal)
 
     def _tuned_train_step(self, batch: dict, metrics_file: Path) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """:meth:`train_step` with the thread tuner's count (if tuning), timed for it; a
