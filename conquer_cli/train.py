@@ -124,6 +124,11 @@ def train_command(
         display.stop()
         if console_log is not None:
             close_train_log(console_log)
+    _report_end(result, rank, run_dir)
+
+
+def _report_end(result, rank: int, run_dir: Path) -> None:
+    """The run's last line; a run stopped by a signal exits 130 / 143 once its checkpoint is saved."""
     if result.stop_signal:
         # Not a failure to report as one: the run stopped where asked, resumable.
         from conquer.train.stop_signals import exit_code
