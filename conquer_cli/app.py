@@ -28,7 +28,7 @@ app = typer.Typer(
     "pipeline.",
     epilog=exit_code_help(),
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,  # --install-completion / --show-completion (bash, zsh, fish, PowerShell)
     pretty_exceptions_enable=False,
     context_settings={"help_option_names": ["-h", "--help"]},
 )

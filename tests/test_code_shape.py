@@ -83,7 +83,9 @@ def test_no_import_circle():
 
 
 def test_the_library_does_not_import_the_cli():
-    up = sorted(f"{m} -> {t}" for m, ts in import_graph().items() if m.startswith("conquer.") or m == "conquer"
+    # conquer.__main__ is `python -m conquer`: the command's entry point, imported by nothing.
+    up = sorted(f"{m} -> {t}" for m, ts in import_graph().items()
+                if (m.startswith("conquer.") or m == "conquer") and m != "conquer.__main__"
                 for t in ts if t.startswith("conquer_cli"))
     assert not up, f"library modules importing the CLI: {up}"
 

@@ -176,3 +176,22 @@ def test_eval_command(tmp_path):
     proc = conquer("eval", "--predictions", str(tmp_path / "missing.parquet"),
                    "--ground-truth", str(tmp_path / "gt.parquet"))
     assert proc.returncode == 1 and "not found" in _one_line_error(proc)
+
+
+def test_python_m_conquer_is_the_conquer_command():
+    import subprocess
+    import sys
+
+    for argv in (["--version"], ["configs"]):
+        direct = subprocess.run([sys.executable, "-m", "conquer_cli", *argv], capture_output=True, text=True)
+        module = subprocess.run([sys.executable, "-m", "conquer", *argv], capture_output=True, text=True)
+        assert module.returncode == direct.returncode == 0 and module.stdout == direct.stdout, module.stderr
+
+
+def test_shell_completion_is_installable():
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "conquer", "--show-completion", "bash"], capture_output=True,
+                          text=True)
+    assert proc.returncode == 0 and "_conquer_completion" in proc.stdout, proc.stderr
