@@ -71,8 +71,9 @@ def _selection(score_threshold: float, nms: str, nms_iou: float, nms_score: floa
 
 
 def _check_inputs(predictions: Path | None, checkpoint: Path | None, cache: Path | None,
-                  ground_truth: Path | None) -> None:
-    """Exactly one ground truth and one prediction source; a checkpoint predicts on a cache split."""
+                  ground_truth: Path | None, allow_partial: bool = False) -> None:
+    """Exactly one ground truth and one prediction source; a checkpoint predicts on a cache split,
+    which must be whole (every shard prepared) unless ``allow_partial``."""
     if (cache is None) == (ground_truth is None):
         raise typer.BadParameter("give exactly one of --cache or --ground-truth", param_hint="--cache / --ground-truth")
     if (predictions is None) == (checkpoint is None):
@@ -80,6 +81,10 @@ def _check_inputs(predictions: Path | None, checkpoint: Path | None, cache: Path
                                  param_hint="--predictions / --checkpoint")
     if checkpoint is not None and cache is None:
         raise typer.BadParameter("--checkpoint predicts on a prepared split: give --cache", param_hint="--cache")
+    if cache is not None:
+        from conquer.data.completeness import require_whole
+
+        require_whole(cache, allow_partial, "--cache")
 
 
 def _predict_first(checkpoint: Path, cache: Path, out: Path, device: str, cfg: EvalConfig) -> tuple[Path, dict]:
@@ -167,10 +172,12 @@ def eval_command(
         help="AP/APH backend: ours, or official (the WOD op in .venv-wod, leaderboard-identical)."),
     label: str = typer.Option(None, "--label", help="The model's name in conquer report for predictions without a "
                                                     "checkpoint's config (default: the prediction file's name)."),
+    allow_partial: bool = typer.Option(False, "--allow-partial",
+                                       help="Evaluate on a split some of whose shards are not prepared."),
 ) -> None:
     from conquer.eval.evaluate import run_eval  # scipy: load on use only
 
-    _check_inputs(predictions, checkpoint, cache, ground_truth)
+    _check_inputs(predictions, checkpoint, cache, ground_truth, allow_partial)
     cfg = _selection(score_threshold, nms, nms_iou, nms_score, nms_mode, top_n, metrics)
     if out is None:
         out = default_out_dir(checkpoint)

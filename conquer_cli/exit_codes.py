@@ -4,7 +4,7 @@ from __future__ import annotations
 
 #: code -> meaning.
 EXIT_CODES: dict[int, str] = {
-    0: "success",
+    0: "success (also `prepare --skip-corrupt` that skipped segments: listed at the end and in the manifest)",
     1: "the command failed: bad or missing data, a failed run, an internal error (one `error:` line)",
     2: "bad usage: an unknown option or an invalid option value",
     130: "interrupted by Ctrl-C (SIGINT); `conquer train` first finishes its step and saves a resumable checkpoint",

@@ -128,9 +128,10 @@ def prepare_command(
             + (f"; GT database: {summary.gt_objects} objects" if split == "train" else "")
         )
     if summary.skipped:
-        console.print(f"[yellow]skipped {len(summary.skipped)} corrupt segment(s):[/]")
+        console.print(f"[yellow]skipped {len(summary.skipped)} corrupt segment(s), listed in "
+                      f"{summary.out_dir}'s manifest (`conquer info {summary.out_dir}`):[/]")
         for _, reason in summary.skipped:
-            console.print(f"  {reason}", soft_wrap=True)
+            console.print(f"  {reason}", soft_wrap=True, highlight=False)
 
 
 def _refuse_cache_root(path: Path) -> None:
@@ -144,6 +145,7 @@ def _refuse_cache_root(path: Path) -> None:
 
 def info_command(split_dir: Path = typer.Argument(..., help="A prepared split folder, e.g. cache/train.")) -> None:
     from conquer.data.cache import CacheSplit
+    from conquer.data.completeness import completeness
     from conquer.data.gt_database import gt_database_summary
 
     _refuse_cache_root(split_dir)
@@ -155,6 +157,10 @@ def info_command(split_dir: Path = typer.Argument(..., help="A prepared split fo
                   f"max {v.max_points_per_voxel} pts/voxel")
     console.print(f"             returns {list(v.returns)}, intensity {v.intensity_transform}")
     console.print(f"frame stride {cache.frame_stride}")
+    whole = completeness(split_dir)
+    console.print(f"shards       {whole.describe()}", highlight=False)
+    for where, why in whole.skipped:
+        console.print(f"skipped      {where}: {why}", highlight=False, soft_wrap=True)
     if cache.split == "train":
         counts = gt_database_summary(split_dir)
         console.print("gt database  " + ", ".join(f"{k} {n}" for k, n in counts.items()))

@@ -85,6 +85,11 @@ def train_command(
                                      help="Also write TensorBoard events to RUNS/NAME/tensorboard/."),
     set_: list[str] = typer.Option(
         [], "--set", help="Override any config value, e.g. --set model.contrast.tau=0.5 (repeatable)."),
+    allow_partial: bool = typer.Option(False, "--allow-partial",
+                                       help="Train / validate on splits some of whose shards are not prepared."),
+    allow_change: bool = typer.Option(False, "--allow-config-change",
+                                      help="With --resume: train on with the --config / --set given where they "
+                                           "differ from the run's (recorded); without it a difference is refused."),
     init: Path = typer.Option(
         None, "--init", help="Start from this checkpoint's weights (fine-tuning: a fresh optimiser and schedule; "
                              "parameters missing from it, or of another shape, are listed and keep their init)."),
@@ -94,7 +99,7 @@ def train_command(
 
     run_dir = runs / name
     cfg = _run_config(run_dir, config, cache, resume, set_,
-                      {"epochs": epochs, "batch_size": batch_size, "workers": workers, "seed": seed})
+                      {"epochs": epochs, "batch_size": batch_size, "workers": workers, "seed": seed}, allow_change)
     if time_budget is not None and time_budget <= 0:
         raise typer.BadParameter("must be more than 0 minutes", param_hint="--time-budget")
     if resume and init is not None:
@@ -110,6 +115,7 @@ def train_command(
         kept = _resumed_options(run_dir, record, kept)
         threads = threads or _recorded_threads(record or {})
     opts = _train_options(run_dir, resume, device, threads or "auto", kept)
+    _check_whole(opts, allow_partial)
     rank = int(os.environ.get("RANK", "0"))
     display = _Display(show=rank == 0 and not options.quiet and err_console.is_terminal)
     trainer = Trainer(cfg, opts, on_step=display.on_step)
@@ -144,18 +150,22 @@ def _report_end(result, rank: int, run_dir: Path) -> None:
 
 
 def _run_config(run_dir: Path, config: Path | None, cache: Path | None, resume: bool, set_: list[str],
-                train_overrides: dict) -> Config:
-    """The config to train with: the run's own config.toml on --resume, else --config with
-    --set and the train.* options on top."""
+                train_overrides: dict, allow_change: bool = False) -> Config:
+    """The config to train with: the run's own config.toml on --resume (another --config / --set
+    only with ``allow_change``), else --config with --set and the train.* options on top."""
     from conquer.train.trainer import replace_train
 
-    if resume and set_:
-        raise typer.BadParameter("a resumed run keeps its config.toml: --set cannot change it", param_hint="--set")
     if resume:
         cfg_file = run_dir / "config.toml"
         if not cfg_file.exists():
             raise ConquerError(f"--resume: {run_dir} is not a run folder (no config.toml)")
         cfg = load_config(cfg_file)
+        if config is not None or set_:
+            given = load_config(config or cfg_file, dict(parse_override(x) for x in set_))
+            # The train.* options left out are the run's, as they are everywhere on --resume.
+            given = replace_train(given, **{k: getattr(cfg.train, k) if v is None else v
+                                            for k, v in train_overrides.items()})
+            cfg = _changed_config(cfg, given, allow_change)
         for key, value in train_overrides.items():
             if value is not None and value != getattr(cfg.train, key):
                 raise typer.BadParameter(f"a resumed run keeps its config.toml (train.{key} = "
@@ -168,6 +178,21 @@ def _run_config(run_dir: Path, config: Path | None, cache: Path | None, resume: 
         raise typer.BadParameter("required", param_hint="--cache")
     cfg = load_config(config, dict(parse_override(x) for x in set_))
     return replace_train(cfg, **{k: v for k, v in train_overrides.items() if v is not None})
+
+
+def _changed_config(run_cfg: Config, given: Config, allow_change: bool) -> Config:
+    """On --resume with --config / --set: the run's config where they say the same; where they
+    differ, refused naming the keys, or (``--allow-config-change``) the given one, its changes
+    recorded for the run (``config_change`` in metrics.jsonl, the log)."""
+    from conquer.config.changes import config_changes, describe_changes
+
+    changes = config_changes(run_cfg, given)
+    if changes and not allow_change:
+        raise typer.BadParameter(
+            f"the run's config.toml differs from the one given in {len(changes)} key(s): "
+            f"{describe_changes(changes)}; leave --config / --set out to resume as trained, or pass "
+            "--allow-config-change (recorded in the run's metrics.jsonl)", param_hint="--config / --set")
+    return given if changes else run_cfg
 
 
 #: What --resume reads from the run's run.json when left out; given, it must be the run's value (the data
@@ -215,6 +240,15 @@ def _train_options(run_dir: Path, resume: bool, device: str, threads: str, kept:
         raise typer.BadParameter(f"must be a positive integer or auto, got {threads!r}", param_hint="--threads")
     return TrainOptions(run_dir=run_dir, resume=resume, device=device, tune_threads=threads == "auto",
                         threads=None if threads == "auto" else int(threads), **kept)
+
+
+def _check_whole(opts, allow_partial: bool) -> None:
+    """The training and validation splits are whole (every shard prepared), unless allowed."""
+    from conquer.data.completeness import require_whole
+
+    for what, split in (("--cache", opts.cache), ("--val", opts.val)):
+        if split is not None:
+            require_whole(split, allow_partial, what)
 
 
 def _start_line(cfg: Config, trainer, time_budget_s: float | None, resume: bool, run_dir: Path) -> str:

@@ -244,6 +244,8 @@ def prepare(
             on_progress(frames_done, total)
 
     progress(0)
+    # Until this run has been through every segment of its shard, the split is not whole.
+    manifest.update(shard_plan=list(shard) if shard else None, complete=False)
     if not manifest["shards"] and not todo:
         write_json_atomic(manifest_path, manifest)
     job = (split_dir, cfg, split, frame_stride)
@@ -254,6 +256,8 @@ def prepare(
     if not manifest["shards"] and not book.summary.resumed:
         raise ConquerError(f"no segment of {src} could be prepared "
                            f"(all {len(book.summary.skipped)} skipped as corrupt)")
+    manifest.update(complete=True, skipped=[list(x) for x in book.summary.skipped])
+    write_json_atomic(manifest_path, manifest)
     book.summary.seconds = time.perf_counter() - t0
     return book.summary
 

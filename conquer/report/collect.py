@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from conquer.config.changes import flatten
 from conquer.errors import ConquerError
 from conquer.report.selections import Selection
 
@@ -113,17 +114,6 @@ def run_folder(variant: Path) -> Path:
     if up.name not in ("eval", "val") and up.parent.name == "eval":
         up = up.parent
     return up.parent
-
-
-def flatten(d: dict, prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(flatten(v, key + "."))
-        else:
-            out[key] = tuple(v) if isinstance(v, list) else v
-    return out
 
 
 #: Keys that name a run or only affect how long / where it ran, not what it is; the seed

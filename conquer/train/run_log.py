@@ -119,3 +119,18 @@ class TensorBoardLog:
     def close(self) -> None:
         if self._writer is not None:
             self._writer.close()
+
+
+def record_config_change(run_dir: Path, cfg, step: int) -> str:
+    """On resume: where ``cfg`` differs from the run's ``config.toml`` (``--allow-config-change``),
+    the new config replaces it and the change is appended to ``metrics.jsonl``
+    (``{"step", "config_change": {key: [old, new]}}``); returns "" or the change for the log."""
+    from conquer.config import config_to_toml, load_config
+    from conquer.config.changes import config_changes, describe_changes
+
+    changes = config_changes(load_config(run_dir / "config.toml"), cfg)
+    if not changes:
+        return ""
+    write_text_atomic(run_dir / "config.toml", config_to_toml(cfg))
+    append_jsonl(run_dir / "metrics.jsonl", {"step": step, "config_change": {k: list(v) for k, v in changes.items()}})
+    return f", with a changed config ({describe_changes(changes)})"

@@ -74,6 +74,7 @@ from conquer.train.run_log import (
     TensorBoardLog,
     append_jsonl,
     log_line,
+    record_config_change,
     step_line,
     train_log,
     truncate_jsonl,
@@ -245,11 +246,8 @@ class Trainer(TimeBudget):
                                "or choose another --name")
 
     def _prepare_run_dir(self) -> None:
-        config_file = self.run_dir / "config.toml"
-        if self.opts.resume:
-            return
-        if self.rank == 0:
-            write_text_atomic(config_file, config_to_toml(self.cfg))
+        if self.rank == 0 and not self.opts.resume:
+            write_text_atomic(self.run_dir / "config.toml", config_to_toml(self.cfg))
             write_run_record(self.run_dir, self.opts)
 
     def _loader(self, epoch: int, start: int, whole: bool = False) -> DataLoader:
@@ -316,7 +314,8 @@ class Trainer(TimeBudget):
             self.restore(self.ckpt_dir / "last.pt")
             if self.rank == 0:
                 truncate_jsonl(self.run_dir / "metrics.jsonl", self.step)
-            self.on_event(f"resumed at step {self.step} of {self.total_steps}")
+            changed = record_config_change(self.run_dir, self.cfg, self.step) if self.rank == 0 else ""
+            self.on_event(f"resumed at step {self.step} of {self.total_steps}{changed}")
         t = self.cfg.train
         metrics_file = self.run_dir / "metrics.jsonl"
         if self.rank == 0:
