@@ -30,9 +30,11 @@ without a --top-n of at most N, or a --top-n above N with a threshold below the 
 pairs the file left out. With --checkpoint, the prediction keeps enough for the selection asked. Each variant goes to
 OUT/<variant>/ (e.g. score0.1/, score0.1+nms-ped-cyc-score0.1/, top300/) with metrics.json, pr.parquet and
 predictions.parquet
-(selected predictions with outcome TP / FP / duplicate_FP). OUT defaults to runs/NAME/eval/<checkpoint>/ for
-runs/NAME/checkpoints/<checkpoint>.pt (best.pt -> eval/best/, last.pt -> eval/last/). Variant folders of an earlier
-eval in OUT that this call does not write are removed (with a note), so OUT holds only this call's selection.
+(selected predictions with outcome TP / FP / duplicate_FP). Without --out each eval gets a folder of its own, named by
+what it evaluated and how: runs/NAME/eval/<checkpoint>/<selection>/ for runs/NAME/checkpoints/<checkpoint>.pt,
+./eval/<checkpoint or predictions' stem>/<selection>/ otherwise (<selection>: the variant name, with -2, -3... when
+that folder holds an earlier eval), so no eval changes another's results. An --out holding an earlier eval is refused;
+with --overwrite it is replaced (its variant folders this call does not write are removed, with a note).
 
 Examples:
 
@@ -44,11 +46,12 @@ conquer eval --checkpoint runs/tiny/checkpoints/best.pt --cache data/demo/cache/
 """)
 
 
-def default_out_dir(checkpoint: Path | None) -> Path:
-    """``runs/NAME/eval/X/`` for ``runs/NAME/checkpoints/X.pt``, ``./eval/X/`` for another
-    checkpoint, else ``./eval/``: one folder per checkpoint, so best.pt and last.pt never mix."""
+def default_out_dir(checkpoint: Path | None, predictions: Path | None = None) -> Path:
+    """The folder an eval's own folder goes into: ``runs/NAME/eval/X/`` for
+    ``runs/NAME/checkpoints/X.pt``, ``./eval/X/`` for another checkpoint, ``./eval/<stem>/`` for
+    a prediction file: one per checkpoint or file, so best.pt and last.pt never mix."""
     if checkpoint is None:
-        return Path("eval")
+        return Path("eval") / predictions.stem if predictions is not None else Path("eval")
     if checkpoint.parent.name == "checkpoints":
         return checkpoint.parent.parent / "eval" / checkpoint.stem
     return Path("eval") / checkpoint.stem
@@ -148,9 +151,10 @@ def eval_command(
     cache: Path = typer.Option(None, "--cache", help="Ground truth from a prepared split, e.g. cache/val."),
     ground_truth: Path = typer.Option(None, "--ground-truth",
                                       help="Ground-truth parquet (box columns, label, num_points, difficulty)."),
-    out: Path = typer.Option(None, "--out", help="Output folder for the variant folders (default: runs/NAME/eval/"
-                                                 "<checkpoint>/ for runs/NAME/checkpoints/<checkpoint>.pt, "
-                                                 "./eval/<checkpoint>/ for another one, else ./eval/)."),
+    out: Path = typer.Option(None, "--out", help="Output folder for the variant folders (default, one per eval: "
+                                                 "runs/NAME/eval/<checkpoint>/<selection>/ for runs/NAME/"
+                                                 "checkpoints/<checkpoint>.pt, ./eval/<checkpoint or predictions' "
+                                                 "stem>/<selection>/ otherwise; -2, -3... when taken)."),
     score_threshold: float = typer.Option(_DEFAULT.score_threshold, "--score-threshold", min=0.0, max=1.0,
                                           help=f"Keep predictions with score >= this "
                                                f"(paper: {_DEFAULT.score_threshold:g})."),
@@ -174,13 +178,18 @@ def eval_command(
                                                     "checkpoint's config (default: the prediction file's name)."),
     allow_partial: bool = typer.Option(False, "--allow-partial",
                                        help="Evaluate on a split some of whose shards are not prepared."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the earlier eval an --out folder holds."),
 ) -> None:
     from conquer.eval.evaluate import run_eval  # scipy: load on use only
 
     _check_inputs(predictions, checkpoint, cache, ground_truth, allow_partial)
     cfg = _selection(score_threshold, nms, nms_iou, nms_score, nms_mode, top_n, metrics)
-    if out is None:
-        out = default_out_dir(checkpoint)
+    from conquer.eval.out_folder import check_out_folder, free_folder
+
+    if out is None:  # a folder of its own, named by what is evaluated and how
+        out = free_folder(default_out_dir(checkpoint, predictions), cfg.variant_name())
+    else:
+        check_out_folder(out, overwrite)
     label = _label(label, predictions)  # before a checkpoint's prediction: a bad one fails fast
     meta = {}
     if checkpoint is not None:

@@ -33,8 +33,8 @@ Examples:
 
 conquer show --cache data/demo/cache/val --frame crowded --out frame.png
 
-conquer show --cache data/demo/cache/val --frame 3 --predictions runs/tiny/eval/best/score0.1/predictions.parquet
---out frame.png
+conquer show --cache data/demo/cache/val --frame 3
+--predictions runs/tiny/eval/best/score0.1/score0.1/predictions.parquet --out frame.png
 """)
 
 

@@ -108,12 +108,13 @@ class EvalRecord:
 
 
 def run_folder(variant: Path) -> Path:
-    """The run folder of a variant folder: ``runs/X`` for ``runs/X/eval/<checkpoint>/<variant>`` (eval's layout),
-    ``runs/X/eval/<variant>`` (that of earlier versions) and ``runs/X/val/<variant>`` (training's validation)."""
-    up = variant.parent
-    if up.name not in ("eval", "val") and up.parent.name == "eval":
-        up = up.parent
-    return up.parent
+    """The run folder of a variant folder: ``runs/X`` for ``runs/X/eval/<checkpoint>/<selection>/<variant>``
+    (eval's layout), ``runs/X/eval/<checkpoint>/<variant>`` and ``runs/X/eval/<variant>`` (those of earlier
+    versions) and ``runs/X/val/<variant>`` (training's validation); else the folder above the eval folder."""
+    for up in list(variant.parents)[:3]:
+        if up.name in ("eval", "val"):
+            return up.parent
+    return variant.parent.parent
 
 
 #: Keys that name a run or only affect how long / where it ran, not what it is; the seed

@@ -141,8 +141,9 @@ def test_eval_layouts_new_old_and_training_validation(tmp_path):
     assert records["y/eval/score0.1"].label == "conquer_tiny (y/last.pt)"
     # Without a config or label, a record is named by its run folder, whichever the layout.
     assert records["z/val/score0.1"].label == "z" and records["w/eval/best/score0.1"].label == "w"
-    assert [run_folder(Path(p)).name for p in ("r/x/eval/best/score0.1", "r/x/eval/score0.1", "r/x/val/top300")] == [
-        "x", "x", "x"]
+    assert [run_folder(Path(p)).name for p in ("r/x/eval/best/score0.1", "r/x/eval/score0.1", "r/x/val/top300",
+                                                 "r/x/eval/best/top300-2/top300", "r/x/eval_score/top300")] == [
+        "x", "x", "x", "x", "x"]
 
 
 def test_rows_name_the_nms_settings(tmp_path):

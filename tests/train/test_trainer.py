@@ -161,7 +161,8 @@ def test_cli_train_predict_and_eval_checkpoint(caches, tmp_path, capsys):
     assert table.column_names == ["frame_id", "x", "y", "z", "length", "width", "height", "heading", "score", "label"]
     assert table.num_rows == 9 * 300
     _cli(["--quiet", "eval", "--checkpoint", str(ckpt), "--cache", str(caches[1]), "--nms", "ped,cyc"])
-    out = runs / "smoke" / "eval" / "last"  # eval --checkpoint X.pt writes runs/NAME/eval/X/
+    # eval --checkpoint X.pt writes runs/NAME/eval/X/<selection>/
+    out = runs / "smoke" / "eval" / "last" / "score0.1+nms-ped-cyc-score0.1"
     meta = json.loads((out / "score0.1+nms-ped-cyc-score0.1" / "metrics.json").read_text())["meta"]
     assert meta["checkpoint"] == str(ckpt) and meta["checkpoint_step"] == 2 and meta["config_sha256"]
     assert (out / "score0.1" / "metrics.json").exists()
