@@ -25,7 +25,7 @@ def test_paper_voxel_grid():
 @pytest.mark.parametrize(
     "data, message",
     [
-        ({"voxel": {"voxel_sizes": [1, 1, 1]}}, "unknown config key voxel.voxel_sizes"),
+        ({"voxel": {"voxel_sizes": [1, 1, 1]}}, "unknown config key voxel.voxel_sizes; did you mean voxel.voxel_size"),
         ({"bogus": 1}, "unknown config key bogus"),
         ({"voxel": {"max_points_per_voxel": "5"}}, "voxel.max_points_per_voxel: expected an integer"),
         ({"voxel": {"max_points_per_voxel": 5.5}}, "expected an integer"),
@@ -79,8 +79,14 @@ def test_base_file_and_overrides(tmp_path):
     cfg = load_config(tmp_path / "b.toml", dict([parse_override("model.contrast.tau=0.5"),
                                                  parse_override("model.contrast.similarity=giou")]))
     assert cfg.model.contrast.tau == 0.5 and cfg.model.contrast.similarity == "giou"
-    with pytest.raises(ConfigError, match="unknown config key model.contrast.taux"):
+    # A misspelt override is named as one (not as the file's), with the nearest valid key.
+    with pytest.raises(ConfigError, match=r"^override model.contrast.taux \(--set\): no config key "
+                                          r"model.contrast.taux; did you mean model.contrast.tau\?$"):
         load_config(tmp_path / "b.toml", {"model.contrast.taux": 1.0})
+    with pytest.raises(ConfigError, match=r"no config key model.contrst; did you mean model.contrast\?"):
+        load_config(tmp_path / "b.toml", {"model.contrst.tau": 1.0})
+    with pytest.raises(ConfigError, match=r"model.contrast.tau is a value, not a section"):
+        load_config(tmp_path / "b.toml", {"model.contrast.tau.x": 1.0})
     with pytest.raises(ConfigError, match="KEY=VALUE"):
         parse_override("model.contrast.tau")
     (tmp_path / "c.toml").write_text('base = "d.toml"\n')

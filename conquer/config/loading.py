@@ -13,6 +13,7 @@ from typing import Any, Literal
 
 from conquer.config.experiment import Config
 from conquer.errors import ConfigError
+from conquer.nearest import did_you_mean
 from conquer.resources import not_found, resolve_shipped, shipped_file
 
 # tomllib is in the standard library from Python 3.11; tomli is the same parser for 3.10.
@@ -99,8 +100,8 @@ def _build(cls: type, data: dict[str, Any], where: str) -> Any:
     if unknown:
         prefix = f"{where}." if where else ""
         raise ConfigError(
-            f"unknown config key {prefix}{unknown[0]} (known keys{' of ' + where if where else ''}: "
-            f"{', '.join(sorted(names))})"
+            f"unknown config key {prefix}{unknown[0]}{did_you_mean(unknown[0], names, prefix)} "
+            f"(known keys{' of ' + where if where else ''}: {', '.join(sorted(names))})"
         )
     kwargs = {k: _coerce(v, hints[k], f"{where}.{k}" if where else k) for k, v in data.items()}
     return cls(**kwargs)  # each section validates itself (__post_init__)
@@ -203,10 +204,27 @@ def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> Co
     invalid file."""
     path = find_config(path)
     data = _read_toml(path)
+    for key in overrides or {}:
+        check_override_key(key)
     try:
         return config_from_dict(apply_overrides(data, overrides or {}))
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
+
+
+def check_override_key(key: str) -> None:
+    """An override's dotted key (``--set`` / a pipeline's ``set``) names a config value: else
+    an error naming the override, the first unknown part and the nearest valid key."""
+    cls: Any = Config
+    parts = key.split(".")
+    for depth, part in enumerate(parts):
+        fields = {f.name: f for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else {}
+        where = ".".join(parts[:depth])
+        prefix = f"{where}." if where else ""
+        if part not in fields:
+            hint = did_you_mean(part, fields, prefix) if fields else f" ({where} is a value, not a section)"
+            raise ConfigError(f"override {key} (--set): no config key {prefix}{part}{hint}")
+        cls = typing.get_type_hints(cls)[part]
 
 
 def config_to_toml(cfg: Config) -> str:

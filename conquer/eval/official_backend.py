@@ -24,7 +24,9 @@ def reference_python() -> Path:
     """Interpreter of the reference environment, or a clear error on how to build it."""
     path = Path(os.environ.get("CONQUER_REFERENCE_PYTHON", _DEFAULT_PYTHON))
     if not path.exists():
-        raise ConquerError(f"the official metric needs the reference environment ({path}): run `make reference-env`")
+        raise ConquerError(f"--metrics official needs the reference environment, the official waymo-open-dataset "
+                           f"package in its own venv; no Python at {path}: build it with `make reference-env` "
+                           "(in a checkout: .venv-wod), or point CONQUER_REFERENCE_PYTHON at that venv's python")
     return path
 
 

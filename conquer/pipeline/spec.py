@@ -19,6 +19,7 @@ from conquer.config.loading import config_files, find_config
 from conquer.data.layout import MANIFEST_GLOB, SCHEMA_VERSION
 from conquer.errors import ConquerError
 from conquer.files import sha256_file, sha256_json
+from conquer.nearest import did_you_mean
 from conquer.pipeline.commands import LAUNCH_OPTIONS, CommandTree, Param
 from conquer.pipeline.stamp import read_stamp
 from conquer.resources import resolve_shipped
@@ -87,6 +88,10 @@ def load_pipeline(path: str | Path, commands: CommandTree) -> tuple[dict, list[S
     if unknown:
         raise PipelineError(f"{path}: unknown table {sorted(unknown)[0]!r} (expected [pipeline] and [stage.NAME])")
     meta = data.get("pipeline", {})
+    extra = sorted(set(meta) - {"name", "values"})
+    if extra:
+        raise PipelineError(f"{path}: [pipeline] has no key {extra[0]!r}{did_you_mean(extra[0], ('name', 'values'))} "
+                            "(known: name, values)")
     values = _pipeline_values(path, meta)
     raw = data.get("stage") or {}
     if not raw:
@@ -107,7 +112,8 @@ def load_pipeline(path: str | Path, commands: CommandTree) -> tuple[dict, list[S
             if key in LAUNCH_OPTIONS and kind == "train":
                 _check_launch_option(path, name, key, args[key])
             elif key not in params:
-                raise PipelineError(f"{path}: stage {name!r}: `conquer {kind}` has no option {key!r} "
+                raise PipelineError(f"{path}: stage {name!r}: `conquer {kind}` has no option {key!r}"
+                                    f"{did_you_mean(key, [*params, *LAUNCH_OPTIONS] if kind == 'train' else params)} "
                                     f"(known: {', '.join(sorted(params))}"
                                     + (f"; launch options: {', '.join(LAUNCH_OPTIONS)}" if kind == "train" else "")
                                     + ")")

@@ -39,3 +39,13 @@ def test_cli_reports_them_as_usage_errors(args, option, reason, tmp_path, capsys
               *args])
     assert exc.value.code == 2
     assert f"Invalid value for {option}: {reason}" in capsys.readouterr().err
+
+
+def test_the_official_backend_says_how_to_get_the_reference_environment(monkeypatch, tmp_path):
+    from conquer.errors import ConquerError
+    from conquer.eval.official_backend import reference_python
+
+    monkeypatch.setenv("CONQUER_REFERENCE_PYTHON", str(tmp_path / "no" / "python"))
+    with pytest.raises(ConquerError) as info:
+        reference_python()
+    assert "make reference-env" in str(info.value) and "CONQUER_REFERENCE_PYTHON" in str(info.value)
