@@ -21,6 +21,7 @@ from conquer_cli import export as export_cmd  # noqa: E402
 from conquer_cli import train as train_cmd  # noqa: E402
 from conquer_cli.console import console, err_console, options  # noqa: E402
 from conquer_cli.exit_codes import FAILED, INTERRUPTED, USAGE, exit_code_help  # noqa: E402
+from conquer_cli.third_party_warnings import filter_third_party_warnings  # noqa: E402
 
 app = typer.Typer(
     name="conquer",
@@ -56,6 +57,7 @@ def _global(
 ) -> None:
     options.debug = debug
     options.quiet = quiet
+    filter_third_party_warnings(debug)
 
 
 app.command("synth", help=synth.HELP, short_help="Write synthetic WOD-format segments (the embedded sample data).")(

@@ -11,7 +11,7 @@ import typer
 from conquer.classes import CLASS_NAMES
 from conquer.errors import ConquerError
 from conquer.eval.selection import EvalConfig
-from conquer_cli.console import console, device_option, help_text, info
+from conquer_cli.console import device_option, help_text, info
 
 if TYPE_CHECKING:
     from conquer.eval.evaluate import EvalResult
@@ -134,9 +134,9 @@ def _print_result(result: EvalResult, out: Path) -> None:
                 v = block[c]
                 cells.append(f"{c} -" if v is None else f"{c} {v['AP']:.4f}/{v['APH']:.4f}")
             mean = "-" if block["mAP"] is None else f"{block['mAP']:.4f}/{block['mAPH']:.4f}"
-            console.print(f"  {level} AP/APH  " + "  ".join(cells) + f"  mAP/mAPH {mean}")
+            info(f"  {level} AP/APH  " + "  ".join(cells) + f"  mAP/mAPH {mean}")
         sp = m["sparsity"]
-        console.print(
+        info(
             f"  predictions/scene {sp['predictions_per_scene_mean']:.1f} "
             f"(median {sp['predictions_per_scene_median']:g}), FP/scene {sp['false_positives_per_scene']:.1f}, "
             f"duplicate FP/scene {sp['duplicate_false_positives_per_scene']:.1f}"

@@ -18,7 +18,7 @@ from typer.core import TyperGroup
 
 from conquer.errors import ConquerError
 from conquer.pipeline import CommandTree, Execute, Launch, Param, run_pipeline, torchrun_args
-from conquer_cli.console import help_text, info
+from conquer_cli.console import help_text, info, options
 
 HELP = help_text("""Run a pipeline: its stages (synth / prepare / train / eval / report) in dependency order.
 
@@ -61,7 +61,8 @@ def executor(root: TyperGroup) -> Execute:
 
     def execute(argv: list[str]) -> None:
         try:
-            rc = root.main(args=argv, prog_name="conquer", standalone_mode=False)
+            # The stage's own call would reset the global flags: it gets those of `conquer run`.
+            rc = root.main(args=[*_global_flags(), *argv], prog_name="conquer", standalone_mode=False)
         except ConquerError:
             raise
         except SystemExit as exc:
@@ -77,12 +78,18 @@ def executor(root: TyperGroup) -> Execute:
     return execute
 
 
+def _global_flags() -> list[str]:
+    """``--quiet`` / ``--debug`` as `conquer run` was given them, for the stages it runs."""
+    return (["--quiet"] if options.quiet else []) + (["--debug"] if options.debug else [])
+
+
 def launcher() -> Launch:
     """Run one `conquer` command line under ``python -m torch.distributed.run`` (this Python's
     torchrun), its output passed through; a failing rank becomes a ConquerError."""
 
     def launch(argv: list[str], options: Mapping[str, Any]) -> None:
-        command = [sys.executable, "-m", "torch.distributed.run", *torchrun_args(options), "-m", "conquer_cli", *argv]
+        command = [sys.executable, "-m", "torch.distributed.run", *torchrun_args(options), "-m", "conquer_cli",
+                   *_global_flags(), *argv]
         rc = subprocess.run(command).returncode
         if rc != 0:
             raise ConquerError(f"`torchrun {' '.join(torchrun_args(options))} -m conquer_cli {argv[0]}` exited "

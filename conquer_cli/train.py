@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import os
 import sys
+import time
 from pathlib import Path
 
 import typer
@@ -299,7 +300,7 @@ class _Display:
 
 class _ConsoleLog(logging.Handler):
     """The training log on the console (rank 0, not --quiet): on a terminal the events, above the progress bar
-    (which shows the steps); elsewhere (a batch job's stderr) every line, plain, as it comes."""
+    (which shows the steps); elsewhere (a batch job's stderr) every line as it comes, time-stamped."""
 
     def __init__(self, display: _Display):
         super().__init__()
@@ -309,8 +310,9 @@ class _ConsoleLog(logging.Handler):
         from conquer.train.run_log import STEP_LINE
 
         try:
-            if not self.display.show:
-                sys.stderr.write(record.getMessage() + "\n")
+            if not self.display.show:  # a batch job's log: each line with its time, as train.log
+                stamp = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(record.created))
+                sys.stderr.write(f"{stamp} {record.getMessage()}\n")
                 sys.stderr.flush()
             elif not getattr(record, STEP_LINE, False):
                 self.display.on_event(record.getMessage())
