@@ -128,8 +128,9 @@ def prepare_command(
             + (f"; GT database: {summary.gt_objects} objects" if split == "train" else "")
         )
     if summary.skipped:
-        console.print(f"[yellow]skipped {len(summary.skipped)} corrupt segment(s), listed in "
-                      f"{summary.out_dir}'s manifest (`conquer info {summary.out_dir}`):[/]")
+        console.print(f"[yellow]skipped {len(summary.skipped)} corrupt segment(s) whole (none of their frames is in "
+                      f"the cache; {summary.frames} frames are), listed in the manifest (`conquer info "
+                      f"{summary.out_dir}`):[/]")
         for _, reason in summary.skipped:
             console.print(f"  {reason}", soft_wrap=True, highlight=False)
 
