@@ -19,10 +19,15 @@ def flatten(d: dict, prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def config_changes(old: Config, new: Config) -> dict[str, tuple[Any, Any]]:
-    """``key -> (old value, new value)`` for every resolved value that differs (None: absent)."""
-    a, b = flatten(old.to_dict()), flatten(new.to_dict())
+def dict_changes(old: dict, new: dict) -> dict[str, tuple[Any, Any]]:
+    """``key -> (old value, new value)`` for every flattened key whose value differs (None: absent)."""
+    a, b = flatten(old), flatten(new)
     return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
+
+
+def config_changes(old: Config, new: Config) -> dict[str, tuple[Any, Any]]:
+    """``key -> (old value, new value)`` for every resolved value that differs."""
+    return dict_changes(old.to_dict(), new.to_dict())
 
 
 def describe_changes(changes: dict[str, tuple[Any, Any]], most: int = 8) -> str:

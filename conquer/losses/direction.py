@@ -18,11 +18,7 @@ import torch
 import torch.nn.functional as F
 
 from conquer.losses.matcher import direction_target
-from conquer.ops.box_coder import best_heading, heading_bin, wrap_angle
-
-
-def _angle(sincos: torch.Tensor) -> torch.Tensor:
-    return torch.atan2(sincos[..., 0], sincos[..., 1])
+from conquer.ops.box_coder import best_heading, code_heading, heading_bin, wrap_angle
 
 
 def matched_direction_loss(head: dict, src: torch.Tensor, tgt: torch.Tensor, b_idx: torch.Tensor,
@@ -31,7 +27,7 @@ def matched_direction_loss(head: dict, src: torch.Tensor, tgt: torch.Tensor, b_i
     None when the head gives no direction."""
     if head.get("heading_scores") is not None:
         scores = head["heading_scores"][b_idx, q_idx]
-        target = heading_bin(_angle(src[:, 6:8].detach()), _angle(tgt[:, 6:8]), scores.shape[-1])
+        target = heading_bin(code_heading(src.detach()), code_heading(tgt), scores.shape[-1])
         return F.cross_entropy(scores, target, reduction="sum")
     if head.get("direction") is not None:
         flip = direction_target(src[:, 6:8].detach(), tgt[:, 6:8])
@@ -62,7 +58,7 @@ def direction_stats(head: dict, targets: list[dict], indices: list, class_names:
     labels = torch.cat([t["labels"][g] for t, (_, g) in zip(targets, indices)]).to(codes.device)
     tgt = torch.cat([t["codes"][g] for t, (_, g) in zip(targets, indices)]).to(codes)
     src = codes[b_idx, q_idx]
-    heading = _angle(src[:, 6:8])
+    heading = code_heading(src)
     sums: dict[str, torch.Tensor] = {}
     if head.get("heading_scores") is not None:
         heading = best_heading(heading, head["heading_scores"][b_idx, q_idx].detach())
@@ -73,7 +69,7 @@ def direction_stats(head: dict, targets: list[dict], indices: list, class_names:
                                                          reduction="none")
     else:
         return {}
-    error = wrap_angle(heading - _angle(tgt[:, 6:8]))
+    error = wrap_angle(heading - code_heading(tgt))
     sums["correct"] = (error.cos() > 0).to(error)
     sums["aph"] = 1 - error.abs() / math.pi
     out = {}

@@ -34,7 +34,15 @@ from conquer.models.direction_points import BoxPointsHeading
 from conquer.models.query_contrast import QueryContrast, make_groups
 from conquer.models.sparse_resnet import SparseResNet3d
 from conquer.models.transformer import MLP, DecoderLayer, Encoder
-from conquer.ops.box_coder import CODE_SIZE, BoxCoder, best_heading, heading_bin, inverse_sigmoid, wrap_angle
+from conquer.ops.box_coder import (
+    CODE_SIZE,
+    BoxCoder,
+    best_heading,
+    code_heading,
+    heading_bin,
+    inverse_sigmoid,
+    wrap_angle,
+)
 from conquer.ops.nms import rotated_nms
 
 
@@ -336,13 +344,10 @@ class VoxelDETR(nn.Module):
             def read(codes: Tensor, classes: Tensor) -> Tensor:
                 return self.direction_head(fmap, self.coder.bev_reference(codes))
         out["enc"] = {k: v for k, v in out["enc"].items() if k != "direction"}
-        for i, h in enumerate(out["heads"]):
-            if not points:
-                h["direction"] = read(h["codes"].detach(), h["logits"].detach().sigmoid())
-                continue
+        for h in out["heads"]:
             h.pop("direction", None)
-            if i == len(out["heads"]) - 1:
-                h["heading_scores"] = read(h["codes"].detach(), h["logits"].detach().sigmoid())
+        for h in (out["heads"][-1:] if points else out["heads"]):  # "points": the last layer's boxes only
+            h["heading_scores" if points else "direction"] = read(h["codes"].detach(), h["logits"].detach().sigmoid())
         targets = batch.get("targets")
         if not self.training or targets is None:
             return
@@ -360,7 +365,7 @@ class VoxelDETR(nn.Module):
             out["direction_gt"] = (read(codes, classes), valid)
             return
         # Each GT box shown at a random heading: the head must find its own.
-        true = torch.atan2(codes[..., 6], codes[..., 7])
+        true = code_heading(codes)
         shown = true + (torch.rand(codes.shape[:2], device=codes.device, dtype=codes.dtype) * 2 - 1) * math.pi
         codes = torch.cat([codes[..., :6], shown.sin()[..., None], shown.cos()[..., None]], dim=-1)
         scores = read(codes, classes)

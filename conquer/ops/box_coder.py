@@ -56,8 +56,12 @@ class BoxCoder:
         ``w_x`` / ``h_y`` are the box length / width as fractions of the x / y extents; the
         angle is the heading (the feature map's x axis is the point cloud's x axis).
         """
-        angle = torch.atan2(codes[..., 6], codes[..., 7])
-        return torch.stack([codes[..., 0], codes[..., 1], codes[..., 3], codes[..., 4], angle], dim=-1)
+        return torch.stack([codes[..., 0], codes[..., 1], codes[..., 3], codes[..., 4], code_heading(codes)], dim=-1)
+
+
+def code_heading(codes: torch.Tensor) -> torch.Tensor:
+    """The heading [...] of box codes [..., 8] (from their sin, cos)."""
+    return torch.atan2(codes[..., 6], codes[..., 7])
 
 
 def inverse_sigmoid(x: torch.Tensor, eps: float = 1e-5) -> torch.Tensor:

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from conquer.config.changes import flatten
+from conquer.config.changes import dict_changes
 from conquer.errors import ConquerError
 from conquer.report.selections import Selection
 
@@ -125,8 +125,7 @@ _IGNORED = ("name", "train.workers", "train.log_every", "train.checkpoint_every"
 
 def config_diff(config: dict, reference: dict) -> dict[str, Any]:
     """Flattened keys whose values differ from ``reference`` (``name`` and bookkeeping ignored)."""
-    a, b = flatten(config), flatten(reference)
-    return {k: a.get(k) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k) and k not in _IGNORED}
+    return {k: mine for k, (_, mine) in dict_changes(reference, config).items() if k not in _IGNORED}
 
 
 def collect(inputs: list[Path]) -> list[EvalRecord]:

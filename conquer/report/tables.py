@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from conquer.classes import CLASS_NAMES
-from conquer.report.collect import EvalRecord, flatten, seed_groups
+from conquer.config.changes import flatten
+from conquer.report.collect import EvalRecord, seed_groups
 from conquer.report.paper import paper_row
 from conquer.report.selections import SCORE_01, Selection
 

@@ -18,14 +18,16 @@ class DirectionWindow:
     """Sums of the ``dirstat/`` parts since the last logged step."""
 
     def __init__(self) -> None:
-        self.sums: dict[str, float] = {}
+        self.sums: dict = {}
 
-    def add(self, parts: dict[str, float]) -> dict[str, float]:
-        """Add a step's ``dirstat/`` parts; returns the other parts."""
+    def add(self, parts: dict) -> dict:
+        """Add a step's ``dirstat/`` parts (tensors or floats: summed as they are, so a step
+        costs no device sync); returns the other parts, untouched."""
         rest = {}
         for key, value in parts.items():
             if key.startswith(PREFIX):
-                self.sums[key] = self.sums.get(key, 0.0) + float(value)
+                value = value.double() if hasattr(value, "double") else float(value)  # float64, on its device
+                self.sums[key] = self.sums.get(key, 0.0) + value
             else:
                 rest[key] = value
         return rest
@@ -34,12 +36,13 @@ class DirectionWindow:
         """``direction/<class>/acc``, ``/aph``, ``/bce`` (means; the last for turn logits only) and
         ``/n`` over the window; starts a new one."""
         out = {}
-        for key, n in self.sums.items():
+        sums = {k: float(v) for k, v in self.sums.items()}
+        for key, n in sums.items():
             if key.endswith("/n") and n > 0:
                 name = key[len(PREFIX):-len("/n")]
                 for stat, label in (("correct", "acc"), ("aph", "aph"), ("bce", "bce")):
-                    if f"{PREFIX}{name}/{stat}" in self.sums:
-                        out[f"direction/{name}/{label}"] = self.sums[f"{PREFIX}{name}/{stat}"] / n
+                    if f"{PREFIX}{name}/{stat}" in sums:
+                        out[f"direction/{name}/{label}"] = sums[f"{PREFIX}{name}/{stat}"] / n
                 out[f"direction/{name}/n"] = n
         self.sums = {}
         return out

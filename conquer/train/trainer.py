@@ -400,10 +400,10 @@ class Trainer(TimeBudget):
     def _log_step(self, info: StepInfo, parts: dict[str, torch.Tensor], metrics_file: Path) -> bool:
         """Every ``log_every`` steps and at the last: the step to metrics.jsonl, TensorBoard and the log
         (rank 0); whether it was logged."""
-        losses = self.direction_window.add({k: float(v) for k, v in parts.items()})
+        losses = self.direction_window.add(parts)
         if self.step % self.cfg.train.log_every and self.step != self.total_steps:
             return False
-        direction = self.direction_window.take()
+        losses, direction = {k: float(v) for k, v in losses.items()}, self.direction_window.take()
         info.parts = {**losses, **direction}
         if self.rank == 0:
             append_jsonl(metrics_file, {"step": self.step, "epoch": info.epoch, "loss": info.loss, "lr": info.lr,
