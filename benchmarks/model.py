@@ -101,7 +101,7 @@ def efg_parameter_counts(cfg) -> dict[str, int]:
     out["decoder_layers+query_pos"] = t.decoder_layers * dec_layer
     out["heads"] = heads
     out["enc_head"] = _mlp(d_, d_, 1, 3) + _mlp(d_, d_, 7, 3)
-    if m.contrast.enabled:
+    if m.query_contrast.enabled:
         # voxel_detr.py:96-110: projector Linear(10, 256)-ReLU-Linear, predictor 256-256-256.
         out["contrast (trained)"] = _mlp(7 + k, 256, 256, 2) + _mlp(256, 256, 256, 2)
         out["contrast (ema)"] = t.decoder_layers * dec_layer + heads
@@ -114,10 +114,10 @@ def print_parameter_table(cfg, model) -> None:
     ours = count_parameters(model)
     if "decoder_layers" in ours:
         ours["decoder_layers+query_pos"] = ours.pop("decoder_layers") + ours.pop("query_pos")
-    if "contrast" in ours:
-        ema = sum(p.numel() for n, p in model.contrast.named_parameters() if not p.requires_grad)
-        ours["contrast (trained)"] = ours["contrast"] - ema
-        ours["contrast (ema)"] = ours.pop("contrast") - ours["contrast (trained)"]
+    if "query_contrast" in ours:
+        ours["contrast (trained)"] = ours.pop("query_contrast")
+    if "ema_decoder" in ours:
+        ours["contrast (ema)"] = ours.pop("ema_decoder")
     efg = efg_parameter_counts(cfg)
     print(f"{'module':26s} {'ours':>12s} {'EFG':>12s}")
     for key in [k for k in ours if k != "total"] + [k for k in efg if k not in ours and k != "total"] + ["total"]:

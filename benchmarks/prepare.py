@@ -17,6 +17,9 @@ With ``--format v2`` the same segments are also written as WOD v2 (parquet compo
 writer, one row group per frame; ``--v2-row-group-frames K`` regroups the lidar components K
 frames per row group, 0 = one row group per file) and prepared from there: v2 vs v1 decode and
 full-prepare frames/s on the same frames, and the v2 worker's peak RSS.
+
+Over 400 lines because every comparison above runs on the same generated frames in one
+process, so that its ratios are measured side by side.
 """
 
 from __future__ import annotations

@@ -30,8 +30,8 @@ def _rows(header: tuple[str, ...], rows: list[tuple[str, ...]]) -> list[str]:
 
 def _config_row(name: str, path: Path) -> tuple[str, ...]:
     cfg = load_config(path)
-    contrast = cfg.model.contrast.enabled
-    return (name, "ConQueR" if contrast else "Voxel-DETR", "on" if contrast else "off", header_line(path))
+    m = cfg.model
+    return (name, m.method, "on" if m.query_contrast.enabled else "off", header_line(path))
 
 
 def _print(title: str, folder: str, lines: list[str]) -> None:

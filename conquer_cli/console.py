@@ -46,6 +46,13 @@ class RateColumn(ProgressColumn):
         return Text("--" if speed is None else f"{speed:.1f} {self.unit}/s", style="cyan")
 
 
+#: The help panels of a command's input files and its output: `conquer --help` groups options by them, and
+#: pipelines read them (:func:`conquer_cli.pipeline_cmd.command_tree`): an input's files are hashed into its
+#: stage's key and must exist; the output options, in the command's order, name the stage's output folder.
+INPUTS = "Inputs"
+OUTPUT = "Output"
+
+
 def progress(unit: str) -> Progress:
     """A progress bar with count, rate, elapsed time and ETA (off with --quiet or when stderr is not a terminal)."""
     return Progress(

@@ -11,7 +11,7 @@ import typer
 from conquer.classes import CLASS_NAMES
 from conquer.errors import ConquerError
 from conquer.eval.selection import EvalConfig
-from conquer_cli.console import device_option, help_text, info
+from conquer_cli.console import INPUTS, OUTPUT, device_option, help_text, info
 
 if TYPE_CHECKING:
     from conquer.eval.evaluate import EvalResult
@@ -144,14 +144,17 @@ def _print_result(result: EvalResult, out: Path) -> None:
 
 
 def eval_command(
-    predictions: Path = typer.Option(None, "--predictions",
+    predictions: Path = typer.Option(None, "--predictions", rich_help_panel=INPUTS,
                                      help="Prediction parquet (frame_id, x..heading, score, label)."),
-    checkpoint: Path = typer.Option(None, "--checkpoint", help="Predict with this checkpoint first (needs --cache)."),
+    checkpoint: Path = typer.Option(None, "--checkpoint", rich_help_panel=INPUTS,
+                                    help="Predict with this checkpoint first (needs --cache)."),
     device: str = device_option("With --checkpoint: auto, cpu or cuda."),
-    cache: Path = typer.Option(None, "--cache", help="Ground truth from a prepared split, e.g. cache/val."),
-    ground_truth: Path = typer.Option(None, "--ground-truth",
+    cache: Path = typer.Option(None, "--cache", rich_help_panel=INPUTS,
+                               help="Ground truth from a prepared split, e.g. cache/val."),
+    ground_truth: Path = typer.Option(None, "--ground-truth", rich_help_panel=INPUTS,
                                       help="Ground-truth parquet (box columns, label, num_points, difficulty)."),
-    out: Path = typer.Option(None, "--out", help="Output folder for the variant folders (default, one per eval: "
+    out: Path = typer.Option(None, "--out", rich_help_panel=OUTPUT,
+                             help="Output folder for the variant folders (default, one per eval: "
                                                  "runs/NAME/eval/<checkpoint>/<selection>/ for runs/NAME/"
                                                  "checkpoints/<checkpoint>.pt, ./eval/<checkpoint or predictions' "
                                                  "stem>/<selection>/ otherwise; -2, -3... when taken)."),

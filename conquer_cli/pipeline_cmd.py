@@ -18,7 +18,7 @@ from typer.core import TyperGroup
 
 from conquer.errors import ConquerError
 from conquer.pipeline import CommandTree, Execute, Launch, Param, run_pipeline, torchrun_args
-from conquer_cli.console import help_text, info, options
+from conquer_cli.console import INPUTS, OUTPUT, help_text, info, options
 
 HELP = help_text("""Run a pipeline: its stages (synth / prepare / train / eval / report) in dependency order.
 
@@ -52,6 +52,8 @@ def command_tree(root: TyperGroup) -> CommandTree:
                 opt="" if positional else p.opts[0],
                 off_opt=(p.secondary_opts or [None])[0] if not positional else None,
                 several=bool(getattr(p, "multiple", False)) or p.nargs == -1,
+                role={INPUTS: "input", OUTPUT: "output"}.get(getattr(p, "rich_help_panel", None)),
+                default=None if callable(p.default) else p.default,
             )
     return tree
 

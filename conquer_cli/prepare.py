@@ -13,7 +13,7 @@ import typer
 from conquer.config import load_config
 from conquer.data.layout import SPLIT_ALIASES, SPLITS, is_legacy_split_dir, is_split_dir
 from conquer.errors import ConquerError
-from conquer_cli.console import console, help_text, info, progress
+from conquer_cli.console import INPUTS, OUTPUT, console, help_text, info, progress
 
 HELP = help_text("""Convert WOD segments into a parquet voxel cache (one file per segment): v1 .tfrecord files, or a v2
 root (the parquet component folders lidar/, lidar_pose/, lidar_calibration/, vehicle_pose/, lidar_box/), read with
@@ -67,13 +67,15 @@ def _parse_shard(value: str | None) -> tuple[int, int] | None:
 
 
 def prepare_command(
-    src: Path = typer.Argument(..., help="A .tfrecord file, a folder of them (searched recursively), or a WOD v2 "
+    src: Path = typer.Argument(..., rich_help_panel=INPUTS,
+                               help="A .tfrecord file, a folder of them (searched recursively), or a WOD v2 "
                                          "root (the folder holding lidar/, lidar_pose/, ...)."),
-    out: Path = typer.Argument(..., help="Cache root; the split goes to OUT/SPLIT/."),
-    split: str = typer.Option(..., "--split", callback=_check_split,
+    out: Path = typer.Argument(..., rich_help_panel=OUTPUT, help="Cache root; the split goes to OUT/SPLIT/."),
+    split: str = typer.Option(..., "--split", callback=_check_split, rich_help_panel=OUTPUT,
                               help=f"One of: {', '.join(SPLITS)} (test has no labels), or WOD's "
                                    f"{', '.join(SPLIT_ALIASES)}."),
-    config: Path = typer.Option(..., "--config", help="Config TOML (its voxel section decides the cache)."),
+    config: Path = typer.Option(..., "--config", rich_help_panel=INPUTS,
+                                help="Config TOML (its voxel section decides the cache)."),
     workers: int = typer.Option(os.cpu_count() or 1, "--workers", min=1, help="Parallel processes (one segment each)."),
     frame_stride: int = typer.Option(1, "--frame-stride", min=1, help="Keep every K-th frame."),
     shard: str = typer.Option(None, "--shard", help="Only segment shard i of n (i/n), to split work across machines."),

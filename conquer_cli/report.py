@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 
 from conquer.eval.bootstrap import DEFAULT_RESAMPLES, DEFAULT_SEED
-from conquer_cli.console import help_text, info
+from conquer_cli.console import INPUTS, OUTPUT, help_text, info
 
 HELP = help_text("""Tables and plots from eval results, in the paper's shape.
 
@@ -39,8 +39,10 @@ conquer show --cache data/demo/cache/val --frame 3
 
 
 def report_command(
-    inputs: list[Path] = typer.Argument(..., help="Eval variant folders, eval folders or folders above them."),
-    out: Path = typer.Option(..., "--out", help="Report folder (tables.md, tables.csv, *.png)."),
+    inputs: list[Path] = typer.Argument(..., rich_help_panel=INPUTS,
+                                        help="Eval variant folders, eval folders or folders above them."),
+    out: Path = typer.Option(..., "--out", rich_help_panel=OUTPUT,
+                             help="Report folder (tables.md, tables.csv, *.png)."),
     paper: bool = typer.Option(True, "--paper/--no-paper",
                                help="Add the paper's published numbers (WOD val) beside ours."),
     picture: bool = typer.Option(True, "--picture/--no-picture", help="Draw the most crowded evaluated frame."),

@@ -11,7 +11,7 @@ import typer
 
 from conquer.errors import ConquerError
 from conquer.synth.presets import CALIBRATIONS, PRESETS, SEGMENT_FORMATS, get_preset
-from conquer_cli.console import help_text, info, progress
+from conquer_cli.console import OUTPUT, help_text, info, progress
 
 HELP = help_text(f"""Write valid WOD segments of synthetic scenes: v1 (.tfrecord of Frame protos, the default) or v2
 (--format v2: the parquet component folders lidar/, lidar_pose/, lidar_calibration/, vehicle_pose/, lidar_box/,
@@ -78,7 +78,8 @@ def _overrides(world_origin: str | None, calibrations: str | None) -> dict:
 
 
 def synth(
-    out_dir: Path = typer.Argument(..., help="Folder to write segment-*.tfrecord files (v2: component folders) into."),
+    out_dir: Path = typer.Argument(..., rich_help_panel=OUTPUT,
+                                   help="Folder to write segment-*.tfrecord files (v2: component folders) into."),
     segments: int = typer.Option(..., "--segments", min=1, help="Number of segments."),
     frames: int = typer.Option(..., "--frames", min=1, help="Frames per segment (10 Hz)."),
     preset: str = typer.Option("demo", "--preset", callback=_check_preset,

@@ -1,4 +1,4 @@
-"""Third-party warnings a user can do nothing about, kept off the console (``--debug`` shows them).
+"""Third-party warnings a user can do nothing about, kept off the console (``--debug`` lists each once).
 
 Each is a library talking to its own maintainers: spconv indexes a tensor with a list (a
 deprecation inside spconv 2.3, every forward), torch.fx says ``is_fx_tracing`` changed meaning
@@ -18,11 +18,19 @@ FILTERED_WARNINGS: tuple[tuple[type[Warning], str], ...] = (
 FILTERED_LOGGERS = ("torch.fx._symbolic_trace",)
 
 
+_installed: set[bool] = set()
+
+
 def filter_third_party_warnings(debug: bool) -> None:
-    """Hide the known third-party warnings, unless ``debug``."""
+    """Hide the known third-party warnings; with ``debug`` list each once per process (not once per
+    call site, nor on every forward). Installed once per mode: every change to the filters clears
+    Python's record of what was shown once (each stage of `conquer run` would show them again)."""
+    if debug in _installed:
+        return
+    _installed.add(debug)
+    for category, message in FILTERED_WARNINGS:
+        warnings.filterwarnings("once" if debug else "ignore", message=message, category=category)
     if debug:
         return
-    for category, message in FILTERED_WARNINGS:
-        warnings.filterwarnings("ignore", message=message, category=category)
     for name in FILTERED_LOGGERS:
         logging.getLogger(name).setLevel(logging.ERROR)

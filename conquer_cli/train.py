@@ -12,7 +12,7 @@ import typer
 
 from conquer.config import Config, load_config, parse_override
 from conquer.errors import ConquerError
-from conquer_cli.console import console, device_option, err_console, help_text, info, options
+from conquer_cli.console import INPUTS, OUTPUT, console, device_option, err_console, help_text, info, options
 
 HELP = help_text("""Train a detector on a prepared cache split.
 
@@ -32,7 +32,7 @@ Examples:
 conquer train --config configs/voxel_detr_tiny.toml --cache data/demo/cache/train --val data/demo/cache/val --name tiny
 
 conquer train --config configs/conquer_tiny.toml --cache data/demo/cache/train --name qc-tau05
---set model.contrast.tau=0.5
+--set model.query_contrast.tau=0.5
 
 conquer train --name tiny --resume
 
@@ -54,12 +54,14 @@ torchrun --nproc-per-node 8 -m conquer_cli train --config configs/voxel_detr_wod
 
 
 def train_command(
-    name: str = typer.Option(..., "--name", help="Run name: outputs go to RUNS/NAME/."),
-    config: Path = typer.Option(None, "--config",
+    runs: Path = typer.Option(Path("runs"), "--runs", rich_help_panel=OUTPUT, help="Folder holding the run folders."),
+    name: str = typer.Option(..., "--name", rich_help_panel=OUTPUT, help="Run name: outputs go to RUNS/NAME/."),
+    config: Path = typer.Option(None, "--config", rich_help_panel=INPUTS,
                                 help="Config TOML (with --resume: the run's own config.toml is used)."),
-    cache: Path = typer.Option(None, "--cache", help="Prepared training split, e.g. data/demo/cache/train."),
-    val: Path = typer.Option(None, "--val", help="Prepared validation split: evaluated every epoch, best.pt kept."),
-    runs: Path = typer.Option(Path("runs"), "--runs", help="Folder holding the run folders."),
+    cache: Path = typer.Option(None, "--cache", rich_help_panel=INPUTS,
+                               help="Prepared training split, e.g. data/demo/cache/train."),
+    val: Path = typer.Option(None, "--val", rich_help_panel=INPUTS,
+                             help="Prepared validation split: evaluated every epoch, best.pt kept."),
     resume: bool = typer.Option(False, "--resume",
                                 help="Continue RUNS/NAME from checkpoints/last.pt, with the options of its run.json."),
     max_steps: int = typer.Option(None, "--max-steps", min=1,
@@ -85,15 +87,16 @@ def train_command(
     tensorboard: bool = typer.Option(False, "--tensorboard",
                                      help="Also write TensorBoard events to RUNS/NAME/tensorboard/."),
     set_: list[str] = typer.Option(
-        [], "--set", help="Override any config value, e.g. --set model.contrast.tau=0.5 (repeatable)."),
+        [], "--set", help="Override any config value, e.g. --set model.query_contrast.tau=0.5 (repeatable)."),
     allow_partial: bool = typer.Option(False, "--allow-partial",
                                        help="Train / validate on splits some of whose shards are not prepared."),
     allow_change: bool = typer.Option(False, "--allow-config-change",
                                       help="With --resume: train on with the --config / --set given where they "
                                            "differ from the run's (recorded); without it a difference is refused."),
     init: Path = typer.Option(
-        None, "--init", help="Start from this checkpoint's weights (fine-tuning: a fresh optimiser and schedule; "
-                             "parameters missing from it, or of another shape, are listed and keep their init)."),
+        None, "--init", rich_help_panel=INPUTS,
+        help="Start from this checkpoint's weights (fine-tuning: a fresh optimiser and schedule; "
+             "parameters missing from it, or of another shape, are listed and keep their init)."),
 ) -> None:
     from conquer.train.run_log import close_train_log, enable_info
     from conquer.train.trainer import Trainer
@@ -101,20 +104,12 @@ def train_command(
     run_dir = runs / name
     cfg = _run_config(run_dir, config, cache, resume, set_,
                       {"epochs": epochs, "batch_size": batch_size, "workers": workers, "seed": seed}, allow_change)
-    if time_budget is not None and time_budget <= 0:
-        raise typer.BadParameter("must be more than 0 minutes", param_hint="--time-budget")
-    if resume and init is not None:
-        raise typer.BadParameter("a resumed run continues from its own checkpoint; --init starts a new run",
-                                 param_hint="--init")
+    _check_start(time_budget, resume, init)
     kept = {"cache": cache, "val": val, "max_steps": max_steps, "tensorboard": tensorboard, "init": init,
             "time_limit_s": None if time_limit is None else time_limit * 60,
             "time_budget_s": None if time_budget is None else time_budget * 60}
     if resume:
-        from conquer.train.run_log import read_run_record
-
-        record = read_run_record(run_dir)
-        kept = _resumed_options(run_dir, record, kept)
-        threads = threads or _recorded_threads(record or {})
+        kept, threads = _resumed(run_dir, kept, threads)
     opts = _train_options(run_dir, resume, device, threads or "auto", kept)
     _check_whole(opts, allow_partial)
     rank = int(os.environ.get("RANK", "0"))
@@ -132,6 +127,22 @@ def train_command(
         if console_log is not None:
             close_train_log(console_log)
     _report_end(result, rank, run_dir)
+
+
+def _check_start(time_budget: float | None, resume: bool, init: Path | None) -> None:
+    if time_budget is not None and time_budget <= 0:
+        raise typer.BadParameter("must be more than 0 minutes", param_hint="--time-budget")
+    if resume and init is not None:
+        raise typer.BadParameter("a resumed run continues from its own checkpoint; --init starts a new run",
+                                 param_hint="--init")
+
+
+def _resumed(run_dir: Path, kept: dict, threads: str | None) -> tuple[dict, str | None]:
+    """A resumed run's options (its run.json's where not given) and threads (its own, unless given)."""
+    from conquer.train.run_log import read_run_record
+
+    record = read_run_record(run_dir)
+    return _resumed_options(run_dir, record, kept), threads or _recorded_threads(record or {})
 
 
 def _report_end(result, rank: int, run_dir: Path) -> None:

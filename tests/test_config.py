@@ -76,19 +76,19 @@ def test_base_file_and_overrides(tmp_path):
     (tmp_path / "b.toml").write_text('base = "a.toml"\nname = "b"\n[model.transformer]\nnum_heads = 2\n')
     cfg = load_config(tmp_path / "b.toml")
     assert (cfg.name, cfg.model.transformer.d_model, cfg.model.transformer.num_heads) == ("b", 32, 2)
-    cfg = load_config(tmp_path / "b.toml", dict([parse_override("model.contrast.tau=0.5"),
-                                                 parse_override("model.contrast.similarity=giou")]))
-    assert cfg.model.contrast.tau == 0.5 and cfg.model.contrast.similarity == "giou"
+    cfg = load_config(tmp_path / "b.toml", dict([parse_override("model.query_contrast.tau=0.5"),
+                                                 parse_override("model.query_contrast.similarity=giou")]))
+    assert cfg.model.query_contrast.tau == 0.5 and cfg.model.query_contrast.similarity == "giou"
     # A misspelt override is named as one (not as the file's), with the nearest valid key.
-    with pytest.raises(ConfigError, match=r"^override model.contrast.taux \(--set\): no config key "
-                                          r"model.contrast.taux; did you mean model.contrast.tau\?$"):
-        load_config(tmp_path / "b.toml", {"model.contrast.taux": 1.0})
-    with pytest.raises(ConfigError, match=r"no config key model.contrst; did you mean model.contrast\?"):
-        load_config(tmp_path / "b.toml", {"model.contrst.tau": 1.0})
-    with pytest.raises(ConfigError, match=r"model.contrast.tau is a value, not a section"):
-        load_config(tmp_path / "b.toml", {"model.contrast.tau.x": 1.0})
+    with pytest.raises(ConfigError, match=r"^override model.query_contrast.taux \(--set\): no config key "
+                                          r"model.query_contrast.taux; did you mean model.query_contrast.tau\?$"):
+        load_config(tmp_path / "b.toml", {"model.query_contrast.taux": 1.0})
+    with pytest.raises(ConfigError, match=r"no config key model.query_contrst; did you mean model.query_contrast\?"):
+        load_config(tmp_path / "b.toml", {"model.query_contrst.tau": 1.0})
+    with pytest.raises(ConfigError, match=r"model.query_contrast.tau is a value, not a section"):
+        load_config(tmp_path / "b.toml", {"model.query_contrast.tau.x": 1.0})
     with pytest.raises(ConfigError, match="KEY=VALUE"):
-        parse_override("model.contrast.tau")
+        parse_override("model.query_contrast.tau")
     (tmp_path / "c.toml").write_text('base = "d.toml"\n')
     (tmp_path / "d.toml").write_text('base = "c.toml"\n')
     with pytest.raises(ConfigError, match="cycle"):
@@ -138,7 +138,7 @@ def test_a_file_in_the_working_folder_wins_and_may_build_on_a_shipped_config(tmp
     monkeypatch.chdir(tmp_path)
     (tmp_path / "conquer_tiny.toml").write_text('base = "conquer_tiny"\nname = "mine"\n')
     cfg = load_config("conquer_tiny.toml")
-    assert cfg.name == "mine" and cfg.model.contrast.enabled
+    assert cfg.name == "mine" and cfg.model.query_contrast.enabled
     (tmp_path / "voxel_detr_tiny.toml").write_text('name = "local"\n')  # a file beside it beats the shipped base
     (tmp_path / "b.toml").write_text('base = "voxel_detr_tiny.toml"\n')
     assert load_config("b.toml").name == "local"
@@ -156,3 +156,37 @@ def test_an_unknown_config_name_lists_the_shipped_ones(tmp_path, monkeypatch):
     assert "voxel_detr_tiny, voxel_detr_wide_wod, voxel_detr_wod;" in message and "\n" not in message
     with pytest.raises(ConfigError, match="config file not found: other/conquer_tiny.toml"):
         load_config("other/conquer_tiny.toml")  # a path elsewhere is not a name
+
+
+@pytest.mark.parametrize("old,new", [
+    ("model.contrast.tau", "model.query_contrast.tau"),
+    ("model.contrast.ema_momentum", "model.ema.momentum"),
+    ("model.contrast.groups", "model.noised_gts.groups"),
+    ("model.contrast.contrast", "model.query_contrast.enabled"),
+    ("model.contrast.denoising", "model.denoising.enabled"),
+    ("model.contrast.dn_negatives", "model.denoising.negative_groups"),
+    ("model.contrast.dn_weights", "model.denoising.cls_weight"),
+    ("model.contrast.denoising_weight", "model.denoising.bbox_weight"),
+    ("model.contrast.contrast_layer", "model.query_contrast.layer"),
+    ("model.contrast.enabled", "model.query_contrast.enabled and model.denoising.enabled"),
+])
+def test_the_former_contrast_keys_are_refused_naming_the_new_key(tmp_path, old, new):
+    """No silent alias: an old key in a file or an override is an error that names where it lives now."""
+    import re
+
+    section, key = old.rsplit(".", 1)
+    value = '"ones"' if key == "dn_weights" else ("true" if key in ("enabled", "contrast", "denoising",
+                                                                        "dn_negatives") else "1")
+    (tmp_path / "old.toml").write_text(f'base = "conquer_tiny"\n[{section}]\n{key} = {value}\n')
+    with pytest.raises(ConfigError, match=f"{re.escape(old)} is now .*{re.escape(new)}"):
+        load_config(tmp_path / "old.toml")
+    overridden = f"override {re.escape(old)} \\(--set\\): {re.escape(old)} is now .*{re.escape(new)}"
+    with pytest.raises(ConfigError, match=overridden):
+        load_config("conquer_tiny", {old: 1})
+    # Every former key has a new home that exists.
+    from conquer.config.conquer_parts import RENAMED
+    from conquer.config.loading import check_override_key
+
+    for target in RENAMED.values():
+        for k in re.findall(r"model\.[a-z_]+\.[a-z_]+", target):
+            check_override_key(k)

@@ -8,11 +8,13 @@ Unknown keys and values of the wrong type are a :class:`~conquer.errors.ConfigEr
 naming the file and the key.
 
 Modules: :mod:`~conquer.config.data` (voxel grid, prepare), :mod:`~conquer.config.model`
-(backbone, transformer, loss, contrast), :mod:`~conquer.config.train` (optimiser,
-augmentation, loop, predict), :mod:`~conquer.config.experiment` (:class:`Config`),
+(backbone, transformer, loss, direction), :mod:`~conquer.config.conquer_parts` (noised GTs,
+denoising, Query Contrast, EMA), :mod:`~conquer.config.train` (optimiser, augmentation, loop,
+predict), :mod:`~conquer.config.experiment` (:class:`Config`),
 :mod:`~conquer.config.loading` (TOML, ``base`` files, overrides).
 """
 
+from conquer.config.conquer_parts import DenoisingConfig, EmaConfig, NoisedGTConfig, QueryContrastConfig
 from conquer.config.data import PrepareConfig, VoxelConfig
 from conquer.config.experiment import Config
 from conquer.config.loading import (
@@ -26,7 +28,6 @@ from conquer.config.loading import (
 )
 from conquer.config.model import (
     BackboneConfig,
-    ContrastConfig,
     DirectionConfig,
     LossConfig,
     ModelConfig,
@@ -35,8 +36,9 @@ from conquer.config.model import (
 from conquer.config.train import AugmentConfig, OptimConfig, PredictConfig, TrainConfig
 
 __all__ = [
-    "AugmentConfig", "BackboneConfig", "Config", "ContrastConfig", "DirectionConfig", "LossConfig", "ModelConfig",
-    "OptimConfig", "PredictConfig", "PrepareConfig", "TrainConfig", "TransformerConfig", "VoxelConfig",
+    "AugmentConfig", "BackboneConfig", "Config", "DenoisingConfig", "DirectionConfig", "EmaConfig", "LossConfig",
+    "ModelConfig", "NoisedGTConfig", "OptimConfig", "PredictConfig", "PrepareConfig", "QueryContrastConfig",
+    "TrainConfig", "TransformerConfig", "VoxelConfig",
     "apply_overrides", "config_files", "config_from_dict", "config_to_toml", "load_config", "merge_dicts",
     "parse_override",
 ]

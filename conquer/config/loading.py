@@ -11,6 +11,7 @@ import typing
 from pathlib import Path
 from typing import Any, Literal
 
+from conquer.config.conquer_parts import renamed_key_message
 from conquer.config.experiment import Config
 from conquer.errors import ConfigError
 from conquer.nearest import did_you_mean
@@ -99,12 +100,23 @@ def _build(cls: type, data: dict[str, Any], where: str) -> Any:
     unknown = sorted(set(data) - names)
     if unknown:
         prefix = f"{where}." if where else ""
+        moved = _renamed(f"{prefix}{unknown[0]}", data[unknown[0]])
+        if moved:
+            raise ConfigError(f"config key {moved}: no silent alias, write the new key")
         raise ConfigError(
             f"unknown config key {prefix}{unknown[0]}{did_you_mean(unknown[0], names, prefix)} "
             f"(known keys{' of ' + where if where else ''}: {', '.join(sorted(names))})"
         )
     kwargs = {k: _coerce(v, hints[k], f"{where}.{k}" if where else k) for k, v in data.items()}
     return cls(**kwargs)  # each section validates itself (__post_init__)
+
+
+def _renamed(key: str, value: Any) -> str | None:
+    """The first former key at or under ``key`` (a table's keys too) and where it lives now."""
+    if isinstance(value, dict) and value:
+        first = sorted(value)[0]
+        return _renamed(f"{key}.{first}", value[first]) or renamed_key_message(key)
+    return renamed_key_message(key)
 
 
 def config_from_dict(data: dict[str, Any]) -> Config:
@@ -173,7 +185,7 @@ def merge_dicts(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
 
 
 def apply_overrides(data: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
-    """Dotted-key overrides (``{"model.contrast.tau": 0.5}``) applied to a config dict."""
+    """Dotted-key overrides (``{"model.query_contrast.tau": 0.5}``) applied to a config dict."""
     out = data
     for key, value in overrides.items():
         parts = key.split(".")
@@ -187,7 +199,7 @@ def apply_overrides(data: dict[str, Any], overrides: dict[str, Any]) -> dict[str
 
 
 def parse_override(text: str) -> tuple[str, Any]:
-    """``"model.contrast.tau=0.5"`` -> ``("model.contrast.tau", 0.5)``; the value is read as TOML."""
+    """``"model.query_contrast.tau=0.5"`` -> ``("model.query_contrast.tau", 0.5)``; the value is read as TOML."""
     key, sep, raw = text.partition("=")
     if not sep or not key.strip():
         raise ConfigError(f"--set expects KEY=VALUE, got {text!r}")
@@ -215,6 +227,9 @@ def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> Co
 def check_override_key(key: str) -> None:
     """An override's dotted key (``--set`` / a pipeline's ``set``) names a config value: else
     an error naming the override, the first unknown part and the nearest valid key."""
+    moved = renamed_key_message(key)
+    if moved:
+        raise ConfigError(f"override {key} (--set): {moved}; no silent alias, write the new key")
     cls: Any = Config
     parts = key.split(".")
     for depth, part in enumerate(parts):

@@ -1,4 +1,5 @@
-"""Config sections of the detector: sparse backbone + BEV FPN, transformer, losses, Query Contrast."""
+"""Config sections of the detector: sparse backbone + BEV FPN, transformer, losses, direction head;
+ConQueR's sections are in :mod:`conquer.config.conquer_parts`."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ from dataclasses import dataclass, field
 from typing import ClassVar, Literal
 
 from conquer.config.checks import check_choices
+from conquer.config.conquer_parts import DenoisingConfig, EmaConfig, NoisedGTConfig, QueryContrastConfig
 from conquer.errors import ConfigError
 
 
@@ -202,6 +204,11 @@ class LossConfig:
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
 
+    def weights(self) -> dict[str, float]:
+        """The weight of each loss term of a head, by the term's name."""
+        return {"cls": self.cls_weight, "bbox": self.bbox_weight, "giou": self.giou_weight,
+                "heading": self.heading_weight, "direction": self.direction_weight}
+
     def __post_init__(self) -> None:
         check_choices(self, self.SECTION)
         for name in ("cls_weight", "bbox_weight", "giou_weight", "heading_weight", "direction_weight",
@@ -255,85 +262,8 @@ class DirectionConfig:
 
 
 @dataclass(frozen=True)
-class ContrastConfig:
-    """Query Contrast (ConQueR): noised GT groups through an EMA decoder, InfoNCE on query
-    embeddings, auxiliary denoising. Off = Voxel-DETR. Paper-vs-code choices are named
-    in the comments; the default follows the paper where it is explicit."""
-
-    SECTION: ClassVar[str] = "model.contrast"
-
-    enabled: bool = False
-    groups: int = 3  # paper: T = 3 noised copies of every GT
-    include_original_gts: bool = False  # paper: adding the original GTs to the contrast hurts
-    # Box noise. "dn_detr" (paper, DN-DETR): centre shifted by up to scale/2 x size, size
-    # scaled by 1 +/- scale; "corners" (code): the box corners moved by +/- scale x size/2.
-    box_noise: Literal["dn_detr", "corners"] = "dn_detr"
-    box_noise_scale: float = 0.4  # paper and code
-    heading_noise_turns: float = 0.04  # code: heading +/- 0.04 turn (paper silent)
-    label_flip_prob: float = 0.5  # paper "label noise ratio 0.5" (DN-DETR); code: 0.25
-    ema_momentum: float = 0.999  # paper; 0 = the online decoder itself
-    tau: float = 0.7  # paper
-    # The weight is the one number the paper does not give, so its scale is the code's: 0.2
-    # per decoder layer on the *mean* over the T copies (EFG conquer/.../voxel_detr.py:242-243,
-    # config.yaml contrastive.loss_coeff), i.e. 0.2 / T per copy. The paper's equation sums
-    # over the copies ("sum"): with the same weight that is T times the code's scale, so "sum"
-    # needs weight 0.2 / T to train as the code did.
-    weight: float = 0.2
-    positives: Literal["each_layer", "last_layer"] = "each_layer"  # paper | code
-    negatives: Literal["all", "unmatched"] = "all"  # paper | code
-    group_reduction: Literal["sum", "mean"] = "mean"  # code (with its weight) | paper's equation
-    similarity: Literal["cos", "giou", "kd_mse"] = "cos"  # paper default; the others its ablation
-    projection: Literal["none", "query", "both"] = "query"  # paper: projector g on queries only
-    contrast_layer: Literal["last_ffn", "last_decoder", "second_last_ffn"] = "last_ffn"  # paper
-    # What "last_ffn" embeds besides the class logits. "box" (code: the refined box,
-    # cat(outputs_class, outputs_coord), EFG conquer/.../voxel_detr.py:222 with heads.py:78,
-    # in code space, not metres: there 3 + 7 sigmoid-space codes, the projector's input width
-    # 10 at voxel_detr.py:102; here K + 8 codes, heading as (sin, cos)); the paper's Fig. 2
-    # also feeds the head's predictions. "delta" (ours, the ablation): the box MLP's raw
-    # output (refinement deltas and the direction logit), blind to where the query sits, so
-    # well-placed queries of one class look alike.
-    embed_input: Literal["box", "delta"] = "box"
-    # Head that turns the EMA decoder's hidden states into the GT side's features. "online"
-    # (code; paper silent): the online prediction heads, without gradient (EFG applies
-    # transformer.decoder.detection_head to the EMA rows, voxel_detr.py:170-175, and detaches
-    # them, voxel_detr.py:223); the EMA heads still refine the EMA decoder's boxes between
-    # layers (transformer.py:84 copies the decoder with its head, transformer.py:308).
-    # "ema" (ours): the EMA copy of the heads.
-    gt_head: Literal["online", "ema"] = "online"
-    embed_dim: int = 0  # width of h and g; 0 = d_model (ours: paper and code silent on our reading)
-    # Components (the paper's ablation): the contrast itself, its multiple noised positives
-    # (off = the original GTs are the only positives), the auxiliary denoising loss.
-    contrast: bool = True
-    multi_positive: bool = True
-    denoising: bool = True
-    # Denoising negatives (code: DINO's contrastive denoising, EFG cdn.py:32-68; the paper
-    # says only "as DN-DETR"): every noised group gets a negative twin, noised by [1, 2) x the
-    # positive noise bound (cdn.py:64-65), trained to background (all-zero class target, no box
-    # loss: losses.py:174-179 trains only the positive slots' boxes), attending to its positive
-    # twin and itself only (cdn.py:93-107). Off (ours): DN-DETR's positive groups only.
-    dn_negatives: bool = True
-    # Weights of the denoising terms. "ones" (code): class, box, GIoU (and the separate
-    # heading L1 where on) all 1 -- EFG's "_dn" keys are absent from the weight dict
-    # (heads.py:40-45, 58-61, 84-87), so they enter the sum unweighted (efg/engine/trainer.py:293).
-    # "detection" (ours, DN-DETR): the detection loss weights (1 / 4 / 2).
-    dn_weights: Literal["ones", "detection"] = "ones"
-    denoising_weight: float = 1.0  # ours: a factor on the whole denoising loss (code: 1)
-
-    def __post_init__(self) -> None:
-        check_choices(self, self.SECTION)
-        if not 1 <= self.groups <= 16:
-            raise ConfigError(f"model.contrast.groups: must be in 1..16, got {self.groups}")
-        if not 0.0 <= self.ema_momentum < 1.0:
-            raise ConfigError(f"model.contrast.ema_momentum: must be in [0, 1), got {self.ema_momentum}")
-        if self.tau <= 0:
-            raise ConfigError(f"model.contrast.tau: must be positive, got {self.tau}")
-        if not 0.0 <= self.label_flip_prob <= 1.0:
-            raise ConfigError(f"model.contrast.label_flip_prob: must be in [0, 1], got {self.label_flip_prob}")
-
-
-@dataclass(frozen=True)
 class ModelConfig:
-    """Voxel-DETR: backbone, transformer, losses, voxel caps."""
+    """Voxel-DETR (backbone, transformer, losses, voxel caps) and ConQueR's additions."""
 
     SECTION: ClassVar[str] = "model"
 
@@ -342,7 +272,11 @@ class ModelConfig:
     transformer: TransformerConfig = field(default_factory=TransformerConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     direction: DirectionConfig = field(default_factory=DirectionConfig)
-    contrast: ContrastConfig = field(default_factory=ContrastConfig)
+    # ConQueR's additions (conquer/config/conquer_parts.py): all off = Voxel-DETR.
+    noised_gts: NoisedGTConfig = field(default_factory=NoisedGTConfig)
+    denoising: DenoisingConfig = field(default_factory=DenoisingConfig)
+    query_contrast: QueryContrastConfig = field(default_factory=QueryContrastConfig)
+    ema: EmaConfig = field(default_factory=EmaConfig)
     # Code: at most 120k voxels per training frame, 150k at evaluation.
     max_voxels_train: int = 120_000
     max_voxels_eval: int = 150_000
@@ -351,6 +285,16 @@ class ModelConfig:
     # 59-63: z_normalizer 10); "range" (ours): the point range's z extent (6 m for WOD), so a
     # z error weighs 20/6 = 3.3x more in code space.
     z_coding: Literal["code", "range"] = "code"
+
+    @property
+    def uses_gt_groups(self) -> bool:
+        """Whether training builds noised GT groups: ConQueR's denoising or Query Contrast is on."""
+        return self.denoising.enabled or self.query_contrast.enabled
+
+    @property
+    def method(self) -> str:
+        """"ConQueR" where either of its losses is on, else "Voxel-DETR"."""
+        return "ConQueR" if self.uses_gt_groups else "Voxel-DETR"
 
     @property
     def z_code_range(self) -> tuple[float, float] | None:

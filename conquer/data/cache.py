@@ -40,6 +40,9 @@ The ``gt_*`` columns are absent in a ``test`` split. File metadata holds the sch
 version, the voxel config (and its fingerprint), the frame stride and the split; a
 reader refuses a cache whose schema version or voxel fingerprint differ from what it
 expects, with a message saying how to rebuild.
+
+Over 400 lines because the schema, its writer and its reader are one format: kept together,
+a column cannot change on one side only.
 """
 
 from __future__ import annotations

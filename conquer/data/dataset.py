@@ -38,26 +38,17 @@ def select_targets(boxes: np.ndarray, types: np.ndarray, num_points: np.ndarray,
     return (type_to_index(types) >= 0) & inside & (num_points > 0)
 
 
-def gt_aug_on(epoch: int, step: int, steps_per_epoch: int, total_epochs: float, fade_epochs: float) -> bool:
-    """Whether GT-Aug pastes at ``step`` of ``epoch`` in a run of ``total_epochs`` (0: no end
-    known, always on) that fades for its last ``fade_epochs``."""
-    progress = epoch + (step / steps_per_epoch if steps_per_epoch else 0.0)
-    return not (total_epochs and progress >= total_epochs - fade_epochs)
-
-
 class CacheDataset(Dataset):
     """Frames of a prepared split as :class:`Sample` s (voxels straight from the cache)."""
 
     def __init__(self, split_dir: str | Path, voxel: VoxelConfig, max_voxels: int, shuffle_voxels: bool = False,
-                 seed: int = 0, augment: AugmentConfig | None = None, total_epochs: int = 0):
+                 seed: int = 0, augment: AugmentConfig | None = None):
         self.split_dir = Path(split_dir)
         self.voxel = voxel
         self.max_voxels = max_voxels
         self.shuffle_voxels = shuffle_voxels
         self.seed = seed
         self.augment = augment if augment is not None and augment.enabled else None
-        self.total_epochs = total_epochs
-        self.steps_per_epoch = 0  # set by the trainer: places the fade within an epoch
         self.cache: CacheSplit | None = None
         self._ids = CacheSplit(self.split_dir, expect=voxel).frame_ids
         self._sampler = None
@@ -65,14 +56,6 @@ class CacheDataset(Dataset):
             from conquer.data.augment import GTSampler
 
             self._sampler = GTSampler(self.split_dir, self.augment)
-
-    def gt_aug_active(self, epoch: int, step: int = 0) -> bool:
-        """GT-Aug is on except in the last ``gt_aug_fade_epochs`` epochs of the run (the fade
-        strategy; a fraction of an epoch starts the fade at that step of the last epoch,
-        given ``steps_per_epoch``)."""
-        if self._sampler is None:
-            return False
-        return gt_aug_on(epoch, step, self.steps_per_epoch, self.total_epochs, self.augment.gt_aug_fade_epochs)
 
     def __len__(self) -> int:
         return len(self._ids)
@@ -83,16 +66,17 @@ class CacheDataset(Dataset):
             self.cache = CacheSplit(self.split_dir, expect=self.voxel)
         return self.cache
 
-    def __getitem__(self, key: int | tuple[int, int] | tuple[int, int, int]) -> Sample:
-        # Training samplers pass (frame index, epoch, step in the epoch): augmentation is
-        # seeded by frame and epoch; the step places the GT-Aug fade.
-        index, epoch, step = (tuple(key) + (0,))[:3] if isinstance(key, tuple) else (key, 0, 0)
+    def __getitem__(self, key: int | tuple) -> Sample:
+        # Training samplers pass (frame index, epoch, step in the epoch, GT-Aug on): augmentation
+        # is seeded by frame and epoch; whether GT-Aug pastes is the run's (its fade), on by default.
+        key = tuple(key) if isinstance(key, tuple) else (key,)
+        index, epoch, _, gt_aug = key + (0, 0, 0, True)[len(key):]
         split = self._split()
         augmented = self.augment is not None and split.has_labels
         # Augmentation re-voxelizes the points; otherwise the cached voxels are used: read one of the two.
         frame = split.read_frame(index, points=augmented, voxels=not augmented)
         if augmented:
-            return self._augmented(frame, index, epoch, step)
+            return self._augmented(frame, index, epoch, gt_aug)
         # Above the cap a random subset, in training and at eval alike: the released code
         # shuffles the points before voxelising in both (EFG config.yaml:41-58), where the
         # first voxels in grid (z-major) order would drop the highest ones. At eval it is
@@ -115,7 +99,7 @@ class CacheDataset(Dataset):
         keep = np.sort(rng.choice(len(coords), self.max_voxels, replace=False))
         return coords[keep], feats[keep]
 
-    def _augmented(self, frame, index: int, epoch: int, step: int = 0) -> Sample:
+    def _augmented(self, frame, index: int, epoch: int, gt_aug: bool = True) -> Sample:
         from conquer.data.augment import global_augment
         from conquer.data.voxelize import voxelize
 
@@ -123,7 +107,7 @@ class CacheDataset(Dataset):
         lab = frame.labels
         points, boxes = frame.points, lab["boxes"].astype(np.float32)
         types, num_points = lab["label"].astype(np.int64), lab["num_points"].astype(np.int64)
-        if self.gt_aug_active(epoch, step):
+        if gt_aug and self._sampler is not None:
             points, boxes, types, pasted_points = self._sampler.sample(frame.frame_id, points, boxes, types, rng)
             num_points = np.concatenate([num_points, pasted_points])
         points, boxes = global_augment(points, boxes, self.augment, rng)

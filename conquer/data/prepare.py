@@ -5,6 +5,10 @@ written as row groups into a temporary parquet file that is renamed when the seg
 is complete, so a killed run never leaves a partial shard. The split's manifest is
 rewritten (atomically) after every finished segment; a second run skips every segment
 whose shard is in the manifest with a matching checksum and source size.
+
+Over 400 lines because a run's steps (arguments, manifest, the serial and the pooled loop)
+share one book of what is done (:class:`_Book`); the frame conversion, the cache format, the
+GT database and the shard plan are their own modules.
 """
 
 from __future__ import annotations

@@ -22,6 +22,7 @@ from conquer.classes import CLASS_NAMES
 from conquer.config import LossConfig
 from conquer.losses.direction import direction_stats, gt_direction_loss, matched_direction_loss
 from conquer.losses.matcher import HungarianMatcher, heading_vector, regression_vector
+from conquer.models.outputs import HeadOutput, ModelOutput
 from conquer.ops.box_coder import BoxCoder
 from conquer.ops.giou import giou_3d
 
@@ -47,10 +48,10 @@ class DetectionCriterion:
 
     def head_loss(self, logits: torch.Tensor, codes: torch.Tensor, targets: list[dict], num_boxes: float,
                   indices=None, valid: torch.Tensor | None = None,
-                  direction: dict | None = None) -> tuple[dict[str, torch.Tensor], list]:
+                  direction: HeadOutput | None = None) -> tuple[dict[str, torch.Tensor], list]:
         """Losses of one head: ``logits`` [B, Q, K], ``codes`` [B, Q, 8]; ``indices`` skips the
         matching, ``valid`` [B, Q] leaves the other rows out of the class loss (padding);
-        ``direction`` the head's dict, whose turn logits (``direction``) or heading scores
+        ``direction`` the head's outputs, whose turn logits (``direction``) or heading scores
         (``heading_scores``) are trained when ``heading_regression = "axis"``."""
         if indices is None:
             indices = self.matcher(logits, codes, targets)
@@ -86,7 +87,7 @@ class DetectionCriterion:
                                           reduction="sum") / num_boxes
         return losses, indices
 
-    def encoder_indices(self, enc: dict[str, torch.Tensor], targets: list[dict],
+    def encoder_indices(self, enc: HeadOutput, targets: list[dict],
                         query_index: torch.Tensor | None) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """The encoder head's matching, per sample ``(cell indices, GT indices)``.
 
@@ -95,7 +96,7 @@ class DetectionCriterion:
         candidates (the released code gathers them before its matcher and box loss);
         ``encoder_positives`` > 1 gives each GT that many of the candidates.
         """
-        logits, codes = enc["logits"].detach(), enc["codes"].detach()
+        logits, codes = enc.logits.detach(), enc.codes.detach()
         top = None
         if self.w.encoder_matching == "topk":
             if query_index is None:
@@ -112,35 +113,46 @@ class DetectionCriterion:
         top = top.cpu()  # the matcher's indices are on the CPU
         return [(top[b][q], g) for b, (q, g) in enumerate(idx)]
 
-    def weighted(self, losses: dict[str, torch.Tensor]) -> torch.Tensor:
-        w = {"cls": self.w.cls_weight, "bbox": self.w.bbox_weight, "giou": self.w.giou_weight,
-             "heading": self.w.heading_weight, "direction": self.w.direction_weight}
+    def weighted(self, losses: dict[str, torch.Tensor], weights: dict[str, float] | None = None) -> torch.Tensor:
+        """The weighted sum of loss terms: by default with the detection loss's weights (``model.loss``)."""
+        w = self.w.weights() if weights is None else weights
         return sum(w[k] * v for k, v in losses.items())
 
-    def __call__(self, outputs: dict, targets: list[dict], num_boxes: float) -> tuple[torch.Tensor, dict, dict]:
+    def check(self, outputs: ModelOutput) -> None:
+        """What these losses read is in ``outputs``: else one error naming the missing field."""
+        outputs.require("heads", "the decoder layers' predictions")
+        if outputs.enc is not None and self.w.encoder_matching == "topk":
+            outputs.require("query_index", "model.loss.encoder_matching = 'topk' matches among the cells that "
+                            "became queries")
+        if self.w.heading_regression == "axis" and outputs.heads:
+            last = outputs.heads[-1]
+            if last.direction is None and last.heading_scores is None:
+                outputs.require("heads[-1].direction", "model.loss.heading_regression = 'axis' trains a direction "
+                                "(or heading_scores, the points head)")
+
+    def __call__(self, outputs: ModelOutput, targets: list[dict], num_boxes: float) -> tuple[torch.Tensor, dict, dict]:
         """Total loss, per-head loss parts (``{head}/{part}``), and per-head matched indices.
 
-        ``outputs``: ``heads`` = list of decoder-layer dicts (``logits``, ``codes``) and
-        optionally ``enc`` = the encoder proposals' dict (class-agnostic, one class) with
-        ``query_index`` [B, k] (the cells that became queries; needed by
-        ``encoder_matching = "topk"``). ``indices["enc"]`` are cell indices.
+        ``outputs``: the decoder layers' ``heads`` and optionally the encoder proposals ``enc``
+        (class-agnostic, one class) with ``query_index`` (the cells that became queries).
+        ``indices["enc"]`` are cell indices.
         """
+        self.check(outputs)
         num_boxes = max(float(num_boxes), 1.0)
         parts: dict[str, torch.Tensor] = {}
         indices: dict[str, list] = {}
         total = 0.0
-        heads = {f"dec{i}": h for i, h in enumerate(outputs["heads"])}
-        if "enc" in outputs:
+        heads = {f"dec{i}": h for i, h in enumerate(outputs.heads)}
+        if outputs.enc is not None:
             agnostic = [{**t, "labels": torch.zeros_like(t["labels"])} for t in targets]
-            enc = outputs["enc"]
-            enc_idx = self.encoder_indices(enc, agnostic, outputs.get("query_index"))
-            losses, idx = self.head_loss(enc["logits"], enc["codes"], agnostic, num_boxes, enc_idx,
-                                         direction=enc)
+            enc = outputs.enc
+            enc_idx = self.encoder_indices(enc, agnostic, outputs.query_index)
+            losses, idx = self.head_loss(enc.logits, enc.codes, agnostic, num_boxes, enc_idx, direction=enc)
             total = total + self.weighted(losses)
             parts.update({f"enc/{k}": v.detach() for k, v in losses.items()})
             indices["enc"] = idx
         for name, h in heads.items():
-            losses, idx = self.head_loss(h["logits"], h["codes"], targets, num_boxes, direction=h)
+            losses, idx = self.head_loss(h.logits, h.codes, targets, num_boxes, direction=h)
             total = total + self.weighted(losses)
             parts.update({f"{name}/{k}": v.detach() for k, v in losses.items()})
             indices[name] = idx

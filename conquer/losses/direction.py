@@ -18,52 +18,53 @@ import torch
 import torch.nn.functional as F
 
 from conquer.losses.matcher import direction_target
+from conquer.models.outputs import HeadOutput, ModelOutput
 from conquer.ops.box_coder import best_heading, code_heading, heading_bin, wrap_angle
 
 
-def matched_direction_loss(head: dict, src: torch.Tensor, tgt: torch.Tensor, b_idx: torch.Tensor,
+def matched_direction_loss(head: HeadOutput, src: torch.Tensor, tgt: torch.Tensor, b_idx: torch.Tensor,
                            q_idx: torch.Tensor) -> torch.Tensor | None:
     """Summed direction loss of the matched queries (``src`` / ``tgt`` their codes [N, 8]), or
     None when the head gives no direction."""
-    if head.get("heading_scores") is not None:
-        scores = head["heading_scores"][b_idx, q_idx]
+    if head.heading_scores is not None:
+        scores = head.heading_scores[b_idx, q_idx]
         target = heading_bin(code_heading(src.detach()), code_heading(tgt), scores.shape[-1])
         return F.cross_entropy(scores, target, reduction="sum")
-    if head.get("direction") is not None:
+    if head.direction is not None:
         flip = direction_target(src[:, 6:8].detach(), tgt[:, 6:8])
-        return F.binary_cross_entropy_with_logits(head["direction"][b_idx, q_idx], flip, reduction="sum")
+        return F.binary_cross_entropy_with_logits(head.direction[b_idx, q_idx], flip, reduction="sum")
     return None
 
 
-def gt_direction_loss(outputs: dict) -> torch.Tensor | None:
+def gt_direction_loss(outputs: ModelOutput) -> torch.Tensor | None:
     """Summed direction loss of the GT boxes themselves, or None when the model gives none."""
-    if "heading_gt" in outputs:
-        scores, target, valid = outputs["heading_gt"]
-        return F.cross_entropy(scores[valid], target[valid], reduction="sum")
-    if "direction_gt" in outputs:
-        logits, valid = outputs["direction_gt"]
+    if outputs.heading_gt is not None:
+        g = outputs.heading_gt
+        return F.cross_entropy(g.scores[g.valid], g.target[g.valid], reduction="sum")
+    if outputs.direction_gt is not None:
+        d = outputs.direction_gt
         # A GT box never needs turning: its target is 0 (balanced: the "ends" head is antisymmetric).
-        return F.softplus(logits[valid]).sum()
+        return F.softplus(d.logits[d.valid]).sum()
     return None
 
 
-def direction_stats(head: dict, targets: list[dict], indices: list, class_names: tuple[str, ...]) -> dict:
+def direction_stats(head: HeadOutput, targets: list[dict], indices: list, class_names: tuple[str, ...]) -> dict:
     """Per class of the matched queries of one head: ``dirstat/<class>/n``, ``/correct`` (facing
     within 90 degrees of the GT), ``/aph`` (summed APH weights) and, for turn logits, ``/bce``."""
     b_idx = torch.cat([torch.full_like(q, b) for b, (q, _) in enumerate(indices)])
     q_idx = torch.cat([q for q, _ in indices])
     if len(q_idx) == 0:
         return {}
-    codes = head["codes"].detach()
+    codes = head.codes.detach()
     labels = torch.cat([t["labels"][g] for t, (_, g) in zip(targets, indices)]).to(codes.device)
     tgt = torch.cat([t["codes"][g] for t, (_, g) in zip(targets, indices)]).to(codes)
     src = codes[b_idx, q_idx]
     heading = code_heading(src)
     sums: dict[str, torch.Tensor] = {}
-    if head.get("heading_scores") is not None:
-        heading = best_heading(heading, head["heading_scores"][b_idx, q_idx].detach())
-    elif head.get("direction") is not None:
-        logit = head["direction"][b_idx, q_idx].detach()
+    if head.heading_scores is not None:
+        heading = best_heading(heading, head.heading_scores[b_idx, q_idx].detach())
+    elif head.direction is not None:
+        logit = head.direction[b_idx, q_idx].detach()
         heading = heading + (logit > 0).to(heading) * math.pi
         sums["bce"] = F.binary_cross_entropy_with_logits(logit, direction_target(src[:, 6:8], tgt[:, 6:8]),
                                                          reduction="none")

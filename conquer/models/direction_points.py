@@ -85,3 +85,15 @@ class BoxPointsHeading(nn.Module):
         per = torch.relu(self.point(feats)).masked_fill(~within[..., None, None], 0.0).amax(dim=2)  # [B, Q, J, H]
         box = torch.cat([boxes[..., 3:6], classes.to(boxes)], dim=-1)[..., None, :].expand(-1, -1, self.bins, -1)
         return self.score(torch.cat([per, box], dim=-1))[..., 0]
+
+
+def frame_voxels(batch: dict, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    """The batch's voxel features per frame, padded: ([B, V_max, C], valid [B, V_max])."""
+    feats, frame = batch["voxel_features"].to(dtype), batch["voxel_coords"][:, 0].long()
+    b = batch["batch_size"]
+    counts = torch.bincount(frame, minlength=b)
+    slot = torch.arange(len(frame), device=feats.device) - (torch.cumsum(counts, 0) - counts)[frame]
+    out = feats.new_zeros(b, int(counts.max()) if len(frame) else 0, feats.shape[1])
+    valid = torch.zeros(out.shape[:2], dtype=torch.bool, device=feats.device)
+    out[frame, slot], valid[frame, slot] = feats, True
+    return out, valid

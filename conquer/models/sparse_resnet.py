@@ -88,6 +88,35 @@ class SparseBasicBlock(spconv.SparseModule):
         return out.replace_feature(self.relu(self.bn2(out.features) + identity))
 
 
+def _check_layout(stem_channels: Sequence[int], stage_channels: Sequence[int], blocks_per_stage: Sequence[int],
+                  stem_stride: int) -> None:
+    if len(stage_channels) != len(blocks_per_stage):
+        raise ValueError(f"stage_channels ({len(stage_channels)}) and blocks_per_stage ({len(blocks_per_stage)}) "
+                         "differ in length")
+    if not stage_channels or not stem_channels:
+        raise ValueError("need at least one stem layer and one stage")
+    if any(n < 1 for n in blocks_per_stage):
+        raise ValueError(f"every stage needs at least one block, got {list(blocks_per_stage)}")
+    if stem_stride not in (1, 2):
+        raise ValueError(f"stem_stride must be 1 or 2, got {stem_stride}")
+
+
+def _stages(cin: int, stage_channels: Sequence[int], blocks_per_stage: Sequence[int], shape: tuple[int, ...],
+            norm: Norm) -> tuple[list[spconv.SparseSequential], list[tuple[int, int, int]]]:
+    """The stages (the first block of each strided) and each one's sparse grid shape (z, y, x)."""
+    shapes: list[tuple[int, int, int]] = []
+    stages: list[spconv.SparseSequential] = []
+    for i, (c, n_blocks) in enumerate(zip(stage_channels, blocks_per_stage)):
+        key = f"res{i + 2}"
+        blocks = ([SparseBasicBlock(cin, c, 2, key, norm)]
+                  + [SparseBasicBlock(c, c, 1, key, norm) for _ in range(n_blocks - 1)])
+        stages.append(spconv.SparseSequential(*blocks))
+        shape = tuple(conv_out_size(s) for s in shape)
+        shapes.append(shape)  # type: ignore[arg-type]
+        cin = c
+    return stages, shapes
+
+
 class SparseResNet3d(nn.Module):
     """Sparse 3D ResNet over a voxel grid, returning one dense BEV map per requested stage.
 
@@ -129,17 +158,7 @@ class SparseResNet3d(nn.Module):
         bn_momentum: float = 0.1,
     ) -> None:
         super().__init__()
-        if len(stage_channels) != len(blocks_per_stage):
-            raise ValueError(
-                f"stage_channels ({len(stage_channels)}) and blocks_per_stage ({len(blocks_per_stage)}) "
-                "differ in length"
-            )
-        if not stage_channels or not stem_channels:
-            raise ValueError("need at least one stem layer and one stage")
-        if any(n < 1 for n in blocks_per_stage):
-            raise ValueError(f"every stage needs at least one block, got {list(blocks_per_stage)}")
-        if stem_stride not in (1, 2):
-            raise ValueError(f"stem_stride must be 1 or 2, got {stem_stride}")
+        _check_layout(stem_channels, stage_channels, blocks_per_stage, stem_stride)
         nx, ny, nz = (int(g) for g in grid_size)
         self.in_channels = in_channels
         self.grid_size = (nx, ny, nz)
@@ -159,16 +178,7 @@ class SparseResNet3d(nn.Module):
         self.stem = spconv.SparseSequential(*layers)
 
         shape = self.sparse_shape if stem_stride == 1 else tuple(conv_out_size(s) for s in self.sparse_shape)
-        shapes: list[tuple[int, int, int]] = []
-        stages: list[spconv.SparseSequential] = []
-        for i, (c, n_blocks) in enumerate(zip(stage_channels, blocks_per_stage)):
-            key = f"res{i + 2}"
-            blocks = ([SparseBasicBlock(cin, c, 2, key, norm)]
-                      + [SparseBasicBlock(c, c, 1, key, norm) for _ in range(n_blocks - 1)])
-            stages.append(spconv.SparseSequential(*blocks))
-            shape = tuple(conv_out_size(s) for s in shape)
-            shapes.append(shape)  # type: ignore[arg-type]
-            cin = c
+        stages, shapes = _stages(cin, stage_channels, blocks_per_stage, shape, norm)
         self.stages = nn.ModuleList(stages)
         self.stage_channels = tuple(int(c) for c in stage_channels)
         self.spatial_shapes: tuple[tuple[int, int, int], ...] = tuple(shapes)

@@ -13,9 +13,10 @@ attention and box MLP) are detached; with ``look_forward_twice`` (released code,
 layer's prediction refines the previous layer's box with its gradient, so a layer's loss
 also trains the layer before.
 
-Hooks for Query Contrast: :meth:`VoxelDETR.decode` accepts extra query groups
-(content, boxes, class part) and an attention mask; every layer's head returns logits,
-codes, and its embedding (the head's last-layer output, logits and box).
+ConQueR (training only): the noised GT groups (:mod:`conquer.models.gt_groups`) decoded
+after the queries for the denoising, and by the EMA decoder for the Query Contrast
+(:mod:`conquer.models.query_contrast`). The forward's outputs are typed
+(:mod:`conquer.models.outputs`): what the losses read, in one file.
 """
 
 from __future__ import annotations
@@ -29,17 +30,17 @@ from torch import Tensor, nn
 from conquer.classes import CLASS_TYPES
 from conquer.config import Config
 from conquer.models.bev_fpn import BEVFPN
-from conquer.models.direction_head import BoxEndsDirection
-from conquer.models.direction_points import BoxPointsHeading
-from conquer.models.query_contrast import QueryContrast, make_groups
+from conquer.models.direction_reading import build_direction_head, read_directions
+from conquer.models.ema_decoder import EMADecoder
+from conquer.models.gt_groups import GTGroups, group_attention_mask, make_groups
+from conquer.models.outputs import ContrastOutput, DenoisingOutput, HeadOutput, ModelOutput
+from conquer.models.query_contrast import QueryContrast
 from conquer.models.sparse_resnet import SparseResNet3d
 from conquer.models.transformer import MLP, DecoderLayer, Encoder
 from conquer.ops.box_coder import (
     CODE_SIZE,
     BoxCoder,
     best_heading,
-    code_heading,
-    heading_bin,
     inverse_sigmoid,
     wrap_angle,
 )
@@ -94,6 +95,15 @@ def select_queries(logits: Tensor, shape: tuple[int, int], k: int, mode: str = "
     return torch.gather(cand, 1, (cand_key + keep.to(key) * bonus).topk(k, dim=1).indices)
 
 
+def _append_groups(ref: Tensor, cls_part: Tensor, tgt: Tensor, extra: dict) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The queries' boxes, class parts and content with the extra groups' after them, and
+    the groups' attention mask (see :meth:`VoxelDETR.decode`)."""
+    b, g = extra["ref"].shape[:2]
+    tgt = torch.cat([tgt, extra.get("tgt", ref.new_zeros(b, g, tgt.shape[-1]))], dim=1)
+    return (torch.cat([ref, extra["ref"]], dim=1), torch.cat([cls_part, extra["cls_part"]], dim=1), tgt,
+            extra.get("attn_mask"))
+
+
 class PredictionHead(nn.Module):
     """Class logits + box deltas of one decoder layer: two 3-layer MLPs (released code)."""
 
@@ -105,7 +115,7 @@ class PredictionHead(nn.Module):
         nn.init.zeros_(self.box.layers[-1].weight)
         nn.init.zeros_(self.box.layers[-1].bias)
 
-    def forward(self, hidden: Tensor, ref: Tensor) -> dict[str, Tensor]:
+    def forward(self, hidden: Tensor, ref: Tensor) -> HeadOutput:
         """Head outputs for ``hidden`` [..., C] and reference codes ``ref`` [..., 8].
 
         ``logits`` [..., K]; ``codes`` [..., 8] the refined boxes; ``delta`` [..., 8] the box
@@ -118,8 +128,8 @@ class PredictionHead(nn.Module):
         cls_hidden, logits = self.cls.forward_with_hidden(hidden)
         box_hidden, delta = self.box.forward_with_hidden(hidden)
         codes = _refine(ref, delta)
-        return {"logits": logits, "codes": codes, "delta": delta, "direction": delta[..., 7],
-                "embed": torch.cat([logits, codes], dim=-1), "penult": torch.cat([cls_hidden, box_hidden], dim=-1)}
+        return HeadOutput(logits=logits, codes=codes, delta=delta, direction=delta[..., 7],
+                          embed=torch.cat([logits, codes], dim=-1), penult=torch.cat([cls_hidden, box_hidden], dim=-1))
 
 
 class VoxelDETR(nn.Module):
@@ -169,17 +179,12 @@ class VoxelDETR(nn.Module):
             MLP(m.num_classes + CODE_SIZE, t.d_model, t.d_model, 3) for _ in range(t.decoder_layers)
         )
         self.heads = nn.ModuleList(PredictionHead(t.d_model, m.num_classes) for _ in range(t.decoder_layers))
-        d = m.direction
-        self.direction_head = None
-        if d.head == "ends":
-            in_ch = self.backbone.out_channels[self.direction_stride] if self.direction_stride else t.d_model
-            extent_x = v.point_cloud_range[3] - v.point_cloud_range[0]
-            self.direction_head = BoxEndsDirection(in_ch, d.channels, d.points, d.hidden,
-                                                   d.min_half_length / extent_x)
-        elif d.head == "points":
-            self.direction_head = BoxPointsHeading(m.num_classes, d.bins, d.neighbours, d.hidden)
-        # ConQueR = Voxel-DETR + this (built last: its EMA decoder copies the layers above).
-        self.contrast = QueryContrast(self, m.contrast, t.d_model, m.num_classes) if m.contrast.enabled else None
+        in_ch = self.backbone.out_channels[self.direction_stride] if self.direction_stride else t.d_model
+        self.direction_head = build_direction_head(cfg, in_ch)
+        # ConQueR's Query Contrast (built last: its EMA decoder copies the layers above).
+        qc = m.query_contrast
+        self.ema_decoder = EMADecoder(self) if qc.enabled else None
+        self.query_contrast = QueryContrast(qc, t.d_model, m.num_classes) if qc.enabled else None
         self.num_queries = t.num_queries
         self.proposal_cells = t.proposal_size_cells
         if t.proposal_anchor == "code":
@@ -212,7 +217,7 @@ class VoxelDETR(nn.Module):
                               dim=1)
         return self.backbone(feats, coords, batch["batch_size"])
 
-    def proposals(self, bev: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+    def proposals(self, bev: Tensor) -> tuple[Tensor, HeadOutput]:
         """Encoder + class-agnostic head: (memory map [B, C, H, W], head output over all cells)."""
         b, c, h, w = bev.shape
         memory, centres = self.encoder(bev)
@@ -236,7 +241,7 @@ class VoxelDETR(nn.Module):
         extra: dict | None = None,
         stack: nn.Module | None = None,
         mask: Tensor | None = None,
-    ) -> list[dict[str, Tensor]]:
+    ) -> list[HeadOutput]:
         """Run the decoder layers with iterative refinement.
 
         Before each layer the previous boxes and class part go through that layer's box MLP;
@@ -251,24 +256,16 @@ class VoxelDETR(nn.Module):
                 ``ref`` [B, G, 8], ``cls_part`` [B, G, K], optional ``tgt``, and
                 ``attn_mask`` [Q+G, Q+G] bool (True = may not attend).
             stack: the module whose ``decoder_layers``, ``query_pos`` and ``heads`` run
-                (default: this model's; Query Contrast passes its EMA copy).
+                (default: this model's; Query Contrast passes the EMA decoder).
             mask: [Q, Q] self-attention mask without ``extra`` (True = may not attend).
 
         Returns:
-            one dict per layer: ``logits`` [B, Q(+G), K], ``codes`` [B, Q(+G), 8],
-            ``direction`` [B, Q(+G)], ``embed`` [B, Q(+G), K + 8], ``penult`` [B, Q(+G), 2C],
-            ``hidden`` [B, Q(+G), C].
+            one :class:`HeadOutput` per layer, rows Q(+G), ``hidden`` the layer's output state.
         """
-        b, q, _ = ref.shape
-        c = memory.shape[1]
         if tgt is None:
-            tgt = ref.new_zeros(b, q, c)
+            tgt = ref.new_zeros(*ref.shape[:2], memory.shape[1])
         if extra is not None:
-            g = extra["ref"].shape[1]
-            ref = torch.cat([ref, extra["ref"]], dim=1)
-            cls_part = torch.cat([cls_part, extra["cls_part"]], dim=1)
-            tgt = torch.cat([tgt, extra.get("tgt", ref.new_zeros(b, g, c))], dim=1)
-            mask = extra.get("attn_mask")
+            ref, cls_part, tgt, mask = _append_groups(ref, cls_part, tgt, extra)
         stack = self if stack is None else stack
         positional = self.cfg.model.transformer.box_embedding == "positional"
         look_twice = self.cfg.model.transformer.look_forward_twice
@@ -286,95 +283,75 @@ class VoxelDETR(nn.Module):
                 # makes the embedding the content (value and residual) of its first layer.
                 tgt = layer(tgt + emb, memory, self.coder.bev_reference(ref), mask)
             out = head(tgt, prev if look_twice else ref)
-            out["hidden"] = tgt
+            out.hidden = tgt
             outs.append(out)
-            prev = out["codes"]
+            prev = out.codes
             ref = prev.detach()
-            cls_part = out["logits"].sigmoid().detach()
+            cls_part = out.logits.sigmoid().detach()
         return outs
 
-    def queries(self, memory: Tensor, enc: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+    def queries(self, memory: Tensor, enc: HeadOutput) -> tuple[Tensor, Tensor, Tensor]:
         """The proposals that become queries: (cell indices [B, k], their box codes [B, k, 8]
         and the first layer's class part [B, k, K], both detached)."""
         t = self.cfg.model.transformer
-        boxes = self.coder.decode(enc["codes"].detach()) if t.proposal_selection == "nms" else None
-        top = select_queries(enc["logits"][..., 0], memory.shape[-2:], self.num_queries, t.proposal_selection,
+        boxes = self.coder.decode(enc.codes.detach()) if t.proposal_selection == "nms" else None
+        top = select_queries(enc.logits[..., 0], memory.shape[-2:], self.num_queries, t.proposal_selection,
                              boxes, t.proposal_nms_iou, t.proposal_nms_candidates)
-        ref = torch.gather(enc["codes"], 1, top[..., None].expand(-1, -1, CODE_SIZE)).detach()
-        score = torch.gather(enc["logits"][..., 0], 1, top).sigmoid().detach()
+        ref = torch.gather(enc.codes, 1, top[..., None].expand(-1, -1, CODE_SIZE)).detach()
+        score = torch.gather(enc.logits[..., 0], 1, top).sigmoid().detach()
         return top, ref, score[..., None].expand(-1, -1, self.num_classes)
 
-    def forward(self, batch: dict) -> dict:
-        """Training / inference forward: ``{"enc": proposals head, "heads": decoder layers, "query_index"}``
-        (+ ``"groups"`` for ConQueR, ``"direction_gt"`` for the "ends" direction head in training)."""
+    def forward(self, batch: dict) -> ModelOutput:
+        """Training / inference forward (:class:`ModelOutput`): the proposals, the decoder
+        layers' predictions, and in training ConQueR's groups and the direction head's GT reading."""
         maps = self.backbone_maps(batch)
         memory, enc = self.proposals(self.neck(maps))
         top, ref, cls_part = self.queries(memory, enc)
+        m = self.cfg.model
         groups = None
-        if self.contrast is not None and self.training and batch.get("targets") is not None:
-            groups = make_groups(batch["targets"], self.contrast.cfg, self.coder, self.num_classes, memory.dtype)
-        out: dict = {"enc": enc, "query_index": top}
+        if m.uses_gt_groups and self.training and batch.get("targets") is not None:
+            groups = make_groups(batch["targets"], m.noised_gts, self.coder, self.num_classes, memory.dtype,
+                                 negatives=m.denoising.enabled and m.denoising.negative_groups,
+                                 originals=self.query_contrast is not None and self.query_contrast.adds_originals)
         if groups is None:
-            heads = self.decode(memory, ref, cls_part)
-            if self.contrast is not None and self.training:
-                heads[-1]["logits"] = heads[-1]["logits"] + self.contrast.unused_term()
+            out = ModelOutput(heads=self.decode(memory, ref, cls_part), enc=enc, query_index=top)
+            if self.query_contrast is not None and self.training:
+                out.heads[-1].logits = out.heads[-1].logits + self.query_contrast.unused_term()
         else:
-            heads, out["groups"] = self.contrast(self, memory, ref, cls_part, groups)
-        out["heads"] = heads
+            heads, denoising = self.decode_with_groups(memory, ref, cls_part, groups)
+            out = ModelOutput(heads=heads, enc=enc, query_index=top, gt_groups=groups, denoising=denoising,
+                              contrast=self.contrast_sides(memory, heads, groups))
         if self.direction_head is not None:
-            self._read_directions(out, maps[self.direction_stride] if self.direction_stride else memory, batch)
+            read_directions(self, out, maps[self.direction_stride] if self.direction_stride else memory, batch)
         return out
 
-    def _read_directions(self, out: dict, fmap: Tensor, batch: dict) -> None:
-        """The direction head's reading of every decoder layer's boxes (replacing the box MLP's
-        slot 7, which the encoder's proposals then do not train either) and, in training, of
-        the GT boxes. "ends": turn logits, ``direction`` [B, Q] and ``direction_gt`` = (logits
-        [B, M], valid [B, M]). "points": the last layer's ``heading_scores`` [B, Q, J] of
-        candidate headings (the earlier layers' boxes are never output), and ``heading_gt`` =
-        (scores [B, M, J], target [B, M], valid [B, M]) of the GT boxes shown at random headings."""
-        points = isinstance(self.direction_head, BoxPointsHeading)
-        if points:
-            voxels, valid_voxels = frame_voxels(batch, self.input_proj[0].weight.dtype)
+    def decode_with_groups(self, memory: Tensor, ref: Tensor, cls_part: Tensor,
+                            groups: GTGroups) -> tuple[list[HeadOutput], DenoisingOutput | None]:
+        """The queries' layers, and with the denoising its groups (positives and negatives)
+        decoded after them behind an attention mask (queries never see the groups, each group
+        only its block)."""
+        if not self.cfg.model.denoising.enabled:
+            return self.decode(memory, ref, cls_part), None
+        q = ref.shape[1]
+        dn = [j for j, noised in enumerate(groups.noised) if noised]
+        codes, cls = groups.select(dn)
+        mask = group_attention_mask(q, len(dn), groups.num_slots, ref.device, [groups.block[j] for j in dn])
+        outs = self.decode(memory, ref, cls_part, extra={"ref": codes, "cls_part": cls, "attn_mask": mask})
+        return ([o.rows(slice(None, q)) for o in outs],
+                DenoisingOutput([o.rows(slice(q, None)) for o in outs], [groups.negative[j] for j in dn]))
 
-            def read(codes: Tensor, classes: Tensor) -> Tensor:
-                return self.direction_head(voxels, valid_voxels, self.coder.decode(codes), classes)
-        else:
-            fmap = self.direction_head.project(fmap)
-
-            def read(codes: Tensor, classes: Tensor) -> Tensor:
-                return self.direction_head(fmap, self.coder.bev_reference(codes))
-        out["enc"] = {k: v for k, v in out["enc"].items() if k != "direction"}
-        for h in out["heads"]:
-            h.pop("direction", None)
-        for h in (out["heads"][-1:] if points else out["heads"]):  # "points": the last layer's boxes only
-            h["heading_scores" if points else "direction"] = read(h["codes"].detach(), h["logits"].detach().sigmoid())
-        targets = batch.get("targets")
-        if not self.training or targets is None:
-            return
-        m = max((len(t["labels"]) for t in targets), default=0)
-        codes = fmap.new_zeros(len(targets), max(m, 1), CODE_SIZE)
-        codes[..., 3:6], codes[..., 7] = 0.01, 1.0  # padding: a small box, never in a loss
-        valid = torch.zeros(codes.shape[:2], dtype=torch.bool, device=fmap.device)
-        classes = codes.new_zeros(*codes.shape[:2], self.num_classes)
-        for i, t in enumerate(targets):  # B samples: their GTs into the padded block
-            n = len(t["labels"])
-            codes[i, :n] = t["codes"].to(codes)
-            valid[i, :n] = True
-            classes[i, :n] = F.one_hot(t["labels"].to(classes.device), self.num_classes).to(classes)
-        if not points:
-            out["direction_gt"] = (read(codes, classes), valid)
-            return
-        # Each GT box shown at a random heading: the head must find its own.
-        true = code_heading(codes)
-        shown = true + (torch.rand(codes.shape[:2], device=codes.device, dtype=codes.dtype) * 2 - 1) * math.pi
-        codes = torch.cat([codes[..., :6], shown.sin()[..., None], shown.cos()[..., None]], dim=-1)
-        scores = read(codes, classes)
-        out["heading_gt"] = (scores, heading_bin(shown, true, scores.shape[-1]), valid)
+    def contrast_sides(self, memory: Tensor, heads: list[HeadOutput], groups: GTGroups) -> ContrastOutput | None:
+        """The Query Contrast's two sides: the queries' outputs and the EMA decoder's of the GT groups."""
+        if self.query_contrast is None:
+            return None
+        which = self.query_contrast.contrast_groups(groups)
+        ema = self.ema_decoder.embed_groups(self, memory, groups, which, self.query_contrast.cfg.gt_head)
+        return self.query_contrast(heads, ema, which)
 
     def update_ema(self) -> None:
         """After each optimiser step: move the EMA decoder towards the online one (ConQueR)."""
-        if self.contrast is not None:
-            self.contrast.ema.update(self, self.contrast.cfg.ema_momentum)
+        if self.ema_decoder is not None:
+            self.ema_decoder.update(self, self.cfg.model.ema.momentum)
 
     @torch.no_grad()
     def predict(self, batch: dict, max_detections: int | None = None) -> list[dict[str, Tensor]]:
@@ -385,35 +362,23 @@ class VoxelDETR(nn.Module):
         ``heading_regression = "axis"`` a box whose direction logit is > 0 is turned by pi, or
         (the "points" direction head) turned to the heading the head reads.
         """
-        out = self.forward(batch)["heads"][-1]
-        probs = out["logits"].sigmoid()  # [B, Q, K]
+        out = self.forward(batch).heads[-1]
+        probs = out.logits.sigmoid()  # [B, Q, K]
         b, q, k = probs.shape
         n = min(max_detections or q, q * k)
         scores, flat = probs.reshape(b, -1).topk(n, dim=1)
         query, cls = flat // k, flat % k
-        codes = torch.gather(out["codes"], 1, query[..., None].expand(-1, -1, CODE_SIZE))
+        codes = torch.gather(out.codes, 1, query[..., None].expand(-1, -1, CODE_SIZE))
         boxes = self.coder.decode(codes)
-        if "heading_scores" in out:  # the "points" head: the candidate heading it scores best
-            scores_j = out["heading_scores"]
+        if out.heading_scores is not None:  # the "points" head: the candidate heading it scores best
+            scores_j = out.heading_scores
             boxes[..., 6] = best_heading(boxes[..., 6], torch.gather(
                 scores_j, 1, query[..., None].expand(-1, -1, scores_j.shape[-1])))
         elif self.cfg.model.loss.heading_regression == "axis":
-            turn = torch.gather(out["direction"], 1, query) > 0
+            turn = torch.gather(out.direction, 1, query) > 0
             boxes[..., 6] = wrap_angle(boxes[..., 6] + turn.to(boxes) * math.pi)
         types = torch.as_tensor(CLASS_TYPES, device=cls.device)[cls]
         return [{"boxes": boxes[i], "scores": scores[i], "labels": types[i]} for i in range(b)]
-
-
-def frame_voxels(batch: dict, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
-    """The batch's voxel features per frame, padded: ([B, V_max, C], valid [B, V_max])."""
-    feats, frame = batch["voxel_features"].to(dtype), batch["voxel_coords"][:, 0].long()
-    b = batch["batch_size"]
-    counts = torch.bincount(frame, minlength=b)
-    slot = torch.arange(len(frame), device=feats.device) - (torch.cumsum(counts, 0) - counts)[frame]
-    out = feats.new_zeros(b, int(counts.max()) if len(frame) else 0, feats.shape[1])
-    valid = torch.zeros(out.shape[:2], dtype=torch.bool, device=feats.device)
-    out[frame, slot], valid[frame, slot] = feats, True
-    return out, valid
 
 
 def count_parameters(model: nn.Module) -> dict[str, int]:

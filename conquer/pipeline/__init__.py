@@ -7,7 +7,10 @@ report) and the command's own options under their CLI names (``max_steps = 600``
 (``"@other/checkpoints/last.pt"`` a path inside it) and makes ``other`` a dependency.
 
 Pipeline values write one stage for several values. ``[pipeline.values]`` names them:
-a list (``seed = [0, 1, 2]``) or a single constant (``max_steps = 300``). A stage with
+a list (``seed = [0, 1, 2]``), a single constant (``max_steps = 300``), or a table whose
+keys are the values, each with its own fields (``[pipeline.values.ablation]`` with
+``tau_0_2 = {set = ["model.query_contrast.tau=0.2"]}``): ``{ablation}`` is the key,
+``{ablation.set}`` its field (a whole-string list field spliced into the list it is in). A stage with
 ``for_each = "seed"`` (or a list of names: every combination) becomes one stage per
 value, named ``NAME[seed=0]`` (``NAME[seed=0,lr=0.1]``). In any string of a stage,
 ``{seed}`` is replaced by the value; a whole string ``"{seed}"`` becomes the value itself
@@ -38,13 +41,15 @@ runner is ~500 lines with no dependency beyond the commands it is handed
 (:mod:`conquer.pipeline.commands`: the CLI passes its own).
 
 Modules: :mod:`~conquer.pipeline.spec` (parse, expand, check, order),
+:mod:`~conquer.pipeline.values` (values and placeholders),
 :mod:`~conquer.pipeline.runner` (run, skip, resume), :mod:`~conquer.pipeline.stamp`.
 """
 
 from conquer.pipeline.commands import LAUNCH_OPTIONS, CommandTree, Execute, Launch, Param, torchrun_args
+from conquer.pipeline.errors import PipelineError
 from conquer.pipeline.runner import run_pipeline
-from conquer.pipeline.spec import INPUT_OPTIONS, KINDS, PipelineError, Stage, load_pipeline
+from conquer.pipeline.spec import Stage, load_pipeline, stage_kinds
 from conquer.pipeline.stamp import STAMP, read_stamp
 
-__all__ = ["CommandTree", "Execute", "INPUT_OPTIONS", "KINDS", "LAUNCH_OPTIONS", "Launch", "Param", "PipelineError",
-           "STAMP", "Stage", "load_pipeline", "read_stamp", "run_pipeline", "torchrun_args"]
+__all__ = ["CommandTree", "Execute", "LAUNCH_OPTIONS", "Launch", "Param", "PipelineError",
+           "STAMP", "Stage", "load_pipeline", "read_stamp", "run_pipeline", "stage_kinds", "torchrun_args"]

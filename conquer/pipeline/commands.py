@@ -22,6 +22,10 @@ class Param:
     opt: str = ""  #: the option's first spelling, e.g. ``--max-steps`` (empty for a positional)
     off_opt: str | None = None  #: a flag's negative spelling, e.g. ``--no-tensorboard``
     several: bool = False  #: takes several values (a repeatable option, or a variadic positional)
+    #: "input": names files the stage reads (they must exist, their contents key the stage);
+    #: "output": a part of the stage's output folder (the output parts joined in the command's order)
+    role: str | None = None
+    default: Any = None  #: the value when a stage leaves it out
 
 
 #: command name (a stage's ``kind``) -> stage key -> parameter

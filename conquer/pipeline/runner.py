@@ -10,7 +10,8 @@ from pathlib import Path
 
 from conquer.errors import ConquerError
 from conquer.pipeline.commands import LAUNCH_OPTIONS, CommandTree, Execute, Launch, torchrun_args
-from conquer.pipeline.spec import PipelineError, Stage, load_pipeline
+from conquer.pipeline.errors import PipelineError
+from conquer.pipeline.spec import Stage, load_pipeline
 from conquer.pipeline.stamp import read_stamp, write_stamp
 
 

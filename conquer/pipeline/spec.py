@@ -21,7 +21,9 @@ from conquer.errors import ConquerError
 from conquer.files import sha256_file, sha256_json
 from conquer.nearest import did_you_mean
 from conquer.pipeline.commands import LAUNCH_OPTIONS, CommandTree, Param
+from conquer.pipeline.errors import PipelineError
 from conquer.pipeline.stamp import read_stamp
+from conquer.pipeline.values import PLACEHOLDER, Values, as_list, for_each, pipeline_values, show, substitute
 from conquer.resources import resolve_shipped
 
 # tomllib is in the standard library from Python 3.11; tomli is the same parser for 3.10.
@@ -30,13 +32,6 @@ if sys.version_info >= (3, 11):
 else:
     import tomli as tomllib
 
-KINDS = ("synth", "prepare", "train", "eval", "report")
-#: Options naming files the stage reads: outside the pipeline they must exist before anything runs.
-INPUT_OPTIONS = ("src", "config", "cache", "val", "checkpoint", "predictions", "ground_truth", "inputs")
-
-
-class PipelineError(ConquerError):
-    """A pipeline file that cannot run, or a stage that failed."""
 
 
 @dataclass
@@ -53,22 +48,25 @@ class Stage:
     values: dict[str, Any] = field(default_factory=dict)
     #: Launch options (train only): run under torch.distributed.run (:data:`LAUNCH_OPTIONS`).
     launch: dict[str, Any] = field(default_factory=dict)
+    #: The command's options naming files it reads (:attr:`Param.role` "input").
+    input_keys: tuple[str, ...] = ()
 
 
-
-
-def _as_list(value: Any) -> list:
-    return value if isinstance(value, list) else [value]
 
 
 def _refs(value: Any) -> list[str]:
-    return [v[1:].split("/", 1)[0] for v in _as_list(value) if isinstance(v, str) and v.startswith("@")]
+    return [v[1:].split("/", 1)[0] for v in as_list(value) if isinstance(v, str) and v.startswith("@")]
 
 
 def _external_inputs(st: Stage) -> list[tuple[str, str]]:
     """``(option, path)`` of the files a stage reads from outside the pipeline."""
-    return [(key, v) for key in INPUT_OPTIONS for v in _as_list(st.args.get(key))
+    return [(key, v) for key in st.input_keys for v in as_list(st.args.get(key))
             if isinstance(v, str) and not v.startswith("@")]
+
+
+def stage_kinds(commands: CommandTree) -> list[str]:
+    """The commands a stage may run: those with an output (a parameter of role "output")."""
+    return [k for k, params in commands.items() if any(p.role == "output" for p in params.values())]
 
 
 def load_pipeline(path: str | Path, commands: CommandTree) -> tuple[dict, list[Stage]]:
@@ -92,41 +90,13 @@ def load_pipeline(path: str | Path, commands: CommandTree) -> tuple[dict, list[S
     if extra:
         raise PipelineError(f"{path}: [pipeline] has no key {extra[0]!r}{did_you_mean(extra[0], ('name', 'values'))} "
                             "(known: name, values)")
-    values = _pipeline_values(path, meta)
+    values = pipeline_values(path, meta)
     raw = data.get("stage") or {}
     if not raw:
         raise PipelineError(f"{path}: no stages ([stage.NAME] tables)")
-    bases: dict[str, tuple[str, dict, list[str]]] = {}
-    for name, table in raw.items():
-        if not isinstance(table, dict):
-            raise PipelineError(f"{path}: stage.{name} must be a table")
-        if re.search(r"[\[\]/@\s]", name):
-            raise PipelineError(f"{path}: stage name {name!r}: no spaces or any of [ ] / @ in a stage name")
-        args = dict(table)
-        kind = args.pop("kind", None)
-        if kind not in KINDS or kind not in commands:
-            raise PipelineError(f"{path}: stage {name!r}: unknown kind {kind!r} (known: {', '.join(KINDS)})")
-        over = _for_each(path, name, args.pop("for_each", None), values)
-        params = commands[kind]
-        for key in args:
-            if key in LAUNCH_OPTIONS and kind == "train":
-                _check_launch_option(path, name, key, args[key])
-            elif key not in params:
-                raise PipelineError(f"{path}: stage {name!r}: `conquer {kind}` has no option {key!r}"
-                                    f"{did_you_mean(key, [*params, *LAUNCH_OPTIONS] if kind == 'train' else params)} "
-                                    f"(known: {', '.join(sorted(params))}"
-                                    + (f"; launch options: {', '.join(LAUNCH_OPTIONS)}" if kind == "train" else "")
-                                    + ")")
-        bases[name] = (kind, args, over)
-    expansions: dict[str, list[Stage]] = {}
-    for name, (kind, args, over) in bases.items():
-        expansions[name] = []
-        for combo in itertools.product(*(values[v] for v in over)):
-            bound = dict(zip(over, combo))
-            label = name + ("[" + ",".join(f"{k}={_show(v)}" for k, v in bound.items()) + "]" if over else "")
-            sub = {k: _substitute(path, label, k, v, values, bound) for k, v in args.items()}
-            launch = {k: sub.pop(k) for k in LAUNCH_OPTIONS if k in sub}
-            expansions[name].append(Stage(label, kind, sub, base=name, values=bound, launch=launch))
+    bases = {name: _stage_table(path, name, table, commands, values) for name, table in raw.items()}
+    expansions = {name: _expand(path, name, kind, args, over, values, commands)
+                  for name, (kind, args, over) in bases.items()}
     stages: dict[str, Stage] = {}
     for group in expansions.values():
         for st in group:
@@ -136,7 +106,7 @@ def load_pipeline(path: str | Path, commands: CommandTree) -> tuple[dict, list[S
             stages[st.name] = st
     order = _order(path, stages)
     for st in order:
-        st.output = _output(path, st, stages)
+        st.output = _output(path, st, stages, commands[st.kind])
         st.argv = _argv(st, stages, commands[st.kind])
         for key, v in _external_inputs(st):
             _check_input(path, st, key, v)
@@ -146,9 +116,49 @@ def load_pipeline(path: str | Path, commands: CommandTree) -> tuple[dict, list[S
     return meta, order
 
 
+def _stage_table(path: Path, name: str, table: Any, commands: CommandTree,
+                 values: Values) -> tuple[str, dict, list[str]]:
+    """One ``[stage.NAME]`` checked: (its kind, its options, the pipeline values it is expanded over)."""
+    if not isinstance(table, dict):
+        raise PipelineError(f"{path}: stage.{name} must be a table")
+    if re.search(r"[\[\]/@\s]", name):
+        raise PipelineError(f"{path}: stage name {name!r}: no spaces or any of [ ] / @ in a stage name")
+    args = dict(table)
+    kind = args.pop("kind", None)
+    kinds = stage_kinds(commands)
+    if kind not in kinds:
+        raise PipelineError(f"{path}: stage {name!r}: unknown kind {kind!r} (known: {', '.join(kinds)})")
+    over = for_each(path, name, args.pop("for_each", None), values)
+    params = commands[kind]
+    for key in args:
+        if key in LAUNCH_OPTIONS and kind == "train":
+            _check_launch_option(path, name, key, args[key])
+        elif key not in params:
+            raise PipelineError(f"{path}: stage {name!r}: `conquer {kind}` has no option {key!r}"
+                                f"{did_you_mean(key, [*params, *LAUNCH_OPTIONS] if kind == 'train' else params)} "
+                                f"(known: {', '.join(sorted(params))}"
+                                + (f"; launch options: {', '.join(LAUNCH_OPTIONS)}" if kind == "train" else "")
+                                + ")")
+    return kind, args, over
+
+
+def _expand(path: Path, name: str, kind: str, args: dict, over: list[str], values: Values,
+            commands: CommandTree) -> list[Stage]:
+    """A stage table's stages: one per combination of the values it is expanded over (one without)."""
+    inputs = tuple(k for k, p in commands[kind].items() if p.role == "input")
+    out = []
+    for combo in itertools.product(*(values.values[v] for v in over)):
+        bound = dict(zip(over, combo))
+        label = name + ("[" + ",".join(f"{k}={show(v)}" for k, v in bound.items()) + "]" if over else "")
+        sub = {k: substitute(path, label, k, v, values, bound) for k, v in args.items()}
+        launch = {k: sub.pop(k) for k in LAUNCH_OPTIONS if k in sub}
+        out.append(Stage(label, kind, sub, base=name, values=bound, launch=launch, input_keys=inputs))
+    return out
+
+
 def _check_launch_option(path: Path, stage: str, key: str, value: Any) -> None:
     """nproc_per_node: a positive integer; nnodes: one, or ``"MIN:MAX"``; rdzv_endpoint: ``"host:port"``."""
-    if isinstance(value, str) and _PLACEHOLDER.search(value):
+    if isinstance(value, str) and PLACEHOLDER.search(value):
         return  # a pipeline value: checked by torchrun once substituted
     ok = {"nproc_per_node": isinstance(value, int) and not isinstance(value, bool) and value >= 1,
           "nnodes": (isinstance(value, int) and not isinstance(value, bool) and value >= 1)
@@ -160,85 +170,10 @@ def _check_launch_option(path: Path, stage: str, key: str, value: Any) -> None:
         raise PipelineError(f"{path}: stage {stage!r}: {key} must be {want}, got {value!r}")
 
 
-_SCALARS = (bool, int, float, str)
-_PLACEHOLDER = re.compile(r"\{([A-Za-z_][A-Za-z0-9_]*)\}")
-
-
-def _show(value: Any) -> str:
-    return str(value).lower() if isinstance(value, bool) else str(value)
-
-
-def _pipeline_values(path: Path, meta: Any) -> dict[str, Any]:
-    """``[pipeline.values]``: name -> a non-empty list of distinct scalars, or one scalar (a constant)."""
-    if not isinstance(meta, dict):
-        raise PipelineError(f"{path}: [pipeline] must be a table")
-    values = meta.get("values", {})
-    if not isinstance(values, dict):
-        raise PipelineError(f"{path}: [pipeline.values] must be a table of name = [values] (e.g. seed = [0, 1, 2])")
-    for name, vs in values.items():
-        if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name):
-            raise PipelineError(f"{path}: [pipeline.values] {name!r}: a name is letters, digits and _")
-        for v in _as_list(vs):
-            if not isinstance(v, _SCALARS):
-                raise PipelineError(f"{path}: [pipeline.values] {name}: {v!r} is not a number, string or boolean")
-            if isinstance(v, str) and (not v or re.search(r"[\[\],=/@{}\s]", v)):
-                raise PipelineError(f"{path}: [pipeline.values] {name}: {v!r} cannot be part of a stage name "
-                                    "(no spaces or any of [ ] , = / @ { }, not empty)")
-        if isinstance(vs, list):
-            if not vs:
-                raise PipelineError(f"{path}: [pipeline.values] {name} is an empty list: give it at least one value")
-            shown = [_show(v) for v in vs]
-            if len(set(shown)) != len(shown):
-                raise PipelineError(f"{path}: [pipeline.values] {name} lists a value twice: {vs}")
-    return values
-
-
-def _for_each(path: Path, name: str, over: Any, values: dict[str, Any]) -> list[str]:
-    if over is None:
-        return []
-    over = _as_list(over)
-    known = ", ".join(values) or "none: add [pipeline.values]"
-    for v in over:
-        if not isinstance(v, str) or v not in values:
-            raise PipelineError(f"{path}: stage {name!r}: for_each {v!r} is not a pipeline value (values: {known})")
-        if not isinstance(values[v], list):
-            raise PipelineError(f"{path}: stage {name!r}: for_each {v!r}: [pipeline.values] {v} is a single "
-                                "value (a constant); for_each needs a list")
-    if len(set(over)) != len(over):
-        raise PipelineError(f"{path}: stage {name!r}: for_each names a value twice: {over}")
-    return over
-
-
-def _substitute(path: Path, stage: str, option: str, value: Any, values: dict[str, Any],
-                bound: dict[str, Any]) -> Any:
-    """``{name}`` in the strings of ``value``: the stage's own value, or a constant."""
-    if isinstance(value, list):
-        return [_substitute(path, stage, option, v, values, bound) for v in value]
-    if not isinstance(value, str):
-        return value
-
-    def lookup(name: str) -> Any:
-        if name in bound:
-            return bound[name]
-        if name not in values:
-            known = ", ".join(values) or "none: add [pipeline.values]"
-            raise PipelineError(f"{path}: stage {stage!r}: {option} = {value!r} uses {{{name}}}, which is not a "
-                                f"pipeline value (values: {known})")
-        if isinstance(values[name], list):
-            raise PipelineError(f"{path}: stage {stage!r}: {option} = {value!r} uses {{{name}}}, but the stage "
-                                f"is not expanded over {name} (add for_each = \"{name}\")")
-        return values[name]
-
-    whole = _PLACEHOLDER.fullmatch(value)
-    if whole:
-        return lookup(whole.group(1))
-    return _PLACEHOLDER.sub(lambda m: _show(lookup(m.group(1))), value)
-
-
 def _bind_refs(path: Path, st: Stage, option: str, value: Any, param: Param,
                expansions: dict[str, list[Stage]]) -> Any:
     """Rewrite ``"@base/sub"`` into the concrete ``"@base[v=..]/sub"`` it means for stage ``st``."""
-    items = _as_list(value)
+    items = as_list(value)
     if not any(isinstance(v, str) and v.startswith("@") for v in items):
         return value
     out: list = []
@@ -329,18 +264,19 @@ def _order(path: Path, stages: dict[str, Stage]) -> list[Stage]:
     return order
 
 
-def _output(path: Path, st: Stage, stages: dict[str, Stage]) -> Path:
+def _output(path: Path, st: Stage, stages: dict[str, Stage], params: Mapping[str, Param]) -> Path:
+    """The stage's output folder: its command's output options joined in the command's order
+    (prepare ``out/split``, train ``runs/name``), a default standing in for one left out."""
     a = {k: _resolve(v, stages) for k, v in st.args.items()}
-    need = {"synth": "out_dir", "prepare": "out", "eval": "out", "report": "out", "train": "name"}[st.kind]
-    if need not in a:
-        raise PipelineError(f"{path}: stage {st.name!r} ({st.kind}) needs {need!r}: it names the stage's output")
-    if st.kind == "prepare":
-        if "split" not in a:
-            raise PipelineError(f"{path}: stage {st.name!r} (prepare) needs 'split'")
-        return Path(a["out"]) / a["split"]
-    if st.kind == "train":
-        return Path(a.get("runs", "runs")) / a["name"]
-    return Path(a[need])
+    parts = []
+    for key, p in params.items():
+        if p.role != "output":
+            continue
+        value = a.get(key, p.default)
+        if value is None:
+            raise PipelineError(f"{path}: stage {st.name!r} ({st.kind}) needs {key!r}: it names the stage's output")
+        parts.append(str(value))
+    return Path(*parts)
 
 
 def _resolve(value: Any, stages: dict[str, Stage]) -> Any:
@@ -356,7 +292,7 @@ def _resolve(value: Any, stages: dict[str, Stage]) -> Any:
 def _argv(st: Stage, stages: dict[str, Stage], params: Mapping[str, Param]) -> list[str]:
     """``[kind, positionals in the command's order..., --option value...]``."""
     positional = [str(v) for k, p in params.items() if p.positional and k in st.args
-                  for v in _as_list(_resolve(st.args[k], stages))]
+                  for v in as_list(_resolve(st.args[k], stages))]
     options: list[str] = []
     for key, value in st.args.items():
         p = params[key]
@@ -369,7 +305,7 @@ def _argv(st: Stage, stages: dict[str, Stage], params: Mapping[str, Param]) -> l
             elif p.off_opt:
                 options.append(p.off_opt)
             continue
-        for v in _as_list(value):
+        for v in as_list(value):
             options += [p.opt, str(v)]
     return [st.kind, *positional, *options]
 

@@ -1,7 +1,7 @@
 """Find eval results (``metrics.json`` variant folders) and describe each: run, model, selection.
 
 A run's label is its config name plus how its config differs from the run it is
-compared with (e.g. ``conquer_tiny [model.contrast.tau=0.5]``), read from the config that
+compared with (e.g. ``conquer_tiny [model.query_contrast.tau=0.5]``), read from the config that
 ``conquer eval --checkpoint`` stores in ``metrics.json``'s ``meta``. The training seed is
 not part of the label: runs that differ only in ``train.seed`` share it and form a seed
 group (:func:`seed_groups`), which the tables show as mean +- std over the seeds.
@@ -79,8 +79,10 @@ class EvalRecord:
         return self.selection_id.label
 
     @property
-    def contrast(self) -> bool:
-        return bool(((self.config or {}).get("model", {}).get("contrast", {}) or {}).get("enabled"))
+    def is_conquer(self) -> bool:
+        """Whether the stored config trains ConQueR (its denoising or Query Contrast on)."""
+        model = (self.config or {}).get("model", {})
+        return any(bool((model.get(s) or {}).get("enabled")) for s in ("query_contrast", "denoising"))
 
     @property
     def model_label(self) -> str:
@@ -88,7 +90,7 @@ class EvalRecord:
         of any detector is no Voxel-DETR)."""
         if self.config is None:
             return self.given_label or "unknown model"
-        return "ConQueR" if self.contrast else "Voxel-DETR"
+        return "ConQueR" if self.is_conquer else "Voxel-DETR"
 
     @property
     def seed(self) -> int | None:
@@ -200,6 +202,6 @@ def seed_groups(records: list[EvalRecord]) -> list[list[EvalRecord]]:
     keeps the first record of each seed (a seed evaluated twice is one run)."""
     groups: dict[tuple, dict] = {}
     for r in records:
-        seeds = groups.setdefault((r.label, r.variant_label, r.contrast), {})
+        seeds = groups.setdefault((r.label, r.variant_label, r.is_conquer), {})
         seeds.setdefault(r.seed, r)
     return [[g[k] for k in sorted(g, key=lambda x: (x is None, x or 0))] for g in groups.values()]

@@ -21,19 +21,23 @@ from conquer.report.selections import SCORE_01, Selection
 
 #: The paper's ablation tables: the config keys each one varies.
 ABLATIONS: dict[str, tuple[str, ...]] = {
-    "Components of Query Contrast": ("model.contrast.contrast", "model.contrast.multi_positive",
-                                     "model.contrast.denoising", "model.contrast.enabled"),
-    "Similarity": ("model.contrast.similarity",),
-    "Noised groups": ("model.contrast.groups", "model.contrast.include_original_gts"),
-    "Projection": ("model.contrast.projection",),
-    "Layer to contrast": ("model.contrast.contrast_layer",),
+    "Components of Query Contrast": ("model.query_contrast.enabled", "model.query_contrast.multi_positive",
+                                     "model.denoising.enabled"),
+    "Similarity": ("model.query_contrast.similarity",),
+    "Noised groups": ("model.noised_gts.groups", "model.query_contrast.include_original_gts"),
+    "Projection": ("model.query_contrast.projection",),
+    "Layer to contrast": ("model.query_contrast.layer",),
     "Number of queries": ("model.transformer.num_queries",),
-    "EMA momentum": ("model.contrast.ema_momentum",),
-    "Temperature": ("model.contrast.tau",),
-    "Positives / negatives / reduction (paper vs code)": ("model.contrast.positives", "model.contrast.negatives",
-                                                          "model.contrast.group_reduction"),
-    "Embedding, GT-side head, denoising (code vs ours)": ("model.contrast.embed_input", "model.contrast.gt_head",
-                                                          "model.contrast.dn_negatives", "model.contrast.dn_weights"),
+    "EMA momentum": ("model.ema.momentum",),
+    "Temperature": ("model.query_contrast.tau",),
+    "Positives / negatives / reduction (paper vs code)": ("model.query_contrast.positives",
+                                                          "model.query_contrast.negatives",
+                                                          "model.query_contrast.group_reduction"),
+    "Embedding, GT-side head, denoising (code vs ours)": ("model.query_contrast.embed_input",
+                                                          "model.query_contrast.gt_head",
+                                                          "model.denoising.negative_groups",
+                                                          "model.denoising.cls_weight", "model.denoising.bbox_weight",
+                                                          "model.denoising.giou_weight"),
 }
 
 
@@ -86,7 +90,7 @@ def seeds_cell(group: list[EvalRecord]) -> str:
 
 
 def _ordered_groups(records: list[EvalRecord]) -> list[list[EvalRecord]]:
-    return sorted(seed_groups(records), key=lambda g: (g[0].contrast, g[0].label, g[0].selection_label, g[0].nms))
+    return sorted(seed_groups(records), key=lambda g: (g[0].is_conquer, g[0].label, g[0].selection_label, g[0].nms))
 
 
 def main_table(records: list[EvalRecord], paper: bool) -> Table:
@@ -116,7 +120,7 @@ def nms_pairs(records: list[EvalRecord]) -> list[tuple[EvalRecord, EvalRecord]]:
     off = {(r.run_key, r.selection_id): r for r in records if not r.nms}
     pairs = [(off[(r.run_key, r.selection_id.without_nms())], r) for r in records
              if r.nms and (r.run_key, r.selection_id.without_nms()) in off]
-    return sorted(pairs, key=lambda p: (p[1].contrast, p[1].label, p[1].selection_label, p[1].nms))
+    return sorted(pairs, key=lambda p: (p[1].is_conquer, p[1].label, p[1].selection_label, p[1].nms))
 
 
 def nms_table(records: list[EvalRecord]) -> Table | None:

@@ -4,7 +4,8 @@ The run starts on the step cap's schedule (``max_steps`` or ``epochs``), times
 ``plan_timed_steps`` steps after ``plan_warmup_steps`` warm-up steps (wall time per step,
 data loading and checkpoints included, validation excluded), then fixes ``total_steps`` to
 what fits the rest of the budget (at most the cap), rebuilds the OneCycle schedule for it
-and moves the GT-Aug fade with it.
+and moves the GT-Aug fade with it (a new :class:`~conquer.train.run_span.RunSpan`, which the
+batch sampler reads).
 
 A machine's pace drifts (another process, thermal limits, the thread tuner's retries), so
 the plan is checked at a quarter, half and three quarters of its steps: the pace since the
@@ -24,6 +25,7 @@ from pathlib import Path
 from conquer.train.distributed import rank0_values
 from conquer.train.optim import rebuild_scheduler, stretch_scheduler
 from conquer.train.run_log import append_jsonl
+from conquer.train.run_span import RunSpan
 from conquer.train.stop_signals import signal_name
 
 #: Where the plan is checked again, as fractions of its steps after the first plan.
@@ -34,8 +36,8 @@ REPLAN_TOLERANCE = 0.02
 
 class TimeBudget:
     """The budget half of :class:`~conquer.train.trainer.Trainer` (a mixin: it reads and sets the
-    trainer's ``step``, ``step_cap``, ``total_steps``, ``spe``, ``scheduler``, ``dataset``, ``plan``,
-    ``budget_s``, ``clock``, ``opts`` and ``cfg``)."""
+    trainer's ``step``, ``step_cap``, ``total_steps``, ``spe``, ``scheduler``, ``plan``, ``budget_s``,
+    ``clock``, ``opts`` and ``cfg``; the run's length is the value :attr:`span`)."""
 
     budget_s: float | None
     plan: dict | None
@@ -50,21 +52,10 @@ class TimeBudget:
             return self._train_time_before
         return self._train_time_before + (self.clock() - self._t_run) - self._val_s
 
-    def _set_fade(self) -> None:
-        # GT-Aug fade: the last gt_aug_fade_epochs epochs before the run's last step (a
-        # fraction when the step count is not a whole number of epochs, so that a planned
-        # or --max-steps run fades where it ends, not at the end of an epoch it never reaches).
-        self.dataset.total_epochs = self.total_steps / self.spe
-        self.dataset.steps_per_epoch = self.spe
-
-    def _fade_flags(self, total_epochs: float, epoch: int, start: int) -> list[bool]:
-        """Whether GT-Aug is on for steps ``start..`` of ``epoch`` if the run lasted ``total_epochs``."""
-        saved = self.dataset.total_epochs
-        self.dataset.total_epochs = total_epochs
-        try:
-            return [self.dataset.gt_aug_active(epoch, s) for s in range(start, self.spe)]
-        finally:
-            self.dataset.total_epochs = saved
+    @property
+    def span(self) -> RunSpan:
+        """The run's length as planned now (the schedule's steps and the GT-Aug fade)."""
+        return RunSpan(self.total_steps, self.spe, self.cfg.train.augment.gt_aug_fade_epochs)
 
     def fix_plan(self, step_time_s: float | None, timed_steps: int) -> dict:
         """Fix ``total_steps`` for the budget from the measured step time (None: not timed,
@@ -88,7 +79,6 @@ class TimeBudget:
         if total != self.total_steps:
             self.total_steps = int(total)
             self.scheduler = rebuild_scheduler(self.optimizer, self.cfg.train.optim, self.total_steps, self.step)
-            self._set_fade()
         return self.plan
 
     def check_plan(self) -> dict | None:
@@ -108,7 +98,6 @@ class TimeBudget:
             self.scheduler = stretch_scheduler(self.optimizer, self.cfg.train.optim, self.scheduler, self.step,
                                                self.total_steps, total)
             record["total_steps"] = self.total_steps = p["total_steps"] = int(total)
-            self._set_fade()
         p["replans"].append(record)
         return record
 
@@ -143,7 +132,7 @@ class TimeBudget:
         True when the loader must restart (its workers hold the fade of the old plan for
         the rest of ``epoch``)."""
         if self.plan is not None:
-            old_epochs = self.dataset.total_epochs
+            old = self.span
             record = self.check_plan()
             if record is None:
                 return False
@@ -151,7 +140,7 @@ class TimeBudget:
                 append_jsonl(metrics_file, {"step": self.step, "replan": record})
             self.on_event(f"plan checked at step {self.step}: {record['step_time_s']:.2f} s/step, "
                           f"{record['total_steps']} steps fit the budget")
-            return self._fade_changed(old_epochs, epoch)
+            return self._fade_changed(old, epoch)
         timed = self.opts.plan_timed_steps
         n = self.step - self._plan_first_step
         if n == self._plan_warmup:
@@ -159,17 +148,16 @@ class TimeBudget:
             return False
         if n != self._plan_warmup + timed or self._timing_t0 is None:
             return False
-        old_epochs = self.dataset.total_epochs
+        old = self.span
         self._record_plan(metrics_file, self.fix_plan((self.train_time() - self._timing_t0) / timed, timed))
-        return self._fade_changed(old_epochs, epoch)
+        return self._fade_changed(old, epoch)
 
-    def _fade_changed(self, old_epochs: float, epoch: int) -> bool:
-        """Whether the rest of ``epoch`` fades otherwise than under a run of ``old_epochs`` (the
-        loader's workers must then restart)."""
+    def _fade_changed(self, old: RunSpan, epoch: int) -> bool:
+        """Whether the rest of ``epoch`` fades otherwise than under the ``old`` span: the loader's
+        workers must then restart (the batches they prefetched carry the old span's marks)."""
         next_epoch, next_start = divmod(self.step, self.spe)
         return next_epoch == epoch and self.cfg.train.workers > 0 and (
-            self._fade_flags(old_epochs, epoch, next_start)
-            != self._fade_flags(self.dataset.total_epochs, epoch, next_start))
+            old.gt_aug_steps(epoch, next_start) != self.span.gt_aug_steps(epoch, next_start))
 
     def _record_plan(self, metrics_file: Path, plan: dict) -> None:
         if self.rank == 0:

@@ -3,7 +3,7 @@
 Only the weights are taken: the optimiser, schedule, step and RNG start afresh, as in
 OpenPCDet's ``--pretrained_model`` / detectron2's ``MODEL.WEIGHTS``. Parameters whose name
 or shape differ between the two models are left at their initialisation and listed (e.g.
-ConQueR from a Voxel-DETR checkpoint: the contrast projector and the EMA decoder are missing).
+ConQueR from a Voxel-DETR checkpoint: the Query Contrast's MLPs and the EMA decoder are missing).
 """
 
 from __future__ import annotations
@@ -56,8 +56,8 @@ def load_initial_weights(model: torch.nn.Module, path: str | Path, device: torch
         shape_mismatch=sorted(k for k in state if k in own and own[k].shape != state[k].shape),
     )
     model.load_state_dict(same, strict=False)
-    ema = getattr(getattr(model, "contrast", None), "ema", None)
-    if ema is not None and any(k.startswith("contrast.ema.") for k in report.missing):
+    ema = getattr(model, "ema_decoder", None)
+    if ema is not None and any(k.startswith("ema_decoder.") for k in report.missing):
         # As at construction, the EMA decoder starts equal to the online one (now the loaded one).
         ema.update(model, 0.0)
         report.ema_from_loaded = True

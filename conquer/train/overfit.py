@@ -18,7 +18,7 @@ from conquer.data.dataset import CacheDataset, collate
 from conquer.eval.evaluate import run_eval
 from conquer.eval.selection import EvalConfig
 from conquer.inference import predictions_table, write_predictions
-from conquer.losses.contrast import build_criterion
+from conquer.losses.criterion import build_criterion
 from conquer.models.voxel_detr import VoxelDETR
 from conquer.train.optim import build_optimizer, build_scheduler
 from conquer.train.precise_bn import update_bn_stats
@@ -36,7 +36,7 @@ def overfit_one_frame(cfg: Config, split_dir: str | Path, out_dir: str | Path, s
     try:
         torch.manual_seed(seed)
         model = VoxelDETR(cfg)
-        criterion = build_criterion(model.num_classes, cfg.model.loss, model.coder, cfg.model.contrast)
+        criterion = build_criterion(cfg.model, model.coder)
         dataset = CacheDataset(split_dir, cfg.voxel, cfg.model.max_voxels_train)
         batch = collate([dataset[0]], model.coder)
         num_gt = len(batch["targets"][0]["labels"])

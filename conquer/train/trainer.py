@@ -30,6 +30,10 @@ only rank 0 writes the run folder (:mod:`conquer.train.distributed`). Validation
 every rank predicts its share of the frames, rank 0 joins and evaluates them
 (:mod:`conquer.train.validation`); the time limit is rank 0's clock, so all ranks stop and
 validate at the same step. The trainer leaves a process group it joined when its run ends.
+
+Over 400 lines because the loop, its checkpoint and its exact resume share one state (step,
+optimiser, scheduler, RNG, data position); what is separable already lives beside it: the
+time budget (budget.py), stop signals, validation, the run log, threads, the sampler.
 """
 
 from __future__ import annotations
@@ -52,7 +56,7 @@ from conquer.data.dataset import CacheDataset, collate
 from conquer.device import resolve_device
 from conquer.errors import ConquerError
 from conquer.files import write_text_atomic
-from conquer.losses.contrast import build_criterion
+from conquer.losses.criterion import build_criterion
 from conquer.models.voxel_detr import VoxelDETR
 from conquer.train.batch import float32_outputs, to_device
 from conquer.train.budget import TimeBudget
@@ -75,12 +79,12 @@ from conquer.train.run_log import (
     append_jsonl,
     log_line,
     record_config_change,
-    step_line,
     train_log,
     truncate_jsonl,
     write_run_record,
 )
 from conquer.train.sampler import EpochBatchSampler, steps_per_epoch
+from conquer.train.step_log import StepLogging
 from conquer.train.stop_signals import StopSignals
 from conquer.train.threads import (
     ThreadPolicy,
@@ -107,7 +111,7 @@ def _check_finite(loss: torch.Tensor, parts: dict[str, torch.Tensor], step: int,
     raise TrainingError(f"non-finite loss ({loss.item()}) at step {step}{part}: training stopped{keep}")
 
 
-class Trainer(TimeBudget):
+class Trainer(TimeBudget, StepLogging):
     """One training run (see the module docstring)."""
 
     def __init__(self, cfg: Config, opts: TrainOptions, on_step: Callable[[StepInfo], None] | None = None,
@@ -146,7 +150,6 @@ class Trainer(TimeBudget):
         self._t_run: float | None = None  # clock() when this process started training
         self._val_s = 0.0  # seconds of validation since then (not training time)
         self._step0 = 0  # the step this process started training at (the ETA's pace is this process's)
-        self._set_fade()
         threads = opts.threads if opts.threads is not None else explicit_threads()
         source = "--threads" if opts.threads is not None else "OMP_NUM_THREADS"
         self.thread_policy: ThreadPolicy = apply_thread_policy(choose_thread_policy(
@@ -158,7 +161,7 @@ class Trainer(TimeBudget):
         # --init: the weights only (a resumed run's weights are its checkpoint's); said when the run starts.
         self.init_report = (load_initial_weights(self.model, opts.init, self.device)
                             if opts.init is not None and not opts.resume else None)
-        self.criterion = build_criterion(self.model.num_classes, cfg.model.loss, self.model.coder, cfg.model.contrast)
+        self.criterion = build_criterion(cfg.model, self.model.coder)
         self.optimizer = build_optimizer(self.model, t.optim)
         self.scheduler = build_scheduler(self.optimizer, t.optim, self.total_steps)
         self.use_amp = t.amp and self.device.type == "cuda"
@@ -222,7 +225,6 @@ class Trainer(TimeBudget):
         # The recorded plan is the schedule the checkpoint's scheduler state follows.
         self.plan = plan
         self.total_steps = plan["total_steps"] if plan is not None else self.step_cap
-        self._set_fade()
         self._train_time_before = float(state.get("train_time_s") or 0.0)
         if self.tuner is not None and state.get("thread_tuner"):
             self.tuner.load_state(state["thread_tuner"])
@@ -254,7 +256,8 @@ class Trainer(TimeBudget):
         """This rank's shard of every global batch (``whole``: the global batches themselves)."""
         t, w = self.cfg.train, self.world_size
         shard = (t.batch_size * w, 0, 1) if whole else (t.batch_size, self.rank, w)
-        sampler = EpochBatchSampler(len(self.dataset), shard[0], t.seed, epoch, start, *shard[1:])
+        sampler = EpochBatchSampler(len(self.dataset), shard[0], t.seed, epoch, start, *shard[1:],
+                                    span=lambda: self.span)
         return DataLoader(self.dataset, batch_sampler=sampler, num_workers=t.workers, worker_init_fn=worker_init,
                           collate_fn=partial(collate, coder=self.model.coder), pin_memory=self.device.type == "cuda")
 
@@ -308,16 +311,15 @@ class Trainer(TimeBudget):
             if self._owns_process_group:
                 shutdown_distributed()
 
-    def _run(self) -> TrainResult:
+    def _start(self, metrics_file: Path) -> None:
+        """The run folder, the checkpoint a resume continues from, and the start's records."""
         self._prepare_run_dir()
         if self.opts.resume:
             self.restore(self.ckpt_dir / "last.pt")
             if self.rank == 0:
-                truncate_jsonl(self.run_dir / "metrics.jsonl", self.step)
+                truncate_jsonl(metrics_file, self.step)
             changed = record_config_change(self.run_dir, self.cfg, self.step) if self.rank == 0 else ""
             self.on_event(f"resumed at step {self.step} of {self.total_steps}{changed}")
-        t = self.cfg.train
-        metrics_file = self.run_dir / "metrics.jsonl"
         if self.rank == 0:
             append_jsonl(metrics_file, {"step": self.step, "threads": self.thread_policy.to_dict()})
         self.on_event(f"threads: {self.thread_policy.describe()}")
@@ -325,6 +327,11 @@ class Trainer(TimeBudget):
             if self.rank == 0:
                 append_jsonl(metrics_file, {"step": self.step, "init": self.init_report.to_dict()})
             self.on_event(self.init_report.describe())
+
+    def _run(self) -> TrainResult:
+        t = self.cfg.train
+        metrics_file = self.run_dir / "metrics.jsonl"
+        self._start(metrics_file)
         self._t_run, self._val_s, self._step0 = self.clock(), 0.0, self.step
         t_start = self._t_run
         stopped = stop_signal = None
@@ -370,6 +377,9 @@ class Trainer(TimeBudget):
                     break
                 if done or restart_loader:
                     break
+        return self._result(last_ckpt, stopped, stop_signal)
+
+    def _result(self, last_ckpt: Path | None, stopped: str | None, stop_signal: int | None) -> TrainResult:
         plan_met = None if self.budget_s is None else self.plan is not None and self.step >= self.plan["total_steps"]
         if plan_met:
             self.on_event(f"plan met: {self.step} steps in {self.train_time() / 60:.2f} minutes of training "
@@ -396,34 +406,6 @@ class Trainer(TimeBudget):
             self.on_event(f"threads: {chosen} (fastest of {', '.join(map(str, self.tuner.candidates))} "
                           f"at step {self.step})")
         return out
-
-    def _log_step(self, info: StepInfo, parts: dict[str, torch.Tensor], metrics_file: Path) -> bool:
-        """Every ``log_every`` steps and at the last: the step to metrics.jsonl, TensorBoard and the log
-        (rank 0); whether it was logged."""
-        losses = self.direction_window.add(parts)
-        if self.step % self.cfg.train.log_every and self.step != self.total_steps:
-            return False
-        losses, direction = {k: float(v) for k, v in losses.items()}, self.direction_window.take()
-        info.parts = {**losses, **direction}
-        if self.rank == 0:
-            append_jsonl(metrics_file, {"step": self.step, "epoch": info.epoch, "loss": info.loss, "lr": info.lr,
-                                        "frames_per_s": info.frames_per_s, **info.parts})
-            self._tb_scalars({"loss": info.loss, "lr": info.lr, "frames_per_s": info.frames_per_s,
-                              **{f"loss/{k}": v for k, v in losses.items()}, **direction})
-            line = step_line(info, self._eta_s())
-            log_line(f"{line}  {DirectionWindow.describe(direction)}".rstrip(), step=True)
-        return True
-
-    def _eta_s(self) -> float | None:
-        """Seconds to the planned end at this process's training pace so far (validation excluded)."""
-        done = self.step - self._step0
-        if done <= 0 or self._t_run is None:
-            return None
-        return (self.clock() - self._t_run - self._val_s) / done * (self.total_steps - self.step)
-
-    def _tb_scalars(self, values: dict[str, float]) -> None:
-        if self.tb is not None:
-            self.tb.scalars(values, self.step)
 
     def _validate_and_keep_best(self, metrics_file: Path) -> None:
         """Validate (every rank, see :meth:`validate`); rank 0 records it and keeps best.pt."""

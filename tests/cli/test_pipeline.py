@@ -54,8 +54,8 @@ out = "{root}/cache"
 split = "val"
 config = "{tiny}"
 '''
-    trains = {"vd": (tiny, []), "qc": (qc, []), "qc_kd": (qc, ['model.contrast.similarity="kd_mse"']),
-              "qc_tau": (qc, ["model.contrast.tau=0.2"])}
+    trains = {"vd": (tiny, []), "qc": (qc, []), "qc_kd": (qc, ['model.query_contrast.similarity="kd_mse"']),
+              "qc_tau": (qc, ["model.query_contrast.tau=0.2"])}
     for name, (cfg, sets) in trains.items():
         text += f'''
 [stage.train_{name}]
@@ -284,3 +284,26 @@ def test_a_new_cache_schema_reruns_prepare_and_what_follows(tmp_path, monkeypatc
     for old, new in zip(stages, newer):
         changed = old.key != new.key
         assert changed == (old.kind not in ("synth",)), old.name  # prepare, and all that reads a cache
+
+
+def test_stage_kinds_inputs_and_outputs_come_from_the_commands_help_panels(tmp_path, monkeypatch):
+    """A command's "Inputs" / "Output" help panels are what pipelines read: no table of options to keep in step."""
+    from conquer.pipeline import stage_kinds
+    from tests.support.pipelines import COMMANDS
+
+    assert stage_kinds(COMMANDS) == ["synth", "prepare", "train", "eval", "report"]
+    roles = {k: {n for n, p in params.items() if p.role == "input"} for k, params in COMMANDS.items()}
+    assert roles["train"] == {"config", "cache", "val", "init"} and roles["prepare"] == {"src", "config"}
+    assert roles["eval"] == {"predictions", "checkpoint", "cache", "ground_truth"} and roles["report"] == {"inputs"}
+    assert [n for n, p in COMMANDS["train"].items() if p.role == "output"] == ["runs", "name"]
+    # An input from outside the pipeline must exist (here --init, marked in its command only).
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "c.toml").write_text("")
+    path = tmp_path / "p.toml"
+    path.write_text('[stage.s]\nkind = "synth"\nout_dir = "raw"\n'
+                    '[stage.t]\nkind = "train"\nname = "x"\nconfig = "c.toml"\ncache = "@s"\ninit = "nope.pt"\n')
+    with pytest.raises(PipelineError, match="stage 't': init nope.pt does not exist"):
+        load_pipeline(path)
+    path.write_text('[stage.t]\nkind = "predict"\n')
+    with pytest.raises(PipelineError, match="unknown kind 'predict' \\(known: synth, prepare, train, eval, report\\)"):
+        load_pipeline(path)

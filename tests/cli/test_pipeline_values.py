@@ -208,3 +208,40 @@ def test_the_time_budget_not_the_cap_sizes_the_demo_trainings(name):
 def _written(path: Path, text: str) -> Path:
     path.write_text(text)
     return path
+
+
+def test_a_table_value_gives_each_expansion_its_own_fields(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    tiny = REPO / "configs" / "voxel_detr_tiny.toml"
+    path = tmp_path / "abl.toml"
+    body = f'''
+[pipeline.values.variant]
+base = {{set = []}}
+tau = {{set = ["model.query_contrast.tau=0.2", "model.ema.momentum=0.9"], steps = 3}}
+
+[stage.synth]
+kind = "synth"
+out_dir = "raw"
+
+[stage.train]
+kind = "train"
+for_each = "variant"
+config = "{tiny}"
+cache = "@synth"
+name = "{{variant}}"
+set = ["train.seed=1", "{{variant.set}}"]
+'''
+    path.write_text(body)
+    _, stages = load_pipeline(path)
+    by = {s.name: s for s in stages}
+    assert by["train[variant=base]"].args["set"] == ["train.seed=1"]
+    assert by["train[variant=tau]"].args["set"] == ["train.seed=1", "model.query_contrast.tau=0.2",
+                                                    "model.ema.momentum=0.9"]
+    assert by["train[variant=tau]"].args["name"] == "tau"
+    # A field one of the values lacks is named, with the fields it has.
+    path.write_text(body + 'max_steps = "{variant.steps}"\n')
+    with pytest.raises(PipelineError, match=r"\[pipeline.values.variant\] base has no field 'steps' \(fields: set\)"):
+        load_pipeline(path)
+    path.write_text(body.replace("base = {set = []}", "base = 3"))
+    with pytest.raises(PipelineError, match=r"\[pipeline.values.variant\] base: expected a table of fields"):
+        load_pipeline(path)

@@ -61,4 +61,4 @@ def test_quiet_silences_every_stage_and_third_party_warnings_stay_off(tmp_path):
     step = [line for line in loud.stderr.splitlines() if " step 1/1 " in line]
     assert step and re.match(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d step 1/1 ", step[0]), loud.stderr
     debug = _run(tmp_path, "--debug")
-    assert debug.returncode == 0 and "non-tuple sequence" in debug.stderr
+    assert debug.returncode == 0 and debug.stderr.count("non-tuple sequence") == 1, debug.stderr  # listed once

@@ -11,6 +11,8 @@ import pytest
 from conquer.config import AugmentConfig
 from conquer.data.augment import GTSampler, flip, global_augment, rotate, scale
 from conquer.data.cache import CacheSplit
+from conquer.train.run_span import RunSpan
+from conquer.train.sampler import EpochBatchSampler
 from conquer.data.dataset import CacheDataset
 from conquer.ops.boxes import points_in_boxes_mask
 from conquer.ops.iou3d import iou_matrix
@@ -108,15 +110,16 @@ def test_gt_aug_pastes_objects_without_collisions(train_split, remove):
 def test_dataset_augmentation_is_seeded_by_epoch_and_fades(train_split):
     cfg, split = train_split
     aug = dataclasses.replace(cfg.train.augment, gt_aug_min_points=1, gt_aug_fade_epochs=1)
-    ds = CacheDataset(split, cfg.voxel, cfg.model.max_voxels_train, augment=aug, total_epochs=3, seed=5)
+    ds = CacheDataset(split, cfg.voxel, cfg.model.max_voxels_train, augment=aug, seed=5)
     plain = CacheDataset(split, cfg.voxel, cfg.model.max_voxels_train)
     a0, a0_again, a1 = ds[(0, 0)], ds[(0, 0)], ds[(0, 1)]
     assert np.array_equal(a0.boxes, a0_again.boxes) and np.array_equal(a0.voxel_coords, a0_again.voxel_coords)
     assert not np.array_equal(a0.boxes, a1.boxes)
-    assert ds.gt_aug_active(0) and ds.gt_aug_active(1) and not ds.gt_aug_active(2)
+    span = RunSpan(total_steps=3, steps_per_epoch=1, fade_epochs=1)  # 3 epochs, the last one faded
+    assert span.gt_aug(0, 0) and span.gt_aug(1, 0) and not span.gt_aug(2, 0)
     n_plain = len(plain[0].boxes)
     assert len(a0.boxes) > n_plain  # pasted objects
-    faded = ds[(0, 2)]  # last epoch: global augmentation only
+    faded = ds[(0, 2, 0, span.gt_aug(2, 0))]  # last epoch: global augmentation only
     assert len(faded.boxes) <= n_plain + 0 and len(faded.boxes) >= n_plain - 2
 
 
@@ -125,12 +128,15 @@ def test_fractional_fade_starts_within_the_last_epoch(train_split):
     do not."""
     cfg, split = train_split
     aug = dataclasses.replace(cfg.train.augment, gt_aug_min_points=1, gt_aug_fade_epochs=1 / 6)
-    ds = CacheDataset(split, cfg.voxel, cfg.model.max_voxels_train, augment=aug, total_epochs=3, seed=5)
-    ds.steps_per_epoch = 12
-    assert ds.gt_aug_active(1, 11) and ds.gt_aug_active(2, 9)
-    assert not ds.gt_aug_active(2, 10) and not ds.gt_aug_active(2, 11)
+    ds = CacheDataset(split, cfg.voxel, cfg.model.max_voxels_train, augment=aug, seed=5)
+    span = RunSpan(total_steps=3 * 12, steps_per_epoch=12, fade_epochs=aug.gt_aug_fade_epochs)
+    assert span.gt_aug(1, 11) and span.gt_aug(2, 9)
+    assert not span.gt_aug(2, 10) and not span.gt_aug(2, 11)
+    # The sampler marks each key from the span; the dataset pastes only where marked.
+    keys = [b[0] for b in EpochBatchSampler(12, 1, 0, epoch=2, shuffle=False, span=lambda: span)]
+    assert [k[3] for k in keys] == [span.gt_aug(2, s) for s in range(12)] and keys[9][3] and not keys[10][3]
     n_plain = len(CacheDataset(split, cfg.voxel, cfg.model.max_voxels_train)[0].boxes)
-    assert len(ds[(0, 2, 9)].boxes) > n_plain >= len(ds[(0, 2, 10)].boxes) - 0
+    assert len(ds[(0, 2, 9, True)].boxes) > n_plain >= len(ds[(0, 2, 10, False)].boxes) - 0
 
 
 def test_gt_aug_fill_samples_n_minus_the_frames_objects(train_split):

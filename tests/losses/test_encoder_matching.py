@@ -2,19 +2,23 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
 from conquer.config import LossConfig
 from conquer.losses.detection import DetectionCriterion
+from conquer.models.outputs import ModelOutput, ModelOutputError
 from conquer.ops.box_coder import BoxCoder
+from tests.support.outputs import head
 
 CODER = BoxCoder((-40, -40, -2, 40, 40, 4))
 SELECTED = [0, 1, 2]
 PERFECT = 5  # not selected, but its proposal is the GT's box
 
 
-def _frame() -> tuple[dict, list[dict]]:
+def _frame() -> tuple[ModelOutput, list[dict]]:
     """One frame of 8 cells, one GT; cells 0-2 became queries with poor boxes, cell 5 did not
     and has the GT's box exactly (the best match over all cells)."""
     boxes = torch.tensor([[3.0, -5.0, 0.8, 4.5, 1.9, 1.6, 0.4]], dtype=torch.float64)
@@ -24,18 +28,18 @@ def _frame() -> tuple[dict, list[dict]]:
     codes[:, :2] += 0.05 + 0.05 * torch.rand(8, 2, generator=g, dtype=torch.float64)  # 4-8 m off
     codes[PERFECT] = gt[0]
     logits = torch.zeros(1, 8, 1, dtype=torch.float64)
-    out = {"heads": [], "enc": {"logits": logits, "codes": codes[None]}, "query_index": torch.tensor([SELECTED])}
+    out = ModelOutput(heads=[], enc=head(logits, codes[None]), query_index=torch.tensor([SELECTED]))
     targets = [{"labels": torch.tensor([1]), "boxes": boxes, "codes": gt}]
     return out, targets
 
 
-def _with_cell(out: dict, logit: float | None = None, code: torch.Tensor | None = None) -> dict:
-    enc = {k: v.clone() for k, v in out["enc"].items()}
+def _with_cell(out: ModelOutput, logit: float | None = None, code: torch.Tensor | None = None) -> ModelOutput:
+    enc = dataclasses.replace(out.enc, logits=out.enc.logits.clone(), codes=out.enc.codes.clone())
     if logit is not None:
-        enc["logits"][0, PERFECT, 0] = logit
+        enc.logits[0, PERFECT, 0] = logit
     if code is not None:
-        enc["codes"][0, PERFECT] = code
-    return {**out, "enc": enc}
+        enc.codes[0, PERFECT] = code
+    return dataclasses.replace(out, enc=enc)
 
 
 def test_topk_matching_sees_only_the_selected_cells():
@@ -63,11 +67,13 @@ def test_all_cells_matching_is_the_old_assignment():
     assert idx["enc"][0][0].tolist() == [PERFECT]
     assert parts["enc/bbox"].item() < 1e-12  # matched to the exact box
     # The same as matching the head over every cell directly (the previous criterion).
-    ref, _ = crit.head_loss(out["enc"]["logits"], out["enc"]["codes"],
+    ref, _ = crit.head_loss(out.enc.logits, out.enc.codes,
                             [{**t, "labels": torch.zeros_like(t["labels"])} for t in targets], 1.0)
     assert all(torch.equal(ref[k], parts[f"enc/{k}"]) for k in ref)
-    # No query_index needed.
-    crit({k: v for k, v in out.items() if k != "query_index"}, targets, 1.0)
+    # No query_index needed; "topk" asks for it by name.
+    crit(dataclasses.replace(out, query_index=None), targets, 1.0)
+    with pytest.raises(ModelOutputError, match="lacks query_index"):
+        DetectionCriterion(3, LossConfig(), CODER)(dataclasses.replace(out, query_index=None), targets, 1.0)
 
 
 def test_encoder_positives_count_within_the_candidates():
@@ -84,5 +90,5 @@ def test_topk_matching_needs_the_query_index():
     crit = DetectionCriterion(3, LossConfig(), CODER)
     out, targets = _frame()
     with pytest.raises(ValueError, match="query_index"):
-        crit({k: v for k, v in out.items() if k != "query_index"}, targets, 1.0)
+        crit(dataclasses.replace(out, query_index=None), targets, 1.0)
     assert LossConfig().encoder_matching == "topk"  # the released code's

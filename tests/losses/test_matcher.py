@@ -15,7 +15,9 @@ from conquer.losses.matcher import (
     heading_code,
     regression_vector,
 )
+from conquer.models.outputs import ModelOutput
 from conquer.ops.box_coder import BoxCoder
+from tests.support.outputs import head
 
 CODER = BoxCoder((-40, -40, -2, 40, 40, 4))
 
@@ -82,8 +84,8 @@ def test_criterion_empty_targets_and_gradients():
     codes = torch.cat([raw[..., :6].sigmoid(), raw[..., 6:]], -1)
     targets = [_targets(2, 0), {"labels": torch.zeros(0, dtype=torch.long), "boxes": torch.zeros(0, 7).double(),
                                 "codes": torch.zeros(0, 8).double()}]
-    out = {"heads": [{"logits": logits, "codes": codes}], "enc": {"logits": logits[..., :1], "codes": codes},
-           "query_index": torch.arange(6).expand(2, 6)}  # every cell a query
+    out = ModelOutput(heads=[head(logits, codes)], enc=head(logits[..., :1], codes),
+                      query_index=torch.arange(6).expand(2, 6))  # every cell a query
     total, parts, idx = crit(out, targets, num_boxes=2)
     total.backward()
     assert torch.isfinite(total) and logits.grad.abs().sum() > 0 and raw.grad.abs().sum() > 0
@@ -91,7 +93,7 @@ def test_criterion_empty_targets_and_gradients():
     assert set(parts) == {f"{h}/{p}" for h in ("enc", "dec0") for p in ("cls", "bbox", "giou")}
     # All-empty batch still gives a finite loss (focal on negatives only).
     empty = [targets[1], targets[1]]
-    total, _, _ = crit({"heads": [{"logits": logits, "codes": codes}]}, empty, num_boxes=0)
+    total, _, _ = crit(ModelOutput(heads=[head(logits, codes)]), empty, num_boxes=0)
     assert torch.isfinite(total)
 
 

@@ -112,11 +112,11 @@ def test_voxel_detr_with_the_ends_head_trains_the_backbone_through_it():
     assert model.direction_stride == 2 and 2 in model.backbone.out_strides
     batch = collate([_sample(cfg, 1), _sample(cfg, 2)], model.coder)
     out = model(batch)
-    assert "direction" not in out["enc"]
-    logits, valid = out["direction_gt"]
+    assert out.enc.direction is None
+    logits, valid = out.direction_gt.logits, out.direction_gt.valid
     assert logits.shape == valid.shape == (2, 4) and valid.all()
-    for h in out["heads"]:
-        assert h["direction"].shape == h["logits"].shape[:2]
+    for h in out.heads:
+        assert h.direction.shape == h.logits.shape[:2]
     torch.nn.functional.softplus(logits[valid]).sum().backward()
     stem = next(model.backbone.stem.parameters())
     assert stem.grad is not None and stem.grad.abs().sum() > 0
@@ -186,12 +186,12 @@ def test_voxel_detr_with_the_points_head():
     assert model.direction_stride is None
     batch = collate([_sample(cfg, 1), _sample(cfg, 2)], model.coder)
     out = model(batch)
-    scores, target, valid = out["heading_gt"]
+    scores, target, valid = out.heading_gt.scores, out.heading_gt.target, out.heading_gt.valid
     bins = cfg.model.direction.bins
-    assert scores.shape == (2, 4, bins) and target.shape == (2, 4) and valid.all() and "direction" not in out["enc"]
+    assert scores.shape == (2, 4, bins) and target.shape == (2, 4) and valid.all() and out.enc.direction is None
     assert ((target >= 0) & (target < bins)).all()
-    assert out["heads"][-1]["heading_scores"].shape == (*out["heads"][-1]["logits"].shape[:2], bins)
-    assert all("direction" not in h and "heading_scores" not in h for h in out["heads"][:-1])
+    assert out.heads[-1].heading_scores.shape == (*out.heads[-1].logits.shape[:2], bins)
+    assert all(h.direction is None and h.heading_scores is None for h in out.heads[:-1])
     torch.nn.functional.cross_entropy(scores[valid], target[valid]).backward()
     assert all(p.grad is not None for p in model.direction_head.parameters())
     assert all(p.grad is None for p in model.backbone.parameters())  # it reads the input voxels
@@ -201,10 +201,10 @@ def test_voxel_detr_with_the_points_head():
     assert {k.rsplit("/", 1)[1] for k in parts if k.startswith("dirstat/")} == {"n", "correct", "aph"}
     model.eval()
     with torch.no_grad():
-        head = model(batch)["heads"][-1]
+        head = model(batch).heads[-1]
         pred = model.predict(batch, max_detections=5)[0]
-    top = head["logits"][0].sigmoid().flatten().topk(5).indices // head["logits"].shape[-1]
-    want = best_heading(model.coder.decode(head["codes"][0, top])[:, 6], head["heading_scores"][0, top])
+    top = head.logits[0].sigmoid().flatten().topk(5).indices // head.logits.shape[-1]
+    want = best_heading(model.coder.decode(head.codes[0, top])[:, 6], head.heading_scores[0, top])
     torch.testing.assert_close(pred["boxes"][:, 6], want)
     # The target is the candidate nearest the GT: a quarter turn away at 16 bins is bin 4 (or 12 back).
     assert heading_bin(torch.tensor([0.0]), torch.tensor([math.pi / 2]), 16).item() == 4

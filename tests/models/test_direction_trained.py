@@ -19,8 +19,7 @@ from conquer.classes import CLASS_NAMES
 from conquer.config import load_config
 from conquer.data.dataset import CacheDataset, collate
 from conquer.data.prepare import prepare
-from conquer.models.direction_points import BoxPointsHeading
-from conquer.models.voxel_detr import frame_voxels
+from conquer.models.direction_points import BoxPointsHeading, frame_voxels
 from conquer.ops.box_coder import BoxCoder, best_heading, heading_bin, wrap_angle
 from conquer.synth import PRESETS, synthesize
 
@@ -61,8 +60,7 @@ def fronts(tmp_path_factory):
 def test_a_trained_points_head_tells_a_box_from_its_half_turn(fronts):
     cfg, root = fronts
     d, coder = cfg.model.direction, BoxCoder(cfg.voxel.point_cloud_range)
-    train = CacheDataset(root / "train", cfg.voxel, cfg.model.max_voxels_train, augment=cfg.train.augment,
-                         total_epochs=0)
+    train = CacheDataset(root / "train", cfg.voxel, cfg.model.max_voxels_train, augment=cfg.train.augment)
     val = CacheDataset(root / "val", cfg.voxel, cfg.model.max_voxels_eval)
     torch.manual_seed(0)
     head = BoxPointsHeading(len(CLASS_NAMES), d.bins, d.neighbours, d.hidden)

@@ -80,7 +80,8 @@ def test_conquer_configs_are_voxel_detr_plus_the_same_differences():
     for vd, qc in (("voxel_detr_wod", "conquer_wod"), ("voxel_detr_wide_wod", "conquer_wide_wod")):
         a, b = flat(vd), flat(qc)
         diff = {k: (a[k], b[k]) for k in a if a[k] != b[k]}
-        assert diff == {"name": (vd, qc), "model.contrast.enabled": (False, True), "train.optim.grad_clip": (10.0, 0.0)}
+        assert diff == {"name": (vd, qc), "model.query_contrast.enabled": (False, True),
+                        "model.denoising.enabled": (False, True), "train.optim.grad_clip": (10.0, 0.0)}
 
 
 def _flat(name: str) -> dict:
@@ -167,13 +168,12 @@ def test_neck_has_the_codes_norms_and_projection():
 def test_gt_aug_fades_for_the_last_of_six_epochs(name):
     """Both of the code's models paste GT-Aug for epochs 1-5 and not in the 6th (ConQueR's
     env.py:14-15; Voxel-DETR's env.py:13 fades 1/6 of all iterations, the same last epoch)."""
-    from conquer.data.dataset import gt_aug_on
+    from conquer.train.run_span import RunSpan
 
     cfg = load_config(REPO / "configs" / f"{name}.toml").train
     assert cfg.epochs == 6
-    spe = 120
-    on = [[gt_aug_on(e, s, spe, cfg.epochs, cfg.augment.gt_aug_fade_epochs) for s in range(spe)]
-          for e in range(cfg.epochs)]
+    span = RunSpan(total_steps=cfg.epochs * 120, steps_per_epoch=120, fade_epochs=cfg.augment.gt_aug_fade_epochs)
+    on = [span.gt_aug_steps(e, 0) for e in range(cfg.epochs)]
     assert all(all(epoch) for epoch in on[:5]) and not any(on[5])
 
 

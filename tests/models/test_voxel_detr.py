@@ -92,8 +92,8 @@ def test_paper_config_forward_on_a_cropped_range():
     assert 12e6 < parts["total"] < 20e6 and parts["backbone"] == 9_576_176 - (64 * 64 * 3 + 2 * 64)
     with torch.no_grad():
         out = model(collate([_sample(cropped, n_vox=20000)], model.coder))
-    assert out["heads"][-1]["logits"].shape == (1, 1000, 3)
-    assert out["enc"]["logits"].shape[1] == 38 * 38  # 304 x 304 grid / 8
+    assert out.heads[-1].logits.shape == (1, 1000, 3)
+    assert out.enc.logits.shape[1] == 38 * 38  # 304 x 304 grid / 8
 
 
 def test_extra_query_groups_do_not_change_the_queries(tiny_cfg):
@@ -107,8 +107,8 @@ def test_extra_query_groups_do_not_change_the_queries(tiny_cfg):
     with torch.no_grad():
         memory, enc = model.proposals(model.bev(batch))
         q = 30
-        ref = enc["codes"][:, :q].detach()
-        cls_part = enc["logits"][:, :q, :1].sigmoid().expand(-1, -1, 3)
+        ref = enc.codes[:, :q].detach()
+        cls_part = enc.logits[:, :q, :1].sigmoid().expand(-1, -1, 3)
         plain = model.decode(memory, ref, cls_part)
         g = 7
         extra_ref = torch.rand(1, g, 8)
@@ -119,13 +119,13 @@ def test_extra_query_groups_do_not_change_the_queries(tiny_cfg):
                                                              "attn_mask": mask})
     assert len(grouped) == len(plain) == tiny_cfg.model.transformer.decoder_layers
     for a, b in zip(plain, grouped):
-        assert b["logits"].shape[1] == q + g and b["embed"].shape[-1] == 3 + 8
+        assert b.logits.shape[1] == q + g and b.embed.shape[-1] == 3 + 8
         for key in ("logits", "codes", "embed", "hidden"):
-            assert (a[key] - b[key][:, :q]).abs().max() <= 1e-5
+            assert (getattr(a, key) - getattr(b, key)[:, :q]).abs().max() <= 1e-5
     # Without the mask the group does change the queries (the test can fail).
     with torch.no_grad():
         unmasked = model.decode(memory, ref, cls_part, extra={"ref": extra_ref, "cls_part": torch.rand(1, g, 3)})
-    assert (plain[-1]["logits"] - unmasked[-1]["logits"][:, :q]).abs().max() > 1e-4
+    assert (plain[-1].logits - unmasked[-1].logits[:, :q]).abs().max() > 1e-4
 
 
 def test_select_queries_topk_and_local_max():
@@ -223,8 +223,8 @@ def _decode_recorded(model, memory, ref, cls_part) -> tuple[list[dict], list[dic
     finally:
         for h in handles:
             h.remove()
-    refs = [ref] + [o["codes"] for o in outs[:-1]]
-    classes = [cls_part] + [o["logits"].sigmoid() for o in outs[:-1]]
+    refs = [ref] + [o.codes for o in outs[:-1]]
+    classes = [cls_part] + [o.logits.sigmoid() for o in outs[:-1]]
     embs = [mlp(torch.cat([c, r], -1)) for mlp, c, r in zip(model.query_pos, classes, refs)]
     return outs, seen, embs
 
@@ -253,8 +253,8 @@ def test_box_embedding_is_a_positional_term(tiny_cfg):
     close(seen[0]["cross"], seen[0]["content"])
     for i in range(1, len(outs)):
         q, k, v = seen[i]["qkv"]
-        close(v, outs[i - 1]["hidden"])  # the values: the content alone
-        close(q, outs[i - 1]["hidden"] + embs[i])
+        close(v, outs[i - 1].hidden)  # the values: the content alone
+        close(q, outs[i - 1].hidden + embs[i])
         close(k, q)
         close(seen[i]["cross"], seen[i]["content"] + embs[i])
     # "residual", same weights: the same first layer, then the embedding in the values.
@@ -264,13 +264,13 @@ def test_box_embedding_is_a_positional_term(tiny_cfg):
     res_model.eval()
     with torch.no_grad():
         res, res_seen, res_embs = _decode_recorded(res_model, memory, ref, cls_part)
-    close(res[0]["hidden"], outs[0]["hidden"])
+    close(res[0].hidden, outs[0].hidden)
     for i in range(1, len(res)):
         q, k, v = res_seen[i]["qkv"]
-        close(v, res[i - 1]["hidden"] + res_embs[i])
+        close(v, res[i - 1].hidden + res_embs[i])
         close(q, v)
         close(res_seen[i]["cross"], res_seen[i]["content"])
-    assert (res[-1]["hidden"] - outs[-1]["hidden"]).abs().max() > 1e-2
+    assert (res[-1].hidden - outs[-1].hidden).abs().max() > 1e-2
 
 
 def test_encoder_loss_matches_among_the_queries(tiny_cfg):
@@ -285,7 +285,7 @@ def test_encoder_loss_matches_among_the_queries(tiny_cfg):
     crit = DetectionCriterion(model.num_classes, tiny_cfg.model.loss, model.coder)
     _, _, indices = crit(out, batch["targets"], 8)
     for b, (cells, _) in enumerate(indices["enc"]):
-        assert len(cells) == 4 and set(cells.tolist()) <= set(out["query_index"][b].tolist())
+        assert len(cells) == 4 and set(cells.tolist()) <= set(out.query_index[b].tolist())
 
 
 def _layer1_box_backward(cfg, look_twice: bool) -> tuple[torch.Tensor | None, torch.Tensor, torch.Tensor]:
@@ -300,8 +300,8 @@ def _layer1_box_backward(cfg, look_twice: bool) -> tuple[torch.Tensor | None, to
     memory, enc = model.proposals(model.bev(batch))
     _, ref, cls_part = model.queries(memory, enc)
     heads = model.decode(memory, ref, cls_part)
-    heads[1]["codes"].sum().backward()
-    return model.heads[0].box.layers[-1].weight.grad, model.heads[1].box.layers[-1].weight.grad, heads[1]["codes"]
+    heads[1].codes.sum().backward()
+    return model.heads[0].box.layers[-1].weight.grad, model.heads[1].box.layers[-1].weight.grad, heads[1].codes
 
 
 def test_look_forward_twice_trains_the_previous_layers_box(tiny_cfg):

@@ -61,12 +61,12 @@ def test_two_runs_of_one_config_stay_apart(tmp_path):
 
 def test_labels_name_the_config_difference(tmp_path):
     cfg = load_config(REPO / "configs" / "conquer_tiny.toml")
-    tau = load_config(REPO / "configs" / "conquer_tiny.toml", {"model.contrast.tau": 0.2})
+    tau = load_config(REPO / "configs" / "conquer_tiny.toml", {"model.query_contrast.tau": 0.2})
     _write(tmp_path, "d", _metrics(0.2, "runs/d/checkpoints/last.pt", cfg, sha="d"))
     _write(tmp_path, "t", _metrics(0.2, "runs/t/checkpoints/last.pt", tau, sha="t"))
     _write(tmp_path, "u", _metrics(0.2, "runs/u/checkpoints/last.pt", cfg, sha="d2"))
     labels = sorted(r.label for r in collect([tmp_path]))
-    assert labels[-1] == "conquer_tiny [model.contrast.tau=0.2]"
+    assert labels[-1] == "conquer_tiny [model.query_contrast.tau=0.2]"
 
 
 def test_paper_rows():

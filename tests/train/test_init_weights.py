@@ -32,10 +32,10 @@ def test_init_takes_the_weights_and_starts_the_schedule_afresh(tiny_cache, tmp_p
     assert any(not torch.equal(v, trained[k]) for k, v in fresh.model.state_dict().items())
     assert tuned.step == 0 and tuned.scheduler.last_epoch == 0 and not tuned.optimizer.state
 
-    # ConQueR from a Voxel-DETR checkpoint: its contrast modules are missing, the EMA decoder
+    # ConQueR from a Voxel-DETR checkpoint: its Query Contrast modules are missing, the EMA decoder
     # starts as a copy of the loaded decoder.
     qc = _trainer("conquer_tiny", split, tmp_path / "qc", init=source)
-    ema = {k[len("contrast.ema."):]: v for k, v in qc.model.state_dict().items() if k.startswith("contrast.ema.")}
+    ema = {k[len("ema_decoder."):]: v for k, v in qc.model.state_dict().items() if k.startswith("ema_decoder.")}
     assert ema and all(torch.equal(v, trained[k]) for k, v in ema.items())
 
 
@@ -51,7 +51,8 @@ def test_init_through_the_cli_lists_what_it_left_out(tiny_cache, tmp_path, capsy
     assert "initial weights from" in out.out + out.err and "the EMA decoder starts as a copy" in out.out + out.err
     first = [json.loads(line) for line in (tmp_path / "qc" / "metrics.jsonl").read_text().splitlines()]
     init = next(r["init"] for r in first if "init" in r)
-    assert init["missing"] and all(k.startswith("contrast.") for k in init["missing"]) and not init["unexpected"]
+    assert init["missing"] and not init["unexpected"]
+    assert all(k.startswith(("query_contrast.", "ema_decoder.")) for k in init["missing"])
     with pytest.raises(SystemExit) as refused:
         main(["train", "--name", "qc", "--runs", str(tmp_path), "--resume", "--init", str(source)])
     assert refused.value.code == 2 and "--init starts a new run" in capsys.readouterr().err

@@ -8,6 +8,7 @@ import torch
 from conquer.checkpoint import load_checkpoint
 from conquer.models.voxel_detr import VoxelDETR
 from conquer.train.optim import build_optimizer, build_scheduler, rebuild_scheduler, stretch_scheduler
+from conquer.train.run_span import RunSpan
 from conquer.train.sampler import EpochBatchSampler
 from conquer.train.trainer import Trainer, TrainingError, TrainOptions, replace_train
 from tests.support.train_runs import read_records
@@ -92,7 +93,7 @@ def test_budget_plans_fewer_steps_and_ends_the_cycle(budget_run, tiny_cfg):
     assert [lrs[s] for s in (1, 2, 3)] == pytest.approx(_one_cycle_lrs(o, CAP)[:3], rel=1e-12)
     assert [lrs[s] for s in (4, 5, 6)] == pytest.approx(_one_cycle_lrs(o, 6)[3:], rel=1e-12)
     # GT-Aug fades over the last epoch of the 6 steps, not of the cap's 8.
-    assert trainer.dataset.total_epochs == 6 / trainer.spe
+    assert trainer.span.total_epochs == 6 / trainer.spe and trainer.span.fade_epochs == 1.0
 
 
 def test_budget_plan_is_recorded(budget_run):
@@ -238,21 +239,19 @@ def test_planned_fade_reaches_the_loader_workers(tiny_cfg, caches, tmp_path):
 
     trainer.train_step = recording
     result = trainer.run()
-    assert result.plan["total_steps"] == 5 and trainer.dataset.total_epochs == 5 / 4
+    assert result.plan["total_steps"] == 5 and trainer.span.total_epochs == 5 / 4
 
-    def expected(step: int, total_epochs: float) -> tuple:
+    def expected(step: int, total_steps: int) -> tuple:
         epoch, index = divmod(step - 1, trainer.spe)
-        keys = list(EpochBatchSampler(len(trainer.dataset), cfg.train.batch_size, cfg.train.seed, epoch))[index]
-        saved, trainer.dataset.total_epochs = trainer.dataset.total_epochs, total_epochs
-        try:
-            samples = [trainer.dataset[k] for k in keys]
-        finally:
-            trainer.dataset.total_epochs = saved
+        span = RunSpan(total_steps, trainer.spe, cfg.train.augment.gt_aug_fade_epochs)
+        keys = list(EpochBatchSampler(len(trainer.dataset), cfg.train.batch_size, cfg.train.seed, epoch,
+                                      span=lambda: span))[index]
+        samples = [trainer.dataset[k] for k in keys]
         return sum(len(s.voxel_coords) for s in samples), [len(s.labels) for s in samples]
 
-    assert expected(4, CAP / 4) != expected(4, 5 / 4)  # GT-Aug changes this batch
-    assert trainer.dataset.gt_aug_active(0, 2) is False and seen[4] == expected(4, 5 / 4)
-    assert seen[5] == expected(5, 5 / 4)
+    assert expected(4, CAP) != expected(4, 5)  # GT-Aug changes this batch
+    assert trainer.span.gt_aug(0, 2) is False and seen[4] == expected(4, 5)
+    assert seen[5] == expected(5, 5)
 
 
 def test_budget_does_not_count_validation(tiny_cfg, caches, tmp_path):

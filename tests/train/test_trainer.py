@@ -75,8 +75,8 @@ def test_resume_reaches_the_same_weights(config, tiny_cfg, caches, tmp_path):
     diff = max((a[n].double() - b[n].double()).abs().max().item() for n in a)
     assert diff == 0.0
     if config == "conquer_tiny":  # the EMA decoder is in the compared state, and it moved
-        ema = [n for n in a if n.startswith("contrast.ema.")]
-        assert ema and any((a[n] != a[n.replace("contrast.ema.", "")]).any() for n in ema)
+        ema = [n for n in a if n.startswith("ema_decoder.")]
+        assert ema and any((a[n] != a[n.replace("ema_decoder.", "")]).any() for n in ema)
     # ... and the optimiser state and schedule too.
     assert straight.scheduler.state_dict()["last_epoch"] == resumed.scheduler.state_dict()["last_epoch"] == 2 * k
     with pytest.raises(TrainingError, match="planned 8 steps"):
