@@ -130,11 +130,13 @@ def prepare_command(
             + (f"; GT database: {summary.gt_objects} objects" if split == "train" else "")
         )
     if summary.skipped:
-        console.print(f"[yellow]skipped {len(summary.skipped)} corrupt segment(s) whole (none of their frames is in "
-                      f"the cache; {summary.frames} frames are), listed in the manifest (`conquer info "
-                      f"{summary.out_dir}`):[/]")
-        for _, reason in summary.skipped:
-            console.print(f"  {reason}", soft_wrap=True, highlight=False)
+        lost = sum(summary.skipped_frames.values())
+        console.print(f"[yellow]skipped {len(summary.skipped)} corrupt segment(s) whole: {lost} frame(s) they held "
+                      f"before their damage are not in the cache ({summary.frames} frames are), listed in the "
+                      f"manifest (`conquer info {summary.out_dir}`):[/]")
+        for where, reason in summary.skipped:
+            console.print(f"  {reason} ({summary.skipped_frames.get(where, 0)} intact frames)", soft_wrap=True,
+                          highlight=False)
 
 
 def _refuse_cache_root(path: Path) -> None:
@@ -163,7 +165,9 @@ def info_command(split_dir: Path = typer.Argument(..., help="A prepared split fo
     whole = completeness(split_dir)
     console.print(f"shards       {whole.describe()}", highlight=False)
     for where, why in whole.skipped:
-        console.print(f"skipped      {where}: {why}", highlight=False, soft_wrap=True)
+        frames = whole.skipped_frames.get(where)
+        console.print(f"skipped      {why}" + ("" if frames is None else f" ({frames} intact frames, not cached)"),
+                      highlight=False, soft_wrap=True)
     if cache.split == "train":
         counts = gt_database_summary(split_dir)
         console.print("gt database  " + ", ".join(f"{k} {n}" for k, n in counts.items()))

@@ -23,6 +23,8 @@ class Completeness:
     plans: dict[int, set[int]] = field(default_factory=dict)  # n -> the shard indices with a manifest
     unfinished: list[str] = field(default_factory=list)  # "i/n" (or "all") of manifests never completed
     skipped: list[tuple[str, str]] = field(default_factory=list)  # (file, why) of segments skipped as corrupt
+    #: Per skipped file, the frames it held before its damage (absent from manifests of older runs).
+    skipped_frames: dict[str, int] = field(default_factory=dict)
 
     @property
     def missing(self) -> list[str]:
@@ -54,7 +56,10 @@ def completeness(split_dir: str | Path) -> Completeness:
         out.plans.setdefault(n, set()).add(i)
         if m.get("complete") is False:
             out.unfinished.append("all" if n == 1 else f"{i}/{n}")
-        out.skipped += [tuple(x) for x in m.get("skipped", [])]
+        for entry in m.get("skipped", []):
+            out.skipped.append((entry[0], entry[1]))
+            if len(entry) > 2:
+                out.skipped_frames[entry[0]] = entry[2]
     return out
 
 

@@ -62,6 +62,8 @@ class PrepareSummary:
     prepared: list[str] = field(default_factory=list)  # segments written by this run
     resumed: list[str] = field(default_factory=list)  # segments already done, skipped
     skipped: list[tuple[str, str]] = field(default_factory=list)  # (file, reason) of corrupt inputs
+    #: Per skipped file, the frames it still held before its damage (none of them is in the cache).
+    skipped_frames: dict[str, int] = field(default_factory=dict)
     frames: int = 0  # frames written by this run
     gt_objects: int = 0
     seconds: float = 0.0
@@ -260,7 +262,8 @@ def prepare(
     if not manifest["shards"] and not book.summary.resumed:
         raise ConquerError(f"no segment of {src} could be prepared "
                            f"(all {len(book.summary.skipped)} skipped as corrupt)")
-    manifest.update(complete=True, skipped=[list(x) for x in book.summary.skipped])
+    manifest.update(complete=True, skipped=[[where, why, book.summary.skipped_frames[where]]
+                                            for where, why in book.summary.skipped])
     write_json_atomic(manifest_path, manifest)
     book.summary.seconds = time.perf_counter() - t0
     return book.summary
@@ -335,6 +338,7 @@ class _Book:
         if not self.skip_corrupt:
             raise exc
         self.summary.skipped.append((f.where, str(exc)))
+        self.summary.skipped_frames[f.where] = f.intact_frames()
         self.tell(f, f"skipped: {exc}")
 
     def tell(self, f: Source, status: str) -> None:

@@ -16,7 +16,7 @@ from conquer.errors import ConquerError, DataError
 from conquer.files import sha256_file
 from conquer.wod import v2_reader
 from conquer.wod.frame import FrameData, decode_frame
-from conquer.wod.tfrecord import count_records, read_records
+from conquer.wod.tfrecord import count_records, intact_records, read_records
 
 SourceFormat = Literal["v1", "v2"]
 FORMATS: tuple[str, ...] = get_args(SourceFormat)
@@ -43,6 +43,16 @@ class Source:
         if self.format == "v1":
             return {"tfrecord": self.path}
         return self._v2().files(with_labels)
+
+    def intact_frames(self) -> int:
+        """Frames a damaged segment still holds before its damage (v1: intact records; v2: its
+        frame count where the components can still be counted, else 0)."""
+        if self.format == "v1":
+            return intact_records(self.path)
+        try:
+            return v2_reader.count_frames(self._v2())
+        except DataError:
+            return 0
 
     def count_frames(self) -> int:
         if self.format == "v1":

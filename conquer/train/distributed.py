@@ -96,6 +96,15 @@ def rank0_flag(flag: bool, device: torch.device) -> bool:
     return rank0_values([float(flag)], device)[0] > 0.5
 
 
+def every_rank_object(obj: Any) -> list[Any]:
+    """Every rank's picklable ``obj``, in rank order, on every rank (``[obj]`` in one process)."""
+    if world()[1] == 1:
+        return [obj]
+    out: list[Any] = [None] * world()[1]
+    dist.all_gather_object(out, obj)
+    return out
+
+
 def rank0_object(obj: Any, device: torch.device) -> Any:
     """Rank 0's picklable ``obj`` on every rank (``obj`` of the other ranks is ignored)."""
     if world()[1] == 1:

@@ -62,6 +62,7 @@ from conquer.train.batch import float32_outputs, to_device
 from conquer.train.budget import TimeBudget
 from conquer.train.direction_log import DirectionWindow
 from conquer.train.distributed import (
+    every_rank_object,
     global_num_boxes,
     init_distributed,
     local_processes,
@@ -181,13 +182,16 @@ class Trainer(TimeBudget, StepLogging):
         self._on_event(msg)
 
     # -- checkpoints ----------------------------------------------------------------------
-    def state(self) -> dict[str, Any]:
+    def state(self, rng_per_rank: list[dict] | None = None) -> dict[str, Any]:
+        """What a checkpoint holds; ``rng_per_rank``: every rank's random states (a resume gives each
+        rank its own: the model draws random numbers in training, e.g. the noised GT groups)."""
         return {
             "model": self.model.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "scaler": self.scaler.state_dict(),
             "rng": rng_state(),
+            "rng_per_rank": rng_per_rank,
             "step": self.step,
             "total_steps": self.total_steps,
             "step_cap": self.step_cap,
@@ -202,9 +206,11 @@ class Trainer(TimeBudget, StepLogging):
         }
 
     def save(self, name: str) -> Path | None:
+        """Rank 0 writes the checkpoint (every rank calls this at the same step: it gathers their random states)."""
+        rng_per_rank = every_rank_object(rng_state())
         if self.rank != 0:
             return None
-        return save_checkpoint(self.ckpt_dir / name, self.state())
+        return save_checkpoint(self.ckpt_dir / name, self.state(rng_per_rank))
 
     def restore(self, path: Path) -> None:
         state = load_checkpoint(path, map_location=self.device)
@@ -232,7 +238,8 @@ class Trainer(TimeBudget, StepLogging):
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.scaler.load_state_dict(state["scaler"])
-        set_rng_state(state["rng"])
+        own = state.get("rng_per_rank")
+        set_rng_state(own[self.rank] if own is not None and len(own) == self.world_size else state["rng"])
         self.step = int(state["step"])
         self.best = state.get("best")
         self.val_history = list(state.get("val_history", []))

@@ -79,6 +79,17 @@ def read_records(path: str | Path) -> Iterator[tuple[int, bytes]]:
         yield from iter_records(f, str(path))
 
 
+def intact_records(path: str | Path) -> int:
+    """Records before the first damage (framing and both CRCs checked): what a damaged file still holds."""
+    n = 0
+    try:
+        for _ in read_records(path):
+            n += 1
+    except DataError:
+        pass
+    return n
+
+
 def count_records(path: str | Path) -> int:
     """Number of records, from the length headers alone (no CRC checks; for progress bars)."""
     n = 0

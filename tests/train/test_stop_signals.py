@@ -116,3 +116,48 @@ def test_every_rank_stops_when_any_rank_is_signalled(tmp_path):
     mp.start_processes(_rank, args=(2, port, str(tmp_path / "r")), nprocs=2, join=True, start_method="spawn")
     got = [json.loads((tmp_path / f"r.{k}").read_text()) for k in (0, 1)]
     assert got == [[None, signal.SIGTERM], [None, signal.SIGTERM]]
+
+
+def _torchrun(cache: Path, runs: Path, port: int, *extra: str) -> list[str]:
+    """`conquer train` on two CPU processes (gloo) under torch.distributed.run, as a cluster starts it."""
+    return [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", str(port),
+            *_argv(cache, runs, *extra)[1:]]
+
+
+def test_sigterm_under_torchrun_stops_every_rank_at_one_step_and_resume_continues(tiny_cache, tmp_path):
+    """A scheduler's SIGTERM to the whole job (torchrun's agent and both ranks): the ranks finish
+    the same step, rank 0 saves, and a resumed two-process run has the uninterrupted one's losses."""
+    import socket
+
+    def port() -> int:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            return s.getsockname()[1]
+
+    _, cache = tiny_cache("train")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    straight = subprocess.run(_torchrun(cache, tmp_path / "straight", port(), "--workers", "0"), cwd=REPO, env=env,
+                              capture_output=True, text=True, timeout=600)
+    assert straight.returncode == 0, straight.stderr
+    proc = subprocess.Popen(_torchrun(cache, tmp_path / "cut", port(), "--workers", "0"), cwd=REPO, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    run, deadline = tmp_path / "cut" / "r", time.monotonic() + 300
+    while time.monotonic() < deadline and proc.poll() is None:
+        if (run / "metrics.jsonl").exists() and max(_losses(run), default=0) >= 3:
+            break
+        time.sleep(0.05)
+    sent_after = max(_losses(run), default=0)
+    os.killpg(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=300)
+    assert 3 <= sent_after < STEPS, "the run ended before the signal: make it longer"
+    assert proc.returncode != 0  # torchrun's own code for a signalled job
+    stopped_at = load_checkpoint(run / "checkpoints" / "last.pt")["step"]
+    assert sent_after <= stopped_at < STEPS
+    # One line, from rank 0, after both ranks agreed on the step (an all-reduce each step).
+    lines = [x for x in err.splitlines() if f"stopped by SIGTERM at step {stopped_at} of {STEPS}" in x]
+    assert lines and max(_losses(run)) == stopped_at, err
+    resumed = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port",
+                              str(port()), "-m", "conquer_cli", "train", "--name", "r", "--runs", str(tmp_path / "cut"),
+                              "--resume"], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr
+    assert _losses(run) == _losses(tmp_path / "straight" / "r")
