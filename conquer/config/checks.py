@@ -35,3 +35,10 @@ def check_choices(obj: Any, section: str) -> None:
         for v in value if many else (value,):
             if v not in choices:
                 raise ConfigError(f"{section}.{name}: must be one of {', '.join(map(repr, choices))}, got {v!r}")
+
+
+def check_non_negative(obj: Any, section: str, names: tuple[str, ...]) -> None:
+    """Each named field of ``obj`` is >= 0 (else a ConfigError naming ``section.field``)."""
+    for name in names:
+        if getattr(obj, name) < 0:
+            raise ConfigError(f"{section}.{name}: must be >= 0, got {getattr(obj, name)}")

@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar, Literal
 
-from conquer.config.checks import check_choices
+from conquer.config.checks import check_choices, check_non_negative
 from conquer.errors import ConfigError
 
 
@@ -67,9 +67,7 @@ class DenoisingConfig:
 
     def __post_init__(self) -> None:
         check_choices(self, self.SECTION)
-        for name in ("cls_weight", "bbox_weight", "giou_weight", "heading_weight"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"{self.SECTION}.{name}: must be >= 0, got {getattr(self, name)}")
+        check_non_negative(self, self.SECTION, ("cls_weight", "bbox_weight", "giou_weight", "heading_weight"))
 
     def weights(self) -> dict[str, float]:
         """The weight of each denoising loss term, by the term's name."""

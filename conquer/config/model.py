@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import ClassVar, Literal
 
-from conquer.config.checks import check_choices
+from conquer.config.checks import check_choices, check_non_negative
 from conquer.config.conquer_parts import DenoisingConfig, EmaConfig, NoisedGTConfig, QueryContrastConfig
 from conquer.errors import ConfigError
 
@@ -211,10 +211,8 @@ class LossConfig:
 
     def __post_init__(self) -> None:
         check_choices(self, self.SECTION)
-        for name in ("cls_weight", "bbox_weight", "giou_weight", "heading_weight", "direction_weight",
-                     "direction_gt_weight"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"model.loss.{name}: must be >= 0, got {getattr(self, name)}")
+        check_non_negative(self, self.SECTION, ("cls_weight", "bbox_weight", "giou_weight", "heading_weight",
+                                                "direction_weight", "direction_gt_weight"))
 
 
 @dataclass(frozen=True)
