@@ -37,4 +37,9 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
                            f"{exc.__class__.__name__}") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise ConquerError(f"{path} is not a conquer checkpoint")
+    if "contrast" in ((state.get("config") or {}).get("model") or {}):
+        # Its config names model.contrast and its weights contrast.*: both were renamed.
+        raise ConquerError(f"{path} was written before model.contrast was split into model.noised_gts / denoising / "
+                           "query_contrast / ema: this version cannot read it (retrain, or use the version that "
+                           "wrote it)")
     return state

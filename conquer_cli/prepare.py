@@ -131,9 +131,9 @@ def prepare_command(
         )
     if summary.skipped:
         lost = sum(summary.skipped_frames.values())
-        console.print(f"[yellow]skipped {len(summary.skipped)} corrupt segment(s) whole: {lost} frame(s) they held "
-                      f"before their damage are not in the cache ({summary.frames} frames are), listed in the "
-                      f"manifest (`conquer info {summary.out_dir}`):[/]")
+        console.print(f"[yellow]skipped {len(summary.skipped)} corrupt segment(s) whole: the {lost} intact frame(s) "
+                      f"in them are not in the cache ({summary.frames} frames are), listed in the manifest "
+                      f"(`conquer info {summary.out_dir}`):[/]")
         for where, reason in summary.skipped:
             console.print(f"  {reason} ({summary.skipped_frames.get(where, 0)} intact frames)", soft_wrap=True,
                           highlight=False)

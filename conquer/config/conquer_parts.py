@@ -168,5 +168,5 @@ def renamed_key_message(key: str) -> str | None:
         return f"{key} is now {RENAMED[key]}"
     if key == "model.contrast" or key.startswith("model.contrast."):
         return (f"{key}: the model.contrast section is split into {NoisedGTConfig.SECTION}, "
-                f"{DenoisingConfig.SECTION}, {_QC} and {EmaConfig.SECTION} (docs/configs.md)")
+                f"{DenoisingConfig.SECTION}, {_QC} and {EmaConfig.SECTION} (docs/model.md)")
     return None

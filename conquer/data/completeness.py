@@ -23,7 +23,7 @@ class Completeness:
     plans: dict[int, set[int]] = field(default_factory=dict)  # n -> the shard indices with a manifest
     unfinished: list[str] = field(default_factory=list)  # "i/n" (or "all") of manifests never completed
     skipped: list[tuple[str, str]] = field(default_factory=list)  # (file, why) of segments skipped as corrupt
-    #: Per skipped file, the frames it held before its damage (absent from manifests of older runs).
+    #: Per skipped file, its intact frames (absent from manifests of older runs).
     skipped_frames: dict[str, int] = field(default_factory=dict)
 
     @property

@@ -62,7 +62,7 @@ class PrepareSummary:
     prepared: list[str] = field(default_factory=list)  # segments written by this run
     resumed: list[str] = field(default_factory=list)  # segments already done, skipped
     skipped: list[tuple[str, str]] = field(default_factory=list)  # (file, reason) of corrupt inputs
-    #: Per skipped file, the frames it still held before its damage (none of them is in the cache).
+    #: Per skipped file, its intact frames (framed records; none of them is in the cache).
     skipped_frames: dict[str, int] = field(default_factory=dict)
     frames: int = 0  # frames written by this run
     gt_objects: int = 0

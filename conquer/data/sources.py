@@ -45,7 +45,7 @@ class Source:
         return self._v2().files(with_labels)
 
     def intact_frames(self) -> int:
-        """Frames a damaged segment still holds before its damage (v1: intact records; v2: its
+        """Frames a damaged segment still holds (v1: its intact records; v2: its
         frame count where the components can still be counted, else 0)."""
         if self.format == "v1":
             return intact_records(self.path)

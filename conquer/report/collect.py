@@ -80,9 +80,10 @@ class EvalRecord:
 
     @property
     def is_conquer(self) -> bool:
-        """Whether the stored config trains ConQueR (its denoising or Query Contrast on)."""
+        """Whether the stored config trains ConQueR (its denoising or Query Contrast on; an eval
+        recorded before the split of ``model.contrast``: its ``enabled``)."""
         model = (self.config or {}).get("model", {})
-        return any(bool((model.get(s) or {}).get("enabled")) for s in ("query_contrast", "denoising"))
+        return any(bool((model.get(s) or {}).get("enabled")) for s in ("query_contrast", "denoising", "contrast"))
 
     @property
     def model_label(self) -> str:

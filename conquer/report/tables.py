@@ -37,7 +37,8 @@ ABLATIONS: dict[str, tuple[str, ...]] = {
                                                           "model.query_contrast.gt_head",
                                                           "model.denoising.negative_groups",
                                                           "model.denoising.cls_weight", "model.denoising.bbox_weight",
-                                                          "model.denoising.giou_weight"),
+                                                          "model.denoising.giou_weight",
+                                                          "model.denoising.heading_weight"),
 }
 
 

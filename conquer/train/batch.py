@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 
 
@@ -14,11 +16,15 @@ def to_device(batch: dict, device: torch.device) -> dict:
     return out
 
 
-def float32_outputs(outputs: dict) -> dict:
-    """AMP outputs back to float32 for the losses (matching and GIoU are precision-sensitive)."""
+def float32_outputs(outputs):
+    """AMP outputs (a :class:`~conquer.models.outputs.ModelOutput`, its fields' dataclasses, dicts,
+    lists) back to float32 for the losses (matching and GIoU are precision-sensitive)."""
     def conv(x):
         if isinstance(x, torch.Tensor) and x.is_floating_point():
             return x.float()
+        if dataclasses.is_dataclass(x) and not isinstance(x, type):
+            return dataclasses.replace(x, **{f.name: conv(getattr(x, f.name)) for f in dataclasses.fields(x)
+                                             if f.init})
         if isinstance(x, dict):
             return {k: conv(v) for k, v in x.items()}
         if isinstance(x, (list, tuple)):

@@ -26,6 +26,8 @@ def init_distributed(device: torch.device) -> bool:
     """Join the process group when launched by torchrun (``WORLD_SIZE`` > 1); True when this
     call created it (and so should destroy it, :func:`shutdown_distributed`)."""
     if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
+        if device.type == "cuda":
+            torch.cuda.set_device(device)  # NCCL's object collectives use the current device
         dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
         return True
     return False
@@ -96,12 +98,17 @@ def rank0_flag(flag: bool, device: torch.device) -> bool:
     return rank0_values([float(flag)], device)[0] > 0.5
 
 
-def every_rank_object(obj: Any) -> list[Any]:
-    """Every rank's picklable ``obj``, in rank order, on every rank (``[obj]`` in one process)."""
-    if world()[1] == 1:
+def every_rank_object(obj: Any, device: torch.device) -> list[Any]:
+    """Every rank's picklable ``obj``, in rank order, on every rank (``[obj]`` in one process);
+    each rank's in turn, through ``device`` (NCCL's tensors must live on this rank's GPU)."""
+    rank, size = world()
+    if size == 1:
         return [obj]
-    out: list[Any] = [None] * world()[1]
-    dist.all_gather_object(out, obj)
+    out = []
+    for src in range(size):
+        box = [obj if src == rank else None]
+        dist.broadcast_object_list(box, src=src, device=device)
+        out.append(box[0])
     return out
 
 

@@ -207,7 +207,7 @@ class Trainer(TimeBudget, StepLogging):
 
     def save(self, name: str) -> Path | None:
         """Rank 0 writes the checkpoint (every rank calls this at the same step: it gathers their random states)."""
-        rng_per_rank = every_rank_object(rng_state())
+        rng_per_rank = every_rank_object(rng_state(), self.device)
         if self.rank != 0:
             return None
         return save_checkpoint(self.ckpt_dir / name, self.state(rng_per_rank))

@@ -80,12 +80,13 @@ def read_records(path: str | Path) -> Iterator[tuple[int, bytes]]:
 
 
 def intact_records(path: str | Path) -> int:
-    """Records before the first damage (framing and both CRCs checked): what a damaged file still holds."""
+    """Records before the first damage of the framing (lengths and both CRCs checked): what a
+    damaged file still holds (a record that frames well but does not decode counts)."""
     n = 0
     try:
         for _ in read_records(path):
             n += 1
-    except DataError:
+    except (DataError, OSError):
         pass
     return n
 

@@ -137,7 +137,7 @@ def test_skip_corrupt_summary(tmp_path):
     assert proc.returncode == 1 and "broken.tfrecord at byte 0" in _one_line_error(proc)
     proc = conquer(*base, "--skip-corrupt")
     assert proc.returncode == 0 and "skipped 1 corrupt segment" in proc.stdout and "broken.tfrecord" in proc.stdout
-    assert "0 frame(s) they held before their damage" in proc.stdout  # no intact record in it
+    assert "the 0 intact frame(s) in them" in proc.stdout  # no intact record in it
 
 
 def test_skip_corrupt_counts_the_frames_a_damaged_file_held(tmp_path):
@@ -153,7 +153,7 @@ def test_skip_corrupt_counts_the_frames_a_damaged_file_held(tmp_path):
     proc = conquer("prepare", str(raw), str(cache), "--split", "val", "--config", TINY, "--workers", "1",
                    "--skip-corrupt")
     assert proc.returncode == 0, proc.stderr
-    assert "2 frame(s) they held before their damage are not in the cache (3 frames are)" in proc.stdout, proc.stdout
+    assert "the 2 intact frame(s) in them are not in the cache (3 frames are)" in proc.stdout, proc.stdout
     assert "truncated TFRecord" in proc.stdout and "(2 intact frames)" in proc.stdout
     shown = conquer("info", str(cache / "val"))
     assert shown.returncode == 0 and "(2 intact frames, not cached)" in shown.stdout, shown.stdout

@@ -56,3 +56,12 @@ def test_init_through_the_cli_lists_what_it_left_out(tiny_cache, tmp_path, capsy
     with pytest.raises(SystemExit) as refused:
         main(["train", "--name", "qc", "--runs", str(tmp_path), "--resume", "--init", str(source)])
     assert refused.value.code == 2 and "--init starts a new run" in capsys.readouterr().err
+
+
+def test_a_checkpoint_of_the_former_contrast_layout_is_refused_in_one_line(tmp_path):
+    from conquer.checkpoint import load_checkpoint, save_checkpoint
+    from conquer.errors import ConquerError
+
+    path = save_checkpoint(tmp_path / "old.pt", {"model": {}, "config": {"model": {"contrast": {"enabled": True}}}})
+    with pytest.raises(ConquerError, match="written before model.contrast was split"):
+        load_checkpoint(path)
