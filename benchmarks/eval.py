@@ -33,6 +33,18 @@ from tests.support.stress_frames import random_frames  # noqa: E402
 WOD = {"Vehicle": "VEHICLE", "Pedestrian": "PEDESTRIAN", "Cyclist": "CYCLIST"}
 
 
+def _write_inputs(d: dict, fids: list[str], tmp: Path) -> None:
+    """The frames' ground truth and predictions as eval's parquet inputs (gt.parquet, pred.parquet)."""
+    gt = pa.table({"frame_id": [fids[i] for i in d["gt_frame"]],
+                   **{c: d["gt_box"][:, k] for k, c in enumerate(BOX_COLUMNS)},
+                   "label": d["gt_type"], "num_points": d["gt_num_points"], "difficulty": d["gt_difficulty"]})
+    write_ground_truth(gt, fids, tmp / "gt.parquet")
+    pred = pa.table({"frame_id": [fids[i] for i in d["pd_frame"]],
+                     **{c: d["pd_box"][:, k] for k, c in enumerate(BOX_COLUMNS)},
+                     "score": d["pd_score"], "label": d["pd_type"]})
+    pq.write_table(pred, tmp / "pred.parquet")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=10_000)
@@ -46,14 +58,7 @@ def main() -> None:
     print(f"{args.frames} frames, {len(d['gt_frame'])} GT, {len(d['pd_frame'])} predictions")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        gt = pa.table({"frame_id": [fids[i] for i in d["gt_frame"]],
-                       **{c: d["gt_box"][:, k] for k, c in enumerate(BOX_COLUMNS)},
-                       "label": d["gt_type"], "num_points": d["gt_num_points"], "difficulty": d["gt_difficulty"]})
-        write_ground_truth(gt, fids, tmp / "gt.parquet")
-        pred = pa.table({"frame_id": [fids[i] for i in d["pd_frame"]],
-                         **{c: d["pd_box"][:, k] for k, c in enumerate(BOX_COLUMNS)},
-                         "score": d["pd_score"], "label": d["pd_type"]})
-        pq.write_table(pred, tmp / "pred.parquet")
+        _write_inputs(d, fids, tmp)
 
         cmd = [sys.executable, "-m", "conquer_cli", "--quiet", "eval", "--predictions", str(tmp / "pred.parquet"),
                "--ground-truth", str(tmp / "gt.parquet"), "--score-threshold", "0", "--out", str(tmp / "out")]

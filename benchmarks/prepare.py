@@ -299,9 +299,35 @@ def main() -> int:
             tmp.cleanup()
 
 
+def _official(args: argparse.Namespace, seg: Path, work: Path,
+              ours: list[np.ndarray]) -> tuple[float | None, float | None, float]:
+    """The official conversion on the same segment: (its median s/frame, the largest |xyz| difference
+    from ours, the bound that difference is held to); Nones where it is skipped."""
+    from conquer.synth import get_preset
+
+    off_s = diff = None
+    bound = 1e-3
+    if args.skip_official:
+        print("official: skipped (--skip-official)")
+    elif not args.reference_python.exists():
+        print(f"official: reference env not found at {args.reference_python}; official numbers skipped")
+    else:
+        official = run_official(args.reference_python, seg, work / "official.npz")
+        # At WOD's poses the official float32 path is itself ~1e-2 m off (tests/reference hold ours to 1e-4 m
+        # against it run in float64); near the origin it agrees to ~2e-5 m.
+        far = float(np.abs(get_preset(args.preset).world_origin).max()) > 1e3
+        bound, far_note = (3e-2, ", the official float32 error at ~5e4 m from the origin") if far else (1e-3, "")
+        secs = official["seconds"]
+        off_s = float(np.median(secs[1:] if len(secs) > 1 else secs))  # frame 0 pays TF warm-up
+        diff = max_xyz_diff(ours, official)
+        print(f"official: median {off_s * 1e3:.1f} ms/frame (frames: {', '.join(f'{s:.3f}' for s in secs)} s)")
+        print(f"points ours vs official: max |xyz diff| {diff:.2e} m ({'OK' if diff < bound else 'MISMATCH'}: "
+              f"below {bound:g} m{far_note})")
+    return off_s, diff, bound
+
+
 def bench(args: argparse.Namespace, work: Path) -> int:
     """The whole benchmark in ``work``; returns the exit status."""
-    from conquer.synth import get_preset
     from conquer.wod.tfrecord import read_records
 
     n = args.frames
@@ -324,24 +350,7 @@ def bench(args: argparse.Namespace, work: Path) -> int:
     print(f"ours prepare: {prep['seconds'] / n * 1e3:.1f} ms/frame ({n} frames), "
           f"{prep2['seconds'] / (2 * n) * 1e3:.1f} ms/frame ({2 * n} frames): {prep_s * 1e3:.1f} ms per further frame")
 
-    off_s = diff = None
-    bound = 1e-3
-    if args.skip_official:
-        print("official: skipped (--skip-official)")
-    elif not args.reference_python.exists():
-        print(f"official: reference env not found at {args.reference_python}; official numbers skipped")
-    else:
-        official = run_official(args.reference_python, seg, work / "official.npz")
-        # At WOD's poses the official float32 path is itself ~1e-2 m off (tests/reference hold ours to 1e-4 m
-        # against it run in float64); near the origin it agrees to ~2e-5 m.
-        far = float(np.abs(get_preset(args.preset).world_origin).max()) > 1e3
-        bound, far_note = (3e-2, ", the official float32 error at ~5e4 m from the origin") if far else (1e-3, "")
-        secs = official["seconds"]
-        off_s = float(np.median(secs[1:] if len(secs) > 1 else secs))  # frame 0 pays TF warm-up
-        diff = max_xyz_diff(ours, official)
-        print(f"official: median {off_s * 1e3:.1f} ms/frame (frames: {', '.join(f'{s:.3f}' for s in secs)} s)")
-        print(f"points ours vs official: max |xyz diff| {diff:.2e} m ({'OK' if diff < bound else 'MISMATCH'}: "
-              f"below {bound:g} m{far_note})")
+    off_s, diff, bound = _official(args, seg, work, ours)
 
     rows = [("ours frames/s (decode)", f"{1 / dec_s:.2f}"),
             ("ours frames/s (full prepare, per further frame)", f"{1 / prep_s:.2f}"),

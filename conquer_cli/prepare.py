@@ -66,24 +66,37 @@ def _parse_shard(value: str | None) -> tuple[int, int] | None:
     return i, n
 
 
+# The command's options (declared here so that its signature reads as one line each).
+_SRC = typer.Argument(..., rich_help_panel=INPUTS,
+                      help="A .tfrecord file, a folder of them (searched recursively), or a WOD v2 "
+                                "root (the folder holding lidar/, lidar_pose/, ...).")
+_OUT = typer.Argument(..., rich_help_panel=OUTPUT, help="Cache root; the split goes to OUT/SPLIT/.")
+_SPLIT = typer.Option(..., "--split", callback=_check_split, rich_help_panel=OUTPUT,
+                      help=f"One of: {', '.join(SPLITS)} (test has no labels), or WOD's "
+                           f"{', '.join(SPLIT_ALIASES)}.")
+_CONFIG = typer.Option(..., "--config", rich_help_panel=INPUTS,
+                       help="Config TOML (its voxel section decides the cache).")
+_WORKERS = typer.Option(os.cpu_count() or 1, "--workers", min=1, help="Parallel processes (one segment each).")
+_FRAME_STRIDE = typer.Option(1, "--frame-stride", min=1, help="Keep every K-th frame.")
+_SHARD = typer.Option(None, "--shard", help="Only segment shard i of n (i/n), to split work across machines.")
+_SKIP_CORRUPT = typer.Option(False, "--skip-corrupt", help="Skip damaged segments instead of stopping.")
+_OVERWRITE = typer.Option(False, "--overwrite", help="Delete an existing cache of this split first.")
+_FORMAT = typer.Option("auto", "--format", callback=_check_format,
+                             help="Input format: v1 (.tfrecord), v2 (parquet components) or auto (by what "
+                                  "SRC holds).")
+
+
 def prepare_command(
-    src: Path = typer.Argument(..., rich_help_panel=INPUTS,
-                               help="A .tfrecord file, a folder of them (searched recursively), or a WOD v2 "
-                                         "root (the folder holding lidar/, lidar_pose/, ...)."),
-    out: Path = typer.Argument(..., rich_help_panel=OUTPUT, help="Cache root; the split goes to OUT/SPLIT/."),
-    split: str = typer.Option(..., "--split", callback=_check_split, rich_help_panel=OUTPUT,
-                              help=f"One of: {', '.join(SPLITS)} (test has no labels), or WOD's "
-                                   f"{', '.join(SPLIT_ALIASES)}."),
-    config: Path = typer.Option(..., "--config", rich_help_panel=INPUTS,
-                                help="Config TOML (its voxel section decides the cache)."),
-    workers: int = typer.Option(os.cpu_count() or 1, "--workers", min=1, help="Parallel processes (one segment each)."),
-    frame_stride: int = typer.Option(1, "--frame-stride", min=1, help="Keep every K-th frame."),
-    shard: str = typer.Option(None, "--shard", help="Only segment shard i of n (i/n), to split work across machines."),
-    skip_corrupt: bool = typer.Option(False, "--skip-corrupt", help="Skip damaged segments instead of stopping."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Delete an existing cache of this split first."),
-    format_: str = typer.Option("auto", "--format", callback=_check_format,
-                                      help="Input format: v1 (.tfrecord), v2 (parquet components) or auto (by what "
-                                           "SRC holds)."),
+    src: Path = _SRC,
+    out: Path = _OUT,
+    split: str = _SPLIT,
+    config: Path = _CONFIG,
+    workers: int = _WORKERS,
+    frame_stride: int = _FRAME_STRIDE,
+    shard: str = _SHARD,
+    skip_corrupt: bool = _SKIP_CORRUPT,
+    overwrite: bool = _OVERWRITE,
+    format_: str = _FORMAT,
 ) -> None:
     from conquer.data.prepare import prepare
 
@@ -104,21 +117,16 @@ def prepare_command(
         bar.update(task, completed=done, total=total)
 
     try:
-        summary = prepare(
-            src,
-            out,
-            split,
-            cfg,
-            workers=workers,
-            frame_stride=frame_stride,
-            shard=shard_t,
-            skip_corrupt=skip_corrupt,
-            overwrite=overwrite,
-            source_format=format_,
-            on_progress=on_progress,
-        )
+        summary = prepare(src, out, split, cfg, workers=workers, frame_stride=frame_stride, shard=shard_t,
+                          skip_corrupt=skip_corrupt, overwrite=overwrite, source_format=format_,
+                          on_progress=on_progress)
     finally:
         bar.stop()
+    _print_summary(summary, split)
+
+
+def _print_summary(summary, split: str) -> None:
+    """What prepare did: segments and frames, and each segment skipped as corrupt."""
     if not summary.prepared and summary.resumed:
         info(f"{split}: nothing to do, all {len(summary.resumed)} segments already prepared in {summary.out_dir}")
     else:

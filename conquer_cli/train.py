@@ -53,50 +53,73 @@ torchrun --nproc-per-node 8 -m conquer_cli train --config configs/voxel_detr_wod
 """)
 
 
+# The command's options (declared here so that its signature reads as one line each).
+_RUNS = typer.Option(Path("runs"), "--runs", rich_help_panel=OUTPUT, help="Folder holding the run folders.")
+_NAME = typer.Option(..., "--name", rich_help_panel=OUTPUT, help="Run name: outputs go to RUNS/NAME/.")
+_CONFIG = typer.Option(None, "--config", rich_help_panel=INPUTS,
+                       help="Config TOML (with --resume: the run's own config.toml is used).")
+_CACHE = typer.Option(None, "--cache", rich_help_panel=INPUTS,
+                      help="Prepared training split, e.g. data/demo/cache/train.")
+_VAL = typer.Option(None, "--val", rich_help_panel=INPUTS,
+                    help="Prepared validation split: evaluated every epoch, best.pt kept.")
+_RESUME = typer.Option(False, "--resume",
+                       help="Continue RUNS/NAME from checkpoints/last.pt, with the options of its run.json.")
+_MAX_STEPS = typer.Option(None, "--max-steps", min=1,
+                          help="Train this many steps instead of the config's epochs.")
+_EPOCHS = typer.Option(None, "--epochs", min=1, help="Override train.epochs.")
+_BATCH_SIZE = typer.Option(None, "--batch-size", min=1, help="Override train.batch_size (per process).")
+_WORKERS = typer.Option(None, "--workers", min=0, help="Override train.workers (loader processes).")
+_SEED = typer.Option(None, "--seed", help="Override train.seed.")
+_DEVICE = device_option()
+_TIME_LIMIT = typer.Option(
+    None, "--time-limit", min=0.0,
+    help="Stop cleanly after this many minutes (resumable; a hard stop, the schedule is not shortened). "
+         "--resume keeps the run's unless given.")
+_TIME_BUDGET = typer.Option(
+    None, "--time-budget", min=0.0,
+    help="Plan the step count to this many minutes of training: the first steps are timed, then the schedule "
+         "is fitted to the rest (at most --max-steps / the epochs). Validation time is not counted.")
+_THREADS = typer.Option(
+    None, "--threads", show_default="auto (with --resume: the run's)",
+    help="torch threads: N, or auto (start with the cores this process may use, keep whichever of all / half / "
+         "one cores' worth of threads trains fastest, re-tried every few dozen steps; OMP_NUM_THREADS, when set, "
+         "fixes the count). A fixed N makes runs and resumes bitwise reproducible.")
+_TENSORBOARD = typer.Option(False, "--tensorboard",
+                            help="Also write TensorBoard events to RUNS/NAME/tensorboard/.")
+_SET = typer.Option(
+    [], "--set", help="Override any config value, e.g. --set model.query_contrast.tau=0.5 (repeatable).")
+_ALLOW_PARTIAL = typer.Option(False, "--allow-partial",
+                              help="Train / validate on splits some of whose shards are not prepared.")
+_ALLOW_CHANGE = typer.Option(False, "--allow-config-change",
+                             help="With --resume: train on with the --config / --set given where they "
+                                  "differ from the run's (recorded); without it a difference is refused.")
+_INIT = typer.Option(
+    None, "--init", rich_help_panel=INPUTS,
+    help="Start from this checkpoint's weights (fine-tuning: a fresh optimiser and schedule; "
+         "parameters missing from it, or of another shape, are listed and keep their init).")
+
+
 def train_command(
-    runs: Path = typer.Option(Path("runs"), "--runs", rich_help_panel=OUTPUT, help="Folder holding the run folders."),
-    name: str = typer.Option(..., "--name", rich_help_panel=OUTPUT, help="Run name: outputs go to RUNS/NAME/."),
-    config: Path = typer.Option(None, "--config", rich_help_panel=INPUTS,
-                                help="Config TOML (with --resume: the run's own config.toml is used)."),
-    cache: Path = typer.Option(None, "--cache", rich_help_panel=INPUTS,
-                               help="Prepared training split, e.g. data/demo/cache/train."),
-    val: Path = typer.Option(None, "--val", rich_help_panel=INPUTS,
-                             help="Prepared validation split: evaluated every epoch, best.pt kept."),
-    resume: bool = typer.Option(False, "--resume",
-                                help="Continue RUNS/NAME from checkpoints/last.pt, with the options of its run.json."),
-    max_steps: int = typer.Option(None, "--max-steps", min=1,
-                                  help="Train this many steps instead of the config's epochs."),
-    epochs: int = typer.Option(None, "--epochs", min=1, help="Override train.epochs."),
-    batch_size: int = typer.Option(None, "--batch-size", min=1, help="Override train.batch_size (per process)."),
-    workers: int = typer.Option(None, "--workers", min=0, help="Override train.workers (loader processes)."),
-    seed: int = typer.Option(None, "--seed", help="Override train.seed."),
-    device: str = device_option(),
-    time_limit: float = typer.Option(
-        None, "--time-limit", min=0.0,
-        help="Stop cleanly after this many minutes (resumable; a hard stop, the schedule is not shortened). "
-             "--resume keeps the run's unless given."),
-    time_budget: float = typer.Option(
-        None, "--time-budget", min=0.0,
-        help="Plan the step count to this many minutes of training: the first steps are timed, then the schedule "
-             "is fitted to the rest (at most --max-steps / the epochs). Validation time is not counted."),
-    threads: str = typer.Option(
-        None, "--threads", show_default="auto (with --resume: the run's)",
-        help="torch threads: N, or auto (start with the cores this process may use, keep whichever of all / half / "
-             "one cores' worth of threads trains fastest, re-tried every few dozen steps; OMP_NUM_THREADS, when set, "
-             "fixes the count). A fixed N makes runs and resumes bitwise reproducible."),
-    tensorboard: bool = typer.Option(False, "--tensorboard",
-                                     help="Also write TensorBoard events to RUNS/NAME/tensorboard/."),
-    set_: list[str] = typer.Option(
-        [], "--set", help="Override any config value, e.g. --set model.query_contrast.tau=0.5 (repeatable)."),
-    allow_partial: bool = typer.Option(False, "--allow-partial",
-                                       help="Train / validate on splits some of whose shards are not prepared."),
-    allow_change: bool = typer.Option(False, "--allow-config-change",
-                                      help="With --resume: train on with the --config / --set given where they "
-                                           "differ from the run's (recorded); without it a difference is refused."),
-    init: Path = typer.Option(
-        None, "--init", rich_help_panel=INPUTS,
-        help="Start from this checkpoint's weights (fine-tuning: a fresh optimiser and schedule; "
-             "parameters missing from it, or of another shape, are listed and keep their init)."),
+    runs: Path = _RUNS,
+    name: str = _NAME,
+    config: Path = _CONFIG,
+    cache: Path = _CACHE,
+    val: Path = _VAL,
+    resume: bool = _RESUME,
+    max_steps: int = _MAX_STEPS,
+    epochs: int = _EPOCHS,
+    batch_size: int = _BATCH_SIZE,
+    workers: int = _WORKERS,
+    seed: int = _SEED,
+    device: str = _DEVICE,
+    time_limit: float = _TIME_LIMIT,
+    time_budget: float = _TIME_BUDGET,
+    threads: str = _THREADS,
+    tensorboard: bool = _TENSORBOARD,
+    set_: list[str] = _SET,
+    allow_partial: bool = _ALLOW_PARTIAL,
+    allow_change: bool = _ALLOW_CHANGE,
+    init: Path = _INIT,
 ) -> None:
     from conquer.train.run_log import close_train_log, enable_info
     from conquer.train.trainer import Trainer

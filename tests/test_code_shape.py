@@ -12,19 +12,13 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 ROOTS = ("conquer", "conquer_cli", "benchmarks", "tests")
 PACKAGES = ("conquer", "conquer_cli")
-#: From the def line to the last line (the signature counts, decorators do not): the library and
-#: the CLI; tests and benchmarks (long scenario set-ups) may take up to MAX_TEST_FUNCTION_LINES.
-MAX_FUNCTION_LINES = 60
-MAX_TEST_FUNCTION_LINES = 80
+MAX_FUNCTION_LINES = 60  # from the def line to the last line (the signature counts, decorators do not)
 #: A file over MAX_FILE_LINES says why in its docstring ("Over 400 lines because ..."); none over HARD_FILE_LINES.
 MAX_FILE_LINES = 400
 HARD_FILE_LINES = 450
 REASON = "Over 400 lines because"
-#: Functions allowed to be longer, each with its reason (keep it short).
-LONG_FUNCTIONS: dict[str, str] = {
-    "conquer_cli/train.py::train_command": "a typer command: its signature declares its 22 options",
-    "conquer_cli/prepare.py::prepare_command": "a typer command: its signature declares its 12 options",
-}
+#: Functions allowed to be longer, each with its reason (keep it empty where possible).
+LONG_FUNCTIONS: dict[str, str] = {}
 
 
 def _sources(roots=ROOTS) -> list[Path]:
@@ -70,13 +64,12 @@ def import_graph() -> dict[str, set[str]]:
 def test_no_function_is_longer_than_the_limit():
     long = []
     for path in _sources():
-        limit = MAX_FUNCTION_LINES if path.relative_to(REPO).parts[0] in PACKAGES else MAX_TEST_FUNCTION_LINES
         for fn in _functions(path):
             lines = fn.end_lineno - fn.lineno + 1
             where = f"{path.relative_to(REPO)}:{fn.lineno} {fn.name}"
-            if lines > limit and f"{path.relative_to(REPO)}::{fn.name}" not in LONG_FUNCTIONS:
-                long.append(f"{where} ({lines} lines, limit {limit})")
-    assert not long, f"functions over the limit (split them into named steps): {long}"
+            if lines > MAX_FUNCTION_LINES and f"{path.relative_to(REPO)}::{fn.name}" not in LONG_FUNCTIONS:
+                long.append(f"{where} ({lines} lines)")
+    assert not long, f"functions over {MAX_FUNCTION_LINES} lines (split them into named steps): {long}"
 
 
 def test_no_file_is_longer_than_the_limit():

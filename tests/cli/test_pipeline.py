@@ -16,11 +16,8 @@ from tests.support.pipelines import EXECUTE, fails_before_running, load_pipeline
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _mini(root: Path) -> str:
-    """synth -> prepare -> 4 trainings (Voxel-DETR, ConQueR, two ablation variants) of one
-    step -> eval (top-300 and score >= 0.1, with and without NMS) -> report."""
-    tiny, qc = REPO / "configs" / "voxel_detr_tiny.toml", REPO / "configs" / "conquer_tiny.toml"
-    text = f'''
+#: The miniature pipeline's data stages (synth and prepare, train and val).
+_MINI_DATA = '''
 [pipeline]
 name = "mini"
 
@@ -54,6 +51,13 @@ out = "{root}/cache"
 split = "val"
 config = "{tiny}"
 '''
+
+
+def _mini(root: Path) -> str:
+    """synth -> prepare -> 4 trainings (Voxel-DETR, ConQueR, two ablation variants) of one
+    step -> eval (top-300 and score >= 0.1, with and without NMS) -> report."""
+    tiny, qc = REPO / "configs" / "voxel_detr_tiny.toml", REPO / "configs" / "conquer_tiny.toml"
+    text = _MINI_DATA.format(root=root, tiny=tiny)
     trains = {"vd": (tiny, []), "qc": (qc, []), "qc_kd": (qc, ['model.query_contrast.similarity="kd_mse"']),
               "qc_tau": (qc, ["model.query_contrast.tau=0.2"])}
     for name, (cfg, sets) in trains.items():
@@ -88,14 +92,8 @@ out = "{root}/report"
     return text
 
 
-def test_miniature_pipeline_runs_skips_and_reports(tmp_path):
-    path = tmp_path / "mini.toml"
-    path.write_text(_mini(tmp_path))
-    first = run_pipeline(path, log=lambda m: None)
-    assert all(s == "ran" for _, s in first) and len(first) == 17
-    again = run_pipeline(path, log=lambda m: None)
-    assert all(s == "skipped" for _, s in again)
-
+def _check_mini_report(tmp_path: Path) -> None:
+    """The report's files, titles and every main-table row against its metrics.json."""
     report = tmp_path / "report"
     for name in ("tables.md", "tables.csv", "pr_curves.png", "predictions_per_scene.png", "nms_effects.png",
                  "crowded_frame.png"):
@@ -123,6 +121,17 @@ def test_miniature_pipeline_runs_skips_and_reports(tmp_path):
             name = "voxel_detr_tiny" if run == "vd" else "conquer_tiny"
             row = next(r for r in rows if r[2] == name and r[3] == selection)
             assert row[col] == want, (run, variant)
+
+
+def test_miniature_pipeline_runs_skips_and_reports(tmp_path):
+    path = tmp_path / "mini.toml"
+    path.write_text(_mini(tmp_path))
+    first = run_pipeline(path, log=lambda m: None)
+    assert all(s == "ran" for _, s in first) and len(first) == 17
+    again = run_pipeline(path, log=lambda m: None)
+    assert all(s == "skipped" for _, s in again)
+
+    _check_mini_report(tmp_path)
 
     # conquer show: the crowded frame with two prediction files side by side; a bad frame id is one error line.
     from conquer_cli.app import main

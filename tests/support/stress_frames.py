@@ -17,6 +17,49 @@ from conquer.box_table import BOX_COLUMNS
 _SIZES = {1: (4.5, 1.9, 1.6), 2: (0.8, 0.8, 1.75), 4: (1.8, 0.7, 1.7)}
 
 
+def _predictions(rng: np.random.Generator, num_frames: int, gt_frame: np.ndarray, gt_box: np.ndarray,
+                 gt_type: np.ndarray, dims: np.ndarray, types: np.ndarray,
+                 preds_per_frame: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(frame, box, type, score) of the predictions: noisy copies of the GTs and clutter."""
+    m = len(gt_frame)
+    # Predictions: 0..3 noisy copies of each GT (duplicates), plus clutter.
+    copies = rng.choice([0, 1, 2, 3], m, p=[0.15, 0.45, 0.3, 0.1])
+    src = np.repeat(np.arange(m), copies)
+    k = len(src)
+    quality = rng.random(k)  # 0 = near-perfect copy, 1 = poor one
+    noise = np.concatenate(
+        [rng.normal(0, 0.25, (k, 2)), rng.normal(0, 0.1, (k, 1)), rng.normal(0, 0.08, (k, 3)) * dims[src],
+         rng.normal(0, 0.15, (k, 1))], 1
+    ) * (0.15 + 1.5 * quality[:, None] ** 2)
+    pd_box = gt_box[src].astype(np.float64) + noise
+    flip = rng.random(k) < 0.08
+    pd_box[flip, 6] += np.pi  # heading flips
+    pd_type = gt_type[src].copy()
+    wrong = rng.random(k) < 0.03
+    pd_type[wrong] = rng.choice(types, wrong.sum())
+    pd_frame = gt_frame[src]
+    # Clutter: predictions far from any GT, in every frame (also GT-less ones).
+    n_fp = rng.poisson(preds_per_frame * 0.2, num_frames)
+    f_frame = np.repeat(np.arange(num_frames), n_fp)
+    f_type = rng.choice(types, len(f_frame))
+    f_dims = np.array([_SIZES[t] for t in f_type]) * rng.uniform(0.8, 1.2, (len(f_frame), 3))
+    f_box = np.concatenate(
+        [rng.uniform(-75, 75, (len(f_frame), 2)), f_dims[:, 2:3] / 2, f_dims,
+         rng.uniform(-np.pi, np.pi, (len(f_frame), 1))], 1
+    )
+    huge = rng.random(len(f_frame)) < 0.005
+    f_box[huge, 3:6] = 2e6
+    pd_box = np.concatenate([pd_box, f_box]).astype(np.float32)
+    pd_type = np.concatenate([pd_type, f_type])
+    pd_frame = np.concatenate([pd_frame, f_frame])
+    # Good copies tend to score high, clutter low; both overlap in the middle.
+    score = np.concatenate([np.clip(1.0 - quality + rng.normal(0, 0.2, k), 0, 1),
+                            np.clip(rng.beta(1.5, 4.0, len(f_frame)), 0, 1)])
+    tied = rng.random(len(score)) < 0.1
+    score[tied] = rng.integers(0, 101, tied.sum()) * 0.01  # exactly at cutoffs
+    return pd_frame, pd_box, pd_type, score
+
+
 def random_frames(num_frames: int, seed: int = 0, gt_per_frame: float = 18.0, pred_per_gt: float = 1.9) -> dict:
     """Ground truth and predictions of ``num_frames`` random frames as flat arrays.
 
@@ -48,41 +91,8 @@ def random_frames(num_frames: int, seed: int = 0, gt_per_frame: float = 18.0, pr
     num_points = rng.choice([0, 1, 3, 5, 6, 20, 100, 1000], m, p=[0.05, 0.05, 0.05, 0.05, 0.05, 0.25, 0.3, 0.2])
     difficulty = np.where(rng.random(m) < 0.15, 2, 0)
 
-    # Predictions: 0..3 noisy copies of each GT (duplicates), plus clutter.
-    copies = rng.choice([0, 1, 2, 3], m, p=[0.15, 0.45, 0.3, 0.1])
-    src = np.repeat(np.arange(m), copies)
-    k = len(src)
-    quality = rng.random(k)  # 0 = near-perfect copy, 1 = poor one
-    noise = np.concatenate(
-        [rng.normal(0, 0.25, (k, 2)), rng.normal(0, 0.1, (k, 1)), rng.normal(0, 0.08, (k, 3)) * dims[src],
-         rng.normal(0, 0.15, (k, 1))], 1
-    ) * (0.15 + 1.5 * quality[:, None] ** 2)
-    pd_box = gt_box[src].astype(np.float64) + noise
-    flip = rng.random(k) < 0.08
-    pd_box[flip, 6] += np.pi  # heading flips
-    pd_type = gt_type[src].copy()
-    wrong = rng.random(k) < 0.03
-    pd_type[wrong] = rng.choice(types, wrong.sum())
-    pd_frame = gt_frame[src]
-    # Clutter: predictions far from any GT, in every frame (also GT-less ones).
-    n_fp = rng.poisson(pred_per_gt * gt_per_frame * 0.2, num_frames)
-    f_frame = np.repeat(np.arange(num_frames), n_fp)
-    f_type = rng.choice(types, len(f_frame))
-    f_dims = np.array([_SIZES[t] for t in f_type]) * rng.uniform(0.8, 1.2, (len(f_frame), 3))
-    f_box = np.concatenate(
-        [rng.uniform(-75, 75, (len(f_frame), 2)), f_dims[:, 2:3] / 2, f_dims,
-         rng.uniform(-np.pi, np.pi, (len(f_frame), 1))], 1
-    )
-    huge = rng.random(len(f_frame)) < 0.005
-    f_box[huge, 3:6] = 2e6
-    pd_box = np.concatenate([pd_box, f_box]).astype(np.float32)
-    pd_type = np.concatenate([pd_type, f_type])
-    pd_frame = np.concatenate([pd_frame, f_frame])
-    # Good copies tend to score high, clutter low; both overlap in the middle.
-    score = np.concatenate([np.clip(1.0 - quality + rng.normal(0, 0.2, k), 0, 1),
-                            np.clip(rng.beta(1.5, 4.0, len(f_frame)), 0, 1)])
-    tied = rng.random(len(score)) < 0.1
-    score[tied] = rng.integers(0, 101, tied.sum()) * 0.01  # exactly at cutoffs
+    pd_frame, pd_box, pd_type, score = _predictions(rng, num_frames, gt_frame, gt_box, gt_type, dims, types,
+                                                    pred_per_gt * gt_per_frame)
     return {
         "gt_frame": gt_frame, "gt_box": gt_box, "gt_type": gt_type, "gt_num_points": num_points,
         "gt_difficulty": difficulty,
