@@ -141,6 +141,11 @@ class QueryContrastConfig:
         """Whether the loss compares embeddings (the MLPs h and g exist): the GIoU similarity compares boxes."""
         return self.enabled and self.similarity != "giou"
 
+    @property
+    def uses_original_gts(self) -> bool:
+        """Whether the GT groups include the original GTs for the contrast (included, or its only positives)."""
+        return self.enabled and (self.include_original_gts or not self.multi_positive)
+
 
 _QC = QueryContrastConfig.SECTION
 _DN_WEIGHTS = ", ".join(f"{DenoisingConfig.SECTION}.{k}_weight" for k in ("cls", "bbox", "giou", "heading"))

@@ -69,8 +69,8 @@ class ConQueRCriterion(DetectionCriterion):
             if qc.similarity == "giou":
                 boxes = self.coder.decode(c.ema_codes[layer]).reshape(b, len(c.groups), -1, 7)
                 q_boxes = self.coder.decode(outputs.heads[layer].codes)
-            loss = query_contrast_loss(c.query_embed[layer], gt_embed.reshape(b, len(c.groups), -1, e), info.valid,
-                                 match, qc, num_boxes, boxes, q_boxes)
+            loss = query_contrast_loss(c.query_embed[layer], gt_embed.reshape(b, len(c.groups), -1, e),
+                                       info.valid, match, qc, num_boxes, boxes, q_boxes)
             terms.append(qc.weight * loss)
             parts[f"qc{layer}"] = loss.detach()
         return terms, parts

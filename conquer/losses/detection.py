@@ -22,7 +22,7 @@ from conquer.classes import CLASS_NAMES
 from conquer.config import LossConfig
 from conquer.losses.direction import direction_stats, gt_direction_loss, matched_direction_loss
 from conquer.losses.matcher import HungarianMatcher, heading_vector, regression_vector
-from conquer.models.outputs import HeadOutput, ModelOutput
+from conquer.models.outputs import HeadOutput, ModelOutput, ModelOutputError
 from conquer.ops.box_coder import BoxCoder
 from conquer.ops.giou import giou_3d
 
@@ -127,8 +127,8 @@ class DetectionCriterion:
         if self.w.heading_regression == "axis" and outputs.heads:
             last = outputs.heads[-1]
             if last.direction is None and last.heading_scores is None:
-                outputs.require("heads[-1].direction", "model.loss.heading_regression = 'axis' trains a direction "
-                                "(or heading_scores, the points head)")
+                raise ModelOutputError("model output lacks heads[-1].direction (model.loss.heading_regression = "
+                                       "'axis' trains a direction, or heading_scores: the points head)")
 
     def __call__(self, outputs: ModelOutput, targets: list[dict], num_boxes: float) -> tuple[torch.Tensor, dict, dict]:
         """Total loss, per-head loss parts (``{head}/{part}``), and per-head matched indices.

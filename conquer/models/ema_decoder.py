@@ -24,18 +24,20 @@ class EMADecoder(nn.Module):
         for p in self.parameters():
             p.requires_grad_(False)
 
-    def _online(self, model: nn.Module) -> list[nn.Module]:
-        return [model.decoder_layers, model.query_pos, model.heads]
+    @staticmethod
+    def _parts(stack: nn.Module) -> list[nn.Module]:
+        """The decoder layers, box MLPs and heads of ``stack`` (the online model, or this copy)."""
+        return [stack.decoder_layers, stack.query_pos, stack.heads]
 
     @torch.no_grad()
     def update(self, model: nn.Module, momentum: float) -> None:
         """``ema = momentum * ema + (1 - momentum) * online`` (momentum 0: a copy)."""
-        mine = [self.decoder_layers, self.query_pos, self.heads]
+        mine = self._parts(self)
         ema = [p for m in mine for p in m.parameters()]
-        online = [p.detach() for m in self._online(model) for p in m.parameters()]
+        online = [p.detach() for m in self._parts(model) for p in m.parameters()]
         torch._foreach_mul_(ema, momentum)
         torch._foreach_add_(ema, online, alpha=1.0 - momentum)
-        for e, o in zip((b for m in mine for b in m.buffers()), (b for m in self._online(model) for b in m.buffers())):
+        for e, o in zip((b for m in mine for b in m.buffers()), (b for m in self._parts(model) for b in m.buffers())):
             e.copy_(o)
 
     @torch.no_grad()

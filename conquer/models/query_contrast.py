@@ -57,11 +57,6 @@ class QueryContrast(nn.Module):
         return [j for j, (noised, neg) in enumerate(zip(groups.noised, groups.negative))
                 if not neg and (not noised or self.cfg.multi_positive)]
 
-    @property
-    def adds_originals(self) -> bool:
-        """Whether the GT groups must include the original GTs (included, or the only positives)."""
-        return self.cfg.include_original_gts or not self.cfg.multi_positive
-
     def embed_queries(self, x: Tensor) -> Tensor:
         if self.h is None:
             return x

@@ -312,7 +312,7 @@ class VoxelDETR(nn.Module):
         if m.uses_gt_groups and self.training and batch.get("targets") is not None:
             groups = make_groups(batch["targets"], m.noised_gts, self.coder, self.num_classes, memory.dtype,
                                  negatives=m.denoising.enabled and m.denoising.negative_groups,
-                                 originals=self.query_contrast is not None and self.query_contrast.adds_originals)
+                                 originals=m.query_contrast.uses_original_gts)
         if groups is None:
             out = ModelOutput(heads=self.decode(memory, ref, cls_part), enc=enc, query_index=top)
             if self.query_contrast is not None and self.training:
