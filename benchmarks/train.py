@@ -2,6 +2,7 @@
 how it holds up on a busy machine.
 
 Usage: .venv/bin/python benchmarks/train.py [--cache data/demo/cache/train] [--config configs/voxel_detr_tiny.toml]
+       [--baseline REF [--configs A,B] [--rounds 2]]
        [--device cpu|cuda] [--steps 20] [--batch-size 2] [--workers 2] [--threads K]
        [--wait-policy passive|active|default] [--contend N] [--policies "2:default,2:passive,1:default,1:passive"]
 
@@ -14,6 +15,10 @@ and the ratios train / step (1.0 = the loader keeps up) and data / step.
 --contend N: step and train are measured twice, idle and beside N pure-Python busy-loop
 processes (started and killed by the benchmark), and reported as s/step (median of the
 timed steps) with the ratio contended / idle.
+
+--baseline REF: both tiny configs (or --configs) measured with git REF's code (a temporary
+worktree) and with this tree's, in turns, each in a fresh process on the same cache, threads
+and workers; prints the median s/step of each (best of --rounds turns) and the speed-ups.
 
 --threads K sets torch's intra-op threads (default: conquer.train.threads' choice, the
 cores); --threads auto runs conquer.train.threads.ThreadTuner as `conquer train` does: a
@@ -44,7 +49,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+# --baseline measures another version's code with this script: its tree comes first on the path.
+sys.path.insert(0, os.environ.get("CONQUER_BENCH_TREE", str(ROOT)))
 
 # Nothing here imports torch at module level: OMP_WAIT_POLICY must be in the environment
 # before libgomp loads (and spawned busy-loop processes stay light).
@@ -122,6 +128,12 @@ def _args() -> argparse.Namespace:
     ap.add_argument("--contend", type=int, default=0, metavar="N", help="also measure beside N busy-loop processes")
     ap.add_argument("--policies", default=None,
                     help='compare "THREADS:POLICY,..." in subprocesses, e.g. "2:default,1:passive"')
+    ap.add_argument("--baseline", default=None, metavar="REF",
+                    help="also measure git REF (a worktree of it, e.g. 5fbe5aa) in turns with this tree, "
+                         "same cache, threads and workers; prints both and the speed-ups")
+    ap.add_argument("--configs", default="configs/voxel_detr_tiny.toml,configs/conquer_tiny.toml",
+                    help="with --baseline: the configs measured (comma list)")
+    ap.add_argument("--rounds", type=int, default=2, help="with --baseline: turns per version (best kept)")
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # a --policies subprocess
     return ap.parse_args()
 
@@ -284,10 +296,61 @@ def compare(args: argparse.Namespace) -> None:
         print(f"{name:14s} | {a:9.2f} | {b:9.2f} | {c:5.2f} | {d:10.2f} | {e:10.2f} | {f:5.2f}{chose}")
 
 
+def _measure_in(tree: Path, args: argparse.Namespace, config: str) -> dict:
+    """One measurement of ``config`` with the code of ``tree``, in a fresh process."""
+    env = {**os.environ, "CONQUER_BENCH_TREE": str(tree)}
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--json", "--config", str(ROOT / config), "--cache",
+           args.cache, "--device", args.device, "--steps", str(args.steps), "--workers", str(args.workers)]
+    cmd += ["--threads", str(args.threads)] if args.threads else []
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=tree)
+    lines = [x for x in out.stdout.splitlines() if x.startswith(RESULT_TAG)]
+    if out.returncode != 0 or not lines:
+        sys.exit(f"{tree} {config} failed (exit {out.returncode}):\n{out.stderr[-2000:]}")
+    return json.loads(lines[-1][len(RESULT_TAG):])
+
+
+def against_baseline(args: argparse.Namespace) -> None:
+    """Each config with the baseline's code and this tree's, in turns (ABAB...), best median kept."""
+    with tempfile.TemporaryDirectory() as tmp:
+        base = Path(tmp) / "baseline"
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(base), args.baseline],
+                       check=True)
+        try:
+            rows = []
+            for config in args.configs.split(","):
+                best: dict[str, dict[str, float]] = {"baseline": {}, "this tree": {}}
+                for _ in range(args.rounds):
+                    for name, tree in (("baseline", base), ("this tree", ROOT)):
+                        r = _measure_in(tree, args, config)
+                        for kind in ("step", "train"):
+                            med = _median(r[f"{kind}_s"])
+                            best[name][kind] = min(best[name].get(kind, med), med)
+                        print(f"  measured {config} with {name}", file=sys.stderr, flush=True)
+                rows.append((Path(config).stem, r["threads"], best))
+        finally:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(base)], check=False)
+    print(f"--baseline {args.baseline}: median s/step over {args.steps} steps, best of {args.rounds} turns each, "
+          f"loader workers {args.workers}, {os.cpu_count()} CPUs")
+    head = f"{'config':16s} | threads | kind  | {'baseline':>8s} | {'this tree':>9s} | speed-up"
+    print(head)
+    print("-" * len(head))
+    for name, threads, best in rows:
+        for kind in ("step", "train"):
+            a, b = best["baseline"][kind], best["this tree"][kind]
+            print(f"{name:16s} | {threads:7d} | {kind:5s} | {a:8.3f} | {b:9.3f} | {a / b:7.2f}x")
+    if len(rows) == 2:
+        for who in ("baseline", "this tree"):
+            ratio = rows[1][2][who]["step"] / rows[0][2][who]["step"]
+            print(f"{rows[1][0]} / {rows[0][0]} step, {who}: {ratio:.2f}")
+
+
 def main() -> None:
     args = _args()
     if not Path(args.cache).exists():
         sys.exit(f"{args.cache} not found: run `make demo` first (or pass --cache)")
+    if args.baseline:
+        against_baseline(args)
+        return
     if args.policies:
         compare(args)
         return

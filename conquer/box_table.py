@@ -108,7 +108,7 @@ def read_parquet(path: Path, what: str) -> pa.Table:
     if path.is_file() and path.stat().st_size == 0:
         raise DataError(f"empty file (0 bytes), expected a parquet {what} table", path)
     try:
-        return pq.read_table(path)
+        return pq.read_table(path, page_checksum_verification=True)
     except (pa.ArrowInvalid, OSError) as exc:
         raise DataError(f"not a readable parquet file ({str(exc).splitlines()[0]})", path) from None
 
@@ -169,9 +169,10 @@ def box_columns(box: np.ndarray) -> dict[str, pa.Array]:
 
 
 def write_parquet_atomic(table: pa.Table, path: Path) -> None:
-    """Write a parquet table (zstd) whole or not at all, creating the folder."""
+    """Write a parquet table (zstd, page checksums: a flipped byte fails the read) whole or not
+    at all, creating the folder."""
     with atomic_path(path) as tmp:
-        pq.write_table(table, tmp, compression="zstd")
+        pq.write_table(table, tmp, compression="zstd", write_page_checksum=True)
 
 
 def write_ground_truth(table: pa.Table, frame_ids: list[str], path: str | Path) -> None:

@@ -1,10 +1,12 @@
 """Files written whole or not at all, and file hashes.
 
 Every writer of the project goes through here: the data is written to a hidden temp file
-beside the target (``.<name>.<pid>.tmp``, so one glob ``.*.tmp`` finds the leftovers of a
-killed process and two processes never share one) and renamed over the target only once
-it is complete, so a reader never sees half a file and an interrupted run loses nothing
-that was already there.
+beside the target (``.<name>.@<host>.<pid>.tmp``, so one glob ``.*.tmp`` finds the leftovers
+of a killed process and no two processes share one, on one machine or several writing one
+shared folder) and renamed over the target only once it is complete, so a reader never
+sees half a file and an interrupted run loses nothing that was already there. A leftover is
+removed only when it is provably stale (:func:`stale_temp`): written on this host by a
+process that is gone; another host's are left alone.
 """
 
 from __future__ import annotations
@@ -12,18 +14,51 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
+import socket
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, BinaryIO
 
 TEMP_GLOB = ".*.tmp"  # what temp_path names look like, for cleaning up after a killed run
+#: ``.<name>.@<host>.<pid>.tmp`` (and ``.<name>.<pid>.tmp`` of versions before the host).
+_TEMP_NAME = re.compile(r"^\..+?(?:\.@(?P<host>[A-Za-z0-9_-]+))?\.(?P<pid>\d+)\.tmp$")
+
+
+def _host() -> str:
+    """This machine's name as it goes into temp names (dots would make them ambiguous)."""
+    return re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname()) or "host"
 
 
 def temp_path(path: str | Path) -> Path:
     """The hidden temp file beside ``path`` that this process writes before renaming."""
     path = Path(path)
-    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    return path.with_name(f".{path.name}.@{_host()}.{os.getpid()}.tmp")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True
+
+
+def stale_temp(path: Path) -> bool:
+    """Whether a temp file is a leftover of a process that is gone: written on this host (or
+    named without a host, as earlier versions did) by a pid that no longer runs. Another
+    host's temp files, and names this module does not write, are never stale."""
+    m = _TEMP_NAME.match(Path(path).name)
+    if m is None:
+        return False
+    host = m.group("host")
+    if host is not None and host != _host():
+        return False
+    pid = int(m.group("pid"))
+    return pid != os.getpid() and not _alive(pid)
 
 
 def commit(tmp: Path, path: str | Path, fsync: bool = False) -> Path:

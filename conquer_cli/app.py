@@ -22,6 +22,7 @@ from conquer_cli import train as train_cmd  # noqa: E402
 from conquer_cli.console import console, err_console, options  # noqa: E402
 from conquer_cli.exit_codes import FAILED, INTERRUPTED, USAGE, exit_code_help  # noqa: E402
 from conquer_cli.third_party_warnings import filter_third_party_warnings  # noqa: E402
+from conquer_cli.world_errors import world_error  # noqa: E402
 
 app = typer.Typer(
     name="conquer",
@@ -148,6 +149,8 @@ def main(argv: list[str] | None = None) -> None:
             traceback.print_exc()
         _fail(str(exc), FAILED)
     except Exception as exc:  # noqa: BLE001 - the one place that turns bugs into one line
+        if world_error(exc) is not None:
+            _fail(world_error(exc), FAILED)
         if _is_cli_error(exc):
             ctx = getattr(exc, "ctx", None)
             name = getattr(ctx, "command_path", None) or "conquer"

@@ -12,6 +12,7 @@ from conquer.classes import CLASS_NAMES
 from conquer.errors import ConquerError
 from conquer.eval.selection import EvalConfig
 from conquer_cli.console import INPUTS, OUTPUT, device_option, help_text, info
+from conquer_cli.predict import threads_option
 
 if TYPE_CHECKING:
     from conquer.eval.evaluate import EvalResult
@@ -90,17 +91,27 @@ def _check_inputs(predictions: Path | None, checkpoint: Path | None, cache: Path
         require_whole(cache, allow_partial, "--cache")
 
 
-def _predict_first(checkpoint: Path, cache: Path, out: Path, device: str, cfg: EvalConfig) -> tuple[Path, dict]:
+def training_facts(state: dict) -> dict:
+    """How the checkpoint's model was trained, for comparing runs: steps, epochs (None for a
+    checkpoint that does not record its steps per epoch), training wall time and threads."""
+    step, spe = state.get("step"), state.get("steps_per_epoch")
+    return {"steps": step, "epochs": round(step / spe, 3) if step is not None and spe else None,
+            "train_time_s": state.get("train_time_s"), "threads": state.get("threads"),
+            "world_size": state.get("world_size")}
+
+
+def _predict_first(checkpoint: Path, cache: Path, out: Path, device: str, cfg: EvalConfig,
+                   threads: int | None = None) -> tuple[Path, dict]:
     """Predict with the checkpoint (keeping what ``cfg`` needs): (prediction file, meta for the metrics)."""
     from conquer.eval.selection import covering_source
     from conquer_cli.predict import run_predict
 
     # The checkpoint config's predict section, widened where this selection needs more.
     predicted = run_predict(checkpoint, cache, out / "predictions.parquet", device,
-                            widen=lambda n, floor: covering_source(cfg, n, floor))
+                            widen=lambda n, floor: covering_source(cfg, n, floor), threads=threads)
     predictions, model_cfg, state = predicted.path, predicted.config, predicted.state
     # The whole config travels with the metrics: `conquer report` names runs by how they differ.
-    meta = {"checkpoint": str(checkpoint), "checkpoint_step": state.get("step"),
+    meta = {"checkpoint": str(checkpoint), "checkpoint_step": state.get("step"), "training": training_facts(state),
             "config_sha256": model_cfg.digest(), "config_name": model_cfg.name, "config": model_cfg.to_dict()}
     return predictions, meta
 
@@ -149,6 +160,7 @@ def eval_command(
     checkpoint: Path = typer.Option(None, "--checkpoint", rich_help_panel=INPUTS,
                                     help="Predict with this checkpoint first (needs --cache)."),
     device: str = device_option("With --checkpoint: auto, cpu or cuda."),
+    threads: int = threads_option(),
     cache: Path = typer.Option(None, "--cache", rich_help_panel=INPUTS,
                                help="Ground truth from a prepared split, e.g. cache/val."),
     ground_truth: Path = typer.Option(None, "--ground-truth", rich_help_panel=INPUTS,
@@ -196,7 +208,7 @@ def eval_command(
     label = _label(label, predictions)  # before a checkpoint's prediction: a bad one fails fast
     meta = {}
     if checkpoint is not None:
-        predictions, meta = _predict_first(checkpoint, cache, out, device, cfg)
+        predictions, meta = _predict_first(checkpoint, cache, out, device, cfg, threads)
     if label:
         meta["label"] = label
     result = run_eval(predictions, out, cfg, cache=cache, ground_truth=ground_truth,

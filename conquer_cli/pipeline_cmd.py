@@ -6,8 +6,10 @@ The runner lives in the library and is handed this CLI's own commands: their opt
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
+import threading
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -17,8 +19,10 @@ from rich.markup import escape
 from typer.core import TyperGroup
 
 from conquer.errors import ConquerError
-from conquer.pipeline import CommandTree, Execute, Launch, Param, run_pipeline, torchrun_args
+from conquer.pipeline import CommandTree, Execute, Launch, Param, Running, Start, run_pipeline, torchrun_args
+from conquer.pipeline.parallel import StageInterrupted
 from conquer_cli.console import INPUTS, OUTPUT, help_text, info, options
+from conquer_cli.world_errors import world_error
 
 HELP = help_text("""Run a pipeline: its stages (synth / prepare / train / eval / report) in dependency order.
 
@@ -32,6 +36,8 @@ Examples:
 conquer run pipelines/demo.toml
 
 conquer run pipelines/demo.toml --from train_conquer
+
+conquer run pipelines/seeds.toml --jobs 2
 
 conquer run pipelines/ablations.toml --dry-run
 """)
@@ -72,7 +78,8 @@ def executor(root: TyperGroup) -> Execute:
                 raise ConquerError(f"`conquer {argv[0]}` exited with {exc.code}") from None
             return
         except Exception as exc:  # noqa: BLE001 - click usage errors and bugs alike become one line
-            message = exc.format_message() if hasattr(exc, "format_message") else f"{type(exc).__name__}: {exc}"
+            message = world_error(exc) or (exc.format_message() if hasattr(exc, "format_message")
+                                           else f"{type(exc).__name__}: {exc}")
             raise ConquerError(message) from None
         if isinstance(rc, int) and rc != 0:
             raise ConquerError(f"`conquer {argv[0]}` exited with {rc}")
@@ -100,16 +107,64 @@ def launcher() -> Launch:
     return launch
 
 
+class StageProcess:
+    """One stage's `conquer` command in a process (and session) of its own, each line of its
+    output passed to ``log`` behind the stage's name (:data:`conquer.pipeline.Running`)."""
+
+    def __init__(self, name: str, argv: list[str], launch: Mapping[str, Any] | None, log):
+        inner = ["-m", "conquer_cli", *_global_flags(), *argv]
+        command = [sys.executable, *(["-m", "torch.distributed.run", *torchrun_args(launch)] if launch else []),
+                   *inner]
+        # A session of its own: a terminal's Ctrl-C reaches the runner, which passes it on once.
+        self.proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                     errors="replace", start_new_session=True)
+        self._pump = threading.Thread(target=self._pass_on, args=(name, log), daemon=True)
+        self._pump.start()
+
+    def _pass_on(self, name: str, log) -> None:
+        for line in self.proc.stdout:
+            log(f"[{name}] {line.rstrip()}")
+
+    def poll(self) -> int | None:
+        rc = self.proc.poll()
+        if rc is not None:
+            self._pump.join()
+        return rc
+
+    def send_signal(self, sig: int) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+
+
+def starter(log) -> Start:
+    """Start one stage's command in its own process (``conquer run --jobs N``, ``[pipeline] jobs``)."""
+
+    def start(name: str, argv: list[str], launch: Mapping[str, Any] | None) -> Running:
+        return StageProcess(name, argv, launch, log)
+
+    return start
+
+
 def run_command(
     ctx: typer.Context,
     pipeline: Path = typer.Argument(..., help="Pipeline TOML, e.g. pipelines/demo.toml."),
     force: bool = typer.Option(False, "--force", help="Re-run every stage, up to date or not."),
     from_stage: str = typer.Option(None, "--from", help="Re-run this stage and every stage after it."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Print what would run, run nothing."),
+    jobs: int = typer.Option(None, "--jobs", "-j", min=1, help="Stages run at once, each in a process of its own "
+                             "(default: the pipeline's [pipeline] jobs, else 1)."),
 ) -> None:
     root = ctx.find_root().command
-    result = run_pipeline(pipeline, command_tree(root), executor(root), force=force, from_stage=from_stage,
-                          dry_run=dry_run, log=lambda m: info(escape(m)), launch=launcher())
+    log = lambda m: info(escape(m))  # noqa: E731
+    try:
+        result = run_pipeline(pipeline, command_tree(root), executor(root), force=force, from_stage=from_stage,
+                              dry_run=dry_run, log=log, launch=launcher(), jobs=jobs, start=starter(log))
+    except StageInterrupted as exc:
+        if exc.signal == signal.SIGTERM:
+            info("stopped by SIGTERM: the running stages were stopped (a training saves a checkpoint); "
+                 "re-run the same command to continue")
+            raise typer.Exit(143) from None
+        raise KeyboardInterrupt from None
     ran = sum(1 for _, s in result if s == "ran")
     skipped = sum(1 for _, s in result if s == "skipped")
     info(f"{pipeline}: {ran} stage(s) ran, {skipped} up to date" + (" (dry run)" if dry_run else ""))

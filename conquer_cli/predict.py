@@ -46,14 +46,28 @@ class Predicted(NamedTuple):
         return f"{self.path} ({rows:,} rows, {self.frames:,} frames)"
 
 
+def threads_option() -> typer.Option:
+    """``--threads N``: torch's CPU threads for a prediction."""
+    return typer.Option(None, "--threads", min=1, help="torch CPU threads for the prediction (default: torch's, the "
+                                                      "cores); a fixed count gives the same predictions on any load.")
+
+
 def run_predict(checkpoint: Path, cache: Path, out: Path, device: str, batch_size: int | None = None,
                 top_n: int | None = None, score_floor: float | None = None, label: str = "predict",
-                widen: Callable[[int, float], tuple[int, float]] | None = None) -> Predicted:
-    """Predict ``cache`` with ``checkpoint`` into ``out``, with a progress bar.
+                widen: Callable[[int, float], tuple[int, float]] | None = None,
+                threads: int | None = None) -> Predicted:
+    """Predict ``cache`` with ``checkpoint`` into ``out``, with a progress bar; ``threads``: torch's
+    CPU threads (a thread count changes float summation order, so fix it for figures that
+    reproduce to the digit).
 
     See :func:`conquer.inference.predict_checkpoint` for the defaults and ``widen``.
     """
+    import torch
+
     from conquer.inference import load_model, predict_checkpoint
+
+    if threads is not None:
+        torch.set_num_threads(threads)
 
     loaded = load_model(checkpoint, device)
     bar = progress("frames")
@@ -85,5 +99,7 @@ def predict_command(
     score_floor: float = typer.Option(None, "--score-floor", min=0.0, max=1.0,
                                       help=f"Also keep every pair scoring at least this (default: the config's "
                                            f"predict.score_floor, {_DEFAULT.score_floor:g}: ConQueR's threshold)."),
+    threads: int = threads_option(),
 ) -> None:
-    info(f"predictions -> {run_predict(checkpoint, cache, out, device, batch_size, top_n, score_floor).summary()}")
+    predicted = run_predict(checkpoint, cache, out, device, batch_size, top_n, score_floor, threads=threads)
+    info(f"predictions -> {predicted.summary()}")

@@ -156,10 +156,15 @@ def _refuse_cache_root(path: Path) -> None:
         raise ConquerError(f"{path} is a cache root: give a split folder: {', '.join(str(p) for p in splits)}")
 
 
-def info_command(split_dir: Path = typer.Argument(..., help="A prepared split folder, e.g. cache/train.")) -> None:
+_VERIFY = typer.Option(False, "--verify", help="Also check every file's sha256 against the manifest (reads "
+                                               "the whole split; exit 1 when a file is damaged).")
+
+
+def info_command(split_dir: Path = typer.Argument(..., help="A prepared split folder, e.g. cache/train."),
+                 verify: bool = _VERIFY) -> None:
     from conquer.data.cache import CacheSplit
     from conquer.data.completeness import completeness
-    from conquer.data.gt_database import gt_database_summary
+    from conquer.data.gt_database import GTDatabaseError, gt_database_summary
 
     _refuse_cache_root(split_dir)
     cache = CacheSplit(split_dir)
@@ -176,6 +181,27 @@ def info_command(split_dir: Path = typer.Argument(..., help="A prepared split fo
         frames = whole.skipped_frames.get(where)
         console.print(f"skipped      {why}" + ("" if frames is None else f" ({frames} intact frames, not cached)"),
                       highlight=False, soft_wrap=True)
+    damaged = None
     if cache.split == "train":
-        counts = gt_database_summary(split_dir)
-        console.print("gt database  " + ", ".join(f"{k} {n}" for k, n in counts.items()))
+        try:
+            counts = gt_database_summary(split_dir)
+            console.print("gt database  " + ", ".join(f"{k} {n}" for k, n in counts.items()))
+        except GTDatabaseError as exc:  # said, then the verification (if asked) names every damaged file
+            damaged = exc
+            console.print(f"gt database  {exc}", highlight=False, soft_wrap=True)
+    if verify:
+        _verify(split_dir)
+    if damaged is not None:
+        raise damaged
+
+
+def _verify(split_dir: Path) -> None:
+    """``--verify``: every file against its manifest sha256; a damaged one fails the command."""
+    from conquer.data.integrity import verify_split
+
+    result = verify_split(split_dir)
+    for path, why in result.damaged:
+        console.print(f"damaged      {path}: {why}", highlight=False, soft_wrap=True)
+    console.print(f"verified     {result.describe()}", highlight=False)
+    if result.damaged:
+        raise ConquerError(f"{split_dir}: {result.describe()}: {', '.join(p.name for p, _ in result.damaged)}")

@@ -184,6 +184,21 @@ def _report_end(result, rank: int, run_dir: Path) -> None:
              + (f"; best {result.best_checkpoint}" if result.best_checkpoint else ""))
 
 
+def _run_config_file(path: Path) -> Config:
+    """A run's own config.toml: conquer train writes every section, so one that lacks any is
+    damaged (an empty or cut file still parses as TOML, with defaults for the rest)."""
+    import dataclasses
+
+    from conquer.config.loading import config_file_keys
+
+    keys = config_file_keys(path)
+    missing = [f.name for f in dataclasses.fields(Config) if f.name not in keys]
+    if missing:
+        raise ConquerError(f"{path} is damaged: it lacks {', '.join(missing)} (conquer train writes every section); "
+                           "restore it (every checkpoint of the run holds its config) or start a new run")
+    return load_config(path)
+
+
 def _run_config(run_dir: Path, config: Path | None, cache: Path | None, resume: bool, set_: list[str],
                 train_overrides: dict, allow_change: bool = False) -> Config:
     """The config to train with: the run's own config.toml on --resume (another --config / --set
@@ -194,7 +209,7 @@ def _run_config(run_dir: Path, config: Path | None, cache: Path | None, resume: 
         cfg_file = run_dir / "config.toml"
         if not cfg_file.exists():
             raise ConquerError(f"--resume: {run_dir} is not a run folder (no config.toml)")
-        cfg = load_config(cfg_file)
+        cfg = _run_config_file(cfg_file)
         if config is not None or set_:
             given = load_config(config or cfg_file, dict(parse_override(x) for x in set_))
             # The train.* options left out are the run's, as they are everywhere on --resume.

@@ -210,6 +210,12 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key.strip(), value
 
 
+def config_file_keys(path: str | Path) -> set[str]:
+    """The top-level keys of a config file (its base files' included), e.g. to tell a whole
+    resolved config from a damaged one."""
+    return set(_read_toml(find_config(path)))
+
+
 def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> Config:
     """Load a TOML config file or a shipped config by name (:func:`find_config`), its ``base``
     file underneath, ``overrides`` on top, with one clear error for a missing, malformed or

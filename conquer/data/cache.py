@@ -41,8 +41,9 @@ version, the voxel config (and its fingerprint), the frame stride and the split;
 reader refuses a cache whose schema version or voxel fingerprint differ from what it
 expects, with a message saying how to rebuild.
 
-Over 400 lines because the schema, its writer and its reader are one format: kept together,
-a column cannot change on one side only.
+Over 400 lines because the schema, its tables and its reader are one format: kept together,
+a column cannot change on one side only (the file writer, encodings and checksums, is
+:mod:`conquer.data.shard_writer`).
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ import dataclasses
 import functools
 import json
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -63,7 +65,6 @@ from conquer.box_table import BOX_COLUMNS
 from conquer.config import VoxelConfig
 from conquer.data.layout import MANIFEST, MANIFEST_GLOB, SCHEMA_VERSION, is_legacy_split_dir
 from conquer.errors import CacheMismatchError, ConquerError, DataError
-from conquer.files import commit, temp_path
 
 META_PREFIX = b"conquer."
 
@@ -178,55 +179,20 @@ def read_file_metadata(path: str | Path) -> dict[str, str]:
     return {k[len(META_PREFIX) :].decode(): v.decode() for k, v in raw.items() if k.startswith(META_PREFIX)}
 
 
-def _float_leaves(schema: pa.Schema) -> list[str]:
-    """Parquet leaf paths (``points.list.element.x``, ``gt_boxes.list.element.list.element``) of the
-    float32 columns of ``schema``."""
-    out = []
-    for f in schema:
-        t, path = f.type, f.name
-        while pa.types.is_list(t) or pa.types.is_fixed_size_list(t):
-            path, t = f"{path}.list.element", t.value_type  # pyarrow writes list items as "element"
-        leaves = [(f"{path}.{c.name}", c.type) for c in t] if pa.types.is_struct(t) else [(path, t)]
-        out += [p for p, leaf in leaves if pa.types.is_float32(leaf)]
-    return out
+#: Whether reads verify each page's CRC32 (benchmarks/cache_read.py measures the cost).
+VERIFY_PAGES = True
 
 
-class AtomicParquetWriter:
-    """Stream row groups into a hidden temp file beside ``path``; renamed to ``path`` on success only."""
-
-    def __init__(self, path: Path, schema: pa.Schema, metadata: dict[bytes, bytes], compression_level: int = 3):
-        self.path = Path(path)
-        self.tmp = temp_path(self.path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._writer = pq.ParquetWriter(
-            self.tmp,
-            schema.with_metadata(metadata),
-            compression="zstd",
-            compression_level=compression_level,
-            # Point and voxel arrays are high-entropy floats: dictionaries and min/max
-            # statistics cost most of the write time and buy nothing for them.
-            use_dictionary=["frame_id", "segment"],
-            write_statistics=["frame_id", "segment", "timestamp_micros"],
-            # BYTE_STREAM_SPLIT groups the floats' bytes by significance, which zstd then finds
-            # (measured on a full-resolution frame: points 5.53 -> 4.79 MiB, read 25 % faster). An
-            # encoding, not a column change: every parquet reader decodes it.
-            use_byte_stream_split=_float_leaves(schema),
-        )
-        self.rows = 0
-
-    def write(self, table: pa.Table) -> None:
-        self._writer.write_table(table, row_group_size=max(len(table), 1))
-        self.rows += len(table)
-
-    def close(self) -> None:
-        self._writer.close()
-        commit(self.tmp, self.path, fsync=True)
-
-    def abort(self) -> None:
-        try:
-            self._writer.close()
-        finally:
-            self.tmp.unlink(missing_ok=True)
+@contextmanager
+def damaged_shard(path: Path) -> Iterator[None]:
+    """A read of a cache shard that fails on its bytes (a page checksum, a torn or truncated
+    file) becomes a :class:`DataError` naming the shard and the fix."""
+    try:
+        yield
+    except (pa.ArrowException, OSError) as exc:
+        raise DataError(f"cache shard is damaged ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+                        f"); re-run `conquer prepare` on the split: it re-does a shard whose sha256 no longer "
+                        "matches its manifest", path) from None
 
 
 def read_manifests(split_dir: Path) -> list[dict]:
@@ -235,7 +201,7 @@ def read_manifests(split_dir: Path) -> list[dict]:
     for path in sorted(split_dir.glob(MANIFEST_GLOB)):
         try:
             out.append(json.loads(path.read_text()))
-        except (OSError, json.JSONDecodeError) as exc:
+        except (OSError, ValueError) as exc:  # ValueError: bad JSON or bytes that are not UTF-8
             raise DataError(f"unreadable manifest ({exc.__class__.__name__})", path) from None
     return out
 
@@ -380,7 +346,8 @@ class CacheSplit:
     def _file(self, path: Path) -> pq.ParquetFile:
         f = self._files.get(path)
         if f is None:
-            f = self._files[path] = pq.ParquetFile(path)
+            with damaged_shard(path):
+                f = self._files[path] = pq.ParquetFile(path, page_checksum_verification=VERIFY_PAGES)
         return f
 
     def read_frame(self, key: int | str, points: bool = True, voxels: bool = True) -> CachedFrame:
@@ -396,7 +363,8 @@ class CacheSplit:
         for g in range(pf.num_row_groups):
             n = pf.metadata.row_group(g).num_rows
             if row < start + n:
-                table = pf.read_row_group(g, columns=columns).slice(row - start, 1)
+                with damaged_shard(path):
+                    table = pf.read_row_group(g, columns=columns).slice(row - start, 1)
                 return _row_to_frame(table)
             start += n
         raise IndexError(index)

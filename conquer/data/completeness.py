@@ -44,7 +44,7 @@ class Completeness:
         if self.missing:
             parts.append(f"missing: {', '.join(self.missing)}")
         if self.unfinished:
-            parts.append(f"cut short: {', '.join(self.unfinished)}")
+            parts.append(f"unfinished (running or cut short): {', '.join(self.unfinished)}")
         return "; ".join(parts)
 
 

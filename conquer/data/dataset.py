@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from conquer.classes import type_to_index
+from conquer.classes import CLASS_NAMES, type_to_index
 from conquer.config import AugmentConfig, VoxelConfig
 from conquer.data.cache import CacheSplit
 from conquer.frame_id import frame_rng
@@ -54,7 +54,9 @@ class CacheDataset(Dataset):
         self._sampler = None
         if self.augment is not None and self.augment.gt_aug:
             from conquer.data.augment import GTSampler
+            from conquer.data.gt_database import require_gt_database
 
+            require_gt_database(self.split_dir, [c for c, n in zip(CLASS_NAMES, self.augment.gt_aug_samples) if n])
             self._sampler = GTSampler(self.split_dir, self.augment)
 
     def __len__(self) -> int:

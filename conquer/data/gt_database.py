@@ -20,6 +20,7 @@ import pyarrow.parquet as pq
 from conquer.classes import CLASS_NAMES, CLASS_TYPES
 from conquer.config import PrepareConfig
 from conquer.data.layout import GT_DATABASE_DIR
+from conquer.errors import ConquerError
 from conquer.ops.boxes import points_in_boxes_pairs
 
 _SCHEMA = pa.schema(
@@ -75,17 +76,53 @@ def object_rows(frame: dict, cfg: PrepareConfig) -> pa.Table:
     )
 
 
+class GTDatabaseError(ConquerError):
+    """GT-Aug asked for but the split's GT database is missing, empty or damaged."""
+
+
+#: The two ways on when GT-Aug has no usable GT database.
+_FIX = "prepare the split again (conquer prepare ... --split train writes it) or train without GT-Aug " \
+       "(--set train.augment.gt_aug=false)"
+
+
+def _read_file(f: Path, columns: list[str] | None = None) -> pa.Table:
+    try:
+        return pq.read_table(f, schema=_SCHEMA, columns=columns, page_checksum_verification=True)
+    except (pa.ArrowException, OSError) as exc:
+        raise GTDatabaseError(f"GT database file {f} is damaged or truncated ({type(exc).__name__}: {exc}); "
+                              f"{_FIX}") from None
+
+
 def read_gt_database(split_dir: str | Path, classes: Iterable[str] | None = None) -> pa.Table:
-    """All GT-database objects of a prepared train split (optionally of some classes)."""
+    """All GT-database objects of a prepared train split (optionally of some classes); a
+    damaged file is a :class:`GTDatabaseError` naming it."""
     folder = Path(split_dir) / GT_DATABASE_DIR
     files = sorted(folder.glob("*.parquet"))
     if not files:
         return _SCHEMA.empty_table()
-    table = pa.concat_tables(pq.read_table(f, schema=_SCHEMA) for f in files)
+    table = pa.concat_tables(_read_file(f) for f in files)
     if classes is not None:
         codes = [CLASS_TYPES[CLASS_NAMES.index(c)] for c in classes]
         table = table.filter(pc.is_in(table.column("label"), pa.array(codes, pa.int8())))
     return table
+
+
+def require_gt_database(split_dir: str | Path, classes: Iterable[str]) -> int:
+    """The number of GT-database objects of ``classes`` in the split; a missing, empty or
+    damaged database is a :class:`GTDatabaseError` saying the two ways on (GT-Aug is part of
+    the recipe: training on without it would make the run's config say what it did not do)."""
+    folder = Path(split_dir) / GT_DATABASE_DIR
+    files = sorted(folder.glob("*.parquet"))
+    if not files:
+        raise GTDatabaseError(f"GT-Aug is on (train.augment.gt_aug) but {split_dir} has no GT database "
+                              f"({folder} is missing or empty): {_FIX}")
+    codes = pa.array([CLASS_TYPES[CLASS_NAMES.index(c)] for c in classes], pa.int8())
+    # The labels alone (the points are read by the sampler, in the loader).
+    count = sum(pc.sum(pc.is_in(_read_file(f, ["label"]).column("label"), codes)).as_py() or 0 for f in files)
+    if count == 0:
+        raise GTDatabaseError(f"GT-Aug is on (train.augment.gt_aug) but {split_dir}'s GT database holds no "
+                              f"{', '.join(classes)} objects to paste: {_FIX}")
+    return count
 
 
 def gt_database_summary(split_dir: str | Path) -> dict[str, int]:

@@ -28,7 +28,6 @@ from pathlib import Path
 from conquer.config import Config
 from conquer.data.cache import (
     SCHEMA_VERSION,
-    AtomicParquetWriter,
     file_metadata,
     frame_schema,
     frame_table,
@@ -44,13 +43,13 @@ from conquer.data.layout import (
     manifest_name,
     split_name,
 )
+from conquer.data.shard_writer import AtomicParquetWriter
 from conquer.data.sources import Source, find_sources
 from conquer.data.voxelize import voxelize
-from conquer.frame_id import frame_rng
 from conquer.errors import CacheMismatchError, ConquerError, DataError
-from conquer.files import TEMP_GLOB, sha256_file, write_json_atomic
+from conquer.files import TEMP_GLOB, sha256_file, stale_temp, write_json_atomic
+from conquer.frame_id import frame_rng
 from conquer.wod.frame import FrameData
-
 
 
 @dataclass
@@ -168,6 +167,8 @@ def prepare_segment(src: Source | Path, split_dir: Path, cfg: Config, split: str
         "frames": len(frame_ids),
         "frame_ids": frame_ids,
         "sha256": sha256_file(out),
+        # The segment's GT-database file (train splits), checked on resume and by `conquer info --verify`.
+        "gt_sha256": sha256_file(gt_writer.path) if gt_writer is not None else None,
         "source": src.name,
         **source,
         "gt_objects": gt_objects,
@@ -208,9 +209,11 @@ def _clear_split(split_dir: Path) -> None:
 
 
 def _remove_stale_temps(split_dir: Path) -> None:
+    """Temp files of killed runs; never those of a prepare still writing (another shard)."""
     for folder in (split_dir, split_dir / GT_DATABASE_DIR):
         for p in folder.glob(TEMP_GLOB):
-            p.unlink(missing_ok=True)
+            if stale_temp(p):
+                p.unlink(missing_ok=True)
 
 
 def prepare(
@@ -346,6 +349,15 @@ class _Book:
             self.on_segment(f.where, status)
 
 
+def _gt_file_intact(split_dir: Path, entry: dict) -> bool:
+    """The entry's GT-database file matches its recorded sha256 (entries without one: not checked)."""
+    want = entry.get("gt_sha256")
+    if want is None:
+        return True
+    path = split_dir / GT_DATABASE_DIR / f"{entry['segment']}.parquet"
+    return path.exists() and sha256_file(path) == want
+
+
 def _still_to_do(files: list[Source], done: dict, split_dir: Path, book: _Book, with_labels: bool) -> list[Source]:
     """The segments without a finished, intact shard made from the same input files."""
     todo: list[Source] = []
@@ -356,6 +368,7 @@ def _still_to_do(files: list[Source], done: dict, split_dir: Path, book: _Book, 
             and (split_dir / entry["file"]).exists()
             and f.unchanged(entry, with_labels)
             and sha256_file(split_dir / entry["file"]) == entry.get("sha256")
+            and _gt_file_intact(split_dir, entry)
         ):
             book.summary.resumed.append(entry["segment"])
             book.tell(f, "resumed")

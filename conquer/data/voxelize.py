@@ -3,8 +3,9 @@
 Semantics follow spconv's ``PointToVoxel`` as the released code uses it: points outside
 the range are dropped, the first ``max_points_per_voxel`` points (in input order) of
 each voxel are kept and averaged; with ``voxel.shuffle_points`` (the code's PointShuffle)
-the input order is a random permutation drawn from the generator passed in. Written in numpy rather than calling spconv so the
-prepare workers need no torch, and so the choice of kept points is explicit;
+the input order is a random permutation drawn from the generator passed in. Written in
+numpy rather than calling spconv so the prepare workers need no torch, and so the choice of
+kept points is explicit;
 ``tests/data/test_voxelize.py`` checks it against spconv's implementation.
 """
 

@@ -152,7 +152,7 @@ def read_segment_counts(path: str | Path) -> SegmentCounts:
     if not path.is_file():
         raise DataError("no per-segment counts: re-run `conquer eval` (this file is written since the bootstrap)", path)
     try:
-        t = pq.read_table(path)
+        t = pq.read_table(path, page_checksum_verification=True)
     except (pa.ArrowInvalid, OSError) as exc:
         raise DataError(f"not a readable parquet file ({str(exc).splitlines()[0]})", path) from None
     segments = list(dict.fromkeys(t.column("segment").to_pylist()))

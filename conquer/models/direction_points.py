@@ -82,7 +82,12 @@ class BoxPointsHeading(nn.Module):
         v = dy[..., None] * cos - dx[..., None] * sin
         per_voxel = [dz, r, near[..., 3], within.to(r)]  # [B, Q, K] each, the same for every candidate
         feats = torch.stack([u, v, *(x[..., None].expand_as(u) for x in per_voxel)], dim=-1)  # [B, Q, K, J, F]
-        per = torch.relu(self.point(feats)).masked_fill(~within[..., None, None], 0.0).amax(dim=2)  # [B, Q, J, H]
+        # max over the box's voxels of relu(x), voxels outside counting 0, is relu(max over the
+        # voxels inside): the voxels outside get -inf added, and the ReLU runs on the pooled
+        # [B, Q, J, H]. The same values as masking after a ReLU over [B, Q, K, J, H], at a
+        # fraction of the cost (max's backward is one scatter; amax's splits ties over a mask).
+        outside = torch.zeros_like(r).masked_fill(~within, float("-inf"))  # [B, Q, K]
+        per = torch.relu((self.point(feats) + outside[..., None, None]).max(dim=2).values)  # [B, Q, J, H]
         box = torch.cat([boxes[..., 3:6], classes.to(boxes)], dim=-1)[..., None, :].expand(-1, -1, self.bins, -1)
         return self.score(torch.cat([per, box], dim=-1))[..., 0]
 

@@ -26,14 +26,20 @@ A train stage may also take launch options, ``nproc_per_node`` (and ``nnodes``,
 ``rdzv_endpoint`` for several machines): it then runs under ``python -m torch.distributed.run``,
 one process per GPU (gloo on CPU), each a rank of the same `conquer train`.
 
+``[pipeline] jobs = N`` (or ``conquer run --jobs N``) runs up to N stages at once, each in a
+process of its own, a stage starting when the stages it depends on have finished
+(:mod:`conquer.pipeline.parallel`); one by one in this process otherwise.
+
 Outputs: synth ``out_dir``; prepare ``out/<split>``; train ``<runs>/<name>``; eval and
 report ``out``. After a stage succeeds its output gets ``.conquer-stage.json`` with the
 stage's key: a hash of its kind, its resolved command, the contents of the files it
 reads from outside the pipeline (configs) and the keys of the stages it depends on. A
 stage whose stamp holds the current key is skipped; a stale output is removed and
 rebuilt; an interrupted train resumes (``--resume``) when its key is unchanged. The
-stage's and pipeline's names are not in the key: two pipelines that declare the same
-command on the same output share it (the second finds it up to date).
+stage's and pipeline's names are not in the key (a dependency counts by its stage table's
+name, an expansion as its table unless a stage depends on several of one table): two
+pipelines that declare the same command on the same output share it (the second finds it
+up to date; the seeds pipeline's seed-0 stages are the demo's).
 
 Written here rather than on a workflow tool (doit, Snakemake): those hash input files,
 and our inputs are multi-GB caches whose identity is the upstream stage's key; the
@@ -42,14 +48,15 @@ runner is ~500 lines with no dependency beyond the commands it is handed
 
 Modules: :mod:`~conquer.pipeline.spec` (parse, expand, check, order),
 :mod:`~conquer.pipeline.values` (values and placeholders),
-:mod:`~conquer.pipeline.runner` (run, skip, resume), :mod:`~conquer.pipeline.stamp`.
+:mod:`~conquer.pipeline.runner` (run, skip, resume), :mod:`~conquer.pipeline.parallel`
+(several stages at once), :mod:`~conquer.pipeline.stamp`.
 """
 
-from conquer.pipeline.commands import LAUNCH_OPTIONS, CommandTree, Execute, Launch, Param, torchrun_args
+from conquer.pipeline.commands import LAUNCH_OPTIONS, CommandTree, Execute, Launch, Param, Running, Start, torchrun_args
 from conquer.pipeline.errors import PipelineError
 from conquer.pipeline.runner import run_pipeline
 from conquer.pipeline.spec import Stage, load_pipeline, stage_kinds
 from conquer.pipeline.stamp import STAMP, read_stamp
 
-__all__ = ["CommandTree", "Execute", "LAUNCH_OPTIONS", "Launch", "Param", "PipelineError",
+__all__ = ["CommandTree", "Execute", "LAUNCH_OPTIONS", "Launch", "Param", "PipelineError", "Running", "Start",
            "STAMP", "Stage", "load_pipeline", "read_stamp", "run_pipeline", "stage_kinds", "torchrun_args"]

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 
 @dataclass(frozen=True)
@@ -34,6 +34,22 @@ CommandTree = Mapping[str, Mapping[str, Param]]
 Execute = Callable[[list[str]], None]
 #: runs one command line in several processes under torch.distributed.run, with a stage's launch options
 Launch = Callable[[list[str], Mapping[str, Any]], None]
+
+
+
+class Running(Protocol):
+    """A stage's command running in a process of its own (see :data:`Start`)."""
+
+    def poll(self) -> int | None:
+        """Its exit code once it has ended (and its output is all passed on), else None."""
+
+    def send_signal(self, sig: int) -> None:
+        """Pass a signal on to it (SIGINT / SIGTERM: a training saves a checkpoint and stops)."""
+
+
+#: starts one stage's command line (``name``, ``[kind, args...]``, its launch options or None) in
+#: a process of its own, its output passed on with the stage's name; for pipelines run with jobs > 1
+Start = Callable[[str, list[str], "Mapping[str, Any] | None"], Running]
 
 #: A train stage's launch options (not options of `conquer train`): with any of them the stage runs
 #: under ``python -m torch.distributed.run`` (torchrun), one process per GPU / CPU share.

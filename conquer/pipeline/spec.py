@@ -69,6 +69,10 @@ def stage_kinds(commands: CommandTree) -> list[str]:
     return [k for k, params in commands.items() if any(p.role == "output" for p in params.values())]
 
 
+#: The keys of ``[pipeline]``: its name, its values, and how many stages may run at once.
+PIPELINE_KEYS = ("name", "values", "jobs")
+
+
 def load_pipeline(path: str | Path, commands: CommandTree) -> tuple[dict, list[Stage]]:
     """Parse and check a pipeline file; stages in run order (``for_each`` stages expanded).
     Every error is raised here, before anything runs: unknown kind or option, a reference to
@@ -86,10 +90,13 @@ def load_pipeline(path: str | Path, commands: CommandTree) -> tuple[dict, list[S
     if unknown:
         raise PipelineError(f"{path}: unknown table {sorted(unknown)[0]!r} (expected [pipeline] and [stage.NAME])")
     meta = data.get("pipeline", {})
-    extra = sorted(set(meta) - {"name", "values"})
+    extra = sorted(set(meta) - set(PIPELINE_KEYS))
     if extra:
-        raise PipelineError(f"{path}: [pipeline] has no key {extra[0]!r}{did_you_mean(extra[0], ('name', 'values'))} "
-                            "(known: name, values)")
+        raise PipelineError(f"{path}: [pipeline] has no key {extra[0]!r}{did_you_mean(extra[0], PIPELINE_KEYS)} "
+                            f"(known: {', '.join(PIPELINE_KEYS)})")
+    jobs = meta.get("jobs", 1)
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise PipelineError(f"{path}: [pipeline] jobs must be a whole number >= 1 (stages run at once), got {jobs!r}")
     values = pipeline_values(path, meta)
     raw = data.get("stage") or {}
     if not raw:
@@ -329,6 +336,15 @@ def _file_digest(path: Path) -> str:
     return sha256_json([sha256_file(m) for m in manifests]) if manifests else str(path.resolve())
 
 
+def _dep_keys(st: Stage, stages: dict[str, Stage]) -> dict[str, str]:
+    """The keys of the stages ``st`` depends on, each by its stage table's name: an expansion
+    (``train[run=s0]``) counts as its table (``train``) unless ``st`` depends on several
+    expansions of one table. So a command on an output is one key whichever pipeline declares
+    it, expanded or not (the seeds pipeline's seed 0 is the demo's stage)."""
+    bases = [stages[d].base for d in st.deps]
+    return {(stages[d].base if bases.count(stages[d].base) == 1 else d): stages[d].key for d in st.deps}
+
+
 def _key(st: Stage, stages: dict[str, Stage]) -> str:
     external = {}
     for key, v in _external_inputs(st):
@@ -338,7 +354,7 @@ def _key(st: Stage, stages: dict[str, Stage]) -> str:
             external.update({str(f): _file_digest(f) for f in files[1:]})
         else:
             external[v] = _file_digest(Path(v))
-    blob = {"kind": st.kind, "argv": st.argv, "external": external, "deps": {d: stages[d].key for d in st.deps}}
+    blob = {"kind": st.kind, "argv": st.argv, "external": external, "deps": _dep_keys(st, stages)}
     if st.launch:  # the world size changes the result (the global batch); keys without it stay as they were
         blob["launch"] = st.launch
     if st.kind == "prepare":  # a cache of another schema is rebuilt, not skipped into a refusal downstream

@@ -14,7 +14,7 @@ def read_stamp(output: Path) -> dict | None:
     """The stage record in ``output``, or None (no stamp, or unreadable)."""
     try:
         return json.loads((output / STAMP).read_text())
-    except (OSError, json.JSONDecodeError):
+    except (OSError, ValueError):  # ValueError: bad JSON or bytes that are not UTF-8
         return None
 
 

@@ -4,7 +4,9 @@ A claim compares two seed groups evaluated on the same segments (two models, or 
 with and without NMS); the statistic is ``figure(B) - figure(A)`` of the seed-averaged
 figures, its 95 % interval from resampling segments (:mod:`conquer.eval.bootstrap`). The
 verdict says what the interval says: ``holds`` (it excludes 0 on the claimed side),
-``does not hold`` (it excludes 0 on the other side) or ``undecided`` (it contains 0).
+``does not hold`` (it excludes 0 on the other side) or ``undecided`` (it contains 0); no
+verdict but ``unequal training (X vs Y steps)`` when the two sides were trained for other
+numbers of steps or epochs (:mod:`conquer.report.training`).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from conquer.report.collect import EvalRecord, seed_groups
 from conquer.report.paper import PAPER_L2, PAPER_PREDS_PER_SCENE
 from conquer.report.selections import SCORE_01, SCORE_01_NMS_PED_CYC, TOP_300, Selection
 from conquer.report.tables import Table, seeds_cell
+from conquer.report.training import unequal_training
 
 
 @dataclass(frozen=True)
@@ -82,7 +85,8 @@ def claims_table(records: list[EvalRecord], resamples: int = DEFAULT_RESAMPLES,
               note=f"Each row: figure(B) - figure(A), figures averaged over seeds; interval from {resamples} "
                    f"resamples of the evaluated segments (bootstrap seed {seed}), both sides on the same resample. "
                    "holds / does not hold: the interval excludes 0 on the claimed / other side; undecided: it "
-                   "contains 0. mAPH in points (x100).")
+                   "contains 0; unequal training: the two sides were trained for other numbers of steps or epochs, "
+                   "so the row compares training lengths as much as models (no verdict). mAPH in points (x100).")
     cache: dict[Path, SegmentCounts] = {}  # several claims share a side: read each file once
 
     def counts(group: list[EvalRecord]) -> list[SegmentCounts]:
@@ -104,7 +108,8 @@ def claims_table(records: list[EvalRecord], resamples: int = DEFAULT_RESAMPLES,
         t.rows.append([
             c.text, c.paper, _side(ga, ca, c.a, c), _side(gb, cb, c.b, c),
             f"{seeds_cell(ga)} / {seeds_cell(gb)}", _fmt(iv.estimate, c.percent),
-            f"[{_fmt(iv.low, c.percent)}, {_fmt(iv.high, c.percent)}]", iv.verdict(c.larger),
+            f"[{_fmt(iv.low, c.percent)}, {_fmt(iv.high, c.percent)}]",
+            unequal_training(ga, gb) or iv.verdict(c.larger),
             str(len(ca[0].segments)),
         ])
     return t if t.rows else None

@@ -99,6 +99,16 @@ class EvalRecord:
         return ((self.config or {}).get("train", {}) or {}).get("seed")
 
     @property
+    def training(self) -> dict:
+        """How the evaluated model was trained (``steps``, ``epochs``, ``train_time_s``, ``threads``;
+        eval records it from the checkpoint); only ``steps`` for an eval of an older version,
+        empty for predictions without a checkpoint."""
+        facts = dict(self.meta.get("training") or {})
+        if facts.get("steps") is None and self.meta.get("checkpoint_step") is not None:
+            facts["steps"] = self.meta["checkpoint_step"]
+        return facts
+
+    @property
     def run_key(self) -> str:
         """What identifies the evaluated model: checkpoint file, its step and config digest
         (two runs of one config, or best.pt / last.pt of one run, stay apart), else the
@@ -147,7 +157,7 @@ def collect(inputs: list[Path]) -> list[EvalRecord]:
     for f in dict.fromkeys(found):
         try:
             metrics = json.loads(f.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
+        except (OSError, ValueError) as exc:  # ValueError: bad JSON or bytes that are not UTF-8
             raise ConquerError(f"{f}: not a readable metrics file ({exc.__class__.__name__})") from None
         if "LEVEL_2" not in metrics or "sparsity" not in metrics:
             raise ConquerError(f"{f}: not a `conquer eval` metrics.json (no LEVEL_2 / sparsity)")

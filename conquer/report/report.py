@@ -22,6 +22,7 @@ from conquer.report.claims import claims_table
 from conquer.report.collect import EvalRecord, collect
 from conquer.report.selections import SCORE_01
 from conquer.report.tables import Table, all_tables, to_csv, to_markdown
+from conquer.report.training import training_table
 
 
 @dataclass
@@ -59,6 +60,9 @@ def make_report(inputs: list[Path], out: Path, paper: bool = True, picture: bool
     out.mkdir(parents=True, exist_ok=True)
     tables = all_tables(records, paper)
     claims = claims_table(records, resamples, bootstrap_seed)
+    training = training_table(records)
+    if training is not None:
+        tables.insert(0, training)
     if claims is not None:
         tables.insert(0, claims)
     files = [plots.pr_curves(records, out / "pr_curves.png"),

@@ -78,7 +78,7 @@ def read_run_record(run_dir: Path) -> dict | None:
         return None
     try:
         return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, ValueError) as exc:  # ValueError: bad JSON or bytes that are not UTF-8
         raise ConquerError(f"{path} is unreadable ({exc.__class__.__name__})") from None
 
 
@@ -92,8 +92,18 @@ def truncate_jsonl(path: Path, step: int) -> None:
     """Drop the records logged after ``step`` (a resume redoes them)."""
     if not path.exists():
         return
-    kept = [line for line in path.read_text().splitlines() if line.strip() and json.loads(line).get("step", 0) <= step]
+    kept = [line for line in path.read_text(errors="replace").splitlines() if _step_of(line) is not None
+            and _step_of(line) <= step]
     write_text_atomic(path, "".join(line + "\n" for line in kept))
+
+
+def _step_of(line: str) -> int | None:
+    """A log line's step; None for a line that is not a record (a line torn by a kill, damage)."""
+    try:
+        record = json.loads(line)
+    except ValueError:
+        return None
+    return int(record.get("step", 0)) if isinstance(record, dict) else None
 
 
 class TensorBoardLog:

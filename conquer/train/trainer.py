@@ -50,7 +50,7 @@ from typing import Any
 import torch
 from torch.utils.data import DataLoader
 
-from conquer.checkpoint import load_checkpoint, save_checkpoint
+from conquer.checkpoint import load_checkpoint, newest_intact, save_checkpoint
 from conquer.config import Config, config_to_toml
 from conquer.data.dataset import CacheDataset, collate
 from conquer.device import resolve_device
@@ -194,6 +194,9 @@ class Trainer(TimeBudget, StepLogging):
             "rng_per_rank": rng_per_rank,
             "step": self.step,
             "total_steps": self.total_steps,
+            "steps_per_epoch": self.spe,
+            "world_size": self.world_size,
+            "threads": "auto" if self.tuner is not None else torch.get_num_threads(),
             "step_cap": self.step_cap,
             "time_budget_s": self.budget_s,
             "plan": self.plan,
@@ -212,8 +215,9 @@ class Trainer(TimeBudget, StepLogging):
             return None
         return save_checkpoint(self.ckpt_dir / name, self.state(rng_per_rank))
 
-    def restore(self, path: Path) -> None:
-        state = load_checkpoint(path, map_location=self.device)
+    def restore(self, path: Path, state: dict | None = None) -> None:
+        """Continue from the checkpoint ``path`` (its ``state`` when already read)."""
+        state = load_checkpoint(path, map_location=self.device) if state is None else state
         if state.get("voxel_fingerprint") != self.cfg.voxel.fingerprint():
             raise TrainingError(f"{path} was trained with another voxel config than {self.run_dir}/config.toml")
         plan = state.get("plan")
@@ -322,7 +326,11 @@ class Trainer(TimeBudget, StepLogging):
         """The run folder, the checkpoint a resume continues from, and the start's records."""
         self._prepare_run_dir()
         if self.opts.resume:
-            self.restore(self.ckpt_dir / "last.pt")
+            path, state, passed_over = newest_intact(self.ckpt_dir)
+            if passed_over is not None:
+                self.on_event(f"{passed_over}; resuming from {path} (step {state.get('step')}), the newest intact "
+                              "checkpoint of the run")
+            self.restore(path, state)  # read on the CPU: load_state_dict puts each part on the device
             if self.rank == 0:
                 truncate_jsonl(metrics_file, self.step)
             changed = record_config_change(self.run_dir, self.cfg, self.step) if self.rank == 0 else ""

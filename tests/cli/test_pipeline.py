@@ -227,16 +227,35 @@ def test_shipped_pipelines_parse(monkeypatch):
     for stages in (demo, seeds):
         assert all(s.args["cache"] == "@prepare_holdout" for s in stages.values() if s.kind == "eval")
         assert all(s.args["val"] == "@prepare_val" for s in stages.values() if s.kind == "train")
-    for st in (demo["train_voxel_detr"], demo["train_conquer"]):
-        assert (st.args["time_budget"], st.args["max_steps"], st.args["time_limit"]) == (10.0, 3000, 20.0)
+    # Equal training: both models the same epochs, seed, threads and loader, no time budget;
+    # fixed threads for every prediction too.
+    vd, cq = demo["train_voxel_detr"], demo["train_conquer"]
+    for st in (vd, cq):
+        assert "time_budget" not in st.args and "max_steps" not in st.args
+        assert st.args["epochs"] == 15 and st.args["seed"] == 0 and st.args["threads"] == 1
+        assert st.args["workers"] == 0
+    assert {k: v for k, v in vd.args.items() if k not in ("config", "name")} == \
+        {k: v for k, v in cq.args.items() if k not in ("config", "name")}
+    assert all(s.args["threads"] == 1 for s in demo.values() if s.kind == "eval")
     # seeds reuses the demo's data stages: same commands on the same folders, so the same keys.
     for name, st in demo.items():
         if st.kind in ("synth", "prepare"):
             assert seeds[name].output == st.output and seeds[name].key == st.key, name
     trains = [s for s in seeds.values() if s.kind == "train"]
-    assert sorted(s.name for s in trains) == sorted(f"train_{m}[seed={i}]" for m in ("conquer", "voxel_detr")
+    assert sorted(s.name for s in trains) == sorted(f"train_{m}[run=s{i}]" for m in ("conquer", "voxel_detr")
                                                     for i in range(3))
-    assert all(s.args["max_steps"] == 300 and s.args["seed"] == s.values["seed"] for s in trains)
+    # The seeds train as the demo: the same options but the seed and the run folder; seed 0 is
+    # the demo's own stage (the same key: after the demo it is up to date), its evals too.
+    for s in trains:
+        demo_twin = demo["train_voxel_detr" if "voxel_detr" in s.name else "train_conquer"]
+        differ = {k for k in set(s.args) | set(demo_twin.args) if s.args.get(k) != demo_twin.args.get(k)}
+        assert differ <= {"name", "runs", "seed"}, (s.name, differ)
+        assert s.args["seed"] == {"s0": 0, "s1": 1, "s2": 2}[s.values["run"]]
+    for name, st in demo.items():
+        if st.kind in ("train", "eval"):
+            twin = seeds[f"{name}[run=s0]"]
+            assert twin.output == st.output and twin.key == st.key, name
+    assert len({s.output for s in trains}) == 6
     assert len(seeds["report"].deps) == 12
     text = (REPO / "pipelines" / "paper.toml").read_text()
     assert "conquer_wod.toml" in text and "voxel_detr_wod.toml" in text

@@ -193,16 +193,18 @@ def test_the_demo_runs_from_wod_v2_by_one_value(tmp_path, monkeypatch):
     assert_same_cache(tmp_path / "cache_v1" / "train", tmp_path / "cache_v2" / "train")
 
 
-@pytest.mark.parametrize("name", ["demo", "ablations"])
-def test_the_time_budget_not_the_cap_sizes_the_demo_trainings(name):
-    """Every budgeted training's step cap outlasts its budget at 0.2 s/step (3x faster than
-    the fastest tiny step measured), so the plan fills the budget on any machine we know."""
+@pytest.mark.parametrize("name", ["demo", "ablations", "seeds"])
+def test_every_shipped_training_has_a_fixed_length(name):
+    """The shipped comparisons train for a fixed number of epochs with fixed threads, never a
+    time budget: the steps a minute buys depend on the model and on the machine's hour."""
     _, stages = load_pipeline(REPO / "pipelines" / f"{name}.toml")
     trains = [s for s in stages if s.kind == "train"]
     assert trains
+    lengths = set()
     for s in trains:
-        cap, budget = (float(s.argv[s.argv.index(flag) + 1]) for flag in ("--max-steps", "--time-budget"))
-        assert cap * 0.2 >= budget * 60, (s.name, cap, budget)
+        assert "--time-budget" not in s.argv, s.name
+        lengths.add((s.argv[s.argv.index("--epochs") + 1], s.argv[s.argv.index("--threads") + 1]))
+    assert lengths == {("15", "1")}
 
 
 def _written(path: Path, text: str) -> Path:

@@ -11,11 +11,11 @@ import pytest
 from conquer.config import AugmentConfig
 from conquer.data.augment import GTSampler, flip, global_augment, rotate, scale
 from conquer.data.cache import CacheSplit
-from conquer.train.run_span import RunSpan
-from conquer.train.sampler import EpochBatchSampler
 from conquer.data.dataset import CacheDataset
 from conquer.ops.boxes import points_in_boxes_mask
 from conquer.ops.iou3d import iou_matrix
+from conquer.train.run_span import RunSpan
+from conquer.train.sampler import EpochBatchSampler
 
 REPO = Path(__file__).resolve().parents[2]
 

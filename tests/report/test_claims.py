@@ -48,14 +48,17 @@ def _with_duplicates(pred: pa.Table, fraction: float, seed: int) -> pa.Table:
     return pa.concat_tables([pred.cast(dup.schema), dup])
 
 
-def _run(tmp: Path, name: str, config: str, seed: int, pred: pa.Table) -> None:
+def _run(tmp: Path, name: str, config: str, seed: int, pred: pa.Table, training: dict | None = None,
+         root: str = "evals") -> None:
     cfg = load_config(REPO / "configs" / config, {"train.seed": seed})
     pq.write_table(pred, tmp / f"{name}.parquet")
     meta = {"checkpoint": f"runs/{name}/checkpoints/last.pt", "checkpoint_step": 10, "config_sha256": name,
             "config_name": cfg.name, "config": cfg.to_dict()}
+    if training is not None:
+        meta["training"] = training
     for sel in (EvalConfig(score_threshold=0.0, top_n=300),
                 EvalConfig(score_threshold=0.1, nms_classes=("ped", "cyc"))):
-        run_eval(tmp / f"{name}.parquet", tmp / "evals" / name / sel.variant_name(), sel,
+        run_eval(tmp / f"{name}.parquet", tmp / root / name / sel.variant_name(), sel,
                  ground_truth=tmp / "gt.parquet", meta=meta)
 
 
@@ -106,3 +109,32 @@ def test_claims_table_says_what_the_data_says(evals):
                           evals / "report2", picture=False, resamples=200).tables[0]
     rows = {r[0]: r for r in swapped.rows}
     assert rows["ConQueR has fewer duplicate FP/scene"][verdict] == "does not hold"
+
+
+def test_runs_trained_for_other_lengths_get_no_verdict(evals):
+    """A claim between runs of other step or epoch counts says so instead of a verdict; the
+    training table shows each run's steps, epochs and wall time."""
+    gt_pred = _gt_and_pred(seed=1)[1]
+    vd = {"steps": 1200, "epochs": 15.0, "train_time_s": 744.0, "threads": 1}
+    cq = {"steps": 900, "epochs": 11.25, "train_time_s": 750.0, "threads": 1}
+    _run(evals, "vd", "voxel_detr_tiny.toml", 0, _with_duplicates(gt_pred, 0.6, 0), vd, root="unequal")
+    _run(evals, "cq", "conquer_tiny.toml", 0, _with_duplicates(gt_pred, 0.05, 10), cq, root="unequal")
+    result = make_report([evals / "unequal"], evals / "report3", picture=False, resamples=200)
+    claims, training = result.tables[0], result.tables[1]
+    rows = {r[0]: r for r in claims.rows}
+    verdict = claims.header.index("verdict")
+    for claim in ("ConQueR >= Voxel-DETR in mAPH/L2", "ConQueR has fewer duplicate FP/scene"):
+        assert rows[claim][verdict] == "unequal training (1200 vs 900 steps)"
+    # One model with and without NMS: trained alike by definition.
+    assert rows["NMS on ped,cyc raises ConQueR's mAPH/L2"][verdict] in ("holds", "does not hold", "undecided")
+    assert training.title.startswith("Training")
+    cells = {r[0]: r for r in training.rows}
+    assert cells["Voxel-DETR"][3:6] == ["1200", "15", "12.4"]
+    assert cells["ConQueR"][3:6] == ["900", "11.25", "12.5"]
+    # Equal steps but other epochs (another batch size): still unequal.
+    vd_same_steps = {**vd, "steps": 900}
+    _run(evals, "vd", "voxel_detr_tiny.toml", 0, _with_duplicates(gt_pred, 0.6, 0), vd_same_steps, root="unequal2")
+    _run(evals, "cq", "conquer_tiny.toml", 0, _with_duplicates(gt_pred, 0.05, 10), cq, root="unequal2")
+    claims = make_report([evals / "unequal2"], evals / "report4", picture=False, resamples=200).tables[0]
+    assert {r[0]: r for r in claims.rows}["ConQueR >= Voxel-DETR in mAPH/L2"][verdict] == \
+        "unequal training (15 vs 11.25 epochs)"
