@@ -26,7 +26,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from conquer.classes import CLASS_TYPES
-from conquer.errors import ConquerError, DataError
+from conquer.errors import ConquerError, DataError, first_line
 from conquer.files import atomic_path
 
 BOX_COLUMNS = ("x", "y", "z", "length", "width", "height", "heading")
@@ -110,7 +110,7 @@ def read_parquet(path: Path, what: str) -> pa.Table:
     try:
         return pq.read_table(path, page_checksum_verification=True)
     except (pa.ArrowInvalid, OSError) as exc:
-        raise DataError(f"not a readable parquet file ({str(exc).splitlines()[0]})", path) from None
+        raise DataError(f"not a readable parquet file ({first_line(exc)})", path) from None
 
 
 def read_schema_metadata(path: Path) -> dict[bytes, bytes] | None:

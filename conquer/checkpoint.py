@@ -9,7 +9,7 @@ from typing import Any
 
 import torch
 
-from conquer.errors import ConquerError
+from conquer.errors import ConquerError, first_line
 from conquer.files import atomic_path
 
 FORMAT = "conquer-checkpoint-1"
@@ -30,7 +30,7 @@ def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
         # torch's zip writer reports a short write (ENOSPC) as a RuntimeError ("unexpected pos").
         kept = f"the previous {path.name} is intact" if path.exists() else "nothing was written"
         raise CheckpointWriteError(f"could not write checkpoint {path} ({type(exc).__name__}: "
-                                   f"{str(exc).splitlines()[0] if str(exc) else 'no detail'}; is the disk full?): "
+                                   f"{first_line(exc)}; is the disk full?): "
                                    f"{kept}") from None
     return path
 
@@ -38,24 +38,46 @@ def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
 def newest_intact(folder: Path, first: str = "last.pt") -> tuple[Path, dict[str, Any], str | None]:
     """The checkpoint to resume from in a run's ``checkpoints/`` folder: ``first`` when it reads,
     else the readable one of the highest step among ``step_<N>.pt`` and ``best.pt`` (best.pt's
-    BatchNorm statistics are its validated copy's). Returns (path, state, why ``first`` was passed
-    over or None); raises ``first``'s own error when none reads."""
+    BatchNorm statistics are its validated copy's; at equal steps a ``step_<N>.pt``, the training
+    state itself, wins). Returns (path, state, why ``first`` was passed over or None); raises
+    ``first``'s own error when none reads. Reads one other checkpoint at a time (the newest
+    ``step_<N>.pt`` first, by its name), keeping only the best state found."""
     try:
         return folder / first, load_checkpoint(folder / first), None
     except ConquerError as exc:
         error = exc
-    others = [p for p in folder.glob("*.pt") if p.name != first and not p.name.startswith(".")]
-    intact = []
-    for p in others:
-        try:
-            intact.append((p, load_checkpoint(p)))
-        except ConquerError:
-            continue
-    if not intact:
+    steps = sorted(folder.glob("step_*.pt"), key=lambda p: _step_in_name(p), reverse=True)
+    found = next(((p, s) for p, s in ((p, _readable(p)) for p in steps) if s is not None), None)
+    best = folder / "best.pt"
+    best_state = _readable(best) if best.exists() and best.name != first else None
+    if best_state is not None and (found is None or int(best_state.get("step") or 0) > int(found[1].get("step") or 0)):
+        found = (best, best_state)
+    if found is None:
         raise error
-    # The newest step; at equal steps a step_<N>.pt (the training state itself) before best.pt.
-    path, state = max(intact, key=lambda ps: (int(ps[1].get("step") or 0), ps[0].name != "best.pt"))
-    return path, state, str(error)
+    return found[0], found[1], str(error)
+
+
+def _step_in_name(path: Path) -> int:
+    """N of ``step_<N>.pt`` (-1 for another name)."""
+    tail = path.stem.removeprefix("step_")
+    return int(tail) if tail.isdigit() else -1
+
+
+def _readable(path: Path) -> dict[str, Any] | None:
+    """The checkpoint's state, None when it does not read."""
+    try:
+        return load_checkpoint(path)
+    except ConquerError:
+        return None
+
+
+def training_facts(state: dict[str, Any]) -> dict[str, Any]:
+    """How a checkpoint's model was trained, for comparing runs: steps, epochs (None for a
+    checkpoint that does not record its steps per epoch), training wall time, threads, ranks."""
+    step, spe = state.get("step"), state.get("steps_per_epoch")
+    return {"steps": step, "epochs": round(step / spe, 3) if step is not None and spe else None,
+            "train_time_s": state.get("train_time_s"), "threads": state.get("threads"),
+            "world_size": state.get("world_size")}
 
 
 def _check_crcs(path: Path) -> None:

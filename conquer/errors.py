@@ -5,6 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 
 
+def first_line(exc: BaseException) -> str:
+    """An exception's message, its first line only (a library's messages can run over many),
+    or its type's name when it has none."""
+    text = str(exc)
+    return text.splitlines()[0] if text.strip() else type(exc).__name__
+
+
 class ConquerError(Exception):
     """An error caused by input or environment, with a message meant for the user."""
 

@@ -91,18 +91,10 @@ def _check_inputs(predictions: Path | None, checkpoint: Path | None, cache: Path
         require_whole(cache, allow_partial, "--cache")
 
 
-def training_facts(state: dict) -> dict:
-    """How the checkpoint's model was trained, for comparing runs: steps, epochs (None for a
-    checkpoint that does not record its steps per epoch), training wall time and threads."""
-    step, spe = state.get("step"), state.get("steps_per_epoch")
-    return {"steps": step, "epochs": round(step / spe, 3) if step is not None and spe else None,
-            "train_time_s": state.get("train_time_s"), "threads": state.get("threads"),
-            "world_size": state.get("world_size")}
-
-
 def _predict_first(checkpoint: Path, cache: Path, out: Path, device: str, cfg: EvalConfig,
                    threads: int | None = None) -> tuple[Path, dict]:
     """Predict with the checkpoint (keeping what ``cfg`` needs): (prediction file, meta for the metrics)."""
+    from conquer.checkpoint import training_facts
     from conquer.eval.selection import covering_source
     from conquer_cli.predict import run_predict
 

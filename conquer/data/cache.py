@@ -64,7 +64,7 @@ import pyarrow.parquet as pq
 from conquer.box_table import BOX_COLUMNS
 from conquer.config import VoxelConfig
 from conquer.data.layout import MANIFEST, MANIFEST_GLOB, SCHEMA_VERSION, is_legacy_split_dir
-from conquer.errors import CacheMismatchError, ConquerError, DataError
+from conquer.errors import CacheMismatchError, ConquerError, DataError, first_line
 
 META_PREFIX = b"conquer."
 
@@ -190,9 +190,9 @@ def damaged_shard(path: Path) -> Iterator[None]:
     try:
         yield
     except (pa.ArrowException, OSError) as exc:
-        raise DataError(f"cache shard is damaged ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-                        f"); re-run `conquer prepare` on the split: it re-does a shard whose sha256 no longer "
-                        "matches its manifest", path) from None
+        raise DataError(f"cache shard is damaged ({type(exc).__name__}: {first_line(exc)}); re-run `conquer "
+                        "prepare` on the split: it re-does a shard whose sha256 no longer matches its manifest",
+                        path) from None
 
 
 def read_manifests(split_dir: Path) -> list[dict]:

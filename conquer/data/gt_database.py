@@ -20,7 +20,7 @@ import pyarrow.parquet as pq
 from conquer.classes import CLASS_NAMES, CLASS_TYPES
 from conquer.config import PrepareConfig
 from conquer.data.layout import GT_DATABASE_DIR
-from conquer.errors import ConquerError
+from conquer.errors import ConquerError, first_line
 from conquer.ops.boxes import points_in_boxes_pairs
 
 _SCHEMA = pa.schema(
@@ -89,8 +89,8 @@ def _read_file(f: Path, columns: list[str] | None = None) -> pa.Table:
     try:
         return pq.read_table(f, schema=_SCHEMA, columns=columns, page_checksum_verification=True)
     except (pa.ArrowException, OSError) as exc:
-        raise GTDatabaseError(f"GT database file {f} is damaged or truncated ({type(exc).__name__}: {exc}); "
-                              f"{_FIX}") from None
+        raise GTDatabaseError(f"GT database file {f} is damaged or truncated ({type(exc).__name__}: "
+                              f"{first_line(exc)}); {_FIX}") from None
 
 
 def read_gt_database(split_dir: str | Path, classes: Iterable[str] | None = None) -> pa.Table:

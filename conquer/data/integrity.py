@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from conquer.data.cache import read_manifests
-from conquer.data.layout import GT_DATABASE_DIR
+from conquer.data.layout import gt_database_file
 from conquer.files import sha256_file
 
 
@@ -29,16 +29,22 @@ class Verification:
                 "(it re-does each damaged segment)")
 
 
+def entry_files(split_dir: Path, entry: dict) -> list[tuple[Path, str | None]]:
+    """A manifest entry's files with the sha256 it records: the shard, and its GT-database file
+    where the entry records that one's (train splits since the manifest did)."""
+    files = [(split_dir / entry["file"], entry.get("sha256"))]
+    if entry.get("gt_sha256"):
+        files.append((gt_database_file(split_dir, entry["segment"]), entry["gt_sha256"]))
+    return files
+
+
 def verify_split(split_dir: str | Path) -> Verification:
     """Every shard (and GT-database file, where the manifest records its sha256) of the split."""
     split_dir = Path(split_dir)
     out = Verification()
     for manifest in read_manifests(split_dir):
         for entry in manifest.get("shards", {}).values():
-            files = [(split_dir / entry["file"], entry.get("sha256"))]
-            if entry.get("gt_sha256"):
-                files.append((split_dir / GT_DATABASE_DIR / f"{entry['segment']}.parquet", entry["gt_sha256"]))
-            for path, want in files:
+            for path, want in entry_files(split_dir, entry):
                 out.checked += 1
                 if not path.exists():
                     out.damaged.append((path, "missing"))

@@ -42,6 +42,11 @@ LEGACY_MANIFEST_GLOB = "manifest*.json"
 LEGACY_GT_DATABASE_DIR = "gt_database"
 
 
+def gt_database_file(split_dir: Path, segment: str) -> Path:
+    """A segment's GT-database file in a train split."""
+    return Path(split_dir) / GT_DATABASE_DIR / f"{segment}.parquet"
+
+
 def manifest_name(shard: tuple[int, int] | None) -> str:
     """The manifest file of a prepare run over all segments, or over shard ``i`` of ``n``."""
     return MANIFEST if shard is None else f"_manifest-shard{shard[0]}of{shard[1]}.json"

@@ -34,11 +34,13 @@ from conquer.data.cache import (
     read_manifests,
 )
 from conquer.data.gt_database import gt_schema, object_rows
+from conquer.data.integrity import entry_files
 from conquer.data.layout import (
     GT_DATABASE_DIR,
     LEGACY_GT_DATABASE_DIR,
     LEGACY_MANIFEST_GLOB,
     MANIFEST_GLOB,
+    gt_database_file,
     is_legacy_split_dir,
     manifest_name,
     split_name,
@@ -135,7 +137,7 @@ def prepare_segment(src: Source | Path, split_dir: Path, cfg: Config, split: str
                 )
                 if split == "train":
                     gt_writer = AtomicParquetWriter(
-                        split_dir / GT_DATABASE_DIR / f"{segment}.parquet", gt_schema(), meta
+                        gt_database_file(split_dir, segment), gt_schema(), meta
                     )
             elif fd.segment and fd.segment != segment:
                 raise DataError(f"frame {index} belongs to segment {fd.segment!r}, not {segment!r}", src.path)
@@ -349,15 +351,6 @@ class _Book:
             self.on_segment(f.where, status)
 
 
-def _gt_file_intact(split_dir: Path, entry: dict) -> bool:
-    """The entry's GT-database file matches its recorded sha256 (entries without one: not checked)."""
-    want = entry.get("gt_sha256")
-    if want is None:
-        return True
-    path = split_dir / GT_DATABASE_DIR / f"{entry['segment']}.parquet"
-    return path.exists() and sha256_file(path) == want
-
-
 def _still_to_do(files: list[Source], done: dict, split_dir: Path, book: _Book, with_labels: bool) -> list[Source]:
     """The segments without a finished, intact shard made from the same input files."""
     todo: list[Source] = []
@@ -365,10 +358,8 @@ def _still_to_do(files: list[Source], done: dict, split_dir: Path, book: _Book, 
         entry = next((e for e in done.values() if e.get("source") == f.name), None)
         if (
             entry is not None
-            and (split_dir / entry["file"]).exists()
             and f.unchanged(entry, with_labels)
-            and sha256_file(split_dir / entry["file"]) == entry.get("sha256")
-            and _gt_file_intact(split_dir, entry)
+            and all(p.exists() and sha256_file(p) == want for p, want in entry_files(split_dir, entry))
         ):
             book.summary.resumed.append(entry["segment"])
             book.tell(f, "resumed")

@@ -20,7 +20,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from conquer.classes import CLASS_NAMES
-from conquer.errors import DataError
+from conquer.errors import DataError, first_line
 from conquer.eval.average_precision import (  # not wod_metrics: scipy, and the CLI loads this at start
     LEVELS,
     SCORE_CUTOFFS,
@@ -154,7 +154,7 @@ def read_segment_counts(path: str | Path) -> SegmentCounts:
     try:
         t = pq.read_table(path, page_checksum_verification=True)
     except (pa.ArrowInvalid, OSError) as exc:
-        raise DataError(f"not a readable parquet file ({str(exc).splitlines()[0]})", path) from None
+        raise DataError(f"not a readable parquet file ({first_line(exc)})", path) from None
     segments = list(dict.fromkeys(t.column("segment").to_pylist()))
     K = len(CLASS_NAMES)
     if t.num_rows != len(segments) * K or t.column("class").to_pylist()[:K] != list(CLASS_NAMES):

@@ -36,7 +36,6 @@ Execute = Callable[[list[str]], None]
 Launch = Callable[[list[str], Mapping[str, Any]], None]
 
 
-
 class Running(Protocol):
     """A stage's command running in a process of its own (see :data:`Start`)."""
 

@@ -31,7 +31,7 @@ def run_pipeline(path: str | Path, commands: CommandTree, execute: Execute, forc
     if launch is None and any(st.launch for st in stages):
         raise PipelineError(f"{path}: a stage has launch options ({', '.join(LAUNCH_OPTIONS)}) but this runner "
                             "was given no way to launch torch.distributed.run")
-    jobs = int(meta.get("jobs", 1)) if jobs is None else jobs
+    jobs = meta.get("jobs", 1) if jobs is None else jobs  # the pipeline's: checked by load_pipeline
     if jobs < 1:
         raise PipelineError(f"jobs must be at least 1, got {jobs}")
     plan = _Plan(stages, _rerun_from(stages, from_stage), force, dry_run, log)

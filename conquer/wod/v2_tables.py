@@ -16,7 +16,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from conquer.classes import KEPT_TYPES
-from conquer.errors import DataError
+from conquer.errors import DataError, first_line
 from conquer.wod import v2_schema as v2
 from conquer.wod.range_image import LaserCalibration
 
@@ -91,7 +91,7 @@ def open_component(seg: V2Segment, component: str, columns: Sequence[str], strea
     try:
         f = pq.ParquetFile(path, pre_buffer=False, buffer_size=STREAM_BUFFER) if streaming else pq.ParquetFile(path)
     except (pa.ArrowException, OSError) as exc:
-        raise DataError(f"{component} component: not a readable parquet file ({str(exc).splitlines()[0]})",
+        raise DataError(f"{component} component: not a readable parquet file ({first_line(exc)})",
                         path) from None
     schema = f.schema_arrow
     expected = v2.SCHEMAS[component]
@@ -110,7 +110,7 @@ def damaged_as_data_error(component: str, path: Path) -> Iterator[None]:
     try:
         yield
     except (pa.ArrowException, OSError) as exc:
-        raise DataError(f"{component} component: unreadable ({str(exc).splitlines()[0]})", path) from None
+        raise DataError(f"{component} component: unreadable ({first_line(exc)})", path) from None
 
 
 def read_component(seg: V2Segment, component: str, columns: Sequence[str]) -> pa.Table:
