@@ -33,7 +33,7 @@ print('spconv', getattr(spconv, '__version__', '?'))
 step cuda_tests "$PY" -m pytest -q -p no:cacheprovider tests/cuda -m cuda -rs
 step inference_wod "$PY" benchmarks/model.py --config configs/voxel_detr_wod.toml --device cuda --repeat 10
 step inference_wide "$PY" benchmarks/model.py --config configs/conquer_wide_wod.toml --device cuda --repeat 10
-step train_step "$PY" benchmarks/cuda_train_step.py --configs voxel_detr_wod conquer_wod --frames 4 --steps 6 \
+step train_step "$PY" benchmarks/cuda_train_step.py --configs voxel_detr_wod conquer_wod conquer_wod_released --frames 4 --steps 6 \
   --batch-size 2 --amp both --work "$OUT/train_step"
 
 GPUS=$("$PY" -c "import torch; print(torch.cuda.device_count())")

@@ -35,10 +35,21 @@ def _run(*args: str) -> float:
     return time.perf_counter() - t0
 
 
+def _selection(cfg: Path) -> list[str]:
+    """The eval options a config's own predictions need: the released configs evaluate as the
+    code did (Voxel-DETR's top 300, objects within 100.5 m)."""
+    from conquer.config import load_config
+
+    c = load_config(cfg)
+    opts = ["--top-n", str(c.predict.top_n), "--score-threshold", "0"] if c.predict.keep == "top_n" else []
+    return opts + (["--max-range", "100.5"] if c.name.endswith("_released") else [])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--configs", nargs="+", default=["voxel_detr_wod", "conquer_wod", "voxel_detr_wide_wod",
-                                                     "conquer_wide_wod"])
+                                                     "conquer_wide_wod", "voxel_detr_wod_released",
+                                                     "conquer_wod_released"])
     ap.add_argument("--frames", type=int, default=2)
     ap.add_argument("--steps", type=int, default=2)
     ap.add_argument("--work", type=Path, default=None, help="working folder (default: a temporary one)")
@@ -61,7 +72,7 @@ def main() -> None:
         t_pred = _run("predict", "--checkpoint", str(runs / name / "checkpoints" / "last.pt"), "--cache",
                       str(cache / "train"), "--out", str(out), "--device", "cpu")
         t_eval = _run("eval", "--predictions", str(out), "--cache", str(cache / "train"), "--out",
-                      str(work / "eval" / name), "--nms", "ped,cyc")
+                      str(work / "eval" / name), "--nms", "ped,cyc", *_selection(cfg))
         import pyarrow.parquet as pq
 
         n = pq.read_metadata(out).num_rows

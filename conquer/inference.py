@@ -92,9 +92,10 @@ def predict_split(model, cfg, split_dir: str | Path, out: str | Path, device: to
     batch_size = p.batch_size if batch_size is None else batch_size
     top_n = p.top_n if top_n is None else top_n
     score_floor = p.score_floor if score_floor is None else score_floor
+    top_n, score_floor = p.held(top_n, score_floor)
     # Every (query, class) pair: the floor must see them all, not a top-N first.
     all_pairs = cfg.model.transformer.num_queries * cfg.model.num_classes
-    dataset = CacheDataset(split_dir, cfg.voxel, cfg.model.max_voxels_eval)
+    dataset = CacheDataset(split_dir, cfg.voxel, cfg.model.max_voxels_eval, cap_rule=cfg.model.voxel_cap_rule)
     if frames is not None:
         dataset = Subset(dataset, list(frames))
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=workers,

@@ -19,7 +19,7 @@ if TYPE_CHECKING:
 
 # Option defaults are EvalConfig's; its field names -> the options that set them.
 _DEFAULT = EvalConfig()
-_OPTION = {"metrics_backend": "--metrics", "nms_mode": "--nms-mode"}
+_OPTION = {"metrics_backend": "--metrics", "nms_mode": "--nms-mode", "max_range": "--max-range"}
 
 HELP = help_text("""Score predictions with the WOD detection metric (AP / APH at LEVEL_1 and LEVEL_2 per class), its
 range breakdown, predictions per scene and false-positive counts.
@@ -59,13 +59,13 @@ def default_out_dir(checkpoint: Path | None, predictions: Path | None = None) ->
 
 
 def _selection(score_threshold: float, nms: str, nms_iou: float, nms_score: float, nms_mode: str, top_n: int,
-               metrics: str) -> EvalConfig:
+               metrics: str, max_range: float = 0.0) -> EvalConfig:
     """The selection options -> EvalConfig, whose own checks report here as usage errors of the options."""
     from conquer.eval.selection import SelectionError, parse_nms_classes
 
     try:
         cfg = EvalConfig(score_threshold=score_threshold, nms_iou_threshold=nms_iou, nms_score_threshold=nms_score,
-                         nms_mode=nms_mode, top_n=top_n, metrics_backend=metrics)
+                         nms_mode=nms_mode, top_n=top_n, metrics_backend=metrics, max_range=max_range)
     except SelectionError as exc:
         raise typer.BadParameter(exc.reason, param_hint=_OPTION[exc.field]) from None
     try:
@@ -146,6 +146,11 @@ def _print_result(result: EvalResult, out: Path) -> None:
         )
 
 
+_MAX_RANGE = typer.Option(_DEFAULT.max_range, "--max-range", min=0.0,
+                          help="Keep ground truth and predictions within this BEV distance (m); 0: all "
+                               "(the released code's eval: 100.5).")
+
+
 def eval_command(
     predictions: Path = typer.Option(None, "--predictions", rich_help_panel=INPUTS,
                                      help="Prediction parquet (frame_id, x..heading, score, label)."),
@@ -176,6 +181,7 @@ def eval_command(
                                  help="NMS overlap: bev (default, as OpenPCDet / CenterPoint) or 3d."),
     top_n: int = typer.Option(_DEFAULT.top_n, "--top-n", min=0,
                               help="Keep the N best predictions per frame (0: off; Voxel-DETR's top-300)."),
+    max_range: float = _MAX_RANGE,
     allow_extra_frames: bool = typer.Option(
         False, "--allow-extra-frames", help="Drop predictions of frames not in the ground truth instead of failing."),
     metrics: str = typer.Option(
@@ -190,13 +196,12 @@ def eval_command(
     from conquer.eval.evaluate import run_eval  # scipy: load on use only
 
     _check_inputs(predictions, checkpoint, cache, ground_truth, allow_partial)
-    cfg = _selection(score_threshold, nms, nms_iou, nms_score, nms_mode, top_n, metrics)
+    cfg = _selection(score_threshold, nms, nms_iou, nms_score, nms_mode, top_n, metrics, max_range)
     from conquer.eval.out_folder import check_out_folder, free_folder
 
-    if out is None:  # a folder of its own, named by what is evaluated and how
-        out = free_folder(default_out_dir(checkpoint, predictions), cfg.variant_name())
-    else:
-        check_out_folder(out, overwrite)
+    # Without --out, a folder of its own, named by what is evaluated and how.
+    out = free_folder(default_out_dir(checkpoint, predictions), cfg.variant_name()) if out is None else out
+    check_out_folder(out, overwrite)
     label = _label(label, predictions)  # before a checkpoint's prediction: a bad one fails fast
     meta = {}
     if checkpoint is not None:

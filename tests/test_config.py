@@ -153,7 +153,8 @@ def test_an_unknown_config_name_lists_the_shipped_ones(tmp_path, monkeypatch):
         load_config("voxel_detr_tinyy")
     message = str(err.value)
     assert message.startswith("config file not found: voxel_detr_tinyy (shipped configs: conquer_tiny, ")
-    assert "voxel_detr_tiny, voxel_detr_wide_wod, voxel_detr_wod;" in message and "\n" not in message
+    assert "voxel_detr_tiny, voxel_detr_wide_wod, voxel_detr_wod, voxel_detr_wod_released;" in message
+    assert "\n" not in message
     with pytest.raises(ConfigError, match="config file not found: other/conquer_tiny.toml"):
         load_config("other/conquer_tiny.toml")  # a path elsewhere is not a name
 

@@ -56,6 +56,16 @@ class DenoisingConfig:
     # loss: losses.py:174-179 trains only the positive slots' boxes), attending to its positive
     # twin and itself only (cdn.py:93-107). Off (ours): DN-DETR's positive groups only.
     negative_groups: bool = True
+    # Whether each frame's last GT is a positive too (ours: every GT). False (the released
+    # code, losses.py:161 builds the positives with arange(0, n - 1), which looks like a
+    # slip): the last GT's copies are matched to nothing, so their class target is
+    # background and they have no box terms.
+    last_gt_positive: bool = True
+    # Whether the class loss also covers the padding slots (a frame's slots beyond its GT
+    # count in the batch's groups), trained to background. False (ours): real slots only.
+    # True (the released code: its focal loss runs over the whole denoising tensor,
+    # losses.py:174-179 with cdn.py's padding).
+    padding_in_class_loss: bool = False
     # Each term's weight. Code: 1 each -- EFG's "_dn" keys are absent from the weight dict
     # (heads.py:40-45, 58-61, 84-87), so they enter the sum unweighted (efg/engine/trainer.py:293).
     # DN-DETR weighs them as the detection loss (model.loss: 1 / 4 / 2). The heading L1 counts
@@ -128,6 +138,10 @@ class QueryContrastConfig:
     # "ema" (ours): the EMA copy of the heads.
     gt_head: Literal["online", "ema"] = "online"
     embed_dim: int = 0  # width of h and g; 0 = d_model (ours: paper and code silent on our reading)
+    # What the loss is divided by. "world_mean" (ours, as the detection losses): the GT count
+    # averaged over the ranks, so every GPU's term has the same scale. "local" (the released
+    # code, voxel_detr.py:244: ``/ num_gts``, this rank's batch): the same on one process.
+    normaliser: Literal["world_mean", "local"] = "world_mean"
 
     def __post_init__(self) -> None:
         check_choices(self, self.SECTION)

@@ -75,11 +75,19 @@ class PrepareConfig:
     gt_database_classes: tuple[str, ...] = ("Vehicle", "Pedestrian", "Cyclist")
     # Released code: min 5 points per sampled object.
     gt_database_min_points: int = 5
+    # Each class (Vehicle, Pedestrian, Cyclist) is kept from every N-th frame of a segment
+    # (by its index in the segment). Ours: every frame. The released code: vehicles from every
+    # 4th frame, pedestrians from every 2nd, cyclists from all (create_data.py:305-315, by the
+    # frame's index in the whole split: the same rule up to where each segment starts).
+    gt_database_frame_step: tuple[int, int, int] = (1, 1, 1)
     # zstd level of the parquet files.
     compression_level: int = 3
 
     def __post_init__(self) -> None:
         check_choices(self, self.SECTION)
+        if len(self.gt_database_frame_step) != len(CLASS_NAMES) or min(self.gt_database_frame_step) < 1:
+            raise ConfigError(f"prepare.gt_database_frame_step: one step >= 1 per class ({', '.join(CLASS_NAMES)}), "
+                              f"got {list(self.gt_database_frame_step)}")
         bad = [c for c in self.gt_database_classes if c not in CLASS_NAMES]
         if bad:
             raise ConfigError(f"prepare.gt_database_classes: unknown class {bad[0]!r} "

@@ -125,6 +125,11 @@ class TransformerConfig:
     # of a turn. "zero" (ours): zero bias (every head starts on the reference box) and
     # angle offsets in radians.
     box_attention_init: Literal["code", "zero"] = "code"
+    # How a head's box size is refined. "exp" (ours): ref * exp(offset / 8), clamped to
+    # 1/16..16x, never zero or negative. "additive_relu" (BoxeR, the released code,
+    # box_attention.py:84-91): relu(ref * (1 + offset / 8)), the same to first order, but a
+    # negative size collapses the grid to one point and stops its gradient.
+    box_attention_size: Literal["exp", "additive_relu"] = "exp"
     # What the proposal head reads. "none" (code: Det3DHead straight on the encoder memory,
     # EFG transformer.py:63, voxel_detr.py:69-75); "linear_norm" (ours, Deformable DETR's
     # two-stage: a Linear + LayerNorm of the memory first).
@@ -134,6 +139,13 @@ class TransformerConfig:
     # the code's z coding over [-10, 10] m, z = 0 m and a 10 m height. "object" (ours): a
     # 1.7 m tall object standing on z = 0.
     proposal_anchor: Literal["code", "object"] = "code"
+    # The heading inside the decoder. "sincos" (ours): (sin, cos), refined as a rotation of
+    # the reference angle (stable across pi flips), the proposals' anchors at heading 0; the
+    # box MLPs and the Query Contrast read K + 8 values. "sigmoid" (the released code,
+    # heads.py:78, transformer.py:54): one code (heading + pi) / 2 pi refined in
+    # inverse-sigmoid space (saturated near +/- pi), the anchors at its saturated end, K + 7
+    # values read.
+    heading_code: Literal["sincos", "sigmoid"] = "sincos"
 
     def __post_init__(self) -> None:
         check_choices(self, self.SECTION)
@@ -278,6 +290,11 @@ class ModelConfig:
     # Code: at most 120k voxels per training frame, 150k at evaluation.
     max_voxels_train: int = 120_000
     max_voxels_eval: int = 150_000
+    # Which voxels a frame above the cap keeps. "random" (ours): a seeded uniform subset.
+    # "first_met" (the released code's points_to_voxel, EFG efg/geometry/point_cloud_ops.py:
+    # 57-107): the first voxels met in the shuffled point order, which favours voxels with many
+    # points, each with its points met before the visit stops.
+    voxel_cap_rule: Literal["random", "first_met"] = "random"
     # The z range the box codes span (centre z and height as fractions of it; paper
     # silent). "code": [-10, 10] m whatever the point range (EFG modules/box_coder.py:42,
     # 59-63: z_normalizer 10); "range" (ours): the point range's z extent (6 m for WOD), so a

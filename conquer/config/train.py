@@ -120,6 +120,11 @@ class PredictConfig:
     top_n: int = 300
     # ConQueR (paper; code: voxel_detr.py:263 keeps every pair with sigmoid score >= 0.1).
     score_floor: float = 0.1
+    # What is kept of those two. "union" (ours): both, so that one file serves either of
+    # eval's selections. "top_n" (the released Voxel-DETR, vd/voxel_detr.py:184): the top_n
+    # best only; "score_floor" (the released ConQueR, voxel_detr.py:263): the pairs scoring
+    # >= score_floor only. A file then serves only its own selection (eval says so).
+    keep: Literal["union", "top_n", "score_floor"] = "union"
     # Frames per forward pass (memory only; the predictions do not depend on it).
     batch_size: int = 4
 
@@ -131,3 +136,12 @@ class PredictConfig:
             raise ConfigError(f"predict.score_floor: must be in [0, 1], got {self.score_floor}")
         if self.batch_size < 1:
             raise ConfigError(f"predict.batch_size: must be >= 1, got {self.batch_size}")
+
+    def held(self, top_n: int, score_floor: float) -> tuple[int, float]:
+        """The (top_n, score_floor) a prediction file holds under ``keep``: a rule that is off is
+        top 0 (no top-N) or floor 1.0 (only pairs scoring 1.0, the sigmoid's end)."""
+        if self.keep == "top_n":
+            return top_n, 1.0
+        if self.keep == "score_floor":
+            return 0, score_floor
+        return top_n, score_floor

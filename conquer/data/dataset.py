@@ -42,10 +42,11 @@ class CacheDataset(Dataset):
     """Frames of a prepared split as :class:`Sample` s (voxels straight from the cache)."""
 
     def __init__(self, split_dir: str | Path, voxel: VoxelConfig, max_voxels: int, shuffle_voxels: bool = False,
-                 seed: int = 0, augment: AugmentConfig | None = None):
+                 seed: int = 0, augment: AugmentConfig | None = None, cap_rule: str = "random"):
         self.split_dir = Path(split_dir)
         self.voxel = voxel
         self.max_voxels = max_voxels
+        self.cap_rule = cap_rule  # model.voxel_cap_rule
         self.shuffle_voxels = shuffle_voxels
         self.seed = seed
         self.augment = augment if augment is not None and augment.enabled else None
@@ -84,7 +85,13 @@ class CacheDataset(Dataset):
         # first voxels in grid (z-major) order would drop the highest ones. At eval it is
         # seeded by the frame id, so predictions do not depend on order, workers or seed.
         rng = np.random.default_rng((self.seed, index)) if self.shuffle_voxels else frame_rng(frame.frame_id)
-        coords, feats = self._cap_voxels(frame.voxel_coords, frame.voxel_features, rng)
+        if self.cap_rule == "first_met" and len(frame.voxel_coords) > self.max_voxels:
+            # The code's cap needs the points' visiting order: voxelise them again, with the
+            # cache's own shuffle at eval (prepare seeds it by the frame id), a fresh one in training.
+            vox = self._voxelize(split.read_frame(index, points=True, voxels=False).points, rng)
+            coords, feats = vox.coords, vox.features
+        else:
+            coords, feats = self._cap_voxels(frame.voxel_coords, frame.voxel_features, rng)
         if frame.labels is None:
             boxes, labels = np.zeros((0, 7), np.float32), np.zeros(0, np.int64)
         else:
@@ -92,6 +99,16 @@ class CacheDataset(Dataset):
             keep = select_targets(lab["boxes"], lab["label"], lab["num_points"], self.voxel)
             boxes, labels = lab["boxes"][keep].astype(np.float32), type_to_index(lab["label"][keep])
         return Sample(frame.frame_id, coords, feats, boxes, labels)
+
+    def _voxelize(self, points: np.ndarray, rng: np.random.Generator):
+        """``points`` voxelised and capped at ``max_voxels`` by ``cap_rule``."""
+        from conquer.data.voxelize import voxelize, voxelize_first_met
+
+        if self.cap_rule == "first_met":
+            return voxelize_first_met(points, self.voxel, rng, self.max_voxels)
+        vox = voxelize(points, self.voxel, rng)
+        vox.coords, vox.features = self._cap_voxels(vox.coords, vox.features, rng)
+        return vox
 
     def _cap_voxels(self, coords: np.ndarray, feats: np.ndarray,
                     rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -103,7 +120,6 @@ class CacheDataset(Dataset):
 
     def _augmented(self, frame, index: int, epoch: int, gt_aug: bool = True) -> Sample:
         from conquer.data.augment import global_augment
-        from conquer.data.voxelize import voxelize
 
         rng = np.random.default_rng((self.seed, epoch, index))
         lab = frame.labels
@@ -113,8 +129,8 @@ class CacheDataset(Dataset):
             points, boxes, types, pasted_points = self._sampler.sample(frame.frame_id, points, boxes, types, rng)
             num_points = np.concatenate([num_points, pasted_points])
         points, boxes = global_augment(points, boxes, self.augment, rng)
-        vox = voxelize(points, self.voxel, rng)
-        coords, feats = self._cap_voxels(vox.coords, vox.features, rng)
+        vox = self._voxelize(points, rng)
+        coords, feats = vox.coords, vox.features
         keep = select_targets(boxes, types, num_points, self.voxel)
         return Sample(frame.frame_id, coords, feats, boxes[keep].astype(np.float32), type_to_index(types[keep]))
 

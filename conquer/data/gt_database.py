@@ -41,9 +41,11 @@ def gt_schema() -> pa.Schema:
     return _SCHEMA
 
 
-def object_rows(frame: dict, cfg: PrepareConfig) -> pa.Table:
-    """The GT-database rows of one frame (see :func:`conquer.data.prepare.build_frame`)."""
-    types = {CLASS_TYPES[CLASS_NAMES.index(c)] for c in cfg.gt_database_classes}
+def object_rows(frame: dict, cfg: PrepareConfig, frame_index: int = 0) -> pa.Table:
+    """The GT-database rows of one frame (see :func:`conquer.data.prepare.build_frame`), the
+    ``frame_index``-th of its segment: a class is kept from every ``gt_database_frame_step``-th frame."""
+    step = dict(zip(CLASS_NAMES, cfg.gt_database_frame_step))
+    types = {CLASS_TYPES[CLASS_NAMES.index(c)] for c in cfg.gt_database_classes if frame_index % step[c] == 0}
     boxes = frame["gt_boxes"].astype(np.float64)
     points = frame["points"]
     point_idx, box_idx = points_in_boxes_pairs(points, boxes)  # sorted by box

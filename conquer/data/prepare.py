@@ -144,7 +144,7 @@ def prepare_segment(src: Source | Path, split_dir: Path, cfg: Config, split: str
             frame = build_frame(fd, cfg, with_labels)
             writer.write(frame_table(frame, with_labels))
             if gt_writer is not None:
-                rows = object_rows(frame, cfg.prepare)
+                rows = object_rows(frame, cfg.prepare, index)
                 if len(rows):
                     gt_writer.write(rows)
                 gt_objects += len(rows)

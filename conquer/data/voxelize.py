@@ -11,6 +11,7 @@ kept points is explicit;
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -79,3 +80,28 @@ def voxelize(points: np.ndarray, cfg: VoxelConfig, rng: np.random.Generator | No
     first = idx[order[starts]]
     coords = first[:, ::-1].astype(np.int32)  # (z, y, x), as spconv expects
     return Voxels(coords, means, counts.astype(np.int32))
+
+
+def voxelize_first_met(points: np.ndarray, cfg: VoxelConfig, rng: np.random.Generator | None,
+                       max_voxels: int) -> Voxels:
+    """At most ``max_voxels`` voxels as the released code caps them (spconv-style
+    ``points_to_voxel``, EFG efg/geometry/point_cloud_ops.py:57-107): the points are visited in
+    (shuffled) order, a voxel is created when first met, and the visit stops at the first point
+    that would create one more, so the kept voxels are the first met (favouring the voxels with
+    many points) and each keeps its first points met before the stop."""
+    if cfg.shuffle_points and rng is None:
+        raise ValueError("voxel.shuffle_points needs a random generator (seeded by the caller)")
+    lo = np.asarray(cfg.point_cloud_range[:3], dtype=np.float64)
+    size = np.asarray(cfg.voxel_size, dtype=np.float64)
+    grid = np.asarray(cfg.grid_size, dtype=np.int64)
+    xyz = np.asarray(points[:, :3], dtype=np.float32).astype(np.float64)
+    idx = np.floor((xyz - lo) / size).astype(np.int64)
+    inside = np.flatnonzero(np.all((idx >= 0) & (idx < grid), axis=1))
+    visit = inside[rng.permutation(len(inside))] if cfg.shuffle_points else inside
+    i = idx[visit]
+    key = (i[:, 2] * grid[1] + i[:, 1]) * grid[0] + i[:, 0]
+    _, first = np.unique(key, return_index=True)  # each voxel's first visit
+    if len(first) > max_voxels:
+        visit = visit[: np.sort(first)[max_voxels]]  # the visit stops at the (cap + 1)-th new voxel
+    # The visiting order is now the input order: voxelize keeps each voxel's first points in it.
+    return voxelize(np.asarray(points)[visit], dataclasses.replace(cfg, shuffle_points=False))

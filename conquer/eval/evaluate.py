@@ -317,6 +317,12 @@ class EvalResult:
     removed: list[str] = field(default_factory=list)  # stale variant folders of an earlier call, removed
 
 
+def within_range(boxes: Boxes, max_range: float) -> Boxes:
+    """The boxes within ``max_range`` m (BEV) of the vehicle; all for 0 (the released code's eval
+    cuts ground truth and predictions alike)."""
+    return boxes.take(np.hypot(boxes.box[:, 0], boxes.box[:, 1]) < max_range) if max_range else boxes
+
+
 def run_eval(
     predictions: str | Path,
     out_dir: str | Path,
@@ -346,6 +352,7 @@ def run_eval(
     frame_index = {f: i for i, f in enumerate(frame_ids)}
     gt = ground_truth_from_table(gt_table, frame_index, ground_truth or cache)
     pred, dropped = load_predictions(predictions, frame_index, allow_extra_frames)
+    gt, pred = within_range(gt, cfg.max_range), within_range(pred, cfg.max_range)
     base_meta = {
         "predictions": str(predictions),
         "predictions_sha256": file_digest(predictions),

@@ -66,8 +66,14 @@ class EvalConfig:
     duplicate_iou: float = 0.5
     # "ours" or "official" (the WOD op in the reference environment, for leaderboard-identical AP/APH).
     metrics_backend: MetricsBackend = "ours"
+    # Ground truth and predictions kept only within this BEV distance of the vehicle (m);
+    # 0 = all (the WOD metric counts every labelled object). The released code's eval keeps
+    # norm(x, y) < 100 + 0.5 (datasets/utils/waymo_eval.py:203-212, 236-260): 100.5.
+    max_range: float = 0.0
 
     def __post_init__(self) -> None:
+        if self.max_range < 0:
+            raise SelectionError("max_range", f"must be >= 0 (0: no range cut), got {self.max_range:g}")
         _check_choice("metrics_backend", self.metrics_backend, METRICS_BACKENDS)
         _check_choice("nms_mode", self.nms_mode, NMS_MODES)
         unknown = [c for c in self.nms_classes if c not in CLASS_SHORT]
@@ -84,6 +90,8 @@ class EvalConfig:
             parts.append("-".join(("nms", *self.nms_classes, *self._nms_settings("score{:g}", "iou{:g}", "3d"))))
         if self.top_n:
             parts.append(f"top{self.top_n}")
+        if self.max_range:
+            parts.append(f"within{self.max_range:g}m")
         return "+".join(parts) or "all"
 
     def nms_label(self) -> str:

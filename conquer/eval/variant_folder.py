@@ -72,6 +72,7 @@ def selection_meta(cfg: EvalConfig, meta: dict) -> dict:
             "nms_score_threshold": cfg.nms_score_threshold if cfg.nms_classes else None,
             "nms_mode": cfg.nms_mode if cfg.nms_classes else None,
             "top_n": cfg.top_n or None,
+            "max_range": cfg.max_range or None,
             "order": "score threshold -> NMS -> top-N",
         },
         "iou_thresholds": dict(zip(CLASS_NAMES, cfg.iou_thresholds)),

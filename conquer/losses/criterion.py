@@ -48,6 +48,8 @@ class ConQueRCriterion(DetectionCriterion):
             total = total + dn_total
             parts.update(dn_parts)
         if self.qc is not None:
+            if self.qc.normaliser == "local":
+                num_boxes = max(float(sum(len(t["labels"]) for t in targets)), 1.0)
             terms, qc_parts = self.query_contrast(outputs, indices, num_boxes)
             for term in terms:  # layer by layer into the total (the sum's order kept)
                 total = total + term
@@ -82,8 +84,9 @@ class ConQueRCriterion(DetectionCriterion):
         ``dn.negative`` [n]: which groups are negatives. A positive copy is matched to its GT; a
         negative's real slots stay in the class loss with an all-zero target (background) and out
         of the box terms (the released code: the focal loss covers every denoising slot, the box
-        terms only the positives, losses.py:174-179). Normalised by GTs x positive groups
-        (losses.py:178).
+        terms only the positives, losses.py:174-179); ``model.denoising.padding_in_class_loss``
+        adds the padding slots, ``last_gt_positive`` off leaves each frame's last GT out of the
+        positives. Normalised by GTs x positive groups (losses.py:178).
         """
         negative = dn.negative
         m = info.num_slots
@@ -93,6 +96,11 @@ class ConQueRCriterion(DetectionCriterion):
         slot_neg = torch.as_tensor(negative, dtype=torch.bool, device=device).repeat_interleave(m)  # [n*M]
         valid = info.valid[:, slot_gt]  # [B, n*M] real slots: in the class loss
         pos = valid & ~slot_neg  # [B, n*M] the slots matched to their GT
+        if not self.dn.last_gt_positive:
+            last = info.valid.sum(1) - 1  # [B] each frame's last GT (the real slots lead)
+            pos = pos & (slot_gt[None] != last[:, None])
+        if self.dn.padding_in_class_loss:
+            valid = None
         indices = [(pos[i].nonzero()[:, 0].cpu(), slot_gt[pos[i]].cpu()) for i in range(b)]  # B samples
         targets = [{"labels": info.labels[i], "codes": info.target_codes[i], "boxes": info.target_boxes[i]}
                    for i in range(b)]

@@ -88,13 +88,14 @@ class BoxAttention(nn.Module):
         with_rotation: boxes carry an angle and each head predicts an angle offset
             (decoder); without it boxes are axis-aligned (encoder).
         init: ``"code"`` or ``"zero"``: the offsets' initial bias and angle unit (above).
+        size_rule: ``"exp"`` (ours) or ``"additive_relu"`` (BoxeR, the released code): the size refinement (above).
     """
 
     offset_lr_key: ClassVar[str] = "sampling_offsets"
 
     def __init__(
         self, d_model: int = 256, num_heads: int = 8, num_points: int = 5, with_rotation: bool = False,
-        init: str = "code",
+        init: str = "code", size_rule: str = "exp",
     ) -> None:
         super().__init__()
         if d_model % num_heads != 0:
@@ -103,7 +104,10 @@ class BoxAttention(nn.Module):
             raise ValueError(f"num_points must be >= 1, got {num_points}")
         if init not in ("code", "zero"):
             raise ValueError(f"init must be 'code' or 'zero', got {init!r}")
+        if size_rule not in ("exp", "additive_relu"):
+            raise ValueError(f"size_rule must be 'exp' or 'additive_relu', got {size_rule!r}")
         self.init = init
+        self.size_rule = size_rule
         self.angle_unit = 2 * math.pi / 16 if init == "code" else 1.0
         self.d_model = d_model
         self.num_heads = num_heads
@@ -146,8 +150,11 @@ class BoxAttention(nn.Module):
         ref = ref_boxes.unsqueeze(2)  # broadcast over heads
         ref_wh = ref[..., 2:4]
         centre = ref[..., :2] + _OFFSET_SCALE * offsets[..., :2] * ref_wh
-        log_scale = torch.clamp(_OFFSET_SCALE * offsets[..., 2:4], -_MAX_LOG_SCALE, _MAX_LOG_SCALE)
-        size = ref_wh * torch.exp(log_scale)
+        if self.size_rule == "additive_relu":  # BoxeR / the released code (box_attention.py:84-91)
+            size = torch.relu(ref_wh + _OFFSET_SCALE * offsets[..., 2:4] * ref_wh)
+        else:
+            log_scale = torch.clamp(_OFFSET_SCALE * offsets[..., 2:4], -_MAX_LOG_SCALE, _MAX_LOG_SCALE)
+            size = ref_wh * torch.exp(log_scale)
         parts = [centre, size]
         if self.with_rotation:
             parts.append(ref[..., 4:5] + offsets[..., 4:5] * self.angle_unit)

@@ -21,21 +21,21 @@ from conquer.models.transformer import MLP
 from conquer.ops.box_coder import CODE_SIZE
 
 
-def embed_dim_in(cfg: QueryContrastConfig, d_model: int, num_classes: int) -> int:
-    """Width of the features the contrast embeds, for its layer choice."""
-    return {"last_ffn": num_classes + CODE_SIZE, "last_decoder": d_model, "second_last_ffn": 2 * d_model}[cfg.layer]
+def embed_dim_in(cfg: QueryContrastConfig, d_model: int, num_classes: int, box_width: int = CODE_SIZE) -> int:
+    """Width of the features the contrast embeds, for its layer choice (``box_width``: the box part's, 8 or 7)."""
+    return {"last_ffn": num_classes + box_width, "last_decoder": d_model, "second_last_ffn": 2 * d_model}[cfg.layer]
 
 
 class QueryContrast(nn.Module):
     """The embedding MLPs ``h`` and ``g``, and which GT groups are the contrast's positives."""
 
-    def __init__(self, cfg: QueryContrastConfig, d_model: int, num_classes: int):
+    def __init__(self, cfg: QueryContrastConfig, d_model: int, num_classes: int, box_width: int = CODE_SIZE):
         super().__init__()
         self.cfg = cfg
         dim = cfg.embed_dim or d_model
         # Only what the loss uses gets built (DDP wants every parameter in every step's graph):
         # the GIoU similarity compares boxes, not embeddings.
-        self.h = MLP(embed_dim_in(cfg, d_model, num_classes), dim, dim, 2) if cfg.uses_embeddings else None
+        self.h = MLP(embed_dim_in(cfg, d_model, num_classes, box_width), dim, dim, 2) if cfg.uses_embeddings else None
         self.g = MLP(dim, dim, dim, 2) if cfg.uses_embeddings and cfg.projection != "none" else None
 
     def features(self, out: HeadOutput) -> Tensor:

@@ -63,9 +63,9 @@ class FFN(nn.Module):
 
 class EncoderLayer(nn.Module):
     def __init__(self, d_model: int, num_heads: int, ffn_dim: int, dropout: float, points: int,
-                 attn_init: str = "code"):
+                 attn_init: str = "code", size_rule: str = "exp"):
         super().__init__()
-        self.attn = BoxAttention(d_model, num_heads, points, with_rotation=False, init=attn_init)
+        self.attn = BoxAttention(d_model, num_heads, points, with_rotation=False, init=attn_init, size_rule=size_rule)
         self.norm = nn.LayerNorm(d_model)
         self.drop = nn.Dropout(dropout)
         self.ffn = FFN(d_model, ffn_dim, dropout)
@@ -81,11 +81,12 @@ class EncoderLayer(nn.Module):
 
 class DecoderLayer(nn.Module):
     def __init__(self, d_model: int, num_heads: int, ffn_dim: int, dropout: float, points: int,
-                 attn_init: str = "code"):
+                 attn_init: str = "code", size_rule: str = "exp"):
         super().__init__()
         self.self_attn = nn.MultiheadAttention(d_model, num_heads, dropout=dropout, batch_first=True)
         self.norm1 = nn.LayerNorm(d_model)
-        self.cross_attn = BoxAttention(d_model, num_heads, points, with_rotation=True, init=attn_init)
+        self.cross_attn = BoxAttention(d_model, num_heads, points, with_rotation=True, init=attn_init,
+                                       size_rule=size_rule)
         self.norm2 = nn.LayerNorm(d_model)
         self.drop = nn.Dropout(dropout)
         self.ffn = FFN(d_model, ffn_dim, dropout)
@@ -109,10 +110,10 @@ class Encoder(nn.Module):
     """Stack of encoder layers over the BEV cells."""
 
     def __init__(self, num_layers: int, d_model: int, num_heads: int, ffn_dim: int, dropout: float, points: int,
-                 window_cells: float, attn_init: str = "code"):
+                 window_cells: float, attn_init: str = "code", size_rule: str = "exp"):
         super().__init__()
         self.layers = nn.ModuleList(
-            EncoderLayer(d_model, num_heads, ffn_dim, dropout, points, attn_init) for _ in range(num_layers)
+            EncoderLayer(d_model, num_heads, ffn_dim, dropout, points, attn_init, size_rule) for _ in range(num_layers)
         )
         self.window_cells = window_cells
 

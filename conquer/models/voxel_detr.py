@@ -30,6 +30,7 @@ from torch import Tensor, nn
 from conquer.classes import CLASS_TYPES
 from conquer.config import Config
 from conquer.models.bev_fpn import BEVFPN
+from conquer.models.box_refinement import box_input, refine
 from conquer.models.direction_reading import build_direction_head, read_directions
 from conquer.models.ema_decoder import EMADecoder
 from conquer.models.gt_groups import GTGroups, group_attention_mask, make_groups
@@ -41,25 +42,9 @@ from conquer.ops.box_coder import (
     CODE_SIZE,
     BoxCoder,
     best_heading,
-    inverse_sigmoid,
     wrap_angle,
 )
 from conquer.ops.nms import rotated_nms
-
-
-def _refine(ref: Tensor, delta: Tensor) -> Tensor:
-    """Apply predicted deltas to reference codes.
-
-    Centre and size are refined in inverse-sigmoid space (Deformable DETR). The heading is
-    refined as a rotation, ``angle(ref) + delta[6]``, and re-encoded as (sin, cos): adding
-    deltas to (sin, cos) and renormalising passes near the origin when a heading flips by
-    ~pi, where its gradient (1 / norm) explodes -- seen as growing gradient norms and
-    collapsing boxes when overfitting one scene. ``delta[7]`` is not a code delta: it is
-    the direction logit (see :class:`PredictionHead`).
-    """
-    box = (inverse_sigmoid(ref[..., :6]) + delta[..., :6]).sigmoid()
-    angle = torch.atan2(ref[..., 6], ref[..., 7]) + delta[..., 6]
-    return torch.cat([box, angle.sin()[..., None], angle.cos()[..., None]], dim=-1)
 
 
 def select_queries(logits: Tensor, shape: tuple[int, int], k: int, mode: str = "topk",
@@ -107,8 +92,9 @@ def _append_groups(ref: Tensor, cls_part: Tensor, tgt: Tensor, extra: dict) -> t
 class PredictionHead(nn.Module):
     """Class logits + box deltas of one decoder layer: two 3-layer MLPs (released code)."""
 
-    def __init__(self, d_model: int, num_classes: int):
+    def __init__(self, d_model: int, num_classes: int, sigmoid_heading: bool = False):
         super().__init__()
+        self.sigmoid_heading = sigmoid_heading  # model.transformer.heading_code = "sigmoid"
         self.cls = MLP(d_model, d_model, num_classes, 3)
         self.box = MLP(d_model, d_model, CODE_SIZE, 3)
         nn.init.constant_(self.cls.layers[-1].bias, -math.log((1 - 0.01) / 0.01))  # prior 0.01 (RetinaNet)
@@ -127,9 +113,10 @@ class PredictionHead(nn.Module):
         """
         cls_hidden, logits = self.cls.forward_with_hidden(hidden)
         box_hidden, delta = self.box.forward_with_hidden(hidden)
-        codes = _refine(ref, delta)
-        return HeadOutput(logits=logits, codes=codes, delta=delta, direction=delta[..., 7],
-                          embed=torch.cat([logits, codes], dim=-1), penult=torch.cat([cls_hidden, box_hidden], dim=-1))
+        codes = refine(ref, delta, self.sigmoid_heading)
+        embed = torch.cat([logits, box_input(codes, self.sigmoid_heading)], dim=-1)
+        return HeadOutput(logits=logits, codes=codes, delta=delta, direction=delta[..., 7], embed=embed,
+                          penult=torch.cat([cls_hidden, box_hidden], dim=-1))
 
 
 class VoxelDETR(nn.Module):
@@ -167,33 +154,39 @@ class VoxelDETR(nn.Module):
         nn.init.xavier_uniform_(self.input_proj[0].weight, gain=1)
         nn.init.zeros_(self.input_proj[0].bias)
         self.encoder = Encoder(t.encoder_layers, t.d_model, t.num_heads, t.ffn_dim, t.dropout, t.box_points,
-                               t.encoder_window_cells, t.box_attention_init)
+                               t.encoder_window_cells, t.box_attention_init, t.box_attention_size)
         self.enc_proj = (nn.Sequential(nn.Linear(t.d_model, t.d_model), nn.LayerNorm(t.d_model))
                          if t.proposal_projection == "linear_norm" else nn.Identity())
-        self.enc_head = PredictionHead(t.d_model, 1)  # class-agnostic proposals
+        self.sigmoid_heading = t.heading_code == "sigmoid"
+        box_width = CODE_SIZE - 1 if self.sigmoid_heading else CODE_SIZE  # what box_input gives
+        self.enc_head = PredictionHead(t.d_model, 1, self.sigmoid_heading)  # class-agnostic proposals
         self.decoder_layers = nn.ModuleList(
-            DecoderLayer(t.d_model, t.num_heads, t.ffn_dim, t.dropout, t.box_points, t.box_attention_init)
+            DecoderLayer(t.d_model, t.num_heads, t.ffn_dim, t.dropout, t.box_points, t.box_attention_init,
+                         t.box_attention_size)
             for _ in range(t.decoder_layers)
         )
-        self.query_pos = nn.ModuleList(
-            MLP(m.num_classes + CODE_SIZE, t.d_model, t.d_model, 3) for _ in range(t.decoder_layers)
-        )
-        self.heads = nn.ModuleList(PredictionHead(t.d_model, m.num_classes) for _ in range(t.decoder_layers))
+        self.query_pos = nn.ModuleList(MLP(m.num_classes + box_width, t.d_model, t.d_model, 3)
+                                       for _ in range(t.decoder_layers))
+        self.heads = nn.ModuleList(PredictionHead(t.d_model, m.num_classes, self.sigmoid_heading)
+                                   for _ in range(t.decoder_layers))
         in_ch = self.backbone.out_channels[self.direction_stride] if self.direction_stride else t.d_model
         self.direction_head = build_direction_head(cfg, in_ch)
         # ConQueR's Query Contrast (built last: its EMA decoder copies the layers above).
         qc = m.query_contrast
         self.ema_decoder = EMADecoder(self) if qc.enabled else None
-        self.query_contrast = QueryContrast(qc, t.d_model, m.num_classes) if qc.enabled else None
+        self.query_contrast = (QueryContrast(qc, t.d_model, m.num_classes, box_width)
+                               if qc.enabled else None)
         self.num_queries = t.num_queries
         self.proposal_cells = t.proposal_size_cells
-        if t.proposal_anchor == "code":
-            # The sigmoid's centre for both (code: transformer.py:53-54).
-            self._anchor_z, self._anchor_h = 0.5, 0.5
-        else:
-            # A 1.7 m tall object standing on z = 0 (the WOD vehicle frame's ground).
-            z0, dz = float(self.coder.lo[2]), float(self.coder.extent[2])
-            self._anchor_z, self._anchor_h = (0.85 - z0) / dz, 1.7 / dz
+        self._anchor_z, self._anchor_h = self._proposal_anchor(t.proposal_anchor)
+
+    def _proposal_anchor(self, kind: str) -> tuple[float, float]:
+        """The proposals' z and height codes."""
+        if kind == "code":
+            return 0.5, 0.5  # the sigmoid's centre for both (code: transformer.py:53-54)
+        # A 1.7 m tall object standing on z = 0 (the WOD vehicle frame's ground).
+        z0, dz = float(self.coder.lo[2]), float(self.coder.extent[2])
+        return (0.85 - z0) / dz, 1.7 / dz
 
     # -- stages ---------------------------------------------------------------------------
     def bev(self, batch: dict) -> Tensor:
@@ -227,7 +220,9 @@ class VoxelDETR(nn.Module):
         anchors[:, 3] = self.proposal_cells / w
         anchors[:, 4] = self.proposal_cells / h
         anchors[:, 5] = self._anchor_h
-        anchors[:, 7] = 1.0  # heading 0: (sin, cos) = (0, 1)
+        # Heading 0: (sin, cos) = (0, 1). With the code's sigmoid heading: its code 0
+        # (transformer.py:54), the saturated end, here as heading pi (code 1, the same axis).
+        anchors[:, 7] = -1.0 if self.sigmoid_heading else 1.0
         enc = self.enc_head(self.enc_proj(memory), anchors[None].expand(b, -1, -1))
         memory_map = memory.transpose(1, 2).reshape(b, c, h, w)
         return memory_map, enc
@@ -273,7 +268,7 @@ class VoxelDETR(nn.Module):
         outs = []
         for i, (layer, box_mlp, head) in enumerate(zip(stack.decoder_layers, stack.query_pos, stack.heads)):
             # The previous boxes (class part + box) through a 3-layer MLP: the box embedding.
-            emb = box_mlp(torch.cat([cls_part, ref], dim=-1))
+            emb = box_mlp(torch.cat([cls_part, box_input(ref, self.sigmoid_heading)], dim=-1))
             if positional and i > 0:
                 # Released code: a positional term on q / k and the cross-attention query.
                 tgt = layer(tgt, memory, self.coder.bev_reference(ref), mask, pos=emb)

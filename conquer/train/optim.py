@@ -88,3 +88,14 @@ def rebuild_scheduler(optimizer: torch.optim.Optimizer, cfg: OptimConfig, total_
     for _ in range(done_steps):
         scheduler.step()
     return scheduler
+
+
+def clip_gradients(model: nn.Module, cfg: OptimConfig) -> None:
+    """Clip the gradients' global norm at ``grad_clip`` (0 = no clipping, the released ConQueR)."""
+    if cfg.grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+
+
+def amp_enabled(amp: bool, device: torch.device) -> bool:
+    """Whether training autocasts to fp16: ``train.amp`` on a CUDA device (ignored on the CPU)."""
+    return amp and device.type == "cuda"

@@ -37,7 +37,8 @@ def overfit_one_frame(cfg: Config, split_dir: str | Path, out_dir: str | Path, s
         torch.manual_seed(seed)
         model = VoxelDETR(cfg)
         criterion = build_criterion(cfg.model, model.coder)
-        dataset = CacheDataset(split_dir, cfg.voxel, cfg.model.max_voxels_train)
+        dataset = CacheDataset(split_dir, cfg.voxel, cfg.model.max_voxels_train,
+                               cap_rule=cfg.model.voxel_cap_rule)
         batch = collate([dataset[0]], model.coder)
         num_gt = len(batch["targets"][0]["labels"])
         if num_gt < min_gt:

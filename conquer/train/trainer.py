@@ -72,7 +72,7 @@ from conquer.train.distributed import (
     wrap_ddp,
 )
 from conquer.train.init_weights import load_initial_weights
-from conquer.train.optim import build_optimizer, build_scheduler
+from conquer.train.optim import amp_enabled, build_optimizer, build_scheduler, clip_gradients
 from conquer.train.options import StepInfo, TrainOptions, TrainResult
 from conquer.train.rng import rng_state, seed_everything, set_rng_state
 from conquer.train.run_log import (
@@ -129,7 +129,7 @@ class Trainer(TimeBudget, StepLogging):
         t = cfg.train
         # Open the caches first: a wrong path or another voxel config fails before any work.
         self.dataset = CacheDataset(opts.cache, cfg.voxel, cfg.model.max_voxels_train, shuffle_voxels=True,
-                                    seed=t.seed, augment=t.augment)
+                                    seed=t.seed, augment=t.augment, cap_rule=cfg.model.voxel_cap_rule)
         if opts.val is not None:
             CacheDataset(opts.val, cfg.voxel, cfg.model.max_voxels_eval)
         self.spe = steps_per_epoch(len(self.dataset), t.batch_size, self.world_size)
@@ -165,7 +165,7 @@ class Trainer(TimeBudget, StepLogging):
         self.criterion = build_criterion(cfg.model, self.model.coder)
         self.optimizer = build_optimizer(self.model, t.optim)
         self.scheduler = build_scheduler(self.optimizer, t.optim, self.total_steps)
-        self.use_amp = t.amp and self.device.type == "cuda"
+        self.use_amp = amp_enabled(t.amp, self.device)
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp)
         self.step = 0
         self.last_lr: float = self.optimizer.param_groups[0]["lr"]  # the lr of the last step taken
@@ -285,7 +285,7 @@ class Trainer(TimeBudget, StepLogging):
         self.scaler.scale(loss).backward()
         if t.optim.grad_clip > 0:
             self.scaler.unscale_(self.optimizer)
-            torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.optim.grad_clip)
+            clip_gradients(self.model, t.optim)
         self.last_lr = self.optimizer.param_groups[0]["lr"]  # this step's lr (the scheduler moves on below)
         self.scaler.step(self.optimizer)
         self.scaler.update()

@@ -82,3 +82,52 @@ def test_shuffle_is_seeded_and_changes_which_points_a_full_voxel_keeps():
     assert abs(np.mean(means) - 9.5) < 0.5
     with pytest.raises(ValueError, match="shuffle_points"):
         voxelize(pts, cfg)
+
+
+def _points_to_voxel_loop(points, cfg, max_voxels):
+    """The released code's kernel (EFG efg/geometry/point_cloud_ops.py:57-107) as a plain loop."""
+    lo = np.asarray(cfg.point_cloud_range[:3], np.float64)
+    size = np.asarray(cfg.voxel_size, np.float64)
+    grid = np.asarray(cfg.grid_size)
+    index, kept = {}, {}
+    for p in points:
+        c = tuple(np.floor((np.float64(p[:3].astype(np.float32)) - lo) / size).astype(int))
+        if any(x < 0 or x >= g for x, g in zip(c, grid)):
+            continue
+        if c not in index:
+            if len(index) >= max_voxels:
+                break
+            index[c] = len(index)
+            kept[c] = []
+        if len(kept[c]) < cfg.max_points_per_voxel:
+            kept[c].append(p)
+    return {c[::-1]: np.mean(np.asarray(v, np.float64), axis=0) for c, v in kept.items()}
+
+
+def test_first_met_cap_is_the_released_kernel():
+    """Above the cap: the first voxels met in the (shuffled) order, each with its points met
+    before the visit stops, exactly as the code's loop; under the cap it is plain voxelize."""
+    import dataclasses
+
+    from conquer.config import VoxelConfig
+    from conquer.data.voxelize import voxelize, voxelize_first_met
+
+    cfg = VoxelConfig(point_cloud_range=(-4.0, -4.0, -1.0, 4.0, 4.0, 1.0), voxel_size=(1.0, 1.0, 1.0),
+                      max_points_per_voxel=3, shuffle_points=False, intensity_transform="none")
+    rng = np.random.default_rng(5)
+    points = np.concatenate([rng.normal(0, 2, (400, 3)), rng.random((400, 2))], 1).astype(np.float32)
+    for cap in (5, 20, 1000):
+        got = voxelize_first_met(points, cfg, None, cap)
+        want = _points_to_voxel_loop(points, cfg, cap)
+        assert len(got) == min(cap, len(want)) == len(want)
+        for coord, feat in zip(map(tuple, got.coords), got.features):
+            np.testing.assert_allclose(feat, want[coord], rtol=1e-5)
+    full = voxelize(points, cfg)
+    assert np.array_equal(voxelize_first_met(points, cfg, None, 10**6).coords, full.coords)
+    # Shuffled: the same as the loop over the shuffled order.
+    shuffled = dataclasses.replace(cfg, shuffle_points=True)
+    got = voxelize_first_met(points, shuffled, np.random.default_rng(1), 8)
+    inside = np.flatnonzero(np.all((points[:, :3] >= [-4, -4, -1]) & (points[:, :3] < [4, 4, 1]), axis=1))
+    perm = inside[np.random.default_rng(1).permutation(len(inside))]
+    want = _points_to_voxel_loop(points[perm], cfg, 8)
+    assert sorted(map(tuple, got.coords)) == sorted(want)

@@ -84,6 +84,12 @@ def test_conquer_configs_are_voxel_detr_plus_the_same_differences():
                         "model.denoising.enabled": (False, True), "train.optim.grad_clip": (10.0, 0.0)}
 
 
+RELEASED_CONFIGS = ["voxel_detr_wod_released", "conquer_wod_released"]
+FAMILIES = {"paper": PAPER_CONFIGS, "released": RELEASED_CONFIGS}
+#: The rows of docs/fidelity.md's table: a row added or removed is a decision this count records.
+FIDELITY_ROWS = 56
+
+
 def _flat(name: str) -> dict:
     out = {}
 
@@ -98,55 +104,91 @@ def _flat(name: str) -> dict:
     return out
 
 
-def _fidelity_rows() -> list[list[str]]:
+def fidelity_rows() -> list[list[str]]:
+    """The table of docs/fidelity.md, one list of 7 cells per row."""
     text = (REPO / "docs" / "fidelity.md").read_text()
-    rows = [line for line in text.split("\n## ", 1)[0].splitlines() if line.startswith("|")]
-    assert rows[0].startswith("| item | paper | released code") and rows[1].startswith("|---")
-    return [[c.strip() for c in row.strip("|").split(" | ")] for row in rows[2:]]
+    lines = text.split("\n## ", 1)[0].splitlines()
+    rows = [line for line in lines if line.startswith("|")]
+    assert rows[0].startswith("| item | paper | released code (file:line) | paper configs | paper configs' values "
+                              "| released configs' values |")
+    assert rows[1].startswith("|---")
+    cells = [[c.strip() for c in row.strip().strip("|").split(" | ")] for row in rows[2:]]
+    for row in cells:
+        assert len(row) == 7, f"row {row[0]!r}: {len(row)} cells, not 7"
+    return cells
 
 
-def _expected_values(cell: str) -> dict[str, dict[str, object]]:
-    """A row's config cell -> {paper config: {key: value}}: a plain ``key = value`` holds in
-    all four configs, ``name, name: key = value`` in those named (overriding the plain one)."""
+_VALUE = re.compile(r"`(?:([a-z_, ]+): )?([a-z_.]+) = ([^`]+)`")
+
+
+def expected_values(cell: str, family: list[str]) -> dict[str, dict[str, object]]:
+    """A values cell -> {config: {key: value}}: a plain ``key = value`` holds in every config of
+    the family, ``name, name: key = value`` in those named (overriding the plain one). Text
+    around the values is not allowed: a cell the pattern does not read whole fails."""
+    leftover = _VALUE.sub("", cell).strip()
+    assert leftover == "", f"unreadable text {leftover!r} in values cell {cell!r}"
     plain: dict[str, object] = {}
     named: dict[str, dict[str, object]] = {}
-    for names, key, raw in re.findall(r"`(?:([a-z_, ]+): )?([a-z_.]+) = ([^`]+)`", cell):
+    for names, key, raw in _VALUE.findall(cell):
         value = tomllib.loads(f"v = {raw}")["v"]
         if names:
             for name in (n.strip() for n in names.split(",")):
-                assert name in PAPER_CONFIGS, f"{name!r} is not a paper config"
+                assert name in family, f"{name!r} is not a config of the family {family}"
                 named.setdefault(name, {})[key] = value
         else:
             plain[key] = value
-    return {name: {**plain, **named.get(name, {})} for name in PAPER_CONFIGS}
+    return {name: {**plain, **named.get(name, {})} for name in family}
 
 
-def test_every_fidelity_row_is_true_of_the_four_paper_configs():
-    """docs/fidelity.md: each row's config cell equals the four resolved paper configs; a row
-    without a config value (``-``) says why; every recipe item of the table is present."""
-    rows = _fidelity_rows()
-    configs = {name: _flat(name) for name in PAPER_CONFIGS}
+def table_keys() -> set[str]:
+    """Every config key a row of the table names (either family)."""
+    return {key for row in fidelity_rows() for cell in row[4:6] for _, key, _ in _VALUE.findall(cell)}
+
+
+def test_every_fidelity_row_is_true_of_both_families():
+    """docs/fidelity.md: each row's two values cells equal the resolved configs of their family
+    (every key, every config); both cells name the same keys (a switch exists for both); a row
+    without values (``-`` in both) says why; the row count is exact."""
+    rows = fidelity_rows()
+    assert len(rows) == FIDELITY_ROWS
+    assert len({row[0] for row in rows}) == len(rows), "two rows with one item name"
+    configs = {name: _flat(name) for names in FAMILIES.values() for name in names}
     checked = 0
     for row in rows:
-        assert len(row) == 6, row
-        item, cell, why = row[0], row[4], row[5]
-        if cell == "-":
+        item, why = row[0], row[6]
+        if row[4] == "-" or row[5] == "-":
+            assert row[4] == row[5] == "-", f"row {item!r}: a value in one family only"
             assert len(why) > 20, f"row {item!r}: not a config value, and no reason given"
             continue
-        expected = _expected_values(cell)
-        assert any(expected.values()), f"row {item!r} names no config value"
-        for name, values in expected.items():
-            for key, value in values.items():
-                assert key in configs[name], f"row {item!r}: no config key {key}"
-                got = configs[name][key]
-                assert got == value, f"row {item!r}: {name} {key} = {got!r}, table: {value!r}"
-                checked += 1
-    assert checked >= 4 * 90
-    items = {row[0] for row in rows}
-    assert {"QC over T copies, weight", "fade strategy", "precision", "look forward twice", "z, height coding",
-            "points per voxel", "GT-Aug paste", "proposal head input", "sampling grid heading", "box noise",
-            "BoxAttention offsets", "sparse BatchNorm", "GT-Aug sampling order", "QC negatives", "label noise",
-            "QC positives", "3D GIoU"} <= items
+        keys = []
+        for (family, names), cell in zip(FAMILIES.items(), row[4:6]):
+            expected = expected_values(cell, names)
+            keys.append({k for v in expected.values() for k in v})
+            for name, values in expected.items():
+                for key, value in values.items():
+                    assert key in configs[name], f"row {item!r}: no config key {key}"
+                    got = configs[name][key]
+                    assert got == value, f"row {item!r}: {name} {key} = {got!r}, table ({family}): {value!r}"
+                    checked += 1
+        assert keys[0] == keys[1], f"row {item!r}: the families name different keys {keys[0] ^ keys[1]}"
+    assert checked > 6 * 90  # the four paper configs' and the two released configs' values
+
+
+def family_differences() -> dict[str, dict[str, tuple]]:
+    """Per released config, every key whose value differs from its paper twin's: {config: {key: (paper, released)}}."""
+    out = {}
+    for paper, released in zip(PAPER_CONFIGS, RELEASED_CONFIGS):
+        a, b = _flat(paper), _flat(released)
+        out[released] = {k: (a[k], b[k]) for k in a if a[k] != b[k] and k != "name"}
+    return out
+
+
+def test_every_family_difference_is_a_row():
+    """A key on which the released configs differ from the paper configs is named in the table."""
+    keys = table_keys()
+    for released, diff in family_differences().items():
+        missing = sorted(set(diff) - keys)
+        assert not missing, f"{released} differs in {missing}, which no docs/fidelity.md row names"
 
 
 def test_neck_has_the_codes_norms_and_projection():
