@@ -13,20 +13,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from conquer.config import load_config  # noqa: E402
+from conquer.config.changes import flatten  # noqa: E402
 
 PAIRS = (("voxel_detr_wod", "voxel_detr_wod_released"), ("conquer_wod", "conquer_wod_released"))
 
 
 def flat(name: str) -> dict:
     """A config's resolved values by dotted key."""
-    out: dict = {}
-
-    def walk(d: dict, prefix: str = "") -> None:
-        for k, v in d.items():
-            walk(v, f"{prefix}{k}.") if isinstance(v, dict) else out.__setitem__(f"{prefix}{k}", v)
-
-    walk(load_config(ROOT / "configs" / f"{name}.toml").to_dict())
-    return out
+    return flatten(load_config(ROOT / "configs" / f"{name}.toml").to_dict())
 
 
 def main() -> None:

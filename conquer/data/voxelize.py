@@ -41,6 +41,18 @@ def point_features(points: np.ndarray, cfg: VoxelConfig) -> np.ndarray:
     return feats
 
 
+def grid_index(xyz: np.ndarray, cfg: VoxelConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each point's voxel index [N, 3] (x, y, z), whether it lies in the grid [N] bool, and its
+    voxel key [N] (z-major; meaningful only inside). ``xyz`` [N, 3] float32, compared in float64."""
+    lo = np.asarray(cfg.point_cloud_range[:3], dtype=np.float64)
+    size = np.asarray(cfg.voxel_size, dtype=np.float64)
+    grid = np.asarray(cfg.grid_size, dtype=np.int64)
+    idx = np.floor((xyz.astype(np.float64) - lo) / size).astype(np.int64)
+    inside = np.all((idx >= 0) & (idx < grid), axis=1)
+    key = (idx[:, 2] * grid[1] + idx[:, 1]) * grid[0] + idx[:, 0]
+    return idx, inside, key
+
+
 def voxelize(points: np.ndarray, cfg: VoxelConfig, rng: np.random.Generator | None = None) -> Voxels:
     """Voxelize ``points`` [N, C] (x, y, z first) on ``cfg``'s grid; voxels sorted by (z, y, x).
 
@@ -50,16 +62,11 @@ def voxelize(points: np.ndarray, cfg: VoxelConfig, rng: np.random.Generator | No
     if cfg.shuffle_points and rng is None:
         raise ValueError("voxel.shuffle_points needs a random generator (seeded by the caller)")
     feats = point_features(points, cfg)
-    lo = np.asarray(cfg.point_cloud_range[:3], dtype=np.float64)
-    size = np.asarray(cfg.voxel_size, dtype=np.float64)
-    grid = np.asarray(cfg.grid_size, dtype=np.int64)
-    idx = np.floor((feats[:, :3].astype(np.float64) - lo) / size).astype(np.int64)
-    inside = np.all((idx >= 0) & (idx < grid), axis=1)
-    idx, feats = idx[inside], feats[inside]
+    idx, inside, key = grid_index(feats[:, :3], cfg)
+    idx, feats, key = idx[inside], feats[inside], key[inside]
     if len(idx) == 0:
         c = feats.shape[1]
         return Voxels(np.zeros((0, 3), np.int32), np.zeros((0, c), np.float32), np.zeros(0, np.int32))
-    key = (idx[:, 2] * grid[1] + idx[:, 1]) * grid[0] + idx[:, 0]
     if cfg.shuffle_points:
         # A random input order without moving the points: sort a permutation of the keys.
         perm = rng.permutation(len(key))
@@ -91,16 +98,10 @@ def voxelize_first_met(points: np.ndarray, cfg: VoxelConfig, rng: np.random.Gene
     many points) and each keeps its first points met before the stop."""
     if cfg.shuffle_points and rng is None:
         raise ValueError("voxel.shuffle_points needs a random generator (seeded by the caller)")
-    lo = np.asarray(cfg.point_cloud_range[:3], dtype=np.float64)
-    size = np.asarray(cfg.voxel_size, dtype=np.float64)
-    grid = np.asarray(cfg.grid_size, dtype=np.int64)
-    xyz = np.asarray(points[:, :3], dtype=np.float32).astype(np.float64)
-    idx = np.floor((xyz - lo) / size).astype(np.int64)
-    inside = np.flatnonzero(np.all((idx >= 0) & (idx < grid), axis=1))
+    _, inside, key = grid_index(np.asarray(points[:, :3], dtype=np.float32), cfg)
+    inside = np.flatnonzero(inside)
     visit = inside[rng.permutation(len(inside))] if cfg.shuffle_points else inside
-    i = idx[visit]
-    key = (i[:, 2] * grid[1] + i[:, 1]) * grid[0] + i[:, 0]
-    _, first = np.unique(key, return_index=True)  # each voxel's first visit
+    _, first = np.unique(key[visit], return_index=True)  # each voxel's first visit
     if len(first) > max_voxels:
         visit = visit[: np.sort(first)[max_voxels]]  # the visit stops at the (cap + 1)-th new voxel
     # The visiting order is now the input order: voxelize keeps each voxel's first points in it.
