@@ -65,6 +65,14 @@ class AugmentConfig:
     # (OpenPCDet's remove_points_in_boxes): removed, so a pasted object is not mixed with
     # what stood there.
     gt_aug_remove_points: bool = False
+    # How the objects are drawn. "stateless" (ours): per frame a draw without replacement seeded
+    # by (seed, epoch, frame), the frame's own objects excluded, touching candidates dropped
+    # greedily in random order: the same in any loader worker, on any GPU count and after a
+    # resume. "queue" (the released code, EFG efg/data/db_sampler.py:15-61, 176-204): per class
+    # the next objects of a shuffled queue held by each loader process (each rank its slice),
+    # reshuffled when used up; class after class, a candidate touching a box or a later
+    # candidate is dropped. It depends on which process a frame lands in and restarts on resume.
+    gt_aug_sampling: Literal["stateless", "queue"] = "stateless"
     # Code: flip across each axis with probability 0.5, rotation +/- pi/4, scaling 0.8-1.2.
     flip_axes: tuple[Literal["x", "y"], ...] = ("x", "y")
     flip_prob: float = 0.5

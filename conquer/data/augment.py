@@ -9,7 +9,8 @@ runs draw the same augmentation.
 
 GT-Aug pastes objects of other frames from the GT database at their original positions
 (the released code's ``gt_sampling``): per class a fixed number of candidates, dropped if
-their BEV footprint touches an existing box or an earlier candidate. The scene's points
+their BEV footprint touches an existing box or another candidate (drawn per frame, or from the
+released code's per-process queues: ``gt_aug_sampling``). The scene's points
 inside a pasted box are kept (the released code) or removed before its points are added
 (``gt_aug_remove_points``, OpenPCDet).
 """
@@ -22,6 +23,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import torch
+import torch.distributed as dist
+from torch.utils.data import get_worker_info
 
 from conquer.classes import CLASS_NAMES, CLASS_TYPES
 from conquer.config import AugmentConfig
@@ -94,13 +97,36 @@ class _ClassBank:
     points: np.ndarray  # [P, 5], xyz relative to the box centre
 
 
+class _Queue:
+    """The released code's per-class object queue (EFG efg/data/db_sampler.py:15-61): the next
+    objects of a shuffled list; the draw that reaches its end gets only what is left, then the
+    list is reshuffled."""
+
+    def __init__(self, order: np.ndarray, rng: np.random.Generator):
+        self.order, self.rng, self.pos = order, rng, 0
+
+    def take(self, num: int) -> np.ndarray:
+        if self.pos + num >= len(self.order):
+            out = self.order[self.pos:]
+            self.order, self.pos = self.rng.permutation(self.order), 0
+            return out
+        self.pos += num
+        return self.order[self.pos - num:self.pos]
+
+
+#: No candidates: (boxes [0, 7], types [0], (class, bank row) [0, 2]).
+_NONE = (np.zeros((0, 7), np.float32), np.zeros(0, np.int64), np.zeros((0, 2), np.int64))
+
+
 class GTSampler:
     """GT-Aug from a train split's GT database (loaded once, lazily, per process)."""
 
-    def __init__(self, split_dir: str | Path, cfg: AugmentConfig):
+    def __init__(self, split_dir: str | Path, cfg: AugmentConfig, seed: int = 0):
         self.split_dir = Path(split_dir)
         self.cfg = cfg
+        self.seed = seed  # the queues' ("queue" sampling)
         self._banks: dict[int, _ClassBank] | None = None
+        self._queues: dict[int, _Queue] = {}
 
     def _load(self) -> dict[int, _ClassBank]:
         if self._banks is None:
@@ -121,17 +147,19 @@ class GTSampler:
             self._banks = banks
         return self._banks
 
-    def sample(self, frame_id: str, points: np.ndarray, boxes: np.ndarray, types: np.ndarray,
-               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Paste sampled objects: (points, boxes, types, num_points of the pasted ones) where the
-        returned boxes / types are the existing ones followed by the pasted ones."""
-        banks = self._load()
+    def _count(self, code: int, count: int, types: np.ndarray) -> int:
+        """Objects of class ``code`` to draw: N, or with "fill" (the code, EFG efg/data/db_sampler.py:
+        114-118) N minus the class's objects in the scene, so a crowded frame gets fewer pasted ones."""
+        return max(0, count - int((types == code).sum())) if self.cfg.gt_aug_count == "fill" else count
+
+    def _drawn_candidates(self, frame_id: str, boxes: np.ndarray, types: np.ndarray, banks: dict[int, _ClassBank],
+                          rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Ours: per class a draw without replacement with ``rng`` (the frame's own objects
+        excluded); candidates touching a box of the scene dropped, then those touching each other
+        greedily in random order. (boxes [K, 7], types [K], (class, bank row) [K, 2])."""
         cand_boxes, cand_types, cand_idx = [], [], []
         for code, count in zip(CLASS_TYPES, self.cfg.gt_aug_samples):
-            if self.cfg.gt_aug_count == "fill":
-                # The code (EFG efg/data/db_sampler.py:114-118): up to N objects of the class in
-                # the scene, so a crowded frame gets fewer pasted ones.
-                count = max(0, count - int((types == code).sum()))
+            count = self._count(code, count, types)
             bank = banks.get(code)
             if not count or bank is None or len(bank.boxes) == 0:
                 continue
@@ -144,7 +172,7 @@ class GTSampler:
             cand_types.append(np.full(len(pick), code, np.int64))
             cand_idx.append(np.stack([np.full(len(pick), code), pick], 1))
         if not cand_boxes:
-            return points, boxes, types, np.zeros(0, np.int64)
+            return _NONE
         cb = np.concatenate(cand_boxes).astype(np.float32)
         ct = np.concatenate(cand_types)
         ci = np.concatenate(cand_idx)
@@ -152,11 +180,68 @@ class GTSampler:
         free = ~(iou_matrix(cb, boxes, mode="bev") > 0).any(axis=1) if len(boxes) else np.ones(len(cb), bool)
         cb, ct, ci = cb[free], ct[free], ci[free]
         if len(cb) == 0:
-            return points, boxes, types, np.zeros(0, np.int64)
+            return _NONE
         # ... nor an earlier candidate (greedy in random order = NMS at IoU 0 on random scores).
         keep = rotated_nms(torch.from_numpy(cb.astype(np.float64)), torch.from_numpy(rng.random(len(cb))),
                            torch.zeros(len(cb), dtype=torch.int64), iou_threshold=0.0).numpy()
-        cb, ct, ci = cb[keep], ct[keep], ci[keep]
+        return cb[keep], ct[keep], ci[keep]
+
+    def _queue_candidates(self, boxes: np.ndarray, types: np.ndarray,
+                          banks: dict[int, _ClassBank]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The released code's draw (EFG efg/data/db_sampler.py:15-61, 176-204): per class the next
+        objects of this process's shuffled queue, class after class; a candidate touching a box of
+        the scene, an accepted one or a later candidate is dropped (of two touching candidates
+        the later is kept). (boxes [K, 7], types [K], (class, bank row) [K, 2])."""
+        placed = boxes.astype(np.float32)
+        out_b, out_t, out_i = [], [], []
+        for code, count in zip(CLASS_TYPES, self.cfg.gt_aug_samples):
+            count = self._count(code, count, types)
+            bank = banks.get(code)
+            if not count or bank is None or len(bank.boxes) == 0:
+                continue
+            rows = self._queue(code, len(bank.boxes)).take(count)
+            cand = bank.boxes[rows].astype(np.float32)
+            both = np.concatenate([placed, cand])
+            touch = iou_matrix(both, both, mode="bev") > 0
+            np.fill_diagonal(touch, False)
+            active = np.ones(len(both), bool)
+            # Written as the code's loop: whether a candidate stays depends on the ones dropped
+            # before it (at most N candidates a class).
+            for i in range(len(placed), len(both)):
+                active[i] = not (touch[i] & active).any()
+            keep = active[len(placed):]
+            placed = np.concatenate([placed, cand[keep]])
+            out_b.append(cand[keep])
+            out_t.append(np.full(int(keep.sum()), code, np.int64))
+            out_i.append(np.stack([np.full(int(keep.sum()), code), rows[keep]], 1))
+        if not out_b:
+            return _NONE
+        return np.concatenate(out_b), np.concatenate(out_t), np.concatenate(out_i)
+
+    def _queue(self, code: int, n: int) -> _Queue:
+        """This process's queue of class ``code``: the code's BatchSampler gives each rank a slice of
+        one shuffled list; each loader worker holds its own copy and reshuffles it on its own."""
+        if code not in self._queues:
+            rank, world = (dist.get_rank(), dist.get_world_size()) if dist.is_initialized() else (0, 1)
+            info = get_worker_info()
+            per_rank = -(-n // world)
+            order = np.random.default_rng((self.seed, code)).permutation(n)
+            order = np.resize(order, per_rank * world)[rank * per_rank:(rank + 1) * per_rank]
+            worker = 0 if info is None else info.id
+            self._queues[code] = _Queue(order, np.random.default_rng((self.seed, code, rank, worker)))
+        return self._queues[code]
+
+    def sample(self, frame_id: str, points: np.ndarray, boxes: np.ndarray, types: np.ndarray,
+               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Paste sampled objects: (points, boxes, types, num_points of the pasted ones) where the
+        returned boxes / types are the existing ones followed by the pasted ones."""
+        banks = self._load()
+        if self.cfg.gt_aug_sampling == "queue":
+            cb, ct, ci = self._queue_candidates(boxes, types, banks)
+        else:
+            cb, ct, ci = self._drawn_candidates(frame_id, boxes, types, banks, rng)
+        if len(cb) == 0:
+            return points, boxes, types, np.zeros(0, np.int64)
         pasted, diffs = [], []
         for code in np.unique(ci[:, 0]):
             bank = banks[int(code)]

@@ -58,7 +58,7 @@ class CacheDataset(Dataset):
             from conquer.data.gt_database import require_gt_database
 
             require_gt_database(self.split_dir, [c for c, n in zip(CLASS_NAMES, self.augment.gt_aug_samples) if n])
-            self._sampler = GTSampler(self.split_dir, self.augment)
+            self._sampler = GTSampler(self.split_dir, self.augment, seed)
 
     def __len__(self) -> int:
         return len(self._ids)

@@ -2,7 +2,7 @@
 prints its label only.
 
 Two variants are the same selection when every setting that changes their numbers is equal:
-the top-N, the score threshold, and the NMS (classes, its score floor, IoU and mode). A
+the top-N, the score threshold, the range cut, and the NMS (classes, its score floor, IoU and mode). A
 label can hide a setting (``top-300`` says nothing of a score threshold under it) and can
 round one (``score >= 0.1`` for 0.1 and 0.10001); the value does neither.
 """
@@ -24,6 +24,7 @@ class Selection:
     nms_score_threshold: float | None = None
     nms_iou_threshold: float | None = None
     nms_mode: str | None = None
+    max_range: float | None = None
 
     @classmethod
     def of(cls, selection: dict) -> Selection:
@@ -38,6 +39,7 @@ class Selection:
             nms_score_threshold=selection.get("nms_score_threshold", defaults.nms_score_threshold) if nms else None,
             nms_iou_threshold=selection.get("nms_iou_threshold", defaults.nms_iou_threshold) if nms else None,
             nms_mode=selection.get("nms_mode", defaults.nms_mode) if nms else None,
+            max_range=selection.get("max_range") or None,
         )
 
     @classmethod
@@ -52,9 +54,10 @@ class Selection:
 
     @property
     def base_label(self) -> str:
-        """``top-300`` / ``score >= 0.1`` / ``score >= 0.2, top-300`` / ``all`` (without the NMS part)."""
+        """``top-300`` / ``score >= 0.1`` / ``score >= 0.2, top-300`` / ``all`` (without the NMS part),
+        ``, within 100.5 m`` after it where the boxes were cut by range."""
         parts = ([f"score >= {self.score_threshold:g}"] if self.score_threshold else []) + (
-            [f"top-{self.top_n}"] if self.top_n else [])
+            [f"top-{self.top_n}"] if self.top_n else []) + ([f"within {self.max_range:g} m"] if self.max_range else [])
         return ", ".join(parts) or "all"
 
     @property

@@ -181,7 +181,7 @@ def _cheap(cfg, ctx: Context) -> dict:
     _, record = next(read_records(ctx.segment))
     train_set = CacheDataset(ctx.train_dir, ctx.voxel.voxel, cfg.model.max_voxels_train, shuffle_voxels=True, seed=0,
                              augment=cfg.train.augment, cap_rule=cfg.model.voxel_cap_rule)
-    train = [train_set[(i, 0, 0, True)] for i in range(len(ctx.frames))]
+    train = [train_set[(i, 0, 0, True)] for i in range(len(ctx.frames))]  # in turn: queues move on
     paste = _paste(cfg, ctx) if cfg.train.augment.gt_aug else None
     evals = CacheDataset(ctx.train_dir, ctx.voxel.voxel, cfg.model.max_voxels_eval,
                          cap_rule=cfg.model.voxel_cap_rule)[0]
@@ -344,7 +344,7 @@ def test_every_fidelity_key_is_live(key, context):
 def test_every_table_key_has_a_flip():
     """Each key the table names resolves to a target and at least one flip (none silently skipped)."""
     base = build({}).to_dict()
-    assert len(KEYS) == 105
+    assert len(KEYS) == 106
     for key in KEYS:
         assert target_of(key)
         assert flips_of(key, base)

@@ -179,3 +179,61 @@ def test_the_dataset_reads_the_points_or_the_voxels_it_uses(train_split, monkeyp
     assert len(CacheDataset(split, cfg.voxel, cfg.model.max_voxels_train, augment=aug)[0].voxel_coords) > 0
     assert len(CacheDataset(split, cfg.voxel, cfg.model.max_voxels_train)[0].voxel_coords) > 0
     assert reads == [(True, False), (False, True)]
+
+
+def test_the_queue_hands_out_a_shuffled_list_and_the_remainder_at_its_end():
+    """The released code's BatchSampler._sample: the next N; the draw reaching the end gets only
+    what is left, then the list is reshuffled (every object once per pass)."""
+    from conquer.data.augment import _Queue
+
+    q = _Queue(np.arange(10), np.random.default_rng(0))
+    draws = [q.take(4), q.take(4), q.take(4)]
+    assert [len(d) for d in draws] == [4, 4, 2]  # 8 + 4 >= 10: the remainder only
+    assert sorted(np.concatenate(draws).tolist()) == list(range(10))
+    second = np.concatenate([q.take(4), q.take(4), q.take(4)])
+    assert sorted(second.tolist()) == list(range(10)) and not np.array_equal(second, np.arange(10))
+
+
+def test_queue_sampling_keeps_the_later_of_two_touching_candidates(train_split, monkeypatch):
+    """db_sampler.py:176-204: a candidate touching another still in play is dropped, so of two
+    touching candidates the later stays; one touching a box of the scene is dropped."""
+    from conquer.classes import CLASS_TYPES
+    from conquer.data.augment import _ClassBank
+
+    cfg, split = train_split
+    box = np.array([0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0], np.float32)
+    bank_boxes = np.stack([box, box + [1, 0, 0, 0, 0, 0, 0], box + [20, 0, 0, 0, 0, 0, 0],
+                           box + [40, 0, 0, 0, 0, 0, 0]]).astype(np.float32)  # 0 and 1 touch
+    bank = _ClassBank(bank_boxes, np.array(["a", "b", "c", "d"], dtype=object), np.arange(5) * 2,
+                      np.zeros((8, 5), np.float32))
+    aug = AugmentConfig(gt_aug_samples=(4, 0, 0), gt_aug_count="fixed", gt_aug_sampling="queue")
+    sampler = GTSampler(split, aug)
+    monkeypatch.setattr(sampler, "_load", lambda: {CLASS_TYPES[0]: bank})
+    monkeypatch.setattr(sampler, "_queue", lambda code, n: type("Q", (), {"take": lambda self, k: np.arange(4)})())
+    scene = np.array([box + [40, 0, 0, 0, 0, 0, 0]], np.float32)  # touches candidate 3
+    _, boxes, _, _ = sampler.sample("x", np.zeros((0, 5), np.float32), scene, np.array([CLASS_TYPES[0]]),
+                                    np.random.default_rng(0))
+    np.testing.assert_allclose(boxes[1:], bank_boxes[[1, 2]])
+
+
+def test_queue_sampling_pastes_without_collisions_and_moves_on(train_split):
+    """The released code's queues: pasted boxes touch neither the scene's boxes nor each other,
+    each holds its own object's points, and the next frame gets the queue's next objects."""
+    cfg, split = train_split
+    frame = CacheSplit(split).read_frame(0)
+    lab = frame.labels
+    aug = AugmentConfig(gt_aug_samples=(6, 6, 3), gt_aug_min_points=1, gt_aug_sampling="queue")
+    sampler = GTSampler(split, aug)
+    none = np.zeros((0, 5), np.float32)
+    _, boxes, _, pasted_n = sampler.sample(frame.frame_id, none, lab["boxes"], lab["label"].astype(np.int64),
+                                           np.random.default_rng(0))
+    m = len(lab["boxes"])
+    new = boxes[m:]
+    assert len(new) > 0 and len(pasted_n) == len(new)
+    assert (iou_matrix(new, boxes[:m], mode="bev") == 0).all()
+    assert (iou_matrix(new, new, mode="bev")[~np.eye(len(new), dtype=bool)] == 0).all()
+    again = sampler.sample(frame.frame_id, none, lab["boxes"], lab["label"].astype(np.int64), np.random.default_rng(0))
+    fresh = GTSampler(split, aug).sample(frame.frame_id, none, lab["boxes"], lab["label"].astype(np.int64),
+                                         np.random.default_rng(0))
+    assert np.array_equal(fresh[1], boxes)  # a new process starts the same queues
+    assert not np.array_equal(again[1], boxes)  # the same frame, the queue's next objects

@@ -93,6 +93,10 @@ def test_selections_are_matched_by_value_not_by_label():
     assert Selection.of({"score_threshold": 0.1, "nms_classes": ["ped", "cyc"]}) == SCORE_01_NMS_PED_CYC
     assert SCORE_01_NMS_PED_CYC.without_nms() == SCORE_01
     assert SCORE_01_NMS_PED_CYC.label == "score >= 0.1 + NMS ped,cyc at score >= 0.1"
+    # a range cut is part of the selection (and of its label); metrics without one read as none
+    cut = Selection.of({"score_threshold": 0.1, "max_range": 100.5})
+    assert cut != SCORE_01 and cut.label == "score >= 0.1, within 100.5 m"
+    assert Selection.of({"score_threshold": 0.1, "max_range": None}) == SCORE_01
 
 
 def test_predictions_without_a_checkpoint_are_named_by_their_label(tmp_path):
