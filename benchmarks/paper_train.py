@@ -27,12 +27,21 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _run(*args: str) -> float:
+    """Run ``conquer ARGS``: its wall time (s); its peak RSS (MiB) goes into ``PEAK_MIB[args[0]]``."""
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "conquer_cli", "-q", *args], capture_output=True, text=True,
-                          cwd=ROOT, env={**os.environ, "PYTHONWARNINGS": "ignore"})
-    if proc.returncode != 0:
-        sys.exit(f"conquer {' '.join(args)} failed:\n{proc.stderr[-3000:]}")
+    with tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen([sys.executable, "-m", "conquer_cli", "-q", *args], stdout=subprocess.DEVNULL,
+                                stderr=err, text=True, cwd=ROOT, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+        _, status, usage = os.wait4(proc.pid, 0)  # this child's own rusage, not every child's so far
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        if proc.returncode != 0:
+            err.seek(0)
+            sys.exit(f"conquer {' '.join(args)} failed:\n{err.read()[-3000:]}")
+    PEAK_MIB[args[0]] = usage.ru_maxrss / 1024  # KiB on Linux
     return time.perf_counter() - t0
+
+
+PEAK_MIB: dict[str, float] = {}
 
 
 def _selection(cfg: Path) -> list[str]:
@@ -77,8 +86,9 @@ def main() -> None:
 
         n = pq.read_metadata(out).num_rows
         metrics = sorted((work / "eval" / name).rglob("metrics.json"))
-        print(f"{name:22s} train {args.steps} steps (batch 1): {t_train:6.1f} s "
-              f"(loss {losses[-1] if losses else 'n/a'}); "
+        step_s = 1 / rows[-1]["frames_per_s"] if rows and rows[-1].get("frames_per_s") else float("nan")
+        print(f"{name:22s} train {args.steps} steps (batch 1): {t_train:6.1f} s, last step {step_s:.1f} s, "
+              f"peak RSS {PEAK_MIB['train']:.0f} MiB (loss {losses[-1] if losses else 'n/a'}); "
               f"predict {args.frames} frames: {t_pred:6.1f} s, {n} boxes; eval: {t_eval:.1f} s, "
               f"{len(metrics)} metrics.json")
 
