@@ -30,6 +30,7 @@ from conquer.config.model import (
     BackboneConfig,
     DirectionConfig,
     LossConfig,
+    MatcherConfig,
     ModelConfig,
     TransformerConfig,
 )
@@ -37,8 +38,7 @@ from conquer.config.train import AugmentConfig, OptimConfig, PredictConfig, Trai
 
 __all__ = [
     "AugmentConfig", "BackboneConfig", "Config", "DenoisingConfig", "DirectionConfig", "EmaConfig", "LossConfig",
-    "ModelConfig", "NoisedGTConfig", "OptimConfig", "PredictConfig", "PrepareConfig", "QueryContrastConfig",
-    "TrainConfig", "TransformerConfig", "VoxelConfig",
-    "apply_overrides", "config_files", "config_from_dict", "config_to_toml", "load_config", "merge_dicts",
-    "parse_override",
+    "MatcherConfig", "ModelConfig", "NoisedGTConfig", "OptimConfig", "PredictConfig", "PrepareConfig",
+    "QueryContrastConfig", "TrainConfig", "TransformerConfig", "VoxelConfig", "apply_overrides", "config_files",
+    "config_from_dict", "config_to_toml", "load_config", "merge_dicts", "parse_override",
 ]

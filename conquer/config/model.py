@@ -164,7 +164,7 @@ class TransformerConfig:
 
 @dataclass(frozen=True)
 class LossConfig:
-    """Hungarian cost and loss weights (paper: focal 1, box 4, GIoU 2)."""
+    """The loss terms and their weights (paper: focal 1, box 4, GIoU 2); the matching costs are ``model.matcher``'s."""
 
     SECTION: ClassVar[str] = "model.loss"
 
@@ -228,6 +228,26 @@ class LossConfig:
 
 
 @dataclass(frozen=True)
+class MatcherConfig:
+    """The Hungarian matching's cost weights (DETR's ``set_cost_*``), apart from the loss
+    weights so that a loss weight does not move the matching. Code: the loss coefficients
+    (EFG config.yaml:79-82, ``class_weight: ${model.loss.class_loss_coef}`` ..., into
+    heads.py:35-38's ``cost_*``), so the defaults are ``model.loss``'s; the vectors the costs
+    compare are the losses' (``model.loss.giou_mode``, ``heading_regression``, ...)."""
+
+    SECTION: ClassVar[str] = "model.matcher"
+
+    cls_cost: float = 1.0
+    bbox_cost: float = 4.0
+    giou_cost: float = 2.0
+    # Code: 4 (its cost_rad, beside the axis-aligned GIoU); 0 with the rotated GIoU (paper).
+    heading_cost: float = 0.0
+
+    def __post_init__(self) -> None:
+        check_non_negative(self, self.SECTION, ("cls_cost", "bbox_cost", "giou_cost", "heading_cost"))
+
+
+@dataclass(frozen=True)
 class DirectionConfig:
     """Where the direction logit of ``model.loss.heading_regression = "axis"`` comes from (ours;
     the paper and the released code regress the full heading, no direction).
@@ -281,6 +301,7 @@ class ModelConfig:
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     transformer: TransformerConfig = field(default_factory=TransformerConfig)
     loss: LossConfig = field(default_factory=LossConfig)
+    matcher: MatcherConfig = field(default_factory=MatcherConfig)
     direction: DirectionConfig = field(default_factory=DirectionConfig)
     # ConQueR's additions (conquer/config/conquer_parts.py): all off = Voxel-DETR.
     noised_gts: NoisedGTConfig = field(default_factory=NoisedGTConfig)

@@ -1,84 +1,147 @@
-"""ConQueR's criterion: Voxel-DETR's detection losses, plus the denoising and the Query
-Contrast on the noised GT groups, each where its config section is on.
+"""The one loss assembly (DETR's ``SetCriterion``): every head's terms, ConQueR's where its
+sections are on, summed with one :class:`~conquer.losses.weight_table.WeightTable`.
 
-Denoising: each noised copy's online-decoder output must recover its GT (the detection
-losses with the matching fixed to the copy's GT), each negative copy's must be background
-(``model.denoising.negative_groups``), normalised by GTs x positive groups, each term
-weighted by its ``model.denoising`` weight (1 each: the released code). The Query Contrast
-loss is :func:`conquer.losses.query_contrast.query_contrast_loss`.
+Detection (Voxel-DETR): per head (the encoder's proposals ``enc``, each decoder layer
+``dec<i>``) a Hungarian matching (:class:`~conquer.losses.matcher.HungarianMatcher`, its own
+costs), then the terms of :mod:`conquer.losses.terms`: focal class loss, box regression
+(smooth L1 per the paper, L1 per the code), ``1 - GIoU`` [+ heading L1 with the code's
+axis-aligned GIoU] [+ the direction with ``heading_regression = "axis"``], each normalised by
+the batch's GT count. The encoder head is matched among the cells that became queries
+(released code) or among all cells (``model.loss.encoder_matching``); its focal loss covers
+every cell either way. The direction head also reads the GT boxes themselves
+(``gt/direction``, :mod:`conquer.losses.direction`).
+
+Denoising (``dn<i>``): each noised copy's online-decoder output must recover its GT (the same
+terms with the matching fixed to the copy's GT), each negative copy's must be background,
+normalised by GTs x positive groups. Query Contrast (``qc<i>``):
+:func:`conquer.losses.query_contrast.query_contrast_loss` per decoder layer.
+
+The statistics (the last layer's direction per class, ``dirstat/<class>/...`` sums) come back
+beside the terms, not among them.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
-from conquer.config import DenoisingConfig, ModelConfig, QueryContrastConfig
-from conquer.losses.detection import DetectionCriterion
+from conquer.classes import CLASS_NAMES
+from conquer.config import ModelConfig
+from conquer.losses.direction import direction_stats, gt_direction_loss
+from conquer.losses.matcher import HungarianMatcher
 from conquer.losses.query_contrast import query_contrast_loss
+from conquer.losses.terms import Matched, box_loss, class_loss, direction_loss, giou_loss, heading_loss
+from conquer.losses.weight_table import WeightTable
 from conquer.models.gt_groups import GTGroups
-from conquer.models.outputs import DenoisingOutput, ModelOutput
+from conquer.models.outputs import DenoisingOutput, HeadOutput, ModelOutput, ModelOutputError
 from conquer.ops.box_coder import BoxCoder
 
+Indices = list[tuple[torch.Tensor, torch.Tensor]]  # per sample (query indices, GT indices)
 
-class ConQueRCriterion(DetectionCriterion):
-    """Voxel-DETR's losses on the queries, plus ConQueR's on the GT groups: the denoising
-    (``model.denoising``) and the Query Contrast (``model.query_contrast``), each where on."""
+
+@dataclass
+class LossResult:
+    """What the criterion gives the trainer."""
+
+    total: torch.Tensor  # the weighted sum, the one to backpropagate
+    terms: dict[str, torch.Tensor]  # every term unweighted and detached, by its WeightTable key
+    stats: dict[str, torch.Tensor]  # logging sums (``dirstat/<class>/n`` ...), no loss
+    indices: dict[str, Indices]  # each head's matching (``enc``: cell indices)
+
+
+class SetCriterion:
+    """The losses of a detector output (see the module docstring)."""
 
     def __init__(self, model: ModelConfig, coder: BoxCoder):
-        super().__init__(model.num_classes, model.loss, coder)
-        self.dn: DenoisingConfig | None = model.denoising if model.denoising.enabled else None
-        self.qc: QueryContrastConfig | None = model.query_contrast if model.query_contrast.enabled else None
+        self.num_classes = model.num_classes
+        self.w = model.loss
+        self.coder = coder
+        self.table = WeightTable.from_config(model)
+        self.matcher = HungarianMatcher(model.matcher, model.loss, coder)
+        self.dn = model.denoising if model.denoising.enabled else None
+        self.qc = model.query_contrast if model.query_contrast.enabled else None
 
-    def check(self, outputs: ModelOutput) -> None:
-        super().check(outputs)
-        if outputs.gt_groups is None:
-            return  # no GTs in the batch: no groups, only the detection losses
-        if self.dn is not None:
-            outputs.require("denoising", "model.denoising.enabled: the denoising groups' predictions")
-        if self.qc is not None:
-            outputs.require("contrast", "model.query_contrast.enabled: the contrast's embeddings")
-
-    def __call__(self, outputs: ModelOutput, targets: list[dict], num_boxes: float) -> tuple[torch.Tensor, dict, dict]:
-        total, parts, indices = super().__call__(outputs, targets, num_boxes)
-        if outputs.gt_groups is None:
-            return total, parts, indices
+    def __call__(self, outputs: ModelOutput, targets: list[dict], num_boxes: float) -> LossResult:
+        """``outputs``: the decoder layers' ``heads``, optionally the encoder proposals ``enc``
+        (class-agnostic) with ``query_index``, and in training ConQueR's groups; ``num_boxes``:
+        the GT count that normalises the terms (all ranks')."""
+        self.check(outputs)
         num_boxes = max(float(num_boxes), 1.0)
-        if self.dn is not None:
-            dn_total, dn_parts = self.denoising(outputs.denoising, outputs.gt_groups, num_boxes)
-            total = total + dn_total
-            parts.update(dn_parts)
-        if self.qc is not None:
+        terms: dict[str, torch.Tensor] = {}
+        indices: dict[str, Indices] = {}
+        if outputs.enc is not None:
+            agnostic = [{**t, "labels": torch.zeros_like(t["labels"])} for t in targets]
+            indices["enc"] = self.encoder_indices(outputs.enc, agnostic, outputs.query_index)
+            enc = outputs.enc
+            terms.update(self.head_terms("enc", enc.logits, enc.codes, agnostic, num_boxes, indices["enc"],
+                                         direction=enc))
+        for i, h in enumerate(outputs.heads):
+            indices[f"dec{i}"] = self.matcher(h.logits, h.codes, targets)
+            terms.update(self.head_terms(f"dec{i}", h.logits, h.codes, targets, num_boxes, indices[f"dec{i}"],
+                                         direction=h))
+        stats: dict[str, torch.Tensor] = {}
+        if self.w.heading_regression == "axis" and outputs.heads:
+            last = len(outputs.heads) - 1
+            stats = direction_stats(outputs.heads[last], targets, indices[f"dec{last}"],
+                                    CLASS_NAMES[: self.num_classes])
+            gt_loss = gt_direction_loss(outputs)
+            if gt_loss is not None:
+                terms["gt/direction"] = gt_loss / num_boxes
+        if outputs.gt_groups is not None and self.dn is not None:
+            terms.update(self.denoising_terms(outputs.denoising, outputs.gt_groups, num_boxes))
+        if outputs.gt_groups is not None and self.qc is not None:
             if self.qc.normaliser == "local":
                 num_boxes = max(float(sum(len(t["labels"]) for t in targets)), 1.0)
-            terms, qc_parts = self.query_contrast(outputs, indices, num_boxes)
-            for term in terms:  # layer by layer into the total (the sum's order kept)
-                total = total + term
-            parts.update(qc_parts)
-        return total, parts, indices
+            terms.update(self.contrast_terms(outputs, indices, num_boxes))
+        return LossResult(self.table.total(terms), {k: v.detach() for k, v in terms.items()}, stats, indices)
 
-    def query_contrast(self, outputs: ModelOutput, indices: dict,
-                       num_boxes: float) -> tuple[list[torch.Tensor], dict]:
-        """The weighted Query Contrast of each decoder layer, and each layer's unweighted term (``qc{layer}``)."""
-        qc, c = self.qc, outputs.contrast
-        info = outputs.gt_groups
-        layers = len(outputs.heads)
-        terms, parts = [], {}
-        for layer in range(layers):
-            match = indices[f"dec{layer if qc.positives == 'each_layer' else layers - 1}"]
-            gt_embed = c.gt_embed[layer]
-            b, _, e = gt_embed.shape
-            boxes = q_boxes = None
-            if qc.similarity == "giou":
-                boxes = self.coder.decode(c.ema_codes[layer]).reshape(b, len(c.groups), -1, 7)
-                q_boxes = self.coder.decode(outputs.heads[layer].codes)
-            loss = query_contrast_loss(c.query_embed[layer], gt_embed.reshape(b, len(c.groups), -1, e),
-                                       info.valid, match, qc, num_boxes, boxes, q_boxes)
-            terms.append(qc.weight * loss)
-            parts[f"qc{layer}"] = loss.detach()
-        return terms, parts
+    def head_terms(self, name: str, logits: torch.Tensor, codes: torch.Tensor, targets: list[dict],
+                   num_boxes: float, indices: Indices, valid: torch.Tensor | None = None,
+                   direction: HeadOutput | None = None) -> dict[str, torch.Tensor]:
+        """The terms of one head, keyed ``{name}/{term}``: ``logits`` [B, Q, K], ``codes`` [B, Q, 8],
+        ``indices`` its matching; ``valid`` [B, Q] leaves the other rows out of the class loss
+        (padding); ``direction``: the head's outputs, whose direction is trained too (with
+        ``heading_regression = "axis"``)."""
+        m = Matched.gather(codes, targets, indices)
+        terms = {"cls": class_loss(logits, m, self.w, num_boxes, valid),
+                 "bbox": box_loss(m, self.w, self.coder, num_boxes),
+                 "giou": giou_loss(codes, m, self.w, self.coder, num_boxes)}
+        if direction is not None and self.w.heading_regression == "axis":
+            loss = direction_loss(direction, m, num_boxes)
+            if loss is not None:
+                terms["direction"] = loss
+        if self.w.heading_weight:
+            terms["heading"] = heading_loss(m, self.w, num_boxes)
+        return {f"{name}/{k}": v for k, v in terms.items()}
 
-    def denoising(self, dn: DenoisingOutput, info: GTGroups, num_boxes: float) -> tuple[torch.Tensor, dict]:
-        """Weighted detection losses of the noised copies against their own GTs, every decoder layer.
+    def encoder_indices(self, enc: HeadOutput, targets: list[dict], query_index: torch.Tensor | None) -> Indices:
+        """The encoder head's matching, per sample ``(cell indices, GT indices)``.
+
+        ``enc``: ``logits`` [B, H*W, 1], ``codes`` [B, H*W, 8]; ``query_index`` [B, k]: the
+        cells that became queries. With ``encoder_matching = "topk"`` only those cells are
+        candidates (the released code gathers them before its matcher and box loss);
+        ``encoder_positives`` > 1 gives each GT that many of the candidates.
+        """
+        logits, codes = enc.logits.detach(), enc.codes.detach()
+        top = None
+        if self.w.encoder_matching == "topk":
+            if query_index is None:
+                raise ValueError("model.loss.encoder_matching = 'topk' needs the forward's query_index")
+            top = query_index.detach()
+            logits = torch.gather(logits, 1, top[..., None].expand(-1, -1, logits.shape[-1]))
+            codes = torch.gather(codes, 1, top[..., None].expand(-1, -1, codes.shape[-1]))
+        if self.w.encoder_positives > 1:
+            idx = self.matcher.one_to_many(logits, codes, targets, self.w.encoder_positives)
+        else:
+            idx = self.matcher(logits, codes, targets)
+        if top is None:
+            return idx
+        top = top.cpu()  # the matcher's indices are on the CPU
+        return [(top[b][q], g) for b, (q, g) in enumerate(idx)]
+
+    def denoising_terms(self, dn: DenoisingOutput, info: GTGroups, num_boxes: float) -> dict[str, torch.Tensor]:
+        """The detection terms of the noised copies against their own GTs, every decoder layer (``dn<i>/...``).
 
         ``dn.layers``: per layer the denoising groups' outputs, rows [B, n*M] group after group;
         ``dn.negative`` [n]: which groups are negatives. A positive copy is matched to its GT; a
@@ -86,7 +149,9 @@ class ConQueRCriterion(DetectionCriterion):
         of the box terms (the released code: the focal loss covers every denoising slot, the box
         terms only the positives, losses.py:174-179); ``model.denoising.padding_in_class_loss``
         adds the padding slots, ``last_gt_positive`` off leaves each frame's last GT out of the
-        positives. Normalised by GTs x positive groups (losses.py:178).
+        positives. Normalised by GTs x positive groups (losses.py:178). No direction term: a
+        noised copy keeps its GT's heading (+/- 0.04 turn), so its target would always be "do
+        not turn" and bias the classifier.
         """
         negative = dn.negative
         m = info.num_slots
@@ -104,21 +169,49 @@ class ConQueRCriterion(DetectionCriterion):
         indices = [(pos[i].nonzero()[:, 0].cpu(), slot_gt[pos[i]].cpu()) for i in range(b)]  # B samples
         targets = [{"labels": info.labels[i], "codes": info.target_codes[i], "boxes": info.target_boxes[i]}
                    for i in range(b)]
-        num_positive_groups = max(len(negative) - sum(negative), 1)
-        weights = self.dn.weights()
-        total, parts = 0.0, {}
+        norm = num_boxes * max(len(negative) - sum(negative), 1)  # GTs x positive groups
+        terms: dict[str, torch.Tensor] = {}
         for layer, out in enumerate(dn.layers):
-            # No direction loss: a noised copy keeps its GT's heading (+/- 0.04 turn), so its
-            # target would always be "do not turn" and bias the classifier.
-            losses, _ = self.head_loss(out.logits, out.codes, targets, num_boxes * num_positive_groups, indices,
-                                       valid)
-            total = total + self.weighted(losses, weights)
-            parts.update({f"dn{layer}/{k}": v.detach() for k, v in losses.items()})
-        return total, parts
+            terms.update(self.head_terms(f"dn{layer}", out.logits, out.codes, targets, norm, indices, valid))
+        return terms
+
+    def contrast_terms(self, outputs: ModelOutput, indices: dict[str, Indices],
+                       num_boxes: float) -> dict[str, torch.Tensor]:
+        """Each decoder layer's Query Contrast term (``qc<i>``)."""
+        qc, c = self.qc, outputs.contrast
+        layers = len(outputs.heads)
+        terms = {}
+        for layer in range(layers):
+            match = indices[f"dec{layer if qc.positives == 'each_layer' else layers - 1}"]
+            gt_embed = c.gt_embed[layer]
+            b, _, e = gt_embed.shape
+            boxes = q_boxes = None
+            if qc.similarity == "giou":
+                boxes = self.coder.decode(c.ema_codes[layer]).reshape(b, len(c.groups), -1, 7)
+                q_boxes = self.coder.decode(outputs.heads[layer].codes)
+            terms[f"qc{layer}"] = query_contrast_loss(c.query_embed[layer], gt_embed.reshape(b, len(c.groups), -1, e),
+                                                      outputs.gt_groups.valid, match, qc, num_boxes, boxes, q_boxes)
+        return terms
+
+    def check(self, outputs: ModelOutput) -> None:
+        """What these losses read is in ``outputs``: else one error naming the missing field."""
+        outputs.require("heads", "the decoder layers' predictions")
+        if outputs.enc is not None and self.w.encoder_matching == "topk":
+            outputs.require("query_index", "model.loss.encoder_matching = 'topk' matches among the cells that "
+                            "became queries")
+        if self.w.heading_regression == "axis" and outputs.heads:
+            last = outputs.heads[-1]
+            if last.direction is None and last.heading_scores is None:
+                raise ModelOutputError("model output lacks heads[-1].direction (model.loss.heading_regression = "
+                                       "'axis' trains a direction, or heading_scores: the points head)")
+        if outputs.gt_groups is None:
+            return  # no GTs in the batch: no groups, only the detection losses
+        if self.dn is not None:
+            outputs.require("denoising", "model.denoising.enabled: the denoising groups' predictions")
+        if self.qc is not None:
+            outputs.require("contrast", "model.query_contrast.enabled: the contrast's embeddings")
 
 
-def build_criterion(model: ModelConfig, coder: BoxCoder) -> DetectionCriterion:
-    """Voxel-DETR's criterion, or ConQueR's where its denoising or Query Contrast is on."""
-    if model.uses_gt_groups:
-        return ConQueRCriterion(model, coder)
-    return DetectionCriterion(model.num_classes, model.loss, coder)
+def build_criterion(model: ModelConfig, coder: BoxCoder) -> SetCriterion:
+    """The criterion of a model config: Voxel-DETR's terms, and ConQueR's where its sections are on."""
+    return SetCriterion(model, coder)

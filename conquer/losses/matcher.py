@@ -1,14 +1,15 @@
 """Hungarian matching between queries and ground truth (DETR), with the detection costs.
 
-Cost = w_class * focal class cost + w_bbox * L1 on box codes + w_giou * (-GIoU)
-[+ w_heading * L1 on (sin, cos) when the GIoU is axis-aligned, as the released code].
+Cost = c_class * focal class cost + c_bbox * L1 on box codes + c_giou * (-GIoU)
+[+ c_heading * L1 on the heading when the GIoU is axis-aligned, as the released code], the
+weights ``model.matcher``'s, the vectors compared the losses' (``model.loss``).
 Solved per sample with ``scipy.optimize.linear_sum_assignment``.
 
 Many queries, few GTs (the proposal head's thousands of BEV cells): the GIoU, the costly
 term, is computed only for the queries that can take part in an optimal assignment. A GT
 is matched to one of its M cheapest queries (M = the GT count: with a cheaper query free,
 swapping to it would lower the total), and a query's cost is at least the other terms
-minus ``w_giou`` (GIoU <= 1), or the other terms alone where its box cannot overlap the
+minus ``c_giou`` (GIoU <= 1), or the other terms alone where its box cannot overlap the
 GT's in BEV (GIoU <= 0 there). So the queries whose lower bound reaches below a GT's M-th
 cheapest exact cost among the likely ones are the only ones that matter; the assignment
 is solved among them and is the full problem's (``tests/losses/test_matcher.py``).
@@ -22,7 +23,7 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
-from conquer.config import LossConfig
+from conquer.config import LossConfig, MatcherConfig
 from conquer.ops.box_coder import MIN_SIZE, BoxCoder
 from conquer.ops.giou import pairwise_giou_3d
 
@@ -97,9 +98,9 @@ def direction_target(pred_sincos: torch.Tensor, gt_sincos: torch.Tensor) -> torc
 class HungarianMatcher:
     """Match each sample's queries to its GTs minimising the total cost."""
 
-    def __init__(self, costs: LossConfig, coder: BoxCoder):
-        # The matching costs use the loss weights (as DETR and the released code do).
+    def __init__(self, costs: MatcherConfig, compared: LossConfig, coder: BoxCoder):
         self.costs = costs
+        self.compared = compared  # what the costs compare: the losses' vectors and focal parameters
         self.coder = coder
 
     #: Fewer queries than this many per GT: the full cost matrix (pruning would not pay).
@@ -109,20 +110,20 @@ class HungarianMatcher:
 
     def _partial_cost(self, logits: torch.Tensor, codes: torch.Tensor, target: dict) -> torch.Tensor:
         """[Q, M] every cost term but the GIoU's."""
-        c = self.costs
+        c, v = self.costs, self.compared
         labels, t_codes = target["labels"], target["codes"]
-        cost = c.cls_weight * focal_class_cost(logits, labels, c.focal_alpha, c.focal_gamma)
-        cost = cost + c.bbox_weight * torch.cdist(regression_vector(codes, c, self.coder),
-                                                  regression_vector(t_codes.to(codes), c, self.coder), p=1)
-        if c.heading_weight:
-            cost = cost + c.heading_weight * torch.cdist(heading_vector(codes[:, 6:8], c),
-                                                         heading_vector(t_codes[:, 6:8].to(codes), c), p=1)
+        cost = c.cls_cost * focal_class_cost(logits, labels, v.focal_alpha, v.focal_gamma)
+        cost = cost + c.bbox_cost * torch.cdist(regression_vector(codes, v, self.coder),
+                                                regression_vector(t_codes.to(codes), v, self.coder), p=1)
+        if c.heading_cost:
+            cost = cost + c.heading_cost * torch.cdist(heading_vector(codes[:, 6:8], v),
+                                                       heading_vector(t_codes[:, 6:8].to(codes), v), p=1)
         return cost
 
     def _giou_cost(self, boxes: torch.Tensor, target: dict) -> torch.Tensor:
-        """[Q, M] -w_giou * GIoU of metric ``boxes`` [Q, 7] (float64) with the target's."""
-        giou = pairwise_giou_3d(boxes, target["boxes"].double(), self.costs.giou_mode)
-        return -self.costs.giou_weight * giou
+        """[Q, M] -c_giou * GIoU of metric ``boxes`` [Q, 7] (float64) with the target's."""
+        giou = pairwise_giou_3d(boxes, target["boxes"].double(), self.compared.giou_mode)
+        return -self.costs.giou_cost * giou
 
     @torch.no_grad()
     def cost_matrix(self, logits: torch.Tensor, codes: torch.Tensor, target: dict) -> torch.Tensor:
@@ -142,7 +143,7 @@ class HungarianMatcher:
         # BEV circumradii: boxes farther apart than their sum cannot overlap, so GIoU <= 0.
         reach = torch.hypot(boxes[:, 3], boxes[:, 4])[:, None] / 2 + torch.hypot(t_boxes[:, 3], t_boxes[:, 4]) / 2
         apart = torch.cdist(boxes[:, :2], t_boxes[:, :2]) > reach
-        lower = partial - self.costs.giou_weight * (~apart).to(partial)  # [Q, M]
+        lower = partial - self.costs.giou_cost * (~apart).to(partial)  # [Q, M]
         known = torch.zeros(q, dtype=torch.bool, device=codes.device)
         known[lower.topk(min(q, m + self.PRUNE_SPARE), dim=0, largest=False).indices.flatten()] = True
         cost = torch.full_like(partial, float("inf"))

@@ -7,7 +7,7 @@
   the convex hull, which it contains), times the enclosing z range.
 - ``axis_aligned`` (the released code): boxes are taken axis-aligned (length along x,
   width along y) for IoU and enclosure alike; the heading is then learnt by a separate
-  L1 term (see ``conquer.losses.detection``).
+  L1 term (see ``conquer.losses.terms``).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Whether a run learns the fronts: the last decoder layer's direction per class, averaged
 over a logging window.
 
-The criterion puts per-step sums into its parts (``dirstat/<class>/n``, ``/correct``,
+The criterion returns per-step sums beside its terms (``dirstat/<class>/n``, ``/correct``,
 ``/aph`` and, for turn logits, ``/bce``: matched queries, how many face within 90 degrees
 of their GT, their APH weights, their BCE; :func:`conquer.losses.direction.direction_stats`);
 a few objects of a class per batch make one step's rate noisy, so :class:`DirectionWindow`
@@ -20,17 +20,12 @@ class DirectionWindow:
     def __init__(self) -> None:
         self.sums: dict = {}
 
-    def add(self, parts: dict) -> dict:
-        """Add a step's ``dirstat/`` parts (tensors or floats: summed as they are, so a step
-        costs no device sync); returns the other parts, untouched."""
-        rest = {}
-        for key, value in parts.items():
-            if key.startswith(PREFIX):
-                value = value.double() if hasattr(value, "double") else float(value)  # float64, on its device
-                self.sums[key] = self.sums.get(key, 0.0) + value
-            else:
-                rest[key] = value
-        return rest
+    def add(self, stats: dict) -> None:
+        """Add a step's ``dirstat/`` sums (tensors or floats: summed as they are, so a step
+        costs no device sync)."""
+        for key, value in stats.items():
+            value = value.double() if hasattr(value, "double") else float(value)  # float64, on its device
+            self.sums[key] = self.sums.get(key, 0.0) + value
 
     def take(self) -> dict[str, float]:
         """``direction/<class>/acc``, ``/aph``, ``/bce`` (means; the last for turn logits only) and

@@ -45,11 +45,12 @@ def overfit_one_frame(cfg: Config, split_dir: str | Path, out_dir: str | Path, s
             raise ValueError(f"frame 0 has {num_gt} objects: too few to mean something (need {min_gt})")
         opt = build_optimizer(model, optim)
         sched = build_scheduler(opt, optim, steps)
-        parts: dict = {}
+        terms: dict = {}
         for _ in range(steps):
-            loss, parts, _ = criterion(model(batch), batch["targets"], num_gt)
+            result = criterion(model(batch), batch["targets"], num_gt)
+            terms = result.terms
             opt.zero_grad()
-            loss.backward()
+            result.total.backward()
             opt.step()
             sched.step()
             model.update_ema()  # ConQueR's EMA decoder follows each step, as in training
@@ -64,5 +65,5 @@ def overfit_one_frame(cfg: Config, split_dir: str | Path, out_dir: str | Path, s
     result = run_eval(path, out_dir / "eval", EvalConfig(score_threshold=0.0), cache=split_dir)
     metrics = dict(next(iter(result.variants.values())))
     metrics["num_gt"] = num_gt
-    metrics["last_losses"] = {k: float(v) for k, v in parts.items() if not k.startswith("dirstat/")}
+    metrics["last_losses"] = {k: float(v) for k, v in terms.items()}
     return metrics

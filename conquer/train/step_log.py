@@ -6,8 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import torch
-
+from conquer.losses.criterion import LossResult
 from conquer.train.direction_log import DirectionWindow
 from conquer.train.options import StepInfo
 from conquer.train.run_log import append_jsonl, log_line, step_line
@@ -17,13 +16,13 @@ class StepLogging:
     """Reads the trainer's ``step``, ``total_steps``, ``rank``, ``cfg``, ``direction_window``, ``tb``,
     ``clock`` and its timing (``_step0``, ``_t_run``, ``_val_s``)."""
 
-    def _log_step(self, info: StepInfo, parts: dict[str, torch.Tensor], metrics_file: Path) -> bool:
+    def _log_step(self, info: StepInfo, result: LossResult, metrics_file: Path) -> bool:
         """Every ``log_every`` steps and at the last: the step to metrics.jsonl, TensorBoard and the log
         (rank 0); whether it was logged."""
-        losses = self.direction_window.add(parts)
+        self.direction_window.add(result.stats)
         if self.step % self.cfg.train.log_every and self.step != self.total_steps:
             return False
-        losses, direction = {k: float(v) for k, v in losses.items()}, self.direction_window.take()
+        losses, direction = {k: float(v) for k, v in result.terms.items()}, self.direction_window.take()
         info.parts = {**losses, **direction}
         if self.rank == 0:
             append_jsonl(metrics_file, {"step": self.step, "epoch": info.epoch, "loss": info.loss, "lr": info.lr,

@@ -56,7 +56,7 @@ from conquer.data.dataset import CacheDataset, collate
 from conquer.device import resolve_device
 from conquer.errors import ConquerError
 from conquer.files import write_text_atomic
-from conquer.losses.criterion import build_criterion
+from conquer.losses.criterion import LossResult, build_criterion
 from conquer.models.voxel_detr import VoxelDETR
 from conquer.train.batch import float32_outputs, to_device
 from conquer.train.budget import TimeBudget
@@ -103,10 +103,10 @@ class TrainingError(ConquerError):
     """Training cannot go on (non-finite loss, incompatible resume, ...)."""
 
 
-def _check_finite(loss: torch.Tensor, parts: dict[str, torch.Tensor], step: int, last_good: Path) -> None:
+def _check_finite(loss: torch.Tensor, terms: dict[str, torch.Tensor], step: int, last_good: Path) -> None:
     if torch.isfinite(loss):
         return
-    bad = [k for k, v in parts.items() if not torch.isfinite(v)]
+    bad = [k for k, v in terms.items() if not torch.isfinite(v)]
     keep = f"; the last good checkpoint is {last_good}" if last_good.exists() else "; no checkpoint was written yet"
     part = f" in {', '.join(bad)}" if bad else ""
     raise TrainingError(f"non-finite loss ({loss.item()}) at step {step}{part}: training stopped{keep}")
@@ -272,15 +272,16 @@ class Trainer(TimeBudget, StepLogging):
         return DataLoader(self.dataset, batch_sampler=sampler, num_workers=t.workers, worker_init_fn=worker_init,
                           collate_fn=partial(collate, coder=self.model.coder), pin_memory=self.device.type == "cuda")
 
-    def train_step(self, batch: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """One optimiser step on one (local) batch; returns the loss and its parts."""
+    def train_step(self, batch: dict) -> LossResult:
+        """One optimiser step on one (local) batch; returns its losses (the total detached)."""
         t = self.cfg.train
         batch = to_device(batch, self.device)
         num_boxes = global_num_boxes(sum(len(x["labels"]) for x in batch["targets"]), self.device)
         with torch.autocast(device_type=self.device.type, dtype=torch.float16, enabled=self.use_amp):
             outputs = self.ddp_model(batch)
-        loss, parts, _ = self.criterion(float32_outputs(outputs), batch["targets"], num_boxes)
-        _check_finite(loss, parts, self.step + 1, self.ckpt_dir / "last.pt")
+        result = self.criterion(float32_outputs(outputs), batch["targets"], num_boxes)
+        loss = result.total
+        _check_finite(loss, result.terms, self.step + 1, self.ckpt_dir / "last.pt")
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()
         if t.optim.grad_clip > 0:
@@ -292,7 +293,8 @@ class Trainer(TimeBudget, StepLogging):
         self.model.update_ema()  # ConQueR's EMA decoder follows the step (no-op for Voxel-DETR)
         self.scheduler.step()
         self.step += 1
-        return loss.detach(), parts
+        result.total = loss.detach()
+        return result
 
     def validate(self, model: VoxelDETR) -> dict:
         """Predict on --val with ``model`` (every rank its share) and evaluate; returns L1/L2 mAP/mAPH."""
@@ -359,15 +361,15 @@ class Trainer(TimeBudget, StepLogging):
             epoch, start = divmod(self.step, self.spe)
             restart_loader = False
             for batch in self._loader(epoch, start):
-                loss, parts = self._tuned_train_step(batch, metrics_file)
+                losses = self._tuned_train_step(batch, metrics_file)
                 if self.budget_s is not None:
                     restart_loader = self._budget_after_step(metrics_file, epoch)
                 window_frames += len(batch["frame_ids"]) * self.world_size
                 now = self.clock()
                 fps = window_frames / max(now - window_t, 1e-9)
                 lr = self.last_lr
-                info = StepInfo(self.step, self.total_steps, epoch, float(loss), lr, fps)
-                if self._log_step(info, parts, metrics_file):
+                info = StepInfo(self.step, self.total_steps, epoch, float(losses.total), lr, fps)
+                if self._log_step(info, losses, metrics_file):
                     window_t, window_frames = now, 0
                 if t.keep_every and self.step % t.keep_every == 0:
                     self.save(f"step_{self.step}.pt")
@@ -404,7 +406,7 @@ class Trainer(TimeBudget, StepLogging):
                            stopped, plan=self.plan, plan_met=plan_met, train_time_s=self.train_time(),
                            threads=self.thread_policy.to_dict(), stop_signal=stop_signal)
 
-    def _tuned_train_step(self, batch: dict, metrics_file: Path) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    def _tuned_train_step(self, batch: dict, metrics_file: Path) -> LossResult:
         """:meth:`train_step` with the thread tuner's count (if tuning), timed for it; a
         changed choice is logged."""
         if self.tuner is None:

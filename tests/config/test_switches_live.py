@@ -52,6 +52,8 @@ FLIPS: dict[str, list[dict]] = {
     # channels"): active voxels keep their indices and the folded heights stay 3 / 2; 9 folds 4.
     "model.backbone.z_pad": [{"model.backbone.z_pad": 9}],
     "model.ema.momentum": [{"model.ema.momentum": 0.5}],
+    # The code's 4 moves no match of this small problem.
+    "model.matcher.heading_cost": [{"model.matcher.heading_cost": 40.0}],
     "model.query_contrast.tau": [{"model.query_contrast.tau": 0.2}],
     "model.noised_gts.label_flip_prob": [{"model.noised_gts.label_flip_prob": 0.1}],
     "voxel.point_cloud_range": [{"voxel.point_cloud_range": [-9.6, -9.6, -2.0, 9.6, 9.6, 4.0]}],
@@ -81,7 +83,7 @@ TARGETS = {
     "voxel.": "voxels", "voxel.returns": "frame",
     "model.": "loss", "model.backbone.bn_momentum": "bn", "model.ema.momentum": "ema",
     "model.max_voxels_train": "train_sample", "model.max_voxels_eval": "eval_sample",
-    "model.voxel_cap_rule": "train_sample",
+    "model.voxel_cap_rule": "train_sample", "model.matcher.": "matching",
     "prepare.": "gt_database", "train.augment.": "train_sample", "train.augment.gt_aug_fade_epochs": "schedule",
     "train.augment.gt_aug_remove_points": "gt_aug_paste",
     "train.epochs": "schedule", "train.batch_size": "schedule", "train.optim.": "optim", "train.amp": "amp",
@@ -89,7 +91,7 @@ TARGETS = {
 }
 #: Outputs computed for every flip (cheap); a flip must leave those it does not target alone.
 CHEAP = ("voxels", "frame", "train_sample", "gt_aug_paste", "eval_sample", "gt_database", "predict", "optim",
-         "schedule", "amp")
+         "schedule", "amp", "matching")
 #: What a model or voxel key may change besides its target (one forward computes them all).
 MODEL_OUTPUTS = ("loss", "bn", "ema")
 
@@ -205,7 +207,28 @@ def _cheap(cfg, ctx: Context) -> dict:
         "optim": _optim_steps(cfg),
         "schedule": (span.total_steps, [span.gt_aug_steps(e, 0) for e in range(cfg.train.epochs)]),
         "amp": amp_enabled(cfg.train.amp, torch.device("cuda")),
+        "matching": _matching(cfg),
     }
+
+
+def _matching(cfg) -> tuple:
+    """The Hungarian matching of 60 queries near 12 GTs (noisy copies of their codes) under the config's costs."""
+    from conquer.losses.matcher import HungarianMatcher
+    from conquer.ops.box_coder import BoxCoder
+
+    g = torch.Generator().manual_seed(0)
+    coder = BoxCoder(cfg.voxel.point_cloud_range, cfg.model.z_code_range)
+    boxes = torch.cat([torch.rand(12, 2, generator=g, dtype=torch.float64) * 16 - 8,
+                       torch.rand(12, 1, generator=g, dtype=torch.float64),
+                       torch.rand(12, 3, generator=g, dtype=torch.float64) * 3 + 0.5,
+                       torch.rand(12, 1, generator=g, dtype=torch.float64) * 6.2 - 3.1], dim=1)
+    target = {"labels": torch.randint(0, 3, (12,), generator=g), "boxes": boxes, "codes": coder.encode(boxes)}
+    codes = target["codes"][torch.randint(0, 12, (60,), generator=g)] + 0.05 * torch.randn(60, 8, generator=g,
+                                                                                           dtype=torch.float64)
+    codes[:, :6] = codes[:, :6].clamp(0.01, 0.99)
+    logits = torch.randn(1, 60, 3, generator=g, dtype=torch.float64)
+    (rows, cols), = HungarianMatcher(cfg.model.matcher, cfg.model.loss, coder)(logits, codes[None], [target])
+    return rows, cols
 
 
 def _paste(cfg, ctx: Context) -> tuple:
@@ -273,7 +296,8 @@ def _model_outputs(cfg, ctx: Context) -> dict:
     model.train()
     out = model(batch)
     local = sum(len(t["labels"]) for t in batch["targets"])
-    loss, parts, _ = build_criterion(cfg.model, model.coder)(out, batch["targets"], 2.0 * local)  # as on 2 ranks
+    result = build_criterion(cfg.model, model.coder)(out, batch["targets"], 2.0 * local)  # as on 2 ranks
+    loss, parts = result.total, result.terms
     loss.backward()
     grads = {name: sum(float(p.grad.abs().sum()) for p in m.parameters() if p.grad is not None)
              for name, m in model.named_children()}
@@ -332,7 +356,8 @@ def test_every_fidelity_key_is_live(key, context):
         if model_key:
             got.update(_model_outputs(cfg, context))
         assert not _equal(got[target], base[target]), f"{overrides}: {target} unchanged (a switch that does nothing)"
-        may_change = {target} | (set(MODEL_OUTPUTS) | {"voxels"} if model_key else set())
+        # The matching compares the losses' vectors (model.loss) in the voxel range's coding.
+        may_change = {target} | (set(MODEL_OUTPUTS) | {"voxels", "matching"} if model_key else set())
         if key.startswith("train.augment.") and target != "schedule":
             may_change |= {"train_sample", "gt_aug_paste"}
         if key == "model.voxel_cap_rule":
@@ -344,7 +369,7 @@ def test_every_fidelity_key_is_live(key, context):
 def test_every_table_key_has_a_flip():
     """Each key the table names resolves to a target and at least one flip (none silently skipped)."""
     base = build({}).to_dict()
-    assert len(KEYS) == 106
+    assert len(KEYS) == 110
     for key in KEYS:
         assert target_of(key)
         assert flips_of(key, base)

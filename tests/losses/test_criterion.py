@@ -10,8 +10,8 @@ import torch
 import torch.nn.functional as F
 
 from conquer.config import DenoisingConfig, ModelConfig, NoisedGTConfig, QueryContrastConfig
-from conquer.losses.criterion import ConQueRCriterion
-from conquer.losses.detection import sigmoid_focal_loss
+from conquer.losses.criterion import SetCriterion
+from conquer.losses.terms import sigmoid_focal_loss
 from conquer.models.gt_groups import make_groups
 from conquer.models.outputs import DenoisingOutput, ModelOutput, ModelOutputError
 from conquer.ops.box_coder import BoxCoder
@@ -49,7 +49,7 @@ def _dn_setup(**denoising):
 
 
 def _criterion(cfg, coder):
-    return ConQueRCriterion(ModelConfig(denoising=cfg), coder)
+    return SetCriterion(ModelConfig(denoising=cfg), coder)
 
 
 def _with_layers(outputs, layers):
@@ -61,7 +61,7 @@ def test_denoising_negatives_are_trained_to_background():
     # Negatives by default (the released code's CDN): 3 positive groups, then 3 negatives.
     assert len(info.noised) == 6 and info.negative == [False] * 3 + [True] * 3
     crit = _criterion(cfg, coder)
-    _, parts, _ = crit(outputs, targets, 4.0)
+    parts = crit(outputs, targets, 4.0).terms
     m = info.num_slots
     slot_gt = torch.arange(m).repeat(6)
     negative = torch.tensor(info.negative).repeat_interleave(m)  # [6 * M]
@@ -76,19 +76,19 @@ def test_denoising_negatives_are_trained_to_background():
     # No box terms on negatives: moving their boxes changes nothing, their logits do.
     moved = [dataclasses.replace(o, codes=torch.where(negative[None, :, None], o.codes.flip(1), o.codes))
              for o in outputs.denoising.layers]
-    _, parts2, _ = crit(_with_layers(outputs, moved), targets, 4.0)
+    parts2 = crit(_with_layers(outputs, moved), targets, 4.0).terms
     for key in ("bbox", "giou"):
         assert all(parts2[f"dn{layer}/{key}"] == parts[f"dn{layer}/{key}"] for layer in range(2))
     assert parts["dn0/bbox"] > 0
     flipped = [dataclasses.replace(o, logits=torch.where(negative[None, :, None], o.logits + 3.0, o.logits))
                for o in outputs.denoising.layers]
-    _, parts3, _ = crit(_with_layers(outputs, flipped), targets, 4.0)
+    parts3 = crit(_with_layers(outputs, flipped), targets, 4.0).terms
     assert parts3["dn0/cls"] > parts["dn0/cls"] + 1e-3
     # Switched off: positives only, and a different loss.
     outputs_p, _, cfg_p, _, info_p = _dn_setup(negative_groups=False)
     assert info_p.negative == [False] * 3
-    total_p, _, _ = _criterion(cfg_p, coder)(outputs_p, targets, 4.0)
-    total, _, _ = crit(outputs, targets, 4.0)
+    total_p = _criterion(cfg_p, coder)(outputs_p, targets, 4.0).total
+    total = crit(outputs, targets, 4.0).total
     assert abs(total.item() - total_p.item()) > 1e-6
 
 
@@ -97,15 +97,17 @@ def test_denoising_negatives_are_trained_to_background():
 def test_each_denoising_term_has_its_own_weight(weights):
     outputs, targets, cfg, coder, _ = _dn_setup(**weights)
     crit = _criterion(cfg, coder)
-    total, parts, _ = crit(outputs, targets, 4.0)
+    result = crit(outputs, targets, 4.0)
+    total, parts = result.total, result.terms
     assert {"dn0/cls", "dn0/bbox", "dn0/giou", "dec0/bbox"} <= set(parts)
     # The total: the detection weights (model.loss) on the query heads, model.denoising's on
     # the denoising terms (1 each by default: the released code).
     dn_w = {"cls": cfg.cls_weight, "bbox": cfg.bbox_weight, "giou": cfg.giou_weight}
+    loss_w = ModelConfig().loss.weights()
     want = 0.0
     for key, v in parts.items():
         head, term = key.split("/")
-        want += (dn_w[term] * v.item()) if head.startswith("dn") else crit.weighted({term: v}).item()
+        want += (dn_w[term] if head.startswith("dn") else loss_w[term]) * v.item()
     assert abs(total.item() - want) < 1e-9
 
 
@@ -114,7 +116,7 @@ def test_a_missing_field_of_the_model_output_is_named(field):
     """ConQueR's criterion asks the output for what its config needs: without it, one error naming the field."""
     outputs, targets, cfg, coder, _ = _dn_setup()
     model = ModelConfig(denoising=cfg, query_contrast=QueryContrastConfig(enabled=field == "contrast"))
-    crit = ConQueRCriterion(model, coder)
+    crit = SetCriterion(model, coder)
     if field == "denoising":
         outputs = dataclasses.replace(outputs, denoising=None)
     section = "denoising" if field == "denoising" else "query_contrast"

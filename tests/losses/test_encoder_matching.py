@@ -7,8 +7,8 @@ import dataclasses
 import pytest
 import torch
 
-from conquer.config import LossConfig
-from conquer.losses.detection import DetectionCriterion
+from conquer.config import LossConfig, ModelConfig
+from conquer.losses.criterion import SetCriterion
 from conquer.models.outputs import ModelOutput, ModelOutputError
 from conquer.ops.box_coder import BoxCoder
 from tests.support.outputs import head
@@ -45,49 +45,54 @@ def _with_cell(out: ModelOutput, logit: float | None = None, code: torch.Tensor 
 def test_topk_matching_sees_only_the_selected_cells():
     """Default ("topk", released code): the GT is matched to a query cell, and an unselected
     cell's box never enters the loss; its logit does, as background (focal over every cell)."""
-    crit = DetectionCriterion(3, LossConfig(), CODER)
+    crit = SetCriterion(ModelConfig(loss=LossConfig()), CODER)
     out, targets = _frame()
-    total, parts, idx = crit(out, targets, 1.0)
+    result = crit(out, targets, 1.0)
+    total, parts, idx = result.total, result.terms, result.indices
     cells, gts = idx["enc"][0]
     assert cells.tolist()[0] in SELECTED and gts.tolist() == [0]
     moved = CODER.encode(torch.tensor([[-20.0, 10.0, 1.0, 1.0, 1.0, 1.0, -1.0]], dtype=torch.float64))[0]
-    total2, parts2, idx2 = crit(_with_cell(out, code=moved), targets, 1.0)
+    result = crit(_with_cell(out, code=moved), targets, 1.0)
+    total2, idx2 = result.total, result.indices
     assert total2.item() == total.item() and idx2["enc"][0][0].tolist() == cells.tolist()
     # Its logit: the matching and the box terms stay, the class loss sees a background cell.
-    _, parts3, idx3 = crit(_with_cell(out, logit=-6.0), targets, 1.0)
+    result = crit(_with_cell(out, logit=-6.0), targets, 1.0)
+    parts3, idx3 = result.terms, result.indices
     assert idx3["enc"][0][0].tolist() == cells.tolist()
     assert parts3["enc/bbox"] == parts["enc/bbox"] and parts3["enc/giou"] == parts["enc/giou"]
     assert parts3["enc/cls"] < parts["enc/cls"]
 
 
 def test_all_cells_matching_is_the_old_assignment():
-    crit = DetectionCriterion(3, LossConfig(encoder_matching="all_cells"), CODER)
+    crit = SetCriterion(ModelConfig(loss=LossConfig(encoder_matching="all_cells")), CODER)
     out, targets = _frame()
-    total, parts, idx = crit(out, targets, 1.0)
+    result = crit(out, targets, 1.0)
+    parts, idx = result.terms, result.indices
     assert idx["enc"][0][0].tolist() == [PERFECT]
     assert parts["enc/bbox"].item() < 1e-12  # matched to the exact box
     # The same as matching the head over every cell directly (the previous criterion).
-    ref, _ = crit.head_loss(out.enc.logits, out.enc.codes,
-                            [{**t, "labels": torch.zeros_like(t["labels"])} for t in targets], 1.0)
-    assert all(torch.equal(ref[k], parts[f"enc/{k}"]) for k in ref)
+    agnostic = [{**t, "labels": torch.zeros_like(t["labels"])} for t in targets]
+    ref = crit.head_terms("enc", out.enc.logits, out.enc.codes, agnostic, 1.0,
+                          crit.matcher(out.enc.logits, out.enc.codes, agnostic))
+    assert all(torch.equal(ref[k], parts[k]) for k in ref)
     # No query_index needed; "topk" asks for it by name.
     crit(dataclasses.replace(out, query_index=None), targets, 1.0)
     with pytest.raises(ModelOutputError, match="lacks query_index"):
-        DetectionCriterion(3, LossConfig(), CODER)(dataclasses.replace(out, query_index=None), targets, 1.0)
+        SetCriterion(ModelConfig(loss=LossConfig()), CODER)(dataclasses.replace(out, query_index=None), targets, 1.0)
 
 
 def test_encoder_positives_count_within_the_candidates():
     """``encoder_positives`` > 1 gives each GT that many cells among the matching's candidates."""
     out, targets = _frame()
     for mode, allowed in (("topk", set(SELECTED)), ("all_cells", set(range(8)))):
-        crit = DetectionCriterion(3, LossConfig(encoder_matching=mode, encoder_positives=2), CODER)
-        cells = crit(out, targets, 1.0)[2]["enc"][0][0].tolist()
+        crit = SetCriterion(ModelConfig(loss=LossConfig(encoder_matching=mode, encoder_positives=2)), CODER)
+        cells = crit(out, targets, 1.0).indices["enc"][0][0].tolist()
         assert len(cells) == 2 and set(cells) <= allowed
         assert (PERFECT in cells) == (mode == "all_cells")
 
 
 def test_topk_matching_needs_the_query_index():
-    crit = DetectionCriterion(3, LossConfig(), CODER)
+    crit = SetCriterion(ModelConfig(loss=LossConfig()), CODER)
     out, targets = _frame()
     with pytest.raises(ValueError, match="query_index"):
         crit(dataclasses.replace(out, query_index=None), targets, 1.0)

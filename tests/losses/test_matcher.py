@@ -6,8 +6,8 @@ import math
 import pytest
 import torch
 
-from conquer.config import LossConfig
-from conquer.losses.detection import DetectionCriterion
+from conquer.config import LossConfig, MatcherConfig, ModelConfig
+from conquer.losses.criterion import SetCriterion
 from conquer.losses.matcher import (
     HungarianMatcher,
     axis_vector,
@@ -38,7 +38,7 @@ def test_matcher_equals_brute_force():
         codes = (t["codes"][torch.randint(0, m, (q,), generator=g)]
                  + 0.02 * torch.randn(q, 8, generator=g).double())[None]
         codes[..., :6] = codes[..., :6].clamp(0.01, 0.99)
-        matcher = HungarianMatcher(LossConfig(), CODER)
+        matcher = HungarianMatcher(MatcherConfig(), LossConfig(), CODER)
         (rows, cols), = matcher(logits, codes, [t])
         cost = matcher.cost_matrix(logits[0], codes[0], t)
         best = min(
@@ -62,7 +62,7 @@ def test_many_queries_match_as_the_full_cost_matrix(loss, monkeypatch):
     angle = torch.rand(64 * 64, generator=g, dtype=torch.float64) * 6.3
     codes[0, :, 6], codes[0, :, 7] = angle.sin(), angle.cos()
     logits = torch.randn(1, 64 * 64, 3, generator=g, dtype=torch.float64)
-    matcher = HungarianMatcher(loss, CODER)
+    matcher = HungarianMatcher(MatcherConfig(bbox_cost=loss.bbox_weight), loss, CODER)
     full = matcher.cost_matrix(logits[0], codes[0], t)
     rows_giou = []
     real = matcher._giou_cost
@@ -78,7 +78,7 @@ def test_many_queries_match_as_the_full_cost_matrix(loss, monkeypatch):
 
 
 def test_criterion_empty_targets_and_gradients():
-    crit = DetectionCriterion(3, LossConfig(), CODER)
+    crit = SetCriterion(ModelConfig(), CODER)
     logits = torch.randn(2, 6, 3, requires_grad=True)
     raw = torch.randn(2, 6, 8, requires_grad=True)
     codes = torch.cat([raw[..., :6].sigmoid(), raw[..., 6:]], -1)
@@ -86,14 +86,15 @@ def test_criterion_empty_targets_and_gradients():
                                 "codes": torch.zeros(0, 8).double()}]
     out = ModelOutput(heads=[head(logits, codes)], enc=head(logits[..., :1], codes),
                       query_index=torch.arange(6).expand(2, 6))  # every cell a query
-    total, parts, idx = crit(out, targets, num_boxes=2)
+    result = crit(out, targets, num_boxes=2)
+    total, parts, idx = result.total, result.terms, result.indices
     total.backward()
     assert torch.isfinite(total) and logits.grad.abs().sum() > 0 and raw.grad.abs().sum() > 0
     assert len(idx["dec0"][0][0]) == 2 and len(idx["dec0"][1][0]) == 0
     assert set(parts) == {f"{h}/{p}" for h in ("enc", "dec0") for p in ("cls", "bbox", "giou")}
     # All-empty batch still gives a finite loss (focal on negatives only).
     empty = [targets[1], targets[1]]
-    total, _, _ = crit(ModelOutput(heads=[head(logits, codes)]), empty, num_boxes=0)
+    total = crit(ModelOutput(heads=[head(logits, codes)]), empty, num_boxes=0).total
     assert torch.isfinite(total)
 
 
@@ -119,7 +120,7 @@ def test_log_size_regression_weighs_relative_size_errors():
 def test_one_to_many_gives_each_gt_its_cheapest_free_queries(monkeypatch):
     torch.manual_seed(0)
     cost = torch.rand(30, 4, dtype=torch.float64)
-    matcher = HungarianMatcher(LossConfig(), CODER)
+    matcher = HungarianMatcher(MatcherConfig(), LossConfig(), CODER)
     monkeypatch.setattr(matcher, "cost_matrix", lambda logits, codes, target: cost)
     target = {"labels": torch.zeros(4, dtype=torch.long)}
     (rows, cols), = matcher.one_to_many(torch.zeros(1, 30, 1), torch.zeros(1, 30, 8), [target], k=5)
@@ -161,13 +162,14 @@ def test_axis_heading_term_and_cost_are_blind_to_a_pi_turn():
     for mode, blind in (("axis", True), ("sincos", False)):
         cfg = LossConfig(giou_mode="axis_aligned", heading_weight=4.0, heading_regression=mode)
         same = {"labels": torch.tensor([0]), "boxes": boxes, "codes": pred}
-        cost = HungarianMatcher(cfg, CODER).cost_matrix(logits, pred, target)
-        ref = HungarianMatcher(cfg, CODER).cost_matrix(logits, pred, same)
+        costs = MatcherConfig(heading_cost=4.0)
+        cost = HungarianMatcher(costs, cfg, CODER).cost_matrix(logits, pred, target)
+        ref = HungarianMatcher(costs, cfg, CODER).cost_matrix(logits, pred, same)
         assert torch.allclose(cost, ref) == blind
-        crit = DetectionCriterion(3, cfg, CODER)
+        crit = SetCriterion(ModelConfig(loss=cfg), CODER)
         idx = [(torch.tensor([0]), torch.tensor([0]))]
-        losses, _ = crit.head_loss(logits[None], pred[None], [target], 1.0, idx)
-        assert (losses["heading"].item() < 1e-9) == blind
+        losses = crit.head_terms("dec0", logits[None], pred[None], [target], 1.0, idx)
+        assert (losses["dec0/heading"].item() < 1e-9) == blind
 
 
 def test_code_heading_is_the_released_codes_sigmoid_code():
@@ -188,10 +190,10 @@ def test_code_heading_is_the_released_codes_sigmoid_code():
     # The full released-code combination: box L1 on the 6 codes, heading L1 weight 4 on the code.
     full = LossConfig(giou_mode="axis_aligned", heading_weight=4.0, heading_regression="code")
     target = {"labels": torch.tensor([0]), "boxes": boxes[1:2], "codes": codes[1:2]}
-    crit = DetectionCriterion(3, full, CODER)
-    losses, _ = crit.head_loss(torch.zeros(1, 1, 3, dtype=torch.float64), codes[None, :1], [target], 1.0,
-                               [(torch.tensor([0]), torch.tensor([0]))])
-    assert losses["heading"].item() == pytest.approx(abs(0.4 + 2.0) / (2 * math.pi))
+    crit = SetCriterion(ModelConfig(loss=full), CODER)
+    losses = crit.head_terms("dec0", torch.zeros(1, 1, 3, dtype=torch.float64), codes[None, :1], [target], 1.0,
+                             [(torch.tensor([0]), torch.tensor([0]))])
+    assert losses["dec0/heading"].item() == pytest.approx(abs(0.4 + 2.0) / (2 * math.pi))
     assert regression_vector(codes, full, CODER).shape == (4, 6)
 
 
@@ -200,3 +202,24 @@ def test_direction_target():
     gt = torch.tensor([0.5, 0.3 + math.pi - 0.4, -3.1, 3.1], dtype=torch.float64)
     sc = lambda a: torch.stack([a.sin(), a.cos()], -1)  # noqa: E731
     assert direction_target(sc(h), sc(gt)).tolist() == [0.0, 1.0, 0.0, 0.0]
+
+
+def test_matching_follows_the_matcher_costs_not_the_loss_weights():
+    """A loss weight moves the loss, not the matching; the matcher's own cost does."""
+    g = torch.Generator().manual_seed(3)
+    t = _targets(3, 2)
+    logits = torch.randn(1, 12, 3, generator=g, dtype=torch.float64)
+    codes = (t["codes"][torch.randint(0, 3, (12,), generator=g)] + 0.05 * torch.randn(12, 8, generator=g,
+                                                                                      dtype=torch.float64))[None]
+    codes[..., :6] = codes[..., :6].clamp(0.01, 0.99)
+    base = HungarianMatcher(MatcherConfig(), LossConfig(), CODER).cost_matrix(logits[0], codes[0], t)
+    heavy_loss = LossConfig(bbox_weight=40.0, cls_weight=0.0)
+    assert torch.equal(HungarianMatcher(MatcherConfig(), heavy_loss, CODER).cost_matrix(logits[0], codes[0], t), base)
+    moved = HungarianMatcher(MatcherConfig(bbox_cost=40.0), LossConfig(), CODER).cost_matrix(logits[0], codes[0], t)
+    assert not torch.allclose(moved, base)
+    # Through the criterion: the same matching for either loss weight, a different total.
+    out = ModelOutput(heads=[head(logits, codes)])
+    a = SetCriterion(ModelConfig(), CODER)(out, [t], 3.0)
+    b = SetCriterion(ModelConfig(loss=heavy_loss), CODER)(out, [t], 3.0)
+    assert all(torch.equal(x, y) for (x, _), (y, _) in zip(a.indices["dec0"], b.indices["dec0"]))
+    assert a.total.item() != b.total.item()

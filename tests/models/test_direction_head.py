@@ -14,7 +14,7 @@ import torch
 from conquer.config import load_config
 from conquer.data.dataset import Sample, collate
 from conquer.errors import ConfigError
-from conquer.losses.detection import DetectionCriterion
+from conquer.losses.criterion import SetCriterion
 from conquer.models.direction_head import BoxEndsDirection
 from conquer.models.voxel_detr import VoxelDETR
 
@@ -121,9 +121,10 @@ def test_voxel_detr_with_the_ends_head_trains_the_backbone_through_it():
     stem = next(model.backbone.stem.parameters())
     assert stem.grad is not None and stem.grad.abs().sum() > 0
     # In the criterion: the GT term and per-class direction sums.
-    crit = DetectionCriterion(model.num_classes, cfg.model.loss, model.coder)
-    _, parts, _ = crit(model(batch), batch["targets"], 8)
-    assert parts["gt/direction"] > 0 and any(k.startswith("dirstat/") for k in parts)
+    crit = SetCriterion(cfg.model, model.coder)
+    result = crit(model(batch), batch["targets"], 8)
+    assert result.terms["gt/direction"] > 0 and any(k.startswith("dirstat/") for k in result.stats)
+    assert not any(k.startswith("dirstat/") for k in result.terms)  # statistics beside the losses
 
 
 def test_the_ends_head_needs_the_axis_regression():
@@ -195,10 +196,11 @@ def test_voxel_detr_with_the_points_head():
     torch.nn.functional.cross_entropy(scores[valid], target[valid]).backward()
     assert all(p.grad is not None for p in model.direction_head.parameters())
     assert all(p.grad is None for p in model.backbone.parameters())  # it reads the input voxels
-    crit = DetectionCriterion(model.num_classes, cfg.model.loss, model.coder)
-    _, parts, _ = crit(model(batch), batch["targets"], 8)
+    crit = SetCriterion(cfg.model, model.coder)
+    result = crit(model(batch), batch["targets"], 8)
+    parts = result.terms
     assert parts["gt/direction"] > 0 and "dec2/direction" in parts and "dec0/direction" not in parts
-    assert {k.rsplit("/", 1)[1] for k in parts if k.startswith("dirstat/")} == {"n", "correct", "aph"}
+    assert {k.rsplit("/", 1)[1] for k in result.stats} == {"n", "correct", "aph"}
     model.eval()
     with torch.no_grad():
         head = model(batch).heads[-1]

@@ -87,7 +87,7 @@ def test_conquer_configs_are_voxel_detr_plus_the_same_differences():
 RELEASED_CONFIGS = ["voxel_detr_wod_released", "conquer_wod_released"]
 FAMILIES = {"paper": PAPER_CONFIGS, "released": RELEASED_CONFIGS}
 #: The rows of docs/fidelity.md's table: a row added or removed is a decision this count records.
-FIDELITY_ROWS = 56
+FIDELITY_ROWS = 57
 
 
 def _flat(name: str) -> dict:

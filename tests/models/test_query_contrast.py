@@ -13,7 +13,7 @@ import torch
 
 from conquer.config import NoisedGTConfig, load_config
 from conquer.data.dataset import collate
-from conquer.losses.criterion import ConQueRCriterion
+from conquer.losses.criterion import SetCriterion
 from conquer.losses.query_contrast import query_contrast_loss
 from conquer.models.gt_groups import group_attention_mask, make_groups
 from conquer.models.voxel_detr import VoxelDETR
@@ -43,9 +43,10 @@ def _batch(cfg, model):
 
 def _loss(cfg, model, batch, seed=0):
     torch.manual_seed(seed)  # the same noised groups for every variant
-    crit = ConQueRCriterion(cfg.model, model.coder)
+    crit = SetCriterion(cfg.model, model.coder)
     out = model(batch)
-    return crit(out, batch["targets"], sum(len(t["labels"]) for t in batch["targets"])), out
+    r = crit(out, batch["targets"], sum(len(t["labels"]) for t in batch["targets"]))
+    return (r.total, r.terms, r.indices), out
 
 
 def test_config_is_voxel_detr_plus_contrast(qc_cfg):

@@ -11,7 +11,7 @@ import torch
 
 from conquer.config import LossConfig, load_config
 from conquer.data.dataset import Sample, collate
-from conquer.losses.detection import DetectionCriterion
+from conquer.losses.criterion import SetCriterion
 from conquer.models.voxel_detr import VoxelDETR, count_parameters, select_queries
 
 REPO = Path(__file__).resolve().parents[2]
@@ -34,9 +34,10 @@ def tiny_cfg():
 
 
 def _loss(model, batch):
-    crit = DetectionCriterion(model.num_classes, model.cfg.model.loss, model.coder)
+    crit = SetCriterion(model.cfg.model, model.coder)
     out = model(batch)
-    return crit(out, batch["targets"], sum(len(t["labels"]) for t in batch["targets"]))
+    r = crit(out, batch["targets"], sum(len(t["labels"]) for t in batch["targets"]))
+    return r.total, r.terms, r.indices
 
 
 def test_every_parameter_gets_a_gradient(tiny_cfg):
@@ -168,8 +169,9 @@ def test_axis_heading_with_direction_classifier(tiny_cfg):
     torch.manual_seed(0)
     model = VoxelDETR(cfg)
     batch = collate([_sample(cfg, seed=1)], model.coder)
-    crit = DetectionCriterion(model.num_classes, loss_cfg, model.coder)
-    loss, parts, _ = crit(model(batch), batch["targets"], 4)
+    crit = SetCriterion(cfg.model, model.coder)
+    result = crit(model(batch), batch["targets"], 4)
+    loss, parts = result.total, result.terms
     assert {f"{h}/direction" for h in ("enc", "dec0", "dec1", "dec2")} <= set(parts)
     loss.backward()
     assert model.heads[-1].box.layers[-1].weight.grad[7].abs().sum() > 0  # the direction logit learns
@@ -282,8 +284,8 @@ def test_encoder_loss_matches_among_the_queries(tiny_cfg):
     model = VoxelDETR(tiny_cfg)
     batch = collate([_sample(tiny_cfg, seed=1), _sample(tiny_cfg, seed=2)], model.coder)
     out = model(batch)
-    crit = DetectionCriterion(model.num_classes, tiny_cfg.model.loss, model.coder)
-    _, _, indices = crit(out, batch["targets"], 8)
+    crit = SetCriterion(tiny_cfg.model, model.coder)
+    indices = crit(out, batch["targets"], 8).indices
     for b, (cells, _) in enumerate(indices["enc"]):
         assert len(cells) == 4 and set(cells.tolist()) <= set(out.query_index[b].tolist())
 

@@ -13,7 +13,7 @@ import torch.multiprocessing as mp
 
 from conquer.config import load_config
 from conquer.data.dataset import collate
-from conquer.losses.detection import DetectionCriterion
+from conquer.losses.criterion import SetCriterion
 from conquer.models.voxel_detr import VoxelDETR
 from conquer.train.trainer import global_num_boxes
 from tests.models.test_voxel_detr import _sample
@@ -43,8 +43,8 @@ SAMPLES = [(11, 3), (12, 6)]  # (seed, GT count): unequal counts exercise the no
 
 
 def _loss(model, batch, num_boxes):
-    crit = DetectionCriterion(3, model.cfg.model.loss, model.coder)
-    return crit(model(batch), batch["targets"], num_boxes)[0]
+    crit = SetCriterion(model.cfg.model, model.coder)
+    return crit(model(batch), batch["targets"], num_boxes).total
 
 
 def _worker(rank: int, world: int, port: int, out: str) -> None:
@@ -57,8 +57,8 @@ def _worker(rank: int, world: int, port: int, out: str) -> None:
         ddp = torch.nn.parallel.DistributedDataParallel(model)
         batch = collate([_sample(cfg, seed=SAMPLES[rank][0], n_gt=SAMPLES[rank][1])], model.coder)
         num_boxes = global_num_boxes(len(batch["targets"][0]["labels"]), torch.device("cpu"))
-        crit = DetectionCriterion(3, cfg.model.loss, model.coder)
-        loss = crit(ddp(batch), batch["targets"], num_boxes)[0]
+        crit = SetCriterion(cfg.model, model.coder)
+        loss = crit(ddp(batch), batch["targets"], num_boxes).total
         loss.backward()
         if rank == 0:
             torch.save({n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}, out)

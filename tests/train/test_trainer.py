@@ -91,11 +91,11 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tiny_cfg, cach
 
     def poisoned(outputs, targets, num_boxes):
         calls["n"] += 1
-        loss, parts, idx = real(outputs, targets, num_boxes)
+        result = real(outputs, targets, num_boxes)
         if calls["n"] == 3:
-            parts = {**parts, "dec1/giou": torch.tensor(float("nan"))}
-            loss = loss + parts["dec1/giou"]
-        return loss, parts, idx
+            result.terms = {**result.terms, "dec1/giou": torch.tensor(float("nan"))}
+            result.total = result.total + result.terms["dec1/giou"]
+        return result
 
     monkeypatch.setattr(trainer, "criterion", poisoned)
     with pytest.raises(TrainingError, match=r"at step 3 in dec1/giou.*last good checkpoint"):
