@@ -35,7 +35,7 @@ from conquer.config import load_config  # noqa: E402
 from conquer.data.dataset import Sample, collate  # noqa: E402
 from conquer.data.voxelize import voxelize  # noqa: E402
 from conquer.frame_id import frame_rng  # noqa: E402
-from conquer.models.voxel_detr import VoxelDETR, count_parameters  # noqa: E402
+from conquer.models.detector import ConQueR, count_parameters  # noqa: E402
 from conquer.synth import PRESETS, make_lidars, make_scene, render_frame, segment_name  # noqa: E402
 from conquer.wod.frame import decode_frame  # noqa: E402
 
@@ -98,8 +98,7 @@ def efg_parameter_counts(cfg) -> dict[str, int]:
     k = m.num_classes
     dec_layer = mha + box_attention(5) + _mlp(7 + k, d_, d_, 3) + ffn + 3 * bn * d_
     heads = t.decoder_layers * (_mlp(d_, d_, k, 3) + _mlp(d_, d_, 7, 3))
-    out["decoder_layers+query_pos"] = t.decoder_layers * dec_layer
-    out["heads"] = heads
+    out["decoder"] = t.decoder_layers * dec_layer + heads  # layers, box MLPs (query_pos) and heads
     out["enc_head"] = _mlp(d_, d_, 1, 3) + _mlp(d_, d_, 7, 3)
     if m.query_contrast.enabled:
         # voxel_detr.py:96-110: projector Linear(10, 256)-ReLU-Linear, predictor 256-256-256.
@@ -112,8 +111,6 @@ def efg_parameter_counts(cfg) -> dict[str, int]:
 def print_parameter_table(cfg, model) -> None:
     """Ours by module beside the released code's (same config numbers)."""
     ours = count_parameters(model)
-    if "decoder_layers" in ours:
-        ours["decoder_layers+query_pos"] = ours.pop("decoder_layers") + ours.pop("query_pos")
     if "query_contrast" in ours:
         ours["contrast (trained)"] = ours.pop("query_contrast")
     if "ema_decoder" in ours:
@@ -139,7 +136,7 @@ def main() -> None:
     cfg = load_config(args.config)
     if args.params_only:
         print(args.config)
-        print_parameter_table(cfg, VoxelDETR(cfg))
+        print_parameter_table(cfg, ConQueR(cfg))
         return
     preset = PRESETS[args.preset]
     rng = np.random.default_rng(0)
@@ -148,7 +145,7 @@ def main() -> None:
     fd = decode_frame(record, cfg.voxel.returns)
     vox = voxelize(fd.points, cfg.voxel, frame_rng(fd.frame_id))
     sample = Sample("bench/0", vox.coords, vox.features, np.zeros((0, 7), np.float32), np.zeros(0, np.int64))
-    model = VoxelDETR(cfg).to(args.device).eval()
+    model = ConQueR(cfg).to(args.device).eval()
     batch = collate([sample], model.coder)
     batch["voxel_coords"] = batch["voxel_coords"].to(args.device)
     batch["voxel_features"] = batch["voxel_features"].to(args.device)
@@ -166,7 +163,7 @@ def main() -> None:
             _, ref, cls_part = model.queries(memory, enc)  # the config's selection (top-k / NMS)
             _sync(args.device)
             t2 = time.perf_counter()
-            model.decode(memory, ref, cls_part)
+            model.decoder(memory, ref, cls_part)
             _sync(args.device)
             t3 = time.perf_counter()
             for key, dt in zip(times, (t1 - t0, t2 - t1, t3 - t2)):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pickle
 import zipfile
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
@@ -115,4 +116,29 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         raise ConquerError(f"{path} was written before model.contrast was split into model.noised_gts / denoising / "
                            "query_contrast / ema: this version cannot read it (retrain, or use the version that "
                            "wrote it)")
+    if isinstance(state.get("model"), dict):
+        state["model"] = upgrade_model_state(state["model"])
     return state
+
+
+#: Parameter-name prefixes of earlier versions -> today's (the decoder's parts became one module).
+RENAMED_PREFIXES = (("decoder_layers.", "decoder.layers."), ("query_pos.", "decoder.box_embed."),
+                    ("heads.", "decoder.heads."), ("ema_decoder.decoder_layers.", "ema_decoder.layers."),
+                    ("ema_decoder.query_pos.", "ema_decoder.box_embed."))
+
+
+def upgrade_model_state(model_state: dict[str, Any]) -> dict[str, Any]:
+    """A model state dict with the parameter names of earlier versions renamed to today's (same tensors, same order)."""
+    def rename(key: str) -> str:
+        for old, new in RENAMED_PREFIXES:
+            if key.startswith(old):
+                return new + key[len(old):]
+        return key
+
+    if not any(k.startswith(old) for k in model_state for old, _ in RENAMED_PREFIXES):
+        return model_state
+    out = OrderedDict((rename(k), v) for k, v in model_state.items())
+    meta = getattr(model_state, "_metadata", None)
+    if meta is not None:  # module versions, keyed by module prefix (no trailing dot)
+        out._metadata = OrderedDict((rename(k + ".")[:-1] if k else k, v) for k, v in meta.items())
+    return out

@@ -30,7 +30,7 @@ from conquer.device import resolve_device
 
 if TYPE_CHECKING:
     from conquer.config import Config
-    from conquer.models.voxel_detr import VoxelDETR
+    from conquer.models.detector import ConQueR
 
 
 def keep_mask(scores: torch.Tensor, top_n: int, score_floor: float) -> torch.Tensor:
@@ -125,7 +125,7 @@ def predict_split(model, cfg, split_dir: str | Path, out: str | Path, device: to
 class LoadedModel(NamedTuple):
     """A checkpoint's model (in eval mode, on ``device``), its config, the checkpoint's state dict and path."""
 
-    model: VoxelDETR
+    model: ConQueR
     config: Config
     state: dict
     device: torch.device
@@ -142,12 +142,12 @@ def load_model(checkpoint: str | Path, device: str) -> LoadedModel:
     """The model of a ``conquer train`` checkpoint on the device named ``device`` (auto, cpu or cuda)."""
     from conquer.checkpoint import load_checkpoint
     from conquer.config import config_from_dict
-    from conquer.models.voxel_detr import VoxelDETR
+    from conquer.models.detector import ConQueR
 
     dev = resolve_device(device)
     state = load_checkpoint(checkpoint, map_location=dev)
     cfg = config_from_dict(state["config"])
-    model = VoxelDETR(cfg).to(dev)
+    model = ConQueR(cfg).to(dev)
     model.load_state_dict(state["model"])
     model.eval()
     return LoadedModel(model, cfg, state, dev, Path(checkpoint))

@@ -94,7 +94,10 @@ class SetCriterion:
             if self.qc.normaliser == "local":
                 num_boxes = max(float(sum(len(t["labels"]) for t in targets)), 1.0)
             terms.update(self.contrast_terms(outputs, indices, num_boxes))
-        return LossResult(self.table.total(terms), {k: v.detach() for k, v in terms.items()}, stats, indices)
+        total = self.table.total(terms)
+        if outputs.unused is not None:
+            total = total + outputs.unused
+        return LossResult(total, {k: v.detach() for k, v in terms.items()}, stats, indices)
 
     def head_terms(self, name: str, logits: torch.Tensor, codes: torch.Tensor, targets: list[dict],
                    num_boxes: float, indices: Indices, valid: torch.Tensor | None = None,

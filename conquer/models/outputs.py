@@ -93,6 +93,9 @@ class ModelOutput:
     contrast: ContrastOutput | None = None
     direction_gt: GTDirection | None = None
     heading_gt: GTHeading | None = None
+    # Training without groups: 0 x the parameters no loss term reaches this step (the Query
+    # Contrast's), added to the total so that DDP sees every parameter in every step's graph.
+    unused: Tensor | None = None
 
     def require(self, name: str, why: str) -> object:
         """The field ``name`` (dotted for a head's: ``heads[-1].direction``), or an error naming it and ``why``."""

@@ -2,7 +2,7 @@
 
 The two sides come from the decoder, through :mod:`conquer.models.outputs`: the online
 queries' head outputs of every decoder layer, and the EMA decoder's outputs of the noised
-GT groups (:meth:`conquer.models.ema_decoder.EMADecoder.embed_groups`). Per layer, the
+GT groups (:func:`conquer.models.ema_decoder.embed_groups`). Per layer, the
 features a layer choice names (``last_ffn``: class logits + refined box codes, or + the
 raw box deltas; ``last_decoder``: the layer's output state; ``second_last_ffn``: the heads'
 second-to-last activations) -> ``h`` (GTs and queries alike) -> ``g`` (queries only, or both,

@@ -41,7 +41,7 @@ class Structure:
 
 
 def describe(model: nn.Module) -> Structure:
-    """The :class:`Structure` of a :class:`~conquer.models.voxel_detr.VoxelDETR`."""
+    """The :class:`Structure` of a :class:`~conquer.models.detector.ConQueR`."""
     bb, fpn = model.backbone, model.fpn
     return Structure(tuple(bb.strides), tuple(bb.stage_channels), tuple(bb.spatial_shapes), tuple(fpn.strides),
                      int(fpn.out_stride), sum(p.numel() for p in model.parameters()))
@@ -50,7 +50,7 @@ def describe(model: nn.Module) -> Structure:
 def main(argv: list[str]) -> int:
     from conquer.config import load_config
     from conquer.errors import ConfigError
-    from conquer.models.voxel_detr import VoxelDETR
+    from conquer.models.detector import ConQueR
 
     if not argv:
         print(__doc__.strip())
@@ -62,7 +62,7 @@ def main(argv: list[str]) -> int:
         except ConfigError as exc:
             print(f"{path}: {exc}")
             return 2
-        s = describe(VoxelDETR(cfg))
+        s = describe(ConQueR(cfg))
         stages = ", ".join(f"{c} ch @ 1/{st} {sh}"
                            for st, c, sh in zip(s.stage_strides, s.stage_channels, s.stage_shapes))
         print(f"{path}: stages {stages}; neck fuses 1/{', 1/'.join(map(str, s.neck_inputs))} into 1/{s.output_stride}; "

@@ -14,6 +14,7 @@ from pathlib import Path
 import torch
 
 from conquer.checkpoint import load_checkpoint
+from conquer.models.ema_decoder import ema_update
 
 
 @dataclass
@@ -59,6 +60,6 @@ def load_initial_weights(model: torch.nn.Module, path: str | Path, device: torch
     ema = getattr(model, "ema_decoder", None)
     if ema is not None and any(k.startswith("ema_decoder.") for k in report.missing):
         # As at construction, the EMA decoder starts equal to the online one (now the loaded one).
-        ema.update(model, 0.0)
+        ema_update(ema, model.decoder, 0.0)
         report.ema_from_loaded = True
     return report

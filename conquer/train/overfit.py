@@ -19,7 +19,7 @@ from conquer.eval.evaluate import run_eval
 from conquer.eval.selection import EvalConfig
 from conquer.inference import predictions_table, write_predictions
 from conquer.losses.criterion import build_criterion
-from conquer.models.voxel_detr import VoxelDETR
+from conquer.models.detector import ConQueR
 from conquer.train.optim import build_optimizer, build_scheduler
 from conquer.train.precise_bn import update_bn_stats
 
@@ -35,7 +35,7 @@ def overfit_one_frame(cfg: Config, split_dir: str | Path, out_dir: str | Path, s
     torch.set_num_threads(1)
     try:
         torch.manual_seed(seed)
-        model = VoxelDETR(cfg)
+        model = ConQueR(cfg)
         criterion = build_criterion(cfg.model, model.coder)
         dataset = CacheDataset(split_dir, cfg.voxel, cfg.model.max_voxels_train,
                                cap_rule=cfg.model.voxel_cap_rule)

@@ -57,7 +57,7 @@ from conquer.device import resolve_device
 from conquer.errors import ConquerError
 from conquer.files import write_text_atomic
 from conquer.losses.criterion import LossResult, build_criterion
-from conquer.models.voxel_detr import VoxelDETR
+from conquer.models.detector import ConQueR
 from conquer.train.batch import float32_outputs, to_device
 from conquer.train.budget import TimeBudget
 from conquer.train.direction_log import DirectionWindow
@@ -158,7 +158,7 @@ class Trainer(TimeBudget, StepLogging):
         tune = opts.tune_threads and threads is None and self.device.type == "cpu"
         self.tuner = ThreadTuner(tuner_candidates(self.thread_policy.intra_op)) if tune else None
         seed_everything(t.seed)
-        self.model = VoxelDETR(cfg).to(self.device)
+        self.model = ConQueR(cfg).to(self.device)
         # --init: the weights only (a resumed run's weights are its checkpoint's); said when the run starts.
         self.init_report = (load_initial_weights(self.model, opts.init, self.device)
                             if opts.init is not None and not opts.resume else None)
@@ -296,13 +296,13 @@ class Trainer(TimeBudget, StepLogging):
         result.total = loss.detach()
         return result
 
-    def validate(self, model: VoxelDETR) -> dict:
+    def validate(self, model: ConQueR) -> dict:
         """Predict on --val with ``model`` (every rank its share) and evaluate; returns L1/L2 mAP/mAPH."""
         record = validate_split(model, self.cfg, self.opts.val, self.run_dir / "val", self.device, self.step)
         self.val_history.append(record)
         return record
 
-    def eval_model(self) -> VoxelDETR:
+    def eval_model(self) -> ConQueR:
         """The model to validate / keep as best.pt: with ``train.precise_bn_batches`` a copy
         whose BatchNorm statistics are re-estimated on that many training batches (the same on every rank)."""
         n = self.cfg.train.precise_bn_batches

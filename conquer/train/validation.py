@@ -20,7 +20,7 @@ import torch
 from conquer.box_table import PREDICT_META, PredictionSource, read_parquet, write_parquet_atomic
 from conquer.config import Config
 from conquer.errors import ConquerError
-from conquer.models.voxel_detr import VoxelDETR
+from conquer.models.detector import ConQueR
 from conquer.train.batch import to_device
 from conquer.train.distributed import barrier, broadcast_buffers, rank0_object, world
 from conquer.train.precise_bn import update_bn_stats
@@ -52,7 +52,7 @@ def join_parts(parts: list[Path], out: Path) -> Path:
     return out
 
 
-def predict_shared(model: VoxelDETR, cfg: Config, val: Path, pred_path: Path, device: torch.device,
+def predict_shared(model: ConQueR, cfg: Config, val: Path, pred_path: Path, device: torch.device,
                    top_n: int, floor: float) -> None:
     """Predict ``val`` into ``pred_path``: in one process directly, with several ranks each its
     share into a part, joined by rank 0 (every rank returns once the file is complete)."""
@@ -78,7 +78,7 @@ def predict_shared(model: VoxelDETR, cfg: Config, val: Path, pred_path: Path, de
         shutil.rmtree(parts_dir, ignore_errors=True)
 
 
-def validate_split(model: VoxelDETR, cfg: Config, val: Path, out_dir: Path, device: torch.device, step: int) -> dict:
+def validate_split(model: ConQueR, cfg: Config, val: Path, out_dir: Path, device: torch.device, step: int) -> dict:
     """Predict ``val`` with ``model`` into ``out_dir`` and evaluate; returns L1/L2 mAP/mAPH at
     ``step`` (rank 0's evaluation, on every rank)."""
     from conquer.eval.evaluate import run_eval
@@ -97,7 +97,7 @@ def validate_split(model: VoxelDETR, cfg: Config, val: Path, out_dir: Path, devi
     return rank0_object(record, device)
 
 
-def precise_bn_copy(model: VoxelDETR, batches: Iterable[dict], device: torch.device) -> VoxelDETR:
+def precise_bn_copy(model: ConQueR, batches: Iterable[dict], device: torch.device) -> ConQueR:
     """A copy of ``model`` whose BatchNorm statistics are re-estimated on ``batches`` (the
     model itself is untouched, so a training run's state, and its resume, stay exact)."""
     out = copy.deepcopy(model)
@@ -105,8 +105,8 @@ def precise_bn_copy(model: VoxelDETR, batches: Iterable[dict], device: torch.dev
     return out
 
 
-def shared_precise_bn_copy(model: VoxelDETR, batches: Callable[[], Iterable[dict]],
-                           device: torch.device) -> VoxelDETR:
+def shared_precise_bn_copy(model: ConQueR, batches: Callable[[], Iterable[dict]],
+                           device: torch.device) -> ConQueR:
     """:func:`precise_bn_copy` on rank 0, its statistics given to every rank (the weights
     already agree under DDP), so that every rank validates the same model."""
     out = precise_bn_copy(model, batches(), device) if world()[0] == 0 else copy.deepcopy(model)

@@ -272,14 +272,14 @@ def _model_outputs(cfg, ctx: Context) -> dict:
     from conquer.data.dataset import Sample, collate, select_targets
     from conquer.data.voxelize import voxelize
     from conquer.losses.criterion import build_criterion
-    from conquer.models.voxel_detr import VoxelDETR
+    from conquer.models.detector import ConQueR
 
     torch.manual_seed(0)
-    model = VoxelDETR(cfg)
+    model = ConQueR(cfg)
     with torch.no_grad():
         # As after some training: the heads' zero-initialised box layers moved (so the decoder
         # layers' boxes and matches differ), the EMA decoder apart from the online one.
-        for p in model.heads.parameters():
+        for p in model.decoder.heads.parameters():
             p.add_(torch.randn_like(p) * 0.05)
         for p in (model.ema_decoder.parameters() if model.ema_decoder is not None else ()):
             p.add_(torch.randn_like(p) * 0.05)

@@ -10,8 +10,8 @@ import torch
 
 from conquer.config import load_config
 from conquer.models.box_attention import BoxAttention
+from conquer.models.detector import ConQueR
 from conquer.models.sparse_resnet import SparseResNet3d
-from conquer.models.voxel_detr import VoxelDETR
 from tests.cuda.conftest import DEVICE_NAME
 
 pytestmark = pytest.mark.cuda
@@ -61,7 +61,7 @@ def test_box_attention_cuda_matches_cpu(rotation):
 def test_detector_forward_cuda_matches_cpu(config):
     cfg = load_config(REPO / "configs" / f"{config}.toml")
     torch.manual_seed(0)
-    model = VoxelDETR(cfg).eval()
+    model = ConQueR(cfg).eval()
     nx, ny, nz = cfg.voxel.grid_size
     g = torch.Generator().manual_seed(2)
     flat = torch.randperm(nx * ny * nz, generator=g)[:3000]

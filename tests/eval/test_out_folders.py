@@ -15,7 +15,7 @@ from conquer.box_table import write_ground_truth
 from conquer.checkpoint import save_checkpoint
 from conquer.eval.evaluate import run_eval
 from conquer.eval.selection import EvalConfig
-from conquer.models.voxel_detr import VoxelDETR
+from conquer.models.detector import ConQueR
 from conquer.report.collect import collect
 from conquer_cli.app import main
 from conquer_cli.eval import default_out_dir
@@ -124,7 +124,7 @@ def test_best_and_last_get_their_own_folders(tiny_cache, tmp_path):
     all in the report."""
     cfg, val = tiny_cache("val")
     torch.manual_seed(0)
-    state = {"config": cfg.to_dict(), "model": VoxelDETR(cfg).eval().state_dict()}
+    state = {"config": cfg.to_dict(), "model": ConQueR(cfg).eval().state_dict()}
     ckpts = tmp_path / "runs" / "x" / "checkpoints"
     for name, step in (("best", 1), ("last", 2)):
         save_checkpoint(ckpts / f"{name}.pt", {**state, "step": step})

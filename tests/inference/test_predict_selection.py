@@ -16,7 +16,7 @@ from conquer.checkpoint import load_checkpoint, save_checkpoint
 from conquer.config import config_from_dict, load_config
 from conquer.data.dataset import CacheDataset, collate
 from conquer.data.prepare import prepare
-from conquer.models.voxel_detr import VoxelDETR
+from conquer.models.detector import ConQueR
 from conquer_cli.app import main
 
 REPO = Path(__file__).resolve().parents[2]
@@ -33,11 +33,11 @@ def setup(tiny_segments, tmp_path_factory):
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, transformer=t))
     prepare(tiny_segments[0].parent, root, split="val", cfg=cfg)
     torch.manual_seed(0)
-    model = VoxelDETR(cfg).eval()
+    model = ConQueR(cfg).eval()
     ds = CacheDataset(root / "val", cfg.voxel, cfg.model.max_voxels_eval)
     # Spread the scores predict uses, then shift them so that every frame has at least 350
     # pairs above 0.1 (a bias shift moves every logit by the same amount).
-    last = model.heads[-1].cls.layers[-1]
+    last = model.decoder.heads[-1].cls.layers[-1]
     last.weight.data.mul_(10)
     last.bias.data.zero_()
     worst = min(s[349] for s in _all_pairs(model, ds).values())
@@ -47,7 +47,7 @@ def setup(tiny_segments, tmp_path_factory):
 
 
 @torch.no_grad()
-def _all_pairs(model: VoxelDETR, ds: CacheDataset) -> dict[str, np.ndarray]:
+def _all_pairs(model: ConQueR, ds: CacheDataset) -> dict[str, np.ndarray]:
     """Every (query, class) pair's score per frame, best first, in predict's batches of 4."""
     out: dict[str, np.ndarray] = {}
     for start in range(0, len(ds), 4):

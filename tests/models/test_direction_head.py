@@ -15,8 +15,8 @@ from conquer.config import load_config
 from conquer.data.dataset import Sample, collate
 from conquer.errors import ConfigError
 from conquer.losses.criterion import SetCriterion
+from conquer.models.detector import ConQueR
 from conquer.models.direction_head import BoxEndsDirection
-from conquer.models.voxel_detr import VoxelDETR
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -108,7 +108,7 @@ def test_voxel_detr_with_the_ends_head_trains_the_backbone_through_it():
     first layer; every decoder layer's direction comes from it, the proposals have none."""
     cfg = _ends_cfg()
     torch.manual_seed(0)
-    model = VoxelDETR(cfg).train()
+    model = ConQueR(cfg).train()
     assert model.direction_stride == 2 and 2 in model.backbone.out_strides
     batch = collate([_sample(cfg, 1), _sample(cfg, 2)], model.coder)
     out = model(batch)
@@ -183,7 +183,7 @@ def test_voxel_detr_with_the_points_head():
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(
         cfg.model, direction=dataclasses.replace(cfg.model.direction, head="points")))
     torch.manual_seed(0)
-    model = VoxelDETR(cfg).train()
+    model = ConQueR(cfg).train()
     assert model.direction_stride is None
     batch = collate([_sample(cfg, 1), _sample(cfg, 2)], model.coder)
     out = model(batch)

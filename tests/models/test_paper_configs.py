@@ -15,8 +15,8 @@ from pathlib import Path
 import pytest
 
 from conquer.config import load_config
+from conquer.models.detector import ConQueR
 from conquer.models.structure import describe
-from conquer.models.voxel_detr import VoxelDETR
 
 REPO = Path(__file__).resolve().parents[2]
 PAPER_CONFIGS = ["voxel_detr_wod", "conquer_wod", "voxel_detr_wide_wod", "conquer_wide_wod"]
@@ -25,7 +25,7 @@ PAPER_CONFIGS = ["voxel_detr_wod", "conquer_wod", "voxel_detr_wide_wod", "conque
 @pytest.mark.parametrize("name", PAPER_CONFIGS)
 def test_paper_configs_build_the_papers_layout(name):
     cfg = load_config(REPO / "configs" / f"{name}.toml")
-    s = describe(VoxelDETR(cfg))
+    s = describe(ConQueR(cfg))
     assert s.problems() == []
     assert s.stage_strides == (4, 8, 16)  # Fig. 2: 1/4, 1/8, 1/16 maps into the FPN
     wide = "wide" in name
@@ -38,7 +38,7 @@ def test_paper_configs_build_the_papers_layout(name):
 def test_tiny_config_has_the_same_layout():
     """The tiny config: the same stages, z-reducing convs and neck, its stem unstrided (its
     voxels are 3.2x the paper's), decoding P2 fused from two levels."""
-    model = VoxelDETR(load_config(REPO / "configs" / "voxel_detr_tiny.toml"))
+    model = ConQueR(load_config(REPO / "configs" / "voxel_detr_tiny.toml"))
     s = describe(model)
     assert s.stage_strides == (2, 4, 8) and s.neck_inputs == (4, 8) and s.output_stride == 4
     assert sorted(int(k) for k in model.backbone.z_reduce) == [4, 8]
@@ -195,7 +195,7 @@ def test_neck_has_the_codes_norms_and_projection():
     """FPN convs without bias, each followed by BN; a 1x1 conv + GroupNorm(32) into the transformer."""
     from torch import nn
 
-    model = VoxelDETR(load_config(REPO / "configs" / "voxel_detr_wod.toml"))
+    model = ConQueR(load_config(REPO / "configs" / "voxel_detr_wod.toml"))
     convs = [m for m in model.fpn.modules() if isinstance(m, nn.Conv2d)]
     bns = [m for m in model.fpn.modules() if isinstance(m, nn.BatchNorm2d)]
     assert len(convs) == 3 and len(bns) == 3 and all(c.bias is None for c in convs)

@@ -15,9 +15,10 @@ from conquer.config import NoisedGTConfig, load_config
 from conquer.data.dataset import collate
 from conquer.losses.criterion import SetCriterion
 from conquer.losses.query_contrast import query_contrast_loss
+from conquer.models.detector import ConQueR
+from conquer.models.ema_decoder import ema_update
 from conquer.models.gt_groups import group_attention_mask, make_groups
-from conquer.models.voxel_detr import VoxelDETR
-from tests.models.test_voxel_detr import _sample
+from tests.models.test_detector import _sample
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -60,7 +61,7 @@ def test_config_is_voxel_detr_plus_contrast(qc_cfg):
 
 def test_groups_do_not_change_the_query_outputs(qc_cfg):
     torch.manual_seed(0)
-    model = VoxelDETR(qc_cfg).train()
+    model = ConQueR(qc_cfg).train()
     batch = _batch(qc_cfg, model)
     with torch.no_grad():
         with_groups = model(batch)
@@ -79,7 +80,7 @@ def test_groups_do_not_change_the_query_outputs(qc_cfg):
 
 def test_gradients_reach_h_g_and_the_online_decoder_not_the_ema(qc_cfg):
     torch.manual_seed(0)
-    model = VoxelDETR(qc_cfg)
+    model = ConQueR(qc_cfg)
     batch = _batch(qc_cfg, model)
     opt = torch.optim.SGD([p for p in model.parameters() if p.requires_grad], lr=1e-2)
     (loss, _, _), _ = _loss(qc_cfg, model, batch)
@@ -90,7 +91,7 @@ def test_gradients_reach_h_g_and_the_online_decoder_not_the_ema(qc_cfg):
     assert {"qc0", "qc1", "qc2", "dn2/cls", "dn2/giou"} <= set(parts)
     loss.backward()
     named = dict(model.named_parameters())
-    for prefix in ("query_contrast.h.", "query_contrast.g.", "decoder_layers.", "heads.", "query_pos."):
+    for prefix in ("query_contrast.h.", "query_contrast.g.", "decoder.layers.", "decoder.heads.", "decoder.box_embed."):
         params = [p for n, p in named.items() if n.startswith(prefix)]
         assert params and all(p.grad is not None and p.grad.abs().sum() > 0 for p in params), prefix
     ema = [p for n, p in named.items() if n.startswith("ema_decoder.")]
@@ -104,17 +105,16 @@ def test_gradients_reach_h_g_and_the_online_decoder_not_the_ema(qc_cfg):
 
 def test_ema_update_rule(qc_cfg):
     torch.manual_seed(0)
-    model = VoxelDETR(qc_cfg)
+    model = ConQueR(qc_cfg)
     with torch.no_grad():
-        for p in model.decoder_layers.parameters():
+        for p in model.decoder.layers.parameters():
             p.add_(torch.randn_like(p))
-    ema_before = [p.clone() for p in model.ema_decoder.decoder_layers.parameters()]
-    model.ema_decoder.update(model, 0.9)
-    for e0, e, o in zip(ema_before, model.ema_decoder.decoder_layers.parameters(), model.decoder_layers.parameters()):
+    ema_before = [p.clone() for p in model.ema_decoder.layers.parameters()]
+    ema_update(model.ema_decoder, model.decoder, 0.9)
+    for e0, e, o in zip(ema_before, model.ema_decoder.layers.parameters(), model.decoder.layers.parameters()):
         assert torch.allclose(e, 0.9 * e0 + 0.1 * o, atol=1e-6)
-    model.ema_decoder.update(model, 0.0)  # momentum 0: the online decoder itself
-    assert all(torch.equal(e, o) for e, o in zip(model.ema_decoder.parameters(),
-               [p for m in (model.decoder_layers, model.query_pos, model.heads) for p in m.parameters()]))
+    ema_update(model.ema_decoder, model.decoder, 0.0)  # momentum 0: the online decoder itself
+    assert all(torch.equal(e, o) for e, o in zip(model.ema_decoder.parameters(), model.decoder.parameters()))
 
 
 @pytest.mark.parametrize("denoising,negative_groups,include,multi,want", [
@@ -128,7 +128,7 @@ def test_the_model_asks_for_the_groups_its_losses_use(qc_cfg, denoising, negativ
     cfg = _with(_with(qc_cfg, "denoising", enabled=denoising, negative_groups=negative_groups),
                 include_original_gts=include, multi_positive=multi)
     torch.manual_seed(0)
-    model = VoxelDETR(cfg).train()
+    model = ConQueR(cfg).train()
     with torch.no_grad():
         out = model(_batch(cfg, model))
     assert (out.gt_groups.negative, out.gt_groups.noised) == want
@@ -136,7 +136,7 @@ def test_the_model_asks_for_the_groups_its_losses_use(qc_cfg, denoising, negativ
 
 def test_positives_from_each_layer_or_the_last(qc_cfg):
     torch.manual_seed(0)
-    model = VoxelDETR(qc_cfg)
+    model = ConQueR(qc_cfg)
     batch = _batch(qc_cfg, model)
     for positives in ("each_layer", "last_layer"):
         cfg = _with(qc_cfg, positives=positives)
@@ -162,7 +162,7 @@ def test_positives_from_each_layer_or_the_last(qc_cfg):
 def test_each_model_switch_changes_the_computation(qc_cfg, section, change):
     def run(cfg):
         torch.manual_seed(0)
-        model = VoxelDETR(cfg)
+        model = ConQueR(cfg)
         (loss, parts, _), out = _loss(cfg, model, _batch(cfg, model))
         return float(loss), parts, out
     base_loss, _, _ = run(qc_cfg)
@@ -171,7 +171,7 @@ def test_each_model_switch_changes_the_computation(qc_cfg, section, change):
     if "multi_positive" in change:
         assert out.contrast.groups == [6]  # the original GTs only (after 3 positives, 3 negatives)
     if "projection" in change:
-        model = VoxelDETR(_with(qc_cfg, section, **change))
+        model = ConQueR(_with(qc_cfg, section, **change))
         assert (model.query_contrast.g is None) == (change["projection"] == "none")
 
 
@@ -179,7 +179,7 @@ def test_each_model_switch_changes_the_computation(qc_cfg, section, change):
 def test_components_switch_off(qc_cfg, component, prefix):
     torch.manual_seed(0)
     cfg = _with(qc_cfg, component, enabled=False)
-    model = VoxelDETR(cfg)
+    model = ConQueR(cfg)
     (_, parts, _), out = _loss(cfg, model, _batch(cfg, model))
     assert not any(k.startswith(prefix) for k in parts)
     other = "dn" if prefix == "qc" else "qc"
@@ -187,11 +187,11 @@ def test_components_switch_off(qc_cfg, component, prefix):
 
 
 def test_embedding_mlps_exist_only_when_used_and_stay_in_the_graph_without_gts(qc_cfg):
-    assert VoxelDETR(_with(qc_cfg, similarity="giou")).query_contrast.h is None
-    off = VoxelDETR(_with(qc_cfg, enabled=False))
+    assert ConQueR(_with(qc_cfg, similarity="giou")).query_contrast.h is None
+    off = ConQueR(_with(qc_cfg, enabled=False))
     assert off.query_contrast is None and off.ema_decoder is None
     torch.manual_seed(0)
-    model = VoxelDETR(qc_cfg)
+    model = ConQueR(qc_cfg)
     sample = _sample(qc_cfg, n_gt=0, seed=3)
     batch = collate([sample, sample], model.coder)
     (loss, parts, _), out = _loss(qc_cfg, model, batch)
@@ -208,7 +208,7 @@ def test_direction_loss_on_the_queries_not_on_the_noised_copies(qc_cfg):
     # head reads the last layer's boxes and the GT boxes.)
     assert qc_cfg.model.loss.heading_regression == "axis" and qc_cfg.model.direction.head == "points"
     torch.manual_seed(0)
-    model = VoxelDETR(qc_cfg)
+    model = ConQueR(qc_cfg)
     (_, parts, _), _ = _loss(qc_cfg, model, _batch(qc_cfg, model))
     assert {"dec2/direction", "gt/direction"} <= set(parts) and "dec0/direction" not in parts
     assert any(k.startswith("dn") for k in parts)
@@ -225,7 +225,7 @@ def _codes(shape, generator):
 def test_contrast_embedding_is_the_predicted_box_not_the_deltas(qc_cfg):
     # The released code embeds cat(class logits, refined box): the same deltas on two
     # reference boxes are two different predictions, so two different embeddings.
-    from conquer.models.voxel_detr import PredictionHead
+    from conquer.models.prediction_head import PredictionHead
 
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(0)
@@ -237,13 +237,13 @@ def test_contrast_embedding_is_the_predicted_box_not_the_deltas(qc_cfg):
     assert torch.equal(a.embed, torch.cat([a.logits, a.codes], -1))
     assert torch.equal(a.delta, b.delta) and torch.equal(a.logits, b.logits)
     # Both sides of the contrast use it: queries and GT copies embed logits + codes.
-    model = VoxelDETR(qc_cfg)
+    model = ConQueR(qc_cfg)
     (_, _, _), out = _loss(qc_cfg, model, _batch(qc_cfg, model))
     for layer, h in enumerate(out.heads):
         want = model.query_contrast.embed_queries(torch.cat([h.logits, h.codes], -1))
         assert torch.allclose(out.contrast.query_embed[layer], want, atol=1e-6)
     # The ablation's input: logits + the raw box MLP output, blind to the reference box.
-    delta_qc = VoxelDETR(_with(qc_cfg, embed_input="delta")).query_contrast
+    delta_qc = ConQueR(_with(qc_cfg, embed_input="delta")).query_contrast
     assert torch.equal(delta_qc.features(a), delta_qc.features(b))
     assert torch.equal(delta_qc.features(a), torch.cat([a.logits, a.delta], -1))
 
@@ -262,9 +262,9 @@ def _group_forward(model, cfg, batch, groups=None, ref_shift=0.0):
 
 def test_gt_side_is_the_online_head_without_gradient_on_the_ema_hidden_states(qc_cfg):
     torch.manual_seed(0)
-    model = VoxelDETR(qc_cfg).eval()  # eval: BN statistics fixed, so the recomputation below matches
+    model = ConQueR(qc_cfg).eval()  # eval: BN statistics fixed, so the recomputation below matches
     with torch.no_grad():  # online heads away from their EMA copy (an EMA lags behind)
-        for p in model.heads.parameters():
+        for p in model.decoder.heads.parameters():
             p.add_(torch.randn_like(p) * 0.05)
     batch = _batch(qc_cfg, model)
     _, _, out, groups, memory = _group_forward(model, qc_cfg, batch)
@@ -272,11 +272,11 @@ def test_gt_side_is_the_online_head_without_gradient_on_the_ema_hidden_states(qc
     codes, cls = groups.select(cg)
     mask = group_attention_mask(0, len(cg), groups.num_slots, codes.device)
     with torch.no_grad():
-        ema = model.decode(memory, codes, cls, stack=model.ema_decoder, mask=mask)
+        ema = model.ema_decoder(memory, codes, cls, mask=mask)
     refs = [codes] + [e.codes for e in ema[:-1]]  # each EMA layer's input box
     qc = model.query_contrast
     for layer, (e, r) in enumerate(zip(ema, refs)):
-        online = model.heads[layer](e.hidden, r)
+        online = model.decoder.heads[layer](e.hidden, r)
         want = qc.embed_gts(torch.cat([online.logits, online.codes], -1))
         assert torch.allclose(out.gt_embed[layer], want, atol=1e-5)
         ema_head = qc.embed_gts(torch.cat([e.logits, e.codes], -1))
@@ -284,9 +284,9 @@ def test_gt_side_is_the_online_head_without_gradient_on_the_ema_hidden_states(qc
         assert torch.allclose(out.ema_codes[layer], online.codes)
     # No gradient from the GT side into the head (h still learns from both sides).
     gt_side = sum(e.sum() for e in out.gt_embed)
-    grads = torch.autograd.grad(gt_side, list(model.heads.parameters()) + list(qc.h.parameters()),
+    grads = torch.autograd.grad(gt_side, list(model.decoder.heads.parameters()) + list(qc.h.parameters()),
                                 allow_unused=True)
-    n_head = len(list(model.heads.parameters()))
+    n_head = len(list(model.decoder.heads.parameters()))
     assert all(gr is None for gr in grads[:n_head]) and all(gr is not None for gr in grads[n_head:])
     # The switch: the EMA copy of the heads (as before).
     cfg = _with(qc_cfg, gt_head="ema")
@@ -299,8 +299,8 @@ def test_gt_side_is_the_online_head_without_gradient_on_the_ema_hidden_states(qc
 
 def test_denoising_negatives_neither_see_nor_are_seen_by_the_queries(qc_cfg):
     torch.manual_seed(0)
-    model = VoxelDETR(qc_cfg).eval()
-    for head in model.heads:  # non-zero box heads: every layer's boxes depend on its input
+    model = ConQueR(qc_cfg).eval()
+    for head in model.decoder.heads:  # non-zero box heads: every layer's boxes depend on its input
         torch.nn.init.normal_(head.box.layers[-1].weight, std=0.01)
     batch = _batch(qc_cfg, model)
     with torch.no_grad():

@@ -14,18 +14,18 @@ import torch.multiprocessing as mp
 from conquer.config import load_config
 from conquer.data.dataset import collate
 from conquer.losses.criterion import SetCriterion
-from conquer.models.voxel_detr import VoxelDETR
+from conquer.models.detector import ConQueR
 from conquer.train.trainer import global_num_boxes
-from tests.models.test_voxel_detr import _sample
+from tests.models.test_detector import _sample
 
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _model(cfg) -> VoxelDETR:
+def _model(cfg) -> ConQueR:
     torch.manual_seed(0)
     # float64: the comparison then measures the distributed arithmetic, not float32
     # summation order (float32 differs by ~1e-5 on the FPN bias, a sum over all BEV cells).
-    model = VoxelDETR(cfg).double()
+    model = ConQueR(cfg).double()
     model.train()
     for m in model.modules():
         if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):

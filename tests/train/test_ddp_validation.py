@@ -18,7 +18,7 @@ import torch.multiprocessing as mp
 from conquer.box_table import PREDICT_META
 from conquer.checkpoint import save_checkpoint
 from conquer.config import Config
-from conquer.models.voxel_detr import VoxelDETR
+from conquer.models.detector import ConQueR
 from conquer.train.trainer import Trainer, TrainOptions, replace_train
 from conquer.train.validation import frame_share
 
@@ -38,10 +38,10 @@ def _confident_init(cfg: Config, path: Path) -> Path:
     """Initial weights whose decoder scores clear eval's 0.1 threshold (a fresh model's focal
     prior scores ~0.01, so nothing would be selected): false positives to count and rank."""
     torch.manual_seed(0)
-    model = VoxelDETR(cfg)
+    model = ConQueR(cfg)
     with torch.no_grad():
         for name, p in model.named_parameters():
-            if name.startswith("heads.") and name.endswith("cls.layers.2.bias"):
+            if name.startswith("decoder.heads.") and name.endswith("cls.layers.2.bias"):
                 p += 4.0
     return save_checkpoint(path, {"model": model.state_dict()})
 

@@ -35,7 +35,8 @@ def test_init_takes_the_weights_and_starts_the_schedule_afresh(tiny_cache, tmp_p
     # ConQueR from a Voxel-DETR checkpoint: its Query Contrast modules are missing, the EMA decoder
     # starts as a copy of the loaded decoder.
     qc = _trainer("conquer_tiny", split, tmp_path / "qc", init=source)
-    ema = {k[len("ema_decoder."):]: v for k, v in qc.model.state_dict().items() if k.startswith("ema_decoder.")}
+    ema = {"decoder." + k[len("ema_decoder."):]: v for k, v in qc.model.state_dict().items()
+           if k.startswith("ema_decoder.")}
     assert ema and all(torch.equal(v, trained[k]) for k, v in ema.items())
 
 

@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from conquer.config import OptimConfig, load_config
-from conquer.models.voxel_detr import VoxelDETR
+from conquer.models.detector import ConQueR
 from conquer.train.optim import build_optimizer, build_scheduler
 from conquer.train.precise_bn import update_bn_stats
 
@@ -17,7 +17,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def test_offsets_get_their_own_learning_rate():
-    model = VoxelDETR(load_config(REPO / "configs" / "voxel_detr_tiny.toml"))
+    model = ConQueR(load_config(REPO / "configs" / "voxel_detr_tiny.toml"))
     cfg = OptimConfig(lr=1e-3, offset_lr_mult=0.1)
     opt = build_optimizer(model, cfg)
     groups = {g["name"]: g for g in opt.param_groups}

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from conquer.checkpoint import load_checkpoint
-from conquer.models.voxel_detr import VoxelDETR
+from conquer.models.detector import ConQueR
 from conquer.train.optim import build_optimizer, build_scheduler, rebuild_scheduler, stretch_scheduler
 from conquer.train.run_span import RunSpan
 from conquer.train.sampler import EpochBatchSampler
@@ -59,7 +59,7 @@ def budget_run(tiny_cfg, caches, tmp_path_factory):
 def test_rebuilt_schedule_peaks_at_the_configs_lr(tiny_cfg):
     o = tiny_cfg.train.optim
     assert o.offset_lr_mult != 1.0  # the groups' peaks differ, so each must keep its own
-    opt = build_optimizer(VoxelDETR(tiny_cfg), o)
+    opt = build_optimizer(ConQueR(tiny_cfg), o)
     sched = build_scheduler(opt, o, 100)
     for _ in range(5):
         opt.step()

@@ -76,7 +76,7 @@ def test_resume_reaches_the_same_weights(config, tiny_cfg, caches, tmp_path):
     assert diff == 0.0
     if config == "conquer_tiny":  # the EMA decoder is in the compared state, and it moved
         ema = [n for n in a if n.startswith("ema_decoder.")]
-        assert ema and any((a[n] != a[n.replace("ema_decoder.", "")]).any() for n in ema)
+        assert ema and any((a[n] != a[n.replace("ema_decoder.", "decoder.")]).any() for n in ema)
     # ... and the optimiser state and schedule too.
     assert straight.scheduler.state_dict()["last_epoch"] == resumed.scheduler.state_dict()["last_epoch"] == 2 * k
     with pytest.raises(TrainingError, match="planned 8 steps"):

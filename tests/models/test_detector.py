@@ -12,7 +12,8 @@ import torch
 from conquer.config import LossConfig, load_config
 from conquer.data.dataset import Sample, collate
 from conquer.losses.criterion import SetCriterion
-from conquer.models.voxel_detr import VoxelDETR, count_parameters, select_queries
+from conquer.models.detector import ConQueR, count_parameters
+from conquer.models.proposal_queries import select_queries
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -42,7 +43,7 @@ def _loss(model, batch):
 
 def test_every_parameter_gets_a_gradient(tiny_cfg):
     torch.manual_seed(0)
-    model = VoxelDETR(tiny_cfg)
+    model = ConQueR(tiny_cfg)
     batch = collate([_sample(tiny_cfg, seed=1), _sample(tiny_cfg, seed=2)], model.coder)
     # One step first: the zero-initialised last box layers block gradients upstream at init only.
     opt = torch.optim.SGD(model.parameters(), lr=1e-2)
@@ -59,7 +60,7 @@ def test_every_parameter_gets_a_gradient(tiny_cfg):
 
 
 def test_empty_scenes(tiny_cfg):
-    model = VoxelDETR(tiny_cfg)
+    model = ConQueR(tiny_cfg)
     no_gt = dataclasses.replace(_sample(tiny_cfg, seed=3), boxes=np.zeros((0, 7), np.float32),
                                 labels=np.zeros(0, np.int64))
     no_vox = dataclasses.replace(_sample(tiny_cfg, seed=4), voxel_coords=np.zeros((0, 3), np.int32),
@@ -73,7 +74,7 @@ def test_empty_scenes(tiny_cfg):
 
 
 def test_predictions_are_valid_boxes(tiny_cfg):
-    model = VoxelDETR(tiny_cfg).eval()
+    model = ConQueR(tiny_cfg).eval()
     pred = model.predict(collate([_sample(tiny_cfg)], model.coder), max_detections=50)[0]
     assert (pred["boxes"][:, 3:6] > 0).all() and set(pred["labels"].tolist()) <= {1, 2, 4}
     assert (pred["scores"] >= 0).all() and (pred["scores"] <= 1).all()
@@ -87,7 +88,7 @@ def test_paper_config_forward_on_a_cropped_range():
     cropped = dataclasses.replace(
         cfg, voxel=dataclasses.replace(cfg.voxel, point_cloud_range=(-15.2, -15.2, -2.0, 15.2, 15.2, 4.0)))
     torch.manual_seed(0)
-    model = VoxelDETR(cropped).eval()
+    model = ConQueR(cropped).eval()
     parts = count_parameters(model)
     # The released code's R18 layout (res2_out is not built: P3 never reads res2's map).
     assert 12e6 < parts["total"] < 20e6 and parts["backbone"] == 9_576_176 - (64 * 64 * 3 + 2 * 64)
@@ -100,9 +101,9 @@ def test_paper_config_forward_on_a_cropped_range():
 def test_extra_query_groups_do_not_change_the_queries(tiny_cfg):
     """The Query Contrast hook: extra groups behind an attention mask leave the queries' outputs alone."""
     torch.manual_seed(0)
-    model = VoxelDETR(tiny_cfg).eval()
+    model = ConQueR(tiny_cfg).eval()
     # Non-zero box heads so that every layer's refinement depends on its input.
-    for head in model.heads:
+    for head in model.decoder.heads:
         torch.nn.init.normal_(head.box.layers[-1].weight, std=0.01)
     batch = collate([_sample(tiny_cfg, seed=5)], model.coder)
     with torch.no_grad():
@@ -110,14 +111,15 @@ def test_extra_query_groups_do_not_change_the_queries(tiny_cfg):
         q = 30
         ref = enc.codes[:, :q].detach()
         cls_part = enc.logits[:, :q, :1].sigmoid().expand(-1, -1, 3)
-        plain = model.decode(memory, ref, cls_part)
+        plain = model.decoder(memory, ref, cls_part)
         g = 7
         extra_ref = torch.rand(1, g, 8)
         mask = torch.zeros(q + g, q + g, dtype=torch.bool)
         mask[:q, q:] = True  # queries never see the group
         mask[q:, :q] = True  # the group sees only itself
-        grouped = model.decode(memory, ref, cls_part, extra={"ref": extra_ref, "cls_part": torch.rand(1, g, 3),
-                                                             "attn_mask": mask})
+        extra_cls = torch.rand(1, g, 3)
+        grouped = model.decoder(memory, torch.cat([ref, extra_ref], 1), torch.cat([cls_part, extra_cls], 1),
+                                mask=mask)
     assert len(grouped) == len(plain) == tiny_cfg.model.transformer.decoder_layers
     for a, b in zip(plain, grouped):
         assert b.logits.shape[1] == q + g and b.embed.shape[-1] == 3 + 8
@@ -125,7 +127,7 @@ def test_extra_query_groups_do_not_change_the_queries(tiny_cfg):
             assert (getattr(a, key) - getattr(b, key)[:, :q]).abs().max() <= 1e-5
     # Without the mask the group does change the queries (the test can fail).
     with torch.no_grad():
-        unmasked = model.decode(memory, ref, cls_part, extra={"ref": extra_ref, "cls_part": torch.rand(1, g, 3)})
+        unmasked = model.decoder(memory, torch.cat([ref, extra_ref], 1), torch.cat([cls_part, extra_cls], 1))
     assert (plain[-1].logits - unmasked[-1].logits[:, :q]).abs().max() > 1e-4
 
 
@@ -167,17 +169,17 @@ def test_axis_heading_with_direction_classifier(tiny_cfg):
     mlp = dataclasses.replace(tiny_cfg.model.direction, head="mlp")  # the box MLP's direction slot
     cfg = dataclasses.replace(tiny_cfg, model=dataclasses.replace(tiny_cfg.model, loss=loss_cfg, direction=mlp))
     torch.manual_seed(0)
-    model = VoxelDETR(cfg)
+    model = ConQueR(cfg)
     batch = collate([_sample(cfg, seed=1)], model.coder)
     crit = SetCriterion(cfg.model, model.coder)
     result = crit(model(batch), batch["targets"], 4)
     loss, parts = result.total, result.terms
     assert {f"{h}/direction" for h in ("enc", "dec0", "dec1", "dec2")} <= set(parts)
     loss.backward()
-    assert model.heads[-1].box.layers[-1].weight.grad[7].abs().sum() > 0  # the direction logit learns
+    assert model.decoder.heads[-1].box.layers[-1].weight.grad[7].abs().sum() > 0  # the direction logit learns
     # The last head's direction logit turns predicted boxes by pi and changes nothing else.
     model.eval()
-    last = model.heads[-1].box.layers[-1]
+    last = model.decoder.heads[-1].box.layers[-1]
     with torch.no_grad():
         last.bias[7] = -20.0
         keep = model.predict(batch, max_detections=30)[0]
@@ -208,9 +210,9 @@ def test_select_queries_nms_keeps_frames_apart():
 def _record_decoder_inputs(model) -> tuple[list[dict], list]:
     """Hooks recording per decoder layer the self-attention (q, k, v) [B, Q, C] each, the
     cross-attention query and the content after self-attention (norm1's output)."""
-    seen = [{} for _ in model.decoder_layers]
+    seen = [{} for _ in model.decoder.layers]
     handles = []
-    for rec, layer in zip(seen, model.decoder_layers):
+    for rec, layer in zip(seen, model.decoder.layers):
         handles.append(layer.self_attn.register_forward_pre_hook(lambda m, a, rec=rec: rec.update(qkv=a[:3])))
         handles.append(layer.cross_attn.register_forward_pre_hook(lambda m, a, rec=rec: rec.update(cross=a[0])))
         handles.append(layer.norm1.register_forward_hook(lambda m, a, o, rec=rec: rec.update(content=o)))
@@ -221,13 +223,13 @@ def _decode_recorded(model, memory, ref, cls_part) -> tuple[list[dict], list[dic
     """(layer outputs, recorded inputs, each layer's box embedding)."""
     seen, handles = _record_decoder_inputs(model)
     try:
-        outs = model.decode(memory, ref, cls_part)
+        outs = model.decoder(memory, ref, cls_part)
     finally:
         for h in handles:
             h.remove()
     refs = [ref] + [o.codes for o in outs[:-1]]
     classes = [cls_part] + [o.logits.sigmoid() for o in outs[:-1]]
-    embs = [mlp(torch.cat([c, r], -1)) for mlp, c, r in zip(model.query_pos, classes, refs)]
+    embs = [mlp(torch.cat([c, r], -1)) for mlp, c, r in zip(model.decoder.box_embed, classes, refs)]
     return outs, seen, embs
 
 
@@ -242,7 +244,7 @@ def test_box_embedding_is_a_positional_term(tiny_cfg):
     tiny_cfg = dataclasses.replace(tiny_cfg, model=dataclasses.replace(
         tiny_cfg.model, transformer=dataclasses.replace(tiny_cfg.model.transformer, box_embedding="positional")))
     torch.manual_seed(0)
-    model = VoxelDETR(tiny_cfg).eval()
+    model = ConQueR(tiny_cfg).eval()
     batch = collate([_sample(tiny_cfg, seed=5)], model.coder)
     close = torch.testing.assert_close
     with torch.no_grad():
@@ -261,7 +263,7 @@ def test_box_embedding_is_a_positional_term(tiny_cfg):
         close(seen[i]["cross"], seen[i]["content"] + embs[i])
     # "residual", same weights: the same first layer, then the embedding in the values.
     t = dataclasses.replace(tiny_cfg.model.transformer, box_embedding="residual")
-    res_model = VoxelDETR(dataclasses.replace(tiny_cfg, model=dataclasses.replace(tiny_cfg.model, transformer=t)))
+    res_model = ConQueR(dataclasses.replace(tiny_cfg, model=dataclasses.replace(tiny_cfg.model, transformer=t)))
     res_model.load_state_dict(model.state_dict())
     res_model.eval()
     with torch.no_grad():
@@ -281,7 +283,7 @@ def test_encoder_loss_matches_among_the_queries(tiny_cfg):
     tiny_cfg = dataclasses.replace(tiny_cfg, model=dataclasses.replace(
         tiny_cfg.model, loss=dataclasses.replace(tiny_cfg.model.loss, encoder_matching="topk")))
     torch.manual_seed(0)
-    model = VoxelDETR(tiny_cfg)
+    model = ConQueR(tiny_cfg)
     batch = collate([_sample(tiny_cfg, seed=1), _sample(tiny_cfg, seed=2)], model.coder)
     out = model(batch)
     crit = SetCriterion(tiny_cfg.model, model.coder)
@@ -295,15 +297,16 @@ def _layer1_box_backward(cfg, look_twice: bool) -> tuple[torch.Tensor | None, to
     cfg = dataclasses.replace(cfg, model=dataclasses.replace(
         cfg.model, transformer=dataclasses.replace(cfg.model.transformer, look_forward_twice=look_twice)))
     torch.manual_seed(0)
-    model = VoxelDETR(cfg)
-    for head in model.heads:  # non-zero box heads, so that every layer's delta depends on its input
+    model = ConQueR(cfg)
+    for head in model.decoder.heads:  # non-zero box heads, so that every layer's delta depends on its input
         torch.nn.init.normal_(head.box.layers[-1].weight, std=0.01)
     batch = collate([_sample(cfg, seed=7)], model.coder)
     memory, enc = model.proposals(model.bev(batch))
     _, ref, cls_part = model.queries(memory, enc)
-    heads = model.decode(memory, ref, cls_part)
+    heads = model.decoder(memory, ref, cls_part)
     heads[1].codes.sum().backward()
-    return model.heads[0].box.layers[-1].weight.grad, model.heads[1].box.layers[-1].weight.grad, heads[1].codes
+    first, second = (h.box.layers[-1].weight.grad for h in model.decoder.heads[:2])
+    return first, second, heads[1].codes
 
 
 def test_look_forward_twice_trains_the_previous_layers_box(tiny_cfg):
@@ -316,3 +319,30 @@ def test_look_forward_twice_trains_the_previous_layers_box(tiny_cfg):
     assert grad0_off is None or grad0_off.abs().sum() == 0
     torch.testing.assert_close(boxes, boxes_off, rtol=0, atol=0)
     torch.testing.assert_close(grad1, grad1_off, rtol=0, atol=0)
+
+
+def test_a_checkpoint_with_the_earlier_parameter_names_loads(tmp_path):
+    """Before the decoder was one module its parts were top-level (decoder_layers, query_pos, heads):
+    such a checkpoint reads into today's names, every tensor in its place."""
+    from conquer.checkpoint import RENAMED_PREFIXES, load_checkpoint, save_checkpoint
+
+    cfg = load_config(REPO / "configs" / "conquer_tiny.toml")
+    torch.manual_seed(0)
+    model = ConQueR(cfg)
+    now = model.state_dict()
+
+    def earlier(key: str) -> str:
+        for old, new in RENAMED_PREFIXES:
+            if key.startswith(new):
+                return old + key[len(new):]
+        return key
+
+    old = {earlier(k): v for k, v in now.items()}
+    assert {"decoder_layers.0.norm1.weight", "query_pos.0.layers.0.bias", "heads.2.box.layers.2.weight",
+            "ema_decoder.decoder_layers.0.norm1.weight", "ema_decoder.heads.0.cls.layers.0.bias"} <= set(old)
+    state = load_checkpoint(save_checkpoint(tmp_path / "old.pt", {"model": old}))
+    assert list(state["model"]) == list(now)
+    torch.manual_seed(1)
+    fresh = ConQueR(cfg)
+    fresh.load_state_dict(state["model"])  # strict: every name known, none missing
+    assert all(torch.equal(v, now[k]) for k, v in fresh.state_dict().items())
