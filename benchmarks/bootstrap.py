@@ -28,7 +28,7 @@ from conquer.eval.bootstrap import paired_bootstrap, resample_weights  # noqa: E
 from conquer.eval.evaluate import evaluate_variant  # noqa: E402
 from conquer.eval.loading import Boxes  # noqa: E402
 from conquer.eval.segment_counts import SegmentCounts  # noqa: E402
-from conquer.eval.selection import EvalConfig  # noqa: E402
+from conquer.eval.selection import EvalConfig, Selection  # noqa: E402
 from tests.support.stress_frames import random_frames  # noqa: E402
 
 
@@ -50,7 +50,7 @@ def main() -> None:
     args = ap.parse_args()
     n = args.segments * args.frames_per_segment
     fids = [f"seg{i // args.frames_per_segment:04d}/{i}" for i in range(n)]
-    cfg = EvalConfig(score_threshold=0.0, top_n=300)
+    cfg = EvalConfig(Selection(score_threshold=0.0, top_n=300))
     gt, _ = _model(n, seed=0)  # one ground truth; the models' predictions differ by seed
     runs: dict[str, list[SegmentCounts]] = {"A": [], "B": []}
     t0 = time.perf_counter()

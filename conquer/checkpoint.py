@@ -81,6 +81,14 @@ def training_facts(state: dict[str, Any]) -> dict[str, Any]:
             "world_size": state.get("world_size")}
 
 
+def eval_meta(checkpoint: str | Path, state: dict[str, Any], config) -> dict[str, Any]:
+    """What an eval of a checkpoint's predictions records of it (metrics.json ``meta``): the
+    checkpoint, its step and training facts, and the whole config (``conquer report`` names runs
+    by how their configs differ)."""
+    return {"checkpoint": str(checkpoint), "checkpoint_step": state.get("step"), "training": training_facts(state),
+            "config_sha256": config.digest(), "config_name": config.name, "config": config.to_dict()}
+
+
 def _check_crcs(path: Path) -> None:
     """torch.save writes a zip whose every record carries a CRC32, which torch.load does not
     check: a flipped byte inside a tensor would load as another weight. zipfile checks them

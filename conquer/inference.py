@@ -30,6 +30,7 @@ from conquer.device import resolve_device
 
 if TYPE_CHECKING:
     from conquer.config import Config
+    from conquer.eval.selection import Selection
     from conquer.models.detector import ConQueR
 
 
@@ -154,19 +155,21 @@ def load_model(checkpoint: str | Path, device: str) -> LoadedModel:
 
 
 def predict_checkpoint(loaded: LoadedModel, split_dir: str | Path, out: str | Path, batch_size: int | None = None,
-                       top_n: int | None = None, score_floor: float | None = None,
-                       widen: Callable[[int, float], tuple[int, float]] | None = None,
+                       top_n: int | None = None, score_floor: float | None = None, serve: Selection | None = None,
                        on_progress: Callable[[int, int], None] | None = None) -> Path:
     """Predict a prepared split with a loaded checkpoint into ``out`` (see :func:`predict_split`).
 
-    Unset values come from the checkpoint config's ``predict`` section; ``widen(top_n,
-    score_floor) -> (top_n, score_floor)`` may then enlarge what is kept (eval --checkpoint).
+    Unset values come from the checkpoint config's ``predict`` section; ``serve``: an eval
+    selection the file must serve exactly, which may enlarge what is kept (eval --checkpoint,
+    :func:`conquer.eval.selection.covering_source`).
     """
+    from conquer.eval.selection import covering_source
+
     cfg = loaded.config
     top_n = cfg.predict.top_n if top_n is None else top_n
     score_floor = cfg.predict.score_floor if score_floor is None else score_floor
-    if widen is not None:
-        top_n, score_floor = widen(top_n, score_floor)
+    if serve is not None:
+        top_n, score_floor = covering_source(serve, top_n, score_floor)
     # predict_split opens the split first (refusing another voxel config before any work).
     return predict_split(loaded.model, cfg, split_dir, out, loaded.device, batch_size=batch_size, top_n=top_n,
                          score_floor=score_floor, on_progress=on_progress, origin=loaded.origin())

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -10,16 +9,17 @@ import typer
 
 from conquer.classes import CLASS_NAMES
 from conquer.errors import ConquerError
-from conquer.eval.selection import EvalConfig
+from conquer.eval.selection import EvalConfig, Selection
 from conquer_cli.console import INPUTS, OUTPUT, device_option, help_text, info
 from conquer_cli.predict import threads_option
 
 if TYPE_CHECKING:
     from conquer.eval.evaluate import EvalResult
 
-# Option defaults are EvalConfig's; its field names -> the options that set them.
-_DEFAULT = EvalConfig()
-_OPTION = {"metrics_backend": "--metrics", "nms_mode": "--nms-mode", "max_range": "--max-range"}
+# Option defaults are Selection's and EvalConfig's; their field names -> the options that set them.
+_DEFAULT = Selection()
+_METRICS = EvalConfig().metrics_backend
+_OPTION = {"metrics_backend": "--metrics", "nms_mode": "--nms-mode", "max_range": "--max-range", "nms_classes": "--nms"}
 
 HELP = help_text("""Score predictions with the WOD detection metric (AP / APH at LEVEL_1 and LEVEL_2 per class), its
 range breakdown, predictions per scene and false-positive counts.
@@ -63,15 +63,18 @@ def _selection(score_threshold: float, nms: str, nms_iou: float, nms_score: floa
     """The selection options -> EvalConfig, whose own checks report here as usage errors of the options."""
     from conquer.eval.selection import SelectionError, parse_nms_classes
 
-    try:
-        cfg = EvalConfig(score_threshold=score_threshold, nms_iou_threshold=nms_iou, nms_score_threshold=nms_score,
-                         nms_mode=nms_mode, top_n=top_n, metrics_backend=metrics, max_range=max_range)
+    settings = {"score_threshold": score_threshold, "nms_iou_threshold": nms_iou, "nms_score_threshold": nms_score,
+                "nms_mode": nms_mode, "top_n": top_n, "max_range": max_range}
+    try:  # the metric's choice, then the selection's, then the NMS classes: the first bad one is reported
+        EvalConfig(metrics_backend=metrics)
+        Selection(**settings)
     except SelectionError as exc:
         raise typer.BadParameter(exc.reason, param_hint=_OPTION[exc.field]) from None
     try:
-        return dataclasses.replace(cfg, nms_classes=parse_nms_classes(nms))
+        classes = parse_nms_classes(nms)
     except ConquerError as exc:
         raise typer.BadParameter(str(exc).replace("--nms: ", ""), param_hint="--nms") from None
+    return EvalConfig(Selection(nms_classes=classes, **settings), metrics_backend=metrics)
 
 
 def _check_inputs(predictions: Path | None, checkpoint: Path | None, cache: Path | None,
@@ -94,18 +97,13 @@ def _check_inputs(predictions: Path | None, checkpoint: Path | None, cache: Path
 def _predict_first(checkpoint: Path, cache: Path, out: Path, device: str, cfg: EvalConfig,
                    threads: int | None = None) -> tuple[Path, dict]:
     """Predict with the checkpoint (keeping what ``cfg`` needs): (prediction file, meta for the metrics)."""
-    from conquer.checkpoint import training_facts
-    from conquer.eval.selection import covering_source
+    from conquer.checkpoint import eval_meta
     from conquer_cli.predict import run_predict
 
     # The checkpoint config's predict section, widened where this selection needs more.
-    predicted = run_predict(checkpoint, cache, out / "predictions.parquet", device,
-                            widen=lambda n, floor: covering_source(cfg, n, floor), threads=threads)
-    predictions, model_cfg, state = predicted.path, predicted.config, predicted.state
-    # The whole config travels with the metrics: `conquer report` names runs by how they differ.
-    meta = {"checkpoint": str(checkpoint), "checkpoint_step": state.get("step"), "training": training_facts(state),
-            "config_sha256": model_cfg.digest(), "config_name": model_cfg.name, "config": model_cfg.to_dict()}
-    return predictions, meta
+    predicted = run_predict(checkpoint, cache, out / "predictions.parquet", device, serve=cfg.selection,
+                            threads=threads)
+    return predicted.path, eval_meta(checkpoint, predicted.state, predicted.config)
 
 
 def _label(label: str | None, predictions: Path | None) -> str | None:
@@ -185,7 +183,7 @@ def eval_command(
     allow_extra_frames: bool = typer.Option(
         False, "--allow-extra-frames", help="Drop predictions of frames not in the ground truth instead of failing."),
     metrics: str = typer.Option(
-        _DEFAULT.metrics_backend, "--metrics",
+        _METRICS, "--metrics",
         help="AP/APH backend: ours, or official (the WOD op in .venv-wod, leaderboard-identical)."),
     label: str = typer.Option(None, "--label", help="The model's name in conquer report for predictions without a "
                                                     "checkpoint's config (default: the prediction file's name)."),
@@ -200,7 +198,7 @@ def eval_command(
     from conquer.eval.out_folder import check_out_folder, free_folder
 
     # Without --out, a folder of its own, named by what is evaluated and how.
-    out = free_folder(default_out_dir(checkpoint, predictions), cfg.variant_name()) if out is None else out
+    out = free_folder(default_out_dir(checkpoint, predictions), cfg.selection.variant_name()) if out is None else out
     check_out_folder(out, overwrite)
     label = _label(label, predictions)  # before a checkpoint's prediction: a bad one fails fast
     meta = {}

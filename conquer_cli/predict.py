@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from pathlib import Path
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import typer
 
 from conquer.config import Config, PredictConfig
 from conquer_cli.console import device_option, help_text, info, progress
+
+if TYPE_CHECKING:
+    from conquer.eval.selection import Selection
 
 _DEFAULT = PredictConfig()
 
@@ -54,13 +56,12 @@ def threads_option() -> typer.Option:
 
 def run_predict(checkpoint: Path, cache: Path, out: Path, device: str, batch_size: int | None = None,
                 top_n: int | None = None, score_floor: float | None = None, label: str = "predict",
-                widen: Callable[[int, float], tuple[int, float]] | None = None,
-                threads: int | None = None) -> Predicted:
+                serve: Selection | None = None, threads: int | None = None) -> Predicted:
     """Predict ``cache`` with ``checkpoint`` into ``out``, with a progress bar; ``threads``: torch's
     CPU threads (a thread count changes float summation order, so fix it for figures that
     reproduce to the digit).
 
-    See :func:`conquer.inference.predict_checkpoint` for the defaults and ``widen``.
+    See :func:`conquer.inference.predict_checkpoint` for the defaults and ``serve``.
     """
     import torch
 
@@ -81,7 +82,7 @@ def run_predict(checkpoint: Path, cache: Path, out: Path, device: str, batch_siz
     with bar:
         task = bar.add_task(label, total=None)
         path = predict_checkpoint(loaded, cache, out, batch_size=batch_size, top_n=top_n, score_floor=score_floor,
-                                  widen=widen, on_progress=on_progress)
+                                  serve=serve, on_progress=on_progress)
     return Predicted(path, loaded.config, loaded.state, frames[0])
 
 

@@ -40,7 +40,7 @@ from conquer.eval.loading import (
     prediction_source,
 )
 from conquer.eval.segment_counts import build_segment_counts, segment_groups
-from conquer.eval.selection import EvalConfig, check_servable, source_covers
+from conquer.eval.selection import EvalConfig, Selection, check_servable, source_covers
 from conquer.eval.variant_folder import (
     Outcomes,
     PRCurve,
@@ -93,8 +93,8 @@ class FrameGroups:
     count: int
 
 
-def select(pred: Boxes, cfg: EvalConfig) -> Boxes:
-    """Score threshold -> per-class NMS -> top-N per frame."""
+def select(pred: Boxes, cfg: Selection) -> Boxes:
+    """Score threshold -> per-class NMS -> top-N per frame (the range cut is :func:`within_range`'s)."""
     keep = pred.score >= np.float32(cfg.score_threshold)
     sel = pred.take(keep)
     if cfg.nms_classes:
@@ -276,7 +276,7 @@ def _sparsity(pred: Boxes, outcome: np.ndarray, num_frames: int) -> dict:
 def evaluate_variant(pred_all: Boxes, gt: Boxes, frame_ids: list[str], cfg: EvalConfig,
                      meta: dict) -> VariantResult:
     """Metrics dict, P/R table, annotated selected predictions and per-segment counts of one selection."""
-    pred = select(pred_all, cfg)
+    pred = select(pred_all, cfg.selection)
     collect = Collected()
     frame_segment, segments = segment_groups(frame_ids)
     metrics = _ap_block(pred, gt, cfg, collect, frame_group=FrameGroups(frame_segment, len(segments)))
@@ -291,7 +291,7 @@ def evaluate_variant(pred_all: Boxes, gt: Boxes, frame_ids: list[str], cfg: Eval
     return VariantResult(metrics, pr_table(collect.curves), selected_table(pred, outcomes, frame_ids), by_segment)
 
 
-def frames_maybe_short(pred_all: Boxes, selected: pa.Table, frame_index: dict[str, int], cfg: EvalConfig,
+def frames_maybe_short(pred_all: Boxes, selected: pa.Table, frame_index: dict[str, int], cfg: Selection,
                        source: PredictionSource | None) -> int:
     """Frames where a top-N after NMS could differ from the one over all pairs: NMS left fewer
     than N, the threshold admits pairs below the floor, and the file lacks some of the frame's pairs."""
@@ -340,9 +340,8 @@ def run_eval(
     """
     if (cache is None) == (ground_truth is None):
         raise ConquerError("give exactly one of --cache or --ground-truth")
-    variants = [cfg]
-    if cfg.nms_classes:
-        variants.insert(0, dataclasses.replace(cfg, nms_classes=()))
+    sel = cfg.selection
+    variants = [sel.without_nms(), sel] if sel.nms_classes else [sel]
     # Refuse a selection the file cannot serve before reading anything else.
     source = prediction_source(predictions)
     origin = prediction_origin(predictions)
@@ -352,7 +351,7 @@ def run_eval(
     frame_index = {f: i for i, f in enumerate(frame_ids)}
     gt = ground_truth_from_table(gt_table, frame_index, ground_truth or cache)
     pred, dropped = load_predictions(predictions, frame_index, allow_extra_frames)
-    gt, pred = within_range(gt, cfg.max_range), within_range(pred, cfg.max_range)
+    gt, pred = within_range(gt, sel.max_range), within_range(pred, sel.max_range)
     base_meta = {
         "predictions": str(predictions),
         "predictions_sha256": file_digest(predictions),
@@ -365,11 +364,11 @@ def run_eval(
         **(meta or {}),
     }
     result = EvalResult(dropped_extra=dropped, ground_truth=base_meta["ground_truth_boxes"])
-    empty = nothing_selected_note(pred.score, cfg.score_threshold)
+    empty = nothing_selected_note(pred.score, sel.score_threshold)
     if empty:
         result.notes.append(empty)
     for v in variants:
-        variant = evaluate_variant(pred, gt, frame_ids, v, base_meta)
+        variant = evaluate_variant(pred, gt, frame_ids, cfg.selecting(v), base_meta)
         short = frames_maybe_short(pred, variant.predictions, frame_index, v, source)
         variant.metrics["meta"]["selection"]["frames_maybe_short_of_top_n"] = short
         if short:

@@ -64,17 +64,8 @@ def selection_meta(cfg: EvalConfig, meta: dict) -> dict:
     """metrics.json's ``meta``: the run's ``meta`` and the selection's settings."""
     return {
         **meta,
-        "variant": cfg.variant_name(),
-        "selection": {
-            "score_threshold": cfg.score_threshold,
-            "nms_classes": list(cfg.nms_classes),
-            "nms_iou_threshold": cfg.nms_iou_threshold if cfg.nms_classes else None,
-            "nms_score_threshold": cfg.nms_score_threshold if cfg.nms_classes else None,
-            "nms_mode": cfg.nms_mode if cfg.nms_classes else None,
-            "top_n": cfg.top_n or None,
-            "max_range": cfg.max_range or None,
-            "order": "score threshold -> NMS -> top-N",
-        },
+        "variant": cfg.selection.variant_name(),
+        "selection": cfg.selection.to_dict(),
         "iou_thresholds": dict(zip(CLASS_NAMES, cfg.iou_thresholds)),
         "metrics_backend": cfg.metrics_backend,
         "conquer_version": __version__,

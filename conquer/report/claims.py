@@ -17,9 +17,9 @@ from pathlib import Path
 from conquer.errors import ConquerError, DataError
 from conquer.eval.bootstrap import DEFAULT_RESAMPLES, DEFAULT_SEED, paired_bootstrap
 from conquer.eval.segment_counts import FILE_NAME, SegmentCounts, figures, read_segment_counts
+from conquer.eval.selection import SCORE_01, SCORE_01_NMS_PED_CYC, TOP_300, Selection
 from conquer.report.collect import EvalRecord, seed_groups
 from conquer.report.paper import PAPER_L2, PAPER_PREDS_PER_SCENE
-from conquer.report.selections import SCORE_01, SCORE_01_NMS_PED_CYC, TOP_300, Selection
 from conquer.report.tables import Table, seeds_cell
 from conquer.report.training import unequal_training
 
@@ -118,4 +118,4 @@ def claims_table(records: list[EvalRecord], resamples: int = DEFAULT_RESAMPLES,
 def _side(group: list[EvalRecord], counts: list[SegmentCounts], side: tuple[str, Selection], claim: Claim) -> str:
     """``model (run), selection: value`` with the seed-mean figure."""
     value = sum(figures(x, names=(claim.figure,))[claim.figure] for x in counts) / len(counts)
-    return f"{side[0]} ({group[0].label}), {side[1].label}: {_fmt(value, claim.percent, signed=False)}"
+    return f"{side[0]} ({group[0].label}), {side[1].label()}: {_fmt(value, claim.percent, signed=False)}"

@@ -19,7 +19,7 @@ from typing import Any
 
 from conquer.config.changes import dict_changes
 from conquer.errors import ConquerError
-from conquer.report.selections import Selection
+from conquer.eval.selection import Selection
 
 
 @dataclass
@@ -61,22 +61,22 @@ class EvalRecord:
     @property
     def selection_id(self) -> Selection:
         """What this variant kept, as a value: what the report matches selections by."""
-        return Selection.of(self.selection)
+        return Selection.from_dict(self.selection)
 
     @property
     def selection_label(self) -> str:
         """``top-300`` / ``score >= 0.1`` / ``all`` (without the NMS part), for printing."""
-        return self.selection_id.base_label
+        return self.selection_id.base_label()
 
     @property
     def nms_label(self) -> str:
         """``NMS ped,cyc at score >= 0.1`` (with the IoU / mode where not the defaults), "" without NMS."""
-        return self.selection_id.nms_label
+        return self.selection_id.nms_label()
 
     @property
     def variant_label(self) -> str:
         """``score >= 0.1 + NMS ped,cyc at score >= 0.1`` etc.: the selection with its NMS settings, for printing."""
-        return self.selection_id.label
+        return self.selection_id.label()
 
     @property
     def is_conquer(self) -> bool:

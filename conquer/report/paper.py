@@ -5,7 +5,7 @@ sparsity figures (predictions per scene).
 
 from __future__ import annotations
 
-from conquer.report.selections import SCORE_01, TOP_300, Selection
+from conquer.eval.selection import SCORE_01, TOP_300, Selection
 
 #: (model, wide, NMS on ped,cyc) -> LEVEL_2 mAP / mAPH and per-class AP / APH where published.
 PAPER_L2 = {
@@ -30,7 +30,7 @@ def paper_row(model: str, config: dict | None, selection: Selection) -> dict | N
     """
     name = (config or {}).get("name", "")
     wide = "wide" in name
-    nms = bool(selection.nms)
+    nms = bool(selection.nms_classes)
     row = PAPER_L2.get((model, wide, nms))
-    want = row and (Selection.with_nms(row["selection"], ("ped", "cyc")) if nms else row["selection"])
+    want = row and (row["selection"].with_nms(("ped", "cyc")) if nms else row["selection"])
     return row if row is not None and selection == want else None

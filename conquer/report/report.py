@@ -16,11 +16,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from conquer.eval.bootstrap import DEFAULT_RESAMPLES, DEFAULT_SEED
+from conquer.eval.selection import SCORE_01
 from conquer.files import write_text_atomic
 from conquer.report import plots
 from conquer.report.claims import claims_table
 from conquer.report.collect import EvalRecord, collect
-from conquer.report.selections import SCORE_01
 from conquer.report.tables import Table, all_tables, to_csv, to_markdown
 from conquer.report.training import training_table
 

@@ -15,9 +15,9 @@ import numpy as np
 
 from conquer.classes import CLASS_NAMES
 from conquer.config.changes import flatten
+from conquer.eval.selection import SCORE_01, Selection
 from conquer.report.collect import EvalRecord, seed_groups
 from conquer.report.paper import paper_row
-from conquer.report.selections import SCORE_01, Selection
 
 #: The paper's ablation tables: the config keys each one varies.
 ABLATIONS: dict[str, tuple[str, ...]] = {
@@ -186,7 +186,7 @@ def ablation_tables(records: list[EvalRecord], selection: Selection = SCORE_01) 
         shown = sorted({k for r in rows for k in r.diff})
         header = [k.split(".")[-1] for k in shown] + ["run"] + [f"{c} APH/L2" for c in CLASS_NAMES] + ["mAPH/L2"]
         t = Table(f"Ablation: {title}", header,
-                  note=f"Selection {selection.label}, no NMS; the first row is the default.")
+                  note=f"Selection {selection.label()}, no NMS; the first row is the default.")
         for r in refs + rows:
             flat = flatten(r.config)
             t.rows.append([str(flat.get(k)) for k in shown] + [r.label]

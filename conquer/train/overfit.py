@@ -16,7 +16,7 @@ import torch
 from conquer.config import Config
 from conquer.data.dataset import CacheDataset, collate
 from conquer.eval.evaluate import run_eval
-from conquer.eval.selection import EvalConfig
+from conquer.eval.selection import EvalConfig, Selection
 from conquer.inference import predictions_table, write_predictions
 from conquer.losses.criterion import build_criterion
 from conquer.models.detector import ConQueR
@@ -62,7 +62,7 @@ def overfit_one_frame(cfg: Config, split_dir: str | Path, out_dir: str | Path, s
         torch.set_num_threads(threads)
     out_dir = Path(out_dir)
     path = write_predictions(predictions_table(batch["frame_ids"], preds), out_dir / "pred.parquet")
-    result = run_eval(path, out_dir / "eval", EvalConfig(score_threshold=0.0), cache=split_dir)
+    result = run_eval(path, out_dir / "eval", EvalConfig(Selection(score_threshold=0.0)), cache=split_dir)
     metrics = dict(next(iter(result.variants.values())))
     metrics["num_gt"] = num_gt
     metrics["last_losses"] = {k: float(v) for k, v in terms.items()}

@@ -87,7 +87,7 @@ def validate_split(model: ConQueR, cfg: Config, val: Path, out_dir: Path, device
     pred_path = out_dir / "predictions.parquet"
     selection = EvalConfig()
     # What the file keeps must serve the validation's selection (as eval --checkpoint).
-    top_n, floor = covering_source(selection, cfg.predict.top_n, cfg.predict.score_floor)
+    top_n, floor = covering_source(selection.selection, cfg.predict.top_n, cfg.predict.score_floor)
     predict_shared(model, cfg, val, pred_path, device, top_n, floor)
     record = None
     if world()[0] == 0:

@@ -15,7 +15,7 @@ from conquer.errors import ConquerError
 from conquer.eval.bootstrap import Interval, paired_bootstrap, resample_weights
 from conquer.eval.evaluate import run_eval
 from conquer.eval.segment_counts import FIGURES, figures, read_segment_counts
-from conquer.eval.selection import EvalConfig
+from conquer.eval.selection import EvalConfig, Selection
 from tests.support.stress_frames import ground_truth_table, prediction_table, random_frames
 
 SEGMENTS, PER_SEGMENT = 6, 8
@@ -60,8 +60,8 @@ def _direct(metrics: dict) -> dict:
     }
 
 
-@pytest.mark.parametrize("cfg", [EvalConfig(score_threshold=0.0, top_n=30),
-                                 EvalConfig(score_threshold=0.1, nms_classes=("ped", "cyc"))])
+@pytest.mark.parametrize("cfg", [EvalConfig(Selection(score_threshold=0.0, top_n=30)),
+                                 EvalConfig(Selection(score_threshold=0.1, nms_classes=("ped", "cyc")))])
 def test_resample_figures_equal_a_direct_evaluation(tmp_path, cfg):
     gt, pred, fids = _tables(seed=3)
     full = _eval(tmp_path, gt, pred, fids, cfg, "full")
@@ -82,7 +82,7 @@ def test_resample_figures_equal_a_direct_evaluation(tmp_path, cfg):
 
 def test_segment_counts_file_is_written_and_sums_to_the_totals(tmp_path):
     gt, pred, fids = _tables(seed=4)
-    variants = _eval(tmp_path, gt, pred, fids, EvalConfig(score_threshold=0.0, top_n=30), "e")
+    variants = _eval(tmp_path, gt, pred, fids, EvalConfig(Selection(score_threshold=0.0, top_n=30)), "e")
     metrics = variants["top30"]
     c = read_segment_counts(tmp_path / "e" / "top30")
     assert c.frames.tolist() == [PER_SEGMENT] * SEGMENTS
@@ -95,7 +95,7 @@ def test_segment_counts_file_is_written_and_sums_to_the_totals(tmp_path):
 
 
 def _two_models(tmp_path) -> tuple[list, list]:
-    cfg = EvalConfig(score_threshold=0.0, top_n=30)
+    cfg = EvalConfig(Selection(score_threshold=0.0, top_n=30))
     gt, pred, fids = _tables(seed=5)
     _eval(tmp_path, gt, pred, fids, cfg, "a")
     # Model B: the same boxes with jittered scores and a few frames' predictions dropped.

@@ -14,7 +14,7 @@ import pytest
 from conquer.box_table import BOX_COLUMNS, write_ground_truth
 from conquer.errors import ConquerError, DataError
 from conquer.eval.evaluate import run_eval
-from conquer.eval.selection import EvalConfig, parse_nms_classes
+from conquer.eval.selection import EvalConfig, Selection, parse_nms_classes
 from tests.support.stress_frames import write_eval_files
 
 FIDS = [f"seg{i // 10:02d}/{1000 + i}" for i in range(60)]
@@ -28,7 +28,7 @@ def files(tmp_path):
 
 def test_variants_layout_and_meta(files):
     tmp, pred, _ = files
-    res = run_eval(tmp / "pred.parquet", tmp / "out", EvalConfig(nms_classes=("ped", "cyc")),
+    res = run_eval(tmp / "pred.parquet", tmp / "out", EvalConfig(Selection(nms_classes=("ped", "cyc"))),
                    ground_truth=tmp / "gt.parquet")
     assert list(res.variants) == ["score0.1", "score0.1+nms-ped-cyc-score0.1"]
     for name in res.variants:
@@ -60,13 +60,13 @@ def test_variants_layout_and_meta(files):
 
 def test_top_n_and_names(files):
     tmp, _, _ = files
-    res = run_eval(tmp / "pred.parquet", tmp / "out", EvalConfig(score_threshold=0.0, top_n=5),
+    res = run_eval(tmp / "pred.parquet", tmp / "out", EvalConfig(Selection(score_threshold=0.0, top_n=5)),
                    ground_truth=tmp / "gt.parquet")
     m = res.variants["top5"]
     sel = pq.read_table(tmp / "out" / "top5" / "predictions.parquet")
     counts = np.unique(sel.column("frame_id").to_pylist(), return_counts=True)[1]
     assert counts.max() <= 5 and m["sparsity"]["predictions"] == len(sel)
-    name = EvalConfig(score_threshold=0.1, nms_classes=("ped",), top_n=300).variant_name()
+    name = Selection(score_threshold=0.1, nms_classes=("ped",), top_n=300).variant_name()
     assert name == "score0.1+nms-ped-score0.1+top300"
     assert parse_nms_classes("ped,cyc") == ("ped", "cyc") and parse_nms_classes("all") == ("veh", "ped", "cyc")
     assert parse_nms_classes("none") == ()
@@ -142,10 +142,10 @@ def test_eval_on_a_prepared_cache(tmp_path, tiny_segments, small_cfg):
 
 def test_variant_names_and_labels_carry_every_nms_setting():
     # Two selections that keep different boxes never share a folder, and the report's row says why.
-    top = EvalConfig(score_threshold=0.0, nms_classes=("ped", "cyc"), top_n=300)
+    top = Selection(score_threshold=0.0, nms_classes=("ped", "cyc"), top_n=300)
     assert top.variant_name() == "nms-ped-cyc-score0.1+top300"
     assert top.nms_label() == "NMS ped,cyc at score >= 0.1"
     other = replace(top, nms_score_threshold=0.2, nms_iou_threshold=0.5, nms_mode="3d")
     assert other.variant_name() == "nms-ped-cyc-score0.2-iou0.5-3d+top300"
     assert other.nms_label() == "NMS ped,cyc at score >= 0.2, IoU 0.5, 3D IoU"
-    assert EvalConfig().nms_label() == "" and EvalConfig().variant_name() == "score0.1"
+    assert Selection().nms_label() == "" and Selection().variant_name() == "score0.1"

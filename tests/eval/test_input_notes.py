@@ -12,7 +12,7 @@ import pytest
 
 from conquer.errors import DataError
 from conquer.eval.evaluate import run_eval
-from conquer.eval.selection import EvalConfig
+from conquer.eval.selection import EvalConfig, Selection
 from conquer_cli.app import main
 from tests.support.stress_frames import write_eval_files
 
@@ -61,7 +61,7 @@ def test_every_score_below_the_threshold_is_a_note(files, capsys):
                 "--out", str(tmp / "ev")], capsys)
     assert "note: every prediction scores below --score-threshold 0.1 (max 0.07): nothing selected" in out
     # A threshold some prediction reaches: no note.
-    assert not run_eval(tmp / "low.parquet", tmp / "o2", EvalConfig(score_threshold=0.05),
+    assert not run_eval(tmp / "low.parquet", tmp / "o2", EvalConfig(Selection(score_threshold=0.05)),
                         ground_truth=tmp / "gt.parquet").notes
 
 

@@ -14,7 +14,7 @@ import torch
 from conquer.box_table import write_ground_truth
 from conquer.checkpoint import save_checkpoint
 from conquer.eval.evaluate import run_eval
-from conquer.eval.selection import EvalConfig
+from conquer.eval.selection import EvalConfig, Selection
 from conquer.models.detector import ConQueR
 from conquer.report.collect import collect
 from conquer_cli.app import main
@@ -80,12 +80,12 @@ def test_an_out_folder_with_an_earlier_eval_is_refused_unless_overwrite(files, c
 
 def test_a_rerun_removes_the_variants_it_does_not_write(files):
     out = files / "out"
-    nms = EvalConfig(nms_classes=("ped", "cyc"))
+    nms = EvalConfig(Selection(nms_classes=("ped", "cyc")))
     assert list(run_eval(files / "pred.parquet", out, nms, ground_truth=files / "gt.parquet").variants) == [
         "score0.1", "score0.1+nms-ped-cyc-score0.1"]
     # Beside them: a variant folder of an older call holding a file of the user's, a folder eval
     # did not write, and a metrics.json of another variant's name (copied, not eval's for that folder).
-    top = EvalConfig(score_threshold=0.0, top_n=5)
+    top = EvalConfig(Selection(score_threshold=0.0, top_n=5))
     run_eval(files / "pred.parquet", files / "older", top, ground_truth=files / "gt.parquet")
     (files / "older" / "top5").rename(out / "top5")
     (out / "top5" / "mine.txt").write_text("keep me")

@@ -10,7 +10,7 @@ import pytest
 from conquer.box_table import write_ground_truth
 from conquer.errors import DataError
 from conquer.eval.evaluate import run_eval
-from conquer.eval.selection import EvalConfig
+from conquer.eval.selection import EvalConfig, Selection
 from conquer_cli.app import main
 from tests.support.stress_frames import ground_truth_table, prediction_table, random_frames
 
@@ -37,13 +37,14 @@ def files(tmp_path):
 
 
 @pytest.mark.parametrize("cfg, message", [
-    (EvalConfig(score_threshold=0.2), "score threshold 0.2 below the file's floor 0.3"),
-    (EvalConfig(score_threshold=0.0, top_n=6), "--top-n 6 above the file's 5"),
+    (EvalConfig(Selection(score_threshold=0.2)), "score threshold 0.2 below the file's floor 0.3"),
+    (EvalConfig(Selection(score_threshold=0.0, top_n=6)), "--top-n 6 above the file's 5"),
     # The no-NMS twin (always written) needs every pair above 0.0, though NMS's score covers all classes.
-    (EvalConfig(score_threshold=0.0, nms_classes=("veh", "ped", "cyc"), nms_score_threshold=0.3),
+    (EvalConfig(Selection(score_threshold=0.0, nms_classes=("veh", "ped", "cyc"), nms_score_threshold=0.3)),
      "below the file's floor"),
     # NMS's score covers only the NMS classes: vehicles would need every pair above 0.1.
-    (EvalConfig(score_threshold=0.1, nms_classes=("ped", "cyc"), nms_score_threshold=0.5), "below the file's floor"),
+    (EvalConfig(Selection(score_threshold=0.1, nms_classes=("ped", "cyc"), nms_score_threshold=0.5)),
+     "below the file's floor"),
 ])
 def test_refuses_selections_the_file_cannot_serve(files, cfg, message):
     with pytest.raises(DataError, match=message):
@@ -54,10 +55,10 @@ def test_refuses_selections_the_file_cannot_serve(files, cfg, message):
 
 
 @pytest.mark.parametrize("cfg", [
-    EvalConfig(score_threshold=0.3),  # every pair >= the floor is in the file
-    EvalConfig(score_threshold=0.5, top_n=50),  # a top-N above N is exact above the floor
-    EvalConfig(score_threshold=0.0, top_n=5),  # the file's top N
-    EvalConfig(score_threshold=0.3, nms_classes=("ped", "cyc")),
+    EvalConfig(Selection(score_threshold=0.3)),  # every pair >= the floor is in the file
+    EvalConfig(Selection(score_threshold=0.5, top_n=50)),  # a top-N above N is exact above the floor
+    EvalConfig(Selection(score_threshold=0.0, top_n=5)),  # the file's top N
+    EvalConfig(Selection(score_threshold=0.3, nms_classes=("ped", "cyc"))),
 ])
 def test_serves_what_it_holds_and_records_it(files, cfg):
     res = run_eval(files / "pred.parquet", files / "out", cfg, ground_truth=files / "gt.parquet")
@@ -69,7 +70,7 @@ def test_serves_what_it_holds_and_records_it(files, cfg):
 def test_file_holding_every_pair_serves_any_selection(files):
     table = pq.read_table(files / "plain.parquet")
     pq.write_table(table.replace_schema_metadata({PREDICT_META: _record(50, 0.3, 50)}), files / "all.parquet")
-    res = run_eval(files / "all.parquet", files / "out", EvalConfig(score_threshold=0.0),
+    res = run_eval(files / "all.parquet", files / "out", EvalConfig(Selection(score_threshold=0.0)),
                    ground_truth=files / "gt.parquet")
     assert res.variants["all"]["meta"]["prediction_source"]["pairs_per_frame"] == 50
 
@@ -77,7 +78,8 @@ def test_file_holding_every_pair_serves_any_selection(files):
 def test_nms_top_n_below_the_floor_notes_short_frames(files):
     # Top-40 after NMS with scores down to 0: where NMS leaves fewer than 40, pairs the file
     # left out could have filled the frame; eval says so instead of refusing.
-    cfg = EvalConfig(score_threshold=0.0, nms_classes=("veh", "ped", "cyc"), nms_score_threshold=0.0, top_n=40)
+    cfg = EvalConfig(Selection(score_threshold=0.0, nms_classes=("veh", "ped", "cyc"), nms_score_threshold=0.0,
+                               top_n=40))
     table = pq.read_table(files / "plain.parquet")
     pq.write_table(table.replace_schema_metadata({PREDICT_META: _record(40, 0.0, 10_000)}), files / "p.parquet")
     res = run_eval(files / "p.parquet", files / "out", cfg, ground_truth=files / "gt.parquet")

@@ -1,4 +1,5 @@
-"""EvalConfig checks its own choices; `conquer eval` reports them as usage errors of its options."""
+"""EvalConfig and its Selection check their own choices; `conquer eval` reports them as usage errors of its
+options. A Selection round-trips through metrics.json's dict, and reads older metrics as the defaults they ran with."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import dataclasses
 import pytest
 
 from conquer.errors import ConquerError
-from conquer.eval.selection import EvalConfig, SelectionError
+from conquer.eval.selection import SCORE_01_NMS_PED_CYC, TOP_300, EvalConfig, Selection, SelectionError
 from conquer_cli.app import main
 
 BAD_FIELDS = [
@@ -19,12 +20,31 @@ BAD_FIELDS = [
 
 @pytest.mark.parametrize("fields, name, reason", BAD_FIELDS)
 def test_eval_config_checks_its_choices(fields, name, reason):
+    cls = EvalConfig if name == "metrics_backend" else Selection
     with pytest.raises(SelectionError) as exc:
-        EvalConfig(**fields)
+        cls(**fields)
     assert isinstance(exc.value, ConquerError)
     assert (exc.value.field, exc.value.reason, str(exc.value)) == (name, reason, f"{name}: {reason}")
     with pytest.raises(SelectionError):
-        dataclasses.replace(EvalConfig(), **fields)
+        dataclasses.replace(cls(), **fields)
+
+
+@pytest.mark.parametrize("sel", [Selection(), TOP_300, SCORE_01_NMS_PED_CYC, Selection(
+    score_threshold=0.2, nms_classes=("veh",), nms_iou_threshold=0.5, nms_score_threshold=0.3, nms_mode="3d",
+    top_n=100, max_range=100.5)])
+def test_a_selection_round_trips_through_its_metrics_dict(sel):
+    assert Selection.from_dict(sel.to_dict()) == sel
+    assert Selection.from_dict(sel.to_dict()).variant_name() == sel.variant_name()
+
+
+def test_the_nms_settings_count_only_with_nms_classes():
+    # Without NMS classes two selections differing only in unused NMS settings are one selection.
+    assert Selection(nms_iou_threshold=0.3) == Selection()
+    assert Selection(nms_classes=("ped",), nms_iou_threshold=0.3) != Selection(nms_classes=("ped",))
+    assert SCORE_01_NMS_PED_CYC.without_nms() == Selection()
+    # metrics.json of an older version (no NMS settings): the defaults it ran with.
+    old = {"score_threshold": 0.1, "nms_classes": ["ped", "cyc"], "top_n": None}
+    assert Selection.from_dict(old) == SCORE_01_NMS_PED_CYC
 
 
 @pytest.mark.parametrize("args, option, reason", [

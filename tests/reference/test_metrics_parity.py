@@ -9,7 +9,7 @@ from conquer.classes import CLASS_NAMES
 from conquer.eval.evaluate import _ap_block, _range_of
 from conquer.eval.loading import Boxes
 from conquer.eval.official_backend import official_metrics
-from conquer.eval.selection import EvalConfig
+from conquer.eval.selection import EvalConfig, Selection
 from conquer.eval.wod_metrics import effective_level
 from tests.support.stress_frames import random_frames
 
@@ -22,7 +22,7 @@ def _ours(d: dict) -> tuple[dict, dict]:
     pred = Boxes(frame=d["pd_frame"], box=d["pd_box"], label=d["pd_type"], score=d["pd_score"])
     gt = Boxes(frame=d["gt_frame"], box=d["gt_box"], label=d["gt_type"], num_points=d["gt_num_points"],
                difficulty=d["gt_difficulty"], ids=np.arange(len(d["gt_frame"])))
-    cfg = EvalConfig(score_threshold=0.0)
+    cfg = EvalConfig(Selection(score_threshold=0.0))
     main = _ap_block(pred, gt, cfg)
     ps, gs = _range_of(pred.box, cfg.range_edges), _range_of(gt.box, cfg.range_edges)
     ranges = {s: _ap_block(pred.take(ps == s), gt.take(gs == s), cfg) for s in range(3)}

@@ -12,7 +12,7 @@ import pytest
 from conquer.box_table import BOX_COLUMNS, write_ground_truth
 from conquer.config import load_config
 from conquer.eval.evaluate import run_eval
-from conquer.eval.selection import EvalConfig
+from conquer.eval.selection import EvalConfig, Selection
 from conquer.report.collect import collect, seed_groups
 from conquer.report.report import make_report
 from tests.support.stress_frames import random_frames
@@ -56,9 +56,9 @@ def _run(tmp: Path, name: str, config: str, seed: int, pred: pa.Table, training:
             "config_name": cfg.name, "config": cfg.to_dict()}
     if training is not None:
         meta["training"] = training
-    for sel in (EvalConfig(score_threshold=0.0, top_n=300),
-                EvalConfig(score_threshold=0.1, nms_classes=("ped", "cyc"))):
-        run_eval(tmp / f"{name}.parquet", tmp / root / name / sel.variant_name(), sel,
+    for sel in (EvalConfig(Selection(score_threshold=0.0, top_n=300)),
+                EvalConfig(Selection(score_threshold=0.1, nms_classes=("ped", "cyc")))):
+        run_eval(tmp / f"{name}.parquet", tmp / root / name / sel.selection.variant_name(), sel,
                  ground_truth=tmp / "gt.parquet", meta=meta)
 
 

@@ -11,9 +11,9 @@ import pytest
 
 from conquer.box_table import write_ground_truth
 from conquer.config import load_config
+from conquer.eval.selection import SCORE_01, SCORE_01_NMS_PED_CYC, TOP_300, Selection
 from conquer.report.collect import collect, run_folder
 from conquer.report.paper import paper_row
-from conquer.report.selections import SCORE_01, SCORE_01_NMS_PED_CYC, TOP_300, Selection
 from conquer.report.tables import main_table, nms_pairs
 from conquer_cli.app import main
 from tests.support.stress_frames import ground_truth_table, prediction_table, random_frames
@@ -73,7 +73,7 @@ def test_paper_rows():
     wide = load_config(REPO / "configs" / "conquer_wide_wod.toml").to_dict()
     assert paper_row("ConQueR", wide, SCORE_01_NMS_PED_CYC)["mAPH"] == 71.6
     assert paper_row("ConQueR", wide, SCORE_01)["mAP"] == 73.1
-    assert paper_row("ConQueR", wide, Selection.with_nms(SCORE_01, ("veh",))) is None
+    assert paper_row("ConQueR", wide, SCORE_01.with_nms(("veh",))) is None
     assert paper_row("Voxel-DETR", {"name": "voxel_detr_wod"}, TOP_300)["mAP"] == 68.8
     assert paper_row("Voxel-DETR", {"name": "voxel_detr_wod"}, SCORE_01) is None
     # The paper's NMS at another IoU is another selection.
@@ -83,20 +83,20 @@ def test_paper_rows():
 
 def test_selections_are_matched_by_value_not_by_label():
     """A label can hide a setting (top-300 over a score threshold) or round one; the value does neither."""
-    plain = Selection.of({"top_n": 300, "score_threshold": 0.0, "nms_classes": []})
-    assert plain == TOP_300 and plain.label == "top-300"
-    over_score = Selection.of({"top_n": 300, "score_threshold": 0.3})
-    assert over_score != TOP_300 and over_score.label == "score >= 0.3, top-300"
-    near = Selection.of({"score_threshold": 0.1000001})
-    assert near.label == SCORE_01.label and near != SCORE_01
+    plain = Selection.from_dict({"top_n": 300, "score_threshold": 0.0, "nms_classes": []})
+    assert plain == TOP_300 and plain.label() == "top-300"
+    over_score = Selection.from_dict({"top_n": 300, "score_threshold": 0.3})
+    assert over_score != TOP_300 and over_score.label() == "score >= 0.3, top-300"
+    near = Selection.from_dict({"score_threshold": 0.1000001})
+    assert near.label() == SCORE_01.label() and near != SCORE_01
     # metrics of older versions without the NMS settings read as the defaults they ran with
-    assert Selection.of({"score_threshold": 0.1, "nms_classes": ["ped", "cyc"]}) == SCORE_01_NMS_PED_CYC
+    assert Selection.from_dict({"score_threshold": 0.1, "nms_classes": ["ped", "cyc"]}) == SCORE_01_NMS_PED_CYC
     assert SCORE_01_NMS_PED_CYC.without_nms() == SCORE_01
-    assert SCORE_01_NMS_PED_CYC.label == "score >= 0.1 + NMS ped,cyc at score >= 0.1"
+    assert SCORE_01_NMS_PED_CYC.label() == "score >= 0.1 + NMS ped,cyc at score >= 0.1"
     # a range cut is part of the selection (and of its label); metrics without one read as none
-    cut = Selection.of({"score_threshold": 0.1, "max_range": 100.5})
-    assert cut != SCORE_01 and cut.label == "score >= 0.1, within 100.5 m"
-    assert Selection.of({"score_threshold": 0.1, "max_range": None}) == SCORE_01
+    cut = Selection.from_dict({"score_threshold": 0.1, "max_range": 100.5})
+    assert cut != SCORE_01 and cut.label() == "score >= 0.1, within 100.5 m"
+    assert Selection.from_dict({"score_threshold": 0.1, "max_range": None}) == SCORE_01
 
 
 def test_predictions_without_a_checkpoint_are_named_by_their_label(tmp_path):
