@@ -11,7 +11,6 @@ from pathlib import Path
 import typer
 
 from conquer.config import Config, load_config, parse_override
-from conquer.errors import ConquerError
 from conquer_cli.console import INPUTS, OUTPUT, console, device_option, err_console, help_text, info, options
 
 HELP = help_text("""Train a detector on a prepared cache split.
@@ -133,7 +132,7 @@ def train_command(
             "time_budget_s": None if time_budget is None else time_budget * 60}
     if resume:
         kept, threads = _resumed(run_dir, kept, threads)
-    opts = _train_options(run_dir, resume, device, threads or "auto", kept)
+    opts = _train_options(run_dir, resume, device, threads or "auto", {**kept, "allow_config_change": allow_change})
     _check_whole(opts, allow_partial)
     rank = int(os.environ.get("RANK", "0"))
     display = _Display(show=rank == 0 and not options.quiet and err_console.is_terminal)
@@ -162,10 +161,14 @@ def _check_start(time_budget: float | None, resume: bool, init: Path | None) -> 
 
 def _resumed(run_dir: Path, kept: dict, threads: str | None) -> tuple[dict, str | None]:
     """A resumed run's options (its run.json's where not given) and threads (its own, unless given)."""
+    from conquer.train.resume import ResumeRefused, recorded_threads, resumed_options
     from conquer.train.run_log import read_run_record
 
     record = read_run_record(run_dir)
-    return _resumed_options(run_dir, record, kept), threads or _recorded_threads(record or {})
+    try:
+        return resumed_options(run_dir, record, kept), threads or recorded_threads(record or {})
+    except ResumeRefused as exc:
+        raise typer.BadParameter(str(exc), param_hint=exc.option) from None
 
 
 def _report_end(result, rank: int, run_dir: Path) -> None:
@@ -184,38 +187,26 @@ def _report_end(result, rank: int, run_dir: Path) -> None:
              + (f"; best {result.best_checkpoint}" if result.best_checkpoint else ""))
 
 
-def _run_config_file(path: Path) -> Config:
-    """A run's own config.toml: conquer train writes every section, so one that lacks any is
-    damaged (an empty or cut file still parses as TOML, with defaults for the rest)."""
-    import dataclasses
-
-    from conquer.config.loading import config_file_keys
-
-    keys = config_file_keys(path)
-    missing = [f.name for f in dataclasses.fields(Config) if f.name not in keys]
-    if missing:
-        raise ConquerError(f"{path} is damaged: it lacks {', '.join(missing)} (conquer train writes every section); "
-                           "restore it (every checkpoint of the run holds its config) or start a new run")
-    return load_config(path)
-
-
 def _run_config(run_dir: Path, config: Path | None, cache: Path | None, resume: bool, set_: list[str],
                 train_overrides: dict, allow_change: bool = False) -> Config:
     """The config to train with: the run's own config.toml on --resume (another --config / --set
-    only with ``allow_change``), else --config with --set and the train.* options on top."""
+    only with ``allow_change``: :mod:`conquer.train.resume`), else --config with --set and the
+    train.* options on top."""
+    from conquer.train.resume import ResumeRefused, resume_config, run_config
     from conquer.train.trainer import replace_train
 
     if resume:
-        cfg_file = run_dir / "config.toml"
-        if not cfg_file.exists():
-            raise ConquerError(f"--resume: {run_dir} is not a run folder (no config.toml)")
-        cfg = _run_config_file(cfg_file)
+        cfg = run_config(run_dir)
+        given = None
         if config is not None or set_:
-            given = load_config(config or cfg_file, dict(parse_override(x) for x in set_))
+            given = load_config(config or run_dir / "config.toml", dict(parse_override(x) for x in set_))
             # The train.* options left out are the run's, as they are everywhere on --resume.
             given = replace_train(given, **{k: getattr(cfg.train, k) if v is None else v
                                             for k, v in train_overrides.items()})
-            cfg = _changed_config(cfg, given, allow_change)
+        try:
+            cfg = resume_config(cfg, given, allow_change)
+        except ResumeRefused as exc:
+            raise typer.BadParameter(str(exc), param_hint=exc.option) from None
         for key, value in train_overrides.items():
             if value is not None and value != getattr(cfg.train, key):
                 raise typer.BadParameter(f"a resumed run keeps its config.toml (train.{key} = "
@@ -228,58 +219,6 @@ def _run_config(run_dir: Path, config: Path | None, cache: Path | None, resume: 
         raise typer.BadParameter("required", param_hint="--cache")
     cfg = load_config(config, dict(parse_override(x) for x in set_))
     return replace_train(cfg, **{k: v for k, v in train_overrides.items() if v is not None})
-
-
-def _changed_config(run_cfg: Config, given: Config, allow_change: bool) -> Config:
-    """On --resume with --config / --set: the run's config where they say the same; where they
-    differ, refused naming the keys, or (``--allow-config-change``) the given one, its changes
-    recorded for the run (``config_change`` in metrics.jsonl, the log)."""
-    from conquer.config.changes import config_changes, describe_changes
-
-    changes = config_changes(run_cfg, given)
-    if changes and not allow_change:
-        raise typer.BadParameter(
-            f"the run's config.toml differs from the one given in {len(changes)} key(s): "
-            f"{describe_changes(changes)}; leave --config / --set out to resume as trained, or pass "
-            "--allow-config-change (recorded in the run's metrics.jsonl)", param_hint="--config / --set")
-    return given if changes else run_cfg
-
-
-#: What --resume reads from the run's run.json when left out; given, it must be the run's value (the data
-#: and the schedule depend on it). --time-limit may change (left out: the run's); --tensorboard stays on.
-_KEPT = {"cache": "--cache", "val": "--val", "max_steps": "--max-steps", "time_budget_s": "--time-budget"}
-
-
-def _resumed_options(run_dir: Path, record: dict | None, given: dict) -> dict:
-    """The options of a resumed run: the ones recorded in its run.json (``record``), checked against those given."""
-    from conquer.train.run_log import RUN_RECORD
-
-    if record is None:  # started by an older conquer: what it was given is not known
-        if given["cache"] is None:
-            raise typer.BadParameter(f"give the training split again ({run_dir} has no {RUN_RECORD})",
-                                     param_hint="--cache")
-        return given
-    kept = dict(given)
-    for key, opt in _KEPT.items():
-        was, now = record.get(key), given[key]
-        if key in ("cache", "val"):
-            was = None if was is None else Path(was)
-            now = None if now is None else now.resolve()
-        if now is not None and now != was:
-            shown = "" if was is None else f" {was / 60:g}" if key == "time_budget_s" else f" {was}"
-            raise typer.BadParameter(f"{run_dir} was started {'without' if was is None else 'with'} {opt}{shown}: "
-                                     "leave it out when resuming, or give the same value", param_hint=opt)
-        kept[key] = was
-    if given["time_limit_s"] is None:
-        kept["time_limit_s"] = record.get("time_limit_s")
-    kept["tensorboard"] = given["tensorboard"] or bool(record.get("tensorboard"))
-    return kept
-
-
-def _recorded_threads(record: dict) -> str:
-    """The --threads a run was started with (its run.json ``record``): a fixed count keeps a resume
-    bitwise reproducible."""
-    return "auto" if record.get("tune_threads", True) or record.get("threads") is None else str(record["threads"])
 
 
 def _train_options(run_dir: Path, resume: bool, device: str, threads: str, kept: dict):

@@ -39,17 +39,21 @@ class TrainOptions:
     tensorboard: bool = False
     #: Start a new run from this checkpoint's weights (fine-tuning; a fresh optimiser and schedule).
     init: Path | None = None
+    #: With ``resume``: train on with a config that differs from the run's config.toml (the
+    #: changes recorded); without it a difference is refused (:mod:`conquer.train.resume`).
+    allow_config_change: bool = False
 
 
 def options_record(opts: TrainOptions) -> dict:
-    """What a run records of its options (``run.json``) for ``--resume``: every option but the run folder and
-    ``resume``, the split folders as absolute paths (a resume may start in another folder)."""
+    """What a run records of its options (``run.json``) for ``--resume``: every option but the run folder,
+    ``resume`` and ``allow_config_change`` (a call's, not the run's), the split folders as absolute paths (a
+    resume may start in another folder)."""
     record = {}
     for f in fields(opts):
         value = getattr(opts, f.name)
         if f.name in ("cache", "val", "init") and value is not None:
             value = str(Path(value).resolve())
-        if f.name not in ("run_dir", "resume"):
+        if f.name not in ("run_dir", "resume", "allow_config_change"):
             record[f.name] = value
     return record
 

@@ -74,6 +74,7 @@ from conquer.train.distributed import (
 from conquer.train.init_weights import load_initial_weights
 from conquer.train.optim import amp_enabled, build_optimizer, build_scheduler, clip_gradients
 from conquer.train.options import StepInfo, TrainOptions, TrainResult
+from conquer.train.resume import check_resume
 from conquer.train.rng import rng_state, seed_everything, set_rng_state
 from conquer.train.run_log import (
     TensorBoardLog,
@@ -254,6 +255,7 @@ class Trainer(TimeBudget, StepLogging):
         if self.opts.resume:
             if not last.exists():
                 raise ConquerError(f"--resume: no checkpoint to resume from ({last} does not exist)")
+            check_resume(self.cfg, self.opts)  # what conquer train --resume refuses, refused here too
         elif last.exists() or (self.run_dir / "metrics.jsonl").exists():
             raise ConquerError(f"{self.run_dir} already holds a run: pass --resume to continue it, "
                                "or choose another --name")

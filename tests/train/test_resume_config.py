@@ -47,3 +47,30 @@ def test_resume_refuses_a_changed_config_unless_allowed(tiny_cache, tmp_path):
     rows = [json.loads(line) for line in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
     assert [r["config_change"] for r in rows if "config_change" in r] == [{"train.optim.lr": [0.001, 0.002]}]
     assert "changed config (train.optim.lr: 0.001 -> 0.002)" in (tmp_path / "r" / "train.log").read_text()
+
+
+def test_the_trainer_from_python_refuses_what_the_cli_refuses(tiny_cache, tmp_path):
+    """The resume rules live in the library: a Trainer built in Python with another config, step cap
+    or training split than its run's is refused as `conquer train --resume` refuses them."""
+    import dataclasses
+
+    import pytest
+
+    from conquer.train.resume import ResumeRefused
+    from conquer.train.trainer import Trainer, TrainOptions, replace_train
+
+    cfg = replace_train(load_config(TINY), workers=0)
+    _, cache = tiny_cache("train")
+    _, val = tiny_cache("val")
+    opts = TrainOptions(cache=cache, run_dir=tmp_path / "r", max_steps=2, device="cpu", threads=1)
+    Trainer(cfg, opts).run()
+    resume = dataclasses.replace(opts, resume=True)
+    other = replace_train(cfg, optim=dataclasses.replace(cfg.train.optim, lr=0.002))
+    with pytest.raises(ResumeRefused, match=r"train.optim.lr: 0.001 -> 0.002.*--allow-config-change"):
+        Trainer(other, resume)
+    with pytest.raises(ResumeRefused, match="was started without --val"):
+        Trainer(cfg, dataclasses.replace(resume, val=val))
+    with pytest.raises(ResumeRefused, match="was started with --cache"):
+        Trainer(cfg, dataclasses.replace(resume, cache=val))
+    # Allowed, the changed config trains on (and is recorded, as from the CLI).
+    assert Trainer(other, dataclasses.replace(resume, allow_config_change=True)).step == 0

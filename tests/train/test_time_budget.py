@@ -8,6 +8,7 @@ import torch
 from conquer.checkpoint import load_checkpoint
 from conquer.models.detector import ConQueR
 from conquer.train.optim import build_optimizer, build_scheduler, rebuild_scheduler, stretch_scheduler
+from conquer.train.resume import ResumeRefused
 from conquer.train.run_span import RunSpan
 from conquer.train.sampler import EpochBatchSampler
 from conquer.train.trainer import Trainer, TrainingError, TrainOptions, replace_train
@@ -186,9 +187,11 @@ def test_resume_after_planning_follows_the_recorded_plan(budget_run, tiny_cfg, c
     with pytest.raises(Interrupt):
         first.run()
     assert load_checkpoint(run_dir / "checkpoints" / "last.pt")["plan"]["total_steps"] == 6
-    # Another budget on the command line: the run keeps its own plan (no re-timing).
+    # Another budget is refused (as conquer train --resume refuses it); the run's own keeps its plan (no re-timing).
+    with pytest.raises(ResumeRefused, match="was started with --time-budget 0.1"):
+        Trainer(tiny_cfg, _budget_opts(caches, run_dir, 60.0, resume=True))
     events: list[str] = []
-    resumed = _fake_clock(Trainer(tiny_cfg, _budget_opts(caches, run_dir, 60.0, resume=True), on_event=events.append))
+    resumed = _fake_clock(Trainer(tiny_cfg, _budget_opts(caches, run_dir, 6.0, resume=True), on_event=events.append))
     result = resumed.run()
     assert "resumed at step 4 of 6" in events and not any(e.startswith("planned") for e in events)
     assert result.steps == resumed.total_steps == 6 and result.plan == budget_run[1].plan and result.plan_met
@@ -196,6 +199,9 @@ def test_resume_after_planning_follows_the_recorded_plan(budget_run, tiny_cfg, c
     records = read_records(run_dir)
     assert [r["step"] for r in records if "loss" in r] == [1, 2, 3, 4, 5, 6]
     assert len([r for r in records if "plan" in r]) == 1
+    with pytest.raises(ResumeRefused, match="was started with --max-steps 8"):
+        Trainer(tiny_cfg, TrainOptions(cache=caches[0], run_dir=run_dir, max_steps=7, resume=True))
+    (run_dir / "run.json").unlink()  # a run of an older version: the checkpoint's plan still refuses it
     with pytest.raises(TrainingError, match="of a 8-step cap"):
         Trainer(tiny_cfg, TrainOptions(cache=caches[0], run_dir=run_dir, max_steps=7, resume=True)).run()
 

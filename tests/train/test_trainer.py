@@ -18,6 +18,7 @@ import torch
 from conquer.checkpoint import load_checkpoint
 from conquer.config import config_from_dict, load_config
 from conquer.errors import ConquerError
+from conquer.train.resume import ResumeRefused
 from conquer.train.trainer import Trainer, TrainingError, TrainOptions, replace_train
 from conquer_cli.app import main
 from tests.support.train_runs import read_records, run_trainer
@@ -79,6 +80,10 @@ def test_resume_reaches_the_same_weights(config, tiny_cfg, caches, tmp_path):
         assert ema and any((a[n] != a[n.replace("ema_decoder.", "decoder.")]).any() for n in ema)
     # ... and the optimiser state and schedule too.
     assert straight.scheduler.state_dict()["last_epoch"] == resumed.scheduler.state_dict()["last_epoch"] == 2 * k
+    # From Python the trainer refuses what conquer train --resume refuses: here another step cap.
+    with pytest.raises(ResumeRefused, match="was started with --max-steps 8"):
+        Trainer(tiny_cfg, TrainOptions(cache=caches[0], run_dir=tmp_path / "b", max_steps=5, resume=True))
+    (tmp_path / "b" / "run.json").unlink()  # a run of an older version: the checkpoint's plan still refuses it
     with pytest.raises(TrainingError, match="planned 8 steps"):
         Trainer(tiny_cfg, TrainOptions(cache=caches[0], run_dir=tmp_path / "b", max_steps=5, resume=True)).run()
 
