@@ -35,7 +35,8 @@ def _read_all(split: Path) -> float:
 
 
 def _loader(split: Path, batches: int) -> float:
-    from conquer.train.trainer import Trainer, TrainOptions, replace_train
+    from conquer.config import replace_train
+    from conquer.train.trainer import Trainer, TrainOptions
 
     cfg = replace_train(load_config(ROOT / "configs" / "voxel_detr_tiny.toml"), workers=0)
     with tempfile.TemporaryDirectory() as tmp:

@@ -25,10 +25,10 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from conquer.config import load_config  # noqa: E402
+from conquer.config import load_config, replace_train  # noqa: E402
 from conquer.data.prepare import prepare  # noqa: E402
 from conquer.synth import PRESETS, synthesize  # noqa: E402
-from conquer.train.trainer import Trainer, TrainOptions, replace_train  # noqa: E402
+from conquer.train.trainer import Trainer, TrainOptions  # noqa: E402
 
 WARMUP_STEPS = 2
 

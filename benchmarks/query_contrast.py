@@ -26,8 +26,8 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from conquer.config import load_config  # noqa: E402
-from conquer.train.trainer import Trainer, TrainOptions, replace_train, to_device  # noqa: E402
+from conquer.config import load_config, replace_train  # noqa: E402
+from conquer.train.trainer import Trainer, TrainOptions, to_device  # noqa: E402
 
 
 def _sync(device: torch.device) -> None:

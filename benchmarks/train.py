@@ -190,8 +190,8 @@ def measure(args: argparse.Namespace, wait_policy: str) -> dict:
     """One process's measurements (torch is imported here, after OMP_WAIT_POLICY is set)."""
     import torch
 
-    from conquer.config import load_config
-    from conquer.train.trainer import Trainer, TrainOptions, replace_train
+    from conquer.config import load_config, replace_train
+    from conquer.train.trainer import Trainer, TrainOptions
 
     cfg = load_config(args.config)
     cfg = replace_train(cfg, workers=args.workers, **({"batch_size": args.batch_size} if args.batch_size else {}))

@@ -192,8 +192,8 @@ def _run_config(run_dir: Path, config: Path | None, cache: Path | None, resume: 
     """The config to train with: the run's own config.toml on --resume (another --config / --set
     only with ``allow_change``: :mod:`conquer.train.resume`), else --config with --set and the
     train.* options on top."""
+    from conquer.config import replace_train
     from conquer.train.resume import ResumeRefused, resume_config, run_config
-    from conquer.train.trainer import replace_train
 
     if resume:
         cfg = run_config(run_dir)

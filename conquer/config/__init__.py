@@ -16,7 +16,7 @@ predict), :mod:`~conquer.config.experiment` (:class:`Config`),
 
 from conquer.config.conquer_parts import DenoisingConfig, EmaConfig, NoisedGTConfig, QueryContrastConfig
 from conquer.config.data import PrepareConfig, VoxelConfig
-from conquer.config.experiment import Config
+from conquer.config.experiment import Config, replace_train
 from conquer.config.loading import (
     apply_overrides,
     config_files,
@@ -40,5 +40,5 @@ __all__ = [
     "AugmentConfig", "BackboneConfig", "Config", "DenoisingConfig", "DirectionConfig", "EmaConfig", "LossConfig",
     "MatcherConfig", "ModelConfig", "NoisedGTConfig", "OptimConfig", "PredictConfig", "PrepareConfig",
     "QueryContrastConfig", "TrainConfig", "TransformerConfig", "VoxelConfig", "apply_overrides", "config_files",
-    "config_from_dict", "config_to_toml", "load_config", "merge_dicts", "parse_override",
+    "config_from_dict", "config_to_toml", "load_config", "merge_dicts", "parse_override", "replace_train",
 ]

@@ -29,3 +29,8 @@ class Config:
     def digest(self) -> str:
         """Stable hash of the whole config (16 hex digits), e.g. for eval's ``meta``."""
         return sha256_json(self.to_dict())[:16]
+
+
+def replace_train(cfg: Config, **changes) -> Config:
+    """A copy of ``cfg`` with ``train`` fields changed (CLI overrides)."""
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **changes))

@@ -6,11 +6,17 @@ from __future__ import annotations
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
+from conquer.errors import ConquerError
+
 #: Steps a time budget skips before timing (the first ones pay for allocations, loader
 #: start-up and one-off kernel choices).
 PLAN_WARMUP_STEPS = 2
 #: Steps a time budget times, after the warm-up, to plan the rest of the run.
 PLAN_TIMED_STEPS = 6
+
+
+class TrainingError(ConquerError):
+    """Training cannot go on (non-finite loss, incompatible resume, ...)."""
 
 
 @dataclass

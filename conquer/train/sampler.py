@@ -12,8 +12,9 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator
 
 import numpy as np
-from torch.utils.data import Sampler
+from torch.utils.data import DataLoader, Sampler
 
+from conquer.config import TrainConfig
 from conquer.train.run_span import RunSpan
 
 
@@ -50,3 +51,14 @@ class EpochBatchSampler(Sampler[list[tuple[int, int, int, bool]]]):
             mine = chunk[self.rank * self.bs:(self.rank + 1) * self.bs]
             gt_aug = self.span is None or self.span().gt_aug(self.epoch, step)
             yield [(int(i), self.epoch, step, gt_aug) for i in mine]
+
+
+def epoch_loader(dataset, train: TrainConfig, epoch: int, start: int, batch_size: int, rank: int, ranks: int,
+                 span: Callable[[], RunSpan], collate_fn: Callable, device) -> DataLoader:
+    """The loader of one epoch from batch ``start``: rank ``rank`` of ``ranks``'s ``batch_size``
+    frames of every global batch, GT-Aug marked by the run's current ``span``."""
+    from conquer.train.threads import worker_init
+
+    sampler = EpochBatchSampler(len(dataset), batch_size, train.seed, epoch, start, rank, ranks, span=span)
+    return DataLoader(dataset, batch_sampler=sampler, num_workers=train.workers, worker_init_fn=worker_init,
+                      collate_fn=collate_fn, pin_memory=device.type == "cuda")

@@ -36,7 +36,11 @@ This module imports torch only inside the functions that need it.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from typing import TypeVar
+
+T = TypeVar("T")
 
 #: OMP_WAIT_POLICY set for conquer's commands unless the environment has one: "PASSIVE"
 #: (idle threads sleep at once), "ACTIVE" (they spin), or "" (libgomp's default: spin a
@@ -217,3 +221,26 @@ class ThreadTuner:
                                                   int(state["since"]))
         self._probe = {int(k): list(v) for k, v in state["probe"].items()}
         self._recent = list(state["recent"])
+
+
+def tuned_call(tuner: ThreadTuner, now: Callable[[], float], call: Callable[[], T]) -> tuple[T, int | None]:
+    """``call()`` with the tuner's thread count, timed for it: (its result, the tuner's new choice or None)."""
+    import torch
+
+    if tuner.next_threads() != torch.get_num_threads():
+        torch.set_num_threads(tuner.next_threads())
+    t0 = now()
+    out = call()
+    return out, tuner.observe(now() - t0)
+
+
+def run_threads(threads: int | None, tune: bool, loader_workers: int, device,
+                processes: int) -> tuple[ThreadPolicy, ThreadTuner | None]:
+    """A training run's thread policy, applied, and its tuner (``tune``, on the CPU, with no count
+    fixed by ``threads`` or OMP_NUM_THREADS; else None)."""
+    fixed = threads if threads is not None else explicit_threads()
+    source = "--threads" if threads is not None else "OMP_NUM_THREADS"
+    policy = apply_thread_policy(choose_thread_policy(loader_workers, threads=fixed, processes=processes,
+                                                      source=source))
+    tuner = ThreadTuner(tuner_candidates(policy.intra_op)) if tune and fixed is None and device.type == "cpu" else None
+    return policy, tuner

@@ -32,17 +32,17 @@ every rank predicts its share of the frames, rank 0 joins and evaluates them
 validate at the same step. The trainer leaves a process group it joined when its run ends.
 
 Over 400 lines because the loop, its checkpoint and its exact resume share one state (step,
-optimiser, scheduler, RNG, data position); what is separable already lives beside it: the
-time budget (budget.py), stop signals, validation, the run log, threads, the sampler.
+optimiser, scheduler, RNG, data position). The rest of the run's state are values and objects
+of their own that the loop hands what they need: the run's length (``span``, a RunSpan), the
+time budget and its plan (budget.py), the training clock, the step logger and its window
+(step_log.py), the resume rules (resume.py); beside them stop signals, validation, threads, the sampler.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import itertools
-import time
 from collections.abc import Callable
 from contextlib import nullcontext
+from dataclasses import replace
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -59,8 +59,7 @@ from conquer.files import write_text_atomic
 from conquer.losses.criterion import LossResult, build_criterion
 from conquer.models.detector import ConQueR
 from conquer.train.batch import float32_outputs, to_device
-from conquer.train.budget import TimeBudget
-from conquer.train.direction_log import DirectionWindow
+from conquer.train.budget import TimeBudget, fade_changed, resumed_budget, resumed_plan, stop_reason
 from conquer.train.distributed import (
     every_rank_object,
     global_num_boxes,
@@ -72,8 +71,15 @@ from conquer.train.distributed import (
     wrap_ddp,
 )
 from conquer.train.init_weights import load_initial_weights
-from conquer.train.optim import amp_enabled, build_optimizer, build_scheduler, clip_gradients
-from conquer.train.options import StepInfo, TrainOptions, TrainResult
+from conquer.train.optim import (
+    amp_enabled,
+    build_optimizer,
+    build_scheduler,
+    clip_gradients,
+    rebuild_scheduler,
+    stretch_scheduler,
+)
+from conquer.train.options import StepInfo, TrainingError, TrainOptions, TrainResult
 from conquer.train.resume import check_resume
 from conquer.train.rng import rng_state, seed_everything, set_rng_state
 from conquer.train.run_log import (
@@ -85,23 +91,13 @@ from conquer.train.run_log import (
     truncate_jsonl,
     write_run_record,
 )
-from conquer.train.sampler import EpochBatchSampler, steps_per_epoch
-from conquer.train.step_log import StepLogging
+from conquer.train.run_span import RunSpan
+from conquer.train.sampler import epoch_loader, steps_per_epoch
+from conquer.train.step_log import StepLogger
 from conquer.train.stop_signals import StopSignals
-from conquer.train.threads import (
-    ThreadPolicy,
-    ThreadTuner,
-    apply_thread_policy,
-    choose_thread_policy,
-    explicit_threads,
-    tuner_candidates,
-    worker_init,
-)
-from conquer.train.validation import shared_precise_bn_copy, validate_split, validation_line
-
-
-class TrainingError(ConquerError):
-    """Training cannot go on (non-finite loss, incompatible resume, ...)."""
+from conquer.train.threads import run_threads, tuned_call
+from conquer.train.training_clock import TrainingClock
+from conquer.train.validation import precise_bn_model, validate_split, validation_line
 
 
 def _check_finite(loss: torch.Tensor, terms: dict[str, torch.Tensor], step: int, last_good: Path) -> None:
@@ -113,8 +109,10 @@ def _check_finite(loss: torch.Tensor, terms: dict[str, torch.Tensor], step: int,
     raise TrainingError(f"non-finite loss ({loss.item()}) at step {step}{part}: training stopped{keep}")
 
 
-class Trainer(TimeBudget, StepLogging):
-    """One training run (see the module docstring)."""
+class Trainer:
+    """One training run (see the module docstring). Its state beside the model and optimiser:
+    ``step``, the run's ``span`` (a value, replaced when a time budget plans the run), the
+    ``budget`` (None without one), the training ``clock`` and the step ``logger``."""
 
     def __init__(self, cfg: Config, opts: TrainOptions, on_step: Callable[[StepInfo], None] | None = None,
                  on_event: Callable[[str], None] | None = None):
@@ -139,25 +137,14 @@ class Trainer(TimeBudget, StepLogging):
                                f"{t.batch_size * self.world_size}")
         #: The steps --max-steps / epochs allow; a time budget plans at most this many.
         self.step_cap = opts.max_steps if opts.max_steps else t.epochs * self.spe
-        self.total_steps = self.step_cap
-        self.budget_s = opts.time_budget_s
-        if opts.time_budget_s is not None and (opts.time_budget_s <= 0 or opts.plan_timed_steps < 1
-                                               or opts.plan_warmup_steps < 0):
-            raise ConquerError("a time budget needs a positive budget, at least one timed step and no negative warm-up")
-        #: The budget's plan once fixed (see the module docstring).
-        self.plan: dict | None = None
-        #: The clock of step timing, the budget and the time limit (tests swap in a fake one).
-        self.clock: Callable[[], float] = time.perf_counter
-        self._train_time_before = 0.0  # training seconds of the runs this one resumes
-        self._t_run: float | None = None  # clock() when this process started training
-        self._val_s = 0.0  # seconds of validation since then (not training time)
-        self._step0 = 0  # the step this process started training at (the ETA's pace is this process's)
-        threads = opts.threads if opts.threads is not None else explicit_threads()
-        source = "--threads" if opts.threads is not None else "OMP_NUM_THREADS"
-        self.thread_policy: ThreadPolicy = apply_thread_policy(choose_thread_policy(
-            t.workers, threads=threads, processes=local_processes(), source=source))
-        tune = opts.tune_threads and threads is None and self.device.type == "cpu"
-        self.tuner = ThreadTuner(tuner_candidates(self.thread_policy.intra_op)) if tune else None
+        #: The run's length as planned now (the schedule's steps and the GT-Aug fade).
+        self.span = RunSpan(self.step_cap, self.spe, t.augment.gt_aug_fade_epochs)
+        self.budget = (TimeBudget(opts.time_budget_s, self.step_cap, opts.plan_warmup_steps, opts.plan_timed_steps,
+                                  self.device) if opts.time_budget_s is not None else None)
+        #: The clock of step timing, the budget and the time limit (tests swap in a fake ``now``).
+        self.clock = TrainingClock()
+        self.thread_policy, self.tuner = run_threads(opts.threads, opts.tune_threads, t.workers, self.device,
+                                                     local_processes())
         seed_everything(t.seed)
         self.model = ConQueR(cfg).to(self.device)
         # --init: the weights only (a resumed run's weights are its checkpoint's); said when the run starts.
@@ -172,9 +159,19 @@ class Trainer(TimeBudget, StepLogging):
         self.last_lr: float = self.optimizer.param_groups[0]["lr"]  # the lr of the last step taken
         self.best: float | None = None
         self.val_history: list[dict] = []
-        self.direction_window = DirectionWindow()
-        self.tb = TensorBoardLog(self.run_dir / "tensorboard") if opts.tensorboard and self.rank == 0 else None
+        tb = TensorBoardLog(self.run_dir / "tensorboard") if opts.tensorboard and self.rank == 0 else None
+        self.logger = StepLogger(t.log_every, self.rank, self.clock, tb)
         self.ddp_model = wrap_ddp(self.model, self.device)
+
+    @property
+    def total_steps(self) -> int:
+        """The steps the run is planned to (its span's)."""
+        return self.span.total_steps
+
+    @property
+    def plan(self) -> dict | None:
+        """The time budget's plan once fixed (None without a budget or before)."""
+        return None if self.budget is None else self.budget.plan
 
     def on_event(self, msg: str) -> None:
         """An event of the run (plan, threads, validation, ...): to the log (rank 0) and the ``on_event`` callback."""
@@ -199,10 +196,10 @@ class Trainer(TimeBudget, StepLogging):
             "world_size": self.world_size,
             "threads": "auto" if self.tuner is not None else torch.get_num_threads(),
             "step_cap": self.step_cap,
-            "time_budget_s": self.budget_s,
+            "time_budget_s": None if self.budget is None else self.budget.budget_s,
             "plan": self.plan,
             "thread_tuner": None if self.tuner is None else self.tuner.state(),
-            "train_time_s": self.train_time(),
+            "train_time_s": self.clock.train_time(),
             "best": self.best,
             "val_history": self.val_history,
             "config": self.cfg.to_dict(),
@@ -221,22 +218,14 @@ class Trainer(TimeBudget, StepLogging):
         state = load_checkpoint(path, map_location=self.device) if state is None else state
         if state.get("voxel_fingerprint") != self.cfg.voxel.fingerprint():
             raise TrainingError(f"{path} was trained with another voxel config than {self.run_dir}/config.toml")
-        plan = state.get("plan")
-        cap = plan["step_cap"] if plan is not None else state.get("total_steps")
-        if cap != self.step_cap:
-            raise TrainingError(
-                f"{path} planned {state.get('total_steps')} steps"
-                + (f" (of a {cap}-step cap, for its time budget)" if plan is not None else "")
-                + f", this call plans {self.step_cap}: resume with the same --max-steps / epochs"
-                " (the schedule depends on it)")
-        if state.get("time_budget_s") is not None:
-            if self.budget_s != state["time_budget_s"]:
-                self.on_event(f"resuming with the run's own time budget, {state['time_budget_s'] / 60:.1f} minutes")
-            self.budget_s = state["time_budget_s"]
-        # The recorded plan is the schedule the checkpoint's scheduler state follows.
-        self.plan = plan
-        self.total_steps = plan["total_steps"] if plan is not None else self.step_cap
-        self._train_time_before = float(state.get("train_time_s") or 0.0)
+        plan = resumed_plan(state, path, self.step_cap)
+        o = self.opts
+        self.budget, note = resumed_budget(self.budget, state, self.step_cap, o.plan_warmup_steps, o.plan_timed_steps,
+                                           self.device)
+        if note:
+            self.on_event(note)
+        self.span = replace(self.span, total_steps=plan["total_steps"] if plan is not None else self.step_cap)
+        self.clock.before_s = float(state.get("train_time_s") or 0.0)
         if self.tuner is not None and state.get("thread_tuner"):
             self.tuner.load_state(state["thread_tuner"])
         self.model.load_state_dict(state["model"])
@@ -269,10 +258,8 @@ class Trainer(TimeBudget, StepLogging):
         """This rank's shard of every global batch (``whole``: the global batches themselves)."""
         t, w = self.cfg.train, self.world_size
         shard = (t.batch_size * w, 0, 1) if whole else (t.batch_size, self.rank, w)
-        sampler = EpochBatchSampler(len(self.dataset), shard[0], t.seed, epoch, start, *shard[1:],
-                                    span=lambda: self.span)
-        return DataLoader(self.dataset, batch_sampler=sampler, num_workers=t.workers, worker_init_fn=worker_init,
-                          collate_fn=partial(collate, coder=self.model.coder), pin_memory=self.device.type == "cuda")
+        return epoch_loader(self.dataset, t, epoch, start, *shard, lambda: self.span,
+                            partial(collate, coder=self.model.coder), self.device)
 
     def train_step(self, batch: dict) -> LossResult:
         """One optimiser step on one (local) batch; returns its losses (the total detached)."""
@@ -298,22 +285,12 @@ class Trainer(TimeBudget, StepLogging):
         result.total = loss.detach()
         return result
 
-    def validate(self, model: ConQueR) -> dict:
-        """Predict on --val with ``model`` (every rank its share) and evaluate; returns L1/L2 mAP/mAPH."""
-        record = validate_split(model, self.cfg, self.opts.val, self.run_dir / "val", self.device, self.step)
-        self.val_history.append(record)
-        return record
-
     def eval_model(self) -> ConQueR:
-        """The model to validate / keep as best.pt: with ``train.precise_bn_batches`` a copy
-        whose BatchNorm statistics are re-estimated on that many training batches (the same on every rank)."""
-        n = self.cfg.train.precise_bn_batches
-        if n <= 0:
-            return self.model
+        """The model to validate / keep as best.pt (:func:`~conquer.train.validation.precise_bn_model`)."""
         # A fixed, far-away epoch index: the same batches whenever this step is validated;
         # whole global batches, so that the statistics do not depend on the number of ranks.
-        loader = partial(self._loader, epoch=10**6 + self.step, start=0, whole=True)
-        return shared_precise_bn_copy(self.model, lambda: itertools.islice(iter(loader()), n), self.device)
+        return precise_bn_model(self.model, self.cfg.train.precise_bn_batches,
+                                partial(self._loader, epoch=10**6 + self.step, start=0, whole=True), self.device)
 
     def run(self) -> TrainResult:
         """Train to the planned step count (or the time limit); leaves a process group it joined."""
@@ -321,8 +298,8 @@ class Trainer(TimeBudget, StepLogging):
             with train_log(self.run_dir) if self.rank == 0 else nullcontext(), StopSignals() as self._signals:
                 return self._run()
         finally:
-            if self.tb is not None:
-                self.tb.close()
+            if self.logger.tb is not None:
+                self.logger.tb.close()
             if self._owns_process_group:
                 shutdown_distributed()
 
@@ -339,24 +316,31 @@ class Trainer(TimeBudget, StepLogging):
                 truncate_jsonl(metrics_file, self.step)
             changed = record_config_change(self.run_dir, self.cfg, self.step) if self.rank == 0 else ""
             self.on_event(f"resumed at step {self.step} of {self.total_steps}{changed}")
-        if self.rank == 0:
-            append_jsonl(metrics_file, {"step": self.step, "threads": self.thread_policy.to_dict()})
-        self.on_event(f"threads: {self.thread_policy.describe()}")
+        policy = self.thread_policy
+        self._record(metrics_file, {"threads": policy.to_dict()}, f"threads: {policy.describe()}")
         if self.init_report is not None:
-            if self.rank == 0:
-                append_jsonl(metrics_file, {"step": self.step, "init": self.init_report.to_dict()})
-            self.on_event(self.init_report.describe())
+            self._record(metrics_file, {"init": self.init_report.to_dict()}, self.init_report.describe())
+
+    def _record(self, metrics_file: Path, record: dict, message: str) -> None:
+        """A record of this step to metrics.jsonl (rank 0) and its line to the log."""
+        if self.rank == 0:
+            append_jsonl(metrics_file, {"step": self.step, **record})
+        self.on_event(message)
 
     def _run(self) -> TrainResult:
         t = self.cfg.train
         metrics_file = self.run_dir / "metrics.jsonl"
         self._start(metrics_file)
-        self._t_run, self._val_s, self._step0 = self.clock(), 0.0, self.step
-        t_start = self._t_run
+        self.clock.start(self.step)
+        t_start = self.clock.started
         stopped = stop_signal = None
         last_ckpt: Path | None = self.ckpt_dir / "last.pt" if self.opts.resume else None
-        window_t, window_frames = self.clock(), 0
-        self._start_budget_timing(metrics_file)
+        self.logger.restart_window()
+        if self.budget is not None:  # this process's timing; a run too short to time gets the cap as its plan
+            plan = self.budget.start(self.step, self.clock.train_time(), self.tuner.settle_steps if self.tuner else 0)
+            if plan is not None:
+                self._apply_plan(plan["total_steps"], rebuild=True)
+                self._record(metrics_file, {"plan": plan}, self.budget.plan_message())
         self._logged_threads = None
         self.model.train()
         while self.step < self.total_steps and stopped is None:
@@ -364,15 +348,12 @@ class Trainer(TimeBudget, StepLogging):
             restart_loader = False
             for batch in self._loader(epoch, start):
                 losses = self._tuned_train_step(batch, metrics_file)
-                if self.budget_s is not None:
+                if self.budget is not None:
                     restart_loader = self._budget_after_step(metrics_file, epoch)
-                window_frames += len(batch["frame_ids"]) * self.world_size
-                now = self.clock()
-                fps = window_frames / max(now - window_t, 1e-9)
-                lr = self.last_lr
-                info = StepInfo(self.step, self.total_steps, epoch, float(losses.total), lr, fps)
-                if self._log_step(info, losses, metrics_file):
-                    window_t, window_frames = now, 0
+                now = self.clock.now()
+                fps = self.logger.frames_per_s(len(batch["frame_ids"]) * self.world_size, now)
+                info = StepInfo(self.step, self.total_steps, epoch, float(losses.total), self.last_lr, fps)
+                self.logger.log(info, losses, metrics_file)
                 if t.keep_every and self.step % t.keep_every == 0:
                     self.save(f"step_{self.step}.pt")
                 done = self.step >= self.total_steps
@@ -382,30 +363,56 @@ class Trainer(TimeBudget, StepLogging):
                 if end_of_epoch or done or over_time:
                     epoch_done = self.step // self.spe
                     if done or (t.eval_every_epochs and end_of_epoch and epoch_done % t.eval_every_epochs == 0):
-                        t_val = self.clock()
+                        t_val = self.clock.now()
                         self._validate_and_keep_best(metrics_file)
-                        self._val_s += self.clock() - t_val  # the budget counts training time only
-                        window_t, window_frames = self.clock(), 0  # frames/s without validation time
+                        self.clock.exclude(self.clock.now() - t_val)  # the budget counts training time only
+                        self.logger.restart_window()  # frames/s without validation time
                 sig = None if done else self._signals.requested(self.device)
                 if self.step % t.checkpoint_every == 0 or done or over_time or sig:
                     last_ckpt = self.save("last.pt") or last_ckpt
                 self.on_step(info)
                 if (over_time or sig) and not done:
-                    stopped, stop_signal = self._stop_reason(sig), sig
+                    stopped, stop_signal = stop_reason(self.step, self.total_steps, sig, self.budget), sig
                     self.on_event(stopped + " (checkpoint written; --resume continues)")
                     break
                 if done or restart_loader:
                     break
         return self._result(last_ckpt, stopped, stop_signal)
 
+    def _budget_after_step(self, metrics_file: Path, epoch: int) -> bool:
+        """The budget's timing after a step, applied: a plan rebuilds the schedule, a re-plan
+        stretches it; True when the loader must restart (its workers hold the old fade for the rest
+        of ``epoch``)."""
+        change = self.budget.after_step(self.step, self.clock.train_time(), self.total_steps)
+        if change is None:
+            return False
+        kind, record = change
+        old = self.span
+        self._apply_plan(record["total_steps"], rebuild=kind == "plan")
+        self._record(metrics_file, {kind: record}, self.budget.plan_message() if kind == "plan" else
+                     f"plan checked at step {self.step}: {record['step_time_s']:.2f} s/step, "
+                     f"{record['total_steps']} steps fit the budget")
+        return fade_changed(old, self.span, self.step, epoch, self.cfg.train.workers)
+
+    def _apply_plan(self, total: int, rebuild: bool) -> None:
+        """The run planned to ``total`` steps: a new span and schedule (``rebuild``: OneCycle over the
+        new total from this step; else the rest of the current one stretched)."""
+        if total == self.total_steps:
+            return
+        o = self.cfg.train.optim
+        self.scheduler = (rebuild_scheduler(self.optimizer, o, total, self.step) if rebuild else
+                          stretch_scheduler(self.optimizer, o, self.scheduler, self.step, self.total_steps, total))
+        self.span = replace(self.span, total_steps=int(total))
+
     def _result(self, last_ckpt: Path | None, stopped: str | None, stop_signal: int | None) -> TrainResult:
-        plan_met = None if self.budget_s is None else self.plan is not None and self.step >= self.plan["total_steps"]
+        b = self.budget
+        plan_met = None if b is None else b.plan is not None and self.step >= b.plan["total_steps"]
         if plan_met:
-            self.on_event(f"plan met: {self.step} steps in {self.train_time() / 60:.2f} minutes of training "
-                          f"(budget {self.budget_s / 60:.2f})")
+            self.on_event(f"plan met: {self.step} steps in {self.clock.train_time() / 60:.2f} minutes of training "
+                          f"(budget {b.budget_s / 60:.2f})")
         best = self.ckpt_dir / "best.pt"
         return TrainResult(self.run_dir, self.step, last_ckpt, best if best.exists() else None, self.val_history,
-                           stopped, plan=self.plan, plan_met=plan_met, train_time_s=self.train_time(),
+                           stopped, plan=self.plan, plan_met=plan_met, train_time_s=self.clock.train_time(),
                            threads=self.thread_policy.to_dict(), stop_signal=stop_signal)
 
     def _tuned_train_step(self, batch: dict, metrics_file: Path) -> LossResult:
@@ -413,37 +420,26 @@ class Trainer(TimeBudget, StepLogging):
         changed choice is logged."""
         if self.tuner is None:
             return self.train_step(batch)
-        if self.tuner.next_threads() != torch.get_num_threads():
-            torch.set_num_threads(self.tuner.next_threads())
-        t_step = self.clock()
-        out = self.train_step(batch)
-        chosen = self.tuner.observe(self.clock() - t_step)
+        out, chosen = tuned_call(self.tuner, self.clock.now, lambda: self.train_step(batch))
         if chosen is not None and chosen != self._logged_threads:
             self._logged_threads = chosen
-            if self.rank == 0:
-                append_jsonl(metrics_file, {"step": self.step, "threads_tuned": chosen})
-            self.on_event(f"threads: {chosen} (fastest of {', '.join(map(str, self.tuner.candidates))} "
-                          f"at step {self.step})")
+            self._record(metrics_file, {"threads_tuned": chosen}, f"threads: {chosen} (fastest of "
+                         f"{', '.join(map(str, self.tuner.candidates))} at step {self.step})")
         return out
 
     def _validate_and_keep_best(self, metrics_file: Path) -> None:
         """Validate (every rank, see :meth:`validate`); rank 0 records it and keeps best.pt."""
         if self.opts.val is None:
             return
-        model = self.eval_model()
-        record = self.validate(model)
+        model = self.eval_model()  # every rank predicts its share of --val, rank 0 evaluates
+        record = validate_split(model, self.cfg, self.opts.val, self.run_dir / "val", self.device, self.step)
+        self.val_history.append(record)
+        self._record(metrics_file, {"val": record}, validation_line(record))
         if self.rank == 0:
-            append_jsonl(metrics_file, {"step": self.step, "val": record})
-            self._tb_scalars({f"val/{k}": v for k, v in record.items() if k != "step" and v is not None})
-        self.on_event(validation_line(record))
+            self.logger.scalars({f"val/{k}": v for k, v in record.items() if k != "step" and v is not None}, self.step)
         score = record["LEVEL_2/mAPH"]
         if score is not None and (self.best is None or score > self.best):
             self.best = score  # on every rank, so that every rank's state says the same
             if self.rank == 0:
                 save_checkpoint(self.ckpt_dir / "best.pt", {**self.state(), "model": model.state_dict()})
         self.model.train()
-
-
-def replace_train(cfg: Config, **changes) -> Config:
-    """A copy of ``cfg`` with ``train`` fields changed (CLI overrides)."""
-    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **changes))

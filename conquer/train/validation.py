@@ -9,6 +9,7 @@ gives the result to every rank. The run folder must therefore be visible to ever
 from __future__ import annotations
 
 import copy
+import itertools
 import shutil
 from collections.abc import Callable, Iterable
 from functools import partial
@@ -118,3 +119,13 @@ def validation_line(record: dict) -> str:
     """The log line of one validation."""
     return (f"val step {record['step']}: L2 mAP {record['LEVEL_2/mAP'] or 0:.4f} "
             f"mAPH {record['LEVEL_2/mAPH'] or 0:.4f}")
+
+
+def precise_bn_model(model: ConQueR, batches: int, loader: Callable[[], Iterable[dict]],
+                     device: torch.device) -> ConQueR:
+    """The model to validate / keep as best.pt: with ``train.precise_bn_batches`` = ``batches`` > 0
+    a copy whose BatchNorm statistics are re-estimated on the first that many of ``loader()``'s
+    batches (the same on every rank: :func:`shared_precise_bn_copy`); else the model itself."""
+    if batches <= 0:
+        return model
+    return shared_precise_bn_copy(model, lambda: itertools.islice(iter(loader()), batches), device)

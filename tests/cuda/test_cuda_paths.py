@@ -79,7 +79,8 @@ def test_detector_forward_cuda_matches_cpu(config):
 
 @pytest.mark.parametrize("config", ["voxel_detr_tiny", "conquer_tiny"])
 def test_amp_training_steps_are_finite(config, tiny_cache, tmp_path):
-    from conquer.train.trainer import Trainer, TrainOptions, replace_train
+    from conquer.config import replace_train
+    from conquer.train.trainer import Trainer, TrainOptions
 
     _, split = tiny_cache("train")  # conquer_tiny shares voxel_detr_tiny's voxel grid
     cfg = replace_train(load_config(REPO / "configs" / f"{config}.toml"), batch_size=2, workers=0, amp=True)

@@ -6,9 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from conquer.config import load_config
+from conquer.config import load_config, replace_train
 from conquer.data.prepare import prepare
-from conquer.train.trainer import replace_train
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -17,9 +17,9 @@ import torch.multiprocessing as mp
 
 from conquer.box_table import PREDICT_META
 from conquer.checkpoint import save_checkpoint
-from conquer.config import Config
+from conquer.config import Config, replace_train
 from conquer.models.detector import ConQueR
-from conquer.train.trainer import Trainer, TrainOptions, replace_train
+from conquer.train.trainer import Trainer, TrainOptions
 from conquer.train.validation import frame_share
 
 STEPS = 2

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from conquer.config import load_config
-from conquer.train.trainer import Trainer, TrainOptions, replace_train
+from conquer.config import load_config, replace_train
+from conquer.train.trainer import Trainer, TrainOptions
 from conquer_cli.app import main
 
 REPO = Path(__file__).resolve().parents[2]

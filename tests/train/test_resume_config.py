@@ -56,8 +56,9 @@ def test_the_trainer_from_python_refuses_what_the_cli_refuses(tiny_cache, tmp_pa
 
     import pytest
 
+    from conquer.config import replace_train
     from conquer.train.resume import ResumeRefused
-    from conquer.train.trainer import Trainer, TrainOptions, replace_train
+    from conquer.train.trainer import Trainer, TrainOptions
 
     cfg = replace_train(load_config(TINY), workers=0)
     _, cache = tiny_cache("train")

@@ -6,8 +6,9 @@ from __future__ import annotations
 import pytest
 
 from conquer.checkpoint import CheckpointWriteError, load_checkpoint, save_checkpoint
+from conquer.config import replace_train
 from conquer.errors import ConquerError
-from conquer.train.trainer import Trainer, TrainOptions, replace_train
+from conquer.train.trainer import Trainer, TrainOptions
 from tests.support.train_runs import read_records
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from conquer.config import replace_train
 from conquer.train import threads
 from conquer.train.threads import (
     DEFAULT_WAIT_POLICY,
@@ -22,7 +23,7 @@ from conquer.train.threads import (
     tuner_candidates,
     worker_init,
 )
-from conquer.train.trainer import Trainer, TrainOptions, replace_train
+from conquer.train.trainer import Trainer, TrainOptions
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -6,12 +6,13 @@ import pytest
 import torch
 
 from conquer.checkpoint import load_checkpoint
+from conquer.config import replace_train
 from conquer.models.detector import ConQueR
 from conquer.train.optim import build_optimizer, build_scheduler, rebuild_scheduler, stretch_scheduler
 from conquer.train.resume import ResumeRefused
 from conquer.train.run_span import RunSpan
 from conquer.train.sampler import EpochBatchSampler
-from conquer.train.trainer import Trainer, TrainingError, TrainOptions, replace_train
+from conquer.train.trainer import Trainer, TrainingError, TrainOptions
 from tests.support.train_runs import read_records
 
 # A fake clock that advances STEP_S seconds per optimiser step (it reads the step counter),
@@ -27,7 +28,7 @@ def _budget_opts(caches, run_dir, budget_s, **kw) -> TrainOptions:
 
 
 def _fake_clock(trainer: Trainer) -> Trainer:
-    trainer.clock = lambda: trainer.step * STEP_S
+    trainer.clock.now = lambda: trainer.step * STEP_S
     return trainer
 
 
@@ -120,7 +121,7 @@ def test_a_slower_pace_is_replanned_to_land_within_the_budget(tiny_cfg, caches, 
 
     events: list[str] = []
     trainer = Trainer(tiny_cfg, _budget_opts(caches, tmp_path / "slow", 12.0, max_steps=20), on_event=events.append)
-    trainer.clock = lambda: clock(trainer)
+    trainer.clock.now = lambda: clock(trainer)
     result = trainer.run()
     assert result.plan["checks"] == [6, 8, 10]
     assert result.plan["replans"] == [{"step": 6, "step_time_s": pytest.approx(5 / 3), "elapsed_s": 8.0,
@@ -266,7 +267,7 @@ def test_budget_does_not_count_validation(tiny_cfg, caches, tmp_path):
     trainer = Trainer(replace_train(tiny_cfg, eval_every_epochs=1),
                       _budget_opts(caches, tmp_path / "v", 7.0, plan_timed_steps=4))
     offset = [0.0]
-    trainer.clock = lambda: trainer.step * STEP_S + offset[0]
+    trainer.clock.now = lambda: trainer.step * STEP_S + offset[0]
     trainer._validate_and_keep_best = lambda metrics_file: offset.__setitem__(0, offset[0] + 100.0)
     result = trainer.run()
     assert result.plan["step_time_s"] == 1.0 and result.plan["elapsed_s"] == 5.0

@@ -16,10 +16,10 @@ import pytest
 import torch
 
 from conquer.checkpoint import load_checkpoint
-from conquer.config import config_from_dict, load_config
+from conquer.config import config_from_dict, load_config, replace_train
 from conquer.errors import ConquerError
 from conquer.train.resume import ResumeRefused
-from conquer.train.trainer import Trainer, TrainingError, TrainOptions, replace_train
+from conquer.train.trainer import Trainer, TrainingError, TrainOptions
 from conquer_cli.app import main
 from tests.support.train_runs import read_records, run_trainer
 
