@@ -48,6 +48,9 @@ class AugmentConfig:
     SECTION: ClassVar[str] = "train.augment"
 
     enabled: bool = True
+    # The steps in the order they run (OpenPCDet's DATA_AUGMENTOR list; paper / code: GT-Aug,
+    # then flip, rotation, scaling); one left out does not run. "gt_aug" also needs gt_aug on.
+    steps: tuple[Literal["gt_aug", "flip", "rotate", "scale"], ...] = ("gt_aug", "flip", "rotate", "scale")
     gt_aug: bool = True  # paper
     # Code: objects pasted per frame for Vehicle / Pedestrian / Cyclist, min 5 points each.
     gt_aug_samples: tuple[int, int, int] = (15, 10, 10)
@@ -81,6 +84,8 @@ class AugmentConfig:
 
     def __post_init__(self) -> None:
         check_choices(self, self.SECTION)
+        if len(set(self.steps)) != len(self.steps):
+            raise ConfigError(f"{self.SECTION}.steps: each step at most once, got {list(self.steps)}")
 
 
 

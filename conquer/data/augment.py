@@ -1,4 +1,5 @@
-"""Training augmentation (as CenterPoint / the released code): GT-Aug, global flip, rotation, scaling.
+"""Training augmentation's transforms (as CenterPoint / the released code): GT-Aug, global flip,
+rotation, scaling; :mod:`conquer.data.augmentor` runs them as ``train.augment.steps`` lists them.
 
 Every function takes and returns ``points`` [N, 5] (x, y, z, intensity, elongation) and
 ``boxes`` [M, 7] (x, y, z, length, width, height, heading) and keeps them consistent:
@@ -74,21 +75,6 @@ def scale(points: np.ndarray, boxes: np.ndarray, factor: float) -> tuple[np.ndar
     return points, boxes
 
 
-def global_augment(points: np.ndarray, boxes: np.ndarray, cfg: AugmentConfig,
-                   rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Flip (each configured axis with ``flip_prob``), then rotate, then scale."""
-    for axis in cfg.flip_axes:
-        if rng.random() < cfg.flip_prob:
-            points, boxes = flip(points, boxes, axis)
-    lo, hi = cfg.rotation_range
-    if hi > lo:
-        points, boxes = rotate(points, boxes, float(rng.uniform(lo, hi)))
-    lo, hi = cfg.scale_range
-    if hi > lo:
-        points, boxes = scale(points, boxes, float(rng.uniform(lo, hi)))
-    return points, boxes
-
-
 @dataclass
 class _ClassBank:
     boxes: np.ndarray  # [K, 7]
@@ -130,8 +116,8 @@ class GTSampler:
 
     def _load(self) -> dict[int, _ClassBank]:
         if self._banks is None:
-            table = read_gt_database(self.split_dir, [c for c, n in zip(CLASS_NAMES, self.cfg.gt_aug_samples) if n])
-            table = table.filter(pa.compute.greater_equal(table.column("num_points"), self.cfg.gt_aug_min_points))
+            table = read_gt_database(self.split_dir, [c for c, n in zip(CLASS_NAMES, self.cfg.gt_aug_samples) if n],
+                                     self.cfg.gt_aug_min_points)
             banks = {}
             labels = table.column("label").to_numpy()
             for code in CLASS_TYPES:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -20,6 +21,16 @@ from conquer.config import AugmentConfig, VoxelConfig
 from conquer.data.cache import CacheSplit
 from conquer.frame_id import frame_rng
 from conquer.ops.box_coder import BoxCoder
+
+
+class SampleKey(NamedTuple):
+    """What a training sampler asks the dataset for: a frame, where in the run (augmentation is
+    seeded by frame and epoch) and whether GT-Aug pastes there (the run's fade)."""
+
+    index: int
+    epoch: int = 0
+    step: int = 0
+    gt_aug: bool = True
 
 
 @dataclass
@@ -52,13 +63,14 @@ class CacheDataset(Dataset):
         self.augment = augment if augment is not None and augment.enabled else None
         self.cache: CacheSplit | None = None
         self._ids = CacheSplit(self.split_dir, expect=voxel).frame_ids
-        self._sampler = None
-        if self.augment is not None and self.augment.gt_aug:
-            from conquer.data.augment import GTSampler
+        self.augmentor = None
+        if self.augment is not None:
+            from conquer.data.augmentor import build_augmentor
             from conquer.data.gt_database import require_gt_database
 
-            require_gt_database(self.split_dir, [c for c, n in zip(CLASS_NAMES, self.augment.gt_aug_samples) if n])
-            self._sampler = GTSampler(self.split_dir, self.augment, seed)
+            self.augmentor = build_augmentor(self.augment, self.split_dir, seed)
+            if self.augmentor.gt_aug is not None:
+                require_gt_database(self.split_dir, [c for c, n in zip(CLASS_NAMES, self.augment.gt_aug_samples) if n])
 
     def __len__(self) -> int:
         return len(self._ids)
@@ -69,11 +81,10 @@ class CacheDataset(Dataset):
             self.cache = CacheSplit(self.split_dir, expect=self.voxel)
         return self.cache
 
-    def __getitem__(self, key: int | tuple) -> Sample:
-        # Training samplers pass (frame index, epoch, step in the epoch, GT-Aug on): augmentation
-        # is seeded by frame and epoch; whether GT-Aug pastes is the run's (its fade), on by default.
-        key = tuple(key) if isinstance(key, tuple) else (key,)
-        index, epoch, _, gt_aug = key + (0, 0, 0, True)[len(key):]
+    def __getitem__(self, key: int | SampleKey) -> Sample:
+        # Training samplers pass a SampleKey: augmentation is seeded by frame and epoch; whether
+        # GT-Aug pastes is the run's (its fade), on for a plain frame index.
+        index, epoch, _, gt_aug = SampleKey(*key) if isinstance(key, tuple) else SampleKey(key)
         split = self._split()
         augmented = self.augment is not None and split.has_labels
         # Augmentation re-voxelizes the points; otherwise the cached voxels are used: read one of the two.
@@ -119,20 +130,17 @@ class CacheDataset(Dataset):
         return coords[keep], feats[keep]
 
     def _augmented(self, frame, index: int, epoch: int, gt_aug: bool = True) -> Sample:
-        from conquer.data.augment import global_augment
+        from conquer.data.augmentor import Scene
 
         rng = np.random.default_rng((self.seed, epoch, index))
         lab = frame.labels
-        points, boxes = frame.points, lab["boxes"].astype(np.float32)
-        types, num_points = lab["label"].astype(np.int64), lab["num_points"].astype(np.int64)
-        if gt_aug and self._sampler is not None:
-            points, boxes, types, pasted_points = self._sampler.sample(frame.frame_id, points, boxes, types, rng)
-            num_points = np.concatenate([num_points, pasted_points])
-        points, boxes = global_augment(points, boxes, self.augment, rng)
-        vox = self._voxelize(points, rng)
-        coords, feats = vox.coords, vox.features
-        keep = select_targets(boxes, types, num_points, self.voxel)
-        return Sample(frame.frame_id, coords, feats, boxes[keep].astype(np.float32), type_to_index(types[keep]))
+        scene = Scene(frame.points, lab["boxes"].astype(np.float32), lab["label"].astype(np.int64),
+                      lab["num_points"].astype(np.int64))
+        scene = self.augmentor(scene, frame.frame_id, rng, gt_aug)
+        vox = self._voxelize(scene.points, rng)
+        keep = select_targets(scene.boxes, scene.types, scene.num_points, self.voxel)
+        return Sample(frame.frame_id, vox.coords, vox.features, scene.boxes[keep].astype(np.float32),
+                      type_to_index(scene.types[keep]))
 
 
 def collate(samples: list[Sample], coder: BoxCoder) -> dict:

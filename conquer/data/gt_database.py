@@ -95,8 +95,9 @@ def _read_file(f: Path, columns: list[str] | None = None) -> pa.Table:
                               f"{first_line(exc)}); {_FIX}") from None
 
 
-def read_gt_database(split_dir: str | Path, classes: Iterable[str] | None = None) -> pa.Table:
-    """All GT-database objects of a prepared train split (optionally of some classes); a
+def read_gt_database(split_dir: str | Path, classes: Iterable[str] | None = None, min_points: int = 0) -> pa.Table:
+    """The GT-database objects of a prepared train split (optionally of some classes, with at
+    least ``min_points`` points: GT-Aug's ``gt_aug_min_points`` on top of prepare's filters); a
     damaged file is a :class:`GTDatabaseError` naming it."""
     folder = Path(split_dir) / GT_DATABASE_DIR
     files = sorted(folder.glob("*.parquet"))
@@ -106,6 +107,8 @@ def read_gt_database(split_dir: str | Path, classes: Iterable[str] | None = None
     if classes is not None:
         codes = [CLASS_TYPES[CLASS_NAMES.index(c)] for c in classes]
         table = table.filter(pc.is_in(table.column("label"), pa.array(codes, pa.int8())))
+    if min_points > 0:
+        table = table.filter(pc.greater_equal(table.column("num_points"), min_points))
     return table
 
 

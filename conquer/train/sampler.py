@@ -15,6 +15,7 @@ import numpy as np
 from torch.utils.data import DataLoader, Sampler
 
 from conquer.config import TrainConfig
+from conquer.data.dataset import SampleKey
 from conquer.train.run_span import RunSpan
 
 
@@ -23,7 +24,7 @@ def steps_per_epoch(num_frames: int, batch_size: int, world_size: int = 1) -> in
     return num_frames // (batch_size * world_size)
 
 
-class EpochBatchSampler(Sampler[list[tuple[int, int, int, bool]]]):
+class EpochBatchSampler(Sampler[list[SampleKey]]):
     """Batches of one epoch for one rank, starting at batch ``start``; ``span`` gives the run's
     current length (GT-Aug on throughout without one)."""
 
@@ -43,14 +44,14 @@ class EpochBatchSampler(Sampler[list[tuple[int, int, int, bool]]]):
     def __len__(self) -> int:
         return max(steps_per_epoch(self.n, self.bs, self.world) - self.start, 0)
 
-    def __iter__(self) -> Iterator[list[tuple[int, int, int, bool]]]:
+    def __iter__(self) -> Iterator[list[SampleKey]]:
         order = self.order()
         global_bs = self.bs * self.world
         for step in range(self.start, steps_per_epoch(self.n, self.bs, self.world)):
             chunk = order[step * global_bs:(step + 1) * global_bs]
             mine = chunk[self.rank * self.bs:(self.rank + 1) * self.bs]
             gt_aug = self.span is None or self.span().gt_aug(self.epoch, step)
-            yield [(int(i), self.epoch, step, gt_aug) for i in mine]
+            yield [SampleKey(int(i), self.epoch, step, gt_aug) for i in mine]
 
 
 def epoch_loader(dataset, train: TrainConfig, epoch: int, start: int, batch_size: int, rank: int, ranks: int,

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from conquer.config import AugmentConfig
-from conquer.data.augment import GTSampler, flip, global_augment, rotate, scale
+from conquer.data.augment import GTSampler, flip, rotate, scale
+from conquer.data.augmentor import Scene, build_augmentor
 from conquer.data.cache import CacheSplit
 from conquer.data.dataset import CacheDataset
 from conquer.ops.boxes import points_in_boxes_mask
@@ -45,7 +46,10 @@ def test_points_in_boxes_are_preserved(op):
     elif op == "scale":
         p, b = scale(points, boxes, 1.17)
     else:
-        p, b = global_augment(points, boxes, AugmentConfig(flip_prob=1.0), rng)
+        n = np.zeros(len(boxes), np.int64)
+        cfg = AugmentConfig(flip_prob=1.0, gt_aug=False)
+        scene = build_augmentor(cfg, ".", 0)(Scene(points, boxes, n, n), "f", rng)
+        p, b = scene.points, scene.boxes
     after = points_in_boxes_mask(p[:, :3], b)
     # Points within float error of a face may flip membership; nothing else may.
     assert (before != after).sum() <= 2
@@ -237,3 +241,34 @@ def test_queue_sampling_pastes_without_collisions_and_moves_on(train_split):
                                          np.random.default_rng(0))
     assert np.array_equal(fresh[1], boxes)  # a new process starts the same queues
     assert not np.array_equal(again[1], boxes)  # the same frame, the queue's next objects
+
+
+def test_the_augmentor_runs_the_configured_steps_in_their_order():
+    from conquer.data.augment import flip, rotate, scale
+    from conquer.errors import ConfigError
+
+    rng = np.random.default_rng(0)
+    points = np.concatenate([rng.uniform(-20, 20, (400, 3)), np.zeros((400, 2))], 1).astype(np.float32)
+    boxes = np.array([[3.0, -4.0, 0.5, 4.0, 2.0, 1.6, 0.3]], np.float32)
+    n = np.ones(1, np.int64)
+    names = [s.name for s in build_augmentor(AugmentConfig(steps=("scale", "flip"), gt_aug=False), ".", 0).steps]
+    assert names == ["scale", "flip"]
+    # The default order is GT-Aug, flip, rotation, scaling, drawing from one generator in that order.
+    cfg = AugmentConfig(gt_aug=False, flip_prob=0.5)
+    got = build_augmentor(cfg, ".", 0)(Scene(points, boxes, n, n), "f", np.random.default_rng(7))
+    draw = np.random.default_rng(7)
+    p, b = points, boxes
+    for axis in cfg.flip_axes:
+        if draw.random() < cfg.flip_prob:
+            p, b = flip(p, b, axis)
+    p, b = rotate(p, b, float(draw.uniform(*cfg.rotation_range)))
+    p, b = scale(p, b, float(draw.uniform(*cfg.scale_range)))
+    assert np.array_equal(got.points, p) and np.array_equal(got.boxes, b)
+    # Another order is another augmentation (the steps do not commute on the same draws).
+    other = build_augmentor(AugmentConfig(gt_aug=False, steps=("scale", "rotate", "flip")), ".", 0)(
+        Scene(points, boxes, n, n), "f", np.random.default_rng(7))
+    assert not np.array_equal(other.points, got.points)
+    with pytest.raises(ConfigError, match="each step at most once"):
+        AugmentConfig(steps=("flip", "flip"))
+    with pytest.raises(ConfigError, match="train.augment.steps"):
+        AugmentConfig(steps=("shear",))
