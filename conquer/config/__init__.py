@@ -1,14 +1,16 @@
 """Typed configs, loaded from TOML files in ``configs/`` and validated before any work.
 
-Every hyper-parameter lives in a dataclass field here, with its default and the source
-of that default (paper or released code) in the comment; the TOML files override them.
+Every hyper-parameter of a model, its data and its training lives in a dataclass field here,
+with its default and the source of that default (paper or released code) in the comment; the
+TOML files override them. An eval's settings are a call's options, not a run's: they are
+:mod:`conquer.eval.selection`'s (``Selection``, ``EvalConfig``), light enough for the CLI.
 Each section checks itself when built (``__post_init__``: its ``Literal`` choices and its
 ranges), so a config made in code is held to the same rules as one read from a file.
 Unknown keys and values of the wrong type are a :class:`~conquer.errors.ConfigError`
 naming the file and the key.
 
 Modules: :mod:`~conquer.config.data` (voxel grid, prepare), :mod:`~conquer.config.model`
-(backbone, transformer, loss, direction), :mod:`~conquer.config.conquer_parts` (noised GTs,
+(backbone, transformer, loss, matcher, direction), :mod:`~conquer.config.conquer_parts` (noised GTs,
 denoising, Query Contrast, EMA), :mod:`~conquer.config.train` (optimiser, augmentation, loop,
 predict), :mod:`~conquer.config.experiment` (:class:`Config`),
 :mod:`~conquer.config.loading` (TOML, ``base`` files, overrides).

@@ -59,8 +59,8 @@ class SetCriterion:
         self.coder = coder
         self.table = WeightTable.from_config(model)
         self.matcher = HungarianMatcher(model.matcher, model.loss, coder)
-        self.dn = model.denoising if model.denoising.enabled else None
-        self.qc = model.query_contrast if model.query_contrast.enabled else None
+        self.denoising = model.denoising if model.denoising.enabled else None
+        self.query_contrast = model.query_contrast if model.query_contrast.enabled else None
 
     def __call__(self, outputs: ModelOutput, targets: list[dict], num_boxes: float) -> LossResult:
         """``outputs``: the decoder layers' ``heads``, optionally the encoder proposals ``enc``
@@ -88,12 +88,12 @@ class SetCriterion:
             gt_loss = gt_direction_loss(outputs)
             if gt_loss is not None:
                 terms["gt/direction"] = gt_loss / num_boxes
-        if outputs.gt_groups is not None and self.dn is not None:
+        if outputs.gt_groups is not None and self.denoising is not None:
             terms.update(self.denoising_terms(outputs.denoising, outputs.gt_groups, num_boxes))
-        if outputs.gt_groups is not None and self.qc is not None:
-            if self.qc.normaliser == "local":
+        if outputs.gt_groups is not None and self.query_contrast is not None:
+            if self.query_contrast.normaliser == "local":
                 num_boxes = max(float(sum(len(t["labels"]) for t in targets)), 1.0)
-            terms.update(self.contrast_terms(outputs, indices, num_boxes))
+            terms.update(self.query_contrast_terms(outputs, indices, num_boxes))
         total = self.table.total(terms)
         if outputs.unused is not None:
             total = total + outputs.unused
@@ -143,11 +143,11 @@ class SetCriterion:
         top = top.cpu()  # the matcher's indices are on the CPU
         return [(top[b][q], g) for b, (q, g) in enumerate(idx)]
 
-    def denoising_terms(self, dn: DenoisingOutput, info: GTGroups, num_boxes: float) -> dict[str, torch.Tensor]:
+    def denoising_terms(self, noised: DenoisingOutput, info: GTGroups, num_boxes: float) -> dict[str, torch.Tensor]:
         """The detection terms of the noised copies against their own GTs, every decoder layer (``dn<i>/...``).
 
-        ``dn.layers``: per layer the denoising groups' outputs, rows [B, n*M] group after group;
-        ``dn.negative`` [n]: which groups are negatives. A positive copy is matched to its GT; a
+        ``noised.layers``: per layer the denoising groups' outputs, rows [B, n*M] group after group;
+        ``noised.negative`` [n]: which groups are negatives. A positive copy is matched to its GT; a
         negative's real slots stay in the class loss with an all-zero target (background) and out
         of the box terms (the released code: the focal loss covers every denoising slot, the box
         terms only the positives, losses.py:174-179); ``model.denoising.padding_in_class_loss``
@@ -156,7 +156,7 @@ class SetCriterion:
         noised copy keeps its GT's heading (+/- 0.04 turn), so its target would always be "do
         not turn" and bias the classifier.
         """
-        negative = dn.negative
+        negative = noised.negative
         m = info.num_slots
         b = info.valid.shape[0]
         device = info.valid.device
@@ -164,24 +164,24 @@ class SetCriterion:
         slot_neg = torch.as_tensor(negative, dtype=torch.bool, device=device).repeat_interleave(m)  # [n*M]
         valid = info.valid[:, slot_gt]  # [B, n*M] real slots: in the class loss
         pos = valid & ~slot_neg  # [B, n*M] the slots matched to their GT
-        if not self.dn.last_gt_positive:
+        if not self.denoising.last_gt_positive:
             last = info.valid.sum(1) - 1  # [B] each frame's last GT (the real slots lead)
             pos = pos & (slot_gt[None] != last[:, None])
-        if self.dn.padding_in_class_loss:
+        if self.denoising.padding_in_class_loss:
             valid = None
         indices = [(pos[i].nonzero()[:, 0].cpu(), slot_gt[pos[i]].cpu()) for i in range(b)]  # B samples
         targets = [{"labels": info.labels[i], "codes": info.target_codes[i], "boxes": info.target_boxes[i]}
                    for i in range(b)]
         norm = num_boxes * max(len(negative) - sum(negative), 1)  # GTs x positive groups
         terms: dict[str, torch.Tensor] = {}
-        for layer, out in enumerate(dn.layers):
+        for layer, out in enumerate(noised.layers):
             terms.update(self.head_terms(f"dn{layer}", out.logits, out.codes, targets, norm, indices, valid))
         return terms
 
-    def contrast_terms(self, outputs: ModelOutput, indices: dict[str, Indices],
+    def query_contrast_terms(self, outputs: ModelOutput, indices: dict[str, Indices],
                        num_boxes: float) -> dict[str, torch.Tensor]:
         """Each decoder layer's Query Contrast term (``qc<i>``)."""
-        qc, c = self.qc, outputs.contrast
+        qc, c = self.query_contrast, outputs.query_contrast
         layers = len(outputs.heads)
         terms = {}
         for layer in range(layers):
@@ -209,10 +209,10 @@ class SetCriterion:
                                        "'axis' trains a direction, or heading_scores: the points head)")
         if outputs.gt_groups is None:
             return  # no GTs in the batch: no groups, only the detection losses
-        if self.dn is not None:
+        if self.denoising is not None:
             outputs.require("denoising", "model.denoising.enabled: the denoising groups' predictions")
-        if self.qc is not None:
-            outputs.require("contrast", "model.query_contrast.enabled: the contrast's embeddings")
+        if self.query_contrast is not None:
+            outputs.require("query_contrast", "model.query_contrast.enabled: the Query Contrast's embeddings")
 
 
 def build_criterion(model: ModelConfig, coder: BoxCoder) -> SetCriterion:

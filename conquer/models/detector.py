@@ -26,7 +26,7 @@ from conquer.models.decoder import Decoder
 from conquer.models.direction_reading import DirectionReading, build_direction_head, read_directions
 from conquer.models.ema_decoder import ema_copy, ema_update, embed_groups
 from conquer.models.gt_groups import GTGroups, group_attention_mask, make_groups
-from conquer.models.outputs import ContrastOutput, DenoisingOutput, HeadOutput, ModelOutput
+from conquer.models.outputs import DenoisingOutput, HeadOutput, ModelOutput, QueryContrastOutput
 from conquer.models.post_process import PostProcess
 from conquer.models.prediction_head import PredictionHead
 from conquer.models.proposal_queries import select_queries
@@ -163,7 +163,7 @@ class ConQueR(nn.Module):
         else:
             heads, denoising = self.decode_with_groups(memory, ref, cls_part, groups)
             out = ModelOutput(heads=heads, enc=enc, query_index=top, gt_groups=groups, denoising=denoising,
-                              contrast=self.contrast_sides(memory, heads, groups))
+                              query_contrast=self.query_contrast_sides(memory, heads, groups))
         if self.direction_head is not None:
             out = self.read_directions(out, maps, memory, batch).apply(out)
         return out
@@ -192,14 +192,15 @@ class ConQueR(nn.Module):
         if not self.cfg.model.denoising.enabled:
             return self.decoder(memory, ref, cls_part), None
         q = ref.shape[1]
-        dn = [j for j, noised in enumerate(groups.noised) if noised]
-        codes, cls = groups.select(dn)
-        mask = group_attention_mask(q, len(dn), groups.num_slots, ref.device, [groups.block[j] for j in dn])
+        noised = [j for j, is_noised in enumerate(groups.noised) if is_noised]
+        codes, cls = groups.select(noised)
+        mask = group_attention_mask(q, len(noised), groups.num_slots, ref.device, [groups.block[j] for j in noised])
         outs = self.decoder(memory, torch.cat([ref, codes], dim=1), torch.cat([cls_part, cls], dim=1), mask=mask)
         return ([o.rows(slice(None, q)) for o in outs],
-                DenoisingOutput([o.rows(slice(q, None)) for o in outs], [groups.negative[j] for j in dn]))
+                DenoisingOutput([o.rows(slice(q, None)) for o in outs], [groups.negative[j] for j in noised]))
 
-    def contrast_sides(self, memory: Tensor, heads: list[HeadOutput], groups: GTGroups) -> ContrastOutput | None:
+    def query_contrast_sides(self, memory: Tensor, heads: list[HeadOutput],
+                             groups: GTGroups) -> QueryContrastOutput | None:
         """The Query Contrast's two sides: the queries' outputs and the EMA decoder's of the GT groups."""
         if self.query_contrast is None:
             return None

@@ -55,7 +55,7 @@ class DenoisingOutput:
 
 
 @dataclass
-class ContrastOutput:
+class QueryContrastOutput:
     """Query Contrast's two sides, per decoder layer."""
 
     groups: list[int]  # the GT groups embedded (indices into ``GTGroups``)
@@ -90,7 +90,7 @@ class ModelOutput:
     query_index: Tensor | None = None  # [B, k] the cells that became queries
     gt_groups: GTGroups | None = None  # training, ConQueR: the noised GT groups
     denoising: DenoisingOutput | None = None
-    contrast: ContrastOutput | None = None
+    query_contrast: QueryContrastOutput | None = None
     direction_gt: GTDirection | None = None
     heading_gt: GTHeading | None = None
     # Training without groups: 0 x the parameters no loss term reaches this step (the Query

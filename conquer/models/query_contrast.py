@@ -16,7 +16,7 @@ from torch import Tensor, nn
 
 from conquer.config import QueryContrastConfig
 from conquer.models.gt_groups import GTGroups
-from conquer.models.outputs import ContrastOutput, HeadOutput
+from conquer.models.outputs import HeadOutput, QueryContrastOutput
 from conquer.models.transformer import MLP
 from conquer.ops.box_coder import CODE_SIZE
 
@@ -75,10 +75,10 @@ class QueryContrast(nn.Module):
         params = [p for m in (self.h, self.g) if m is not None for p in m.parameters()]
         return sum(p.sum() for p in params) * 0.0 if params else 0.0
 
-    def forward(self, queries: list[HeadOutput], ema: list[HeadOutput], groups: list[int]) -> ContrastOutput:
+    def forward(self, queries: list[HeadOutput], ema: list[HeadOutput], groups: list[int]) -> QueryContrastOutput:
         """Both sides' embeddings per decoder layer: the online ``queries``' outputs and the
         EMA decoder's outputs of the GT ``groups``."""
-        return ContrastOutput(
+        return QueryContrastOutput(
             groups=groups,
             query_embed=[self.embed_queries(self.features(h)) for h in queries],
             gt_embed=[self.embed_gts(self.features(e)) for e in ema],

@@ -111,11 +111,11 @@ def test_each_denoising_term_has_its_own_weight(weights):
     assert abs(total.item() - want) < 1e-9
 
 
-@pytest.mark.parametrize("field", ["denoising", "contrast"])
+@pytest.mark.parametrize("field", ["denoising", "query_contrast"])
 def test_a_missing_field_of_the_model_output_is_named(field):
     """ConQueR's criterion asks the output for what its config needs: without it, one error naming the field."""
     outputs, targets, cfg, coder, _ = _dn_setup()
-    model = ModelConfig(denoising=cfg, query_contrast=QueryContrastConfig(enabled=field == "contrast"))
+    model = ModelConfig(denoising=cfg, query_contrast=QueryContrastConfig(enabled=field == "query_contrast"))
     crit = SetCriterion(model, coder)
     if field == "denoising":
         outputs = dataclasses.replace(outputs, denoising=None)

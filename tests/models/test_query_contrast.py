@@ -75,7 +75,7 @@ def test_groups_do_not_change_the_query_outputs(qc_cfg):
     model.eval()
     with torch.no_grad():
         out = model(batch)
-        assert out.gt_groups is None and out.denoising is None and out.contrast is None
+        assert out.gt_groups is None and out.denoising is None and out.query_contrast is None
 
 
 def test_gradients_reach_h_g_and_the_online_decoder_not_the_ema(qc_cfg):
@@ -141,7 +141,7 @@ def test_positives_from_each_layer_or_the_last(qc_cfg):
     for positives in ("each_layer", "last_layer"):
         cfg = _with(qc_cfg, positives=positives)
         (_, parts, indices), out = _loss(cfg, model, batch)
-        c = out.contrast
+        c = out.query_contrast
         for layer in range(3):
             match = indices[f"dec{layer}" if positives == "each_layer" else "dec2"]
             b, _, e = c.gt_embed[layer].shape
@@ -169,7 +169,7 @@ def test_each_model_switch_changes_the_computation(qc_cfg, section, change):
     loss, parts, out = run(_with(qc_cfg, section, **change))
     assert abs(loss - base_loss) > 1e-6
     if "multi_positive" in change:
-        assert out.contrast.groups == [6]  # the original GTs only (after 3 positives, 3 negatives)
+        assert out.query_contrast.groups == [6]  # the original GTs only (after 3 positives, 3 negatives)
     if "projection" in change:
         model = ConQueR(_with(qc_cfg, section, **change))
         assert (model.query_contrast.g is None) == (change["projection"] == "none")
@@ -241,7 +241,7 @@ def test_contrast_embedding_is_the_predicted_box_not_the_deltas(qc_cfg):
     (_, _, _), out = _loss(qc_cfg, model, _batch(qc_cfg, model))
     for layer, h in enumerate(out.heads):
         want = model.query_contrast.embed_queries(torch.cat([h.logits, h.codes], -1))
-        assert torch.allclose(out.contrast.query_embed[layer], want, atol=1e-6)
+        assert torch.allclose(out.query_contrast.query_embed[layer], want, atol=1e-6)
     # The ablation's input: logits + the raw box MLP output, blind to the reference box.
     delta_qc = ConQueR(_with(qc_cfg, embed_input="delta")).query_contrast
     assert torch.equal(delta_qc.features(a), delta_qc.features(b))
@@ -257,7 +257,7 @@ def _group_forward(model, cfg, batch, groups=None, ref_shift=0.0):
         groups = _groups(batch["targets"], model.coder, memory.dtype)
     ref = torch.cat([(ref[..., :6] + ref_shift).clamp(0.01, 0.99), ref[..., 6:]], -1)
     heads, dn = model.decode_with_groups(memory, ref, cls_part, groups)
-    return heads, dn, model.contrast_sides(memory, heads, groups), groups, memory
+    return heads, dn, model.query_contrast_sides(memory, heads, groups), groups, memory
 
 
 def test_gt_side_is_the_online_head_without_gradient_on_the_ema_hidden_states(qc_cfg):
