@@ -57,34 +57,37 @@ class RandomFlip:
         return replace(scene, points=points, boxes=boxes)
 
 
-class GlobalRotation:
-    """Rotate the scene about z by an angle drawn from ``(lo, hi)`` (none when the range is empty)."""
+class _DrawnTransform:
+    """A global transform by a value drawn from ``(lo, hi)`` (none when the range is empty)."""
+
+    name = ""
+
+    def __init__(self, lo: float, hi: float):
+        self.lo, self.hi = lo, hi
+
+    @staticmethod
+    def transform(points: np.ndarray, boxes: np.ndarray, value: float) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+    def __call__(self, scene: Scene, frame_id: str, rng: np.random.Generator) -> Scene:
+        if self.hi <= self.lo:
+            return scene
+        points, boxes = self.transform(scene.points, scene.boxes, float(rng.uniform(self.lo, self.hi)))
+        return replace(scene, points=points, boxes=boxes)
+
+
+class GlobalRotation(_DrawnTransform):
+    """Rotate the scene about z by an angle (radians) drawn from the range."""
 
     name = "rotate"
-
-    def __init__(self, lo: float, hi: float):
-        self.lo, self.hi = lo, hi
-
-    def __call__(self, scene: Scene, frame_id: str, rng: np.random.Generator) -> Scene:
-        if self.hi <= self.lo:
-            return scene
-        points, boxes = rotate(scene.points, scene.boxes, float(rng.uniform(self.lo, self.hi)))
-        return replace(scene, points=points, boxes=boxes)
+    transform = staticmethod(rotate)
 
 
-class GlobalScaling:
-    """Scale the scene by a factor drawn from ``(lo, hi)`` (none when the range is empty)."""
+class GlobalScaling(_DrawnTransform):
+    """Scale the scene about the origin by a factor drawn from the range."""
 
     name = "scale"
-
-    def __init__(self, lo: float, hi: float):
-        self.lo, self.hi = lo, hi
-
-    def __call__(self, scene: Scene, frame_id: str, rng: np.random.Generator) -> Scene:
-        if self.hi <= self.lo:
-            return scene
-        points, boxes = scale(scene.points, scene.boxes, float(rng.uniform(self.lo, self.hi)))
-        return replace(scene, points=points, boxes=boxes)
+    transform = staticmethod(scale)
 
 
 class Augmentor:
