@@ -1,6 +1,7 @@
 """How long a training run is, as a value its readers share: the schedule's step count and
-the GT-Aug fade (no pasting in the last ``fade_epochs`` epochs, the released code's "fade
-strategy"; a fraction starts the fade at that step of an epoch).
+where the GT-Aug step's fade starts (:class:`conquer.data.augmentor.GTAug`'s ``fade_epochs``:
+no pasting in the run's last that many epochs, the released code's "fade strategy"; a fraction
+starts the fade at that step of an epoch; 0 without a GT-Aug step).
 
 The time budget replaces the value when it plans or re-plans the run; nothing changes one
 in place. The batch sampler reads the current one at every batch and marks each key with

@@ -137,8 +137,9 @@ class Trainer:
                                f"{t.batch_size * self.world_size}")
         #: The steps --max-steps / epochs allow; a time budget plans at most this many.
         self.step_cap = opts.max_steps if opts.max_steps else t.epochs * self.spe
-        #: The run's length as planned now (the schedule's steps and the GT-Aug fade).
-        self.span = RunSpan(self.step_cap, self.spe, t.augment.gt_aug_fade_epochs)
+        #: The run's length as planned now: the schedule's steps, and where the GT-Aug step's fade starts.
+        gt_aug = self.dataset.augmentor.gt_aug if self.dataset.augmentor is not None else None
+        self.span = RunSpan(self.step_cap, self.spe, gt_aug.fade_epochs if gt_aug is not None else 0.0)
         self.budget = (TimeBudget(opts.time_budget_s, self.step_cap, opts.plan_warmup_steps, opts.plan_timed_steps,
                                   self.device) if opts.time_budget_s is not None else None)
         #: The clock of step timing, the budget and the time limit (tests swap in a fake ``now``).
