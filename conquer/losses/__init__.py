@@ -1,1 +1,2 @@
-"""Losses: Hungarian matching, detection losses (focal, box, GIoU), query contrast."""
+"""Losses: Hungarian matching (its own costs), the terms of a head, the weight table, and the one
+assembly (SetCriterion)."""
