@@ -29,7 +29,7 @@ class HeadOutput:
 
     logits: Tensor  # [B, N, K] class logits
     codes: Tensor  # [B, N, 8] refined box codes
-    delta: Tensor  # [B, N, 8] the box MLP's raw output (refinement deltas; slot 7 the direction logit)
+    box_mlp_out: Tensor  # [B, N, 8] the box MLP's raw output: refinement deltas 0-6, the direction logit 7
     embed: Tensor  # [B, N, K + 8] logits and refined codes (Query Contrast's "last_ffn" input)
     penult: Tensor  # [B, N, 2C] the MLPs' second-to-last activations
     hidden: Tensor | None = None  # [B, N, C] the decoder layer's output state (decoder layers only)

@@ -29,7 +29,7 @@ class PredictionHead(nn.Module):
     def forward(self, hidden: Tensor, ref: Tensor) -> HeadOutput:
         """Head outputs for ``hidden`` [..., C] and reference codes ``ref`` [..., 8].
 
-        ``logits`` [..., K]; ``codes`` [..., 8] the refined boxes; ``delta`` [..., 8] the box
+        ``logits`` [..., K]; ``codes`` [..., 8] the refined boxes; ``box_mlp_out`` [..., 8] the box
         MLP's raw output (refinement deltas in slots 0-6, the direction logit in slot 7);
         ``direction`` [...] that logit: the box must turn by pi (trained with
         ``heading_regression = "axis"``); Query Contrast's layer choices: ``embed`` [..., K + 8]
@@ -40,5 +40,5 @@ class PredictionHead(nn.Module):
         box_hidden, delta = self.box.forward_with_hidden(hidden)
         codes = refine(ref, delta, self.sigmoid_heading)
         embed = torch.cat([logits, box_input(codes, self.sigmoid_heading)], dim=-1)
-        return HeadOutput(logits=logits, codes=codes, delta=delta, direction=delta[..., 7], embed=embed,
+        return HeadOutput(logits=logits, codes=codes, box_mlp_out=delta, direction=delta[..., 7], embed=embed,
                           penult=torch.cat([cls_hidden, box_hidden], dim=-1))

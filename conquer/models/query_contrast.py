@@ -47,7 +47,7 @@ class QueryContrast(nn.Module):
         if self.cfg.layer == "second_last_ffn":
             return out.penult
         if self.cfg.embed_input == "delta":
-            return torch.cat([out.logits, out.delta], dim=-1)
+            return torch.cat([out.logits, out.box_mlp_out], dim=-1)
         return out.embed
 
     def contrast_groups(self, groups: GTGroups) -> list[int]:

@@ -235,7 +235,7 @@ def test_contrast_embedding_is_the_predicted_box_not_the_deltas(qc_cfg):
     a, b = head(hidden, _codes((2, 5), g)), head(hidden, _codes((2, 5), g))
     assert (a.embed - b.embed).abs().max() > 0.05
     assert torch.equal(a.embed, torch.cat([a.logits, a.codes], -1))
-    assert torch.equal(a.delta, b.delta) and torch.equal(a.logits, b.logits)
+    assert torch.equal(a.box_mlp_out, b.box_mlp_out) and torch.equal(a.logits, b.logits)
     # Both sides of the contrast use it: queries and GT copies embed logits + codes.
     model = ConQueR(qc_cfg)
     (_, _, _), out = _loss(qc_cfg, model, _batch(qc_cfg, model))
@@ -245,7 +245,7 @@ def test_contrast_embedding_is_the_predicted_box_not_the_deltas(qc_cfg):
     # The ablation's input: logits + the raw box MLP output, blind to the reference box.
     delta_qc = ConQueR(_with(qc_cfg, embed_input="delta")).query_contrast
     assert torch.equal(delta_qc.features(a), delta_qc.features(b))
-    assert torch.equal(delta_qc.features(a), torch.cat([a.logits, a.delta], -1))
+    assert torch.equal(delta_qc.features(a), torch.cat([a.logits, a.box_mlp_out], -1))
 
 
 def _group_forward(model, cfg, batch, groups=None, ref_shift=0.0):

@@ -10,4 +10,4 @@ from conquer.models.outputs import HeadOutput
 def head(logits: torch.Tensor, codes: torch.Tensor) -> HeadOutput:
     """A head's outputs with ``logits`` [B, N, K] and ``codes`` [B, N, 8]; the rest zeros."""
     z = torch.zeros(*codes.shape[:-1], 1, dtype=codes.dtype)
-    return HeadOutput(logits=logits, codes=codes, delta=torch.zeros_like(codes), embed=z, penult=z)
+    return HeadOutput(logits=logits, codes=codes, box_mlp_out=torch.zeros_like(codes), embed=z, penult=z)
