@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import ClassVar, Literal
 
+from conquer.classes import CLASS_NAMES
 from conquer.config.checks import check_choices
 from conquer.errors import ConfigError
 
@@ -81,6 +82,11 @@ class AugmentConfig:
     flip_prob: float = 0.5
     rotation_range: tuple[float, float] = (-0.7853981633974483, 0.7853981633974483)
     scale_range: tuple[float, float] = (0.8, 1.2)
+
+    @property
+    def gt_aug_classes(self) -> list[str]:
+        """The classes GT-Aug pastes (a count above 0 in ``gt_aug_samples``)."""
+        return [c for c, n in zip(CLASS_NAMES, self.gt_aug_samples) if n]
 
     def __post_init__(self) -> None:
         check_choices(self, self.SECTION)

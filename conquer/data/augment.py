@@ -18,6 +18,7 @@ inside a pasted box are kept (the released code) or removed before its points ar
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,7 +28,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import get_worker_info
 
-from conquer.classes import CLASS_NAMES, CLASS_TYPES
+from conquer.classes import CLASS_TYPES
 from conquer.config import AugmentConfig
 from conquer.data.gt_database import read_gt_database
 from conquer.ops.boxes import points_in_boxes_mask
@@ -116,8 +117,7 @@ class GTSampler:
 
     def _load(self) -> dict[int, _ClassBank]:
         if self._banks is None:
-            table = read_gt_database(self.split_dir, [c for c, n in zip(CLASS_NAMES, self.cfg.gt_aug_samples) if n],
-                                     self.cfg.gt_aug_min_points)
+            table = read_gt_database(self.split_dir, self.cfg.gt_aug_classes, self.cfg.gt_aug_min_points)
             banks = {}
             labels = table.column("label").to_numpy()
             for code in CLASS_TYPES:
@@ -133,10 +133,16 @@ class GTSampler:
             self._banks = banks
         return self._banks
 
-    def _count(self, code: int, count: int, types: np.ndarray) -> int:
-        """Objects of class ``code`` to draw: N, or with "fill" (the code, EFG efg/data/db_sampler.py:
-        114-118) N minus the class's objects in the scene, so a crowded frame gets fewer pasted ones."""
-        return max(0, count - int((types == code).sum())) if self.cfg.gt_aug_count == "fill" else count
+    def _requests(self, types: np.ndarray, banks: dict[int, _ClassBank]) -> Iterator[tuple[int, int, _ClassBank]]:
+        """Per class with objects to draw and a bank to draw them from: (class code, count, bank).
+        The count is N, or with "fill" (the code, EFG efg/data/db_sampler.py:114-118) N minus the
+        class's objects in the scene, so a crowded frame gets fewer pasted ones."""
+        for code, count in zip(CLASS_TYPES, self.cfg.gt_aug_samples):
+            if self.cfg.gt_aug_count == "fill":
+                count = max(0, count - int((types == code).sum()))
+            bank = banks.get(code)
+            if count and bank is not None and len(bank.boxes):
+                yield code, count, bank
 
     def _drawn_candidates(self, frame_id: str, boxes: np.ndarray, types: np.ndarray, banks: dict[int, _ClassBank],
                           rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -144,11 +150,7 @@ class GTSampler:
         excluded); candidates touching a box of the scene dropped, then those touching each other
         greedily in random order. (boxes [K, 7], types [K], (class, bank row) [K, 2])."""
         cand_boxes, cand_types, cand_idx = [], [], []
-        for code, count in zip(CLASS_TYPES, self.cfg.gt_aug_samples):
-            count = self._count(code, count, types)
-            bank = banks.get(code)
-            if not count or bank is None or len(bank.boxes) == 0:
-                continue
+        for code, count, bank in self._requests(types, banks):
             # Objects of the frame itself are already in the scene.
             pool = np.flatnonzero(bank.frame_ids != frame_id)
             if len(pool) == 0:
@@ -180,11 +182,7 @@ class GTSampler:
         the later is kept). (boxes [K, 7], types [K], (class, bank row) [K, 2])."""
         placed = boxes.astype(np.float32)
         out_b, out_t, out_i = [], [], []
-        for code, count in zip(CLASS_TYPES, self.cfg.gt_aug_samples):
-            count = self._count(code, count, types)
-            bank = banks.get(code)
-            if not count or bank is None or len(bank.boxes) == 0:
-                continue
+        for code, count, bank in self._requests(types, banks):
             rows = self._queue(code, len(bank.boxes)).take(count)
             cand = bank.boxes[rows].astype(np.float32)
             both = np.concatenate([placed, cand])

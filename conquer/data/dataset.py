@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from conquer.classes import CLASS_NAMES, type_to_index
+from conquer.classes import type_to_index
 from conquer.config import AugmentConfig, VoxelConfig
 from conquer.data.cache import CacheSplit
 from conquer.frame_id import frame_rng
@@ -70,7 +70,7 @@ class CacheDataset(Dataset):
 
             self.augmentor = build_augmentor(self.augment, self.split_dir, seed)
             if self.augmentor.gt_aug is not None:
-                require_gt_database(self.split_dir, [c for c, n in zip(CLASS_NAMES, self.augment.gt_aug_samples) if n])
+                require_gt_database(self.split_dir, self.augment.gt_aug_classes)
 
     def __len__(self) -> int:
         return len(self._ids)

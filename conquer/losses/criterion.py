@@ -29,9 +29,10 @@ import torch
 from conquer.classes import CLASS_NAMES
 from conquer.config import ModelConfig
 from conquer.losses.direction import direction_stats, gt_direction_loss
+from conquer.losses.matched import Matched
 from conquer.losses.matcher import HungarianMatcher
 from conquer.losses.query_contrast import query_contrast_loss
-from conquer.losses.terms import Matched, box_loss, class_loss, direction_loss, giou_loss, heading_loss
+from conquer.losses.terms import box_loss, class_loss, direction_loss, giou_loss, heading_loss
 from conquer.losses.weight_table import WeightTable
 from conquer.models.gt_groups import GTGroups
 from conquer.models.outputs import DenoisingOutput, HeadOutput, ModelOutput, ModelOutputError
@@ -179,7 +180,7 @@ class SetCriterion:
         return terms
 
     def query_contrast_terms(self, outputs: ModelOutput, indices: dict[str, Indices],
-                       num_boxes: float) -> dict[str, torch.Tensor]:
+                             num_boxes: float) -> dict[str, torch.Tensor]:
         """Each decoder layer's Query Contrast term (``qc<i>``)."""
         qc, c = self.query_contrast, outputs.query_contrast
         layers = len(outputs.heads)

@@ -17,15 +17,15 @@ import math
 import torch
 import torch.nn.functional as F
 
+from conquer.losses.matched import Matched
 from conquer.losses.matcher import direction_target
 from conquer.models.outputs import HeadOutput, ModelOutput
 from conquer.ops.box_coder import best_heading, code_heading, heading_bin, wrap_angle
 
 
-def matched_direction_loss(head: HeadOutput, src: torch.Tensor, tgt: torch.Tensor, b_idx: torch.Tensor,
-                           q_idx: torch.Tensor) -> torch.Tensor | None:
-    """Summed direction loss of the matched queries (``src`` / ``tgt`` their codes [N, 8]), or
-    None when the head gives no direction."""
+def matched_direction_loss(head: HeadOutput, m: Matched) -> torch.Tensor | None:
+    """Summed direction loss of the matched queries ``m``, or None when the head gives no direction."""
+    src, tgt, b_idx, q_idx = m.src, m.tgt, m.b_idx, m.q_idx
     if head.heading_scores is not None:
         scores = head.heading_scores[b_idx, q_idx]
         target = heading_bin(code_heading(src.detach()), code_heading(tgt), scores.shape[-1])
@@ -51,14 +51,10 @@ def gt_direction_loss(outputs: ModelOutput) -> torch.Tensor | None:
 def direction_stats(head: HeadOutput, targets: list[dict], indices: list, class_names: tuple[str, ...]) -> dict:
     """Per class of the matched queries of one head: ``dirstat/<class>/n``, ``/correct`` (facing
     within 90 degrees of the GT), ``/aph`` (summed APH weights) and, for turn logits, ``/bce``."""
-    b_idx = torch.cat([torch.full_like(q, b) for b, (q, _) in enumerate(indices)])
-    q_idx = torch.cat([q for q, _ in indices])
-    if len(q_idx) == 0:
+    m = Matched.gather(head.codes.detach(), targets, indices)
+    if len(m.q_idx) == 0:
         return {}
-    codes = head.codes.detach()
-    labels = torch.cat([t["labels"][g] for t, (_, g) in zip(targets, indices)]).to(codes.device)
-    tgt = torch.cat([t["codes"][g] for t, (_, g) in zip(targets, indices)]).to(codes)
-    src = codes[b_idx, q_idx]
+    b_idx, q_idx, labels, src, tgt = m.b_idx, m.q_idx, m.labels, m.src, m.tgt
     heading = code_heading(src)
     sums: dict[str, torch.Tensor] = {}
     if head.heading_scores is not None:

@@ -17,14 +17,12 @@ is solved among them and is the full problem's (``tests/losses/test_matcher.py``
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
 from conquer.config import LossConfig, MatcherConfig
-from conquer.ops.box_coder import MIN_SIZE, BoxCoder
+from conquer.ops.box_coder import MIN_SIZE, BoxCoder, sigmoid_heading_code
 from conquer.ops.giou import pairwise_giou_3d
 
 
@@ -75,9 +73,9 @@ def axis_vector(sincos: torch.Tensor) -> torch.Tensor:
 
 
 def heading_code(sincos: torch.Tensor) -> torch.Tensor:
-    """(sin h, cos h) [..., 2] -> [..., 1] the released code's heading code (h + pi) / 2 pi in
-    [0, 1] (EFG box_coder.py:65-69): one number, discontinuous where h wraps at +/- pi."""
-    return ((torch.atan2(sincos[..., 0], sincos[..., 1]) + math.pi) / (2 * math.pi))[..., None]
+    """(sin h, cos h) [..., 2] -> [..., 1] the released code's heading code
+    (:func:`~conquer.ops.box_coder.sigmoid_heading_code`)."""
+    return sigmoid_heading_code(sincos[..., 0], sincos[..., 1])[..., None]
 
 
 def heading_vector(sincos: torch.Tensor, cfg: LossConfig) -> torch.Tensor:

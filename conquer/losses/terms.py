@@ -5,13 +5,12 @@ count it is given. The weights are :class:`conquer.losses.weight_table.WeightTab
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 import torch.nn.functional as F
 
 from conquer.config import LossConfig
 from conquer.losses.direction import matched_direction_loss
+from conquer.losses.matched import Matched
 from conquer.losses.matcher import heading_vector, regression_vector
 from conquer.models.outputs import HeadOutput
 from conquer.ops.box_coder import BoxCoder
@@ -26,29 +25,6 @@ def sigmoid_focal_loss(logits: torch.Tensor, targets: torch.Tensor, alpha: float
     loss = ce * (1 - p_t) ** gamma
     alpha_t = alpha * targets + (1 - alpha) * (1 - targets)
     return alpha_t * loss
-
-
-@dataclass
-class Matched:
-    """A head's matched (query, GT) pairs, gathered: what the box terms compare."""
-
-    b_idx: torch.Tensor  # [N] sample of each pair
-    q_idx: torch.Tensor  # [N] query (row) of each pair
-    labels: torch.Tensor  # [N] the GT's class index
-    src: torch.Tensor  # [N, 8] the predicted codes
-    tgt: torch.Tensor  # [N, 8] the GT's codes
-    tgt_boxes: torch.Tensor  # [N, 7] the GT's metric boxes
-
-    @staticmethod
-    def gather(codes: torch.Tensor, targets: list[dict], indices: list) -> Matched:
-        """The pairs of ``indices`` (per sample ``(query indices, GT indices)``) from ``codes`` [B, Q, 8]."""
-        b_idx = torch.cat([torch.full_like(q, b) for b, (q, _) in enumerate(indices)])
-        q_idx = torch.cat([q for q, _ in indices])
-        labels = torch.cat([t["labels"][g] for t, (_, g) in zip(targets, indices)]).to(codes.device)
-        src = codes[b_idx, q_idx]
-        tgt = torch.cat([t["codes"][g] for t, (_, g) in zip(targets, indices)]).to(src)
-        tgt_boxes = torch.cat([t["boxes"][g] for t, (_, g) in zip(targets, indices)]).to(src)
-        return Matched(b_idx, q_idx, labels, src, tgt, tgt_boxes)
 
 
 def class_loss(logits: torch.Tensor, m: Matched, cfg: LossConfig, num_boxes: float,
@@ -89,5 +65,5 @@ def heading_loss(m: Matched, cfg: LossConfig, num_boxes: float) -> torch.Tensor:
 
 def direction_loss(head: HeadOutput, m: Matched, num_boxes: float) -> torch.Tensor | None:
     """The matched queries' direction BCE / heading cross-entropy, or None when the head gives no direction."""
-    loss = matched_direction_loss(head, m.src, m.tgt, m.b_idx, m.q_idx)
+    loss = matched_direction_loss(head, m)
     return None if loss is None else loss / num_boxes

@@ -8,12 +8,12 @@ import math
 import torch
 from torch import Tensor
 
-from conquer.ops.box_coder import code_heading, inverse_sigmoid
+from conquer.ops.box_coder import code_heading, inverse_sigmoid, sigmoid_heading_code
 
 
 def heading_code(codes: Tensor) -> Tensor:
-    """The released code's one heading code [...], (heading + pi) / 2 pi in (0, 1], of codes [..., 8]."""
-    return (code_heading(codes) + math.pi) / (2 * math.pi)
+    """The released code's one heading code [...] of codes [..., 8]."""
+    return sigmoid_heading_code(codes[..., 6], codes[..., 7])
 
 
 def box_input(codes: Tensor, sigmoid_heading: bool) -> Tensor:

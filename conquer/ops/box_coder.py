@@ -64,6 +64,12 @@ def code_heading(codes: torch.Tensor) -> torch.Tensor:
     return torch.atan2(codes[..., 6], codes[..., 7])
 
 
+def sigmoid_heading_code(sin: torch.Tensor, cos: torch.Tensor) -> torch.Tensor:
+    """The released code's one heading code, (heading + pi) / 2 pi in [0, 1], of a heading's
+    sin and cos (EFG box_coder.py:65-69): one number, discontinuous where the heading wraps at +/- pi."""
+    return (torch.atan2(sin, cos) + math.pi) / (2 * math.pi)
+
+
 def inverse_sigmoid(x: torch.Tensor, eps: float = 1e-5) -> torch.Tensor:
     """logit(x) with clamping, for refinement in sigmoid space."""
     x = x.clamp(min=0.0, max=1.0)

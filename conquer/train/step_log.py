@@ -21,7 +21,6 @@ class StepLogger:
         self.log_every, self.rank, self.clock, self.tb = log_every, rank, clock, tb
         self.direction = DirectionWindow()
         self.window_t, self.window_frames = clock.now(), 0
-        self._now = self.window_t
 
     def restart_window(self) -> None:
         """Frames/s from now on (after a pause that is not training: validation)."""
@@ -30,12 +29,11 @@ class StepLogger:
     def frames_per_s(self, frames: int, now: float) -> float:
         """Frames/s over the window at clock time ``now``, ``frames`` (this step's, all ranks) added."""
         self.window_frames += frames
-        self._now = now
         return self.window_frames / max(now - self.window_t, 1e-9)
 
-    def log(self, info: StepInfo, result: LossResult, metrics_file: Path) -> bool:
+    def log(self, info: StepInfo, result: LossResult, metrics_file: Path, now: float) -> bool:
         """Every ``log_every`` steps and at the last: the step to metrics.jsonl, TensorBoard and the
-        log (rank 0), and a new window; whether it was logged."""
+        log (rank 0), and a new window from clock time ``now``; whether it was logged."""
         self.direction.add(result.stats)
         if info.step % self.log_every and info.step != info.total_steps:
             return False
@@ -48,7 +46,7 @@ class StepLogger:
                           **{f"loss/{k}": v for k, v in losses.items()}, **direction}, info.step)
             line = step_line(info, self.clock.eta_s(info.step, info.total_steps))
             log_line(f"{line}  {DirectionWindow.describe(direction)}".rstrip(), step=True)
-        self.window_t, self.window_frames = self._now, 0
+        self.window_t, self.window_frames = now, 0
         return True
 
     def scalars(self, values: dict[str, float], step: int) -> None:

@@ -354,7 +354,7 @@ class Trainer:
                 now = self.clock.now()
                 fps = self.logger.frames_per_s(len(batch["frame_ids"]) * self.world_size, now)
                 info = StepInfo(self.step, self.total_steps, epoch, float(losses.total), self.last_lr, fps)
-                self.logger.log(info, losses, metrics_file)
+                self.logger.log(info, losses, metrics_file, now)
                 if t.keep_every and self.step % t.keep_every == 0:
                     self.save(f"step_{self.step}.pt")
                 done = self.step >= self.total_steps

@@ -86,13 +86,13 @@ def validate_split(model: ConQueR, cfg: Config, val: Path, out_dir: Path, device
     from conquer.eval.selection import EvalConfig, covering_source
 
     pred_path = out_dir / "predictions.parquet"
-    selection = EvalConfig()
+    evaluation = EvalConfig()
     # What the file keeps must serve the validation's selection (as eval --checkpoint).
-    top_n, floor = covering_source(selection.selection, cfg.predict.top_n, cfg.predict.score_floor)
+    top_n, floor = covering_source(evaluation.selection, cfg.predict.top_n, cfg.predict.score_floor)
     predict_shared(model, cfg, val, pred_path, device, top_n, floor)
     record = None
     if world()[0] == 0:
-        result = run_eval(pred_path, out_dir, selection, cache=val, meta={"checkpoint_step": step})
+        result = run_eval(pred_path, out_dir, evaluation, cache=val, meta={"checkpoint_step": step})
         m = next(iter(result.variants.values()))
         record = {"step": step, **{f"{lv}/{k}": m[lv][k] for lv in ("LEVEL_1", "LEVEL_2") for k in ("mAP", "mAPH")}}
     return rank0_object(record, device)
