@@ -15,7 +15,7 @@ TEST_WORKERS ?= 2
 
 .PHONY: demo test test-pythons reference-env venv bench-prepare bench-eval clean-demo
 
-$(VENV)/.installed: pyproject.toml conquer/wod/_point_kernel.c
+$(VENV)/.installed: pyproject.toml conquer/wod/_point_kernel.c conquer/wod/_objects_kernel.c conquer/ops/_overlap_kernel.c
 	test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/python -c "import torch" 2>/dev/null || $(VENV)/bin/pip install -q "$(TORCH_SPEC)"
 	$(VENV)/bin/pip install -q -e ".[$(SPCONV_EXTRA),dev]"
@@ -46,6 +46,8 @@ test: $(VENV)/.installed $(REF)/.installed
 # every command's --help, and the tests that need no torch (TORCHLESS_TESTS). The training path
 # is tested on 3.11 only (`make test`).
 OTHER_PYTHONS ?= 3.10 3.12 3.13
+# Set (CI does) to remove each .venv-pyXY once checked: ~0.5 GB each, on a disk the suite shares.
+DROP_PYTHON_ENVS ?=
 # Whole files that import no torch, at import time or in any test (the rest of tests/eval runs
 # NMS or the model, which are torch's).
 TORCHLESS_TESTS ?= tests/test_config.py tests/wod tests/synth tests/data/test_prepare.py tests/data/test_prepare_v2.py \
@@ -85,6 +87,7 @@ test-pythons:
 	    $$env/bin/conquer configs > /dev/null; \
 	    OMP_NUM_THREADS=1 $$env/bin/python -m pytest -q -p no:cacheprovider $(TORCHLESS_TESTS) ); \
 	  then result=ok; else result=FAILED; fail="$$fail $$v"; fi; \
+	  if test -n "$(DROP_PYTHON_ENVS)"; then rm -rf $$env; fi; \
 	  echo "== Python $$v: $$result, $$(( $$(date +%s) - start )) s"; \
 	done; \
 	test -z "$$fail" || { echo "test-pythons: failed on$$fail"; exit 1; }

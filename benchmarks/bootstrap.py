@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -36,7 +37,7 @@ def _model(n_frames: int, seed: int) -> tuple[Boxes, Boxes]:
     d = random_frames(n_frames, seed=seed)
     gt = Boxes(frame=d["gt_frame"], box=d["gt_box"], label=d["gt_type"].astype(np.int64),
                num_points=d["gt_num_points"], difficulty=d["gt_difficulty"],
-               ids=np.array([f"g{i}" for i in range(len(d["gt_frame"]))], dtype=object))
+               ids=pa.array([f"g{i}" for i in range(len(d["gt_frame"]))], pa.string()))
     pred = Boxes(frame=d["pd_frame"], box=d["pd_box"], label=d["pd_type"].astype(np.int64), score=d["pd_score"])
     return gt, pred
 

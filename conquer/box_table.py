@@ -158,9 +158,13 @@ def column_array(table: pa.Table, name: str) -> np.ndarray:
     return table.column(name).to_numpy(zero_copy_only=False)
 
 
-def box_array(table: pa.Table) -> np.ndarray:
-    """The box columns as one float64 array [N, 7]."""
-    return np.stack([column_array(table, c).astype(np.float64) for c in BOX_COLUMNS], 1)
+def box_array(table: pa.Table, dtype: type = np.float64) -> np.ndarray:
+    """The box columns as one array [N, 7] (float64, or ``dtype``)."""
+    out = np.empty((table.num_rows, len(BOX_COLUMNS)), dtype)
+    with np.errstate(over="ignore"):  # past a narrower dtype's range is inf, which the finite checks refuse
+        for k, c in enumerate(BOX_COLUMNS):
+            out[:, k] = column_array(table, c)
+    return out
 
 
 def box_columns(box: np.ndarray) -> dict[str, pa.Array]:
@@ -170,9 +174,11 @@ def box_columns(box: np.ndarray) -> dict[str, pa.Array]:
 
 def write_parquet_atomic(table: pa.Table, path: Path) -> None:
     """Write a parquet table (zstd, page checksums: a flipped byte fails the read) whole or not
-    at all, creating the folder."""
+    at all, creating the folder. Float columns are not dictionary-encoded: their values rarely
+    repeat, and trying halved the write speed of a WOD-val eval's 1.2M predictions."""
+    dictionary = [f.name for f in table.schema if not pa.types.is_floating(f.type)]
     with atomic_path(path) as tmp:
-        pq.write_table(table, tmp, compression="zstd", write_page_checksum=True)
+        pq.write_table(table, tmp, compression="zstd", write_page_checksum=True, use_dictionary=dictionary)
 
 
 def write_ground_truth(table: pa.Table, frame_ids: list[str], path: str | Path) -> None:

@@ -43,6 +43,10 @@ conquer eval --predictions preds.parquet --cache data/demo/cache/val --nms ped,c
 
 conquer eval --predictions preds.parquet --ground-truth gt.parquet --score-threshold 0 --top-n 300 --out eval/
 
+conquer eval --predictions detections.bin --ground-truth gt.bin --nms ped,cyc
+
+conquer eval --predictions shards/ --ground-truth /data/waymo/validation --out eval/openpcdet
+
 conquer eval --checkpoint runs/tiny/checkpoints/best.pt --cache data/demo/cache/val --nms ped,cyc
 """)
 
@@ -77,13 +81,13 @@ def _selection(score_threshold: float, nms: str, nms_iou: float, nms_score: floa
     return EvalConfig(Selection(nms_classes=classes, **settings), metrics_backend=metrics)
 
 
-def _check_inputs(predictions: Path | None, checkpoint: Path | None, cache: Path | None,
+def _check_inputs(predictions: list[Path] | None, checkpoint: Path | None, cache: Path | None,
                   ground_truth: Path | None, allow_partial: bool = False) -> None:
     """Exactly one ground truth and one prediction source; a checkpoint predicts on a cache split,
     which must be whole (every shard prepared) unless ``allow_partial``."""
     if (cache is None) == (ground_truth is None):
         raise typer.BadParameter("give exactly one of --cache or --ground-truth", param_hint="--cache / --ground-truth")
-    if (predictions is None) == (checkpoint is None):
+    if (not predictions) == (checkpoint is None):
         raise typer.BadParameter("give exactly one of --predictions or --checkpoint",
                                  param_hint="--predictions / --checkpoint")
     if checkpoint is not None and cache is None:
@@ -144,22 +148,29 @@ def _print_result(result: EvalResult, out: Path) -> None:
         )
 
 
+_PREDICTIONS = typer.Option(
+    None, "--predictions", rich_help_panel=INPUTS,
+    help="Predictions: a parquet (frame_id, x..heading, score, label), or WOD Objects .bin files (any WOD "
+         "detector's export; give it several times, or a folder of .bin shards).")
+_GROUND_TRUTH = typer.Option(
+    None, "--ground-truth", rich_help_panel=INPUTS,
+    help="Ground truth: a parquet (box columns, label, num_points, difficulty), a WOD Objects .bin (as the official "
+         "metric tool takes it), or WOD segments (a v1 folder of .tfrecord files or a v2 root: their laser labels, "
+         "no cache needed).")
 _MAX_RANGE = typer.Option(_DEFAULT.max_range, "--max-range", min=0.0,
                           help="Keep ground truth and predictions within this BEV distance (m); 0: all "
                                "(the released code's eval: 100.5).")
 
 
 def eval_command(
-    predictions: Path = typer.Option(None, "--predictions", rich_help_panel=INPUTS,
-                                     help="Prediction parquet (frame_id, x..heading, score, label)."),
+    predictions: list[Path] = _PREDICTIONS,
     checkpoint: Path = typer.Option(None, "--checkpoint", rich_help_panel=INPUTS,
                                     help="Predict with this checkpoint first (needs --cache)."),
     device: str = device_option("With --checkpoint: auto, cpu or cuda."),
     threads: int = threads_option(),
     cache: Path = typer.Option(None, "--cache", rich_help_panel=INPUTS,
                                help="Ground truth from a prepared split, e.g. cache/val."),
-    ground_truth: Path = typer.Option(None, "--ground-truth", rich_help_panel=INPUTS,
-                                      help="Ground-truth parquet (box columns, label, num_points, difficulty)."),
+    ground_truth: Path = _GROUND_TRUTH,
     out: Path = typer.Option(None, "--out", rich_help_panel=OUTPUT,
                              help="Output folder for the variant folders (default, one per eval: "
                                                  "runs/NAME/eval/<checkpoint>/<selection>/ for runs/NAME/"
@@ -197,13 +208,15 @@ def eval_command(
     cfg = _selection(score_threshold, nms, nms_iou, nms_score, nms_mode, top_n, metrics, max_range)
     from conquer.eval.out_folder import check_out_folder, free_folder
 
+    first = predictions[0] if predictions else None
     # Without --out, a folder of its own, named by what is evaluated and how.
-    out = free_folder(default_out_dir(checkpoint, predictions), cfg.selection.variant_name()) if out is None else out
+    out = free_folder(default_out_dir(checkpoint, first), cfg.selection.variant_name()) if out is None else out
     check_out_folder(out, overwrite)
-    label = _label(label, predictions)  # before a checkpoint's prediction: a bad one fails fast
+    label = _label(label, first)  # before a checkpoint's prediction: a bad one fails fast
     meta = {}
     if checkpoint is not None:
-        predictions, meta = _predict_first(checkpoint, cache, out, device, cfg, threads)
+        predicted, meta = _predict_first(checkpoint, cache, out, device, cfg, threads)
+        predictions = [predicted]
     if label:
         meta["label"] = label
     result = run_eval(predictions, out, cfg, cache=cache, ground_truth=ground_truth,

@@ -15,7 +15,7 @@ from typing import Literal, get_args
 from conquer.errors import ConquerError, DataError
 from conquer.files import sha256_file
 from conquer.wod import v2_reader
-from conquer.wod.frame import FrameData, decode_frame
+from conquer.wod.frame import FrameData, decode_frame, frame_key_labels
 from conquer.wod.tfrecord import count_records, intact_records, read_records
 
 SourceFormat = Literal["v1", "v2"]
@@ -69,6 +69,21 @@ class Source:
                 continue
             try:
                 yield index, decode_frame(record, returns=returns)
+            except DataError as exc:
+                raise DataError(f"frame {index}: {exc.reason}", self.path, offset) from None
+
+    def labels(self) -> Iterator[tuple[str, int, dict]]:
+        """``(segment, timestamp, labels)`` of every frame (frames without labels included), the points
+        never decoded: the arrays of :func:`conquer.wod.frame_labels`. DataError for damaged input."""
+        if self.format == "v2":
+            seg = self._v2()
+            labels = v2_reader.read_labels(seg)
+            for ts in v2_reader.frame_timestamps(seg).tolist():
+                yield seg.name, int(ts), labels.get(int(ts), v2_reader.empty_labels())
+            return
+        for index, (offset, record) in enumerate(read_records(self.path)):
+            try:
+                yield frame_key_labels(record)
             except DataError as exc:
                 raise DataError(f"frame {index}: {exc.reason}", self.path, offset) from None
 

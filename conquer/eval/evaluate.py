@@ -16,7 +16,9 @@ resample's figures are sums of them, see :mod:`conquer.eval.segment_counts`).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,6 +31,9 @@ from conquer.box_table import (
 from conquer.classes import CLASS_NAMES, CLASS_SHORT, CLASS_TYPES
 from conquer.errors import ConquerError
 from conquer.eval.average_precision import LEVELS, average_precision, mean_present, precision_recall
+from conquer.eval.blocks import map_blocks
+from conquer.eval.candidate_pairs import subset_pairs
+from conquer.eval.input_files import prediction_files
 from conquer.eval.input_notes import ground_truth_counts, nothing_selected_note
 from conquer.eval.loading import (
     Boxes,
@@ -39,6 +44,7 @@ from conquer.eval.loading import (
     prediction_origin,
     prediction_source,
 )
+from conquer.eval.outcomes import DUPLICATE_FP, FP, TP
 from conquer.eval.segment_counts import build_segment_counts, segment_groups
 from conquer.eval.selection import EvalConfig, Selection, check_servable, source_covers
 from conquer.eval.variant_folder import (
@@ -52,7 +58,7 @@ from conquer.eval.variant_folder import (
     stale_note,
     write_variant,
 )
-from conquer.eval.wod_metrics import Matching, class_counts, effective_level, subset_pairs
+from conquer.eval.wod_metrics import Matching, class_counts
 from conquer.files import sha256_file
 
 _OFFICIAL_NAMES = {"Vehicle": "VEHICLE", "Pedestrian": "PEDESTRIAN", "Cyclist": "CYCLIST"}
@@ -98,8 +104,6 @@ def select(pred: Boxes, cfg: Selection) -> Boxes:
     keep = pred.score >= np.float32(cfg.score_threshold)
     sel = pred.take(keep)
     if cfg.nms_classes:
-        import torch
-
         from conquer.ops.nms import rotated_nms
 
         nms_types = [CLASS_TYPES[CLASS_SHORT.index(c)] for c in cfg.nms_classes]
@@ -110,13 +114,8 @@ def select(pred: Boxes, cfg: Selection) -> Boxes:
         idx = np.flatnonzero(in_nms)
         if len(idx):
             group = sel.frame[idx] * 8 + sel.label[idx]
-            kept = rotated_nms(
-                torch.from_numpy(sel.box[idx].astype(np.float64)),
-                torch.from_numpy(sel.score[idx]),
-                torch.from_numpy(group),
-                cfg.nms_iou_threshold,
-                cfg.nms_mode,
-            ).numpy()
+            kept = rotated_nms(sel.box[idx].astype(np.float64), sel.score[idx], group, cfg.nms_iou_threshold,
+                               cfg.nms_mode)
             keep = np.ones(len(sel.frame), dtype=bool)
             keep[idx[~kept]] = False
             sel = sel.take(keep)
@@ -132,8 +131,10 @@ def select(pred: Boxes, cfg: Selection) -> Boxes:
 
 
 def _range_of(box: np.ndarray, edges: tuple[float, ...]) -> np.ndarray:
-    dist = np.linalg.norm(box[:, :3].astype(np.float64), axis=1)
-    return np.searchsorted(np.asarray(edges), dist, side="right")
+    """Each box's range shard [N]: its centre's 3D distance among ``edges`` (``np.linalg.norm``'s value, in
+    column passes: ~4x faster on [N, 7] rows)."""
+    x, y, z = (box[:, k].astype(np.float64) for k in range(3))
+    return np.searchsorted(np.asarray(edges), np.sqrt(x * x + y * y + z * z), side="right")
 
 
 def _set_means(level_block: dict) -> None:
@@ -158,9 +159,10 @@ def _ap_block(
     metrics are those of their sum.
     """
     out = {f"LEVEL_{L}": {} for L in LEVELS}
-    gt_level = effective_level(gt.difficulty, gt.num_points)
     has_points = gt.num_points > 0
-    for ci, (name, code) in enumerate(zip(CLASS_NAMES, CLASS_TYPES)):
+
+    def match(ci: int) -> tuple[np.ndarray, np.ndarray, Matching]:
+        code = CLASS_TYPES[ci]
         pm = pred.label == code
         gm = has_points & (gt.label == code)
         pairs = None
@@ -172,9 +174,13 @@ def _ap_block(
         if frame_group is not None:
             groups = (frame_group.of_frame[pred.frame[pm]], frame_group.of_frame[gt.frame[gm]], frame_group.count)
         matching = class_counts(
-            pred.box[pm], pred.score[pm], pred.frame[pm], gt.box[gm], gt.frame[gm], gt_level[gm],
+            pred.box[pm], pred.score[pm], pred.frame[pm], gt.box[gm], gt.frame[gm], gt.level[gm],
             cfg.iou_thresholds[ci], pairs=pairs, min_iou_of_interest=cfg.duplicate_iou, groups=groups,
         )
+        return pm, gm, matching
+
+    # The classes on threads (numpy releases the GIL), their results taken in class order.
+    for name, code, (pm, gm, matching) in zip(CLASS_NAMES, CLASS_TYPES, map_blocks(match, range(len(CLASS_TYPES)))):
         counts = matching.counts.total()
         for L in LEVELS:
             block = out[f"LEVEL_{L}"]
@@ -196,12 +202,14 @@ def _range_breakdown(pred: Boxes, gt: Boxes, cfg: EvalConfig, collect: Collected
     """{shard name: AP block}: GTs and predictions each by their own distance, pairs from the full sets."""
     pr_shard, gt_shard = _range_of(pred.box, cfg.range_edges), _range_of(gt.box, cfg.range_edges)
     edges = (0.0, *cfg.range_edges, math.inf)
-    out = {}
-    for s in range(len(edges) - 1):
-        name = f"[{edges[s]:g}, {edges[s + 1]:g})" if math.isfinite(edges[s + 1]) else f"[{edges[s]:g}, +inf)"
+
+    def shard(s: int) -> dict:
         pm, gm = pr_shard == s, gt_shard == s
-        out[name] = _ap_block(pred.take(pm), gt.take(gm), cfg, subset_of=Subset(collect, pm, gm))
-    return out
+        return _ap_block(pred.take(pm), gt.take(gm), cfg, subset_of=Subset(collect, pm, gm))
+
+    names = [f"[{edges[s]:g}, {edges[s + 1]:g})" if math.isfinite(edges[s + 1]) else f"[{edges[s]:g}, +inf)"
+             for s in range(len(edges) - 1)]
+    return {name: shard(s) for s, name in enumerate(names)}  # one at a time: each holds copies of its boxes
 
 
 def _patch_official(block: dict, official: dict, key) -> None:
@@ -222,7 +230,7 @@ def _use_official_ap(pred: Boxes, gt: Boxes, metrics: dict) -> None:
     off = official_metrics({
         "pd_box": pred.box, "pd_type": pred.label, "pd_score": pred.score, "pd_frame": pred.frame,
         "gt_box": gt.box[keep], "gt_type": gt.label[keep], "gt_frame": gt.frame[keep],
-        "gt_level": effective_level(gt.difficulty, gt.num_points)[keep],
+        "gt_level": gt.level[keep],
     })
     _patch_official(metrics, off, lambda n, L: f"OBJECT_TYPE_TYPE_{n}_LEVEL_{L}")
     for shard, block in metrics["range"].items():
@@ -232,24 +240,26 @@ def _use_official_ap(pred: Boxes, gt: Boxes, metrics: dict) -> None:
 def _outcomes(pred: Boxes, gt: Boxes, matches: dict[int, ClassMatch], cfg: EvalConfig) -> Outcomes:
     """Each selected prediction's outcome, matched GT id and IoU, from the matching at the lowest cutoff."""
     n = len(pred.frame)
-    outcome = np.full(n, "FP", dtype=object)
-    matched_gt = np.full(n, None, dtype=object)
+    outcome = np.full(n, FP, dtype=np.int8)
+    matched = np.full(n, -1, dtype=np.int64)  # the matched GT's row in ``gt``
     best_iou = np.zeros(n, dtype=np.float32)
     for cm in matches.values():
         pidx, gidx, mt = cm.pred_index, cm.gt_index, cm.matching
         m = mt.pd_match
         best_iou[pidx] = mt.pd_iou
         hit = m >= 0
-        outcome[pidx[hit]] = "TP"
-        matched_gt[pidx[hit]] = gt.ids[gidx[m[hit]]]
+        outcome[pidx[hit]] = TP
+        matched[pidx[hit]] = gidx[m[hit]]
         # Duplicate FP: overlaps (IoU >= duplicate_iou) a GT that another prediction matched.
         taken = np.zeros(len(gidx), dtype=bool)
         taken[m[hit]] = True
         best_gt = mt.pd_best_gt
         dup = (~hit) & (best_gt >= 0) & (mt.pd_iou >= np.float32(cfg.duplicate_iou))
         dup[dup] = taken[best_gt[dup]]
-        outcome[pidx[dup]] = "duplicate_FP"
-    return Outcomes(outcome=outcome, matched_gt_id=matched_gt, iou=best_iou)
+        outcome[pidx[dup]] = DUPLICATE_FP
+    matched_id = gt.ids.take(pa.array(np.maximum(matched, 0), mask=matched < 0)) if len(gt.ids) else (
+        pa.nulls(n, pa.string()))
+    return Outcomes(outcome=outcome, matched_gt_id=matched_id, iou=best_iou)
 
 
 def _sparsity(pred: Boxes, outcome: np.ndarray, num_frames: int) -> dict:
@@ -262,8 +272,8 @@ def _sparsity(pred: Boxes, outcome: np.ndarray, num_frames: int) -> dict:
         "false_positives": {},
         "duplicate_false_positives": {},
     }
-    fp = (outcome == "FP") | (outcome == "duplicate_FP")
-    dup = outcome == "duplicate_FP"
+    fp = (outcome == FP) | (outcome == DUPLICATE_FP)
+    dup = outcome == DUPLICATE_FP
     for name, code in zip(CLASS_NAMES, CLASS_TYPES):
         c = pred.label == code
         out["false_positives"][name] = int((fp & c).sum())
@@ -303,9 +313,12 @@ def frames_maybe_short(pred_all: Boxes, selected: pa.Table, frame_index: dict[st
     return int(((kept < cfg.top_n) & (held < source.pairs_per_frame)).sum())
 
 
-def file_digest(path: str | Path) -> str:
-    """Short sha256 of a file, for metrics.json meta."""
-    return sha256_file(path)[:16]
+def file_digest(paths: Sequence[str | Path]) -> str:
+    """Short sha256 of the prediction files (of the one file's bytes, or of their digests in order), for
+    metrics.json meta."""
+    if len(paths) == 1:
+        return sha256_file(paths[0])[:16]
+    return hashlib.sha256("".join(sha256_file(p) for p in paths).encode()).hexdigest()[:16]
 
 
 @dataclass
@@ -324,7 +337,7 @@ def within_range(boxes: Boxes, max_range: float) -> Boxes:
 
 
 def run_eval(
-    predictions: str | Path,
+    predictions: str | Path | Sequence[str | Path],
     out_dir: str | Path,
     cfg: EvalConfig,
     cache: str | Path | None = None,
@@ -332,44 +345,44 @@ def run_eval(
     allow_extra_frames: bool = False,
     meta: dict | None = None,
 ) -> EvalResult:
-    """Evaluate a prediction file; writes ``out_dir/<variant>/`` for the selection and its no-NMS twin,
-    and removes the variant folders of an earlier call there that this one does not write.
+    """Evaluate predictions (a box table, or WOD Objects files / folders of them); writes
+    ``out_dir/<variant>/`` for the selection and its no-NMS twin, and removes the variant folders of
+    an earlier call there that this one does not write.
 
     ``meta`` goes into every metrics.json's ``meta``; the checkpoint a ``conquer predict``
     file records is copied there too, unless ``meta`` names one.
     """
     if (cache is None) == (ground_truth is None):
         raise ConquerError("give exactly one of --cache or --ground-truth")
+    paths = [predictions] if isinstance(predictions, (str, Path)) else list(predictions)
+    kind, files = prediction_files([Path(p) for p in paths])
     sel = cfg.selection
     variants = [sel.without_nms(), sel] if sel.nms_classes else [sel]
     # Refuse a selection the file cannot serve before reading anything else.
-    source = prediction_source(predictions)
-    origin = prediction_origin(predictions)
+    source, origin = (prediction_source(files[0]), prediction_origin(files[0])) if kind == "parquet" else (None, None)
     for v in variants:
-        check_servable(v, source, predictions)
-    gt_table, frame_ids, gt_source = load_ground_truth(cache, ground_truth)
-    frame_index = {f: i for i, f in enumerate(frame_ids)}
-    gt = ground_truth_from_table(gt_table, frame_index, ground_truth or cache)
-    pred, dropped = load_predictions(predictions, frame_index, allow_extra_frames)
+        check_servable(v, source, files[0])
+    truth = load_ground_truth(cache, ground_truth)
+    gt = ground_truth_from_table(truth.table, truth.frames, truth.source)
+    del truth.table  # the boxes hold what the eval needs
+    pred, dropped, input_notes = load_predictions(files, truth.frames, allow_extra_frames)
+    pa.default_memory_pool().release_unused()  # the tables read are gone: ~200 MB at WOD-val scale
+    frame_ids = truth.frames.ids  # with an Objects ground truth, the predictions' frames joined it
     gt, pred = within_range(gt, sel.max_range), within_range(pred, sel.max_range)
     base_meta = {
-        "predictions": str(predictions),
-        "predictions_sha256": file_digest(predictions),
-        "ground_truth": gt_source,
-        "frames": len(frame_ids),
+        "predictions": str(paths[0]) if len(paths) == 1 else [str(p) for p in paths],
+        "predictions_sha256": file_digest(files), "ground_truth": truth.source, "frames": len(frame_ids),
         "dropped_extra_frame_predictions": dropped,
         "prediction_source": None if source is None else dataclasses.asdict(source),
-        "ground_truth_boxes": ground_truth_counts(gt),
-        **({} if origin is None else origin.as_meta()),
-        **(meta or {}),
+        "ground_truth_boxes": ground_truth_counts(gt), **({} if origin is None else origin.as_meta()), **(meta or {}),
     }
-    result = EvalResult(dropped_extra=dropped, ground_truth=base_meta["ground_truth_boxes"])
+    result = EvalResult(dropped_extra=dropped, ground_truth=base_meta["ground_truth_boxes"], notes=input_notes)
     empty = nothing_selected_note(pred.score, sel.score_threshold)
     if empty:
         result.notes.append(empty)
     for v in variants:
         variant = evaluate_variant(pred, gt, frame_ids, cfg.selecting(v), base_meta)
-        short = frames_maybe_short(pred, variant.predictions, frame_index, v, source)
+        short = frames_maybe_short(pred, variant.predictions, truth.frames.index, v, source)
         variant.metrics["meta"]["selection"]["frames_maybe_short_of_top_n"] = short
         if short:
             result.notes.append(

@@ -1,12 +1,15 @@
-"""Eval's inputs: prediction and ground-truth box tables -> validated :class:`Boxes`.
+"""Eval's inputs -> validated :class:`Boxes`: predictions from a box table or WOD ``Objects`` files,
+ground truth from a prepared cache split, a box table, an ``Objects`` file or WOD segments.
 
-The file format is :mod:`conquer.box_table`'s. Frames are integer codes into the ground
-truth's frame list (frames without objects included), so every array here is flat over frames.
+The table format is :mod:`conquer.box_table`'s, the ``Objects`` one :mod:`conquer.eval.objects_input`'s.
+Frames are integer codes into the eval's :class:`FrameList` (the ground truth's frames, frames
+without objects included), so every array here is flat over frames.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +33,9 @@ from conquer.box_table import (
 )
 from conquer.classes import CLASS_TYPES, TYPE_SIGN
 from conquer.errors import DataError
+from conquer.eval.input_files import ground_truth_kind, prediction_files
+from conquer.eval.objects_input import FrameList, objects_ground_truth, read_objects_predictions
+from conquer.eval.wod_metrics import effective_level
 
 # A listing of the frames of extra-frame predictions stops here (the count stays exact).
 _MAX_NAMED_FRAMES = 10_000
@@ -45,11 +51,18 @@ class Boxes:
     score: np.ndarray | None = None  # [N] float32, predictions only
     num_points: np.ndarray | None = None  # [N] int64, ground truth only
     difficulty: np.ndarray | None = None  # [N] int64 raw difficulty, ground truth only
-    ids: np.ndarray | None = None  # [N] object ids, ground truth only
+    ids: pa.Array | None = None  # [N] object ids (strings), ground truth only
+    level: np.ndarray | None = None  # [N] int64 effective level (1, 2), ground truth only
+
+    def __post_init__(self) -> None:
+        if self.level is None and self.difficulty is not None and self.num_points is not None:
+            self.level = effective_level(self.difficulty, self.num_points)
 
     def take(self, mask: np.ndarray) -> Boxes:
+        """The boxes of a boolean mask [N]."""
         values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        return Boxes(**{k: (None if v is None else v[mask]) for k, v in values.items()})
+        return Boxes(**{k: (None if v is None else v.filter(pa.array(mask)) if isinstance(v, pa.Array) else v[mask])
+                        for k, v in values.items()})
 
 
 class _LazyFrameIds:
@@ -74,19 +87,34 @@ def frame_codes(table: pa.Table, frame_index: dict[str, int]) -> np.ndarray:
     return out
 
 
-def load_predictions(path: str | Path, frame_index: dict[str, int], allow_extra_frames: bool) -> tuple[Boxes, int]:
-    """Read and validate a prediction parquet; returns (boxes, number of dropped extra-frame rows)."""
-    path = Path(path)
+def _refuse_extra(count: int, first: str | None, path: Path) -> None:
+    raise DataError(f"{count} prediction(s) of frames not in the ground truth (first: {first}); pass "
+                    "--allow-extra-frames to drop them", path)
+
+
+def load_predictions(paths: Sequence[str | Path], frames: FrameList, allow_extra_frames: bool
+                     ) -> tuple[Boxes, int, list[str]]:
+    """Read and validate the predictions (one parquet table, or Objects files); returns (boxes, number of
+    dropped rows of frames outside the ground truth, notes). An open frame list takes their frames in instead."""
+    kind, files = prediction_files([Path(p) for p in paths])
+    if kind == "objects":
+        got = read_objects_predictions(files, frames)
+        if got.extra and not allow_extra_frames:
+            _refuse_extra(got.extra, got.first_extra, files[0])
+        notes = [f"dropped {got.signs} predicted sign(s): the metric here scores vehicles, pedestrians and "
+                 "cyclists"] if got.signs else []
+        return Boxes(frame=got.frame, box=got.box, label=got.label, score=got.score), got.extra, notes
+    path = files[0]
     table = read_parquet(path, "predictions")
     check_columns(table, PRED_COLUMNS, path, "predictions")
     fids = _LazyFrameIds(table)
-    box = box_array(table)
+    box = box_array(table, np.float32)  # the metric's precision; a value past float32's range reads as inf
     score = column_array(table, "score").astype(np.float64)
     label = column_array(table, "label")
     check_finite(box, "box values", path, fids)
     check_finite(score, "scores", path, fids)
     check_labels(label, path)
-    frame = frame_codes(table, frame_index)
+    frame = frames.codes(table.column("frame_id").cast(pa.string()))
     extra = frame < 0
     if extra.any() and not allow_extra_frames:
         rows = np.flatnonzero(extra)
@@ -99,9 +127,10 @@ def load_predictions(path: str | Path, frame_index: dict[str, int], allow_extra_
         )
     keep = ~extra
     return (
-        Boxes(frame=frame[keep], box=box[keep].astype(np.float32), label=label[keep].astype(np.int64),
+        Boxes(frame=frame[keep], box=box[keep], label=label[keep].astype(np.int64),
               score=score[keep].astype(np.float32)),
         int(extra.sum()),
+        [],
     )
 
 
@@ -112,42 +141,67 @@ def load_ground_truth_table(path: str | Path) -> tuple[pa.Table, list[str]]:
     check_columns(table, GT_COLUMNS, path, "ground truth")
     frames = list(dict.fromkeys(listed_frame_ids(table)))
     seen = set(frames)
-    frames += [f for f in dict.fromkeys(table.column("frame_id").to_pylist()) if f not in seen]
+    frames += [f for f in pc.unique(table.column("frame_id")).to_pylist() if f not in seen]
     return table, frames
 
 
-def load_ground_truth(cache: str | Path | None, ground_truth: str | Path | None) -> tuple[pa.Table, list[str], str]:
-    """The GT of a prepared cache split or of a GT parquet (one of them is None):
-    (table, all frame ids, where it came from)."""
+@dataclass
+class GroundTruthInput:
+    """A ground truth as read: its box table, its frames and where it came from."""
+
+    table: pa.Table
+    frames: FrameList
+    source: str
+    kind: str  # cache, parquet, objects or segments
+
+
+def load_ground_truth(cache: str | Path | None, ground_truth: str | Path | None) -> GroundTruthInput:
+    """The GT of a prepared cache split, or of ``ground_truth``: a GT parquet, a WOD Objects file, or WOD
+    segments (v1 .tfrecord files or a v2 root). One of ``cache`` / ``ground_truth`` is None."""
     if cache is not None:
         from conquer.data.cache import CacheSplit
 
         split = CacheSplit(cache)
-        frame_ids = list(split.frame_ids)
-        return split.labels_table(), frame_ids, str(cache)
-    table, frame_ids = load_ground_truth_table(ground_truth)
-    return table, frame_ids, str(ground_truth)
+        return GroundTruthInput(split.labels_table(), FrameList(list(split.frame_ids)), str(cache), "cache")
+    path = Path(ground_truth)
+    kind = ground_truth_kind(path)
+    if kind == "objects":
+        table, frame_ids = objects_ground_truth(path)
+        return GroundTruthInput(table, FrameList(frame_ids, open=True), str(path), kind)
+    if kind == "segments":
+        from conquer.eval.segment_truth import segments_ground_truth
+
+        table, frame_ids = segments_ground_truth(path)
+        return GroundTruthInput(table, FrameList(frame_ids), str(path), kind)
+    table, frame_ids = load_ground_truth_table(path)
+    return GroundTruthInput(table, FrameList(frame_ids), str(path), kind)
 
 
-def ground_truth_from_table(table: pa.Table, frame_index: dict[str, int], path: str | Path) -> Boxes:
-    """Validate a GT table (cache labels or parquet) into :class:`Boxes`, signs dropped."""
+def ground_truth_from_table(table: pa.Table, frames: FrameList, path: str | Path) -> Boxes:
+    """Validate a GT table into :class:`Boxes`, signs dropped; the level is the table's ``level`` column
+    where it has one (an Objects file's, by the official tool's rule), else WOD's effective level."""
     path = Path(path)
     fids = _LazyFrameIds(table)
-    box = box_array(table)
+    box = box_array(table, np.float32)
     check_finite(box, "box values", path, fids)
     label = column_array(table, "label").astype(np.int64)
     bad = ~np.isin(label, (*CLASS_TYPES, TYPE_SIGN))
     if bad.any():
         raise DataError(f"unknown ground-truth label {label[bad][0].item()!r} in {int(bad.sum())} row(s)", path)
     keep = label != TYPE_SIGN  # signs are not evaluated
-    ids = table.column("id").to_pylist() if "id" in table.column_names else [f"gt{i}" for i in range(table.num_rows)]
+    ids = (table.column("id").combine_chunks().cast(pa.string()) if "id" in table.column_names
+           else pa.array([f"gt{i}" for i in range(table.num_rows)], pa.string()))
+    num_points = column_array(table, "num_points").astype(np.int64)
+    difficulty = column_array(table, "difficulty").astype(np.int64)
+    level = column_array(table, "level").astype(np.int64) if "level" in table.column_names else None
     return Boxes(
-        frame=frame_codes(table, frame_index)[keep],
-        box=box[keep].astype(np.float32),
+        frame=frames.codes(table.column("frame_id").cast(pa.string()))[keep],
+        box=box[keep],
         label=label[keep],
-        num_points=column_array(table, "num_points").astype(np.int64)[keep],
-        difficulty=column_array(table, "difficulty").astype(np.int64)[keep],
-        ids=np.asarray(ids, dtype=object)[keep],
+        num_points=num_points[keep],
+        difficulty=difficulty[keep],
+        ids=ids.filter(pa.array(keep)),
+        level=None if level is None else level[keep],
     )
 
 

@@ -29,6 +29,7 @@ from conquer.eval.average_precision import (  # not wod_metrics: scipy, and the 
     mean_present,
     precision_recall,
 )
+from conquer.eval.outcomes import DUPLICATE_FP, FP
 from conquer.frame_id import split_frame_id
 
 FILE_NAME = "segment_counts.parquet"
@@ -117,8 +118,8 @@ def build_segment_counts(
     """Assemble the counts of one selection.
 
     ``frame_segment`` [F] segment of each frame; ``pred_frame`` / ``pred_label`` /
-    ``outcome`` [N] the selected predictions and their outcomes (TP / FP / duplicate_FP /
-    matched_no_heading); ``class_counts_by_code`` the per-segment counts of each class
+    ``outcome`` [N] the selected predictions and their outcome codes (:mod:`conquer.eval.outcomes`);
+    ``class_counts_by_code`` the per-segment counts of each class
     (``class_counts(..., groups=(.., .., S)).counts``).
     """
     S, K = len(segments), len(class_codes)
@@ -132,12 +133,12 @@ def build_segment_counts(
             out[:, k] = np.bincount(seg[m], minlength=S)
         return out
 
-    fp_mask = (outcome == "FP") | (outcome == "duplicate_FP")
+    fp_mask = (outcome == FP) | (outcome == DUPLICATE_FP)
     cc = [class_counts_by_code[code] for code in class_codes]
     return SegmentCounts(
         segments=list(segments), frames=frames,
         predictions=per_class(np.ones(len(pred_frame), bool)),
-        false_positives=per_class(fp_mask), duplicate_false_positives=per_class(outcome == "duplicate_FP"),
+        false_positives=per_class(fp_mask), duplicate_false_positives=per_class(outcome == DUPLICATE_FP),
         num_gt={L: np.stack([c.num_gt[L] for c in cc], 1) for L in LEVELS},
         tp=np.stack([c.tp for c in cc], 1), fp=np.stack([c.fp for c in cc], 1),
         sum_ha=np.stack([c.sum_ha for c in cc], 1), fn={L: np.stack([c.fn[L] for c in cc], 1) for L in LEVELS},

@@ -16,6 +16,7 @@ from conquer.box_table import box_columns, write_parquet_atomic
 from conquer.classes import CLASS_NAMES
 from conquer.eval.average_precision import SCORE_CUTOFFS
 from conquer.eval.loading import Boxes
+from conquer.eval.outcomes import OUTCOMES
 from conquer.eval.segment_counts import FILE_NAME as SEGMENT_COUNTS_FILE
 from conquer.eval.segment_counts import SegmentCounts
 from conquer.eval.selection import EvalConfig
@@ -41,13 +42,13 @@ class Outcomes:
     """Per selected prediction [N]: outcome (TP: matched / FP / duplicate_FP), matched GT id
     (None if unmatched) and best IoU to a GT of its class (float32)."""
 
-    outcome: np.ndarray
-    matched_gt_id: np.ndarray
+    outcome: np.ndarray  # [N] int8 code (conquer.eval.outcomes)
+    matched_gt_id: pa.Array  # [N] string, null where unmatched
     iou: np.ndarray
 
     def columns(self) -> dict[str, pa.Array]:
-        return {"outcome": pa.array(list(self.outcome)), "matched_gt_id": pa.array(list(self.matched_gt_id)),
-                "iou": pa.array(self.iou)}
+        outcome = pa.DictionaryArray.from_arrays(pa.array(self.outcome, pa.int8()), pa.array(OUTCOMES, pa.string()))
+        return {"outcome": outcome.cast(pa.string()), "matched_gt_id": self.matched_gt_id, "iou": pa.array(self.iou)}
 
 
 @dataclass
@@ -92,10 +93,11 @@ def pr_table(curves: list[PRCurve]) -> pa.Table:
 
 def selected_table(pred: Boxes, outcomes: Outcomes, frame_ids: list[str]) -> pa.Table:
     """The selected predictions as a prediction table, with their outcome columns."""
-    fids = np.asarray(frame_ids, dtype=object)
+    # Frame codes into the frame list: a dictionary column, cast to plain strings in Arrow's kernels.
+    frame_id = pa.DictionaryArray.from_arrays(pa.array(pred.frame, pa.int32()), pa.array(frame_ids, pa.string()))
     return pa.table(
         {
-            "frame_id": pa.array(fids[pred.frame].tolist(), pa.string()),
+            "frame_id": frame_id.cast(pa.string()),
             **box_columns(pred.box),
             "score": pa.array(pred.score),
             "label": pa.array(pred.label.astype(np.int8)),

@@ -24,37 +24,36 @@ at a cutoff, the GT's match is the best-IoU prediction among those above it, a
 running argmax over the component's predictions sorted by score. Components with
 several GTs (crowds) solve the assignment (the IoU-weighted maximum matching, as the
 official Hungarian matcher) once per distinct set of active predictions, with
-``scipy.sparse.csgraph.min_weight_full_bipartite_matching``: the same optimum as
-``scipy.optimize.linear_sum_assignment``, from the sparse graph module the components
-already need (importing ``scipy.optimize`` costs ~0.6 s, a quarter of a 10k-frame eval).
+``scipy.optimize.linear_sum_assignment``: ~2 us a call on a crowd's few-by-few matrix, against
+~190 us for ``scipy.sparse.csgraph.min_weight_full_bipartite_matching`` (the same optimum), which
+paid back the 0.22 s import of ``scipy.optimize`` many times at WOD-val scale (5,643 solves at
+40k frames). It is imported only when there are crowds.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
-from typing import NamedTuple
 
 import numpy as np
-from scipy.sparse import coo_matrix, csr_matrix
-from scipy.sparse.csgraph import connected_components, min_weight_full_bipartite_matching
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from conquer.eval.average_precision import (
     LEVELS,
     SCORE_CUTOFFS,
     ClassCounts,
 )
-from conquer.ops.iou3d import iou_3d_pairs, iou_upper_bound
+from conquer.eval.candidate_pairs import Pairs, best_gt, candidate_pairs
 
 MAX_IOU_QUANT = 1_000_000
 
 
 def max_weight_matching(weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(rows, cols) of a maximum-weight matching of min(R, C) pairs in ``weights`` [R, C] >= 0,
-    as ``linear_sum_assignment(weights, maximize=True)``: a minimum-cost full matching of the
-    costs ``max + 1 - weights``, all positive, so every pair is an edge of the sparse graph."""
-    costs = csr_matrix(weights.max(initial=0.0) + 1.0 - weights)
-    return min_weight_full_bipartite_matching(costs)
+    """(rows, cols) of a maximum-weight matching of min(R, C) pairs in ``weights`` [R, C] >= 0."""
+    from scipy.optimize import linear_sum_assignment  # ~0.2 s to import: only when there are crowds
+
+    return linear_sum_assignment(weights, maximize=True)
 
 
 def effective_level(difficulty: np.ndarray, num_points: np.ndarray) -> np.ndarray:
@@ -80,27 +79,6 @@ def _quantize(iou32: np.ndarray) -> np.ndarray:
     return np.floor(x + np.float32(0.5)).astype(np.int64)
 
 
-def _frame_pairs(pd_frame: np.ndarray, gt_frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """All (prediction, GT) index pairs within the same frame."""
-    order = np.argsort(gt_frame, kind="stable")
-    sorted_frames = gt_frame[order]
-    lo = np.searchsorted(sorted_frames, pd_frame, side="left")
-    hi = np.searchsorted(sorted_frames, pd_frame, side="right")
-    counts = hi - lo
-    pd_idx = np.repeat(np.arange(len(pd_frame)), counts)
-    within = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-    gt_idx = order[np.repeat(lo, counts) + within]
-    return pd_idx, gt_idx
-
-
-class Pairs(NamedTuple):
-    """(prediction, GT) index pairs [P] of one class, and their float32 3D IoU [P]."""
-
-    pd: np.ndarray
-    gt: np.ndarray
-    iou: np.ndarray
-
-
 @dataclass
 class Matching:
     """One class's matching over all frames: the counts, the pairs it scored, and each
@@ -112,7 +90,7 @@ class Matching:
 
     @cached_property
     def _best(self) -> tuple[np.ndarray, np.ndarray]:
-        return _best_gt(self.pairs, len(self.pd_match))
+        return best_gt(self.pairs, len(self.pd_match))
 
     @property
     def pd_iou(self) -> np.ndarray:
@@ -213,7 +191,7 @@ def class_counts(
     the rotated footprints x z overlap) reaches ``min_iou_of_interest`` (default: the
     matching threshold; lower IoUs cannot change the matching).
     ``pairs`` (those of the returned :attr:`Matching.pairs` of a superset) skips the IoU
-    computation: a subset's pairs are a filter of the full set's, see :func:`subset_pairs`.
+    computation: a subset's pairs are a filter of the full set's, see :func:`conquer.eval.candidate_pairs.subset_pairs`.
     ``groups = (pd group, gt group, n_groups)`` (integer codes; every frame's boxes in
     one group) counts per group, see :class:`ClassCounts`.
     """
@@ -229,7 +207,7 @@ def class_counts(
         pd_group, gt_group, n_groups = np.asarray(groups[0], np.int64), np.asarray(groups[1], np.int64), int(groups[2])
     if pairs is None:
         floor = iou_threshold if min_iou_of_interest is None else min(iou_threshold, min_iou_of_interest)
-        pairs = _candidate_pairs(pd_box, np.asarray(pd_frame), gt_box, np.asarray(gt_frame), floor)
+        pairs = candidate_pairs(pd_box, np.asarray(pd_frame), gt_box, np.asarray(gt_frame), floor)
     pairs = Pairs(*pairs)
     edges = _edges(pairs, pd_box, gt_box, iou_threshold)
     tally = _Tally.zeros(n_groups, len(cutoffs))
@@ -241,37 +219,6 @@ def class_counts(
         _multi_gt_components(edges.take(~single), comp[~single], *common)
     counts = tally.counts(pd_group, active_until, gt_group, gt_level)
     return Matching(counts.total() if groups is None else counts, pairs, pd_match)
-
-
-def _candidate_pairs(pd_box: np.ndarray, pd_frame: np.ndarray, gt_box: np.ndarray, gt_frame: np.ndarray,
-                     floor: float) -> Pairs:
-    """Pairs in the same frame whose BEV circles touch and whose IoU upper bound reaches
-    ``floor``, with their exact IoU; those with IoU > 0 (boxes [N, 7] float64)."""
-    pi, gi = _frame_pairs(pd_frame, gt_frame)
-    if len(pi):
-        rp = np.hypot(pd_box[pi, 3], pd_box[pi, 4]) / 2
-        rg = np.hypot(gt_box[gi, 3], gt_box[gi, 4]) / 2
-        d2 = (pd_box[pi, 0] - gt_box[gi, 0]) ** 2 + (pd_box[pi, 1] - gt_box[gi, 1]) ** 2
-        near = d2 <= (rp + rg) ** 2
-        pi, gi = pi[near], gi[near]
-    reach = iou_upper_bound(pd_box[pi], gt_box[gi]) >= floor - 1e-4
-    pi, gi = pi[reach], gi[reach]
-    iou = iou_3d_pairs(pd_box[pi], gt_box[gi]).astype(np.float32)
-    overlap = iou > 0
-    return Pairs(pi[overlap], gi[overlap], iou[overlap])
-
-
-def _best_gt(pairs: Pairs, n_pd: int) -> tuple[np.ndarray, np.ndarray]:
-    """Each prediction's best-overlapping GT (any IoU > 0): (IoU [N] float32, GT index [N] int64, -1 if none)."""
-    pi, gi, iou = pairs
-    best = np.zeros(n_pd, np.float32)
-    best_gt = np.full(n_pd, -1, dtype=np.int64)
-    pos = iou > 0
-    o = np.lexsort((-iou[pos].astype(np.float64), pi[pos]))
-    bp, bg, bi = pi[pos][o], gi[pos][o], iou[pos][o]
-    first = np.r_[True, bp[1:] != bp[:-1]] if len(bp) else np.zeros(0, bool)
-    best[bp[first]], best_gt[bp[first]] = bi[first], bg[first]
-    return best, best_gt
 
 
 def _edges(pairs: Pairs, pd_box: np.ndarray, gt_box: np.ndarray, iou_threshold: float) -> _Edges:
@@ -336,15 +283,6 @@ def _multi_gt_components(edges: _Edges, comp: np.ndarray, score: np.ndarray, act
     for a, b in zip(bounds[:-1], bounds[1:]):
         g = int(gt_group[e.gt[a]])  # a component lies in one frame, hence one group
         _solve_component(e.take(slice(a, b)), score, active_until, gt_level, tally.row(g), pd_match)
-
-
-def subset_pairs(pairs: Pairs, pd_keep: np.ndarray, gt_keep: np.ndarray) -> Pairs:
-    """The pairs among kept predictions / GTs (boolean masks), re-indexed into the subsets."""
-    pi, gi, iou = pairs
-    new_p = np.cumsum(pd_keep) - 1
-    new_g = np.cumsum(gt_keep) - 1
-    ok = pd_keep[pi] & gt_keep[gi]
-    return Pairs(new_p[pi[ok]], new_g[gi[ok]], iou[ok])
 
 
 def _solve_component(edges: _Edges, score: np.ndarray, active_until: np.ndarray, gt_level: np.ndarray,

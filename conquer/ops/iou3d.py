@@ -3,7 +3,8 @@
 The BEV overlap area of two rotated rectangles is computed from the parts of each
 one's edges inside the other (Green's theorem), vectorised over pairs with fixed shapes.
 Written once against the array API (array-api-compat): numpy for the metric, torch
-for NMS on CPU or CUDA. No library does this over arrays of pairs (shapely clips one geometry pair per call,
+for NMS on CPU or CUDA; for numpy float64 pairs the compiled ``_overlap_kernel.c`` does the same
+arithmetic where it is built. No library does this over arrays of pairs (shapely clips one geometry pair per call,
 ~3x slower here; it is the reference in the tests).
 
 Semantics follow the WOD metric: 3D IoU = BEV overlap area x z overlap / union
@@ -19,6 +20,15 @@ import numpy as np
 from array_api_compat import array_namespace, device
 
 from conquer.ops.boxes import box_corners_bev
+
+#: The version of ``_overlap_kernel.c`` this module calls; a build of another version is not used.
+KERNEL_VERSION = 1
+try:
+    import conquer.ops._overlap_kernel as _KERNEL
+except ImportError:  # not built (no C compiler at install): the numpy path, same bits, ~20x slower a pair
+    _KERNEL = None
+if getattr(_KERNEL, "VERSION", None) != KERNEL_VERSION:
+    _KERNEL = None
 
 MIN_BOX_DIM = 1e-2
 MAX_BOX_DIM = 1e6
@@ -71,6 +81,10 @@ def bev_intersection_area(a, b):
     # Translate to a common local origin: the cross products then stay well conditioned.
     origin = a[:, None, 0:2]
     ca, cb = ca - origin, cb - origin
+    if _KERNEL is not None and isinstance(ca, np.ndarray) and ca.dtype == np.float64:
+        out = np.empty(len(ca))
+        _KERNEL.overlap(np.ascontiguousarray(ca), np.ascontiguousarray(cb), out)
+        return out
     area = _inside_parts(ca, cb, False, xp) + _inside_parts(cb, ca, True, xp)
     return xp.clip(area, min=0.0)
 

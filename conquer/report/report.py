@@ -2,7 +2,8 @@
 
 Outputs (all written atomically)::
 
-    tables.md                 the claims (bootstrap intervals), the tables below, the plots and the picture
+    tables.md                 the claims and any other models' comparisons (bootstrap intervals), the tables
+                              below, the plots and the picture
     tables.csv                the same tables, one CSV block each
     pr_curves.png             per-class precision-recall at LEVEL_2
     predictions_per_scene.png histogram per run and selection
@@ -21,6 +22,7 @@ from conquer.files import write_text_atomic
 from conquer.report import plots
 from conquer.report.claims import claims_table
 from conquer.report.collect import EvalRecord, collect
+from conquer.report.comparisons import comparisons_table
 from conquer.report.tables import Table, all_tables, to_csv, to_markdown
 from conquer.report.training import training_table
 
@@ -61,6 +63,9 @@ def make_report(inputs: list[Path], out: Path, paper: bool = True, picture: bool
     tables = all_tables(records, paper)
     claims = claims_table(records, resamples, bootstrap_seed)
     training = training_table(records)
+    comparisons = comparisons_table(records, resamples, bootstrap_seed)
+    if comparisons is not None:
+        tables.insert(0, comparisons)
     if training is not None:
         tables.insert(0, training)
     if claims is not None:

@@ -259,6 +259,12 @@ def frame_points(record: bytes, returns: Sequence[int] = (1, 2)) -> np.ndarray:
     return _points_from_frame(_parse_frame(record), returns)[0]
 
 
+def frame_key_labels(record: bytes) -> tuple[str, int, dict[str, np.ndarray]]:
+    """(segment, timestamp_micros, :func:`frame_labels`) of a serialized Frame, its points left undecoded."""
+    frame = _parse_frame(record)
+    return frame.context.name, int(frame.timestamp_micros), _labels_from_frame(frame)
+
+
 def frame_labels(record: bytes) -> dict[str, np.ndarray]:
     """Laser labels of a serialized Frame (Vehicle, Pedestrian, Cyclist; signs dropped).
 

@@ -38,7 +38,8 @@ from conquer.wod.v2_tables import (
     read_vehicle_poses,
 )
 
-__all__ = ["V2Segment", "count_frames", "find_v2_segments", "is_v2_root", "iter_frames"]
+__all__ = ["V2Segment", "count_frames", "empty_labels", "find_v2_segments", "frame_timestamps", "is_v2_root",
+           "iter_frames", "read_labels"]
 
 #: Rows decoded at a time: a lidar row is one lidar's range images (TOP: ~5 MB at full resolution);
 #: one at a time measured fastest and smallest (peak RSS 224 MiB reading a full-resolution segment,
@@ -72,9 +73,14 @@ def _frame_keys(seg: V2Segment) -> tuple[np.ndarray, np.ndarray]:
     return np.unique(t.column(v2.TIMESTAMP).to_numpy(), return_counts=True)
 
 
+def frame_timestamps(seg: V2Segment) -> np.ndarray:
+    """The frames of a segment: the distinct timestamps of its ``lidar`` component, sorted [F] int64."""
+    return _frame_keys(seg)[0]
+
+
 def count_frames(seg: V2Segment) -> int:
     """Frames of a segment (distinct timestamps of its ``lidar`` component)."""
-    return len(_frame_keys(seg)[0])
+    return len(frame_timestamps(seg))
 
 
 class _PixelPoses:

@@ -215,3 +215,35 @@ def test_shell_completion_is_installable():
     proc = subprocess.run([sys.executable, "-m", "conquer", "--show-completion", "bash"], capture_output=True,
                           text=True)
     assert proc.returncode == 0 and "_conquer_completion" in proc.stdout, proc.stderr
+
+
+def test_eval_of_objects_files_imports_no_torch(tmp_path, tiny_segments):
+    """`conquer eval` of WOD Objects files against WOD segments, NMS included, never imports torch or
+    spconv; a damaged .bin is one line naming the byte."""
+    import pyarrow as pa
+
+    from conquer.data.sources import find_sources
+    from conquer.frame_id import make_frame_id
+    from tests.support.objects_files import write_objects
+
+    rows = []
+    for segment, ts, labels in (x for s in find_sources(tiny_segments[0].parent) for x in s.labels()):
+        for box, label in zip(labels["boxes"], labels["label"]):
+            rows.append({"frame_id": make_frame_id(segment, ts), **dict(zip(
+                ("x", "y", "z", "length", "width", "height", "heading"), map(float, box))),
+                "label": int(label), "score": 0.9})
+    table = pa.Table.from_pylist(rows)
+    write_objects(table.slice(0, len(rows) // 2), tmp_path / "a.bin")
+    write_objects(table.slice(len(rows) // 2), tmp_path / "b.bin")
+    probe = ("import sys, atexit; atexit.register(lambda: print('imported:', sorted(m for m in ('torch', 'spconv') "
+             "if m in sys.modules))); from conquer_cli.app import main; main()")
+    proc = subprocess.run(
+        [sys.executable, "-c", probe, "eval", "--predictions", str(tmp_path / "a.bin"), "--predictions",
+         str(tmp_path / "b.bin"), "--ground-truth", str(tiny_segments[0].parent), "--nms", "ped,cyc",
+         "--out", str(tmp_path / "ev")], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "imported: []" in proc.stdout
+    assert "Vehicle 1.0000/1.0000" in proc.stdout  # the labels themselves, scored against themselves
+    (tmp_path / "cut.bin").write_bytes((tmp_path / "a.bin").read_bytes()[:-3])
+    proc = conquer("eval", "--predictions", str(tmp_path / "cut.bin"), "--ground-truth", str(tiny_segments[0].parent))
+    assert proc.returncode == 1 and "truncated" in _one_line_error(proc)

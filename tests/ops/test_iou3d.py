@@ -71,3 +71,24 @@ def test_upper_bound_is_an_upper_bound():
     exact = iou_3d_pairs(a, b)
     assert np.all(ub >= exact - 1e-12)
     assert (ub < 0.5).mean() > 0.3  # and it prunes
+
+
+def test_the_compiled_overlap_gives_the_numpy_paths_bits(monkeypatch):
+    """The compiled overlap (where built) and the numpy path agree bit for bit, shared edges, identical
+    and degenerate boxes included."""
+    import conquer.ops.iou3d as iou3d
+
+    assert iou3d._KERNEL is not None, "the compiled overlap kernel is not built"
+    rng = np.random.default_rng(5)
+    n = 20_000
+    a = np.c_[rng.normal(0, 20, (n, 2)), rng.normal(0, 1, n), rng.uniform(0.005, 5, (n, 3)), rng.uniform(-7, 7, n)]
+    b = a + np.c_[rng.normal(0, 0.8, (n, 3)), rng.normal(0, 0.5, (n, 3)), rng.normal(0, 1, n)]
+    b[::13] = a[::13]
+    b[::17, 6] = a[::17, 6] + np.pi / 2
+    b[::19, 3:5] = b[::19, 4:2:-1]
+    compiled = (iou3d.iou_3d_pairs(a, b), iou3d.iou_bev_pairs(a, b))
+    monkeypatch.setattr(iou3d, "_KERNEL", None)
+    plain = (iou3d.iou_3d_pairs(a, b), iou3d.iou_bev_pairs(a, b))
+    for c, p in zip(compiled, plain):
+        assert (p > 0).sum() > n // 3
+        np.testing.assert_array_equal(c, p)

@@ -52,3 +52,19 @@ def test_groups_do_not_interact():
     assert keep.tolist() == [True, True]
     keep = rotated_nms(box, torch.tensor([0.9, 0.8]), torch.tensor([0, 0]))
     assert keep.tolist() == [True, False]
+
+
+@pytest.mark.parametrize("mode", ["bev", "3d"])
+def test_numpy_and_torch_inputs_keep_the_same_boxes(mode):
+    """Eval runs NMS on numpy arrays (no torch), the model on tensors: one code, the same result."""
+    rng = np.random.default_rng(7)
+    n = 400
+    boxes = np.concatenate([rng.uniform(-6, 6, (n, 2)), rng.uniform(0, 1, (n, 1)), rng.uniform(0.5, 3, (n, 3)),
+                            rng.uniform(-3, 3, (n, 1))], 1)
+    scores = rng.random(n).astype(np.float32)
+    group = rng.integers(0, 5, n)
+    got_np = rotated_nms(boxes, scores, group, 0.3, mode)
+    got_torch = rotated_nms(torch.from_numpy(boxes), torch.from_numpy(scores), torch.from_numpy(group), 0.3, mode)
+    assert isinstance(got_np, np.ndarray) and got_np.dtype == bool
+    assert 0 < got_np.sum() < n
+    np.testing.assert_array_equal(got_np, got_torch.numpy())

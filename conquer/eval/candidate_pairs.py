@@ -1,0 +1,91 @@
+"""The matching's candidate pairs: (prediction, GT) pairs of one class in the same frame whose 3D IoU
+can reach a floor, with their exact IoU, found block by block on threads (:mod:`conquer.eval.blocks`).
+
+Pairs are cut in three steps, each cheaper than the next: the same frame (a searchsorted into the GTs
+sorted by frame), BEV circles that touch, an upper bound of the IoU (the footprints' axis-aligned
+overlap); only the pairs left get the exact rotated IoU (:func:`conquer.ops.iou3d.iou_3d_pairs`).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from conquer.eval.blocks import map_blocks
+from conquer.ops.iou3d import iou_3d_pairs, iou_upper_bound
+
+
+class Pairs(NamedTuple):
+    """(prediction, GT) index pairs [P] of one class, and their float32 3D IoU [P]."""
+
+    pd: np.ndarray
+    gt: np.ndarray
+    iou: np.ndarray
+
+
+def _frame_pairs(pd_frame: np.ndarray, sorted_gt_frame: np.ndarray, gt_order: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """All (prediction, GT) index pairs within the same frame (``sorted_gt_frame`` the GT frames sorted
+    by ``gt_order``)."""
+    lo = np.searchsorted(sorted_gt_frame, pd_frame, side="left")
+    hi = np.searchsorted(sorted_gt_frame, pd_frame, side="right")
+    counts = hi - lo
+    pd_idx = np.repeat(np.arange(len(pd_frame)), counts)
+    within = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    gt_idx = gt_order[np.repeat(lo, counts) + within]
+    return pd_idx, gt_idx
+
+
+#: Predictions per block of the candidate search (with their frames' GTs: ~10x as many pairs).
+_BLOCK_PREDICTIONS = 4096
+
+
+def candidate_pairs(pd_box: np.ndarray, pd_frame: np.ndarray, gt_box: np.ndarray, gt_frame: np.ndarray,
+                     floor: float) -> Pairs:
+    """Pairs in the same frame whose BEV circles touch and whose IoU upper bound reaches
+    ``floor``, with their exact IoU; those with IoU > 0 (boxes [N, 7] float64). In blocks of
+    predictions, on threads (:mod:`conquer.eval.blocks`)."""
+    gt_order = np.argsort(gt_frame, kind="stable")
+    sorted_gt_frame = gt_frame[gt_order]
+
+    def block(start: int) -> Pairs:
+        stop = min(start + _BLOCK_PREDICTIONS, len(pd_box))
+        pi, gi = _frame_pairs(pd_frame[start:stop], sorted_gt_frame, gt_order)
+        pi = pi + start
+        if len(pi):
+            rp = np.hypot(pd_box[pi, 3], pd_box[pi, 4]) / 2
+            rg = np.hypot(gt_box[gi, 3], gt_box[gi, 4]) / 2
+            d2 = (pd_box[pi, 0] - gt_box[gi, 0]) ** 2 + (pd_box[pi, 1] - gt_box[gi, 1]) ** 2
+            near = d2 <= (rp + rg) ** 2
+            pi, gi = pi[near], gi[near]
+        reach = iou_upper_bound(pd_box[pi], gt_box[gi]) >= floor - 1e-4
+        pi, gi = pi[reach], gi[reach]
+        iou = iou_3d_pairs(pd_box[pi], gt_box[gi]).astype(np.float32)
+        overlap = iou > 0
+        return Pairs(pi[overlap], gi[overlap], iou[overlap])
+
+    parts = map_blocks(block, range(0, max(len(pd_box), 1), _BLOCK_PREDICTIONS))
+    return Pairs(*(np.concatenate(c) for c in zip(*parts)))
+
+
+def best_gt(pairs: Pairs, n_pd: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each prediction's best-overlapping GT (any IoU > 0): (IoU [N] float32, GT index [N] int64, -1 if none)."""
+    pi, gi, iou = pairs
+    best = np.zeros(n_pd, np.float32)
+    best_gt = np.full(n_pd, -1, dtype=np.int64)
+    pos = iou > 0
+    o = np.lexsort((-iou[pos].astype(np.float64), pi[pos]))
+    bp, bg, bi = pi[pos][o], gi[pos][o], iou[pos][o]
+    first = np.r_[True, bp[1:] != bp[:-1]] if len(bp) else np.zeros(0, bool)
+    best[bp[first]], best_gt[bp[first]] = bi[first], bg[first]
+    return best, best_gt
+
+
+def subset_pairs(pairs: Pairs, pd_keep: np.ndarray, gt_keep: np.ndarray) -> Pairs:
+    """The pairs among kept predictions / GTs (boolean masks), re-indexed into the subsets."""
+    pi, gi, iou = pairs
+    new_p = np.cumsum(pd_keep) - 1
+    new_g = np.cumsum(gt_keep) - 1
+    ok = pd_keep[pi] & gt_keep[gi]
+    return Pairs(new_p[pi[ok]], new_g[gi[ok]], iou[ok])
