@@ -48,16 +48,16 @@ def candidate_pairs(pd_box: np.ndarray, pd_frame: np.ndarray, gt_box: np.ndarray
     predictions, on threads (:mod:`conquer.eval.blocks`)."""
     gt_order = np.argsort(gt_frame, kind="stable")
     sorted_gt_frame = gt_frame[gt_order]
+    # The BEV circles' radii, once per box rather than per pair.
+    pd_radius, gt_radius = np.hypot(pd_box[:, 3], pd_box[:, 4]) / 2, np.hypot(gt_box[:, 3], gt_box[:, 4]) / 2
 
     def block(start: int) -> Pairs:
         stop = min(start + _BLOCK_PREDICTIONS, len(pd_box))
         pi, gi = _frame_pairs(pd_frame[start:stop], sorted_gt_frame, gt_order)
         pi = pi + start
         if len(pi):
-            rp = np.hypot(pd_box[pi, 3], pd_box[pi, 4]) / 2
-            rg = np.hypot(gt_box[gi, 3], gt_box[gi, 4]) / 2
             d2 = (pd_box[pi, 0] - gt_box[gi, 0]) ** 2 + (pd_box[pi, 1] - gt_box[gi, 1]) ** 2
-            near = d2 <= (rp + rg) ** 2
+            near = d2 <= (pd_radius[pi] + gt_radius[gi]) ** 2
             pi, gi = pi[near], gi[near]
         reach = iou_upper_bound(pd_box[pi], gt_box[gi]) >= floor - 1e-4
         pi, gi = pi[reach], gi[reach]
@@ -70,15 +70,24 @@ def candidate_pairs(pd_box: np.ndarray, pd_frame: np.ndarray, gt_box: np.ndarray
 
 
 def best_gt(pairs: Pairs, n_pd: int) -> tuple[np.ndarray, np.ndarray]:
-    """Each prediction's best-overlapping GT (any IoU > 0): (IoU [N] float32, GT index [N] int64, -1 if none)."""
+    """Each prediction's best-overlapping GT (any IoU > 0, the first of equals): (IoU [N] float32, GT index
+    [N] int64, -1 if none)."""
     pi, gi, iou = pairs
     best = np.zeros(n_pd, np.float32)
     best_gt = np.full(n_pd, -1, dtype=np.int64)
     pos = iou > 0
-    o = np.lexsort((-iou[pos].astype(np.float64), pi[pos]))
-    bp, bg, bi = pi[pos][o], gi[pos][o], iou[pos][o]
-    first = np.r_[True, bp[1:] != bp[:-1]] if len(bp) else np.zeros(0, bool)
-    best[bp[first]], best_gt[bp[first]] = bi[first], bg[first]
+    pi, gi, iou = pi[pos], gi[pos], iou[pos]
+    if not len(pi):
+        return best, best_gt
+    if np.any(pi[1:] < pi[:-1]):  # candidate_pairs gives them by prediction; others are sorted here
+        o = np.argsort(pi, kind="stable")
+        pi, gi, iou = pi[o], gi[o], iou[o]
+    # Per prediction (a run of pi), the maximum, then the first pair reaching it: linear, no sort.
+    starts = np.flatnonzero(np.r_[True, pi[1:] != pi[:-1]])
+    top = np.maximum.reduceat(iou, starts)
+    hit = np.flatnonzero(iou == np.repeat(top, np.diff(np.r_[starts, len(pi)])))
+    first = hit[np.r_[True, pi[hit][1:] != pi[hit][:-1]]]
+    best[pi[first]], best_gt[pi[first]] = iou[first], gi[first]
     return best, best_gt
 
 

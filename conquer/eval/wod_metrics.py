@@ -117,9 +117,13 @@ class _Edges:
 
 
 def _diff_add(target: np.ndarray, group: np.ndarray, start: np.ndarray, stop: np.ndarray, value: np.ndarray) -> None:
-    """target[group, start:stop] += value for many ranges (a difference array [G, n_cut + 1])."""
-    np.add.at(target, (group, start), value)
-    np.add.at(target, (group, stop), -np.asarray(value))
+    """target[group, start:stop] += value for many ranges (a difference array [G, n_cut + 1]); by
+    ``bincount`` over the flat index, ~10x faster than ``np.add.at``."""
+    width = target.shape[-1]
+    value = np.asarray(value, np.float64)
+    flat = target.reshape(-1)
+    flat += np.bincount(group * width + start, weights=value, minlength=flat.size)
+    flat -= np.bincount(group * width + stop, weights=value, minlength=flat.size)
 
 
 @dataclass
@@ -290,8 +294,9 @@ def _solve_component(edges: _Edges, score: np.ndarray, active_until: np.ndarray,
     """One multi-GT component: Hungarian for each distinct set of active predictions
     (``tally`` holds the component's group's rows)."""
     p, g = edges.pd, edges.gt
-    preds = np.unique(p)
-    gts = np.unique(g)
+    # A crowd has a few members: sorting a Python set beats np.unique's fixed cost (~30 us a call).
+    preds = np.array(sorted(set(p.tolist())), np.int64)
+    gts = np.array(sorted(set(g.tolist())), np.int64)
     # Predictions by score, descending; the active set at a cutoff is a prefix.
     preds = preds[np.lexsort((preds, -score[preds].astype(np.float64)))]
     row = {q: i for i, q in enumerate(preds)}
