@@ -50,6 +50,15 @@ static int varint(Cursor *c, uint64_t *out) {
     return -1;
 }
 
+/* The next field's number and wire type; 0, or -1 when its key runs past the end. */
+static int next_key(Cursor *c, unsigned *field, unsigned *wire) {
+    uint64_t key;
+    if (varint(c, &key) < 0) return -1;
+    *field = (unsigned)(key >> 3);
+    *wire = (unsigned)(key & 7);
+    return 0;
+}
+
 /* Skips the value of a field of ``wire`` type; 0, or -1 (past the end, or a group / unknown wire type). */
 static int skip(Cursor *c, unsigned wire) {
     uint64_t n;
@@ -89,9 +98,8 @@ static const int BOX_SLOT[8] = {-1, 0, 1, 2, 4, 3, 5, 6};
 
 static int read_box(Cursor c, double *box) {
     while (c.p < c.end) {
-        uint64_t key;
-        if (varint(&c, &key) < 0) return -1;
-        const unsigned field = (unsigned)(key >> 3), wire = (unsigned)(key & 7);
+        unsigned field, wire;
+        if (next_key(&c, &field, &wire) < 0) return -1;
         if (field >= 1 && field <= 7 && wire == 1) {
             if (c.end - c.p < 8) return -1;
             box[BOX_SLOT[field]] = load_f64(c.p);
@@ -124,10 +132,10 @@ static void put_string(Cursor s, uint8_t *bytes, Py_ssize_t *len, const int32_t 
 static int read_label(Cursor c, Columns *col, Py_ssize_t i) {
     col->present[i] |= PRESENT_LABEL;
     while (c.p < c.end) {
-        uint64_t key, v;
+        uint64_t v;
+        unsigned field, wire;
         Cursor inner;
-        if (varint(&c, &key) < 0) return -1;
-        const unsigned field = (unsigned)(key >> 3), wire = (unsigned)(key & 7);
+        if (next_key(&c, &field, &wire) < 0) return -1;
         if (field == 1 && wire == 2) {
             if (body(&c, &inner) < 0 || read_box(inner, col->box + 7 * i) < 0) return -1;
             col->present[i] |= PRESENT_BOX;
@@ -159,10 +167,10 @@ static int read_label(Cursor c, Columns *col, Py_ssize_t i) {
 
 static int read_object(Cursor c, Columns *col, Py_ssize_t i) {
     while (c.p < c.end) {
-        uint64_t key, v;
+        uint64_t v;
+        unsigned field, wire;
         Cursor inner;
-        if (varint(&c, &key) < 0) return -1;
-        const unsigned field = (unsigned)(key >> 3), wire = (unsigned)(key & 7);
+        if (next_key(&c, &field, &wire) < 0) return -1;
         if (field == 1 && wire == 2) {
             if (body(&c, &inner) < 0 || read_label(inner, col, i) < 0) return -1;
         } else if (field == 2 && wire == 5) {
@@ -194,9 +202,8 @@ static int scan(const uint8_t *data, Py_ssize_t size, Py_ssize_t start, Py_ssize
     *end = start;
     while (c.p < c.end) {
         const uint8_t *record = c.p;
-        uint64_t key;
-        if (varint(&c, &key) < 0) break; /* incomplete key: the next call's */
-        const unsigned field = (unsigned)(key >> 3), wire = (unsigned)(key & 7);
+        unsigned field, wire;
+        if (next_key(&c, &field, &wire) < 0) break; /* incomplete key: the next call's */
         if (field == 0 || wire == 3 || wire == 4 || wire == 6 || wire == 7) {
             *bad_at = record - data;
             return -1;

@@ -39,27 +39,11 @@ def _varied(n: int = 600, seed: int = 0) -> bytes:
             if i % 19:
                 b = lab.box
                 b.center_x, b.center_y, b.center_z, b.length, b.width, b.height, b.heading = rng.normal(size=7)
-    data = msg.SerializeToString()
+    # One Objects message per object serializes to exactly that object's record (field 1).
+    records = [Objects(objects=[o]).SerializeToString() for o in msg.objects]
     nlz = b"\x12\x03\x22\x01a"  # field 2 (an Object with context_name "a"): skipped
-    half = len(data) // 2
-    starts, pos = [], 0  # the records' starts, to put the field 2 record between two objects
-    while pos < len(data):
-        starts.append(pos)
-        length, p = _varint(data, pos + 1)
-        pos = p + length
-    cut = min(starts, key=lambda s: abs(s - half))
-    return data[:cut] + nlz + data[cut:]
-
-
-def _varint(data: bytes, pos: int) -> tuple[int, int]:
-    value, shift = 0, 0
-    while True:
-        b = data[pos]
-        pos += 1
-        value |= (b & 0x7F) << shift
-        if b < 0x80:
-            return value, pos
-        shift += 7
+    half = len(records) // 2
+    return b"".join(records[:half]) + nlz + b"".join(records[half:])
 
 
 def _columns(path, chunk_bytes: int) -> dict:
