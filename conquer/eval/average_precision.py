@@ -32,6 +32,11 @@ class ClassCounts:
     sum_ha: np.ndarray
     num_gt: dict[int, int | np.ndarray]  # GTs counted at each evaluated level
 
+    def group(self, g: int) -> "ClassCounts":
+        """The counts of group ``g`` (of counts counted by group)."""
+        return ClassCounts(tp=self.tp[g], fp=self.fp[g], fn={L: v[g] for L, v in self.fn.items()},
+                           sum_ha=self.sum_ha[g], num_gt={L: int(v[g]) for L, v in self.num_gt.items()})
+
     def total(self) -> "ClassCounts":
         """The counts summed over groups (itself when not grouped)."""
         if self.tp.ndim == 1:

@@ -89,12 +89,3 @@ def best_gt(pairs: Pairs, n_pd: int) -> tuple[np.ndarray, np.ndarray]:
     first = hit[np.r_[True, pi[hit][1:] != pi[hit][:-1]]]
     best[pi[first]], best_gt[pi[first]] = iou[first], gi[first]
     return best, best_gt
-
-
-def subset_pairs(pairs: Pairs, pd_keep: np.ndarray, gt_keep: np.ndarray) -> Pairs:
-    """The pairs among kept predictions / GTs (boolean masks), re-indexed into the subsets."""
-    pi, gi, iou = pairs
-    new_p = np.cumsum(pd_keep) - 1
-    new_g = np.cumsum(gt_keep) - 1
-    ok = pd_keep[pi] & gt_keep[gi]
-    return Pairs(new_p[pi[ok]], new_g[gi[ok]], iou[ok])

@@ -30,9 +30,9 @@ from conquer.box_table import (
 )
 from conquer.classes import CLASS_NAMES, CLASS_SHORT, CLASS_TYPES
 from conquer.errors import ConquerError
-from conquer.eval.average_precision import LEVELS, average_precision, mean_present, precision_recall
+from conquer.eval.average_precision import LEVELS, ClassCounts, average_precision, mean_present, precision_recall
 from conquer.eval.blocks import map_blocks
-from conquer.eval.candidate_pairs import subset_pairs
+from conquer.eval.candidate_pairs import Pairs
 from conquer.eval.input_files import prediction_files
 from conquer.eval.input_notes import ground_truth_counts, nothing_selected_note
 from conquer.eval.loading import (
@@ -80,15 +80,6 @@ class Collected:
 
     matches: dict[int, ClassMatch] = field(default_factory=dict)
     curves: list[PRCurve] = field(default_factory=list)
-
-
-@dataclass
-class Subset:
-    """Subsets of the full sets (boolean masks over them) whose pairs come from ``full``'s matching."""
-
-    full: Collected
-    pred_mask: np.ndarray  # [N] over the full predictions
-    gt_mask: np.ndarray  # [M] over the full GTs
 
 
 @dataclass
@@ -143,20 +134,25 @@ def _set_means(level_block: dict) -> None:
         level_block[key] = mean_present(None if level_block[n] is None else level_block[n][metric] for n in CLASS_NAMES)
 
 
-def _ap_block(
-    pred: Boxes,
-    gt: Boxes,
-    cfg: EvalConfig,
-    collect: Collected | None = None,
-    subset_of: Subset | None = None,
-    frame_group: FrameGroups | None = None,
-) -> dict:
+def _class_block(out: dict, name: str, counts: ClassCounts, collect: Collected | None = None) -> None:
+    """One class's AP / APH at each level into an AP block ``out`` (None without GTs at a level)."""
+    for L in LEVELS:
+        block = out[f"LEVEL_{L}"]
+        if counts.num_gt[L] == 0:
+            block[name] = None
+            continue
+        p, ph, r = precision_recall(counts, L)
+        block[name] = {"AP": average_precision(p, r), "APH": average_precision(ph, r), "num_gt": counts.num_gt[L]}
+        if collect is not None:
+            collect.curves.append(PRCurve(name, L, p, ph, r))
+
+
+def _ap_block(pred: Boxes, gt: Boxes, cfg: EvalConfig, collect: Collected | None = None,
+              frame_group: FrameGroups | None = None) -> dict:
     """{level: {class: {AP, APH} | None, mAP, mAPH}} for one pair of box sets.
 
-    ``collect`` keeps each class's matching and P/R curves. ``subset_of`` reuses the full
-    sets' IoU pairs for a subset (the range breakdown) instead of recomputing them.
-    ``frame_group`` keeps the counts per group (segment) in the collected matchings; the
-    metrics are those of their sum.
+    ``collect`` keeps each class's matching and P/R curves. ``frame_group`` keeps the counts per
+    group (segment) in the collected matchings; the metrics are those of their sum.
     """
     out = {f"LEVEL_{L}": {} for L in LEVELS}
     has_points = gt.num_points > 0
@@ -165,32 +161,18 @@ def _ap_block(
         code = CLASS_TYPES[ci]
         pm = pred.label == code
         gm = has_points & (gt.label == code)
-        pairs = None
-        if subset_of is not None:
-            full = subset_of.full.matches[code]
-            pairs = subset_pairs(full.matching.pairs, subset_of.pred_mask[full.pred_index],
-                                 subset_of.gt_mask[full.gt_index])
         groups = None
         if frame_group is not None:
             groups = (frame_group.of_frame[pred.frame[pm]], frame_group.of_frame[gt.frame[gm]], frame_group.count)
         matching = class_counts(
             pred.box[pm], pred.score[pm], pred.frame[pm], gt.box[gm], gt.frame[gm], gt.level[gm],
-            cfg.iou_thresholds[ci], pairs=pairs, min_iou_of_interest=cfg.duplicate_iou, groups=groups,
+            cfg.iou_thresholds[ci], min_iou_of_interest=cfg.duplicate_iou, groups=groups,
         )
         return pm, gm, matching
 
     # The classes on threads (numpy releases the GIL), their results taken in class order.
     for name, code, (pm, gm, matching) in zip(CLASS_NAMES, CLASS_TYPES, map_blocks(match, range(len(CLASS_TYPES)))):
-        counts = matching.counts.total()
-        for L in LEVELS:
-            block = out[f"LEVEL_{L}"]
-            if counts.num_gt[L] == 0:
-                block[name] = None
-                continue
-            p, ph, r = precision_recall(counts, L)
-            block[name] = {"AP": average_precision(p, r), "APH": average_precision(ph, r), "num_gt": counts.num_gt[L]}
-            if collect is not None:
-                collect.curves.append(PRCurve(name, L, p, ph, r))
+        _class_block(out, name, matching.counts.total(), collect)
         if collect is not None:
             collect.matches[code] = ClassMatch(np.flatnonzero(pm), np.flatnonzero(gm), matching)
     for L in LEVELS:
@@ -199,17 +181,35 @@ def _ap_block(
 
 
 def _range_breakdown(pred: Boxes, gt: Boxes, cfg: EvalConfig, collect: Collected) -> dict:
-    """{shard name: AP block}: GTs and predictions each by their own distance, pairs from the full sets."""
+    """{shard name: AP block}: GTs and predictions each by their own distance.
+
+    A shard is matched on the pairs whose two boxes lie in it. The shards' pairs are disjoint, so one
+    matching of the pairs within a shard, counted per shard (``groups``), gives every shard's counts at
+    once, with the full sets' pairs and no copy of the boxes.
+    """
     pr_shard, gt_shard = _range_of(pred.box, cfg.range_edges), _range_of(gt.box, cfg.range_edges)
     edges = (0.0, *cfg.range_edges, math.inf)
-
-    def shard(s: int) -> dict:
-        pm, gm = pr_shard == s, gt_shard == s
-        return _ap_block(pred.take(pm), gt.take(gm), cfg, subset_of=Subset(collect, pm, gm))
-
     names = [f"[{edges[s]:g}, {edges[s + 1]:g})" if math.isfinite(edges[s + 1]) else f"[{edges[s]:g}, +inf)"
              for s in range(len(edges) - 1)]
-    return {name: shard(s) for s, name in enumerate(names)}  # one at a time: each holds copies of its boxes
+
+    def shard_counts(ci: int) -> ClassCounts:
+        full = collect.matches[CLASS_TYPES[ci]]
+        p, g = full.pred_index, full.gt_index
+        ps, gs = pr_shard[p], gt_shard[g]
+        pi, gi, iou = full.matching.pairs
+        inside = ps[pi] == gs[gi]
+        return class_counts(pred.box[p], pred.score[p], pred.frame[p], gt.box[g], gt.frame[g], gt.level[g],
+                            cfg.iou_thresholds[ci], pairs=Pairs(pi[inside], gi[inside], iou[inside]),
+                            groups=(ps, gs, len(names))).counts
+
+    out = {name: {f"LEVEL_{L}": {} for L in LEVELS} for name in names}
+    for name, counts in zip(CLASS_NAMES, map_blocks(shard_counts, range(len(CLASS_TYPES)))):
+        for s, shard in enumerate(names):
+            _class_block(out[shard], name, counts.group(s))
+    for block in out.values():
+        for L in LEVELS:
+            _set_means(block[f"LEVEL_{L}"])
+    return out
 
 
 def _patch_official(block: dict, official: dict, key) -> None:

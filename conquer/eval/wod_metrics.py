@@ -195,7 +195,7 @@ def class_counts(
     the rotated footprints x z overlap) reaches ``min_iou_of_interest`` (default: the
     matching threshold; lower IoUs cannot change the matching).
     ``pairs`` (those of the returned :attr:`Matching.pairs` of a superset) skips the IoU
-    computation: a subset's pairs are a filter of the full set's, see :func:`conquer.eval.candidate_pairs.subset_pairs`.
+    computation: a subset's pairs are a filter of the full set's (the range breakdown's).
     ``groups = (pd group, gt group, n_groups)`` (integer codes; every frame's boxes in
     one group) counts per group, see :class:`ClassCounts`.
     """

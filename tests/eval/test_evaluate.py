@@ -149,3 +149,25 @@ def test_variant_names_and_labels_carry_every_nms_setting():
     assert other.variant_name() == "nms-ped-cyc-score0.2-iou0.5-3d+top300"
     assert other.nms_label() == "NMS ped,cyc at score >= 0.2, IoU 0.5, 3D IoU"
     assert Selection().nms_label() == "" and Selection().variant_name() == "score0.1"
+
+
+def test_the_range_breakdown_is_each_shard_matched_on_its_own():
+    """One matching of the within-shard pairs, counted per shard, gives what matching each shard's boxes
+    alone gives, bit for bit (crowds, boxes across the 30 m / 50 m edges included)."""
+    from conquer.eval.evaluate import Collected, _ap_block, _range_breakdown, _range_of
+    from conquer.eval.loading import Boxes
+    from conquer.eval.selection import EvalConfig, Selection
+    from tests.support.stress_frames import random_frames
+
+    d = random_frames(150, seed=5)
+    pred = Boxes(frame=d["pd_frame"], box=d["pd_box"], label=d["pd_type"].astype(np.int64), score=d["pd_score"])
+    gt = Boxes(frame=d["gt_frame"], box=d["gt_box"], label=d["gt_type"].astype(np.int64),
+               num_points=d["gt_num_points"], difficulty=d["gt_difficulty"])
+    cfg = EvalConfig(Selection(score_threshold=0.0))
+    collect = Collected()
+    _ap_block(pred, gt, cfg, collect)
+    got = _range_breakdown(pred, gt, cfg, collect)
+    ps, gs = _range_of(pred.box, cfg.range_edges), _range_of(gt.box, cfg.range_edges)
+    alone = [_ap_block(pred.take(ps == s), gt.take(gs == s), cfg) for s in range(3)]
+    assert list(got.values()) == alone
+    assert all(b["LEVEL_2"]["mAP"] for b in alone)
