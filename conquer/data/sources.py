@@ -7,10 +7,10 @@ and describes its input files for the manifest (the resume compares that record)
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, get_args
+from typing import Literal, TypeVar, get_args
 
 from conquer.errors import ConquerError, DataError
 from conquer.files import sha256_file
@@ -19,6 +19,7 @@ from conquer.wod.frame import FrameData, decode_frame, frame_key_labels
 from conquer.wod.tfrecord import count_records, intact_records, read_records
 
 SourceFormat = Literal["v1", "v2"]
+T = TypeVar("T")
 FORMATS: tuple[str, ...] = get_args(SourceFormat)
 
 
@@ -59,33 +60,31 @@ class Source:
             return count_records(self.path)
         return v2_reader.count_frames(self._v2())
 
+    def _v1_records(self, decode: Callable[[bytes], T], stride: int = 1) -> Iterator[tuple[int, T]]:
+        """``(frame index, decode(record))`` of every ``stride``-th record of the tfrecord; a DataError names
+        the frame and its offset."""
+        for index, (offset, record) in enumerate(read_records(self.path)):
+            if index % stride:
+                continue
+            try:
+                yield index, decode(record)
+            except DataError as exc:
+                raise DataError(f"frame {index}: {exc.reason}", self.path, offset) from None
+
     def frames(self, returns: Sequence[int], with_labels: bool, stride: int) -> Iterator[tuple[int, FrameData]]:
         """``(frame index, frame)`` of every ``stride``-th frame; DataError for damaged input."""
         if self.format == "v2":
             yield from v2_reader.iter_frames(self._v2(), returns, with_labels, stride)
             return
-        for index, (offset, record) in enumerate(read_records(self.path)):
-            if index % stride:
-                continue
-            try:
-                yield index, decode_frame(record, returns=returns)
-            except DataError as exc:
-                raise DataError(f"frame {index}: {exc.reason}", self.path, offset) from None
+        yield from self._v1_records(lambda record: decode_frame(record, returns=returns), stride)
 
     def labels(self) -> Iterator[tuple[str, int, dict]]:
         """``(segment, timestamp, labels)`` of every frame (frames without labels included), the points
         never decoded: the arrays of :func:`conquer.wod.frame_labels`. DataError for damaged input."""
         if self.format == "v2":
-            seg = self._v2()
-            labels = v2_reader.read_labels(seg)
-            for ts in v2_reader.frame_timestamps(seg).tolist():
-                yield seg.name, int(ts), labels.get(int(ts), v2_reader.empty_labels())
+            yield from ((self.name, ts, labels) for ts, labels in v2_reader.iter_labels(self._v2()))
             return
-        for index, (offset, record) in enumerate(read_records(self.path)):
-            try:
-                yield frame_key_labels(record)
-            except DataError as exc:
-                raise DataError(f"frame {index}: {exc.reason}", self.path, offset) from None
+        yield from (key_labels for _, key_labels in self._v1_records(frame_key_labels))
 
     def record(self, with_labels: bool, checksums: bool) -> dict:
         """The manifest's description of the input: format, total size and, per file, its size (and sha256)."""

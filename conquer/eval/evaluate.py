@@ -37,13 +37,13 @@ from conquer.eval.input_files import prediction_files
 from conquer.eval.input_notes import ground_truth_counts, nothing_selected_note
 from conquer.eval.loading import (
     Boxes,
-    frame_codes,
     ground_truth_from_table,
     load_ground_truth,
     load_predictions,
     prediction_origin,
     prediction_source,
 )
+from conquer.eval.objects_input import FrameList
 from conquer.eval.outcomes import DUPLICATE_FP, FP, TP
 from conquer.eval.segment_counts import build_segment_counts, segment_groups
 from conquer.eval.selection import EvalConfig, Selection, check_servable, source_covers
@@ -301,14 +301,14 @@ def evaluate_variant(pred_all: Boxes, gt: Boxes, frame_ids: list[str], cfg: Eval
     return VariantResult(metrics, pr_table(collect.curves), selected_table(pred, outcomes, frame_ids), by_segment)
 
 
-def frames_maybe_short(pred_all: Boxes, selected: pa.Table, frame_index: dict[str, int], cfg: Selection,
+def frames_maybe_short(pred_all: Boxes, selected: pa.Table, frames: FrameList, cfg: Selection,
                        source: PredictionSource | None) -> int:
     """Frames where a top-N after NMS could differ from the one over all pairs: NMS left fewer
     than N, the threshold admits pairs below the floor, and the file lacks some of the frame's pairs."""
     if source is None or not (cfg.nms_classes and cfg.top_n) or source_covers(source, cfg)[0]:
         return 0
-    n = len(frame_index)
-    kept = np.bincount(frame_codes(selected, frame_index), minlength=n)
+    n = len(frames.ids)
+    kept = np.bincount(frames.codes(selected.column("frame_id")), minlength=n)
     held = np.bincount(pred_all.frame, minlength=n)
     return int(((kept < cfg.top_n) & (held < source.pairs_per_frame)).sum())
 
@@ -365,7 +365,7 @@ def run_eval(
     truth = load_ground_truth(cache, ground_truth)
     gt = ground_truth_from_table(truth.table, truth.frames, truth.source)
     del truth.table  # the boxes hold what the eval needs
-    pred, dropped, input_notes = load_predictions(files, truth.frames, allow_extra_frames)
+    pred, dropped, input_notes = load_predictions(kind, files, truth.frames, allow_extra_frames)
     pa.default_memory_pool().release_unused()  # the tables read are gone: ~200 MB at WOD-val scale
     frame_ids = truth.frames.ids  # with an Objects ground truth, the predictions' frames joined it
     gt, pred = within_range(gt, sel.max_range), within_range(pred, sel.max_range)
@@ -382,7 +382,7 @@ def run_eval(
         result.notes.append(empty)
     for v in variants:
         variant = evaluate_variant(pred, gt, frame_ids, cfg.selecting(v), base_meta)
-        short = frames_maybe_short(pred, variant.predictions, truth.frames.index, v, source)
+        short = frames_maybe_short(pred, variant.predictions, truth.frames, v, source)
         variant.metrics["meta"]["selection"]["frames_maybe_short_of_top_n"] = short
         if short:
             result.notes.append(

@@ -33,7 +33,7 @@ from conquer.box_table import (
 )
 from conquer.classes import CLASS_TYPES, TYPE_SIGN
 from conquer.errors import DataError
-from conquer.eval.input_files import ground_truth_kind, prediction_files
+from conquer.eval.input_files import ground_truth_kind
 from conquer.eval.objects_input import FrameList, objects_ground_truth, read_objects_predictions
 from conquer.eval.wod_metrics import effective_level
 
@@ -75,28 +75,16 @@ class _LazyFrameIds:
         return self.col[row].as_py()
 
 
-def frame_codes(table: pa.Table, frame_index: dict[str, int]) -> np.ndarray:
-    """frame_id column -> frame index per row [N] (-1 for unknown frames), in Arrow's C++ kernels."""
-    known = pa.array(list(frame_index), pa.string())
-    codes = pc.index_in(table.column("frame_id").cast(pa.string()), value_set=known)
-    order = np.asarray(list(frame_index.values()), dtype=np.int64)
-    idx = codes.to_numpy(zero_copy_only=False)
-    out = np.full(len(idx), -1, dtype=np.int64)
-    ok = ~np.isnan(idx.astype(np.float64)) if idx.dtype.kind == "f" else np.ones(len(idx), bool)
-    out[ok] = order[idx[ok].astype(np.int64)]
-    return out
-
-
 def _refuse_extra(count: int, first: str | None, path: Path) -> None:
     raise DataError(f"{count} prediction(s) of frames not in the ground truth (first: {first}); pass "
                     "--allow-extra-frames to drop them", path)
 
 
-def load_predictions(paths: Sequence[str | Path], frames: FrameList, allow_extra_frames: bool
+def load_predictions(kind: str, files: Sequence[Path], frames: FrameList, allow_extra_frames: bool
                      ) -> tuple[Boxes, int, list[str]]:
-    """Read and validate the predictions (one parquet table, or Objects files); returns (boxes, number of
-    dropped rows of frames outside the ground truth, notes). An open frame list takes their frames in instead."""
-    kind, files = prediction_files([Path(p) for p in paths])
+    """Read and validate the predictions (``kind`` and ``files`` of :func:`prediction_files`: one parquet
+    table, or Objects files); returns (boxes, number of dropped rows of frames outside the ground truth,
+    notes). An open frame list takes their frames in instead."""
     if kind == "objects":
         got = read_objects_predictions(files, frames)
         if got.extra and not allow_extra_frames:
@@ -114,7 +102,7 @@ def load_predictions(paths: Sequence[str | Path], frames: FrameList, allow_extra
     check_finite(box, "box values", path, fids)
     check_finite(score, "scores", path, fids)
     check_labels(label, path)
-    frame = frames.codes(table.column("frame_id").cast(pa.string()))
+    frame = frames.codes(table.column("frame_id"))
     extra = frame < 0
     if extra.any() and not allow_extra_frames:
         rows = np.flatnonzero(extra)
@@ -152,7 +140,6 @@ class GroundTruthInput:
     table: pa.Table
     frames: FrameList
     source: str
-    kind: str  # cache, parquet, objects or segments
 
 
 def load_ground_truth(cache: str | Path | None, ground_truth: str | Path | None) -> GroundTruthInput:
@@ -162,19 +149,19 @@ def load_ground_truth(cache: str | Path | None, ground_truth: str | Path | None)
         from conquer.data.cache import CacheSplit
 
         split = CacheSplit(cache)
-        return GroundTruthInput(split.labels_table(), FrameList(list(split.frame_ids)), str(cache), "cache")
+        return GroundTruthInput(split.labels_table(), FrameList(list(split.frame_ids)), str(cache))
     path = Path(ground_truth)
     kind = ground_truth_kind(path)
     if kind == "objects":
         table, frame_ids = objects_ground_truth(path)
-        return GroundTruthInput(table, FrameList(frame_ids, open=True), str(path), kind)
+        return GroundTruthInput(table, FrameList(frame_ids, open=True), str(path))
     if kind == "segments":
         from conquer.eval.segment_truth import segments_ground_truth
 
         table, frame_ids = segments_ground_truth(path)
-        return GroundTruthInput(table, FrameList(frame_ids), str(path), kind)
+        return GroundTruthInput(table, FrameList(frame_ids), str(path))
     table, frame_ids = load_ground_truth_table(path)
-    return GroundTruthInput(table, FrameList(frame_ids), str(path), kind)
+    return GroundTruthInput(table, FrameList(frame_ids), str(path))
 
 
 def ground_truth_from_table(table: pa.Table, frames: FrameList, path: str | Path) -> Boxes:
@@ -195,7 +182,7 @@ def ground_truth_from_table(table: pa.Table, frames: FrameList, path: str | Path
     difficulty = column_array(table, "difficulty").astype(np.int64)
     level = column_array(table, "level").astype(np.int64) if "level" in table.column_names else None
     return Boxes(
-        frame=frames.codes(table.column("frame_id").cast(pa.string()))[keep],
+        frame=frames.codes(table.column("frame_id"))[keep],
         box=box[keep],
         label=label[keep],
         num_points=num_points[keep],

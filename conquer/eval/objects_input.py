@@ -18,8 +18,8 @@ positives).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +29,7 @@ import pyarrow.compute as pc
 from conquer.box_table import BOX_COLUMNS
 from conquer.classes import CLASS_TYPES, TYPE_SIGN
 from conquer.errors import DataError
+from conquer.eval.wod_metrics import official_levels
 from conquer.wod.objects_file import (
     PRESENT_BOX,
     PRESENT_CONTEXT,
@@ -39,29 +40,24 @@ from conquer.wod.objects_file import (
 )
 
 _TYPE_NAMES = {0: "TYPE_UNKNOWN", 1: "TYPE_VEHICLE", 2: "TYPE_PEDESTRIAN", 3: "TYPE_SIGN", 4: "TYPE_CYCLIST"}
-_LEVEL2_MAX_POINTS = 5
 
 
 @dataclass
 class FrameList:
-    """The frames of an eval: ids in order, their index, and whether ids outside it may join
-    (``open``: ground truth that cannot list frames without objects)."""
+    """The frames of an eval: ids in order, and whether ids outside it may join (``open``: ground truth
+    that cannot list frames without objects)."""
 
     ids: list[str]
     open: bool = False
-    index: dict[str, int] = field(init=False)
-
-    def __post_init__(self) -> None:
-        self.index = {f: i for i, f in enumerate(self.ids)}
 
     def codes(self, frame_id: pa.Array | pa.ChunkedArray) -> np.ndarray:
-        """frame ids [N] -> frame index [N]; -1 for frames not listed, unless the list is open (they join it)."""
+        """frame ids [N] -> frame index [N], in Arrow's kernels; -1 for frames not listed, unless the list
+        is open (they join it)."""
+        frame_id = frame_id.cast(pa.string())
         known = pa.array(self.ids, pa.string())
         idx = pc.index_in(frame_id, value_set=known).fill_null(-1).to_numpy(zero_copy_only=False).astype(np.int64)
         if self.open and (idx < 0).any():
-            new = pc.unique(pc.filter(frame_id, pa.array(idx < 0))).to_pylist()
-            self.ids.extend(new)
-            self.index.update({f: len(self.index) + k for k, f in enumerate(new)})
+            self.ids.extend(pc.unique(pc.filter(frame_id, pa.array(idx < 0))).to_pylist())
             return self.codes(frame_id)
         return idx
 
@@ -100,7 +96,7 @@ def _check(cols: ObjectColumns, first: int, path: Path, prediction: bool) -> Non
                 lambda r: f"score {float(score[r]):g}")
 
 
-def _chunks(path: Path) -> tuple[int, ObjectColumns]:
+def _chunks(path: Path) -> Iterator[tuple[int, ObjectColumns]]:
     """(index of the chunk's first object, columns) of an Objects file; DataError for a malformed one."""
     first = 0
     try:
@@ -136,11 +132,12 @@ def read_objects_predictions(paths: Sequence[Path], frames: FrameList) -> Object
             raise DataError("empty file (0 bytes), expected a WOD Objects file of predictions", path)
         for first, cols in _chunks(path):
             _check(cols, first, path, prediction=True)
-            code = frames.codes(frame_ids_of(cols))
+            fid = frame_ids_of(cols)
+            code = frames.codes(fid)
             sign = cols.type == TYPE_SIGN
             outside = code < 0
             if outside.any() and first_extra is None:
-                first_extra = frame_ids_of(cols)[int(np.flatnonzero(outside)[0])].as_py()
+                first_extra = fid[int(np.flatnonzero(outside)[0])].as_py()
             extra += int((outside & ~sign).sum())
             signs += int(sign.sum())
             keep = ~outside & ~sign
@@ -151,12 +148,6 @@ def read_objects_predictions(paths: Sequence[Path], frames: FrameList) -> Object
                       np.zeros(0, np.float32)))
     frame, box, label, score = (np.concatenate(c) for c in zip(*parts))
     return ObjectsPredictions(frame, box, label, score, extra, signs, first_extra)
-
-
-def official_levels(difficulty: np.ndarray, num_points: np.ndarray) -> np.ndarray:
-    """The official tool's level: a LEVEL_1 / LEVEL_2 label as given, else LEVEL_2 for <= 5 points."""
-    by_points = np.where(num_points <= _LEVEL2_MAX_POINTS, 2, 1)
-    return np.where(np.isin(difficulty, (1, 2)), difficulty, by_points).astype(np.int64)
 
 
 def objects_ground_truth(path: Path) -> tuple[pa.Table, list[str]]:

@@ -56,11 +56,23 @@ def max_weight_matching(weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return linear_sum_assignment(weights, maximize=True)
 
 
+#: A box with at most this many lidar points is LEVEL_2 (unless the rule below keeps its label).
+LEVEL2_MAX_POINTS = 5
+
+
 def effective_level(difficulty: np.ndarray, num_points: np.ndarray) -> np.ndarray:
     """WOD's effective level: 2 if labelled LEVEL_2 or <= 5 points, else 1."""
     difficulty = np.asarray(difficulty)
     num_points = np.asarray(num_points)
-    return np.where((difficulty == 2) | (num_points <= 5), 2, 1).astype(np.int64)
+    return np.where((difficulty == 2) | (num_points <= LEVEL2_MAX_POINTS), 2, 1).astype(np.int64)
+
+
+def official_levels(difficulty: np.ndarray, num_points: np.ndarray) -> np.ndarray:
+    """The official tool's level (``compute_detection_metrics_main.cc``): a LEVEL_1 / LEVEL_2 label as
+    given, else LEVEL_2 for <= 5 points. It differs from :func:`effective_level` only for a box labelled
+    LEVEL_1 with <= 5 points."""
+    by_points = np.where(np.asarray(num_points) <= LEVEL2_MAX_POINTS, 2, 1)
+    return np.where(np.isin(difficulty, (1, 2)), difficulty, by_points).astype(np.int64)
 
 
 def heading_accuracy(pd_heading: np.ndarray, gt_heading: np.ndarray) -> np.ndarray:

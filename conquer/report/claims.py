@@ -12,14 +12,14 @@ numbers of steps or epochs (:mod:`conquer.report.training`).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 from conquer.errors import ConquerError, DataError
 from conquer.eval.bootstrap import DEFAULT_RESAMPLES, DEFAULT_SEED, paired_bootstrap
-from conquer.eval.segment_counts import FILE_NAME, SegmentCounts, figures, read_segment_counts
+from conquer.eval.segment_counts import SegmentCounts
 from conquer.eval.selection import SCORE_01, SCORE_01_NMS_PED_CYC, TOP_300, Selection
-from conquer.report.collect import EvalRecord, seed_groups
+from conquer.report.collect import EvalRecord
 from conquer.report.paper import PAPER_L2, PAPER_PREDS_PER_SCENE
+from conquer.report.seed_counts import CountsCache, default_group, has_counts, seed_mean
 from conquer.report.tables import Table, seeds_cell
 from conquer.report.training import unequal_training
 
@@ -65,13 +65,6 @@ CLAIMS: tuple[Claim, ...] = (
 )
 
 
-def _group(records: list[EvalRecord], model: str, selection: Selection) -> list[EvalRecord] | None:
-    """The family-default seed group of ``model`` at ``selection`` (the one with the most seeds)."""
-    pool = [r for r in records if r.model_label == model and r.selection_id == selection and not r.diff]
-    groups = seed_groups(pool)
-    return max(groups, key=len) if groups else None
-
-
 def _fmt(v: float, percent: bool, signed: bool = True) -> str:
     v = 100 * v if percent else v
     return f"{v:+.1f}" if signed else f"{v:.1f}"
@@ -87,17 +80,10 @@ def claims_table(records: list[EvalRecord], resamples: int = DEFAULT_RESAMPLES,
                    "holds / does not hold: the interval excludes 0 on the claimed / other side; undecided: it "
                    "contains 0; unequal training: the two sides were trained for other numbers of steps or epochs, "
                    "so the row compares training lengths as much as models (no verdict). mAPH in points (x100).")
-    cache: dict[Path, SegmentCounts] = {}  # several claims share a side: read each file once
-
-    def counts(group: list[EvalRecord]) -> list[SegmentCounts]:
-        for r in group:
-            if r.path not in cache:
-                cache[r.path] = read_segment_counts(r.path)
-        return [cache[r.path] for r in group]
-
+    counts = CountsCache()
     for c in CLAIMS:
-        ga, gb = _group(records, *c.a), _group(records, *c.b)
-        if ga is None or gb is None or not all((r.path / FILE_NAME).is_file() for r in ga + gb):
+        ga, gb = default_group(records, *c.a), default_group(records, *c.b)
+        if ga is None or gb is None or not has_counts(ga, gb):
             continue
         try:
             ca, cb = counts(ga), counts(gb)
@@ -117,5 +103,5 @@ def claims_table(records: list[EvalRecord], resamples: int = DEFAULT_RESAMPLES,
 
 def _side(group: list[EvalRecord], counts: list[SegmentCounts], side: tuple[str, Selection], claim: Claim) -> str:
     """``model (run), selection: value`` with the seed-mean figure."""
-    value = sum(figures(x, names=(claim.figure,))[claim.figure] for x in counts) / len(counts)
+    value = seed_mean(counts, claim.figure)
     return f"{side[0]} ({group[0].label}), {side[1].label()}: {_fmt(value, claim.percent, signed=False)}"

@@ -4,19 +4,20 @@ frameworks' exports, say), each difference with its paired segment-bootstrap int
 For each selection that two or more models were evaluated at, every model is compared with the first
 one found (the reference), on each figure of :data:`COMPARED`: ``figure(B) - figure(A)`` of the
 seed-averaged figures, its 95 % interval from resampling segments, both sides on the same resample
-(:func:`conquer.eval.bootstrap.paired_bootstrap`). Pairs of the paper's two families alone are left to
-the claims table.
+(:func:`conquer.eval.bootstrap.paired_bootstrap`), and no reading but ``unequal training`` when the two
+were trained for other numbers of steps or epochs, as in the claims. Pairs of the paper's two families
+alone are left to the claims table.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from conquer.errors import ConquerError, DataError
 from conquer.eval.bootstrap import DEFAULT_RESAMPLES, DEFAULT_SEED, Interval, paired_bootstrap
-from conquer.eval.segment_counts import FILE_NAME, SegmentCounts, figures, read_segment_counts
-from conquer.report.collect import EvalRecord, seed_groups
+from conquer.eval.segment_counts import FILE_NAME
+from conquer.report.collect import EvalRecord
+from conquer.report.seed_counts import CountsCache, default_group, has_counts, seed_mean
 from conquer.report.tables import Table, seeds_cell
+from conquer.report.training import unequal_training
 
 #: The figures compared, and whether each prints in points (x 100).
 COMPARED: tuple[tuple[str, bool], ...] = (("mAPH/L2", True), ("mAP/L2", True), ("predictions/scene", False),
@@ -30,16 +31,14 @@ def _reading(iv: Interval) -> str:
     return "B higher" if iv.low > 0.0 else "B lower"
 
 
-def _by_selection(records: list[EvalRecord]) -> dict[str, list[list[EvalRecord]]]:
-    """Per selection, one seed group per model (its family-default run with the most seeds), in the
-    order the models were found."""
-    out: dict[str, dict[str, list[EvalRecord]]] = {}
-    for group in seed_groups([r for r in records if not r.diff]):
-        models = out.setdefault(group[0].selection_id, {})
-        best = models.get(group[0].model_label)
-        if best is None or len(group) > len(best):
-            models[group[0].model_label] = group
-    return {sel: list(models.values()) for sel, models in out.items()}
+def _by_selection(records: list[EvalRecord]) -> list[list[list[EvalRecord]]]:
+    """Per selection, one seed group per model (its family-default run with the most seeds), the models
+    in the order they were found."""
+    out = []
+    for selection in dict.fromkeys(r.selection_id for r in records if not r.diff):
+        models = dict.fromkeys(r.model_label for r in records if r.selection_id == selection and not r.diff)
+        out.append([default_group(records, model, selection) for model in models])
+    return out
 
 
 def comparisons_table(records: list[EvalRecord], resamples: int = DEFAULT_RESAMPLES,
@@ -50,39 +49,34 @@ def comparisons_table(records: list[EvalRecord], resamples: int = DEFAULT_RESAMP
                "segments"],
               note=f"Each row: figure(B) - figure(A), figures averaged over seeds; interval from {resamples} "
                    f"resamples of the evaluated segments (bootstrap seed {seed}), both sides on the same resample. "
+                   "unequal training: the two were trained for other numbers of steps or epochs (no reading). "
                    "mAP / mAPH in points (x100).")
-    cache: dict[Path, SegmentCounts] = {}
-
-    def counts(group: list[EvalRecord]) -> list[SegmentCounts]:
-        for r in group:
-            if r.path not in cache:
-                cache[r.path] = read_segment_counts(r.path)
-        return [cache[r.path] for r in group]
-
-    for groups in _by_selection(records).values():
+    counts = CountsCache()
+    for groups in _by_selection(records):
         labels = {g[0].model_label for g in groups}
         if len(groups) < 2 or labels <= _PAPER_FAMILIES:
             continue
-        ref = groups[0]
         for other in groups[1:]:
-            t.rows.extend(_rows(ref, other, counts, resamples, seed))
+            t.rows.extend(_rows(groups[0], other, counts, resamples, seed))
     return t if t.rows else None
 
 
-def _rows(ga: list[EvalRecord], gb: list[EvalRecord], counts, resamples: int, seed: int) -> list[list[str]]:
+def _rows(ga: list[EvalRecord], gb: list[EvalRecord], counts: CountsCache, resamples: int, seed: int
+          ) -> list[list[str]]:
     head = [ga[0].selection_label, ga[0].model_label, gb[0].model_label, f"{seeds_cell(ga)} / {seeds_cell(gb)}"]
-    if not all((r.path / FILE_NAME).is_file() for r in ga + gb):
+    if not has_counts(ga, gb):
         return [[*head, "-", "-", "-", "-", "-", f"not computed: no {FILE_NAME}", "-"]]
     try:
         ca, cb = counts(ga), counts(gb)
         ivs = paired_bootstrap(ca, cb, stats=tuple(f for f, _ in COMPARED), resamples=resamples, seed=seed)
     except (ConquerError, DataError) as exc:
         return [[*head, "-", "-", "-", "-", "-", f"not computed: {exc}", "-"]]
+    unequal = unequal_training(ga, gb)
     rows = []
     for figure, percent in COMPARED:
         scale = 100.0 if percent else 1.0
-        va, vb = (sum(figures(x, names=(figure,))[figure] for x in c) / len(c) * scale for c in (ca, cb))
         iv = ivs[figure]
-        rows.append([*head, figure, f"{va:.1f}", f"{vb:.1f}", f"{iv.estimate * scale:+.1f}",
-                     f"[{iv.low * scale:+.1f}, {iv.high * scale:+.1f}]", _reading(iv), str(len(ca[0].segments))])
+        rows.append([*head, figure, f"{seed_mean(ca, figure) * scale:.1f}", f"{seed_mean(cb, figure) * scale:.1f}",
+                     f"{iv.estimate * scale:+.1f}", f"[{iv.low * scale:+.1f}, {iv.high * scale:+.1f}]",
+                     unequal or _reading(iv), str(len(ca[0].segments))])
     return rows

@@ -8,8 +8,8 @@
    the columns directly (~0.1 s per million objects). It is an optional build: without a compiler
    conquer reads the file through the protobuf library, to the same columns (the tests compare the two).
 
-   decode(data, start, final) reads the top-level records of ``data`` from byte ``start`` (a record
-   boundary) to the last complete one: field 1 records are objects, other fields are skipped. A record
+   decode(data, final) reads the top-level records of ``data`` (which starts at a record boundary) to the
+   last complete one: field 1 records are objects, other fields are skipped. A record
    that runs past the end is left for the next call (streaming), or, with ``final``, is an error.
    Returns (end, n, box, score, type, difficulty, num_points, timestamp, present, ctx_offsets, ctx_bytes,
    id_offsets, id_bytes): ``end`` the byte after the last record read, ``n`` objects, then bytearrays of
@@ -192,14 +192,14 @@ static int read_object(Cursor c, Columns *col, Py_ssize_t i) {
     return 0;
 }
 
-/* The top-level records from ``start``: counts field-1 records and their bytes up to the last complete
+/* The top-level records: counts field-1 records and their bytes up to the last complete
    record; -1 for a key that is not a valid length-delimited field 1 or a skippable other field. */
-static int scan(const uint8_t *data, Py_ssize_t size, Py_ssize_t start, Py_ssize_t *end, Py_ssize_t *n,
+static int scan(const uint8_t *data, Py_ssize_t size, Py_ssize_t *end, Py_ssize_t *n,
                 Py_ssize_t *bytes, Py_ssize_t *bad_at) {
-    Cursor c = {data + start, data + size};
+    Cursor c = {data, data + size};
     *n = 0;
     *bytes = 0;
-    *end = start;
+    *end = 0;
     while (c.p < c.end) {
         const uint8_t *record = c.p;
         unsigned field, wire;
@@ -237,19 +237,14 @@ static PyObject *new_column(Py_ssize_t n, Py_ssize_t itemsize, int raw, char **b
 
 static PyObject *decode(PyObject *Py_UNUSED(self), PyObject *args) {
     Py_buffer view;
-    Py_ssize_t start;
     int final;
-    if (!PyArg_ParseTuple(args, "y*np", &view, &start, &final)) return NULL;
+    if (!PyArg_ParseTuple(args, "y*p", &view, &final)) return NULL;
     const uint8_t *data = (const uint8_t *)view.buf;
     const Py_ssize_t size = view.len;
     PyObject *cols[N_COLUMNS] = {NULL};
     PyObject *result = NULL;
     Py_ssize_t end, n, bytes, bad_at = -1;
-    if (start < 0 || start > size) {
-        PyErr_Format(PyExc_ValueError, "start %zd outside the %zd bytes", start, size);
-        goto done;
-    }
-    if (scan(data, size, start, &end, &n, &bytes, &bad_at) < 0) {
+    if (scan(data, size, &end, &n, &bytes, &bad_at) < 0) {
         PyErr_Format(PyExc_ValueError, "byte %zd: not an Objects record (bad field key)", bad_at);
         goto done;
     }
@@ -275,7 +270,7 @@ static PyObject *decode(PyObject *Py_UNUSED(self), PyObject *args) {
                    (uint8_t *)buf[8], (uint8_t *)buf[10], 0, 0};
     Py_ssize_t i = 0, failed = -1, failed_at = 0;
     Py_BEGIN_ALLOW_THREADS
-    Cursor c = {data + start, data + end};
+    Cursor c = {data, data + end};
     while (c.p < c.end) {
         const uint8_t *record = c.p;
         uint64_t key = 0;
@@ -323,7 +318,7 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_objects_kernel", NU
 PyMODINIT_FUNC PyInit__objects_kernel(void) {
     PyObject *m = PyModule_Create(&module);
     /* objects_file.KERNEL_VERSION must equal this: bump both with any change to what decode takes or gives. */
-    if (m != NULL && PyModule_AddIntConstant(m, "VERSION", 2) < 0) {
+    if (m != NULL && PyModule_AddIntConstant(m, "VERSION", 3) < 0) {
         Py_DECREF(m);
         return NULL;
     }

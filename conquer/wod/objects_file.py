@@ -26,7 +26,7 @@ CHUNK_BYTES = 32 * 1024 * 1024
 PRESENT_LABEL, PRESENT_BOX, PRESENT_CONTEXT, PRESENT_TIMESTAMP, PRESENT_TYPE = 1, 2, 4, 8, 16
 
 #: The version of ``_objects_kernel.c`` this module calls; a build of another version is not used.
-KERNEL_VERSION = 2
+KERNEL_VERSION = 3
 try:
     import conquer.wod._objects_kernel as _KERNEL
 except ImportError:  # not built (no C compiler at install): the protobuf library's parser
@@ -96,9 +96,9 @@ def _varint(data: bytes | memoryview, pos: int) -> tuple[int, int] | None:
     return None
 
 
-def _records(data: memoryview, start: int, final: bool) -> tuple[list[tuple[int, int]], int]:
-    """The top-level field-1 records [(start, end)] from ``start`` to the last complete one, and its end."""
-    out, pos, end = [], start, start
+def _records(data: memoryview, final: bool) -> tuple[list[tuple[int, int, int]], int]:
+    """The top-level field-1 records [(start, body start, end)] to the last complete one, and its end."""
+    out, pos, end = [], 0, 0
     while pos < len(data):
         key = _varint(data, pos)
         if key is None:
@@ -106,12 +106,13 @@ def _records(data: memoryview, start: int, final: bool) -> tuple[list[tuple[int,
         field, wire = key[0] >> 3, key[0] & 7
         if field == 0 or wire in (3, 4, 6, 7) or (field == 1 and wire != 2):
             raise ObjectsFileError(f"byte {pos}: not an Objects record (bad field key)")
-        p = key[1]
+        p = body = key[1]
         if wire == 0:
             v = _varint(data, p)
             nxt = None if v is None else v[1]
         elif wire == 2:
             v = _varint(data, p)
+            body = None if v is None else v[1]
             nxt = None if v is None or v[1] + v[0] > len(data) else v[1] + v[0]
         else:
             nxt = p + (8 if wire == 1 else 4)
@@ -119,7 +120,7 @@ def _records(data: memoryview, start: int, final: bool) -> tuple[list[tuple[int,
         if nxt is None:
             break
         if field == 1:
-            out.append((pos, nxt))
+            out.append((pos, body, nxt))
         pos = end = nxt
     if final and end < len(data):
         raise ObjectsFileError(f"byte {end}: the last record runs past the end of the file "
@@ -127,23 +128,23 @@ def _records(data: memoryview, start: int, final: bool) -> tuple[list[tuple[int,
     return out, end
 
 
-def _from_protobuf(data: memoryview, start: int, final: bool, first: int) -> tuple[ObjectColumns, int]:
+def _from_protobuf(data: memoryview, final: bool, first: int) -> tuple[ObjectColumns, int]:
     """The kernel's columns through the protobuf library: ``Objects`` parsed from the records, fields
     copied per object (proto semantics are the library's own)."""
     from google.protobuf.message import DecodeError
 
     from conquer.wod.submission_protos import Object, Objects
 
-    records, end = _records(data, start, final)
+    records, end = _records(data, final)
     try:
-        objs = Objects.FromString(bytes(data[start:end])).objects
+        objs = Objects.FromString(bytes(data[:end])).objects
     except DecodeError:
-        for k, (a, b) in enumerate(records):  # which object: parse them one by one
+        for k, (a, body, b) in enumerate(records):  # which object: parse them one by one
             try:
-                Object.FromString(bytes(data[a:b])[len(_key_and_length(data, a)):])
+                Object.FromString(bytes(data[body:b]))
             except DecodeError:
                 raise ObjectsFileError(f"object {first + k} (byte {a}): malformed") from None
-        raise ObjectsFileError(f"byte {start}: malformed") from None
+        raise ObjectsFileError("byte 0: malformed") from None
     n = len(objs)
     box = np.array([(b.center_x, b.center_y, b.center_z, b.length, b.width, b.height, b.heading)
                     for b in (o.object.box for o in objs)], np.float64).reshape(n, 7)
@@ -163,18 +164,12 @@ def _from_protobuf(data: memoryview, start: int, final: bool, first: int) -> tup
     return cols, end
 
 
-def _key_and_length(data: memoryview, pos: int) -> bytes:
-    """The key and length varints of the record at ``pos`` (what precedes its body)."""
-    _, p = _varint(data, pos)
-    _, p = _varint(data, p)
-    return bytes(data[pos:p])
-
-
-def _decode(data: memoryview, start: int, final: bool, first: int) -> tuple[ObjectColumns, int]:
+def _decode(data: memoryview, final: bool, first: int) -> tuple[ObjectColumns, int]:
+    """The complete records of ``data`` as columns, and the byte after the last of them."""
     if _KERNEL is None:
-        return _from_protobuf(data, start, final, first)
+        return _from_protobuf(data, final, first)
     try:
-        parts = _KERNEL.decode(data, start, final)
+        parts = _KERNEL.decode(data, final)
     except ValueError as exc:
         msg = str(exc)
         if msg.startswith("object "):  # the kernel counts from this chunk's first object
@@ -201,7 +196,7 @@ def read_objects(path: str | Path, chunk_bytes: int = CHUNK_BYTES) -> Iterator[O
             buf = buf + more if buf else more
             view = memoryview(buf)
             try:
-                cols, end = _decode(view, 0, final, first)
+                cols, end = _decode(view, final, first)
             except ObjectsFileError as exc:
                 raise ObjectsFileError(_shift_bytes(str(exc), offset)) from None
             if len(cols):

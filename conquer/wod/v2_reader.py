@@ -38,8 +38,7 @@ from conquer.wod.v2_tables import (
     read_vehicle_poses,
 )
 
-__all__ = ["V2Segment", "count_frames", "empty_labels", "find_v2_segments", "frame_timestamps", "is_v2_root",
-           "iter_frames", "read_labels"]
+__all__ = ["V2Segment", "count_frames", "find_v2_segments", "is_v2_root", "iter_frames", "iter_labels"]
 
 #: Rows decoded at a time: a lidar row is one lidar's range images (TOP: ~5 MB at full resolution);
 #: one at a time measured fastest and smallest (peak RSS 224 MiB reading a full-resolution segment,
@@ -73,14 +72,9 @@ def _frame_keys(seg: V2Segment) -> tuple[np.ndarray, np.ndarray]:
     return np.unique(t.column(v2.TIMESTAMP).to_numpy(), return_counts=True)
 
 
-def frame_timestamps(seg: V2Segment) -> np.ndarray:
-    """The frames of a segment: the distinct timestamps of its ``lidar`` component, sorted [F] int64."""
-    return _frame_keys(seg)[0]
-
-
 def count_frames(seg: V2Segment) -> int:
     """Frames of a segment (distinct timestamps of its ``lidar`` component)."""
-    return len(frame_timestamps(seg))
+    return len(_frame_keys(seg)[0])
 
 
 class _PixelPoses:
@@ -108,17 +102,32 @@ class _PixelPoses:
         return image
 
 
+def _check_in_lidar(seg: V2Segment, frames: np.ndarray, component: str, keys: dict) -> None:
+    """Every frame ``keys`` has of ``component`` must be a frame of the lidar component."""
+    extra = sorted(set(keys) - set(frames.tolist()))
+    if extra:
+        raise DataError(f"{component} component: {len(extra)} frame(s) (first: {extra[0]}) are not in the lidar "
+                        "component: the components do not join", seg.file(component))
+
+
 def _check_joins(seg: V2Segment, frames: np.ndarray, poses: dict, labels: dict | None) -> None:
-    have = set(frames.tolist())
     lost = [t for t in frames.tolist() if t not in poses]
     if lost:
         raise DataError(f"{len(lost)} frame(s) of the lidar component (first: {lost[0]}) are not in the vehicle_pose "
                         "component: the components do not join", seg.file(v2.VEHICLE_POSE))
-    for component, keys in ((v2.VEHICLE_POSE, poses), (v2.BOX, labels or {})):
-        extra = sorted(set(keys) - have)
-        if extra:
-            raise DataError(f"{component} component: {len(extra)} frame(s) (first: {extra[0]}) are not in the lidar "
-                            "component: the components do not join", seg.file(component))
+    _check_in_lidar(seg, frames, v2.VEHICLE_POSE, poses)
+    _check_in_lidar(seg, frames, v2.BOX, labels or {})
+
+
+def iter_labels(seg: V2Segment) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
+    """``(timestamp, labels)`` of every frame of a v2 segment, in timestamp order, frames without labels
+    included (the arrays of :func:`conquer.wod.frame_labels`), without reading a range image. Raises
+    DataError for boxes of frames the lidar component lacks, as :func:`iter_frames`."""
+    frames = _frame_keys(seg)[0]
+    labels = read_labels(seg)
+    _check_in_lidar(seg, frames, v2.BOX, labels)
+    for ts in frames.tolist():
+        yield int(ts), labels.get(int(ts), empty_labels())
 
 
 def iter_frames(seg: V2Segment, returns: Sequence[int] = (1, 2), with_labels: bool = True, stride: int = 1

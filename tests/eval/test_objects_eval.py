@@ -16,8 +16,8 @@ from conquer.data.cache import CacheSplit
 from conquer.errors import DataError
 from conquer.eval.evaluate import run_eval
 from conquer.eval.export import export_wod_bin
-from conquer.eval.objects_input import official_levels
 from conquer.eval.selection import EvalConfig, Selection
+from conquer.eval.wod_metrics import official_levels
 from tests.support.objects_files import write_objects
 from tests.wod.test_v2_reader import write_v2
 

@@ -13,7 +13,7 @@ import pytest
 from conquer.errors import DataError
 from conquer.wod import decode_frame, read_records
 from conquer.wod import v2_schema as v2
-from conquer.wod.v2_reader import V2Segment, count_frames, find_v2_segments, is_v2_root, iter_frames
+from conquer.wod.v2_reader import V2Segment, count_frames, find_v2_segments, is_v2_root, iter_frames, iter_labels
 from conquer.wod.v2_writer import V2SegmentWriter
 
 
@@ -130,6 +130,26 @@ def test_frames_that_do_not_join(v2_root, tmp_path):
     pose = pq.read_table(seg.file(v2.LIDAR_POSE))
     pq.write_table(pose.slice(0, 1), seg.file(v2.LIDAR_POSE))
     assert "the TOP lidar has no row in the lidar_pose component" in _error(seg)
+
+
+def test_labels_alone_are_those_of_the_frames_and_join_as_they_do(v2_root, tmp_path):
+    """iter_labels gives iter_frames' labels for every frame without a range image, and refuses boxes of
+    frames the lidar component lacks as iter_frames does."""
+    _, seg = _copy(v2_root, tmp_path)
+    frames = list(iter_frames(seg))
+    labels = list(iter_labels(seg))
+    assert [ts for ts, _ in labels] == [f.timestamp_micros for _, f in frames]
+    for (_, got), (_, frame) in zip(labels, frames):
+        for key in ("boxes", "label", "num_points", "difficulty", "id"):
+            np.testing.assert_array_equal(got[key], frame.labels[key])
+    boxes = pq.read_table(seg.file(v2.BOX))
+    ts = boxes.column(v2.TIMESTAMP).to_numpy().copy()
+    ts[0] += 1  # a box of a frame the lidar component has not
+    pq.write_table(boxes.set_column(boxes.schema.get_field_index(v2.TIMESTAMP), v2.TIMESTAMP, pa.array(ts)),
+                   seg.file(v2.BOX))
+    for read in (iter_labels, iter_frames):
+        with pytest.raises(DataError, match="box component: 1 frame.*not in the lidar component"):
+            list(read(seg))
 
 
 @pytest.mark.parametrize("how", ["truncated", "not_parquet"])
