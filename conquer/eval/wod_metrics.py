@@ -211,8 +211,9 @@ def class_counts(
     ``groups = (pd group, gt group, n_groups)`` (integer codes; every frame's boxes in
     one group) counts per group, see :class:`ClassCounts`.
     """
-    pd_box = np.asarray(pd_box, np.float32).astype(np.float64)
-    gt_box = np.asarray(gt_box, np.float32).astype(np.float64)
+    # Boxes as float32 (what the official metric holds), widened only where IoUs are computed: the
+    # range breakdown passes pairs and reads the headings alone.
+    pd_box, gt_box = np.asarray(pd_box, np.float32), np.asarray(gt_box, np.float32)
     score = np.asarray(pd_score, np.float32)
     n_pd, n_gt = len(pd_box), len(gt_box)
     # Number of cutoffs each prediction passes: it is active at cutoff j iff j < active_until.
@@ -223,7 +224,8 @@ def class_counts(
         pd_group, gt_group, n_groups = np.asarray(groups[0], np.int64), np.asarray(groups[1], np.int64), int(groups[2])
     if pairs is None:
         floor = iou_threshold if min_iou_of_interest is None else min(iou_threshold, min_iou_of_interest)
-        pairs = candidate_pairs(pd_box, np.asarray(pd_frame), gt_box, np.asarray(gt_frame), floor)
+        pairs = candidate_pairs(pd_box.astype(np.float64), np.asarray(pd_frame), gt_box.astype(np.float64),
+                                np.asarray(gt_frame), floor)
     pairs = Pairs(*pairs)
     edges = _edges(pairs, pd_box, gt_box, iou_threshold)
     tally = _Tally.zeros(n_groups, len(cutoffs))
@@ -250,7 +252,10 @@ def _components(edges: _Edges, n_pd: int, n_gt: int) -> tuple[np.ndarray, np.nda
     graph = coo_matrix((np.ones(len(edges.pd)), (edges.pd, n_pd + edges.gt)), shape=(n_pd + n_gt, n_pd + n_gt))
     _, comp = connected_components(graph, directed=False)
     gt_comp = comp[n_pd:]
-    gts_per_comp = np.bincount(gt_comp[np.unique(edges.gt)], minlength=comp.max() + 1)
+    # A mask, not np.unique: unique hashes or sorts its E edges, a mask is one pass (~0.1 s a class at WOD-val scale).
+    has_edge = np.zeros(n_gt, dtype=bool)
+    has_edge[edges.gt] = True
+    gts_per_comp = np.bincount(gt_comp[has_edge], minlength=comp.max() + 1)
     edge_comp = gt_comp[edges.gt]
     return edge_comp, gts_per_comp[edge_comp] == 1
 
