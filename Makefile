@@ -10,6 +10,10 @@ REF := .venv-wod
 # CUDA build of torch first (docs/install.md, "GPU install") and `make` leaves it alone.
 TORCH_SPEC ?= torch==2.13.0
 SPCONV_EXTRA ?= cpu
+# Triton, installed only where torch did not bring it (torch's CPU wheel): spconv-triton imports it, and
+# the layout tests build models under spconv-triton on the CPU (its kernels, which need a GPU, never run
+# there). Never over a CUDA or ROCm torch: theirs is the Triton matched to them.
+TRITON_SPEC ?= triton==3.9.0
 DEMO ?= data/demo
 TEST_WORKERS ?= 2
 
@@ -18,7 +22,8 @@ TEST_WORKERS ?= 2
 $(VENV)/.installed: pyproject.toml conquer/wod/_point_kernel.c conquer/wod/_objects_kernel.c conquer/ops/_overlap_kernel.c
 	test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/python -c "import torch" 2>/dev/null || $(VENV)/bin/pip install -q "$(TORCH_SPEC)"
-	$(VENV)/bin/pip install -q -e ".[$(SPCONV_EXTRA),dev]"
+	$(VENV)/bin/pip install -q -e ".[$(SPCONV_EXTRA),triton,dev]"
+	$(VENV)/bin/python -c "import triton" 2>/dev/null || $(VENV)/bin/pip install -q "$(TRITON_SPEC)"
 	touch $@
 
 venv: $(VENV)/.installed

@@ -144,8 +144,10 @@ def load_model(checkpoint: str | Path, device: str) -> LoadedModel:
     from conquer.checkpoint import load_checkpoint
     from conquer.config import config_from_dict
     from conquer.models.detector import ConQueR
+    from conquer.ops.sparse_backend import BACKEND
 
     dev = resolve_device(device)
+    BACKEND.check_device(dev)
     state = load_checkpoint(checkpoint, map_location=dev)
     cfg = config_from_dict(state["config"])
     model = ConQueR(cfg).to(dev)

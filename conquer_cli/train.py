@@ -241,6 +241,8 @@ def _check_whole(opts, allow_partial: bool) -> None:
 
 
 def _start_line(cfg: Config, trainer, time_budget_s: float | None, resume: bool, run_dir: Path) -> str:
+    from conquer.ops.sparse_backend import BACKEND
+
     if time_budget_s is None:
         steps = f"{trainer.total_steps} steps"
     elif resume:  # the run's recorded plan (if fixed) is read with the checkpoint
@@ -249,7 +251,7 @@ def _start_line(cfg: Config, trainer, time_budget_s: float | None, resume: bool,
         steps = (f"up to {trainer.step_cap} steps, planned to a {time_budget_s / 60:.1f}-minute budget"
                  " after timing the first ones")
     return (f"training {cfg.name}: {steps} ({trainer.spe} per epoch, batch {cfg.train.batch_size}"
-            f" x {trainer.world_size} process(es)) on {trainer.device} -> {run_dir}")
+            f" x {trainer.world_size} process(es)) on {trainer.device} ({BACKEND.name} {BACKEND.version}) -> {run_dir}")
 
 
 class _Display:

@@ -56,7 +56,10 @@ def test_the_wheel_declares_tomli_for_python_3_10_and_caps_spconv(wheel):
     meta = zipfile.ZipFile(wheel).read("conquer-0.1.0.dist-info/METADATA").decode()
     assert re.search(r"^Requires-Dist: tomli>=2; python_version < \"3.11\"$", meta, re.M)
     spconv = re.findall(r"^Requires-Dist: (spconv[\w-]*)(.*?);", meta, re.M)
-    assert len(spconv) == 4 and all("<2.4" in spec for _, spec in spconv), spconv
+    builds = [spec for name, spec in spconv if name != "spconv-triton"]
+    assert len(builds) == 4 and all("<2.4" in spec for spec in builds), spconv
+    assert [spec for name, spec in spconv if name == "spconv-triton"] == ["<1.1,>=1.0"]
+    assert re.search(r"^Requires-Dist: torch<2\.14,>=2\.4; extra == \"triton\"$", meta, re.M), meta
 
 
 def test_an_installed_wheel_finds_its_configs_by_name(wheel, tmp_path):
@@ -117,7 +120,8 @@ def test_an_unknown_config_name_is_one_line_from_the_cli(tmp_path, monkeypatch, 
         load_config("voxel_detr_tinyy")
 
 
-_NO_SPCONV = "import sys; sys.modules['spconv'] = None  # as if the spconv extra were not installed\n"
+_NO_SPCONV = ("import sys; sys.modules['spconv'] = sys.modules['spconv_triton'] = None"
+              "  # as if no sparse backend's extra were installed\n")
 
 
 def _without_spconv(code: str, cwd: Path) -> subprocess.CompletedProcess:
@@ -126,13 +130,13 @@ def _without_spconv(code: str, cwd: Path) -> subprocess.CompletedProcess:
                           text=True, timeout=300)
 
 
-HINT = ("spconv is not installed: pip install -e '.[cpu]' (CPU) or '.[cu126]' (CUDA 12.6); "
-        "see docs/install.md, GPU install")
+HINT = ("spconv is not installed: pip install -e '.[cpu]' (CPU) or '.[cu126]' (CUDA 12.6) or '.[triton]' "
+        "(CUDA / ROCm GPUs); see docs/install.md, GPU install")
 
 
-def test_without_spconv_the_compat_module_says_how_to_install_it(tmp_path):
+def test_without_a_sparse_backend_the_backend_module_says_how_to_install_one(tmp_path):
     code = ("from conquer.errors import ConquerError\n"
-            "try:\n    import conquer.ops.spconv_compat\nexcept ConquerError as exc:\n    print(exc)\n")
+            "try:\n    import conquer.ops.sparse_backend\nexcept ConquerError as exc:\n    print(exc)\n")
     run = _without_spconv(code, tmp_path)
     assert run.returncode == 0 and run.stdout.strip() == HINT, run.stderr
 

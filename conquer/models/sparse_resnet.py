@@ -28,7 +28,7 @@ from functools import partial
 import torch
 from torch import Tensor, nn
 
-from conquer.ops.spconv_compat import spconv  # patched for CPU; one clear error without the extra
+from conquer.ops.sparse_backend import BACKEND, spconv  # spconv or spconv-triton; one clear error without either
 
 #: Makes the BN of ``channels`` features: BN on the [V, C] feature matrix of a sparse tensor.
 Norm = Callable[[int], nn.Module]
@@ -209,6 +209,7 @@ class SparseResNet3d(nn.Module):
             W_s the y, x sizes of :attr:`spatial_shapes`. Sites without voxels are exactly
             zero, so a sample without voxels gets an all-zero map.
         """
+        BACKEND.check_device(voxel_features.device)
         if voxel_features.shape[0] == 0:
             # spconv's strided conv asserts on empty inputs; nothing is active, so the
             # dense maps are zeros (and no parameter takes part).

@@ -11,42 +11,17 @@ Two problems of spconv 2.3's CPU path, both fixed here by patching names inside
    with 2 threads, and ~1% wrong sparse-conv outputs. It is replaced by
    ``torch.index_add_`` on views of the same memory, which is thread safe.
 
-Import spconv through this module (``from conquer.ops.spconv_compat import spconv``): it
-applies the patches first, and without the spconv extra it raises one clear
-:class:`~conquer.errors.ConquerError` saying how to install it. ``tests/ops/
-test_spconv_compat.py`` checks forward and gradients against dense ``conv3d``.
+Applied by :mod:`conquer.ops.sparse_backend` when spconv is the sparse backend (import the
+API from there); spconv-triton needs none of them. ``tests/ops/test_spconv_compat.py`` checks
+forward and gradients against dense ``conv3d``.
 """
 
 from __future__ import annotations
 
-import types
-
 import numpy as np
 import torch
 
-from conquer.errors import ConquerError
-
-#: What to do without spconv (its wheels are named per CUDA version, hence the extras).
-INSTALL_HINT = "pip install -e '.[cpu]' (CPU) or '.[cu126]' (CUDA 12.6); see docs/install.md, GPU install"
-
 _patched = False
-
-
-class SpconvMissingError(ConquerError):
-    """spconv (the sparse convolutions of the backbone) is not installed."""
-
-
-def _import_spconv() -> types.ModuleType:
-    """``spconv.pytorch``, or :class:`SpconvMissingError` when the package is missing."""
-    try:
-        import spconv.pytorch
-    except ModuleNotFoundError as exc:
-        # Only spconv itself missing means "install it"; a missing dependency of an
-        # installed spconv (cumm, ...) is a broken install and keeps its own message.
-        if (exc.name or "").split(".")[0] != "spconv":
-            raise
-        raise SpconvMissingError(f"spconv is not installed: {INSTALL_HINT}") from None
-    return spconv.pytorch
 
 
 def _stream_or_zero() -> int:
@@ -77,7 +52,6 @@ def patch_spconv() -> bool:
     """Apply the patches once; returns True when running without CUDA."""
     global _patched
     if not _patched:
-        _import_spconv()
         import spconv.pytorch.cppcore as cppcore
         import spconv.pytorch.ops as ops
 
@@ -89,4 +63,3 @@ def patch_spconv() -> bool:
 
 
 patch_spconv()
-spconv = _import_spconv()

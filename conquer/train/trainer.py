@@ -58,6 +58,7 @@ from conquer.errors import ConquerError
 from conquer.files import write_text_atomic
 from conquer.losses.criterion import LossResult, build_criterion
 from conquer.models.detector import ConQueR
+from conquer.ops.sparse_backend import BACKEND
 from conquer.train.batch import float32_outputs, to_device
 from conquer.train.budget import TimeBudget, fade_changed, resumed_budget, resumed_plan, stop_reason
 from conquer.train.distributed import (
@@ -120,6 +121,7 @@ class Trainer:
         self.on_step = on_step or (lambda info: None)
         self._on_event = on_event or (lambda msg: None)
         self.device = resolve_device(opts.device)
+        BACKEND.check_device(self.device)  # before any data is read
         self._owns_process_group = init_distributed(self.device)
         self.rank, self.world_size = world()
         self.run_dir = Path(opts.run_dir)

@@ -12,12 +12,17 @@ from conquer.config import load_config
 from conquer.models.box_attention import BoxAttention
 from conquer.models.detector import ConQueR
 from conquer.models.sparse_resnet import SparseResNet3d
+from conquer.ops.sparse_backend import BACKEND
 from tests.cuda.conftest import DEVICE_NAME
 
 pytestmark = pytest.mark.cuda
 REPO = Path(__file__).resolve().parents[2]
 DEVICE = torch.device(DEVICE_NAME)
 GRID = (128, 128, 16)
+#: Tests that run the sparse layers on the CPU too (the reference side): not under spconv-triton, whose
+#: parity test_sparse_parity.py checks against golden spconv CPU outputs instead.
+needs_cpu_sparse = pytest.mark.skipif(not BACKEND.cpu, reason=f"{BACKEND.name} has no CPU path: "
+                                      "tests/cuda/test_sparse_parity.py compares it with spconv's CPU outputs")
 
 
 def _voxels(n: int = 4000, batch_size: int = 2, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -30,6 +35,7 @@ def _voxels(n: int = 4000, batch_size: int = 2, seed: int = 0) -> tuple[torch.Te
     return torch.randn(n, 5, generator=g), torch.cat(coords).int()
 
 
+@needs_cpu_sparse
 def test_sparse_backbone_cuda_matches_cpu():
     torch.manual_seed(0)
     model = SparseResNet3d(5, (16, 16, 32), (64, 128, 256), (2, 2, 2), grid_size=GRID).eval()
@@ -57,6 +63,7 @@ def test_box_attention_cuda_matches_cpu(rotation):
     torch.testing.assert_close(gpu.cpu(), cpu, rtol=1e-4, atol=1e-5)
 
 
+@needs_cpu_sparse
 @pytest.mark.parametrize("config", ["voxel_detr_tiny", "conquer_tiny"])
 def test_detector_forward_cuda_matches_cpu(config):
     cfg = load_config(REPO / "configs" / f"{config}.toml")
