@@ -114,9 +114,9 @@ def select_backend(requested: str | None = None, cuda_visible: bool | None = Non
     if requested != "auto":
         backend = _load(requested)
         if backend is None:
-            extra = "triton" if requested == "spconv-triton" else "cpu' (CPU) or '.[cu126]"
+            how = "'.[triton]'" if requested == "spconv-triton" else "'.[cpu]' (CPU) or '.[cu126]' (CUDA 12.6)"
             raise SpconvMissingError(f"{BACKEND_ENV}={requested} but {requested} is not installed: "
-                                     f"pip install -e '.[{extra}]'; see docs/install.md, GPU install")
+                                     f"pip install -e {how}; see docs/install.md, GPU install")
         return backend
     cuda_visible = torch.cuda.is_available() if cuda_visible is None else cuda_visible
     spconv = _load("spconv")

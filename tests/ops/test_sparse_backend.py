@@ -57,6 +57,12 @@ def test_a_backend_asked_for_but_missing_says_how_to_install_it(monkeypatch):
     monkeypatch.setitem(sys.modules, "spconv_triton.pytorch", None)
     with pytest.raises(SpconvMissingError, match=r"spconv-triton is not installed: pip install -e '\.\[triton\]'"):
         select_backend("spconv-triton")
+    monkeypatch.setitem(sys.modules, "spconv", None)
+    monkeypatch.setitem(sys.modules, "spconv.pytorch", None)
+    with pytest.raises(SpconvMissingError) as err:
+        select_backend("spconv")
+    assert str(err.value) == (f"{BACKEND_ENV}=spconv but spconv is not installed: pip install -e '.[cpu]' (CPU) or "
+                              "'.[cu126]' (CUDA 12.6); see docs/install.md, GPU install")
 
 
 def _run(code: str, backend: str) -> subprocess.CompletedProcess:
