@@ -13,6 +13,7 @@ from typing import NamedTuple
 import numpy as np
 
 from conquer.eval.blocks import map_blocks
+from conquer.ops.index_ranges import expand_ranges
 from conquer.ops.iou3d import iou_3d_pairs, iou_upper_bound
 
 
@@ -30,11 +31,8 @@ def _frame_pairs(pd_frame: np.ndarray, sorted_gt_frame: np.ndarray, gt_order: np
     by ``gt_order``)."""
     lo = np.searchsorted(sorted_gt_frame, pd_frame, side="left")
     hi = np.searchsorted(sorted_gt_frame, pd_frame, side="right")
-    counts = hi - lo
-    pd_idx = np.repeat(np.arange(len(pd_frame)), counts)
-    within = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-    gt_idx = gt_order[np.repeat(lo, counts) + within]
-    return pd_idx, gt_idx
+    pd_idx, at = expand_ranges(lo, hi - lo)
+    return pd_idx, gt_order[at]
 
 
 #: Predictions per block of the candidate search (with their frames' GTs: ~10x as many pairs).

@@ -15,13 +15,12 @@ from typing import Any
 
 from array_api_compat import array_namespace, device
 
+from conquer.ops.index_ranges import expand_ranges
 from conquer.ops.iou3d import bev_intersection_area
 
 
 def _pairs_within_reach(boxes: Any, group: Any, xp: Any) -> tuple[Any, Any]:
     """(i, j) pairs, i != j, in the same group whose BEV circles may touch."""
-    n = boxes.shape[0]
-    dev = device(boxes)
     radius = xp.hypot(boxes[:, 3], boxes[:, 4]) / 2
     reach = radius + xp.max(radius)
     x = boxes[:, 0]
@@ -31,11 +30,8 @@ def _pairs_within_reach(boxes: Any, group: Any, xp: Any) -> tuple[Any, Any]:
     sk = key[order]
     lo = xp.searchsorted(sk, key - reach, side="left")
     hi = xp.searchsorted(sk, key + reach, side="right")
-    counts = hi - lo
-    i = xp.repeat(xp.arange(n, device=dev), counts)
-    total = int(xp.sum(counts))
-    within = xp.arange(total, device=dev) - xp.repeat(xp.cumulative_sum(counts) - counts, counts)
-    j = order[xp.repeat(lo, counts) + within]
+    i, at = expand_ranges(lo, hi - lo)
+    j = order[at]
     keep = (i != j) & (group[i] == group[j])
     i, j = i[keep], j[keep]
     d2 = (boxes[i, 0] - boxes[j, 0]) ** 2 + (boxes[i, 1] - boxes[j, 1]) ** 2

@@ -25,14 +25,15 @@ TOLERANCE = {(False, "layer"): 1e-4, (False, "backbone"): 1e-3, (True, "layer"):
 
 
 def _serving_backends() -> list[str]:
-    from conquer.ops.sparse_backend import select_backend
+    from conquer.errors import ConquerError
+    from conquer.ops.sparse_backend import BACKENDS, select_backend
 
     names = []
-    for name in ("spconv", "spconv-triton"):
+    for name in BACKENDS:
         try:
             if select_backend(name).serves(DEVICE):
                 names.append(name)
-        except Exception:  # not installed, or not importable here: nothing to compare
+        except (ConquerError, ImportError):  # not installed, or not importable here: nothing to compare
             continue
     return names
 

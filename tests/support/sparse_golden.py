@@ -150,7 +150,6 @@ def main() -> None:
 
     if BACKEND.name != "spconv":
         raise SystemExit(f"the golden outputs are spconv's on the CPU; the backend is {BACKEND.name}")
-    torch.manual_seed(0)
     results = compute_all(spconv, torch.device("cpu"))
     GOLDEN.parent.mkdir(parents=True, exist_ok=True)
     tmp = GOLDEN.with_suffix(".tmp.npz")
