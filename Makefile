@@ -19,7 +19,8 @@ TEST_WORKERS ?= 2
 
 .PHONY: demo test test-pythons reference-env venv bench-prepare bench-eval clean-demo
 
-$(VENV)/.installed: pyproject.toml conquer/wod/_point_kernel.c conquer/wod/_objects_kernel.c conquer/ops/_overlap_kernel.c
+$(VENV)/.installed: pyproject.toml conquer/wod/_point_kernel.c conquer/wod/_objects_kernel.c conquer/ops/_overlap_kernel.c \
+		conquer/eval/_crowd_kernel.c conquer/ops/_buffers.h
 	test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/python -c "import torch" 2>/dev/null || $(VENV)/bin/pip install -q "$(TORCH_SPEC)"
 	$(VENV)/bin/pip install -q -e ".[$(SPCONV_EXTRA),triton,dev]"

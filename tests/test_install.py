@@ -30,7 +30,8 @@ def wheel(tmp_path_factory) -> Path:
     src = tmp_path_factory.mktemp("src")
     for name in SOURCES:
         if (REPO / name).is_dir():
-            shutil.copytree(REPO / name, src / name, ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
+            shutil.copytree(REPO / name, src / name,
+                            ignore=shutil.ignore_patterns("__pycache__", "*.egg-info", "*.so", "*.pyd"))
         else:
             shutil.copy(REPO / name, src / name)
     out = tmp_path_factory.mktemp("dist")
@@ -38,6 +39,21 @@ def wheel(tmp_path_factory) -> Path:
                    check=True, capture_output=True, timeout=300)
     (whl,) = out.glob("conquer-*.whl")
     return whl
+
+
+@pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None, reason="no C compiler")
+def test_the_wheel_compiles_every_kernel(wheel):
+    """The kernels are optional builds, so one that stops compiling (a missing header) would only be
+    slower: the wheel built here, with a compiler, must hold each of them."""
+    import tomllib
+
+    modules = [m["name"] for m in tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+               ["ext-modules"]]
+    names = zipfile.ZipFile(wheel).namelist()
+    assert len(modules) >= 4
+    for module in modules:
+        stem = module.replace(".", "/")
+        assert any(n.startswith(stem + ".") and n.endswith((".so", ".pyd")) for n in names), module
 
 
 def test_the_wheel_holds_every_package_config_and_pipeline(wheel):

@@ -43,6 +43,7 @@ from conquer.eval.loading import (
     prediction_origin,
     prediction_source,
 )
+from conquer.eval.memory import release_freed_memory
 from conquer.eval.objects_input import FrameList
 from conquer.eval.outcomes import DUPLICATE_FP, FP, TP
 from conquer.eval.segment_counts import build_segment_counts, segment_groups
@@ -290,7 +291,9 @@ def evaluate_variant(pred_all: Boxes, gt: Boxes, frame_ids: list[str], cfg: Eval
     collect = Collected()
     frame_segment, segments = segment_groups(frame_ids)
     metrics = _ap_block(pred, gt, cfg, collect, frame_group=FrameGroups(frame_segment, len(segments)))
+    release_freed_memory()
     metrics["range"] = _range_breakdown(pred, gt, cfg, collect)
+    release_freed_memory()
     if cfg.metrics_backend == "official":
         _use_official_ap(pred, gt, metrics)
     outcomes = _outcomes(pred, gt, collect.matches, cfg)
@@ -366,7 +369,7 @@ def run_eval(
     gt = ground_truth_from_table(truth.table, truth.frames, truth.source)
     del truth.table  # the boxes hold what the eval needs
     pred, dropped, input_notes = load_predictions(kind, files, truth.frames, allow_extra_frames)
-    pa.default_memory_pool().release_unused()  # the tables read are gone: ~200 MB at WOD-val scale
+    release_freed_memory()  # the tables read are gone: ~200 MB at WOD-val scale
     frame_ids = truth.frames.ids  # with an Objects ground truth, the predictions' frames joined it
     gt, pred = within_range(gt, sel.max_range), within_range(pred, sel.max_range)
     base_meta = {

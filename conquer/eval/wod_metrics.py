@@ -23,11 +23,8 @@ graph. A component with one GT (the vast majority) is solved for all cutoffs at 
 at a cutoff, the GT's match is the best-IoU prediction among those above it, a
 running argmax over the component's predictions sorted by score. Components with
 several GTs (crowds) solve the assignment (the IoU-weighted maximum matching, as the
-official Hungarian matcher) once per distinct set of active predictions, with
-``scipy.optimize.linear_sum_assignment``: ~2 us a call on a crowd's few-by-few matrix, against
-~190 us for ``scipy.sparse.csgraph.min_weight_full_bipartite_matching`` (the same optimum), which
-paid back the 0.22 s import of ``scipy.optimize`` many times at WOD-val scale (5,643 solves at
-40k frames). It is imported only when there are crowds.
+official Hungarian matcher) once per distinct set of active predictions
+(:mod:`conquer.eval.crowd_matching`: 5,643 solves at 40k frames, in one compiled call).
 """
 
 from __future__ import annotations
@@ -36,8 +33,6 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from conquer.eval.average_precision import (
     LEVELS,
@@ -45,15 +40,9 @@ from conquer.eval.average_precision import (
     ClassCounts,
 )
 from conquer.eval.candidate_pairs import Pairs, best_gt, candidate_pairs
+from conquer.eval.crowd_matching import Crowds, crowd_matches
 
 MAX_IOU_QUANT = 1_000_000
-
-
-def max_weight_matching(weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(rows, cols) of a maximum-weight matching of min(R, C) pairs in ``weights`` [R, C] >= 0."""
-    from scipy.optimize import linear_sum_assignment  # ~0.2 s to import: only when there are crowds
-
-    return linear_sum_assignment(weights, maximize=True)
 
 
 #: A box with at most this many lidar points is LEVEL_2 (unless the rule below keeps its label).
@@ -246,16 +235,39 @@ def _edges(pairs: Pairs, pd_box: np.ndarray, gt_box: np.ndarray, iou_threshold: 
     return _Edges(pi, gi, _quantize(iou), heading_accuracy(pd_box[pi, 6], gt_box[gi, 6]))
 
 
+def connected_labels(u: np.ndarray, v: np.ndarray, n_nodes: int) -> np.ndarray:
+    """Each node's connected component [n_nodes] (its smallest node index) in the undirected graph of edges
+    ``u[i] - v[i]``.
+
+    Hooking and pointer jumping over the edge arrays (each round hooks every edge's larger root under
+    its smaller one, then compresses the trees to roots): a few rounds, as the eval's graphs are many
+    small components. By hand rather than ``scipy.sparse.csgraph.connected_components`` (the same
+    partition): importing scipy.sparse costs ~0.17 s, ~6% of a whole eval at WOD-val scale.
+    """
+    parent = np.arange(n_nodes)
+    while True:
+        ru, rv = parent[u], parent[v]
+        lo, hi = np.minimum(ru, rv), np.maximum(ru, rv)
+        apart = lo != hi
+        if not apart.any():
+            return parent
+        np.minimum.at(parent, hi[apart], lo[apart])  # hi is a root: it joins a smaller root
+        while True:
+            up = parent[parent]
+            if np.array_equal(up, parent):
+                break
+            parent = up
+
+
 def _components(edges: _Edges, n_pd: int, n_gt: int) -> tuple[np.ndarray, np.ndarray]:
     """Each edge's connected component of the bipartite graph (predictions, then GTs) [E],
     and whether that component has a single GT [E]."""
-    graph = coo_matrix((np.ones(len(edges.pd)), (edges.pd, n_pd + edges.gt)), shape=(n_pd + n_gt, n_pd + n_gt))
-    _, comp = connected_components(graph, directed=False)
+    comp = connected_labels(edges.pd, n_pd + edges.gt, n_pd + n_gt)
     gt_comp = comp[n_pd:]
     # A mask, not np.unique: unique hashes or sorts its E edges, a mask is one pass (~0.1 s a class at WOD-val scale).
     has_edge = np.zeros(n_gt, dtype=bool)
     has_edge[edges.gt] = True
-    gts_per_comp = np.bincount(gt_comp[has_edge], minlength=comp.max() + 1)
+    gts_per_comp = np.bincount(gt_comp[has_edge], minlength=n_pd + n_gt)
     edge_comp = gt_comp[edges.gt]
     return edge_comp, gts_per_comp[edge_comp] == 1
 
@@ -294,58 +306,11 @@ def _single_gt_components(edges: _Edges, comp: np.ndarray, score: np.ndarray, ac
 
 def _multi_gt_components(edges: _Edges, comp: np.ndarray, score: np.ndarray, active_until: np.ndarray,
                          gt_group: np.ndarray, gt_level: np.ndarray, tally: _Tally, pd_match: np.ndarray) -> None:
-    """Components with several GTs (crowds): a Hungarian per distinct set of active predictions,
-    one component at a time. Adds to ``tally``; fills ``pd_match`` at the lowest cutoff."""
+    """Components with several GTs (crowds): an assignment per distinct set of active predictions
+    (:mod:`conquer.eval.crowd_matching`). Adds to ``tally``; fills ``pd_match`` at the lowest cutoff."""
     if not len(edges.pd):
         return
-    order = np.argsort(comp, kind="stable")
-    e, c = edges.take(order), comp[order]
-    bounds = np.flatnonzero(np.r_[True, c[1:] != c[:-1], True])
-    for a, b in zip(bounds[:-1], bounds[1:]):
-        g = int(gt_group[e.gt[a]])  # a component lies in one frame, hence one group
-        _solve_component(e.take(slice(a, b)), score, active_until, gt_level, tally.row(g), pd_match)
-
-
-def _solve_component(edges: _Edges, score: np.ndarray, active_until: np.ndarray, gt_level: np.ndarray,
-                     tally: _Tally, match_low: np.ndarray) -> None:
-    """One multi-GT component: Hungarian for each distinct set of active predictions
-    (``tally`` holds the component's group's rows)."""
-    p, g = edges.pd, edges.gt
-    # A crowd has a few members: sorting a Python set beats np.unique's fixed cost (~30 us a call).
-    preds = np.array(sorted(set(p.tolist())), np.int64)
-    gts = np.array(sorted(set(g.tolist())), np.int64)
-    # Predictions by score, descending; the active set at a cutoff is a prefix.
-    preds = preds[np.lexsort((preds, -score[preds].astype(np.float64)))]
-    row = {q: i for i, q in enumerate(preds)}
-    col = {q: j for j, q in enumerate(gts)}
-    W = np.zeros((len(preds), len(gts)), dtype=np.int64)
-    H = np.zeros((len(preds), len(gts)), dtype=np.float32)
-    E = np.zeros((len(preds), len(gts)), dtype=bool)
-    ri = np.fromiter((row[q] for q in p), np.int64, len(p))
-    ci = np.fromiter((col[q] for q in g), np.int64, len(g))
-    W[ri, ci], H[ri, ci], E[ri, ci] = edges.weight, edges.ha, True
-    hi_all = active_until[preds]
-    for k in range(1, len(preds) + 1):
-        hi = hi_all[k - 1]
-        lo = hi_all[k] if k < len(preds) else 0
-        if hi <= lo:
-            continue
-        r, c = max_weight_matching(W[:k])
-        ok = E[r, c]
-        r, c = r[ok], c[ok]
-        h = H[r, c]
-        real = h > 0
-        tally.tp[lo] += real.sum()
-        tally.tp[hi] -= real.sum()
-        tally.ghost[lo] += (~real).sum()
-        tally.ghost[hi] -= (~real).sum()
-        s = float(h[real].astype(np.float64).sum())
-        tally.ha[lo] += s
-        tally.ha[hi] -= s
-        lv = gt_level[gts[c]]
-        for L in tally.matched:
-            m = float((lv <= L).sum())
-            tally.matched[L][lo] += m
-            tally.matched[L][hi] -= m
-        if lo == 0:
-            match_low[preds[r]] = gts[c]
+    m = crowd_matches(Crowds.of_edges(edges.pd, edges.gt, edges.weight, edges.ha, comp, score, active_until))
+    tally.add_ranges(gt_group[m.gt], m.lo, m.hi, m.ha, gt_level[m.gt])
+    at0 = m.lo == 0
+    pd_match[m.pd[at0]] = m.gt[at0]

@@ -12,10 +12,17 @@
 
    overlap(ca, cb, out): ca, cb the pairs' corners [P, 4, 2] float64 (counter-clockwise, translated to a
    common origin), out [P] float64 <- the overlap area, clipped at 0. Buffers come through the buffer
-   protocol, checked for format, C-contiguity, alignment and size. */
+   protocol, checked for format, C-contiguity, alignment and size.
 
-#define PY_SSIZE_T_CLEAN
-#include <Python.h>
+   frame_pairs(...): the eval's candidate search for a block of predictions (conquer.eval.candidate_pairs):
+   for each prediction, the GTs of its frame, cut by touching BEV circles, then by the IoU upper bound
+   (iou3d.iou_upper_bound), then by the exact 3D IoU (iou3d.iou_3d_pairs) > 0. The numpy path gathers
+   [P, 7] boxes and [P, 4, 2] corners for each of ~10 candidate GTs a prediction, ~1 s of array passes and
+   allocations at WOD-val scale; here each pair is a few hundred register operations. Each step is the
+   numpy path's arithmetic in its order, from the same per-box inputs (corners, extents, radii computed
+   once per box by numpy), so both give the same pairs and bits. */
+
+#include "_buffers.h"
 #include <string.h>
 
 /* Sum over the edges of polygon p of cross(start, end) / 2 for the part of each edge inside polygon q;
@@ -55,16 +62,119 @@ static double inside_parts(const double *p, const double *q, int strict) {
 }
 
 static int get_f64(PyObject *obj, Py_buffer *view, const char *name, int writable) {
-    if (PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0)) < 0)
-        return -1;
-    const char *f = view->format ? view->format : "B";
-    if (*f == '=' || *f == '@' || *f == '<') f++;
-    if (f[0] != 'd' || f[1] != '\0' || view->itemsize != 8 || (uintptr_t)view->buf % 8) {
-        PyErr_Format(PyExc_ValueError, "%s must be a C-contiguous, aligned float64 buffer", name);
-        PyBuffer_Release(view);
-        return -1;
+    return get_typed(obj, view, name, writable, 'd', 8);
+}
+
+/* np.maximum / np.minimum of two doubles: NaN propagates. */
+static double np_max(double a, double b) { return (a != a || b != b) ? a + b : (a > b ? a : b); }
+static double np_min(double a, double b) { return (a != a || b != b) ? a + b : (a < b ? a : b); }
+
+/* iou3d._dims_ok(box, with_height=True) */
+static int dims_ok(const double *box) {
+    return box[3] > 1e-2 && box[4] > 1e-2 && box[5] > 1e-2 && box[3] < 1e6 && box[4] < 1e6 && box[5] < 1e6;
+}
+
+/* iou3d.iou_upper_bound of one pair; ext = (half extent x, half extent y, BEV circle radius) of each box. */
+static double upper_bound(const double *a, const double *ae, const double *b, const double *be) {
+    const double ox = np_max(np_min(a[0] + ae[0], b[0] + be[0]) - np_max(a[0] - ae[0], b[0] - be[0]), 0.0);
+    const double oy = np_max(np_min(a[1] + ae[1], b[1] + be[1]) - np_max(a[1] - ae[1], b[1] - be[1]), 0.0);
+    const double area = np_min(ox * oy, np_min(a[3] * a[4], b[3] * b[4]));
+    const double oz = np_max(np_min(a[2] + a[5] / 2, b[2] + b[5] / 2) - np_max(a[2] - a[5] / 2, b[2] - b[5] / 2), 0.0);
+    const double inter = area * oz;
+    const double uni = a[3] * a[4] * a[5] + b[3] * b[4] * b[5] - inter;
+    return uni > 0 ? inter / uni : 0.0;
+}
+
+/* iou3d.iou_3d_pairs of one pair, from the boxes and their BEV corners [4, 2] (not yet translated). */
+static double iou_3d(const double *a, const double *ac, const double *b, const double *bc) {
+    const double z_lo = np_max(a[2] - a[5] * 0.5, b[2] - b[5] * 0.5);
+    const double z_hi = np_min(a[2] + a[5] * 0.5, b[2] + b[5] * 0.5);
+    const int ok = dims_ok(a) && dims_ok(b) && z_lo <= z_hi;
+    double inter = 0.0;
+    if (ok) {
+        double ca[8], cb[8]; /* bev_intersection_area: both translated to a's centre */
+        for (int k = 0; k < 8; k++) {
+            ca[k] = ac[k] - a[k % 2];
+            cb[k] = bc[k] - a[k % 2];
+        }
+        double area = inside_parts(ca, cb, 0) + inside_parts(cb, ca, 1);
+        area = area < 0.0 ? 0.0 : area;
+        inter = area * (z_hi - z_lo);
     }
-    return 0;
+    const double uni = a[3] * a[4] * a[5] + b[3] * b[4] * b[5] - inter;
+    double iou = ok && uni > 1e-6 ? inter / uni : 0.0;
+    return iou < 0.0 ? 0.0 : (iou > 1.0 ? 1.0 : iou); /* np.clip(0, 1) */
+}
+
+enum { PD_BOX, PD_EXT, PD_CORNER, GT_BOX, GT_EXT, GT_CORNER, GT_INDEX, LO, HI, OUT_PD, OUT_GT, OUT_IOU, N_BUF };
+
+static PyObject *frame_pairs(PyObject *Py_UNUSED(self), PyObject *args) {
+    /* frame_pairs(pd_box [N, 7], pd_ext [N, 3], pd_corner [N, 8], gt_box [M, 7], gt_ext [M, 3], gt_corner [M, 8]
+       (the GTs sorted by frame), gt_index [M] int64 (their rows), lo [n], hi [n] int64 (prediction first + i's
+       frame's GTs are sorted positions lo[i]..hi[i]), first, bound_floor, out_pd, out_gt int64 [cap],
+       out_iou float32 [cap]) -> pairs written (prediction row, GT row, float32 IoU), by prediction then
+       sorted position. */
+    PyObject *objs[N_BUF];
+    Py_ssize_t first;
+    double bound_floor;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOndOOO", &objs[PD_BOX], &objs[PD_EXT], &objs[PD_CORNER], &objs[GT_BOX],
+                          &objs[GT_EXT], &objs[GT_CORNER], &objs[GT_INDEX], &objs[LO], &objs[HI], &first,
+                          &bound_floor, &objs[OUT_PD], &objs[OUT_GT], &objs[OUT_IOU]))
+        return NULL;
+    static const char *names[N_BUF] = {"pd_box", "pd_ext", "pd_corner", "gt_box", "gt_ext", "gt_corner",
+                                       "gt_index", "lo", "hi", "out_pd", "out_gt", "out_iou"};
+    static const char types[N_BUF] = {'d', 'd', 'd', 'd', 'd', 'd', 'q', 'q', 'q', 'q', 'q', 'f'};
+    Py_buffer b[N_BUF];
+    if (get_all(objs, b, N_BUF, names, types, OUT_PD) < 0) return NULL;
+    PyObject *result = NULL;
+    {
+        const Py_ssize_t n_pd = b[PD_BOX].len / 56, n_gt = b[GT_BOX].len / 56, n = b[LO].len / 8;
+        const Py_ssize_t cap = b[OUT_PD].len / 8;
+        const int64_t *lo = b[LO].buf, *hi = b[HI].buf, *gt_index = b[GT_INDEX].buf;
+        int bad = b[PD_BOX].len != n_pd * 56 || b[PD_EXT].len != n_pd * 24 || b[PD_CORNER].len != n_pd * 64 ||
+                  b[GT_BOX].len != n_gt * 56 || b[GT_EXT].len != n_gt * 24 || b[GT_CORNER].len != n_gt * 64 ||
+                  b[GT_INDEX].len != n_gt * 8 || b[HI].len != n * 8 || b[OUT_GT].len != cap * 8 ||
+                  b[OUT_IOU].len != cap * 4 || first < 0 || first + n > n_pd;
+        for (Py_ssize_t i = 0; i < n && !bad; i++) bad = lo[i] < 0 || hi[i] < lo[i] || hi[i] > n_gt;
+        if (bad) {
+            PyErr_SetString(PyExc_ValueError, "frame_pairs: inconsistent shapes or ranges");
+        } else {
+            const double *pb = b[PD_BOX].buf, *pe = b[PD_EXT].buf, *pc = b[PD_CORNER].buf;
+            const double *gb = b[GT_BOX].buf, *ge = b[GT_EXT].buf, *gc = b[GT_CORNER].buf;
+            int64_t *out_pd = b[OUT_PD].buf, *out_gt = b[OUT_GT].buf;
+            float *out_iou = b[OUT_IOU].buf;
+            Py_ssize_t count = 0;
+            int full = 0;
+            Py_BEGIN_ALLOW_THREADS
+            for (Py_ssize_t i = 0; i < n && !full; i++) {
+                const Py_ssize_t p = first + i;
+                const double *a = pb + 7 * p, *ae = pe + 3 * p;
+                for (int64_t j = lo[i]; j < hi[i]; j++) {
+                    const double *g = gb + 7 * j, *gx = ge + 3 * j;
+                    const double dx = a[0] - g[0], dy = a[1] - g[1], r = ae[2] + gx[2];
+                    if (!(dx * dx + dy * dy <= r * r)) continue;
+                    if (!(upper_bound(a, ae, g, gx) >= bound_floor)) continue;
+                    const float iou = (float)iou_3d(a, pc + 8 * p, g, gc + 8 * j);
+                    if (!(iou > 0.0f)) continue;
+                    if (count == cap) {
+                        full = 1;
+                        break;
+                    }
+                    out_pd[count] = p;
+                    out_gt[count] = gt_index[j];
+                    out_iou[count] = iou;
+                    count++;
+                }
+            }
+            Py_END_ALLOW_THREADS
+            if (full)
+                PyErr_SetString(PyExc_ValueError, "frame_pairs: the output buffers are too small");
+            else
+                result = PyLong_FromSsize_t(count);
+        }
+    }
+    for (int i = 0; i < N_BUF; i++) PyBuffer_Release(&b[i]);
+    return result;
 }
 
 static PyObject *overlap(PyObject *Py_UNUSED(self), PyObject *args) {
@@ -107,6 +217,7 @@ static PyObject *overlap(PyObject *Py_UNUSED(self), PyObject *args) {
 
 static PyMethodDef methods[] = {
     {"overlap", overlap, METH_VARARGS, "Overlap areas of rotated rectangle pairs given by their corners."},
+    {"frame_pairs", frame_pairs, METH_VARARGS, "The eval's candidate (prediction, GT) pairs with IoU > 0."},
     {NULL, NULL, 0, NULL},
 };
 
@@ -116,7 +227,7 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_overlap_kernel", NU
 PyMODINIT_FUNC PyInit__overlap_kernel(void) {
     PyObject *m = PyModule_Create(&module);
     /* iou3d.KERNEL_VERSION must equal this: bump both with any change to what overlap takes or computes. */
-    if (m != NULL && PyModule_AddIntConstant(m, "VERSION", 1) < 0) {
+    if (m != NULL && PyModule_AddIntConstant(m, "VERSION", 2) < 0) {
         Py_DECREF(m);
         return NULL;
     }

@@ -22,7 +22,7 @@ from array_api_compat import array_namespace, device
 from conquer.ops.boxes import box_corners_bev
 
 #: The version of ``_overlap_kernel.c`` this module calls; a build of another version is not used.
-KERNEL_VERSION = 1
+KERNEL_VERSION = 2
 try:
     import conquer.ops._overlap_kernel as _KERNEL
 except ImportError:  # not built (no C compiler at install): the numpy path, same bits, ~20x slower a pair
@@ -89,6 +89,12 @@ def bev_intersection_area(a, b):
     return xp.clip(area, min=0.0)
 
 
+def pair_kernel():
+    """The compiled kernel module (its ``frame_pairs`` serves :mod:`conquer.eval.candidate_pairs`), or None
+    where it is not built."""
+    return _KERNEL
+
+
 def _dims_ok(boxes: np.ndarray, with_height: bool) -> np.ndarray:
     cols = [3, 4, 5] if with_height else [3, 4]
     d = boxes[:, cols]
@@ -125,18 +131,19 @@ def iou_3d_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.clip(iou, 0.0, 1.0)
 
 
+def half_extents(box: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Half extents (x, y) [N] each of the axis-aligned bounding box of each footprint ([N, 7] boxes)."""
+    c, s = np.abs(np.cos(box[:, 6])), np.abs(np.sin(box[:, 6]))
+    return box[:, 3] / 2 * c + box[:, 4] / 2 * s, box[:, 3] / 2 * s + box[:, 4] / 2 * c
+
+
 def iou_upper_bound(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """A cheap upper bound of the 3D IoU of pairs: the overlap of the footprints' axis-aligned
     bounding boxes (capped by the smaller footprint) stands in for the rotated overlap."""
     a = np.asarray(a, dtype=np.float64).reshape(-1, 7)
     b = np.asarray(b, dtype=np.float64).reshape(-1, 7)
-
-    def half_extent(box):
-        c, s = np.abs(np.cos(box[:, 6])), np.abs(np.sin(box[:, 6]))
-        return box[:, 3] / 2 * c + box[:, 4] / 2 * s, box[:, 3] / 2 * s + box[:, 4] / 2 * c
-
-    ax, ay = half_extent(a)
-    bx, by = half_extent(b)
+    ax, ay = half_extents(a)
+    bx, by = half_extents(b)
     ox = np.clip(np.minimum(a[:, 0] + ax, b[:, 0] + bx) - np.maximum(a[:, 0] - ax, b[:, 0] - bx), 0, None)
     oy = np.clip(np.minimum(a[:, 1] + ay, b[:, 1] + by) - np.maximum(a[:, 1] - ay, b[:, 1] - by), 0, None)
     area = np.minimum(ox * oy, np.minimum(a[:, 3] * a[:, 4], b[:, 3] * b[:, 4]))

@@ -219,7 +219,8 @@ def test_shell_completion_is_installable():
 
 def test_eval_of_objects_files_imports_no_torch(tmp_path, tiny_segments):
     """`conquer eval` of WOD Objects files against WOD segments, NMS included, never imports torch or
-    spconv; a damaged .bin is one line naming the byte."""
+    spconv, nor scipy where the compiled kernels are built (~0.4 s of a WOD-val eval); a damaged .bin is
+    one line naming the byte."""
     import pyarrow as pa
 
     from conquer.data.sources import find_sources
@@ -235,14 +236,17 @@ def test_eval_of_objects_files_imports_no_torch(tmp_path, tiny_segments):
     table = pa.Table.from_pylist(rows)
     write_objects(table.slice(0, len(rows) // 2), tmp_path / "a.bin")
     write_objects(table.slice(len(rows) // 2), tmp_path / "b.bin")
-    probe = ("import sys, atexit; atexit.register(lambda: print('imported:', sorted(m for m in ('torch', 'spconv') "
-             "if m in sys.modules))); from conquer_cli.app import main; main()")
+    probe = ("import sys, atexit; atexit.register(lambda: print('imported:', sorted(m for m in ('torch', 'spconv', "
+             "'scipy') if m in sys.modules))); from conquer_cli.app import main; main()")
     proc = subprocess.run(
         [sys.executable, "-c", probe, "eval", "--predictions", str(tmp_path / "a.bin"), "--predictions",
          str(tmp_path / "b.bin"), "--ground-truth", str(tiny_segments[0].parent), "--nms", "ped,cyc",
          "--out", str(tmp_path / "ev")], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
-    assert "imported: []" in proc.stdout
+    import conquer.eval.crowd_matching as crowds
+
+    imported = proc.stdout.split("imported: ")[-1].strip()
+    assert imported == "[]" or (crowds._KERNEL is None and imported == "['scipy']"), imported
     assert "Vehicle 1.0000/1.0000" in proc.stdout  # the labels themselves, scored against themselves
     (tmp_path / "cut.bin").write_bytes((tmp_path / "a.bin").read_bytes()[:-3])
     proc = conquer("eval", "--predictions", str(tmp_path / "cut.bin"), "--ground-truth", str(tiny_segments[0].parent))
