@@ -4,8 +4,8 @@ can reach a floor, with their exact IoU, found block by block on threads (:mod:`
 Pairs are cut in three steps, each cheaper than the next: the same frame (a searchsorted into the GTs
 sorted by frame), BEV circles that touch, an upper bound of the IoU (the footprints' axis-aligned
 overlap); only the pairs left get the exact rotated IoU (:func:`conquer.ops.iou3d.iou_3d_pairs`).
-Where the compiled kernel is built, the last three steps run in it pair by pair, from the same per-box
-corners, extents and radii and with the same arithmetic: the same pairs and bits, ~10x faster.
+Where the compiled kernel is built, the last three steps run in it pair by pair with the same arithmetic,
+from the same per-box cosines, sines and radii: the same pairs and bits, ~4x faster.
 """
 
 from __future__ import annotations
@@ -31,8 +31,7 @@ def _frame_pairs(pd_frame: np.ndarray, sorted_gt_frame: np.ndarray, gt_order: np
                  ) -> tuple[np.ndarray, np.ndarray]:
     """All (prediction, GT) index pairs within the same frame (``sorted_gt_frame`` the GT frames sorted
     by ``gt_order``)."""
-    lo = np.searchsorted(sorted_gt_frame, pd_frame, side="left")
-    hi = np.searchsorted(sorted_gt_frame, pd_frame, side="right")
+    lo, hi = frame_ranges(pd_frame, sorted_gt_frame)
     pd_idx, at = expand_ranges(lo, hi - lo)
     return pd_idx, gt_order[at]
 
@@ -43,48 +42,45 @@ _BLOCK_PREDICTIONS = 4096
 _KERNEL_BLOCK_PREDICTIONS = 65536
 
 
-def _box_extras(box: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per box, what the compiled search reads besides the box: (half extent x, half extent y, BEV circle
-    radius) [N, 3] and the BEV corners [N, 8], all float64.
+def _box_trig(box: np.ndarray) -> np.ndarray:
+    """Per box, what the compiled search reads besides the box: the heading's cosine and sine and the BEV
+    circle's radius [N, 3] float64, by numpy (the kernel derives extents and corners from them as numpy
+    does, and libm's cos may differ from numpy's in the last bit)."""
+    return np.stack([np.cos(box[:, 6]), np.sin(box[:, 6]), np.hypot(box[:, 3], box[:, 4]) / 2], axis=1)
 
-    The bits of :func:`conquer.ops.iou3d.half_extents` and :func:`conquer.ops.boxes.box_corners_bev`, from
-    one cosine and sine a box: a corner's offset is ``+-(l/2) c -+ (w/2) s``, and negating a sum is exact,
-    so the four corners need two sums an axis.
-    """
-    c, s = np.cos(box[:, 6]), np.sin(box[:, 6])
-    hl, hw = box[:, 3] / 2.0, box[:, 4] / 2.0
-    hlc, hls, hwc, hws = hl * c, hl * s, hw * c, hw * s
-    ext = np.empty((len(box), 3))
-    ext[:, 0] = np.abs(hlc) + np.abs(hws)
-    ext[:, 1] = np.abs(hls) + np.abs(hwc)
-    ext[:, 2] = np.hypot(box[:, 3], box[:, 4]) / 2
-    corner = np.empty((len(box), 8))
-    x_off = (hlc - hws, -(hlc + hws), -(hlc - hws), hlc + hws)
-    y_off = (hls + hwc, -(hls - hwc), -(hls + hwc), hls - hwc)
-    for k in range(4):  # the corners counter-clockwise from front-left, as box_corners_bev
-        corner[:, 2 * k] = x_off[k] + box[:, 0]
-        corner[:, 2 * k + 1] = y_off[k] + box[:, 1]
-    return ext, corner
+
+def frame_ranges(pd_frame: np.ndarray, sorted_gt_frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each prediction, the positions [lo, hi) [N] int64 of its frame's GTs in ``sorted_gt_frame``:
+    from a count of GTs per frame code where the codes are dense (a gather, not a binary search a box)."""
+    if not len(sorted_gt_frame) or not len(pd_frame):
+        return np.zeros(len(pd_frame), np.int64), np.zeros(len(pd_frame), np.int64)
+    low = min(int(pd_frame.min()), int(sorted_gt_frame[0]))
+    span = max(int(pd_frame.max()), int(sorted_gt_frame[-1])) - low + 1
+    if span > 4 * (len(pd_frame) + len(sorted_gt_frame)):  # sparse codes: the binary search
+        return (np.searchsorted(sorted_gt_frame, pd_frame, side="left").astype(np.int64),
+                np.searchsorted(sorted_gt_frame, pd_frame, side="right").astype(np.int64))
+    starts = np.zeros(span + 1, np.int64)
+    np.cumsum(np.bincount(sorted_gt_frame - low, minlength=span), out=starts[1:])
+    at = pd_frame - low
+    return starts[at], starts[at + 1]
 
 
 def _compiled_pairs(kernel, pd_box: np.ndarray, pd_frame: np.ndarray, gt_box: np.ndarray, gt_frame: np.ndarray,
                     gt_order: np.ndarray, floor: float) -> Pairs:
     """:func:`candidate_pairs` with the compiled kernel (``gt_*`` sorted by frame, ``gt_order`` their rows)."""
     gt_sorted = np.ascontiguousarray(gt_box[gt_order])
-    gt_ext, gt_corner = _box_extras(gt_sorted)
+    gt_trig = _box_trig(gt_sorted)
     gt_rows = np.ascontiguousarray(gt_order, dtype=np.int64)
-    lo_all = np.searchsorted(gt_frame, pd_frame, side="left").astype(np.int64)
-    hi_all = np.searchsorted(gt_frame, pd_frame, side="right").astype(np.int64)
+    lo_all, hi_all = frame_ranges(pd_frame, gt_frame)
 
     def block(start: int) -> Pairs:
         stop = min(start + _KERNEL_BLOCK_PREDICTIONS, len(pd_box))
         box = np.ascontiguousarray(pd_box[start:stop])
-        ext, corner = _box_extras(box)
         lo, hi = lo_all[start:stop], hi_all[start:stop]
         cap = int((hi - lo).sum())
         out_pd, out_gt, out_iou = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.float32)
-        n = kernel.frame_pairs(box, ext, corner, gt_sorted, gt_ext, gt_corner, gt_rows, lo, hi, 0, floor - 1e-4,
-                               out_pd, out_gt, out_iou)
+        n = kernel.frame_pairs(box, _box_trig(box), gt_sorted, gt_trig, gt_rows, lo, hi, floor - 1e-4, out_pd,
+                               out_gt, out_iou)
         return Pairs(out_pd[:n] + start, out_gt[:n].copy(), out_iou[:n].copy())
 
     parts = map_blocks(block, range(0, max(len(pd_box), 1), _KERNEL_BLOCK_PREDICTIONS))

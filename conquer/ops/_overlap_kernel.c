@@ -19,8 +19,8 @@
    (iou3d.iou_upper_bound), then by the exact 3D IoU (iou3d.iou_3d_pairs) > 0. The numpy path gathers
    [P, 7] boxes and [P, 4, 2] corners for each of ~10 candidate GTs a prediction, ~1 s of array passes and
    allocations at WOD-val scale; here each pair is a few hundred register operations. Each step is the
-   numpy path's arithmetic in its order, from the same per-box inputs (corners, extents, radii computed
-   once per box by numpy), so both give the same pairs and bits. */
+   numpy path's arithmetic in its order, from the cosine, sine and circle radius numpy computes once per
+   box (libm's cos and numpy's may differ in the last bit), so both give the same pairs and bits. */
 
 #include "_buffers.h"
 #include <string.h>
@@ -74,10 +74,32 @@ static int dims_ok(const double *box) {
     return box[3] > 1e-2 && box[4] > 1e-2 && box[5] > 1e-2 && box[3] < 1e6 && box[4] < 1e6 && box[5] < 1e6;
 }
 
-/* iou3d.iou_upper_bound of one pair; ext = (half extent x, half extent y, BEV circle radius) of each box. */
-static double upper_bound(const double *a, const double *ae, const double *b, const double *be) {
-    const double ox = np_max(np_min(a[0] + ae[0], b[0] + be[0]) - np_max(a[0] - ae[0], b[0] - be[0]), 0.0);
-    const double oy = np_max(np_min(a[1] + ae[1], b[1] + be[1]) - np_max(a[1] - ae[1], b[1] - be[1]), 0.0);
+/* A box's footprint as the numpy path derives it from the box and its (cos, sin, radius) row: the half
+   extents of its axis-aligned bounding box (iou3d.half_extents) and its corners [4, 2] counter-clockwise
+   from front-left (boxes.box_corners_bev: a corner's offset is +-(l/2) c -+ (w/2) s, negation exact). */
+typedef struct {
+    double hx, hy, corner[8];
+} Footprint;
+
+static void footprint(const double *box, const double *trig, int with_corners, Footprint *f) {
+    const double c = trig[0], s = trig[1], hl = box[3] / 2.0, hw = box[4] / 2.0;
+    const double ac = c < 0 ? -c : c, as = s < 0 ? -s : s;
+    f->hx = hl * ac + hw * as;
+    f->hy = hl * as + hw * ac;
+    if (!with_corners) return;
+    const double hlc = hl * c, hls = hl * s, hwc = hw * c, hws = hw * s;
+    const double x_off[4] = {hlc - hws, -(hlc + hws), -(hlc - hws), hlc + hws};
+    const double y_off[4] = {hls + hwc, -(hls - hwc), -(hls + hwc), hls - hwc};
+    for (int k = 0; k < 4; k++) {
+        f->corner[2 * k] = x_off[k] + box[0];
+        f->corner[2 * k + 1] = y_off[k] + box[1];
+    }
+}
+
+/* iou3d.iou_upper_bound of one pair. */
+static double upper_bound(const double *a, const Footprint *fa, const double *b, const Footprint *fb) {
+    const double ox = np_max(np_min(a[0] + fa->hx, b[0] + fb->hx) - np_max(a[0] - fa->hx, b[0] - fb->hx), 0.0);
+    const double oy = np_max(np_min(a[1] + fa->hy, b[1] + fb->hy) - np_max(a[1] - fa->hy, b[1] - fb->hy), 0.0);
     const double area = np_min(ox * oy, np_min(a[3] * a[4], b[3] * b[4]));
     const double oz = np_max(np_min(a[2] + a[5] / 2, b[2] + b[5] / 2) - np_max(a[2] - a[5] / 2, b[2] - b[5] / 2), 0.0);
     const double inter = area * oz;
@@ -106,72 +128,72 @@ static double iou_3d(const double *a, const double *ac, const double *b, const d
     return iou < 0.0 ? 0.0 : (iou > 1.0 ? 1.0 : iou); /* np.clip(0, 1) */
 }
 
-enum { PD_BOX, PD_EXT, PD_CORNER, GT_BOX, GT_EXT, GT_CORNER, GT_INDEX, LO, HI, OUT_PD, OUT_GT, OUT_IOU, N_BUF };
+enum { PD_BOX, PD_TRIG, GT_BOX, GT_TRIG, GT_INDEX, LO, HI, OUT_PD, OUT_GT, OUT_IOU, N_BUF };
 
 static PyObject *frame_pairs(PyObject *Py_UNUSED(self), PyObject *args) {
-    /* frame_pairs(pd_box [N, 7], pd_ext [N, 3], pd_corner [N, 8], gt_box [M, 7], gt_ext [M, 3], gt_corner [M, 8]
-       (the GTs sorted by frame), gt_index [M] int64 (their rows), lo [n], hi [n] int64 (prediction first + i's
-       frame's GTs are sorted positions lo[i]..hi[i]), first, bound_floor, out_pd, out_gt int64 [cap],
+    /* frame_pairs(pd_box [N, 7], pd_trig [N, 3], gt_box [M, 7], gt_trig [M, 3] (the GTs sorted by frame; trig:
+       cos and sin of the heading, BEV circle radius), gt_index [M] int64 (their rows), lo [N], hi [N] int64
+       (prediction i's frame's GTs are sorted positions lo[i]..hi[i]), bound_floor, out_pd, out_gt int64 [cap],
        out_iou float32 [cap]) -> pairs written (prediction row, GT row, float32 IoU), by prediction then
        sorted position. */
     PyObject *objs[N_BUF];
-    Py_ssize_t first;
     double bound_floor;
-    if (!PyArg_ParseTuple(args, "OOOOOOOOOndOOO", &objs[PD_BOX], &objs[PD_EXT], &objs[PD_CORNER], &objs[GT_BOX],
-                          &objs[GT_EXT], &objs[GT_CORNER], &objs[GT_INDEX], &objs[LO], &objs[HI], &first,
-                          &bound_floor, &objs[OUT_PD], &objs[OUT_GT], &objs[OUT_IOU]))
+    if (!PyArg_ParseTuple(args, "OOOOOOOdOOO", &objs[PD_BOX], &objs[PD_TRIG], &objs[GT_BOX], &objs[GT_TRIG],
+                          &objs[GT_INDEX], &objs[LO], &objs[HI], &bound_floor, &objs[OUT_PD], &objs[OUT_GT],
+                          &objs[OUT_IOU]))
         return NULL;
-    static const char *names[N_BUF] = {"pd_box", "pd_ext", "pd_corner", "gt_box", "gt_ext", "gt_corner",
-                                       "gt_index", "lo", "hi", "out_pd", "out_gt", "out_iou"};
-    static const char types[N_BUF] = {'d', 'd', 'd', 'd', 'd', 'd', 'q', 'q', 'q', 'q', 'q', 'f'};
+    static const char *const names[N_BUF] = {"pd_box", "pd_trig", "gt_box", "gt_trig", "gt_index", "lo", "hi",
+                                             "out_pd", "out_gt", "out_iou"};
+    static const char types[N_BUF] = {'d', 'd', 'd', 'd', 'q', 'q', 'q', 'q', 'q', 'f'};
     Py_buffer b[N_BUF];
     if (get_all(objs, b, N_BUF, names, types, OUT_PD) < 0) return NULL;
     PyObject *result = NULL;
-    {
-        const Py_ssize_t n_pd = b[PD_BOX].len / 56, n_gt = b[GT_BOX].len / 56, n = b[LO].len / 8;
-        const Py_ssize_t cap = b[OUT_PD].len / 8;
-        const int64_t *lo = b[LO].buf, *hi = b[HI].buf, *gt_index = b[GT_INDEX].buf;
-        int bad = b[PD_BOX].len != n_pd * 56 || b[PD_EXT].len != n_pd * 24 || b[PD_CORNER].len != n_pd * 64 ||
-                  b[GT_BOX].len != n_gt * 56 || b[GT_EXT].len != n_gt * 24 || b[GT_CORNER].len != n_gt * 64 ||
-                  b[GT_INDEX].len != n_gt * 8 || b[HI].len != n * 8 || b[OUT_GT].len != cap * 8 ||
-                  b[OUT_IOU].len != cap * 4 || first < 0 || first + n > n_pd;
-        for (Py_ssize_t i = 0; i < n && !bad; i++) bad = lo[i] < 0 || hi[i] < lo[i] || hi[i] > n_gt;
-        if (bad) {
-            PyErr_SetString(PyExc_ValueError, "frame_pairs: inconsistent shapes or ranges");
-        } else {
-            const double *pb = b[PD_BOX].buf, *pe = b[PD_EXT].buf, *pc = b[PD_CORNER].buf;
-            const double *gb = b[GT_BOX].buf, *ge = b[GT_EXT].buf, *gc = b[GT_CORNER].buf;
-            int64_t *out_pd = b[OUT_PD].buf, *out_gt = b[OUT_GT].buf;
-            float *out_iou = b[OUT_IOU].buf;
-            Py_ssize_t count = 0;
-            int full = 0;
-            Py_BEGIN_ALLOW_THREADS
-            for (Py_ssize_t i = 0; i < n && !full; i++) {
-                const Py_ssize_t p = first + i;
-                const double *a = pb + 7 * p, *ae = pe + 3 * p;
-                for (int64_t j = lo[i]; j < hi[i]; j++) {
-                    const double *g = gb + 7 * j, *gx = ge + 3 * j;
-                    const double dx = a[0] - g[0], dy = a[1] - g[1], r = ae[2] + gx[2];
-                    if (!(dx * dx + dy * dy <= r * r)) continue;
-                    if (!(upper_bound(a, ae, g, gx) >= bound_floor)) continue;
-                    const float iou = (float)iou_3d(a, pc + 8 * p, g, gc + 8 * j);
-                    if (!(iou > 0.0f)) continue;
-                    if (count == cap) {
-                        full = 1;
-                        break;
-                    }
-                    out_pd[count] = p;
-                    out_gt[count] = gt_index[j];
-                    out_iou[count] = iou;
-                    count++;
+    const Py_ssize_t n_pd = b[PD_BOX].len / 56, n_gt = b[GT_BOX].len / 56, cap = b[OUT_PD].len / 8;
+    const int64_t *lo = b[LO].buf, *hi = b[HI].buf, *gt_index = b[GT_INDEX].buf;
+    int bad = b[PD_BOX].len != n_pd * 56 || b[PD_TRIG].len != n_pd * 24 || b[GT_BOX].len != n_gt * 56 ||
+              b[GT_TRIG].len != n_gt * 24 || b[GT_INDEX].len != n_gt * 8 || b[LO].len != n_pd * 8 ||
+              b[HI].len != n_pd * 8 || b[OUT_GT].len != cap * 8 || b[OUT_IOU].len != cap * 4;
+    for (Py_ssize_t i = 0; i < n_pd && !bad; i++) bad = lo[i] < 0 || hi[i] < lo[i] || hi[i] > n_gt;
+    if (bad) {
+        PyErr_SetString(PyExc_ValueError, "frame_pairs: inconsistent shapes or ranges");
+    } else {
+        const double *pb = b[PD_BOX].buf, *pt = b[PD_TRIG].buf, *gb = b[GT_BOX].buf, *gt = b[GT_TRIG].buf;
+        int64_t *out_pd = b[OUT_PD].buf, *out_gt = b[OUT_GT].buf;
+        float *out_iou = b[OUT_IOU].buf;
+        Py_ssize_t count = 0;
+        int full = 0;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t i = 0; i < n_pd && !full; i++) {
+            const double *a = pb + 7 * i, *at = pt + 3 * i;
+            Footprint fa;
+            int fa_corners = 0;
+            footprint(a, at, 0, &fa);
+            for (int64_t j = lo[i]; j < hi[i]; j++) {
+                const double *g = gb + 7 * j, *gx = gt + 3 * j;
+                const double dx = a[0] - g[0], dy = a[1] - g[1], r = at[2] + gx[2];
+                if (!(dx * dx + dy * dy <= r * r)) continue;
+                Footprint fg;
+                footprint(g, gx, 0, &fg);
+                if (!(upper_bound(a, &fa, g, &fg) >= bound_floor)) continue;
+                footprint(g, gx, 1, &fg);
+                if (!fa_corners) footprint(a, at, 1, &fa), fa_corners = 1;
+                const float iou = (float)iou_3d(a, fa.corner, g, fg.corner);
+                if (!(iou > 0.0f)) continue;
+                if (count == cap) {
+                    full = 1;
+                    break;
                 }
+                out_pd[count] = i;
+                out_gt[count] = gt_index[j];
+                out_iou[count] = iou;
+                count++;
             }
-            Py_END_ALLOW_THREADS
-            if (full)
-                PyErr_SetString(PyExc_ValueError, "frame_pairs: the output buffers are too small");
-            else
-                result = PyLong_FromSsize_t(count);
         }
+        Py_END_ALLOW_THREADS
+        if (full)
+            PyErr_SetString(PyExc_ValueError, "frame_pairs: the output buffers are too small");
+        else
+            result = PyLong_FromSsize_t(count);
     }
     for (int i = 0; i < N_BUF; i++) PyBuffer_Release(&b[i]);
     return result;
@@ -227,7 +249,7 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_overlap_kernel", NU
 PyMODINIT_FUNC PyInit__overlap_kernel(void) {
     PyObject *m = PyModule_Create(&module);
     /* iou3d.KERNEL_VERSION must equal this: bump both with any change to what overlap takes or computes. */
-    if (m != NULL && PyModule_AddIntConstant(m, "VERSION", 2) < 0) {
+    if (m != NULL && PyModule_AddIntConstant(m, "VERSION", 3) < 0) {
         Py_DECREF(m);
         return NULL;
     }

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 
 import conquer.ops.iou3d as iou3d
-from conquer.eval.candidate_pairs import _box_extras, candidate_pairs
-from conquer.ops.boxes import box_corners_bev
+from conquer.eval.candidate_pairs import candidate_pairs, frame_ranges
 from tests.support.stress_frames import random_frames
 
 
@@ -39,23 +38,27 @@ def test_the_compiled_search_gives_the_numpy_paths_pairs(monkeypatch, floor):
             assert c.dtype == p.dtype
 
 
-def test_box_extras_are_the_numpy_functions_bits():
-    d = random_frames(200, seed=4)
-    box = d["pd_box"].astype(np.float64)
-    ext, corner = _box_extras(box)
-    hx, hy = iou3d.half_extents(box)
-    np.testing.assert_array_equal(ext, np.c_[hx, hy, np.hypot(box[:, 3], box[:, 4]) / 2])
-    np.testing.assert_array_equal(corner, box_corners_bev(box).reshape(-1, 8))
+@pytest.mark.parametrize("codes", ["dense", "sparse", "negative"])
+def test_frame_ranges_are_the_binary_searchs(codes):
+    rng = np.random.default_rng(7)
+    gt = np.sort(rng.integers(0, 50, 400))
+    pd = rng.integers(0, 60, 300)
+    if codes == "sparse":
+        gt, pd = gt * 10_000, pd * 10_000
+    if codes == "negative":
+        gt, pd = gt - 25, pd - 25
+    lo, hi = frame_ranges(pd, gt)
+    np.testing.assert_array_equal(lo, np.searchsorted(gt, pd, side="left"))
+    np.testing.assert_array_equal(hi, np.searchsorted(gt, pd, side="right"))
+    assert lo.dtype == hi.dtype == np.int64
 
 
 def test_the_kernel_refuses_inconsistent_ranges():
     kernel = iou3d.pair_kernel()
-    box = np.zeros((2, 7))
-    ext, corner = _box_extras(box)
+    box, trig = np.zeros((2, 7)), np.zeros((2, 3))
     out = np.empty(4, np.int64), np.empty(4, np.int64), np.empty(4, np.float32)
     with pytest.raises(ValueError, match="inconsistent"):
-        kernel.frame_pairs(box, ext, corner, box, ext, corner, np.arange(2), np.array([0, 0]), np.array([3, 2]), 0,
-                           0.5, *out)
+        kernel.frame_pairs(box, trig, box, trig, np.arange(2), np.array([0, 0]), np.array([3, 2]), 0.5, *out)
     with pytest.raises(ValueError, match="int64"):
-        kernel.frame_pairs(box, ext, corner, box, ext, corner, np.arange(2, dtype=np.int32), np.array([0, 0]),
-                           np.array([2, 2]), 0, 0.5, *out)
+        kernel.frame_pairs(box, trig, box, trig, np.arange(2, dtype=np.int32), np.array([0, 0]), np.array([2, 2]),
+                           0.5, *out)
