@@ -19,6 +19,7 @@ import dataclasses
 import hashlib
 import math
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -39,9 +40,9 @@ from conquer.eval.loading import (
     Boxes,
     ground_truth_from_table,
     load_ground_truth,
-    load_predictions,
     prediction_origin,
     prediction_source,
+    read_predictions,
 )
 from conquer.eval.memory import release_freed_memory
 from conquer.eval.objects_input import FrameList
@@ -365,16 +366,23 @@ def run_eval(
     source, origin = (prediction_source(files[0]), prediction_origin(files[0])) if kind == "parquet" else (None, None)
     for v in variants:
         check_servable(v, source, files[0])
-    truth = load_ground_truth(cache, ground_truth)
-    gt = ground_truth_from_table(truth.table, truth.frames, truth.source)
-    del truth.table  # the boxes hold what the eval needs
-    pred, dropped, input_notes = load_predictions(kind, files, truth.frames, allow_extra_frames)
+    # The prediction files are read and hashed while the ground truth is (the decoder, Arrow, numpy and
+    # hashlib release the GIL): ~0.3 s of a WOD-val eval of .bin files on 2 cores. A bad ground truth is
+    # still the error shown, as it was read first.
+    with ThreadPoolExecutor(2) as pool:
+        reading, digest = pool.submit(read_predictions, kind, files), pool.submit(file_digest, files)
+        truth = load_ground_truth(cache, ground_truth)
+        gt = ground_truth_from_table(truth.table, truth.frames, truth.source)
+        del truth.table  # the boxes hold what the eval needs
+        pred, dropped, input_notes = reading.result().coded(truth.frames, allow_extra_frames)
+        predictions_sha256 = digest.result()
+        del reading  # the files' columns as read: the boxes hold what the eval needs
     release_freed_memory()  # the tables read are gone: ~200 MB at WOD-val scale
     frame_ids = truth.frames.ids  # with an Objects ground truth, the predictions' frames joined it
     gt, pred = within_range(gt, sel.max_range), within_range(pred, sel.max_range)
     base_meta = {
         "predictions": str(paths[0]) if len(paths) == 1 else [str(p) for p in paths],
-        "predictions_sha256": file_digest(files), "ground_truth": truth.source, "frames": len(frame_ids),
+        "predictions_sha256": predictions_sha256, "ground_truth": truth.source, "frames": len(frame_ids),
         "dropped_extra_frame_predictions": dropped,
         "prediction_source": None if source is None else dataclasses.asdict(source),
         "ground_truth_boxes": ground_truth_counts(gt), **({} if origin is None else origin.as_meta()), **(meta or {}),

@@ -34,7 +34,7 @@ from conquer.box_table import (
 from conquer.classes import CLASS_TYPES, TYPE_SIGN
 from conquer.errors import DataError
 from conquer.eval.input_files import ground_truth_kind
-from conquer.eval.objects_input import FrameList, objects_ground_truth, read_objects_predictions
+from conquer.eval.objects_input import FrameList, ObjectsRead, objects_ground_truth, read_prediction_objects
 from conquer.eval.wod_metrics import effective_level
 
 # A listing of the frames of extra-frame predictions stops here (the count stays exact).
@@ -80,18 +80,44 @@ def _refuse_extra(count: int, first: str | None, path: Path) -> None:
                     "--allow-extra-frames to drop them", path)
 
 
-def load_predictions(kind: str, files: Sequence[Path], frames: FrameList, allow_extra_frames: bool
-                     ) -> tuple[Boxes, int, list[str]]:
+@dataclass
+class TableRead:
+    """A prediction table, read and validated, before its frames are coded."""
+
+    table: pa.Table
+    box: np.ndarray
+    score: np.ndarray
+    label: np.ndarray
+    path: Path
+
+
+@dataclass
+class PredictionsRead:
+    """Predictions as read from their files (``objects`` or ``table``), before their frames are coded:
+    what can be read while the ground truth is (it needs no frame list)."""
+
+    files: Sequence[Path]
+    objects: ObjectsRead | None = None
+    table: TableRead | None = None
+
+    def coded(self, frames: FrameList, allow_extra_frames: bool) -> tuple[Boxes, int, list[str]]:
+        """(boxes, number of dropped rows of frames outside the ground truth, notes); an open frame list
+        takes their frames in instead."""
+        if self.objects is not None:
+            got = self.objects.coded(frames)
+            if got.extra and not allow_extra_frames:
+                _refuse_extra(got.extra, got.first_extra, self.files[0])
+            notes = [f"dropped {got.signs} predicted sign(s): the metric here scores vehicles, pedestrians and "
+                     "cyclists"] if got.signs else []
+            return Boxes(frame=got.frame, box=got.box, label=got.label, score=got.score), got.extra, notes
+        return _coded_table(self.table, frames, allow_extra_frames)
+
+
+def read_predictions(kind: str, files: Sequence[Path]) -> PredictionsRead:
     """Read and validate the predictions (``kind`` and ``files`` of :func:`prediction_files`: one parquet
-    table, or Objects files); returns (boxes, number of dropped rows of frames outside the ground truth,
-    notes). An open frame list takes their frames in instead."""
+    table, or Objects files)."""
     if kind == "objects":
-        got = read_objects_predictions(files, frames)
-        if got.extra and not allow_extra_frames:
-            _refuse_extra(got.extra, got.first_extra, files[0])
-        notes = [f"dropped {got.signs} predicted sign(s): the metric here scores vehicles, pedestrians and "
-                 "cyclists"] if got.signs else []
-        return Boxes(frame=got.frame, box=got.box, label=got.label, score=got.score), got.extra, notes
+        return PredictionsRead(files, objects=read_prediction_objects(files))
     path = files[0]
     table = read_parquet(path, "predictions")
     check_columns(table, PRED_COLUMNS, path, "predictions")
@@ -102,7 +128,12 @@ def load_predictions(kind: str, files: Sequence[Path], frames: FrameList, allow_
     check_finite(box, "box values", path, fids)
     check_finite(score, "scores", path, fids)
     check_labels(label, path)
-    frame = frames.codes(table.column("frame_id"))
+    return PredictionsRead(files, table=TableRead(table, box, score, label, path))
+
+
+def _coded_table(read: TableRead, frames: FrameList, allow_extra_frames: bool) -> tuple[Boxes, int, list[str]]:
+    fids = _LazyFrameIds(read.table)
+    frame = frames.codes(read.table.column("frame_id"))
     extra = frame < 0
     if extra.any() and not allow_extra_frames:
         rows = np.flatnonzero(extra)
@@ -111,15 +142,21 @@ def load_predictions(kind: str, files: Sequence[Path], frames: FrameList, allow_
         raise DataError(
             f"{int(extra.sum())} prediction(s) in {len(names)}{more} frame(s) not in the "
             f"ground truth (first: {fids[int(rows[0])]}); pass --allow-extra-frames to drop them",
-            path,
+            read.path,
         )
     keep = ~extra
     return (
-        Boxes(frame=frame[keep], box=box[keep], label=label[keep].astype(np.int64),
-              score=score[keep].astype(np.float32)),
+        Boxes(frame=frame[keep], box=read.box[keep], label=read.label[keep].astype(np.int64),
+              score=read.score[keep].astype(np.float32)),
         int(extra.sum()),
         [],
     )
+
+
+def load_predictions(kind: str, files: Sequence[Path], frames: FrameList, allow_extra_frames: bool
+                     ) -> tuple[Boxes, int, list[str]]:
+    """:func:`read_predictions`, then their frames coded into ``frames`` (see :meth:`PredictionsRead.coded`)."""
+    return read_predictions(kind, files).coded(frames, allow_extra_frames)
 
 
 def load_ground_truth_table(path: str | Path) -> tuple[pa.Table, list[str]]:

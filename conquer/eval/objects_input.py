@@ -122,32 +122,45 @@ class ObjectsPredictions:
     first_extra: str | None = None  # the first such object's frame
 
 
-def read_objects_predictions(paths: Sequence[Path], frames: FrameList) -> ObjectsPredictions:
-    """Every object of the files, validated; frames outside a closed list are counted and dropped."""
-    parts: list[tuple[np.ndarray, ...]] = []
-    extra = signs = 0
-    first_extra = None
-    for path in paths:
-        if path.is_file() and path.stat().st_size == 0:
-            raise DataError("empty file (0 bytes), expected a WOD Objects file of predictions", path)
-        for first, cols in _chunks(path):
-            _check(cols, first, path, prediction=True)
-            fid = frame_ids_of(cols)
+@dataclass
+class ObjectsRead:
+    """Every object of the prediction files, validated, before their frames are coded: what can be read
+    while the ground truth is (it needs no frame list)."""
+
+    chunks: list[tuple[pa.Array, np.ndarray, np.ndarray, np.ndarray]]  # frame ids, box, type, score
+
+    def coded(self, frames: FrameList) -> ObjectsPredictions:
+        """Frame codes into ``frames``; frames outside a closed list are counted and dropped, signs too."""
+        parts: list[tuple[np.ndarray, ...]] = []
+        extra = signs = 0
+        first_extra = None
+        for fid, box, typ, score in self.chunks:
             code = frames.codes(fid)
-            sign = cols.type == TYPE_SIGN
+            sign = typ == TYPE_SIGN
             outside = code < 0
             if outside.any() and first_extra is None:
                 first_extra = fid[int(np.flatnonzero(outside)[0])].as_py()
             extra += int((outside & ~sign).sum())
             signs += int(sign.sum())
             keep = ~outside & ~sign
-            parts.append((code[keep], cols.box[keep].astype(np.float32), cols.type[keep].astype(np.int64),
-                          cols.score[keep]))
-    if not parts:
-        parts.append((np.zeros(0, np.int64), np.zeros((0, 7), np.float32), np.zeros(0, np.int64),
-                      np.zeros(0, np.float32)))
-    frame, box, label, score = (np.concatenate(c) for c in zip(*parts))
-    return ObjectsPredictions(frame, box, label, score, extra, signs, first_extra)
+            parts.append((code[keep], box[keep].astype(np.float32), typ[keep].astype(np.int64), score[keep]))
+        if not parts:
+            parts.append((np.zeros(0, np.int64), np.zeros((0, 7), np.float32), np.zeros(0, np.int64),
+                          np.zeros(0, np.float32)))
+        frame, box, label, score = (np.concatenate(c) for c in zip(*parts))
+        return ObjectsPredictions(frame, box, label, score, extra, signs, first_extra)
+
+
+def read_prediction_objects(paths: Sequence[Path]) -> ObjectsRead:
+    """Every object of the prediction files, validated (the refusals above), in file order."""
+    chunks = []
+    for path in paths:
+        if path.is_file() and path.stat().st_size == 0:
+            raise DataError("empty file (0 bytes), expected a WOD Objects file of predictions", path)
+        for first, cols in _chunks(path):
+            _check(cols, first, path, prediction=True)
+            chunks.append((frame_ids_of(cols), cols.box, cols.type, cols.score))
+    return ObjectsRead(chunks)
 
 
 def objects_ground_truth(path: Path) -> tuple[pa.Table, list[str]]:

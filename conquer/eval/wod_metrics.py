@@ -272,6 +272,21 @@ def _components(edges: _Edges, n_pd: int, n_gt: int) -> tuple[np.ndarray, np.nda
     return edge_comp, gts_per_comp[edge_comp] == 1
 
 
+def _by_component_then_score(comp: np.ndarray, score: np.ndarray, pd: np.ndarray) -> np.ndarray:
+    """The order [E] of edges by component, then score descending, then prediction index.
+
+    One stable sort of a packed int64 key (component, then the float32 score's bits reversed: a
+    non-negative float's bits order as its value) over edges already by prediction: ~25x faster than
+    ``np.lexsort`` of the three keys at WOD-val scale, as the edges come nearly sorted by component.
+    """
+    base = None if np.all(pd[1:] >= pd[:-1]) else np.argsort(pd, kind="stable")
+    if base is not None:
+        comp, score = comp[base], score[base]
+    bits = (np.asarray(score, np.float32) + np.float32(0.0)).view(np.uint32).astype(np.int64)  # -0.0 as 0.0
+    order = np.argsort((comp.astype(np.int64) << 32) | (0xFFFFFFFF - bits), kind="stable")
+    return order if base is None else base[order]
+
+
 def _single_gt_components(edges: _Edges, comp: np.ndarray, score: np.ndarray, active_until: np.ndarray,
                           gt_group: np.ndarray, gt_level: np.ndarray, tally: _Tally, pd_match: np.ndarray) -> None:
     """Components with one GT, all cutoffs at once: at a cutoff the GT's match is the
@@ -279,8 +294,7 @@ def _single_gt_components(edges: _Edges, comp: np.ndarray, score: np.ndarray, ac
     predictions sorted by score. Adds to ``tally``; fills ``pd_match`` at the lowest cutoff."""
     if not len(edges.pd):
         return
-    # Sort each component's edges by score (desc); ties keep prediction order.
-    order = np.lexsort((edges.pd, -score[edges.pd].astype(np.float64), comp))
+    order = _by_component_then_score(comp, score[edges.pd], edges.pd)
     e, c = edges.take(order), comp[order]
     starts = np.flatnonzero(np.r_[True, c[1:] != c[:-1]])
     group = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(c)]))

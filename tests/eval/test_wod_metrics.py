@@ -168,3 +168,16 @@ def test_perfect_score_is_exactly_one(n):
     ap, aph, _ = _ap(boxes, np.linspace(0.9, 0.2, n), np.zeros(n, int), boxes, np.zeros(n, int), np.ones(n, int))
     assert ap == 1.0 and aph == 1.0
     assert mean_present([ap, aph, None]) == 1.0
+
+
+@pytest.mark.parametrize("pd_sorted", [True, False])
+def test_edges_by_component_then_score_is_the_lexsort(pd_sorted):
+    from conquer.eval.wod_metrics import _by_component_then_score
+
+    rng = np.random.default_rng(11)
+    n = 5000
+    comp = rng.integers(0, 300, n)
+    score = rng.choice(np.r_[np.float32(-0.0), rng.random(40).astype(np.float32), 1.0], n).astype(np.float32)
+    pd = np.sort(rng.integers(0, 2000, n)) if pd_sorted else rng.integers(0, 2000, n)
+    expected = np.lexsort((pd, -score.astype(np.float64), comp))
+    np.testing.assert_array_equal(_by_component_then_score(comp, score, pd), expected)
