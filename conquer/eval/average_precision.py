@@ -17,6 +17,21 @@ SCORE_CUTOFFS = np.array([x * 0.01 for x in range(100)] + [1.0], dtype=np.float3
 LEVELS = (1, 2)
 
 
+def cutoffs_passed(score: np.ndarray, cutoffs: np.ndarray = SCORE_CUTOFFS) -> np.ndarray:
+    """How many of the sorted ``cutoffs`` each float32 score reaches (``score >= cutoff``) [N] int64:
+    ``np.searchsorted(cutoffs, score, side="right")``. For the standard cutoffs (about k / 100) a guess
+    from the score and one correction each way gives the same counts ~3x faster than the binary search
+    (the scores of 1.2M predictions are counted twice an eval)."""
+    score = np.asarray(score, np.float32)
+    if cutoffs is not SCORE_CUTOFFS:
+        return np.searchsorted(cutoffs, score, side="right").astype(np.int64)
+    top = len(SCORE_CUTOFFS) - 1
+    k = np.clip(np.floor(score.astype(np.float64) * 100), 0, top).astype(np.int64)  # within one of the answer
+    k += (k < top) & (score >= SCORE_CUTOFFS[np.minimum(k + 1, top)])
+    k -= score < SCORE_CUTOFFS[k]
+    return k + 1
+
+
 @dataclass
 class ClassCounts:
     """Per-cutoff counts of one class summed over frames (arrays of length n_cutoffs).

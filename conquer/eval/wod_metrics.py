@@ -38,6 +38,7 @@ from conquer.eval.average_precision import (
     LEVELS,
     SCORE_CUTOFFS,
     ClassCounts,
+    cutoffs_passed,
 )
 from conquer.eval.candidate_pairs import Pairs, best_gt, candidate_pairs
 from conquer.eval.crowd_matching import Crowds, crowd_matches
@@ -206,7 +207,7 @@ def class_counts(
     score = np.asarray(pd_score, np.float32)
     n_pd, n_gt = len(pd_box), len(gt_box)
     # Number of cutoffs each prediction passes: it is active at cutoff j iff j < active_until.
-    active_until = np.searchsorted(cutoffs, score, side="right")
+    active_until = cutoffs_passed(score, cutoffs)
     if groups is None:
         pd_group, gt_group, n_groups = np.zeros(n_pd, np.int64), np.zeros(n_gt, np.int64), 1
     else:

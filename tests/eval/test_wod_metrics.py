@@ -181,3 +181,19 @@ def test_edges_by_component_then_score_is_the_lexsort(pd_sorted):
     pd = np.sort(rng.integers(0, 2000, n)) if pd_sorted else rng.integers(0, 2000, n)
     expected = np.lexsort((pd, -score.astype(np.float64), comp))
     np.testing.assert_array_equal(_by_component_then_score(comp, score, pd), expected)
+
+
+def test_cutoffs_passed_is_the_binary_search():
+    """Every float32 within 300 ulps of each standard cutoff, random scores in [-1, 2] and the edges."""
+    from conquer.eval.average_precision import cutoffs_passed
+
+    steps = np.arange(-300, 301, dtype=np.int64)
+    near = (SCORE_CUTOFFS.view(np.int32).astype(np.int64)[:, None] + steps[None, :]).ravel()
+    near = near[(near >= 0) & (near < 2**31)].astype(np.int32).view(np.float32)
+    rng = np.random.default_rng(12)
+    score = np.r_[near, -near, rng.uniform(-1, 2, 100_000).astype(np.float32),
+                  np.array([0.0, -0.0, 1.0, np.nextafter(1, 0), 1e30, -1e30], np.float32)].astype(np.float32)
+    expected = np.searchsorted(SCORE_CUTOFFS, score, side="right")
+    np.testing.assert_array_equal(cutoffs_passed(score), expected)
+    other = np.array([0.1, 0.5, 0.9], np.float32)
+    np.testing.assert_array_equal(cutoffs_passed(score, other), np.searchsorted(other, score, side="right"))
