@@ -214,7 +214,7 @@ def ground_truth_from_table(table: pa.Table, frames: FrameList, path: str | Path
         raise DataError(f"unknown ground-truth label {label[bad][0].item()!r} in {int(bad.sum())} row(s)", path)
     keep = label != TYPE_SIGN  # signs are not evaluated
     ids = (table.column("id").combine_chunks().cast(pa.string()) if "id" in table.column_names
-           else pa.array([f"gt{i}" for i in range(table.num_rows)], pa.string()))
+           else pc.binary_join_element_wise("gt", pc.cast(pa.array(np.arange(table.num_rows)), pa.string()), ""))
     num_points = column_array(table, "num_points").astype(np.int64)
     difficulty = column_array(table, "difficulty").astype(np.int64)
     level = column_array(table, "level").astype(np.int64) if "level" in table.column_names else None
