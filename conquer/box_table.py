@@ -101,14 +101,16 @@ class PredictionOrigin:
             raise DataError(f"malformed {ORIGIN_META.decode()} metadata {raw[:80]!r}", path) from None
 
 
-def read_parquet(path: Path, what: str) -> pa.Table:
-    """Read a parquet table; a missing, empty or unreadable file is a user error naming ``what`` it should be."""
+def read_parquet(path: Path, what: str, dictionary: Sequence[str] = ()) -> pa.Table:
+    """Read a parquet table; a missing, empty or unreadable file is a user error naming ``what`` it should be.
+    String columns named in ``dictionary`` are read as dictionary arrays, as parquet stores them (no
+    string per row)."""
     if not path.exists():
         raise ConquerError(f"{what} file not found: {path}")
     if path.is_file() and path.stat().st_size == 0:
         raise DataError(f"empty file (0 bytes), expected a parquet {what} table", path)
     try:
-        return pq.read_table(path, page_checksum_verification=True)
+        return pq.read_table(path, page_checksum_verification=True, read_dictionary=list(dictionary) or None)
     except (pa.ArrowInvalid, OSError) as exc:
         raise DataError(f"not a readable parquet file ({first_line(exc)})", path) from None
 

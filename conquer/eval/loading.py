@@ -119,7 +119,7 @@ def read_predictions(kind: str, files: Sequence[Path]) -> PredictionsRead:
     if kind == "objects":
         return PredictionsRead(files, objects=read_prediction_objects(files))
     path = files[0]
-    table = read_parquet(path, "predictions")
+    table = read_parquet(path, "predictions", dictionary=("frame_id",))
     check_columns(table, PRED_COLUMNS, path, "predictions")
     fids = _LazyFrameIds(table)
     box = box_array(table, np.float32)  # the metric's precision; a value past float32's range reads as inf
@@ -162,7 +162,7 @@ def load_predictions(kind: str, files: Sequence[Path], frames: FrameList, allow_
 def load_ground_truth_table(path: str | Path) -> tuple[pa.Table, list[str]]:
     """Ground-truth parquet -> (table, all frame ids incl. frames without objects)."""
     path = Path(path)
-    table = read_parquet(path, "ground truth")
+    table = read_parquet(path, "ground truth", dictionary=("frame_id",))
     check_columns(table, GT_COLUMNS, path, "ground truth")
     frames = list(dict.fromkeys(listed_frame_ids(table)))
     seen = set(frames)

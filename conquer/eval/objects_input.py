@@ -52,14 +52,31 @@ class FrameList:
 
     def codes(self, frame_id: pa.Array | pa.ChunkedArray) -> np.ndarray:
         """frame ids [N] -> frame index [N], in Arrow's kernels; -1 for frames not listed, unless the list
-        is open (they join it)."""
-        frame_id = frame_id.cast(pa.string())
+        is open (they join it). A dictionary column (parquet's own encoding, read as such) is looked up
+        by its dictionary alone: ~40k frames rather than ~1M rows hashed."""
         known = pa.array(self.ids, pa.string())
-        idx = pc.index_in(frame_id, value_set=known).fill_null(-1).to_numpy(zero_copy_only=False).astype(np.int64)
+        chunks = frame_id.chunks if isinstance(frame_id, pa.ChunkedArray) else [frame_id]
+        if chunks and all(pa.types.is_dictionary(c.type) for c in chunks):
+            idx = np.concatenate([_dictionary_codes(c, known) for c in chunks])
+        else:
+            frame_id = frame_id.cast(pa.string())
+            idx = pc.index_in(frame_id, value_set=known).fill_null(-1).to_numpy(zero_copy_only=False).astype(np.int64)
         if self.open and (idx < 0).any():
-            self.ids.extend(pc.unique(pc.filter(frame_id, pa.array(idx < 0))).to_pylist())
-            return self.codes(frame_id)
+            joining = pc.unique(pc.drop_null(pc.filter(frame_id, pa.array(idx < 0)))).to_pylist()
+            if joining:  # a null frame id joins nothing: it stays -1
+                self.ids.extend(joining)
+                return self.codes(frame_id)
         return idx
+
+
+def _dictionary_codes(chunk: pa.DictionaryArray, known: pa.Array) -> np.ndarray:
+    """Each row's index in ``known`` [n] int64 (-1 if absent or null), looked up once per dictionary entry."""
+    lookup = pc.index_in(chunk.dictionary.cast(pa.string()), value_set=known).fill_null(-1)
+    codes = lookup.to_numpy(zero_copy_only=False).astype(np.int64)[
+        chunk.indices.fill_null(0).to_numpy(zero_copy_only=False)]
+    if chunk.null_count:
+        codes[chunk.is_null().to_numpy(zero_copy_only=False)] = -1
+    return codes
 
 
 def frame_ids_of(cols: ObjectColumns) -> pa.Array:

@@ -170,3 +170,20 @@ def test_damaged_and_mixed_inputs_are_clear_errors(inputs, tmp_path):
     (tmp_path / "none").mkdir()
     with pytest.raises(ConquerError, match="no .bin files in the predictions folder"):
         run_eval(tmp_path / "none", tmp_path / "o", CFG, cache=inputs["cache"])
+
+
+def test_frame_codes_of_a_dictionary_column_are_those_of_its_strings():
+    """Parquet frame ids read as dictionaries (several chunks, each its own dictionary, nulls and unknown
+    frames among them) code as the plain strings do; an open list takes unknown frames in alike."""
+    import pyarrow as pa
+
+    from conquer.eval.objects_input import FrameList
+
+    col = pa.chunked_array([pa.array(["s/2", None, "s/9", "s/1"]).dictionary_encode(),
+                            pa.array(["s/3", "s/3", "s/9"]).dictionary_encode(),
+                            pa.array([], pa.string()).dictionary_encode()])
+    plain = col.cast(pa.string())
+    assert FrameList(["s/1", "s/2", "s/3"]).codes(col).tolist() == [1, -1, -1, 0, 2, 2, -1]
+    assert FrameList(["s/1", "s/2", "s/3"]).codes(plain).tolist() == [1, -1, -1, 0, 2, 2, -1]
+    a, b = FrameList(["s/1"], open=True), FrameList(["s/1"], open=True)
+    assert a.codes(col).tolist() == b.codes(plain).tolist() and a.ids == b.ids
