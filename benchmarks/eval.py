@@ -136,8 +136,8 @@ def main() -> None:
     print(f"official op, OBJECT_TYPE only:                {off['seconds']:.2f} s")
     print("-" * 64)
     for kind, (s, _) in best.items():
-        print(f"ratio official (type + range) / ours, {kind:7s}  {off_range['seconds'] / s:6.2f}x  (target >= 10x)")
-        print(f"ratio official (type only) / ours, {kind:7s}     {off['seconds'] / s:6.2f}x")
+        print(f"ratio official (type + range) / ours, {kind:7s}  {off_range['seconds'] / s:6.2f}x  (ours' outputs)")
+        print(f"ratio official (type only) / ours, {kind:7s}     {off['seconds'] / s:6.2f}x  (target >= 10x)")
     print(f"largest |AP/APH difference|                  {diff:.2e}")
 
 

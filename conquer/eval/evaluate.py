@@ -16,10 +16,8 @@ resample's figures are sums of them, see :mod:`conquer.eval.segment_counts`).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import math
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,11 +36,9 @@ from conquer.eval.input_files import prediction_files
 from conquer.eval.input_notes import ground_truth_counts, nothing_selected_note
 from conquer.eval.loading import (
     Boxes,
-    ground_truth_from_table,
-    load_ground_truth,
     prediction_origin,
     prediction_source,
-    read_predictions,
+    read_inputs,
 )
 from conquer.eval.memory import release_freed_memory
 from conquer.eval.objects_input import FrameList
@@ -61,7 +57,6 @@ from conquer.eval.variant_folder import (
     write_variant,
 )
 from conquer.eval.wod_metrics import Matching, class_counts
-from conquer.files import sha256_file
 
 _OFFICIAL_NAMES = {"Vehicle": "VEHICLE", "Pedestrian": "PEDESTRIAN", "Cyclist": "CYCLIST"}
 
@@ -317,14 +312,6 @@ def frames_maybe_short(pred_all: Boxes, selected: pa.Table, frames: FrameList, c
     return int(((kept < cfg.top_n) & (held < source.pairs_per_frame)).sum())
 
 
-def file_digest(paths: Sequence[str | Path]) -> str:
-    """Short sha256 of the prediction files (of the one file's bytes, or of their digests in order), for
-    metrics.json meta."""
-    if len(paths) == 1:
-        return sha256_file(paths[0])[:16]
-    return hashlib.sha256("".join(sha256_file(p) for p in paths).encode()).hexdigest()[:16]
-
-
 @dataclass
 class EvalResult:
     variants: dict[str, dict] = field(default_factory=dict)  # variant name -> metrics
@@ -366,23 +353,14 @@ def run_eval(
     source, origin = (prediction_source(files[0]), prediction_origin(files[0])) if kind == "parquet" else (None, None)
     for v in variants:
         check_servable(v, source, files[0])
-    # The prediction files are read and hashed while the ground truth is (the decoder, Arrow, numpy and
-    # hashlib release the GIL): ~0.3 s of a WOD-val eval of .bin files on 2 cores. A bad ground truth is
-    # still the error shown, as it was read first.
-    with ThreadPoolExecutor(2) as pool:
-        reading, digest = pool.submit(read_predictions, kind, files), pool.submit(file_digest, files)
-        truth = load_ground_truth(cache, ground_truth)
-        gt = ground_truth_from_table(truth.table, truth.frames, truth.source)
-        del truth.table  # the boxes hold what the eval needs
-        pred, dropped, input_notes = reading.result().coded(truth.frames, allow_extra_frames)
-        predictions_sha256 = digest.result()
-        del reading  # the files' columns as read: the boxes hold what the eval needs
+    inputs = read_inputs(kind, files, cache, ground_truth, allow_extra_frames)
+    truth, gt, pred, dropped, input_notes = inputs.truth, inputs.gt, inputs.pred, inputs.dropped, inputs.notes
     release_freed_memory()  # the tables read are gone: ~200 MB at WOD-val scale
     frame_ids = truth.frames.ids  # with an Objects ground truth, the predictions' frames joined it
     gt, pred = within_range(gt, sel.max_range), within_range(pred, sel.max_range)
     base_meta = {
         "predictions": str(paths[0]) if len(paths) == 1 else [str(p) for p in paths],
-        "predictions_sha256": predictions_sha256, "ground_truth": truth.source, "frames": len(frame_ids),
+        "predictions_sha256": inputs.predictions_sha256, "ground_truth": truth.source, "frames": len(frame_ids),
         "dropped_extra_frame_predictions": dropped,
         "prediction_source": None if source is None else dataclasses.asdict(source),
         "ground_truth_boxes": ground_truth_counts(gt), **({} if origin is None else origin.as_meta()), **(meta or {}),

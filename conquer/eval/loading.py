@@ -9,7 +9,9 @@ without objects included), so every array here is flat over frames.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,6 +38,7 @@ from conquer.errors import DataError
 from conquer.eval.input_files import ground_truth_kind
 from conquer.eval.objects_input import FrameList, ObjectsRead, objects_ground_truth, read_prediction_objects
 from conquer.eval.wod_metrics import effective_level
+from conquer.files import sha256_file
 
 # A listing of the frames of extra-frame predictions stops here (the count stays exact).
 _MAX_NAMED_FRAMES = 10_000
@@ -239,3 +242,43 @@ def prediction_origin(path: str | Path) -> PredictionOrigin | None:
     """The checkpoint ``conquer predict`` recorded it used (from the schema only); None without a record."""
     path = Path(path)
     return PredictionOrigin.from_metadata(read_schema_metadata(path), path)
+
+
+def file_digest(paths: Sequence[str | Path]) -> str:
+    """Short sha256 of the prediction files (of the one file's bytes, or of their digests in order), for
+    metrics.json meta."""
+    if len(paths) == 1:
+        return sha256_file(paths[0])[:16]
+    return hashlib.sha256("".join(sha256_file(p) for p in paths).encode()).hexdigest()[:16]
+
+
+@dataclass
+class EvalInputs:
+    """What an eval reads: the ground truth as read (its frames and source) and as boxes, the predictions
+    coded into its frames, the rows dropped for frames outside it, notes, and the files' digest."""
+
+    truth: GroundTruthInput
+    gt: Boxes
+    pred: Boxes
+    dropped: int
+    notes: list[str]
+    predictions_sha256: str
+
+
+def read_inputs(kind: str, files: Sequence[Path], cache: str | Path | None, ground_truth: str | Path | None,
+                allow_extra_frames: bool) -> EvalInputs:
+    """Read and validate the ground truth and the predictions (``kind`` and ``files`` of
+    :func:`prediction_files`).
+
+    The prediction files are read and hashed on threads while the ground truth is read (the decoder,
+    Arrow, numpy and hashlib release the GIL): ~0.3 s of a WOD-val eval of .bin files on 2 cores. A bad
+    ground truth is still the error shown, as it was read first.
+    """
+    with ThreadPoolExecutor(2) as pool:
+        reading, digest = pool.submit(read_predictions, kind, files), pool.submit(file_digest, files)
+        truth = load_ground_truth(cache, ground_truth)
+        gt = ground_truth_from_table(truth.table, truth.frames, truth.source)
+        del truth.table  # the boxes hold what the eval needs
+        pred, dropped, notes = reading.result().coded(truth.frames, allow_extra_frames)
+        del reading  # the files' columns as read: the boxes hold what the eval needs
+        return EvalInputs(truth, gt, pred, dropped, notes, digest.result())

@@ -197,3 +197,28 @@ def test_cutoffs_passed_is_the_binary_search():
     np.testing.assert_array_equal(cutoffs_passed(score), expected)
     other = np.array([0.1, 0.5, 0.9], np.float32)
     np.testing.assert_array_equal(cutoffs_passed(score, other), np.searchsorted(other, score, side="right"))
+
+
+def test_the_matching_without_compiled_kernels_gives_the_same_counts(monkeypatch):
+    """Where no C compiler built the kernels, the numpy candidate search and the scipy crowds give the
+    same counts and matches, bit for bit (a low IoU threshold: crowds are rare in random frames)."""
+    import conquer.eval.crowd_matching as crowds
+    import conquer.eval.wod_metrics as wm
+    import conquer.ops.iou3d as iou3d
+
+    d = random_frames(400, seed=8, gt_per_frame=20, pred_per_gt=2.5)
+    keep = d["gt_num_points"] > 0
+    lvl = effective_level(d["gt_difficulty"], d["gt_num_points"])
+    pm, gm = d["pd_type"] == 1, keep & (d["gt_type"] == 1)
+    args = (d["pd_box"][pm], d["pd_score"][pm], d["pd_frame"][pm], d["gt_box"][gm], d["gt_frame"][gm], lvl[gm], 0.1)
+    seen = []
+    monkeypatch.setattr(wm, "crowd_matches", lambda c: seen.append(len(c.row_off) - 1) or crowds.crowd_matches(c))
+    compiled = class_counts(*args)
+    monkeypatch.setattr(iou3d, "_KERNEL", None)
+    monkeypatch.setattr(crowds, "_KERNEL", None)
+    plain = class_counts(*args)
+    assert seen[0] == seen[1] >= 10  # crowds solved on both paths
+    for name in ("tp", "fp", "sum_ha"):
+        np.testing.assert_array_equal(getattr(compiled.counts, name), getattr(plain.counts, name))
+    np.testing.assert_array_equal(compiled.pd_match, plain.pd_match)
+    assert (compiled.pd_match >= 0).sum() > 100
