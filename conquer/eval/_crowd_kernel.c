@@ -140,8 +140,9 @@ typedef struct {
     Py_ssize_t cap;
 } Crowds;
 
-/* One crowd's matches from position `count` on; returns the new count, -1 if past cap. `weight` [nr * nc]
-   (negated: a cost), `ha` and `match` (a row's column, -1) are work buffers, `cost_t` [nc * nr]. */
+/* One crowd's matches from position `count` on; returns the new count, -1 if past cap. Work buffers: `cost`
+   [nr * nc] (the negated weights), `cost_t` [nc * nr] (its transpose, for tall prefixes), `ha`, `edge`
+   [nr * nc] and `match` [nr] (a row's column, -1). */
 static Py_ssize_t crowd(const Crowds *c, Py_ssize_t k_crowd, Py_ssize_t count, Solver *s, double *cost,
                         double *cost_t, float *ha, char *edge, Py_ssize_t *match) {
     const Py_ssize_t r0 = c->row_off[k_crowd], nr = c->row_off[k_crowd + 1] - r0;
@@ -182,10 +183,12 @@ static Py_ssize_t crowd(const Crowds *c, Py_ssize_t k_crowd, Py_ssize_t count, S
     return count;
 }
 
-/* The crowds' sizes are consistent with their offsets and every edge lies in its crowd's matrix. */
+/* The crowds' sizes are consistent with their offsets and every edge lies in its crowd's matrix; the largest
+   side and the largest matrix of any crowd (the work buffers' sizes). */
 static int crowds_ok(const Crowds *c, Py_ssize_t n_crowd, Py_ssize_t n_rows, Py_ssize_t n_cols, Py_ssize_t n_edges,
-                     Py_ssize_t *max_dim) {
+                     Py_ssize_t *max_dim, Py_ssize_t *max_cells) {
     *max_dim = 1;
+    *max_cells = 1;
     if (c->row_off[0] != 0 || c->col_off[0] != 0 || c->edge_off[0] != 0 || c->row_off[n_crowd] != n_rows ||
         c->col_off[n_crowd] != n_cols || c->edge_off[n_crowd] != n_edges)
         return 0;
@@ -194,6 +197,7 @@ static int crowds_ok(const Crowds *c, Py_ssize_t n_crowd, Py_ssize_t n_rows, Py_
         if (nr < 1 || nc < 1 || c->edge_off[k + 1] < c->edge_off[k] || nr > 65536 || nc > 65536) return 0;
         if (nr > *max_dim) *max_dim = nr;
         if (nc > *max_dim) *max_dim = nc;
+        if (nr * nc > *max_cells) *max_cells = nr * nc;
         for (int64_t e = c->edge_off[k]; e < c->edge_off[k + 1]; e++)
             if (c->edge_row[e] < 0 || c->edge_row[e] >= nr || c->edge_col[e] < 0 || c->edge_col[e] >= nc) return 0;
     }
@@ -218,19 +222,20 @@ static PyObject *crowd_matches(PyObject *Py_UNUSED(self), PyObject *args) {
     const Py_ssize_t n_crowd = b[ROW_OFF].len / 8 - 1, n_rows = b[ROW_PD].len / 8, n_cols = b[COL_GT].len / 8;
     const Py_ssize_t n_edges = b[EDGE_ROW].len / 8;
     PyObject *result = NULL;
-    Py_ssize_t max_dim = 1;
+    Py_ssize_t max_dim = 1, max_cells = 1;
     if (n_crowd < 0 || b[COL_OFF].len != b[ROW_OFF].len || b[EDGE_OFF].len != b[ROW_OFF].len ||
         b[ROW_HI].len != n_rows * 8 || b[EDGE_COL].len != n_edges * 8 || b[EDGE_W].len != n_edges * 8 ||
         b[EDGE_HA].len != n_edges * 4 || b[OUT_GT].len != c.cap * 8 || b[OUT_LO].len != c.cap * 8 ||
         b[OUT_HI].len != c.cap * 8 || b[OUT_HA].len != c.cap * 4 ||
-        !crowds_ok(&c, n_crowd, n_rows, n_cols, n_edges, &max_dim)) {
+        !crowds_ok(&c, n_crowd, n_rows, n_cols, n_edges, &max_dim, &max_cells)) {
         PyErr_SetString(PyExc_ValueError, "crowd_matches: inconsistent shapes or offsets");
         goto done;
     }
     Solver s;
-    double *cost = malloc(max_dim * max_dim * sizeof(double)), *cost_t = malloc(max_dim * max_dim * sizeof(double));
-    float *ha = malloc(max_dim * max_dim * sizeof(float));
-    char *edge = malloc(max_dim * max_dim);
+    /* a crowd's matrix and its transpose: nr * nc cells each (a tall one transposed is nc * k <= nr * nc) */
+    double *cost = malloc(max_cells * sizeof(double)), *cost_t = malloc(max_cells * sizeof(double));
+    float *ha = malloc(max_cells * sizeof(float));
+    char *edge = malloc(max_cells);
     Py_ssize_t *match = malloc(max_dim * sizeof(Py_ssize_t));
     Py_ssize_t count = 0;
     if (!cost || !cost_t || !ha || !edge || !match || !solver_alloc(&s, max_dim)) {

@@ -23,7 +23,7 @@ def cutoffs_passed(score: np.ndarray, cutoffs: np.ndarray = SCORE_CUTOFFS) -> np
     from the score and one correction each way gives the same counts ~3x faster than the binary search
     (the scores of 1.2M predictions are counted twice an eval)."""
     score = np.asarray(score, np.float32)
-    if cutoffs is not SCORE_CUTOFFS:
+    if cutoffs is not SCORE_CUTOFFS or np.isnan(score).any():  # NaN sorts last in the binary search
         return np.searchsorted(cutoffs, score, side="right").astype(np.int64)
     top = len(SCORE_CUTOFFS) - 1
     k = np.clip(np.floor(score.astype(np.float64) * 100), 0, top).astype(np.int64)  # within one of the answer

@@ -272,9 +272,10 @@ def read_inputs(kind: str, files: Sequence[Path], cache: str | Path | None, grou
 
     The prediction files are read and hashed on threads while the ground truth is read (the decoder,
     Arrow, numpy and hashlib release the GIL): ~0.3 s of a WOD-val eval of .bin files on 2 cores. A bad
-    ground truth is still the error shown, as it was read first.
+    ground truth is still the error shown, as it was read first, and without waiting for the predictions.
     """
-    with ThreadPoolExecutor(2) as pool:
+    pool = ThreadPoolExecutor(2)
+    try:
         reading, digest = pool.submit(read_predictions, kind, files), pool.submit(file_digest, files)
         truth = load_ground_truth(cache, ground_truth)
         gt = ground_truth_from_table(truth.table, truth.frames, truth.source)
@@ -282,3 +283,5 @@ def read_inputs(kind: str, files: Sequence[Path], cache: str | Path | None, grou
         pred, dropped, notes = reading.result().coded(truth.frames, allow_extra_frames)
         del reading  # the files' columns as read: the boxes hold what the eval needs
         return EvalInputs(truth, gt, pred, dropped, notes, digest.result())
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)

@@ -72,11 +72,9 @@ class FrameList:
 def _dictionary_codes(chunk: pa.DictionaryArray, known: pa.Array) -> np.ndarray:
     """Each row's index in ``known`` [n] int64 (-1 if absent or null), looked up once per dictionary entry."""
     lookup = pc.index_in(chunk.dictionary.cast(pa.string()), value_set=known).fill_null(-1)
-    codes = lookup.to_numpy(zero_copy_only=False).astype(np.int64)[
-        chunk.indices.fill_null(0).to_numpy(zero_copy_only=False)]
-    if chunk.null_count:
-        codes[chunk.is_null().to_numpy(zero_copy_only=False)] = -1
-    return codes
+    # A last entry -1 that null rows point at (an all-null chunk has an empty dictionary).
+    lookup = np.r_[lookup.to_numpy(zero_copy_only=False).astype(np.int64), -1]
+    return lookup[chunk.indices.fill_null(len(chunk.dictionary)).to_numpy(zero_copy_only=False)]
 
 
 def frame_ids_of(cols: ObjectColumns) -> pa.Array:

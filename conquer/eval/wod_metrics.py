@@ -276,15 +276,19 @@ def _components(edges: _Edges, n_pd: int, n_gt: int) -> tuple[np.ndarray, np.nda
 def _by_component_then_score(comp: np.ndarray, score: np.ndarray, pd: np.ndarray) -> np.ndarray:
     """The order [E] of edges by component, then score descending, then prediction index.
 
-    One stable sort of a packed int64 key (component, then the float32 score's bits reversed: a
-    non-negative float's bits order as its value) over edges already by prediction: ~25x faster than
+    One stable sort of a packed int64 key (component, then the float32 score's bits mapped to an
+    unsigned key that orders as the value, reversed) over edges already by prediction: ~25x faster than
     ``np.lexsort`` of the three keys at WOD-val scale, as the edges come nearly sorted by component.
     """
+    score = np.asarray(score, np.float32) + np.float32(0.0)  # -0.0 as 0.0, as the lexsort compares them
+    if np.isnan(score).any():  # NaN has no place in the bit order: the lexsort's
+        return np.lexsort((pd, -score.astype(np.float64), comp))
     base = None if np.all(pd[1:] >= pd[:-1]) else np.argsort(pd, kind="stable")
     if base is not None:
         comp, score = comp[base], score[base]
-    bits = (np.asarray(score, np.float32) + np.float32(0.0)).view(np.uint32).astype(np.int64)  # -0.0 as 0.0
-    order = np.argsort((comp.astype(np.int64) << 32) | (0xFFFFFFFF - bits), kind="stable")
+    bits = score.view(np.uint32).astype(np.int64)
+    ordered = np.where(bits >= 0x80000000, 0xFFFFFFFF - bits, bits + 0x80000000)  # negatives below positives
+    order = np.argsort((comp.astype(np.int64) << 32) | (0xFFFFFFFF - ordered), kind="stable")
     return order if base is None else base[order]
 
 

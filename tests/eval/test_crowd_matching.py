@@ -112,3 +112,19 @@ def test_connected_labels_partition_as_scipy(seed):
     assert len(np.unique(mine)) == ref.max() + 1
     np.testing.assert_array_equal(np.unique(np.c_[mine, ref], axis=0)[:, 1], np.arange(ref.max() + 1))
     assert np.all(mine <= np.arange(n)) and np.all(mine[mine] == mine)
+
+
+def test_a_tall_crowd_needs_no_square_buffers():
+    """One crowd of 3,000 predictions on 2 GTs: the kernel's buffers are sized by its 6,000 cells (a square
+    of its longest side would be 72 MB), and it matches the scipy path."""
+    rng = np.random.default_rng(9)
+    n = 3000
+    pd = np.repeat(np.arange(n), 2)
+    gt = np.tile([0, 1], n)
+    score = rng.random(n).astype(np.float32)
+    crowds = Crowds.of_edges(pd, gt, rng.integers(500_000, 1_000_000, 2 * n), rng.random(2 * n).astype(np.float32),
+                             np.zeros(2 * n, np.int64), score,
+                             np.searchsorted(np.linspace(0, 1, 101).astype(np.float32), score, side="right"))
+    a, b = crowd_matches(crowds, compiled=True), crowd_matches(crowds, compiled=False)
+    for x, y in zip((a.pd, a.gt, a.lo, a.hi, a.ha), (b.pd, b.gt, b.lo, b.hi, b.ha)):
+        np.testing.assert_array_equal(x, y)

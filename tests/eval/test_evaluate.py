@@ -171,3 +171,16 @@ def test_the_range_breakdown_is_each_shard_matched_on_its_own():
     alone = [_ap_block(pred.take(ps == s), gt.take(gs == s), cfg) for s in range(3)]
     assert list(got.values()) == alone
     assert all(b["LEVEL_2"]["mAP"] for b in alone)
+
+
+def test_a_bad_ground_truth_is_the_error_shown_beside_bad_predictions(files):
+    """The predictions are read on a thread while the ground truth is: when both are bad, the ground
+    truth's error is the one raised, as when they were read one after the other."""
+    tmp, pred, _ = files
+    (tmp / "bad_gt.parquet").write_bytes(b"PAR1 not a parquet file")
+    pq.write_table(pred.drop(["score"]), tmp / "bad_pred.parquet")
+    for predictions in (tmp / "pred.parquet", tmp / "bad_pred.parquet"):
+        with pytest.raises(DataError, match="not a readable parquet"):
+            run_eval(predictions, tmp / "o", EvalConfig(), ground_truth=tmp / "bad_gt.parquet")
+    with pytest.raises(DataError, match="lacks column.*score"):
+        run_eval(tmp / "bad_pred.parquet", tmp / "o", EvalConfig(), ground_truth=tmp / "gt.parquet")

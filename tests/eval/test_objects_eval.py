@@ -181,9 +181,10 @@ def test_frame_codes_of_a_dictionary_column_are_those_of_its_strings():
 
     col = pa.chunked_array([pa.array(["s/2", None, "s/9", "s/1"]).dictionary_encode(),
                             pa.array(["s/3", "s/3", "s/9"]).dictionary_encode(),
-                            pa.array([], pa.string()).dictionary_encode()])
+                            pa.array([], pa.string()).dictionary_encode(),
+                            pa.array([None, None], pa.string()).dictionary_encode()])
     plain = col.cast(pa.string())
-    assert FrameList(["s/1", "s/2", "s/3"]).codes(col).tolist() == [1, -1, -1, 0, 2, 2, -1]
-    assert FrameList(["s/1", "s/2", "s/3"]).codes(plain).tolist() == [1, -1, -1, 0, 2, 2, -1]
+    assert FrameList(["s/1", "s/2", "s/3"]).codes(col).tolist() == [1, -1, -1, 0, 2, 2, -1, -1, -1]
+    assert FrameList(["s/1", "s/2", "s/3"]).codes(plain).tolist() == [1, -1, -1, 0, 2, 2, -1, -1, -1]
     a, b = FrameList(["s/1"], open=True), FrameList(["s/1"], open=True)
     assert a.codes(col).tolist() == b.codes(plain).tolist() and a.ids == b.ids

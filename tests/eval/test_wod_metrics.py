@@ -177,8 +177,12 @@ def test_edges_by_component_then_score_is_the_lexsort(pd_sorted):
     rng = np.random.default_rng(11)
     n = 5000
     comp = rng.integers(0, 300, n)
-    score = rng.choice(np.r_[np.float32(-0.0), rng.random(40).astype(np.float32), 1.0], n).astype(np.float32)
+    values = np.r_[np.float32(-0.0), rng.random(40).astype(np.float32), 1.0, -rng.random(5), -3.0, 7.0]
+    score = rng.choice(values, n).astype(np.float32)
     pd = np.sort(rng.integers(0, 2000, n)) if pd_sorted else rng.integers(0, 2000, n)
+    expected = np.lexsort((pd, -score.astype(np.float64), comp))
+    np.testing.assert_array_equal(_by_component_then_score(comp, score, pd), expected)
+    score[::97] = np.nan  # direct callers only: the inputs refuse NaN scores
     expected = np.lexsort((pd, -score.astype(np.float64), comp))
     np.testing.assert_array_equal(_by_component_then_score(comp, score, pd), expected)
 
@@ -195,6 +199,8 @@ def test_cutoffs_passed_is_the_binary_search():
                   np.array([0.0, -0.0, 1.0, np.nextafter(1, 0), 1e30, -1e30], np.float32)].astype(np.float32)
     expected = np.searchsorted(SCORE_CUTOFFS, score, side="right")
     np.testing.assert_array_equal(cutoffs_passed(score), expected)
+    with_nan = np.r_[score[:50], np.float32(np.nan)]
+    np.testing.assert_array_equal(cutoffs_passed(with_nan), np.searchsorted(SCORE_CUTOFFS, with_nan, side="right"))
     other = np.array([0.1, 0.5, 0.9], np.float32)
     np.testing.assert_array_equal(cutoffs_passed(score, other), np.searchsorted(other, score, side="right"))
 
@@ -222,3 +228,14 @@ def test_the_matching_without_compiled_kernels_gives_the_same_counts(monkeypatch
         np.testing.assert_array_equal(getattr(compiled.counts, name), getattr(plain.counts, name))
     np.testing.assert_array_equal(compiled.pd_match, plain.pd_match)
     assert (compiled.pd_match >= 0).sum() > 100
+
+
+def test_a_negative_score_is_active_at_no_cutoff_and_wins_no_match():
+    """A parquet score may be negative (scores are only checked finite there): such a prediction passes no
+    cutoff, so the GT goes to the other prediction even though the negative one overlaps it exactly."""
+    gt = np.array([[0, 0, 0, 4, 2, 1.5, 0]], np.float32)
+    pd = np.array([[0, 0, 0, 4, 2, 1.5, np.pi], [0.5, 0, 0, 4, 2, 1.5, 0]], np.float32)
+    m = class_counts(pd, np.array([-0.5, 0.5], np.float32), np.zeros(2, np.int64), gt, np.zeros(1, np.int64),
+                     np.ones(1, np.int64), 0.5)
+    assert m.pd_match.tolist() == [-1, 0]
+    assert m.counts.tp[0] == 1 and m.counts.sum_ha[0] > 0.99
