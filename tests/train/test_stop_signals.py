@@ -126,7 +126,8 @@ def _torchrun(cache: Path, runs: Path, port: int, *extra: str) -> list[str]:
 
 def test_sigterm_under_torchrun_stops_every_rank_at_one_step_and_resume_continues(tiny_cache, tmp_path):
     """A scheduler's SIGTERM to the whole job (torchrun's agent and both ranks): the ranks finish
-    the same step, rank 0 saves, and a resumed two-process run has the uninterrupted one's losses."""
+    the same step, rank 0 saves, and a resumed two-process run has the uninterrupted one's losses (within
+    float noise)."""
     import socket
 
     def port() -> int:
@@ -160,4 +161,8 @@ def test_sigterm_under_torchrun_stops_every_rank_at_one_step_and_resume_continue
                               str(port()), "-m", "conquer_cli", "train", "--name", "r", "--runs", str(tmp_path / "cut"),
                               "--resume"], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr
-    assert _losses(run) == _losses(tmp_path / "straight" / "r")
+    # Within float noise, not bit for bit: two gloo ranks' runs matched exactly in most CI runs, but one
+    # (2026-12-25, beside another test worker) differed from the step after the stop by 4e-6 relative,
+    # growing to 3e-5 by step 12: the tolerance is 3x that. The single-process resumes above stay bit for bit.
+    straight = _losses(tmp_path / "straight" / "r")
+    assert _losses(run) == pytest.approx(straight, rel=1e-4), f"stopped at step {stopped_at}"
