@@ -156,12 +156,6 @@ def _coded_table(read: TableRead, frames: FrameList, allow_extra_frames: bool) -
     )
 
 
-def load_predictions(kind: str, files: Sequence[Path], frames: FrameList, allow_extra_frames: bool
-                     ) -> tuple[Boxes, int, list[str]]:
-    """:func:`read_predictions`, then their frames coded into ``frames`` (see :meth:`PredictionsRead.coded`)."""
-    return read_predictions(kind, files).coded(frames, allow_extra_frames)
-
-
 def load_ground_truth_table(path: str | Path) -> tuple[pa.Table, list[str]]:
     """Ground-truth parquet -> (table, all frame ids incl. frames without objects)."""
     path = Path(path)
