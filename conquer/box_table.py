@@ -155,17 +155,32 @@ def check_labels(label: np.ndarray, path: Path) -> None:
         )
 
 
-def column_array(table: pa.Table, name: str) -> np.ndarray:
-    """One column as a numpy array [N] (copied where Arrow cannot share it)."""
-    return table.column(name).to_numpy(zero_copy_only=False)
+def _fill(out: np.ndarray, column: pa.ChunkedArray) -> None:
+    """``out`` [N] = the column, chunk by chunk (each chunk read in place where Arrow can share it, so
+    the one copy is ``out``'s, not a concatenation and then a cast)."""
+    at = 0
+    with np.errstate(over="ignore"):  # past a narrower dtype's range is inf, which the finite checks refuse
+        for chunk in column.chunks:
+            out[at:at + len(chunk)] = chunk.to_numpy(zero_copy_only=False)
+            at += len(chunk)
+
+
+def column_array(table: pa.Table, name: str, dtype: type | None = None) -> np.ndarray:
+    """One column as a numpy array [N]: in ``dtype`` (a new array), else its own (copied where Arrow cannot
+    share it)."""
+    column = table.column(name)
+    if dtype is None:
+        return column.to_numpy(zero_copy_only=False)
+    out = np.empty(len(column), dtype)
+    _fill(out, column)
+    return out
 
 
 def box_array(table: pa.Table, dtype: type = np.float64) -> np.ndarray:
     """The box columns as one array [N, 7] (float64, or ``dtype``)."""
     out = np.empty((table.num_rows, len(BOX_COLUMNS)), dtype)
-    with np.errstate(over="ignore"):  # past a narrower dtype's range is inf, which the finite checks refuse
-        for k, c in enumerate(BOX_COLUMNS):
-            out[:, k] = column_array(table, c)
+    for k, c in enumerate(BOX_COLUMNS):
+        _fill(out[:, k], table.column(c))
     return out
 
 

@@ -43,10 +43,12 @@ _KERNEL_BLOCK_PREDICTIONS = 65536
 
 
 def _box_trig(box: np.ndarray) -> np.ndarray:
-    """Per box, what the compiled search reads besides the box: the heading's cosine and sine and the BEV
-    circle's radius [N, 3] float64, by numpy (the kernel derives extents and corners from them as numpy
-    does, and libm's cos may differ from numpy's in the last bit)."""
-    return np.stack([np.cos(box[:, 6]), np.sin(box[:, 6]), np.hypot(box[:, 3], box[:, 4]) / 2], axis=1)
+    """Per box [N, 7] float32, what the compiled search reads besides the box: the heading's cosine and sine
+    and the BEV circle's radius [N, 3] float64, by numpy from the widened box as the numpy path computes
+    them (the kernel derives extents and corners from them as numpy does, and libm's cos may differ from
+    numpy's in the last bit)."""
+    heading, length, width = (box[:, k].astype(np.float64) for k in (6, 3, 4))
+    return np.stack([np.cos(heading), np.sin(heading), np.hypot(length, width) / 2], axis=1)
 
 
 def frame_ranges(pd_frame: np.ndarray, sorted_gt_frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -67,8 +69,10 @@ def frame_ranges(pd_frame: np.ndarray, sorted_gt_frame: np.ndarray) -> tuple[np.
 
 def _compiled_pairs(kernel, pd_box: np.ndarray, pd_frame: np.ndarray, gt_box: np.ndarray, gt_frame: np.ndarray,
                     gt_order: np.ndarray, floor: float) -> Pairs:
-    """:func:`candidate_pairs` with the compiled kernel (``gt_*`` sorted by frame, ``gt_order`` their rows)."""
-    gt_sorted = np.ascontiguousarray(gt_box[gt_order])
+    """:func:`candidate_pairs` with the compiled kernel (``gt_*`` sorted by frame, ``gt_order`` their rows;
+    boxes float32, widened in the kernel: no float64 copy of them)."""
+    pd_box = np.asarray(pd_box, np.float32)
+    gt_sorted = np.ascontiguousarray(np.asarray(gt_box, np.float32)[gt_order])
     gt_trig = _box_trig(gt_sorted)
     gt_rows = np.ascontiguousarray(gt_order, dtype=np.int64)
     lo_all, hi_all = frame_ranges(pd_frame, gt_frame)
@@ -90,13 +94,14 @@ def _compiled_pairs(kernel, pd_box: np.ndarray, pd_frame: np.ndarray, gt_box: np
 def candidate_pairs(pd_box: np.ndarray, pd_frame: np.ndarray, gt_box: np.ndarray, gt_frame: np.ndarray,
                      floor: float) -> Pairs:
     """Pairs in the same frame whose BEV circles touch and whose IoU upper bound reaches
-    ``floor``, with their exact IoU; those with IoU > 0 (boxes [N, 7] float64). In blocks of
-    predictions, on threads (:mod:`conquer.eval.blocks`)."""
+    ``floor``, with their exact IoU; those with IoU > 0 (boxes [N, 7] float32, the metric's precision: the
+    arithmetic is float64 of them). In blocks of predictions, on threads (:mod:`conquer.eval.blocks`)."""
     gt_order = np.argsort(gt_frame, kind="stable")
     sorted_gt_frame = gt_frame[gt_order]
     kernel = pair_kernel()
     if kernel is not None:
         return _compiled_pairs(kernel, pd_box, pd_frame, gt_box, sorted_gt_frame, gt_order, floor)
+    pd_box, gt_box = (np.asarray(b, np.float32).astype(np.float64) for b in (pd_box, gt_box))
     # The BEV circles' radii, once per box rather than per pair.
     pd_radius, gt_radius = np.hypot(pd_box[:, 3], pd_box[:, 4]) / 2, np.hypot(gt_box[:, 3], gt_box[:, 4]) / 2
 

@@ -36,7 +36,7 @@ from conquer.box_table import (
 from conquer.classes import CLASS_TYPES, TYPE_SIGN
 from conquer.errors import DataError
 from conquer.eval.input_files import ground_truth_kind
-from conquer.eval.objects_input import FrameList, ObjectsRead, objects_ground_truth, read_prediction_objects
+from conquer.eval.objects_input import FrameList, ObjectsRead, kept, objects_ground_truth, read_prediction_objects
 from conquer.eval.wod_metrics import effective_level
 from conquer.files import sha256_file
 
@@ -62,7 +62,10 @@ class Boxes:
             self.level = effective_level(self.difficulty, self.num_points)
 
     def take(self, mask: np.ndarray) -> Boxes:
-        """The boxes of a boolean mask [N]."""
+        """The boxes of a boolean mask [N]: these boxes themselves where it keeps them all (nothing writes
+        into a Boxes' arrays, so they are shared rather than copied)."""
+        if mask.all():
+            return self
         values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         return Boxes(**{k: (None if v is None else v.filter(pa.array(mask)) if isinstance(v, pa.Array) else v[mask])
                         for k, v in values.items()})
@@ -125,9 +128,9 @@ def read_predictions(kind: str, files: Sequence[Path]) -> PredictionsRead:
     table = read_parquet(path, "predictions", dictionary=("frame_id",))
     check_columns(table, PRED_COLUMNS, path, "predictions")
     fids = _LazyFrameIds(table)
-    box = box_array(table, np.float32)  # the metric's precision; a value past float32's range reads as inf
-    score = column_array(table, "score").astype(np.float64)
-    label = column_array(table, "label")
+    # The metric's precision: a box value or score past float32's range reads as inf, refused below.
+    box, score = box_array(table, np.float32), column_array(table, "score", np.float32)
+    label = column_array(table, "label", np.int64)
     check_finite(box, "box values", path, fids)
     check_finite(score, "scores", path, fids)
     check_labels(label, path)
@@ -147,13 +150,8 @@ def _coded_table(read: TableRead, frames: FrameList, allow_extra_frames: bool) -
             f"ground truth (first: {fids[int(rows[0])]}); pass --allow-extra-frames to drop them",
             read.path,
         )
-    keep = ~extra
-    return (
-        Boxes(frame=frame[keep], box=read.box[keep], label=read.label[keep].astype(np.int64),
-              score=read.score[keep].astype(np.float32)),
-        int(extra.sum()),
-        [],
-    )
+    frame, box, label, score = kept(~extra, frame, read.box, read.label, read.score)
+    return Boxes(frame=frame, box=box, label=label, score=score), int(extra.sum()), []
 
 
 def load_ground_truth_table(path: str | Path) -> tuple[pa.Table, list[str]]:
@@ -169,11 +167,17 @@ def load_ground_truth_table(path: str | Path) -> tuple[pa.Table, list[str]]:
 
 @dataclass
 class GroundTruthInput:
-    """A ground truth as read: its box table, its frames and where it came from."""
+    """A ground truth as read: its box table (or, from an Objects file, its boxes), its frames and where it
+    came from."""
 
-    table: pa.Table
+    table: pa.Table | None
     frames: FrameList
     source: str
+    boxes: Boxes | None = None
+
+    def validated(self) -> Boxes:
+        """The ground truth as :class:`Boxes` (the table's validated by :func:`ground_truth_from_table`)."""
+        return self.boxes if self.boxes is not None else ground_truth_from_table(self.table, self.frames, self.source)
 
 
 def load_ground_truth(cache: str | Path | None, ground_truth: str | Path | None) -> GroundTruthInput:
@@ -187,8 +191,10 @@ def load_ground_truth(cache: str | Path | None, ground_truth: str | Path | None)
     path = Path(ground_truth)
     kind = ground_truth_kind(path)
     if kind == "objects":
-        table, frame_ids = objects_ground_truth(path)
-        return GroundTruthInput(table, FrameList(frame_ids, open=True), str(path))
+        got = objects_ground_truth(path)
+        boxes = Boxes(frame=got.frame, box=got.box, label=got.label, num_points=got.num_points,
+                      difficulty=got.difficulty, ids=got.ids, level=got.level)
+        return GroundTruthInput(None, FrameList(got.frame_ids, open=True), str(path), boxes)
     if kind == "segments":
         from conquer.eval.segment_truth import segments_ground_truth
 
@@ -205,25 +211,20 @@ def ground_truth_from_table(table: pa.Table, frames: FrameList, path: str | Path
     fids = _LazyFrameIds(table)
     box = box_array(table, np.float32)
     check_finite(box, "box values", path, fids)
-    label = column_array(table, "label").astype(np.int64)
+    label = column_array(table, "label", np.int64)
     bad = ~np.isin(label, (*CLASS_TYPES, TYPE_SIGN))
     if bad.any():
         raise DataError(f"unknown ground-truth label {label[bad][0].item()!r} in {int(bad.sum())} row(s)", path)
     keep = label != TYPE_SIGN  # signs are not evaluated
     ids = (table.column("id").combine_chunks().cast(pa.string()) if "id" in table.column_names
            else pc.binary_join_element_wise("gt", pc.cast(pa.array(np.arange(table.num_rows)), pa.string()), ""))
-    num_points = column_array(table, "num_points").astype(np.int64)
-    difficulty = column_array(table, "difficulty").astype(np.int64)
-    level = column_array(table, "level").astype(np.int64) if "level" in table.column_names else None
-    return Boxes(
-        frame=frames.codes(table.column("frame_id"))[keep],
-        box=box[keep],
-        label=label[keep],
-        num_points=num_points[keep],
-        difficulty=difficulty[keep],
-        ids=ids.filter(pa.array(keep)),
-        level=None if level is None else level[keep],
-    )
+    num_points, difficulty = column_array(table, "num_points", np.int64), column_array(table, "difficulty", np.int64)
+    level = column_array(table, "level", np.int64) if "level" in table.column_names else None
+    frame, box, label, num_points, difficulty = kept(keep, frames.codes(table.column("frame_id")), box, label,
+                                                     num_points, difficulty)
+    return Boxes(frame=frame, box=box, label=label, num_points=num_points, difficulty=difficulty,
+                 ids=ids if keep.all() else ids.filter(pa.array(keep)),
+                 level=None if level is None else kept(keep, level)[0])
 
 
 def prediction_source(path: str | Path) -> PredictionSource | None:
@@ -272,8 +273,8 @@ def read_inputs(kind: str, files: Sequence[Path], cache: str | Path | None, grou
     try:
         reading, digest = pool.submit(read_predictions, kind, files), pool.submit(file_digest, files)
         truth = load_ground_truth(cache, ground_truth)
-        gt = ground_truth_from_table(truth.table, truth.frames, truth.source)
-        del truth.table  # the boxes hold what the eval needs
+        gt = truth.validated()
+        truth.table = truth.boxes = None  # the boxes hold what the eval needs
         pred, dropped, notes = reading.result().coded(truth.frames, allow_extra_frames)
         del reading  # the files' columns as read: the boxes hold what the eval needs
         return EvalInputs(truth, gt, pred, dropped, notes, digest.result())

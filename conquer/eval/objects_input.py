@@ -26,7 +26,6 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from conquer.box_table import BOX_COLUMNS
 from conquer.classes import CLASS_TYPES, TYPE_SIGN
 from conquer.errors import DataError
 from conquer.eval.wod_metrics import official_levels
@@ -78,13 +77,15 @@ def _dictionary_codes(chunk: pa.DictionaryArray, known: pa.Array) -> np.ndarray:
 
 
 def frame_ids_of(cols: ObjectColumns) -> pa.Array:
-    """``<context_name>/<frame_timestamp_micros>`` of each object [n]."""
-    return pc.binary_join_element_wise(cols.context, pc.cast(pa.array(cols.timestamp), pa.string()), "/")
+    """``<context_name>/<frame_timestamp_micros>`` of each run of objects [r]."""
+    return pc.binary_join_element_wise(cols.run_context, pc.cast(pa.array(cols.run_timestamp), pa.string()), "/")
 
 
 def _where(cols: ObjectColumns, row: int, first: int) -> str:
     """An object as messages name it: its index in the file, context and timestamp."""
-    return f"object {first + row} (context {cols.context[row].as_py()!r}, timestamp {int(cols.timestamp[row])})"
+    run = cols.run_of(row)
+    return (f"object {first + row} (context {cols.run_context[run].as_py()!r}, "
+            f"timestamp {int(cols.run_timestamp[run])})")
 
 
 def _refuse(bad: np.ndarray, cols: ObjectColumns, first: int, what: str, path: Path, value=None) -> None:
@@ -101,7 +102,8 @@ def _check(cols: ObjectColumns, first: int, path: Path, prediction: bool) -> Non
     need = PRESENT_CONTEXT | PRESENT_TIMESTAMP
     _refuse((cols.present & need) != need, cols, first, "without context_name or frame_timestamp_micros", path)
     _refuse((cols.present & PRESENT_BOX) == 0, cols, first, "without a box (object.box)", path)
-    _refuse(~np.isfinite(cols.box).all(axis=1), cols, first, "with a NaN/inf box value", path)
+    # The box as the metric reads it (float32): a double past float32's range is inf, as in a box table.
+    _refuse(~np.isfinite(cols.box).all(axis=1), cols, first, "with a NaN/inf box value (in float32)", path)
     known = np.isin(cols.type, (*CLASS_TYPES, TYPE_SIGN))
     _refuse(~known, cols, first, "of a type the detection metric does not score", path,
             lambda r: f"type {int(cols.type[r])} ({_TYPE_NAMES.get(int(cols.type[r]), 'not a Label.Type')})")
@@ -111,11 +113,11 @@ def _check(cols: ObjectColumns, first: int, path: Path, prediction: bool) -> Non
                 lambda r: f"score {float(score[r]):g}")
 
 
-def _chunks(path: Path) -> Iterator[tuple[int, ObjectColumns]]:
+def _chunks(path: Path, ids: bool) -> Iterator[tuple[int, ObjectColumns]]:
     """(index of the chunk's first object, columns) of an Objects file; DataError for a malformed one."""
     first = 0
     try:
-        for cols in read_objects(path):
+        for cols in read_objects(path, ids=ids):
             yield first, cols
             first += len(cols)
     except ObjectsFileError as exc:
@@ -137,60 +139,92 @@ class ObjectsPredictions:
     first_extra: str | None = None  # the first such object's frame
 
 
+def kept(keep: np.ndarray, *columns: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The rows ``keep`` [n] of each column: the columns themselves when it keeps them all (no copy)."""
+    return columns if keep.all() else tuple(c[keep] for c in columns)
+
+
 @dataclass
 class ObjectsRead:
     """Every object of the prediction files, validated, before their frames are coded: what can be read
-    while the ground truth is (it needs no frame list)."""
+    while the ground truth is (it needs no frame list). Frames per run of objects."""
 
-    chunks: list[tuple[pa.Array, np.ndarray, np.ndarray, np.ndarray]]  # frame ids, box, type, score
+    frame_id: pa.Array  # [R] the frame of each run
+    run_length: np.ndarray  # [R] int64 objects per run
+    box: np.ndarray  # [N, 7] float32
+    type: np.ndarray  # [N] int64
+    score: np.ndarray  # [N] float32
 
     def coded(self, frames: FrameList) -> ObjectsPredictions:
         """Frame codes into ``frames``; frames outside a closed list are counted and dropped, signs too."""
-        parts: list[tuple[np.ndarray, ...]] = []
-        extra = signs = 0
-        first_extra = None
-        for fid, box, typ, score in self.chunks:
-            code = frames.codes(fid)
-            sign = typ == TYPE_SIGN
-            outside = code < 0
-            if outside.any() and first_extra is None:
-                first_extra = fid[int(np.flatnonzero(outside)[0])].as_py()
-            extra += int((outside & ~sign).sum())
-            signs += int(sign.sum())
-            keep = ~outside & ~sign
-            parts.append((code[keep], box[keep].astype(np.float32), typ[keep].astype(np.int64), score[keep]))
-        if not parts:
-            parts.append((np.zeros(0, np.int64), np.zeros((0, 7), np.float32), np.zeros(0, np.int64),
-                          np.zeros(0, np.float32)))
-        frame, box, label, score = (np.concatenate(c) for c in zip(*parts))
-        return ObjectsPredictions(frame, box, label, score, extra, signs, first_extra)
+        run_code = frames.codes(self.frame_id)  # one lookup per run, not per object
+        outside_run = np.flatnonzero(run_code < 0)
+        first_extra = self.frame_id[int(outside_run[0])].as_py() if len(outside_run) else None
+        code = np.repeat(run_code, self.run_length)
+        sign = self.type == TYPE_SIGN
+        outside = code < 0
+        keep = ~outside & ~sign
+        frame, box, label, score = kept(keep, code, self.box, self.type, self.score)
+        return ObjectsPredictions(frame, box, label, score, int((outside & ~sign).sum()), int(sign.sum()),
+                                  first_extra)
 
 
 def read_prediction_objects(paths: Sequence[Path]) -> ObjectsRead:
     """Every object of the prediction files, validated (the refusals above), in file order."""
-    chunks = []
+    parts: list[ObjectColumns] = []
     for path in paths:
         if path.is_file() and path.stat().st_size == 0:
             raise DataError("empty file (0 bytes), expected a WOD Objects file of predictions", path)
-        for first, cols in _chunks(path):
+        for first, cols in _chunks(path, ids=False):
             _check(cols, first, path, prediction=True)
-            chunks.append((frame_ids_of(cols), cols.box, cols.type, cols.score))
-    return ObjectsRead(chunks)
+            parts.append(cols)
+    if not parts:
+        return ObjectsRead(pa.array([], pa.string()), np.zeros(0, np.int64), np.zeros((0, 7), np.float32),
+                           np.zeros(0, np.int64), np.zeros(0, np.float32))
+    return ObjectsRead(
+        frame_id=pa.concat_arrays([frame_ids_of(c) for c in parts]),
+        run_length=np.concatenate([c.run_length for c in parts]),
+        box=np.concatenate([c.box for c in parts]), type=np.concatenate([c.type for c in parts], dtype=np.int64),
+        score=np.concatenate([c.score for c in parts]))
 
 
-def objects_ground_truth(path: Path) -> tuple[pa.Table, list[str]]:
-    """An Objects ground-truth file -> (a GT box table with its ``level`` column, frame ids in file order)."""
-    tables = []
-    for first, cols in _chunks(path):
+@dataclass
+class ObjectsTruth:
+    """An Objects ground truth as flat columns, signs dropped: frames [N] int64 index into ``frame_ids``
+    (the file's frames in order of first appearance), box [N, 7] float32, label, num_points (negatives as
+    0), difficulty and the official tool's level [N] int64, object ids [N]."""
+
+    frame_ids: list[str]
+    frame: np.ndarray
+    box: np.ndarray
+    label: np.ndarray
+    num_points: np.ndarray
+    difficulty: np.ndarray
+    level: np.ndarray
+    ids: pa.Array
+
+
+def objects_ground_truth(path: Path) -> ObjectsTruth:
+    """An Objects ground-truth file -> its columns, validated (the refusals above)."""
+    parts = []
+    for first, cols in _chunks(path, ids=True):
         _check(cols, first, path, prediction=False)
-        fid = frame_ids_of(cols)
-        box = cols.box.astype(np.float32)
-        npts = np.maximum(cols.num_points, 0).astype(np.int64)
-        tables.append(pa.table({
-            "frame_id": fid, **{c: box[:, i] for i, c in enumerate(BOX_COLUMNS)},
-            "label": cols.type.astype(np.int64), "num_points": npts, "difficulty": cols.difficulty.astype(np.int64),
-            "level": official_levels(cols.difficulty, npts), "id": cols.id}))
-    if not tables:
+        parts.append(cols)
+    if not parts:
         raise DataError("no objects: an Objects ground-truth file must hold the labelled boxes", path)
-    table = pa.concat_tables(tables)
-    return table, pc.unique(table.column("frame_id")).to_pylist()
+    # Dictionary indices are in order of first appearance: the frames' order in the file.
+    frames = pc.dictionary_encode(pa.concat_arrays([frame_ids_of(c) for c in parts]))
+    run_code = frames.indices.to_numpy(zero_copy_only=False).astype(np.int64)
+    run_end = np.cumsum([len(c.run_timestamp) for c in parts])
+    columns = []
+    for cols, codes in zip(parts, np.split(run_code, run_end[:-1])):
+        keep = cols.type != TYPE_SIGN
+        npts = np.maximum(cols.num_points, 0)
+        frame, box, label, npts, diff = kept(keep, np.repeat(codes, cols.run_length), cols.box, cols.type, npts,
+                                              cols.difficulty)
+        columns.append((frame, box, label, npts, diff, official_levels(diff, npts),
+                        cols.id if keep.all() else cols.id.filter(pa.array(keep))))
+    frame, box, label, npts, diff, level, ids = zip(*columns)
+    return ObjectsTruth(
+        frames.dictionary.to_pylist(), np.concatenate(frame), np.concatenate(box),
+        *(np.concatenate(c, dtype=np.int64) for c in (label, npts, diff, level)), pa.concat_arrays(ids))

@@ -201,8 +201,7 @@ def class_counts(
     ``groups = (pd group, gt group, n_groups)`` (integer codes; every frame's boxes in
     one group) counts per group, see :class:`ClassCounts`.
     """
-    # Boxes as float32 (what the official metric holds), widened only where IoUs are computed: the
-    # range breakdown passes pairs and reads the headings alone.
+    # Boxes as float32 (what the official metric holds), widened only where IoUs are computed.
     pd_box, gt_box = np.asarray(pd_box, np.float32), np.asarray(gt_box, np.float32)
     score = np.asarray(pd_score, np.float32)
     n_pd, n_gt = len(pd_box), len(gt_box)
@@ -214,8 +213,7 @@ def class_counts(
         pd_group, gt_group, n_groups = np.asarray(groups[0], np.int64), np.asarray(groups[1], np.int64), int(groups[2])
     if pairs is None:
         floor = iou_threshold if min_iou_of_interest is None else min(iou_threshold, min_iou_of_interest)
-        pairs = candidate_pairs(pd_box.astype(np.float64), np.asarray(pd_frame), gt_box.astype(np.float64),
-                                np.asarray(gt_frame), floor)
+        pairs = candidate_pairs(pd_box, np.asarray(pd_frame), gt_box, np.asarray(gt_frame), floor)
     pairs = Pairs(*pairs)
     edges = _edges(pairs, pd_box, gt_box, iou_threshold)
     tally = _Tally.zeros(n_groups, len(cutoffs))

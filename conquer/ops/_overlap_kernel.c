@@ -128,10 +128,16 @@ static double iou_3d(const double *a, const double *ac, const double *b, const d
     return iou < 0.0 ? 0.0 : (iou > 1.0 ? 1.0 : iou); /* np.clip(0, 1) */
 }
 
+/* A float32 box as double (exact). */
+static void widen(const float *box, double *out) {
+    for (int k = 0; k < 7; k++) out[k] = (double)box[k];
+}
+
 enum { PD_BOX, PD_TRIG, GT_BOX, GT_TRIG, GT_INDEX, LO, HI, OUT_PD, OUT_GT, OUT_IOU, N_BUF };
 
 static PyObject *frame_pairs(PyObject *Py_UNUSED(self), PyObject *args) {
-    /* frame_pairs(pd_box [N, 7], pd_trig [N, 3], gt_box [M, 7], gt_trig [M, 3] (the GTs sorted by frame; trig:
+    /* frame_pairs(pd_box [N, 7] float32, pd_trig [N, 3], gt_box [M, 7] float32, gt_trig [M, 3] (the GTs sorted by
+       frame; boxes widened to double here, exactly, as numpy's astype widens them; trig:
        cos and sin of the heading, BEV circle radius), gt_index [M] int64 (their rows), lo [N], hi [N] int64
        (prediction i's frame's GTs are sorted positions lo[i]..hi[i]), bound_floor, out_pd, out_gt int64 [cap],
        out_iou float32 [cap]) -> pairs written (prediction row, GT row, float32 IoU), by prediction then
@@ -144,34 +150,39 @@ static PyObject *frame_pairs(PyObject *Py_UNUSED(self), PyObject *args) {
         return NULL;
     static const char *const names[N_BUF] = {"pd_box", "pd_trig", "gt_box", "gt_trig", "gt_index", "lo", "hi",
                                              "out_pd", "out_gt", "out_iou"};
-    static const char types[N_BUF] = {'d', 'd', 'd', 'd', 'q', 'q', 'q', 'q', 'q', 'f'};
+    static const char types[N_BUF] = {'f', 'd', 'f', 'd', 'q', 'q', 'q', 'q', 'q', 'f'};
     Py_buffer b[N_BUF];
     if (get_all(objs, b, N_BUF, names, types, OUT_PD) < 0) return NULL;
     PyObject *result = NULL;
-    const Py_ssize_t n_pd = b[PD_BOX].len / 56, n_gt = b[GT_BOX].len / 56, cap = b[OUT_PD].len / 8;
+    const Py_ssize_t n_pd = b[PD_BOX].len / 28, n_gt = b[GT_BOX].len / 28, cap = b[OUT_PD].len / 8;
     const int64_t *lo = b[LO].buf, *hi = b[HI].buf, *gt_index = b[GT_INDEX].buf;
-    int bad = b[PD_BOX].len != n_pd * 56 || b[PD_TRIG].len != n_pd * 24 || b[GT_BOX].len != n_gt * 56 ||
+    int bad = b[PD_BOX].len != n_pd * 28 || b[PD_TRIG].len != n_pd * 24 || b[GT_BOX].len != n_gt * 28 ||
               b[GT_TRIG].len != n_gt * 24 || b[GT_INDEX].len != n_gt * 8 || b[LO].len != n_pd * 8 ||
               b[HI].len != n_pd * 8 || b[OUT_GT].len != cap * 8 || b[OUT_IOU].len != cap * 4;
     for (Py_ssize_t i = 0; i < n_pd && !bad; i++) bad = lo[i] < 0 || hi[i] < lo[i] || hi[i] > n_gt;
     if (bad) {
         PyErr_SetString(PyExc_ValueError, "frame_pairs: inconsistent shapes or ranges");
     } else {
-        const double *pb = b[PD_BOX].buf, *pt = b[PD_TRIG].buf, *gb = b[GT_BOX].buf, *gt = b[GT_TRIG].buf;
+        const float *pb = b[PD_BOX].buf, *gb = b[GT_BOX].buf;
+        const double *pt = b[PD_TRIG].buf, *gt = b[GT_TRIG].buf;
         int64_t *out_pd = b[OUT_PD].buf, *out_gt = b[OUT_GT].buf;
         float *out_iou = b[OUT_IOU].buf;
         Py_ssize_t count = 0;
         int full = 0;
         Py_BEGIN_ALLOW_THREADS
         for (Py_ssize_t i = 0; i < n_pd && !full; i++) {
-            const double *a = pb + 7 * i, *at = pt + 3 * i;
+            const double *at = pt + 3 * i;
+            double a[7];
+            widen(pb + 7 * i, a);
             Footprint fa;
             int fa_corners = 0;
             footprint(a, at, 0, &fa);
             for (int64_t j = lo[i]; j < hi[i]; j++) {
-                const double *g = gb + 7 * j, *gx = gt + 3 * j;
-                const double dx = a[0] - g[0], dy = a[1] - g[1], r = at[2] + gx[2];
+                const double *gx = gt + 3 * j;
+                const double dx = a[0] - (double)gb[7 * j], dy = a[1] - (double)gb[7 * j + 1], r = at[2] + gx[2];
                 if (!(dx * dx + dy * dy <= r * r)) continue;
+                double g[7];
+                widen(gb + 7 * j, g);
                 Footprint fg;
                 footprint(g, gx, 0, &fg);
                 if (!(upper_bound(a, &fa, g, &fg) >= bound_floor)) continue;
@@ -249,7 +260,7 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_overlap_kernel", NU
 PyMODINIT_FUNC PyInit__overlap_kernel(void) {
     PyObject *m = PyModule_Create(&module);
     /* iou3d.KERNEL_VERSION must equal this: bump both with any change to what overlap takes or computes. */
-    if (m != NULL && PyModule_AddIntConstant(m, "VERSION", 3) < 0) {
+    if (m != NULL && PyModule_AddIntConstant(m, "VERSION", 4) < 0) {
         Py_DECREF(m);
         return NULL;
     }

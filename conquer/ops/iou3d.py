@@ -22,7 +22,7 @@ from array_api_compat import array_namespace, device
 from conquer.ops.boxes import box_corners_bev
 
 #: The version of ``_overlap_kernel.c`` this module calls; a build of another version is not used.
-KERNEL_VERSION = 3
+KERNEL_VERSION = 4
 try:
     import conquer.ops._overlap_kernel as _KERNEL
 except ImportError:  # not built (no C compiler at install): the numpy path, same bits, ~20x slower a pair

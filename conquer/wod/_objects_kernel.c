@@ -8,15 +8,19 @@
    the columns directly (~0.1 s per million objects). It is an optional build: without a compiler
    conquer reads the file through the protobuf library, to the same columns (the tests compare the two).
 
-   decode(data, final) reads the top-level records of ``data`` (which starts at a record boundary) to the
-   last complete one: field 1 records are objects, other fields are skipped. A record
+   decode(data, final, ids) reads the top-level records of ``data`` (which starts at a record boundary) to
+   the last complete one: field 1 records are objects, other fields are skipped. A record
    that runs past the end is left for the next call (streaming), or, with ``final``, is an error.
-   Returns (end, n, box, score, type, difficulty, num_points, timestamp, present, ctx_offsets, ctx_bytes,
-   id_offsets, id_bytes): ``end`` the byte after the last record read, ``n`` objects, then bytearrays of
-   float64 [n, 7] (x, y, z, length, width, height, heading), float32 [n] (score, 1.0 when absent, the
-   proto's default), int32 [n] (type, detection_difficulty_level, num_lidar_points_in_box), int64 [n]
-   (frame_timestamp_micros), uint8 [n] (PRESENT_* bits) and the strings context_name and object.id as
-   Arrow string columns (int32 offsets [n + 1] and their bytes). Proto semantics: of a scalar or string
+   Returns (end, n, runs, box, score, type, difficulty, num_points, present, run_start, run_timestamp,
+   run_ctx_offsets, run_ctx_bytes, id_offsets, id_bytes): ``end`` the byte after the last record read, ``n``
+   objects, then bytearrays of float32 [n, 7] (x, y, z, length, width, height, heading: the proto's doubles
+   rounded as numpy's astype rounds them, the metric's precision), float32 [n] (score, 1.0 when absent, the
+   proto's default), int32 [n] (type, detection_difficulty_level, num_lidar_points_in_box) and uint8 [n]
+   (PRESENT_* bits). Context name and timestamp are given per run (consecutive objects of one frame, as a
+   detector writes them: one frame id per run rather than per object, ~50x fewer at WOD scale): int64
+   [runs + 1] the objects each run starts at (the last ``n``), int64 [runs] frame_timestamp_micros, and
+   context_name as an Arrow string column (int32 offsets [runs + 1] and their bytes). object.id as such a
+   column over the objects [n] when ``ids``, else None twice. Proto semantics: of a scalar or string
    field given twice the last wins, a message field given twice is merged; unknown fields are skipped by
    wire type. A malformed object raises ValueError naming the object and the byte. */
 
@@ -96,7 +100,7 @@ static double load_f64(const uint8_t *p) {
    box[0..6] in x, y, z, length, width, height, heading order. */
 static const int BOX_SLOT[8] = {-1, 0, 1, 2, 4, 3, 5, 6};
 
-static int read_box(Cursor c, double *box) {
+static int read_box(Cursor c, double box[7]) {
     while (c.p < c.end) {
         unsigned field, wire;
         if (next_key(&c, &field, &wire) < 0) return -1;
@@ -112,21 +116,45 @@ static int read_box(Cursor c, double *box) {
 }
 
 typedef struct {
-    double *box;
+    float *box;
     float *score;
     int32_t *type, *difficulty, *num_points;
-    int64_t *timestamp;
     uint8_t *present;
-    int32_t *ctx_off, *id_off;
+    int64_t *run_start, *run_ts;
+    int32_t *run_ctx_off, *id_off; /* id_off NULL: ids not read */
     uint8_t *ctx_bytes, *id_bytes;
-    Py_ssize_t ctx_len, id_len; /* bytes written so far */
+    Py_ssize_t runs;             /* runs closed so far */
+    Py_ssize_t ctx_len, id_len;  /* bytes written so far (ctx: with the current object's, not yet kept) */
+    double cur_box[7];           /* the current object's box and timestamp, as the wire gives them */
+    int64_t cur_ts;
 } Columns;
 
-/* A string field of object ``i``: the last one given wins, so it replaces what the object wrote before. */
-static void put_string(Cursor s, uint8_t *bytes, Py_ssize_t *len, const int32_t *off, Py_ssize_t i) {
+/* A string field written at ``start``: the last one given wins, so it replaces what the object wrote before. */
+static void put_string(Cursor s, uint8_t *bytes, Py_ssize_t start, Py_ssize_t *len) {
     const Py_ssize_t n = s.end - s.p;
-    *len = off[i] + n;
-    memcpy(bytes + off[i], s.p, (size_t)n);
+    *len = start + n;
+    memcpy(bytes + start, s.p, (size_t)n);
+}
+
+/* Object ``i`` read: its box rounded to float32, and it joins the open run when its context name and
+   timestamp (and whether each is present) equal the run's, else it opens a new run. */
+static void close_object(Columns *col, Py_ssize_t i) {
+    for (int k = 0; k < 7; k++) col->box[7 * i + k] = (float)col->cur_box[k];
+    const uint8_t bits = col->present[i] & (PRESENT_CONTEXT | PRESENT_TIMESTAMP);
+    const Py_ssize_t slot = col->run_ctx_off[col->runs], len = col->ctx_len - slot;
+    if (col->runs > 0) {
+        const Py_ssize_t r = col->runs - 1, prev = col->run_ctx_off[r];
+        const uint8_t prev_bits = col->present[col->run_start[r]] & (PRESENT_CONTEXT | PRESENT_TIMESTAMP);
+        if (bits == prev_bits && col->cur_ts == col->run_ts[r] && len == slot - prev &&
+            memcmp(col->ctx_bytes + prev, col->ctx_bytes + slot, (size_t)len) == 0) {
+            col->ctx_len = slot; /* the run's bytes stand for this object's */
+            return;
+        }
+    }
+    col->run_start[col->runs] = i;
+    col->run_ts[col->runs] = col->cur_ts;
+    col->runs++;
+    col->run_ctx_off[col->runs] = (int32_t)col->ctx_len;
 }
 
 static int read_label(Cursor c, Columns *col, Py_ssize_t i) {
@@ -137,7 +165,7 @@ static int read_label(Cursor c, Columns *col, Py_ssize_t i) {
         Cursor inner;
         if (next_key(&c, &field, &wire) < 0) return -1;
         if (field == 1 && wire == 2) {
-            if (body(&c, &inner) < 0 || read_box(inner, col->box + 7 * i) < 0) return -1;
+            if (body(&c, &inner) < 0 || read_box(inner, col->cur_box) < 0) return -1;
             col->present[i] |= PRESENT_BOX;
         } else if ((field == 3 || field == 5 || field == 7) && wire == 0) {
             if (varint(&c, &v) < 0) return -1;
@@ -157,7 +185,7 @@ static int read_label(Cursor c, Columns *col, Py_ssize_t i) {
             }
         } else if (field == 4 && wire == 2) {
             if (body(&c, &inner) < 0) return -1;
-            put_string(inner, col->id_bytes, &col->id_len, col->id_off, i);
+            if (col->id_off != NULL) put_string(inner, col->id_bytes, col->id_off[i], &col->id_len);
         } else if (skip(&c, wire) < 0) {
             return -1;
         }
@@ -179,11 +207,11 @@ static int read_object(Cursor c, Columns *col, Py_ssize_t i) {
             c.p += 4;
         } else if (field == 4 && wire == 2) {
             if (body(&c, &inner) < 0) return -1;
-            put_string(inner, col->ctx_bytes, &col->ctx_len, col->ctx_off, i);
+            put_string(inner, col->ctx_bytes, col->run_ctx_off[col->runs], &col->ctx_len);
             col->present[i] |= PRESENT_CONTEXT;
         } else if (field == 5 && wire == 0) {
             if (varint(&c, &v) < 0) return -1;
-            col->timestamp[i] = (int64_t)v;
+            col->cur_ts = (int64_t)v;
             col->present[i] |= PRESENT_TIMESTAMP;
         } else if (skip(&c, wire) < 0) {
             return -1;
@@ -222,23 +250,20 @@ static int scan(const uint8_t *data, Py_ssize_t size, Py_ssize_t *end, Py_ssize_
     return 0;
 }
 
-/* A bytearray of ``n`` items, zeroed unless ``raw`` (string bytes: written before read, then cut to size). */
-static PyObject *new_column(Py_ssize_t n, Py_ssize_t itemsize, int raw, char **buf) {
+/* A bytearray of ``n`` items, not initialised: the decoder writes each item before anything reads it. */
+static PyObject *new_column(Py_ssize_t n, Py_ssize_t itemsize, char **buf) {
     if (n > PY_SSIZE_T_MAX / itemsize) return PyErr_NoMemory();
     PyObject *b = PyByteArray_FromStringAndSize(NULL, n * itemsize);
-    if (b != NULL) {
-        *buf = PyByteArray_AS_STRING(b);
-        if (!raw) memset(*buf, 0, (size_t)(n * itemsize));
-    }
+    if (b != NULL) *buf = PyByteArray_AS_STRING(b);
     return b;
 }
 
-#define N_COLUMNS 11
+#define N_COLUMNS 12
 
 static PyObject *decode(PyObject *Py_UNUSED(self), PyObject *args) {
     Py_buffer view;
-    int final;
-    if (!PyArg_ParseTuple(args, "y*p", &view, &final)) return NULL;
+    int final, ids;
+    if (!PyArg_ParseTuple(args, "y*pp", &view, &final, &ids)) return NULL;
     const uint8_t *data = (const uint8_t *)view.buf;
     const Py_ssize_t size = view.len;
     PyObject *cols[N_COLUMNS] = {NULL};
@@ -257,17 +282,24 @@ static PyObject *decode(PyObject *Py_UNUSED(self), PyObject *args) {
         PyErr_SetString(PyExc_ValueError, "a chunk of over 2 GiB of objects: read it in smaller chunks");
         goto done;
     }
-    static const Py_ssize_t item[N_COLUMNS] = {56, 4, 4, 4, 4, 8, 1, 4, 1, 4, 1};
+    /* box, score, type, difficulty, num_points, present, run_start, run_ts, run_ctx_off, ctx_bytes, id_off,
+       id_bytes; runs are at most the objects, string bytes at most the records' bytes */
+    static const Py_ssize_t item[N_COLUMNS] = {28, 4, 4, 4, 4, 1, 8, 8, 4, 1, 4, 1};
+    const Py_ssize_t len[N_COLUMNS] = {n, n, n, n, n, n, n + 1, n, n + 1, bytes, n + 1, bytes};
     char *buf[N_COLUMNS];
     for (int k = 0; k < N_COLUMNS; k++) {
-        /* offsets have n + 1 entries; string bytes are at most the records' bytes */
-        const Py_ssize_t len = (k == 7 || k == 9) ? n + 1 : (k == 8 || k == 10) ? bytes : n;
-        cols[k] = new_column(len, item[k], k == 8 || k == 10, &buf[k]);
+        if (k >= 10 && !ids) {
+            buf[k] = NULL;
+            continue;
+        }
+        cols[k] = new_column(len[k], item[k], &buf[k]);
         if (cols[k] == NULL) goto done;
     }
-    Columns col = {(double *)buf[0], (float *)buf[1], (int32_t *)buf[2], (int32_t *)buf[3], (int32_t *)buf[4],
-                   (int64_t *)buf[5], (uint8_t *)buf[6], (int32_t *)buf[7], (int32_t *)buf[9],
-                   (uint8_t *)buf[8], (uint8_t *)buf[10], 0, 0};
+    Columns col = {(float *)buf[0], (float *)buf[1], (int32_t *)buf[2], (int32_t *)buf[3], (int32_t *)buf[4],
+                   (uint8_t *)buf[5], (int64_t *)buf[6], (int64_t *)buf[7], (int32_t *)buf[8], (int32_t *)buf[10],
+                   (uint8_t *)buf[9], (uint8_t *)buf[11], 0, 0, 0, {0}, 0};
+    col.run_ctx_off[0] = 0;
+    if (ids) col.id_off[0] = 0;
     Py_ssize_t i = 0, failed = -1, failed_at = 0;
     Py_BEGIN_ALLOW_THREADS
     Cursor c = {data, data + end};
@@ -282,26 +314,35 @@ static PyObject *decode(PyObject *Py_UNUSED(self), PyObject *args) {
         }
         body(&c, &inner);
         col.score[i] = 1.0f;
-        col.ctx_off[i] = (int32_t)col.ctx_len;
-        col.id_off[i] = (int32_t)col.id_len;
+        col.type[i] = col.difficulty[i] = col.num_points[i] = 0;
+        col.present[i] = 0;
+        memset(col.cur_box, 0, sizeof col.cur_box);
+        col.cur_ts = 0;
+        col.ctx_len = col.run_ctx_off[col.runs];
         if (read_object(inner, &col, i) < 0) {
             failed = i;
             failed_at = record - data;
             break;
         }
+        close_object(&col, i);
         i++;
-        col.ctx_off[i] = (int32_t)col.ctx_len;
-        col.id_off[i] = (int32_t)col.id_len;
+        if (ids) col.id_off[i] = (int32_t)col.id_len;
     }
+    if (failed < 0) col.run_start[col.runs] = n;
     Py_END_ALLOW_THREADS
     if (failed >= 0) {
         PyErr_Format(PyExc_ValueError, "object %zd (byte %zd): malformed (a field runs past the object's end, a "
                      "varint over 10 bytes, or a group)", failed, failed_at);
         goto done;
     }
-    if (PyByteArray_Resize(cols[8], col.ctx_len) < 0 || PyByteArray_Resize(cols[10], col.id_len) < 0) goto done;
-    result = Py_BuildValue("(nnOOOOOOOOOOO)", end, n, cols[0], cols[1], cols[2], cols[3], cols[4], cols[5],
-                           cols[6], cols[7], cols[8], cols[9], cols[10]);
+    if (PyByteArray_Resize(cols[6], (col.runs + 1) * 8) < 0 || PyByteArray_Resize(cols[7], col.runs * 8) < 0 ||
+        PyByteArray_Resize(cols[8], (col.runs + 1) * 4) < 0 ||
+        PyByteArray_Resize(cols[9], col.run_ctx_off[col.runs]) < 0 ||
+        (ids && PyByteArray_Resize(cols[11], col.id_len) < 0))
+        goto done;
+    result = Py_BuildValue("(nnnOOOOOOOOOOOO)", end, n, col.runs, cols[0], cols[1], cols[2], cols[3], cols[4],
+                           cols[5], cols[6], cols[7], cols[8], cols[9], ids ? cols[10] : Py_None,
+                           ids ? cols[11] : Py_None);
 done:
     for (int k = 0; k < N_COLUMNS; k++) Py_XDECREF(cols[k]);
     PyBuffer_Release(&view);
@@ -318,7 +359,7 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_objects_kernel", NU
 PyMODINIT_FUNC PyInit__objects_kernel(void) {
     PyObject *m = PyModule_Create(&module);
     /* objects_file.KERNEL_VERSION must equal this: bump both with any change to what decode takes or gives. */
-    if (m != NULL && PyModule_AddIntConstant(m, "VERSION", 3) < 0) {
+    if (m != NULL && PyModule_AddIntConstant(m, "VERSION", 4) < 0) {
         Py_DECREF(m);
         return NULL;
     }

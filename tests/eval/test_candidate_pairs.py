@@ -12,7 +12,7 @@ from tests.support.stress_frames import random_frames
 
 def _class_arrays(d: dict, code: int) -> tuple:
     pm, gm = d["pd_type"] == code, d["gt_type"] == code
-    return (d["pd_box"][pm].astype(np.float64), d["pd_frame"][pm], d["gt_box"][gm].astype(np.float64),
+    return (d["pd_box"][pm].astype(np.float32), d["pd_frame"][pm], d["gt_box"][gm].astype(np.float32),
             d["gt_frame"][gm])
 
 
@@ -55,10 +55,13 @@ def test_frame_ranges_are_the_binary_searchs(codes):
 
 def test_the_kernel_refuses_inconsistent_ranges():
     kernel = iou3d.pair_kernel()
-    box, trig = np.zeros((2, 7)), np.zeros((2, 3))
+    box, trig = np.zeros((2, 7), np.float32), np.zeros((2, 3))
     out = np.empty(4, np.int64), np.empty(4, np.int64), np.empty(4, np.float32)
     with pytest.raises(ValueError, match="inconsistent"):
         kernel.frame_pairs(box, trig, box, trig, np.arange(2), np.array([0, 0]), np.array([3, 2]), 0.5, *out)
+    with pytest.raises(ValueError, match="float32"):
+        kernel.frame_pairs(box.astype(np.float64), trig, box, trig, np.arange(2), np.array([0, 0]),
+                           np.array([2, 2]), 0.5, *out)
     with pytest.raises(ValueError, match="int64"):
         kernel.frame_pairs(box, trig, box, trig, np.arange(2, dtype=np.int32), np.array([0, 0]), np.array([2, 2]),
                            0.5, *out)

@@ -64,8 +64,10 @@ def _expected(data: bytes) -> dict:
     """The protobuf library's reading of the same bytes, field by field."""
     objs = Objects.FromString(data).objects
     return {
+        # The doubles rounded to float32 (the metric's precision) by numpy.
         "box": np.array([(o.object.box.center_x, o.object.box.center_y, o.object.box.center_z, o.object.box.length,
-                          o.object.box.width, o.object.box.height, o.object.box.heading) for o in objs]),
+                          o.object.box.width, o.object.box.height, o.object.box.heading) for o in objs]
+                        ).reshape(-1, 7).astype(np.float32),
         "score": np.array([o.score for o in objs], np.float32),
         "type": np.array([o.object.type for o in objs]),
         "difficulty": np.array([o.object.detection_difficulty_level for o in objs]),
@@ -159,3 +161,65 @@ def test_damage_is_an_error_naming_where(tmp_path, monkeypatch, kernel):
 def test_an_empty_file_has_no_objects(tmp_path):
     (tmp_path / "e.bin").write_bytes(b"")
     assert list(read_objects(tmp_path / "e.bin")) == []
+
+
+def _frames(spec: list[tuple[str | None, int | None]]) -> bytes:
+    """One object per (context_name, frame_timestamp_micros); None leaves the field unset."""
+    msg = Objects()
+    for ctx, ts in spec:
+        o = msg.objects.add()
+        o.object.box.length = 1.0
+        if ctx is not None:
+            o.context_name = ctx
+        if ts is not None:
+            o.frame_timestamp_micros = ts
+    return msg.SerializeToString()
+
+
+@pytest.mark.parametrize("kernel", [True, False])
+def test_frames_come_per_run_of_consecutive_objects(tmp_path, monkeypatch, kernel):
+    """A run is consecutive objects of one context and timestamp; a field left unset is not the same as
+    one set to its default, and a frame seen again later opens a new run."""
+    if not kernel:
+        monkeypatch.setattr(objects_file, "_KERNEL", None)
+    spec = [("a", 1), ("a", 1), ("a", 2), ("b", 2), ("b", 2), ("", 2), (None, 2), (None, 2), ("b", 0),
+            ("b", None), ("a", 1), ("ab", 1), ("a", 1)]
+    (tmp_path / "r.bin").write_bytes(_frames(spec))
+    (cols,) = read_objects(tmp_path / "r.bin")
+    assert cols.run_start.tolist() == [0, 2, 3, 5, 6, 8, 9, 10, 11, 12, 13]
+    assert cols.run_context.to_pylist() == ["a", "a", "b", "", "", "b", "b", "a", "ab", "a"]
+    assert cols.run_timestamp.tolist() == [1, 2, 2, 2, 2, 0, 0, 1, 1, 1]
+    assert cols.context.to_pylist() == [c or "" for c, _ in spec]
+    assert cols.timestamp.tolist() == [t or 0 for _, t in spec]
+    assert [cols.run_of(r) for r in range(len(spec))] == [0, 0, 1, 2, 2, 3, 4, 4, 5, 6, 7, 8, 9]
+
+
+@pytest.mark.parametrize("kernel", [True, False])
+def test_ids_are_left_unread_when_not_wanted(tmp_path, monkeypatch, kernel):
+    if not kernel:
+        monkeypatch.setattr(objects_file, "_KERNEL", None)
+    data = _varied(50)
+    (tmp_path / "v.bin").write_bytes(data)
+    (with_ids,) = read_objects(tmp_path / "v.bin")
+    (without,) = read_objects(tmp_path / "v.bin", ids=False)
+    assert without.id is None and with_ids.id.to_pylist() == _expected(data)["id"]
+    np.testing.assert_array_equal(without.box, with_ids.box)
+    assert without.run_context.equals(with_ids.run_context)
+
+
+@pytest.mark.parametrize("kernel", [True, False])
+def test_boxes_round_to_float32_as_numpy_does(tmp_path, monkeypatch, kernel):
+    """Doubles between float32 values, halfway cases and values past float32's range (inf)."""
+    if not kernel:
+        monkeypatch.setattr(objects_file, "_KERNEL", None)
+    rng = np.random.default_rng(3)
+    f = np.float32(rng.normal(size=200) * 100)
+    halfway = (f.astype(np.float64) + np.nextafter(f, np.inf).astype(np.float64)) / 2
+    values = np.r_[rng.normal(size=300) * 1e3, halfway, 3.5e38, -1e300, 1e-46, 5e-324]
+    msg = Objects()
+    for v in values:
+        msg.objects.add().object.box.heading = v
+    (tmp_path / "f.bin").write_bytes(msg.SerializeToString())
+    (cols,) = read_objects(tmp_path / "f.bin")
+    with np.errstate(over="ignore"):
+        np.testing.assert_array_equal(cols.box[:, 6], values.astype(np.float32))
