@@ -219,6 +219,9 @@ def eval_command(
         predictions = [predicted]
     if label:
         meta["label"] = label
+    from conquer.eval.memory import use_system_allocator
+
+    use_system_allocator()  # fewer fresh pages than Arrow's own pool: ~0.1-0.3 s of a WOD-val eval
     result = run_eval(predictions, out, cfg, cache=cache, ground_truth=ground_truth,
                       allow_extra_frames=allow_extra_frames, meta=meta)
     _print_result(result, out)

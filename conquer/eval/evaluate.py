@@ -31,7 +31,6 @@ from conquer.classes import CLASS_NAMES, CLASS_SHORT, CLASS_TYPES
 from conquer.errors import ConquerError
 from conquer.eval.average_precision import LEVELS, ClassCounts, average_precision, mean_present, precision_recall
 from conquer.eval.blocks import map_blocks
-from conquer.eval.candidate_pairs import Pairs
 from conquer.eval.input_files import prediction_files
 from conquer.eval.input_notes import ground_truth_counts, nothing_selected_note
 from conquer.eval.loading import (
@@ -56,7 +55,7 @@ from conquer.eval.variant_folder import (
     stale_note,
     write_variant,
 )
-from conquer.eval.wod_metrics import Matching, class_counts
+from conquer.eval.wod_metrics import Matching, class_counts, subset_counts
 
 _OFFICIAL_NAMES = {"Vehicle": "VEHICLE", "Pedestrian": "PEDESTRIAN", "Cyclist": "CYCLIST"}
 
@@ -181,8 +180,8 @@ def _range_breakdown(pred: Boxes, gt: Boxes, cfg: EvalConfig, collect: Collected
     """{shard name: AP block}: GTs and predictions each by their own distance.
 
     A shard is matched on the pairs whose two boxes lie in it. The shards' pairs are disjoint, so one
-    matching of the pairs within a shard, counted per shard (``groups``), gives every shard's counts at
-    once, with the full sets' pairs and no copy of the boxes.
+    matching of the pairs within a shard, counted per shard, gives every shard's counts at once; it is
+    the full matching's but for the components with a pair across shards (:func:`subset_counts`).
     """
     pr_shard, gt_shard = _range_of(pred.box, cfg.range_edges), _range_of(gt.box, cfg.range_edges)
     edges = (0.0, *cfg.range_edges, math.inf)
@@ -192,12 +191,7 @@ def _range_breakdown(pred: Boxes, gt: Boxes, cfg: EvalConfig, collect: Collected
     def shard_counts(ci: int) -> ClassCounts:
         full = collect.matches[CLASS_TYPES[ci]]
         p, g = full.pred_index, full.gt_index
-        ps, gs = pr_shard[p], gt_shard[g]
-        pi, gi, iou = full.matching.pairs
-        inside = ps[pi] == gs[gi]
-        return class_counts(pred.box[p], pred.score[p], pred.frame[p], gt.box[g], gt.frame[g], gt.level[g],
-                            cfg.iou_thresholds[ci], pairs=Pairs(pi[inside], gi[inside], iou[inside]),
-                            groups=(ps, gs, len(names))).counts
+        return subset_counts(full.matching, pred.score[p], pr_shard[p], gt_shard[g], len(names), gt.level[g])
 
     out = {name: {f"LEVEL_{L}": {} for L in LEVELS} for name in names}
     for name, counts in zip(CLASS_NAMES, map_blocks(shard_counts, range(len(CLASS_TYPES)))):

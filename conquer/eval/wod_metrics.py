@@ -35,13 +35,13 @@ from functools import cached_property
 import numpy as np
 
 from conquer.eval.average_precision import (
-    LEVELS,
     SCORE_CUTOFFS,
     ClassCounts,
     cutoffs_passed,
 )
 from conquer.eval.candidate_pairs import Pairs, best_gt, candidate_pairs
 from conquer.eval.crowd_matching import Crowds, crowd_matches
+from conquer.eval.cutoff_tally import CutoffTally, MatchRanges
 
 MAX_IOU_QUANT = 1_000_000
 
@@ -83,12 +83,13 @@ def _quantize(iou32: np.ndarray) -> np.ndarray:
 
 @dataclass
 class Matching:
-    """One class's matching over all frames: the counts, the pairs it scored, and each
-    prediction's match at the lowest cutoff."""
+    """One class's matching over all frames: the counts, the pairs it scored, each prediction's match at
+    the lowest cutoff, and the solve (edges, components, match ranges: what a subset's matching reuses)."""
 
     counts: ClassCounts
     pairs: Pairs  # every pair with IoU > 0 among those whose IoU upper bound reached the IoU of interest
     pd_match: np.ndarray  # [N] int64 GT index matched at the lowest cutoff, -1 if none
+    solved: Solved
 
     @cached_property
     def _best(self) -> tuple[np.ndarray, np.ndarray]:
@@ -118,62 +119,16 @@ class _Edges:
         return _Edges(self.pd[index], self.gt[index], self.weight[index], self.ha[index])
 
 
-def _diff_add(target: np.ndarray, group: np.ndarray, start: np.ndarray, stop: np.ndarray, value: np.ndarray) -> None:
-    """target[group, start:stop] += value for many ranges (a difference array [G, n_cut + 1]); by
-    ``bincount`` over the flat index, ~10x faster than ``np.add.at``."""
-    width = target.shape[-1]
-    value = np.asarray(value, np.float64)
-    flat = target.reshape(-1)
-    flat += np.bincount(group * width + start, weights=value, minlength=flat.size)
-    flat -= np.bincount(group * width + stop, weights=value, minlength=flat.size)
-
-
 @dataclass
-class _Tally:
-    """The matches' counts as difference arrays over the cutoffs ([G, n_cut + 1], or one
-    group's rows [n_cut + 1]): their cumulative sums are the counts at each cutoff."""
+class Solved:
+    """A matching's solve: the edges [E], each edge's component and each GT's (node labels: predictions
+    0..n_pd-1, then GTs), and the match ranges of the single-GT components and of the crowds."""
 
-    tp: np.ndarray
-    ghost: np.ndarray  # matches with heading accuracy 0: their GT is matched, yet no TP and no FP
-    ha: np.ndarray  # heading-accuracy sums of the TPs
-    matched: dict[int, np.ndarray]  # matched GTs of each evaluated level
-
-    @classmethod
-    def zeros(cls, n_groups: int, n_cut: int) -> _Tally:
-        shape = (n_groups, n_cut + 1)
-        return cls(np.zeros(shape), np.zeros(shape), np.zeros(shape), {lvl: np.zeros(shape) for lvl in LEVELS})
-
-    def row(self, group: int) -> _Tally:
-        """One group's difference arrays, as views: adding to them adds to the group."""
-        return _Tally(self.tp[group], self.ghost[group], self.ha[group], {L: v[group] for L, v in self.matched.items()})
-
-    def add_ranges(self, group: np.ndarray, start: np.ndarray, stop: np.ndarray, ha: np.ndarray,
-                   level: np.ndarray) -> None:
-        """Matches [M] of ``group``, each held for the cutoffs [start, stop), with their
-        heading accuracy and their GT's effective level."""
-        real_tp = ha > 0
-        _diff_add(self.tp, group, start, stop, real_tp.astype(np.float64))
-        _diff_add(self.ghost, group, start, stop, (~real_tp).astype(np.float64))
-        _diff_add(self.ha, group, start, stop, np.where(real_tp, ha, 0.0).astype(np.float64))
-        for L in LEVELS:
-            _diff_add(self.matched[L], group, start, stop, (level <= L).astype(np.float64))
-
-    def counts(self, pd_group: np.ndarray, active_until: np.ndarray, gt_group: np.ndarray,
-               gt_level: np.ndarray) -> ClassCounts:
-        """The per-group counts at every cutoff, given each prediction's group and number of cutoffs passed."""
-        n_groups, n_cut = self.tp.shape[0], self.tp.shape[1] - 1
-        # Predictions active at cutoff j: those passing more than j cutoffs, per group.
-        passing = np.zeros((n_groups, n_cut + 1))
-        np.add.at(passing, (pd_group, active_until), 1.0)
-        active = passing[:, ::-1].cumsum(axis=1)[:, ::-1][:, 1:]
-        tp = np.cumsum(self.tp, axis=1)[:, :n_cut]
-        ghost = np.cumsum(self.ghost, axis=1)[:, :n_cut]
-        sum_ha = np.cumsum(self.ha, axis=1)[:, :n_cut]
-        fp = active - tp - ghost
-        num_gt = {L: np.bincount(gt_group[gt_level <= L], minlength=n_groups) for L in LEVELS}
-        fn = {L: num_gt[L][:, None] - np.cumsum(self.matched[L], axis=1)[:, :n_cut] for L in LEVELS}
-        return ClassCounts(tp=np.rint(tp), fp=np.rint(fp), fn={L: np.rint(v) for L, v in fn.items()},
-                           sum_ha=sum_ha, num_gt={L: v.astype(np.int64) for L, v in num_gt.items()})
+    edges: _Edges
+    edge_comp: np.ndarray
+    gt_comp: np.ndarray
+    single: MatchRanges
+    multi: MatchRanges
 
 
 def class_counts(
@@ -185,7 +140,6 @@ def class_counts(
     gt_level: np.ndarray,
     iou_threshold: float,
     cutoffs: np.ndarray = SCORE_CUTOFFS,
-    pairs: Pairs | None = None,
     min_iou_of_interest: float | None = None,
     groups: tuple[np.ndarray, np.ndarray, int] | None = None,
 ) -> Matching:
@@ -196,8 +150,6 @@ def class_counts(
     Exact IoU is only computed for pairs whose cheap upper bound (axis-aligned overlap of
     the rotated footprints x z overlap) reaches ``min_iou_of_interest`` (default: the
     matching threshold; lower IoUs cannot change the matching).
-    ``pairs`` (those of the returned :attr:`Matching.pairs` of a superset) skips the IoU
-    computation: a subset's pairs are a filter of the full set's (the range breakdown's).
     ``groups = (pd group, gt group, n_groups)`` (integer codes; every frame's boxes in
     one group) counts per group, see :class:`ClassCounts`.
     """
@@ -211,20 +163,55 @@ def class_counts(
         pd_group, gt_group, n_groups = np.zeros(n_pd, np.int64), np.zeros(n_gt, np.int64), 1
     else:
         pd_group, gt_group, n_groups = np.asarray(groups[0], np.int64), np.asarray(groups[1], np.int64), int(groups[2])
-    if pairs is None:
-        floor = iou_threshold if min_iou_of_interest is None else min(iou_threshold, min_iou_of_interest)
-        pairs = candidate_pairs(pd_box, np.asarray(pd_frame), gt_box, np.asarray(gt_frame), floor)
-    pairs = Pairs(*pairs)
-    edges = _edges(pairs, pd_box, gt_box, iou_threshold)
-    tally = _Tally.zeros(n_groups, len(cutoffs))
+    floor = iou_threshold if min_iou_of_interest is None else min(iou_threshold, min_iou_of_interest)
+    pairs = candidate_pairs(pd_box, np.asarray(pd_frame), gt_box, np.asarray(gt_frame), floor)
     pd_match = np.full(n_pd, -1, dtype=np.int64)
-    if len(edges.pd):
-        comp, single = _components(edges, n_pd, n_gt)
-        common = (score, active_until, gt_group, gt_level, tally, pd_match)
-        _single_gt_components(edges.take(single), comp[single], *common)
-        _multi_gt_components(edges.take(~single), comp[~single], *common)
+    solved = _solve(_edges(pairs, pd_box, gt_box, iou_threshold), n_pd, n_gt, score, active_until, pd_match)
+    tally = CutoffTally.zeros(n_groups, len(cutoffs))
+    tally.add(solved.single, gt_group, gt_level)
+    tally.add(solved.multi, gt_group, gt_level)
     counts = tally.counts(pd_group, active_until, gt_group, gt_level)
-    return Matching(counts.total() if groups is None else counts, pairs, pd_match)
+    return Matching(counts.total() if groups is None else counts, pairs, pd_match, solved)
+
+
+def _solve(edges: _Edges, n_pd: int, n_gt: int, score: np.ndarray, active_until: np.ndarray,
+           pd_match: np.ndarray) -> Solved:
+    """The matching of ``edges`` at every cutoff, component by component; fills ``pd_match``."""
+    comp, gt_comp, single = _components(edges, n_pd, n_gt)
+    args = (score, active_until, pd_match)
+    return Solved(edges, comp, gt_comp, _single_gt_components(edges.take(single), comp[single], *args),
+                  _multi_gt_components(edges.take(~single), comp[~single], *args))
+
+
+def subset_counts(matching: Matching, pd_score: np.ndarray, pd_group: np.ndarray, gt_group: np.ndarray,
+                  n_groups: int, gt_level: np.ndarray, cutoffs: np.ndarray = SCORE_CUTOFFS) -> ClassCounts:
+    """Per-group counts of the matching restricted to the pairs within a group (``pd_group`` [N],
+    ``gt_group`` [M] codes; the range breakdown's shards), from ``matching`` of all the pairs: equal, bit
+    for bit, to :func:`class_counts` of those pairs with ``groups``.
+
+    A component whose edges all lie within one group is the same problem there: its match ranges are
+    reused. Only the components with an edge across groups are solved again, on their edges within."""
+    score = np.asarray(pd_score, np.float32)
+    active_until = cutoffs_passed(score, cutoffs)
+    n_pd, n_gt = len(score), len(gt_group)
+    full = matching.solved
+    e = full.edges
+    inside = pd_group[e.pd] == gt_group[e.gt]
+    mixed = np.zeros(n_pd + n_gt, dtype=bool)
+    mixed[full.edge_comp[~inside]] = True
+    again = _solve(e.take(inside & mixed[full.edge_comp]), n_pd, n_gt, score, active_until,
+                   np.full(n_pd, -1, dtype=np.int64))
+    tally = CutoffTally.zeros(n_groups, len(cutoffs))
+    # The ranges in the order class_counts of the pairs within adds them (float sums as they were).
+    for kind in ("single", "multi"):
+        parts = []
+        for solved, keep in ((full, lambda c: ~mixed[c]), (again, lambda c: np.ones(len(c), bool))):
+            ranges = getattr(solved, kind)
+            comp = solved.gt_comp[ranges.gt]
+            chosen = keep(comp)
+            parts.append((ranges.take(chosen), comp[chosen]))
+        tally.add(MatchRanges.merged(parts), gt_group, gt_level)
+    return tally.counts(pd_group, active_until, gt_group, gt_level)
 
 
 def _edges(pairs: Pairs, pd_box: np.ndarray, gt_box: np.ndarray, iou_threshold: float) -> _Edges:
@@ -258,9 +245,9 @@ def connected_labels(u: np.ndarray, v: np.ndarray, n_nodes: int) -> np.ndarray:
             parent = up
 
 
-def _components(edges: _Edges, n_pd: int, n_gt: int) -> tuple[np.ndarray, np.ndarray]:
-    """Each edge's connected component of the bipartite graph (predictions, then GTs) [E],
-    and whether that component has a single GT [E]."""
+def _components(edges: _Edges, n_pd: int, n_gt: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each edge's connected component of the bipartite graph (predictions, then GTs) [E], each GT's
+    [n_gt], and whether the edge's component has a single GT [E]."""
     comp = connected_labels(edges.pd, n_pd + edges.gt, n_pd + n_gt)
     gt_comp = comp[n_pd:]
     # A mask, not np.unique: unique hashes or sorts its E edges, a mask is one pass (~0.1 s a class at WOD-val scale).
@@ -268,7 +255,7 @@ def _components(edges: _Edges, n_pd: int, n_gt: int) -> tuple[np.ndarray, np.nda
     has_edge[edges.gt] = True
     gts_per_comp = np.bincount(gt_comp[has_edge], minlength=n_pd + n_gt)
     edge_comp = gt_comp[edges.gt]
-    return edge_comp, gts_per_comp[edge_comp] == 1
+    return edge_comp, gt_comp, gts_per_comp[edge_comp] == 1
 
 
 def _by_component_then_score(comp: np.ndarray, score: np.ndarray, pd: np.ndarray) -> np.ndarray:
@@ -290,13 +277,16 @@ def _by_component_then_score(comp: np.ndarray, score: np.ndarray, pd: np.ndarray
     return order if base is None else base[order]
 
 
+_NO_RANGES = MatchRanges(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32))
+
+
 def _single_gt_components(edges: _Edges, comp: np.ndarray, score: np.ndarray, active_until: np.ndarray,
-                          gt_group: np.ndarray, gt_level: np.ndarray, tally: _Tally, pd_match: np.ndarray) -> None:
+                          pd_match: np.ndarray) -> MatchRanges:
     """Components with one GT, all cutoffs at once: at a cutoff the GT's match is the
     best-IoU prediction among those above it, a running argmax over the component's
-    predictions sorted by score. Adds to ``tally``; fills ``pd_match`` at the lowest cutoff."""
+    predictions sorted by score. The match ranges, by component; fills ``pd_match`` at the lowest cutoff."""
     if not len(edges.pd):
-        return
+        return _NO_RANGES
     order = _by_component_then_score(comp, score[edges.pd], edges.pd)
     e, c = edges.take(order), comp[order]
     starts = np.flatnonzero(np.r_[True, c[1:] != c[:-1]])
@@ -316,18 +306,18 @@ def _single_gt_components(edges: _Edges, comp: np.ndarray, score: np.ndarray, ac
     bp = best_pos[keep]
     lo_k, hi_k = lo[keep], hi[keep]
     gt = e.gt[bp]
-    tally.add_ranges(gt_group[gt], lo_k, hi_k, e.ha[bp], gt_level[gt])
     at0 = lo_k == 0
     pd_match[e.pd[bp[at0]]] = gt[at0]
+    return MatchRanges(gt, lo_k, hi_k, e.ha[bp])
 
 
 def _multi_gt_components(edges: _Edges, comp: np.ndarray, score: np.ndarray, active_until: np.ndarray,
-                         gt_group: np.ndarray, gt_level: np.ndarray, tally: _Tally, pd_match: np.ndarray) -> None:
+                         pd_match: np.ndarray) -> MatchRanges:
     """Components with several GTs (crowds): an assignment per distinct set of active predictions
-    (:mod:`conquer.eval.crowd_matching`). Adds to ``tally``; fills ``pd_match`` at the lowest cutoff."""
+    (:mod:`conquer.eval.crowd_matching`). The match ranges, by crowd; fills ``pd_match`` at the lowest cutoff."""
     if not len(edges.pd):
-        return
+        return _NO_RANGES
     m = crowd_matches(Crowds.of_edges(edges.pd, edges.gt, edges.weight, edges.ha, comp, score, active_until))
-    tally.add_ranges(gt_group[m.gt], m.lo, m.hi, m.ha, gt_level[m.gt])
     at0 = m.lo == 0
     pd_match[m.pd[at0]] = m.gt[at0]
+    return MatchRanges(m.gt, m.lo, m.hi, m.ha)

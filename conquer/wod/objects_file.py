@@ -4,10 +4,10 @@ export and of the official metric's ground truth) read as columns, chunk by chun
 :func:`read_objects` yields :class:`ObjectColumns` for successive parts of the file, reading
 :data:`CHUNK_BYTES` at a time, so a file of any size is read in bounded memory. The columns are
 those the detection metric reads (box as float32, type, score, difficulty, number of points, object
-id; context name and timestamp once per run of a frame's objects); everything else (metadata, camera boxes, ``overlap_with_nlz``, field 2
-``no_label_zone_objects``) is skipped. Decoding is the compiled ``_objects_kernel.c`` where it is
-built, else the protobuf library's parser with the fields copied out per object (the same columns,
-~30x slower; the tests compare the two).
+id; context name and timestamp once per run of a frame's objects); everything else (metadata, camera
+boxes, ``overlap_with_nlz``, field 2 ``no_label_zone_objects``) is skipped. Decoding is the compiled
+``_objects_kernel.c`` where it is built, else the protobuf library's parser with the fields copied out
+per object (the same columns, ~30x slower; the tests compare the two).
 """
 
 from __future__ import annotations

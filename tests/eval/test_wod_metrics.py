@@ -239,3 +239,38 @@ def test_a_negative_score_is_active_at_no_cutoff_and_wins_no_match():
                      np.ones(1, np.int64), 0.5)
     assert m.pd_match.tolist() == [-1, 0]
     assert m.counts.tp[0] == 1 and m.counts.sum_ha[0] > 0.99
+
+
+@pytest.mark.parametrize("code", [1, 2])
+def test_subset_counts_equal_each_groups_own_matching_bit_for_bit(code):
+    """Counts of the pairs within groups, from the full matching (its components within one group reused,
+    the others solved again), equal matching each group's boxes alone, with groups drawn at random so that
+    many components, crowds among them, have a pair across groups (a low IoU threshold: crowds are rare in
+    random frames)."""
+    from conquer.eval.wod_metrics import subset_counts
+
+    d = random_frames(300, seed=21, gt_per_frame=20, pred_per_gt=2.5)
+    pm, gm = d["pd_type"] == code, (d["gt_type"] == code) & (d["gt_num_points"] > 0)
+    pb, ps, pf = d["pd_box"][pm], d["pd_score"][pm], d["pd_frame"][pm]
+    gb, gf = d["gt_box"][gm], d["gt_frame"][gm]
+    gl = effective_level(d["gt_difficulty"][gm], d["gt_num_points"][gm])
+    rng = np.random.default_rng(4)
+    pd_group, gt_group = rng.integers(0, 3, len(pb)), rng.integers(0, 3, len(gb))
+    # Most boxes share their frame-mates' group, as distance shards do; the rest cross.
+    same_p, same_g = rng.random(len(pb)) < 0.8, rng.random(len(gb)) < 0.8
+    pd_group[same_p], gt_group[same_g] = pf[same_p] % 3, gf[same_g] % 3
+    full = class_counts(pb, ps, pf, gb, gf, gl, 0.1)
+    got = subset_counts(full, ps, pd_group, gt_group, 3, gl)
+    e, comp = full.solved.edges, full.solved.edge_comp
+    across = np.unique(comp[pd_group[e.pd] != gt_group[e.gt]])
+    assert len(across) > 20 and len(np.unique(comp)) - len(across) > 100
+    assert np.isin(full.solved.gt_comp[full.solved.multi.gt], across).any()  # a crowd solved again
+    for s in range(3):
+        p, g = pd_group == s, gt_group == s
+        alone = class_counts(pb[p], ps[p], pf[p], gb[g], gf[g], gl[g], 0.1).counts
+        mine = got.group(s)
+        for f in ("tp", "fp", "sum_ha"):
+            np.testing.assert_array_equal(getattr(mine, f), getattr(alone, f), err_msg=f)
+        for L in (1, 2):
+            np.testing.assert_array_equal(mine.fn[L], alone.fn[L])
+            assert int(mine.num_gt[L]) == int(alone.num_gt[L])
