@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from conquer.config import load_config
 from conquer.errors import ConquerError
 from conquer.resources import header_line, shipped_dir, shipped_files
 from conquer_cli.console import console, help_text
@@ -29,6 +28,8 @@ def _rows(header: tuple[str, ...], rows: list[tuple[str, ...]]) -> list[str]:
 
 
 def _config_row(name: str, path: Path) -> tuple[str, ...]:
+    from conquer.config import load_config
+
     cfg = load_config(path)
     m = cfg.model
     return (name, m.method, "on" if m.query_contrast.enabled else "off", header_line(path))

@@ -19,8 +19,7 @@ from rich.markup import escape
 from typer.core import TyperGroup
 
 from conquer.errors import ConquerError
-from conquer.pipeline import CommandTree, Execute, Launch, Param, Running, Start, run_pipeline, torchrun_args
-from conquer.pipeline.parallel import StageInterrupted
+from conquer.pipeline.commands import CommandTree, Execute, Launch, Param, Running, Start, torchrun_args
 from conquer_cli.console import INPUTS, OUTPUT, help_text, info, options
 from conquer_cli.world_errors import world_error
 
@@ -154,6 +153,9 @@ def run_command(
     jobs: int = typer.Option(None, "--jobs", "-j", min=1, help="Stages run at once, each in a process of its own "
                              "(default: the pipeline's [pipeline] jobs, else 1)."),
 ) -> None:
+    from conquer.pipeline.parallel import StageInterrupted
+    from conquer.pipeline.runner import run_pipeline
+
     root = ctx.find_root().command
     log = lambda m: info(escape(m))  # noqa: E731
     try:

@@ -7,10 +7,11 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import typer
 
-from conquer.config import Config, PredictConfig
+from conquer.config.train import PredictConfig
 from conquer_cli.console import device_option, help_text, info, progress
 
 if TYPE_CHECKING:
+    from conquer.config import Config
     from conquer.eval.selection import Selection
 
 _DEFAULT = PredictConfig()

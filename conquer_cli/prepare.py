@@ -10,7 +10,6 @@ from pathlib import Path
 
 import typer
 
-from conquer.config import load_config
 from conquer.data.layout import SPLIT_ALIASES, SPLITS, is_legacy_split_dir, is_split_dir
 from conquer.errors import ConquerError
 from conquer_cli.console import INPUTS, OUTPUT, console, help_text, info, progress
@@ -98,6 +97,7 @@ def prepare_command(
     overwrite: bool = _OVERWRITE,
     format_: str = _FORMAT,
 ) -> None:
+    from conquer.config import load_config
     from conquer.data.prepare import prepare
 
     shard_t = _parse_shard(shard)

@@ -7,11 +7,14 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
-from conquer.config import Config, load_config, parse_override
 from conquer_cli.console import INPUTS, OUTPUT, console, device_option, err_console, help_text, info, options
+
+if TYPE_CHECKING:
+    from conquer.config import Config
 
 HELP = help_text("""Train a detector on a prepared cache split.
 
@@ -192,7 +195,7 @@ def _run_config(run_dir: Path, config: Path | None, cache: Path | None, resume: 
     """The config to train with: the run's own config.toml on --resume (another --config / --set
     only with ``allow_change``: :mod:`conquer.train.resume`), else --config with --set and the
     train.* options on top."""
-    from conquer.config import replace_train
+    from conquer.config import load_config, parse_override, replace_train
     from conquer.train.resume import ResumeRefused, resume_config, run_config
 
     if resume:

@@ -16,27 +16,44 @@ predict), :mod:`~conquer.config.experiment` (:class:`Config`),
 :mod:`~conquer.config.loading` (TOML, ``base`` files, overrides).
 """
 
-from conquer.config.conquer_parts import DenoisingConfig, EmaConfig, NoisedGTConfig, QueryContrastConfig
-from conquer.config.data import PrepareConfig, VoxelConfig
-from conquer.config.experiment import Config, replace_train
-from conquer.config.loading import (
-    apply_overrides,
-    config_files,
-    config_from_dict,
-    config_to_toml,
-    load_config,
-    merge_dicts,
-    parse_override,
-)
-from conquer.config.model import (
-    BackboneConfig,
-    DirectionConfig,
-    LossConfig,
-    MatcherConfig,
-    ModelConfig,
-    TransformerConfig,
-)
-from conquer.config.train import AugmentConfig, OptimConfig, PredictConfig, TrainConfig
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from conquer.lazy_exports import lazy_exports
+
+__getattr__, __dir__ = lazy_exports(__name__, {
+    "conquer_parts": ("DenoisingConfig", "EmaConfig", "NoisedGTConfig", "QueryContrastConfig"),
+    "data": ("PrepareConfig", "VoxelConfig"),
+    "experiment": ("Config", "replace_train"),
+    "loading": ("apply_overrides", "config_files", "config_from_dict", "config_to_toml", "load_config",
+                "merge_dicts", "parse_override"),
+    "model": ("BackboneConfig", "DirectionConfig", "LossConfig", "MatcherConfig", "ModelConfig", "TransformerConfig"),
+    "train": ("AugmentConfig", "OptimConfig", "PredictConfig", "TrainConfig"),
+})
+
+if TYPE_CHECKING:
+    from conquer.config.conquer_parts import DenoisingConfig, EmaConfig, NoisedGTConfig, QueryContrastConfig
+    from conquer.config.data import PrepareConfig, VoxelConfig
+    from conquer.config.experiment import Config, replace_train
+    from conquer.config.loading import (
+        apply_overrides,
+        config_files,
+        config_from_dict,
+        config_to_toml,
+        load_config,
+        merge_dicts,
+        parse_override,
+    )
+    from conquer.config.model import (
+        BackboneConfig,
+        DirectionConfig,
+        LossConfig,
+        MatcherConfig,
+        ModelConfig,
+        TransformerConfig,
+    )
+    from conquer.config.train import AugmentConfig, OptimConfig, PredictConfig, TrainConfig
 
 __all__ = [
     "AugmentConfig", "BackboneConfig", "Config", "DenoisingConfig", "DirectionConfig", "EmaConfig", "LossConfig",
@@ -44,3 +61,4 @@ __all__ = [
     "QueryContrastConfig", "TrainConfig", "TransformerConfig", "VoxelConfig", "apply_overrides", "config_files",
     "config_from_dict", "config_to_toml", "load_config", "merge_dicts", "parse_override", "replace_train",
 ]
+

@@ -52,11 +52,35 @@ Modules: :mod:`~conquer.pipeline.spec` (parse, expand, check, order),
 (several stages at once), :mod:`~conquer.pipeline.stamp`.
 """
 
-from conquer.pipeline.commands import LAUNCH_OPTIONS, CommandTree, Execute, Launch, Param, Running, Start, torchrun_args
-from conquer.pipeline.errors import PipelineError
-from conquer.pipeline.runner import run_pipeline
-from conquer.pipeline.spec import Stage, load_pipeline, stage_kinds
-from conquer.pipeline.stamp import STAMP, read_stamp
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from conquer.lazy_exports import lazy_exports
+
+__getattr__, __dir__ = lazy_exports(__name__, {
+    "commands": ("LAUNCH_OPTIONS", "CommandTree", "Execute", "Launch", "Param", "Running", "Start", "torchrun_args"),
+    "errors": ("PipelineError",),
+    "runner": ("run_pipeline",),
+    "spec": ("Stage", "load_pipeline", "stage_kinds"),
+    "stamp": ("STAMP", "read_stamp"),
+})
+
+if TYPE_CHECKING:
+    from conquer.pipeline.commands import (
+        LAUNCH_OPTIONS,
+        CommandTree,
+        Execute,
+        Launch,
+        Param,
+        Running,
+        Start,
+        torchrun_args,
+    )
+    from conquer.pipeline.errors import PipelineError
+    from conquer.pipeline.runner import run_pipeline
+    from conquer.pipeline.spec import Stage, load_pipeline, stage_kinds
+    from conquer.pipeline.stamp import STAMP, read_stamp
 
 __all__ = ["CommandTree", "Execute", "LAUNCH_OPTIONS", "Launch", "Param", "PipelineError", "Running", "Start",
            "STAMP", "Stage", "load_pipeline", "read_stamp", "run_pipeline", "stage_kinds", "torchrun_args"]
