@@ -115,6 +115,41 @@ def read_parquet(path: Path, what: str, dictionary: Sequence[str] = ()) -> pa.Ta
         raise DataError(f"not a readable parquet file ({first_line(exc)})", path) from None
 
 
+class ParquetColumns:
+    """A parquet file read a column at a time, when asked for: a table's interface (``column``,
+    ``column_names``, ``num_rows``, ``schema``) without the whole table in memory. The eval reads
+    ~1M-row tables into numpy arrays: column by column, the peak holds one Arrow column beside them,
+    not all (~90 MiB at WOD-val scale, where every fresh MiB is a cost: conquer.eval.memory).
+    String columns are kept once read; those named in ``dictionary`` are read as dictionary arrays."""
+
+    def __init__(self, path: Path, what: str, dictionary: Sequence[str] = ()):
+        if not path.exists():
+            raise ConquerError(f"{what} file not found: {path}")
+        if path.is_file() and path.stat().st_size == 0:
+            raise DataError(f"empty file (0 bytes), expected a parquet {what} table", path)
+        self.path = path
+        self._file = self._reading(lambda: pq.ParquetFile(path, page_checksum_verification=True,
+                                                          read_dictionary=list(dictionary) or None))
+        self.schema = self._file.schema_arrow
+        self.column_names = self.schema.names
+        self.num_rows = self._file.metadata.num_rows
+        self._kept: dict[str, pa.ChunkedArray] = {}
+
+    def _reading(self, read):
+        try:
+            return read()
+        except (pa.ArrowInvalid, OSError) as exc:
+            raise DataError(f"not a readable parquet file ({first_line(exc)})", self.path) from None
+
+    def column(self, name: str) -> pa.ChunkedArray:
+        if name in self._kept:
+            return self._kept[name]
+        column = self._reading(lambda: self._file.read(columns=[name]).column(0))
+        if not (pa.types.is_floating(column.type) or pa.types.is_integer(column.type)):
+            self._kept[name] = column
+        return column
+
+
 def read_schema_metadata(path: Path) -> dict[bytes, bytes] | None:
     """The schema metadata of a parquet file without reading its rows; None for a missing, empty
     or unreadable file (:func:`read_parquet` says what is wrong with it)."""
@@ -126,7 +161,7 @@ def read_schema_metadata(path: Path) -> dict[bytes, bytes] | None:
         return None
 
 
-def check_columns(table: pa.Table, needed: tuple[str, ...], path: Path, what: str) -> None:
+def check_columns(table: pa.Table | ParquetColumns, needed: tuple[str, ...], path: Path, what: str) -> None:
     """Every column of ``needed`` must be in the table."""
     missing = [c for c in needed if c not in table.column_names]
     if missing:
@@ -165,7 +200,7 @@ def _fill(out: np.ndarray, column: pa.ChunkedArray) -> None:
             at += len(chunk)
 
 
-def column_array(table: pa.Table, name: str, dtype: type | None = None) -> np.ndarray:
+def column_array(table: pa.Table | ParquetColumns, name: str, dtype: type | None = None) -> np.ndarray:
     """One column as a numpy array [N]: in ``dtype`` (a new array), else its own (copied where Arrow cannot
     share it)."""
     column = table.column(name)
@@ -176,7 +211,7 @@ def column_array(table: pa.Table, name: str, dtype: type | None = None) -> np.nd
     return out
 
 
-def box_array(table: pa.Table, dtype: type = np.float64) -> np.ndarray:
+def box_array(table: pa.Table | ParquetColumns, dtype: type = np.float64) -> np.ndarray:
     """The box columns as one array [N, 7] (float64, or ``dtype``)."""
     out = np.empty((table.num_rows, len(BOX_COLUMNS)), dtype)
     for k, c in enumerate(BOX_COLUMNS):
@@ -205,7 +240,7 @@ def write_ground_truth(table: pa.Table, frame_ids: list[str], path: str | Path) 
     write_parquet_atomic(table.replace_schema_metadata(meta), Path(path))
 
 
-def listed_frame_ids(table: pa.Table) -> list[str]:
+def listed_frame_ids(table: pa.Table | ParquetColumns) -> list[str]:
     """The frame ids a GT table lists in its metadata (empty without the key)."""
     meta = (table.schema.metadata or {}).get(FRAME_IDS_META)
     return json.loads(meta) if meta else []

@@ -22,6 +22,7 @@ import pyarrow.compute as pc
 from conquer.box_table import (
     GT_COLUMNS,
     PRED_COLUMNS,
+    ParquetColumns,
     PredictionOrigin,
     PredictionSource,
     box_array,
@@ -30,7 +31,6 @@ from conquer.box_table import (
     check_labels,
     column_array,
     listed_frame_ids,
-    read_parquet,
     read_schema_metadata,
 )
 from conquer.classes import CLASS_TYPES, TYPE_SIGN
@@ -74,7 +74,7 @@ class Boxes:
 class _LazyFrameIds:
     """Row -> frame id, read from the table only when an error message needs one."""
 
-    def __init__(self, table: pa.Table):
+    def __init__(self, table: pa.Table | ParquetColumns):
         self.col = table.column("frame_id")
 
     def __getitem__(self, row: int) -> str:
@@ -90,7 +90,7 @@ def _refuse_extra(count: int, first: str | None, path: Path) -> None:
 class TableRead:
     """A prediction table, read and validated, before its frames are coded."""
 
-    table: pa.Table
+    table: ParquetColumns
     box: np.ndarray
     score: np.ndarray
     label: np.ndarray
@@ -125,7 +125,7 @@ def read_predictions(kind: str, files: Sequence[Path]) -> PredictionsRead:
     if kind == "objects":
         return PredictionsRead(files, objects=read_prediction_objects(files))
     path = files[0]
-    table = read_parquet(path, "predictions", dictionary=("frame_id",))
+    table = ParquetColumns(path, "predictions", dictionary=("frame_id",))
     check_columns(table, PRED_COLUMNS, path, "predictions")
     fids = _LazyFrameIds(table)
     # The metric's precision: a box value or score past float32's range reads as inf, refused below.
@@ -154,10 +154,10 @@ def _coded_table(read: TableRead, frames: FrameList, allow_extra_frames: bool) -
     return Boxes(frame=frame, box=box, label=label, score=score), int(extra.sum()), []
 
 
-def load_ground_truth_table(path: str | Path) -> tuple[pa.Table, list[str]]:
+def load_ground_truth_table(path: str | Path) -> tuple[ParquetColumns, list[str]]:
     """Ground-truth parquet -> (table, all frame ids incl. frames without objects)."""
     path = Path(path)
-    table = read_parquet(path, "ground truth", dictionary=("frame_id",))
+    table = ParquetColumns(path, "ground truth", dictionary=("frame_id",))
     check_columns(table, GT_COLUMNS, path, "ground truth")
     frames = list(dict.fromkeys(listed_frame_ids(table)))
     seen = set(frames)
@@ -170,7 +170,7 @@ class GroundTruthInput:
     """A ground truth as read: its box table (or, from an Objects file, its boxes), its frames and where it
     came from."""
 
-    table: pa.Table | None
+    table: pa.Table | ParquetColumns | None
     frames: FrameList
     source: str
     boxes: Boxes | None = None
@@ -204,7 +204,7 @@ def load_ground_truth(cache: str | Path | None, ground_truth: str | Path | None)
     return GroundTruthInput(table, FrameList(frame_ids), str(path))
 
 
-def ground_truth_from_table(table: pa.Table, frames: FrameList, path: str | Path) -> Boxes:
+def ground_truth_from_table(table: pa.Table | ParquetColumns, frames: FrameList, path: str | Path) -> Boxes:
     """Validate a GT table into :class:`Boxes`, signs dropped; the level is the table's ``level`` column
     where it has one (an Objects file's, by the official tool's rule), else WOD's effective level."""
     path = Path(path)
