@@ -184,3 +184,26 @@ def test_a_bad_ground_truth_is_the_error_shown_beside_bad_predictions(files):
             run_eval(predictions, tmp / "o", EvalConfig(), ground_truth=tmp / "bad_gt.parquet")
     with pytest.raises(DataError, match="lacks column.*score"):
         run_eval(tmp / "bad_pred.parquet", tmp / "o", EvalConfig(), ground_truth=tmp / "gt.parquet")
+
+
+@pytest.mark.parametrize("which", ["pred", "gt"])
+def test_a_damaged_column_page_is_one_line_naming_the_file(files, which):
+    """The tables are read a column at a time: a page that fails its checksum, in a column read after the
+    file opened well, is still the one-line error naming the file."""
+    tmp, pred, gt = files
+    table = pred if which == "pred" else gt
+    path = tmp / f"damaged_{which}.parquet"
+    pq.write_table(table.replace_schema_metadata(table.schema.metadata), path, compression="none",
+                   write_page_checksum=True)
+    meta = pq.ParquetFile(path).metadata
+    column = meta.row_group(0).column(table.schema.get_field_index("heading"))
+    data = bytearray(path.read_bytes())
+    at = column.data_page_offset + column.total_compressed_size - 5  # inside the page's values
+    data[at] ^= 0xFF
+    path.write_bytes(bytes(data))
+    pq.ParquetFile(path)  # the footer is whole: the damage is met when the column is read
+    args = {"predictions": path, "ground_truth": tmp / "gt.parquet"} if which == "pred" else {
+        "predictions": tmp / "pred.parquet", "ground_truth": path}
+    with pytest.raises(DataError, match="not a readable parquet file") as err:
+        run_eval(args["predictions"], tmp / "o", EvalConfig(), ground_truth=args["ground_truth"])
+    assert path.name in str(err.value)
