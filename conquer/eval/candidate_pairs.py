@@ -38,8 +38,9 @@ def _frame_pairs(pd_frame: np.ndarray, sorted_gt_frame: np.ndarray, gt_order: np
 
 #: Predictions per block of the candidate search (with their frames' GTs: ~10x as many pairs).
 _BLOCK_PREDICTIONS = 4096
-#: The same for the compiled search: no per-pair arrays, so blocks only bound its output buffers.
-_KERNEL_BLOCK_PREDICTIONS = 65536
+#: Same-frame pairs per block of the compiled search (at most twice this): they bound its output buffers, which
+#: stay under numpy's 4 MiB huge-page size (the kernel writes a few % of them; a huge page is zeroed whole).
+_KERNEL_BLOCK_PAIRS = 1 << 17
 
 
 def _box_trig(box: np.ndarray) -> np.ndarray:
@@ -77,18 +78,29 @@ def _compiled_pairs(kernel, pd_box: np.ndarray, pd_frame: np.ndarray, gt_box: np
     gt_rows = np.ascontiguousarray(gt_order, dtype=np.int64)
     lo_all, hi_all = frame_ranges(pd_frame, gt_frame)
 
-    def block(start: int) -> Pairs:
-        stop = min(start + _KERNEL_BLOCK_PREDICTIONS, len(pd_box))
+    def block(bounds: tuple[int, int]) -> Pairs:
+        start, stop = bounds
         box = np.ascontiguousarray(pd_box[start:stop])
         lo, hi = lo_all[start:stop], hi_all[start:stop]
         cap = int((hi - lo).sum())
         out_pd, out_gt, out_iou = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.float32)
         n = kernel.frame_pairs(box, _box_trig(box), gt_sorted, gt_trig, gt_rows, lo, hi, floor - 1e-4, out_pd,
                                out_gt, out_iou)
-        return Pairs(out_pd[:n] + start, out_gt[:n].copy(), out_iou[:n].copy())
+        out_pd[:n] += start
+        return Pairs(out_pd[:n], out_gt[:n], out_iou[:n])  # views: the concatenation below copies them
 
-    parts = map_blocks(block, range(0, max(len(pd_box), 1), _KERNEL_BLOCK_PREDICTIONS))
+    parts = map_blocks(block, _pair_blocks(hi_all - lo_all, _KERNEL_BLOCK_PAIRS))
     return Pairs(*(np.concatenate(c) for c in zip(*parts)))
+
+
+def _pair_blocks(pairs: np.ndarray, per_block: int) -> list[tuple[int, int]]:
+    """[start, stop) blocks of predictions cut where the running count of same-frame pairs (``pairs`` [N]
+    per prediction) passes a multiple of ``per_block``: each holds fewer than twice that, but for one
+    prediction's own; one empty block when there are no predictions."""
+    ends = np.cumsum(pairs)
+    cuts = np.searchsorted(ends, np.arange(per_block, int(ends[-1]) if len(ends) else 0, per_block), side="right")
+    bounds = np.unique(np.r_[0, cuts, len(pairs)])
+    return [(0, 0)] if len(bounds) < 2 else list(zip(bounds[:-1].tolist(), bounds[1:].tolist()))
 
 
 def candidate_pairs(pd_box: np.ndarray, pd_frame: np.ndarray, gt_box: np.ndarray, gt_frame: np.ndarray,

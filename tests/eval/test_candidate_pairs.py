@@ -65,3 +65,17 @@ def test_the_kernel_refuses_inconsistent_ranges():
     with pytest.raises(ValueError, match="int64"):
         kernel.frame_pairs(box, trig, box, trig, np.arange(2, dtype=np.int32), np.array([0, 0]), np.array([2, 2]),
                            0.5, *out)
+
+
+def test_the_compiled_search_blocks_bound_its_buffers():
+    from conquer.eval.candidate_pairs import _pair_blocks
+
+    rng = np.random.default_rng(2)
+    pairs = rng.integers(0, 40, 5000)
+    pairs[77] = 500  # one prediction with more than a block
+    blocks = _pair_blocks(pairs, 256)
+    assert blocks[0][0] == 0 and blocks[-1][1] == len(pairs)
+    assert all(a[1] == b[0] and a[0] < a[1] for a, b in zip(blocks, blocks[1:]))
+    assert all(pairs[s:e].sum() < 2 * 256 or e - s == 1 or 77 in range(s, e) for s, e in blocks)
+    assert len(blocks) > pairs.sum() // 512
+    assert _pair_blocks(np.zeros(0, np.int64), 256) == [(0, 0)]
