@@ -144,7 +144,7 @@ class ParquetColumns:
     def column(self, name: str) -> pa.ChunkedArray:
         if name in self._kept:
             return self._kept[name]
-        column = self._reading(lambda: self._file.read(columns=[name]).column(0))
+        column = self._reading(lambda: self._file.read(columns=[name], use_threads=False).column(0))
         if not (pa.types.is_floating(column.type) or pa.types.is_integer(column.type)):
             self._kept[name] = column
         return column
