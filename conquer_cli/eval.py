@@ -9,6 +9,8 @@ import typer
 
 from conquer.classes import CLASS_NAMES
 from conquer.errors import ConquerError
+from conquer.eval.memory import use_system_allocator
+from conquer.eval.out_folder import check_out_folder, free_folder
 from conquer.eval.selection import EvalConfig, Selection
 from conquer_cli.console import INPUTS, OUTPUT, device_option, help_text, info
 from conquer_cli.predict import threads_option
@@ -206,8 +208,6 @@ def eval_command(
 
     _check_inputs(predictions, checkpoint, cache, ground_truth, allow_partial)
     cfg = _selection(score_threshold, nms, nms_iou, nms_score, nms_mode, top_n, metrics, max_range)
-    from conquer.eval.out_folder import check_out_folder, free_folder
-
     first = predictions[0] if predictions else None
     # Without --out, a folder of its own, named by what is evaluated and how.
     out = free_folder(default_out_dir(checkpoint, first), cfg.selection.variant_name()) if out is None else out
@@ -219,8 +219,6 @@ def eval_command(
         predictions = [predicted]
     if label:
         meta["label"] = label
-    from conquer.eval.memory import use_system_allocator
-
     use_system_allocator()  # fewer fresh pages than Arrow's own pool: ~0.1-0.3 s of a WOD-val eval
     result = run_eval(predictions, out, cfg, cache=cache, ground_truth=ground_truth,
                       allow_extra_frames=allow_extra_frames, meta=meta)
