@@ -101,18 +101,29 @@ class PredictionOrigin:
             raise DataError(f"malformed {ORIGIN_META.decode()} metadata {raw[:80]!r}", path) from None
 
 
-def read_parquet(path: Path, what: str, dictionary: Sequence[str] = ()) -> pa.Table:
-    """Read a parquet table; a missing, empty or unreadable file is a user error naming ``what`` it should be.
-    String columns named in ``dictionary`` are read as dictionary arrays, as parquet stores them (no
-    string per row)."""
+def _require_file(path: Path, what: str) -> None:
+    """A missing or empty file is a user error naming ``what`` it should be."""
     if not path.exists():
         raise ConquerError(f"{what} file not found: {path}")
     if path.is_file() and path.stat().st_size == 0:
         raise DataError(f"empty file (0 bytes), expected a parquet {what} table", path)
+
+
+def _readable(read, path: Path):
+    """``read()``, an unreadable parquet file (malformed, a page failing its checksum) a user error."""
     try:
-        return pq.read_table(path, page_checksum_verification=True, read_dictionary=list(dictionary) or None)
+        return read()
     except (pa.ArrowInvalid, OSError) as exc:
         raise DataError(f"not a readable parquet file ({first_line(exc)})", path) from None
+
+
+def read_parquet(path: Path, what: str, dictionary: Sequence[str] = ()) -> pa.Table:
+    """Read a parquet table; a missing, empty or unreadable file is a user error naming ``what`` it should be.
+    String columns named in ``dictionary`` are read as dictionary arrays, as parquet stores them (no
+    string per row)."""
+    _require_file(path, what)
+    return _readable(lambda: pq.read_table(path, page_checksum_verification=True,
+                                           read_dictionary=list(dictionary) or None), path)
 
 
 class ParquetColumns:
@@ -123,28 +134,19 @@ class ParquetColumns:
     String columns are kept once read; those named in ``dictionary`` are read as dictionary arrays."""
 
     def __init__(self, path: Path, what: str, dictionary: Sequence[str] = ()):
-        if not path.exists():
-            raise ConquerError(f"{what} file not found: {path}")
-        if path.is_file() and path.stat().st_size == 0:
-            raise DataError(f"empty file (0 bytes), expected a parquet {what} table", path)
+        _require_file(path, what)
         self.path = path
-        self._file = self._reading(lambda: pq.ParquetFile(path, page_checksum_verification=True,
-                                                          read_dictionary=list(dictionary) or None))
+        self._file = _readable(lambda: pq.ParquetFile(path, page_checksum_verification=True,
+                                                      read_dictionary=list(dictionary) or None), path)
         self.schema = self._file.schema_arrow
         self.column_names = self.schema.names
         self.num_rows = self._file.metadata.num_rows
         self._kept: dict[str, pa.ChunkedArray] = {}
 
-    def _reading(self, read):
-        try:
-            return read()
-        except (pa.ArrowInvalid, OSError) as exc:
-            raise DataError(f"not a readable parquet file ({first_line(exc)})", self.path) from None
-
     def column(self, name: str) -> pa.ChunkedArray:
         if name in self._kept:
             return self._kept[name]
-        column = self._reading(lambda: self._file.read(columns=[name], use_threads=False).column(0))
+        column = _readable(lambda: self._file.read(columns=[name], use_threads=False).column(0), self.path)
         if not (pa.types.is_floating(column.type) or pa.types.is_integer(column.type)):
             self._kept[name] = column
         return column

@@ -204,7 +204,7 @@ def eval_command(
                                        help="Evaluate on a split some of whose shards are not prepared."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace the earlier eval an --out folder holds."),
 ) -> None:
-    from conquer.eval.evaluate import run_eval  # scipy: load on use only
+    from conquer.eval.evaluate import run_eval  # the matching's modules: load on use only
 
     _check_inputs(predictions, checkpoint, cache, ground_truth, allow_partial)
     cfg = _selection(score_threshold, nms, nms_iou, nms_score, nms_mode, top_n, metrics, max_range)

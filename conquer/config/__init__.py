@@ -61,4 +61,3 @@ __all__ = [
     "QueryContrastConfig", "TrainConfig", "TransformerConfig", "VoxelConfig", "apply_overrides", "config_files",
     "config_from_dict", "config_to_toml", "load_config", "merge_dicts", "parse_override", "replace_train",
 ]
-

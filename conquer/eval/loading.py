@@ -36,7 +36,7 @@ from conquer.box_table import (
 from conquer.classes import CLASS_TYPES, TYPE_SIGN
 from conquer.errors import DataError
 from conquer.eval.input_files import ground_truth_kind
-from conquer.eval.objects_input import FrameList, ObjectsRead, kept, objects_ground_truth, read_prediction_objects
+from conquer.eval.objects_input import FrameList, ObjectsRead, objects_ground_truth, read_prediction_objects
 from conquer.eval.wod_metrics import effective_level
 from conquer.files import sha256_file
 
@@ -150,8 +150,8 @@ def _coded_table(read: TableRead, frames: FrameList, allow_extra_frames: bool) -
             f"ground truth (first: {fids[int(rows[0])]}); pass --allow-extra-frames to drop them",
             read.path,
         )
-    frame, box, label, score = kept(~extra, frame, read.box, read.label, read.score)
-    return Boxes(frame=frame, box=box, label=label, score=score), int(extra.sum()), []
+    boxes = Boxes(frame=frame, box=read.box, label=read.label, score=read.score).take(~extra)
+    return boxes, int(extra.sum()), []
 
 
 def load_ground_truth_table(path: str | Path) -> tuple[ParquetColumns, list[str]]:
@@ -220,11 +220,8 @@ def ground_truth_from_table(table: pa.Table | ParquetColumns, frames: FrameList,
            else pc.binary_join_element_wise("gt", pc.cast(pa.array(np.arange(table.num_rows)), pa.string()), ""))
     num_points, difficulty = column_array(table, "num_points", np.int64), column_array(table, "difficulty", np.int64)
     level = column_array(table, "level", np.int64) if "level" in table.column_names else None
-    frame, box, label, num_points, difficulty = kept(keep, frames.codes(table.column("frame_id")), box, label,
-                                                     num_points, difficulty)
-    return Boxes(frame=frame, box=box, label=label, num_points=num_points, difficulty=difficulty,
-                 ids=ids if keep.all() else ids.filter(pa.array(keep)),
-                 level=None if level is None else kept(keep, level)[0])
+    return Boxes(frame=frames.codes(table.column("frame_id")), box=box, label=label, num_points=num_points,
+                 difficulty=difficulty, ids=ids, level=level).take(keep)
 
 
 def prediction_source(path: str | Path) -> PredictionSource | None:

@@ -139,7 +139,7 @@ class ObjectsPredictions:
     first_extra: str | None = None  # the first such object's frame
 
 
-def kept(keep: np.ndarray, *columns: np.ndarray) -> tuple[np.ndarray, ...]:
+def _kept(keep: np.ndarray, *columns: np.ndarray) -> tuple[np.ndarray, ...]:
     """The rows ``keep`` [n] of each column: the columns themselves when it keeps them all (no copy)."""
     return columns if keep.all() else tuple(c[keep] for c in columns)
 
@@ -164,7 +164,7 @@ class ObjectsRead:
         sign = self.type == TYPE_SIGN
         outside = code < 0
         keep = ~outside & ~sign
-        frame, box, label, score = kept(keep, code, self.box, self.type, self.score)
+        frame, box, label, score = _kept(keep, code, self.box, self.type, self.score)
         return ObjectsPredictions(frame, box, label, score, int((outside & ~sign).sum()), int(sign.sum()),
                                   first_extra)
 
@@ -220,7 +220,7 @@ def objects_ground_truth(path: Path) -> ObjectsTruth:
     for cols, codes in zip(parts, np.split(run_code, run_end[:-1])):
         keep = cols.type != TYPE_SIGN
         npts = np.maximum(cols.num_points, 0)
-        frame, box, label, npts, diff = kept(keep, np.repeat(codes, cols.run_length), cols.box, cols.type, npts,
+        frame, box, label, npts, diff = _kept(keep, np.repeat(codes, cols.run_length), cols.box, cols.type, npts,
                                               cols.difficulty)
         columns.append((frame, box, label, npts, diff, official_levels(diff, npts),
                         cols.id if keep.all() else cols.id.filter(pa.array(keep))))

@@ -187,7 +187,7 @@ def subset_counts(matching: Matching, pd_score: np.ndarray, pd_group: np.ndarray
                   n_groups: int, gt_level: np.ndarray, cutoffs: np.ndarray = SCORE_CUTOFFS) -> ClassCounts:
     """Per-group counts of the matching restricted to the pairs within a group (``pd_group`` [N],
     ``gt_group`` [M] codes; the range breakdown's shards), from ``matching`` of all the pairs: equal, bit
-    for bit, to :func:`class_counts` of those pairs with ``groups``.
+    for bit, to :func:`class_counts` of each group's boxes alone.
 
     A component whose edges all lie within one group is the same problem there: its match ranges are
     reused. Only the components with an edge across groups are solved again, on their edges within."""
@@ -202,15 +202,13 @@ def subset_counts(matching: Matching, pd_score: np.ndarray, pd_group: np.ndarray
     again = _solve(e.take(inside & mixed[full.edge_comp]), n_pd, n_gt, score, active_until,
                    np.full(n_pd, -1, dtype=np.int64))
     tally = CutoffTally.zeros(n_groups, len(cutoffs))
-    # The ranges in the order class_counts of the pairs within adds them (float sums as they were).
+    # The ranges in the order a matching of the pairs within adds them (float sums as they were).
     for kind in ("single", "multi"):
-        parts = []
-        for solved, keep in ((full, lambda c: ~mixed[c]), (again, lambda c: np.ones(len(c), bool))):
-            ranges = getattr(solved, kind)
-            comp = solved.gt_comp[ranges.gt]
-            chosen = keep(comp)
-            parts.append((ranges.take(chosen), comp[chosen]))
-        tally.add(MatchRanges.merged(parts), gt_group, gt_level)
+        reused, redone = getattr(full, kind), getattr(again, kind)
+        comp = full.gt_comp[reused.gt]
+        pure = ~mixed[comp]
+        tally.add(MatchRanges.merged([(reused.take(pure), comp[pure]), (redone, again.gt_comp[redone.gt])]),
+                  gt_group, gt_level)
     return tally.counts(pd_group, active_until, gt_group, gt_level)
 
 
